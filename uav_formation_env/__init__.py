@@ -1,0 +1,12 @@
+"""uav-formation-env: the collision-cone formation guidance of Seo, Kim, Kim and Tsourdos as a
+batched simulation core (and, on top of it, multi-agent RL environments)."""
+
+from .config import DynamicsConfig, EnvConfig, FormationConfig, ScenarioConfig, SensorConfig
+from .core import FormationSim, Transition, separations
+from .scenarios import SCENARIOS, make_scenario, scenario_names
+from .state import WorldState, initial_state
+
+__all__ = ["DynamicsConfig", "EnvConfig", "FormationConfig", "FormationSim", "SCENARIOS",
+           "ScenarioConfig", "SensorConfig", "Transition", "WorldState", "initial_state",
+           "make_scenario", "scenario_names", "separations"]
+__version__ = "0.1.0"

@@ -1,0 +1,109 @@
+"""FormationSim: the batched simulation core (B envs x N UAVs x K obstacles), no gym imports.
+
+``step`` is a pure function of (state, command): it integrates Eq. (3)-(4) under the rate and
+flight-path limits, moves the constant-velocity obstacles (Assumption 1), advances the delay
+buffer and reports every separation distance. No Python loop over envs, UAVs or obstacles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import dynamics
+from .config import EnvConfig
+from .state import HISTORY_FIELDS, WorldState, initial_state
+
+
+@dataclass(frozen=True)
+class Transition:
+    """Result of one core step.
+
+    Attributes:
+        state: the new WorldState.
+        d_obs: (B, N, K) UAV-obstacle distances after the step [m], inf for padded slots.
+        d_uav: (B, N, N) UAV-UAV distances after the step [m], inf on the diagonal.
+    """
+
+    state: WorldState
+    d_obs: np.ndarray
+    d_uav: np.ndarray
+
+
+def separations(state: WorldState):
+    """UAV-obstacle (B, N, K) and UAV-UAV (B, N, N) distances [m]; inf where undefined."""
+    d_obs = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)
+    d_obs = np.where(state.obs_mask[:, None, :], d_obs, np.inf)
+    d_uav = np.linalg.norm(state.uav_pos[:, :, None] - state.uav_pos[:, None], axis=-1)
+    n = state.n_uavs
+    d_uav[:, np.arange(n), np.arange(n)] = np.inf
+    return d_obs, d_uav
+
+
+class FormationSim:
+    """Batched core over one :class:`EnvConfig`.
+
+    Commands are the Eq. (4) setpoints ``u = (u_psi, u_gamma)`` (B, N, 2) in rad, tracked against
+    the *current* attitude; the guidance that makes them sees :meth:`observed` (the state
+    ``delay_s`` ago, Sec. IV-C).
+    """
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+        d = config.dynamics
+        self._p = (d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim)
+        self._dt = d.dt
+        self._gamma_max = d.gamma_max
+
+    def reset(self, batch_size: int = 1) -> WorldState:
+        """B copies of the configured scenario at t = 0."""
+        if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        sc, b = self.config.scenario, batch_size
+        tile = lambda a: np.repeat(np.asarray(a, dtype=float)[None], b, axis=0)  # noqa: E731
+        k = sc.n_obstacles
+        gm = self.config.dynamics.gamma_max
+        if (np.abs(sc.uav_gamma) > gm).any():
+            raise ValueError(f"ScenarioConfig.uav_gamma must be within +-gamma_max = {gm} rad")
+        return initial_state(
+            uav_pos=tile(sc.uav_pos), uav_psi=tile(dynamics.wrap_angle(sc.uav_psi)),
+            uav_gamma=tile(sc.uav_gamma), uav_speed=np.full((b, sc.n_uavs), self.config.dynamics.speed),
+            obs_pos=tile(sc.obs_pos), obs_vel=tile(sc.obs_vel), obs_mask=np.ones((b, k), bool),
+            goal=tile(sc.goal), slots=tile(sc.slots), delay_steps=self.config.delay_steps)
+
+    @staticmethod
+    def observed(state: WorldState) -> WorldState:
+        """What the guidance sees: the snapshot ``delay_s`` old (identity without delay)."""
+        return state.delayed()
+
+    def step(self, state: WorldState, command) -> Transition:
+        """Advance every env by dt under the setpoints ``command`` (B, N, 2) [rad]. Pure.
+
+        Raises:
+            ValueError: command of the wrong shape or not finite.
+        """
+        u = np.asarray(command, dtype=float)
+        if u.shape != state.uav_psi.shape + (2,):
+            raise ValueError(f"command must have shape {state.uav_psi.shape + (2,)} "
+                             f"(B, N, [u_psi, u_gamma]), got {u.shape}")
+        if not np.isfinite(u).all():
+            raise ValueError("command must be finite (no NaN or inf)")
+        psi_dot, gamma_dot = dynamics.attitude_rates(u[..., 0], u[..., 1], state.uav_psi,
+                                                     state.uav_gamma, *self._p)
+        pos, psi, gamma, gamma_dot = dynamics.euler_step(
+            state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, psi_dot, gamma_dot,
+            self._dt, self._gamma_max)
+        new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
+                   gamma_rate=gamma_dot, obs_pos=state.obs_pos + state.obs_vel * self._dt)
+        h = state.delay_steps
+        if h:
+            rows, slot = np.arange(state.batch_size), state.t % h
+            for f, hf in HISTORY_FIELDS:
+                buf = getattr(state, hf).copy()
+                buf[rows, slot] = getattr(state, f)
+                new[hf] = buf
+        nxt = dataclasses.replace(state, **new, validate=False)
+        d_obs, d_uav = separations(nxt)
+        return Transition(nxt, d_obs, d_uav)

@@ -1,0 +1,97 @@
+"""Formation shapes, slot positions and formation error (Fig. 10, spec 5.12).
+
+Slot offsets are (forward, left, up) in metres in the leader's heading frame; slot 0 is the
+leader at the origin. Every shape is built so that the nearest neighbours are ``spacing`` apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SHAPES = ("triangle", "obtuse120", "line_abreast", "echelon_left", "echelon_right", "v", "diamond",
+          "single")
+
+
+def _v_offsets(n, spacing, half_angle):
+    """Leader at the apex, wingmen alternating left/right along two arms ``half_angle`` off aft."""
+    out = np.zeros((n, 3))
+    for i in range(1, n):
+        rank = (i + 1) // 2
+        side = 1.0 if i % 2 == 1 else -1.0
+        out[i] = [-rank * spacing * np.cos(half_angle), side * rank * spacing * np.sin(half_angle), 0.0]
+    return out
+
+
+def slot_offsets(shape, n, spacing):
+    """Slot offsets of an n-UAV formation.
+
+    Shapes:
+        ``triangle``: Fig. 10 read as equilateral (spec A18): UAV 2 left-rear, UAV 3 right-rear,
+        30 deg off the backward axis, all pairs ``spacing`` apart (n = 3). ``obtuse120``: the
+        other reading of Fig. 10, wingmen 30 deg off the lateral axis (n = 3). ``v``: a V of any
+        size with 30 deg arms (n >= 1; equals ``triangle`` for n = 3). ``line_abreast``: all
+        abreast, alternating left/right of the leader. ``echelon_left`` / ``echelon_right``: a
+        45 deg diagonal behind the leader. ``diamond``: leader, two wingmen, one tail (n = 4).
+        ``single``: one UAV.
+
+    Returns:
+        (n, 3) offsets [m].
+
+    Raises:
+        ValueError: unknown shape, bad n for the shape, or spacing <= 0.
+    """
+    if shape not in SHAPES:
+        raise ValueError(f"formation shape must be one of {SHAPES}, got {shape!r}")
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ValueError(f"formation size n must be an integer >= 1, got {n!r}")
+    if not spacing > 0:
+        raise ValueError(f"formation spacing must be > 0 m, got {spacing!r}")
+    fixed = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
+    if shape in fixed and n != fixed[shape]:
+        raise ValueError(f"formation shape {shape!r} needs n = {fixed[shape]}, got {n}")
+    if shape in ("triangle", "v"):
+        return _v_offsets(n, spacing, np.deg2rad(30.0))
+    if shape == "obtuse120":
+        return _v_offsets(n, spacing, np.deg2rad(60.0))
+    if shape == "line_abreast":
+        return _v_offsets(n, spacing, np.deg2rad(90.0))
+    if shape in ("echelon_left", "echelon_right"):
+        side = 1.0 if shape == "echelon_left" else -1.0
+        i = np.arange(n)[:, None]
+        return i * spacing * np.array([[-np.sqrt(0.5), side * np.sqrt(0.5), 0.0]])
+    if shape == "diamond":
+        h = spacing * np.cos(np.deg2rad(30.0))
+        return np.array([[0, 0, 0], [-h, spacing / 2, 0], [-h, -spacing / 2, 0], [-2 * h, 0, 0]], float)
+    return np.zeros((1, 3))
+
+
+def slot_positions(leader_pos, leader_psi, offsets):
+    """World positions of the slots, ``p_L + R(psi_L) o`` (spec 5.12).
+
+    Args:
+        leader_pos: (..., 3) leader position [m].
+        leader_psi: (...,) leader heading [rad].
+        offsets: (..., N, 3) slot offsets (forward, left, up) [m].
+
+    Returns:
+        (..., N, 3) slot positions [m].
+    """
+    c = np.cos(leader_psi)[..., None]
+    s = np.sin(leader_psi)[..., None]
+    fwd, left, up = offsets[..., 0], offsets[..., 1], offsets[..., 2]
+    return leader_pos[..., None, :] + np.stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
+
+
+def formation_error(uav_pos, leader_psi, offsets):
+    """Distance of every UAV from its slot, the leader (slot 0) defining the frame [m].
+
+    Args:
+        uav_pos: (..., N, 3) positions; index 0 is the leader.
+        leader_psi: (...,) leader heading [rad].
+        offsets: (..., N, 3) slot offsets.
+
+    Returns:
+        (..., N) slot errors (0 for the leader).
+    """
+    slots = slot_positions(uav_pos[..., 0, :], leader_psi, offsets)
+    return np.linalg.norm(uav_pos - slots, axis=-1)

@@ -1,0 +1,229 @@
+"""Relative geometry of the collision-cone method (Sec. II-A, III-A of the paper).
+
+Conventions (spec.md section 4): right-handed frame, x forward/east, y left/north, z up; heading
+psi counter-clockwise from +x (psi increasing = left turn); gamma > 0 climbs.
+Line of sight ``r = r_o - r_u`` (UAV to obstacle) and relative velocity ``w = v_u - v_o``; this is
+the paper's (r_s, v_ou) pair with both vectors negated, which leaves every angle unchanged.
+
+Every function is pure and batched over any leading axes; vectors sit on the last axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EPS = 1e-9
+
+#: Plane indices used on stacked plane axes: horizontal (XY, heading) and vertical (XZ, gamma).
+PLANE_H, PLANE_V = 0, 1
+
+
+def wrap_angle(a):
+    """Wrap angles to [-pi, pi) (spec section 4): ``(a + pi) mod 2pi - pi``."""
+    return np.mod(np.asarray(a) + np.pi, 2.0 * np.pi) - np.pi
+
+
+def line_of_sight(uav_pos, obs_pos):
+    """Line-of-sight vectors r = r_o - r_u for every (UAV, obstacle) pair (Def. 2.1, Eq. 1).
+
+    Args:
+        uav_pos: (..., N, 3) UAV positions [m].
+        obs_pos: (..., K, 3) obstacle positions [m].
+
+    Returns:
+        (..., N, K, 3) vectors from each UAV to each obstacle [m].
+    """
+    return obs_pos[..., None, :, :] - uav_pos[..., :, None, :]
+
+
+def relative_velocity(uav_vel, obs_vel):
+    """Relative velocity w = v_u - v_o for every (UAV, obstacle) pair.
+
+    Args:
+        uav_vel: (..., N, 3) UAV velocities [m/s].
+        obs_vel: (..., K, 3) obstacle velocities [m/s].
+
+    Returns:
+        (..., N, K, 3) [m/s].
+    """
+    return uav_vel[..., :, None, :] - obs_vel[..., None, :, :]
+
+
+def detection_angle(r, w):
+    """Collision detection angle, Eq. (8) (Def. 3.1).
+
+    ``phi = arccos(r.w / (|r||w|))``; ``phi := pi/2`` when r = 0 *or* w = 0 (the paper's "and" is
+    a typo, spec A4).
+
+    Args:
+        r: (..., 3) or (..., 2) line of sight.
+        w: same shape, relative velocity.
+
+    Returns:
+        (cos_phi, phi): both (...,); cos_phi is 0 in the zero-vector cases.
+    """
+    dn = np.linalg.norm(r, axis=-1)
+    wn = np.linalg.norm(w, axis=-1)
+    ok = (dn > EPS) & (wn > EPS)
+    cphi = np.where(ok, np.sum(r * w, axis=-1) / np.where(ok, dn * wn, 1.0), 0.0)
+    cphi = np.clip(cphi, -1.0, 1.0)
+    return cphi, np.arccos(cphi)
+
+
+def cpa_distance(distance, phi):
+    """Closest point of approach, Eq. (9) (Def. 3.2): ``delta_c = |r| sin(phi)`` [m]."""
+    return distance * np.sin(phi)
+
+
+def cone_half_angle(distance, radius):
+    """Collision-cone half-angle beta+ of Eq. (29) (beta- = -beta+, Eq. 32) [rad].
+
+    ``beta = arcsin(radius / D)``, clamped to pi/2 inside the circle (D <= radius).
+    """
+    d = np.asarray(distance, dtype=float)
+    return np.arcsin(np.clip(radius / np.maximum(d, EPS), 0.0, 1.0))
+
+
+def is_threat(cos_phi, distance, phi, d_c):
+    """Threat test of Eq. (19)-(20): closing (r.w >= 0) and CPA below the collision radius."""
+    return (cos_phi >= 0.0) & (cpa_distance(distance, phi) < d_c)
+
+
+def is_opening(cos_phi):
+    """Completion test of Def. 3.3 / Eq. (21): Proj_w r < 0, i.e. cos(phi) < 0 (spec A9)."""
+    return cos_phi < 0.0
+
+
+def cross2(p, q):
+    """Scalar cross product ``p_a q_b - p_b q_a`` of 2-D vectors on the last axis."""
+    return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
+
+def signed_angle(p, q):
+    """Signed angle from p to q in a plane, in (-pi, pi] (spec section 4).
+
+    ``phi_s = atan2(cross(p, q), dot(p, q))``; positive is counter-clockwise: left in the XY plane,
+    up in the XZ plane. With p = r and q = w, ``|phi_s|`` is Eq. (8) in that plane and the sign is
+    the one Eq. (10) needs (spec A5).
+    """
+    return np.arctan2(cross2(p, q), np.sum(p * q, axis=-1))
+
+
+def plane_axes(w, vertical_plane="xz"):
+    """Unit axes (a, b) of the horizontal and vertical avoidance planes (Sec. III-A-2).
+
+    The horizontal plane is XY. The vertical plane is XZ (paper-literal, default) or, with
+    ``vertical_plane="relvel"``, spanned by the horizontal direction of ``w`` and z, which equals
+    XZ when w lies along +x.
+
+    Args:
+        w: (..., 3) relative velocity (only used by "relvel").
+        vertical_plane: "xz" or "relvel".
+
+    Returns:
+        (2, ..., 2, 3) array: ``axes[P, ..., 0]`` is the plane's a-axis and ``axes[P, ..., 1]``
+        its b-axis, P in (PLANE_H, PLANE_V).
+    """
+    shape = np.shape(w)[:-1]
+    axes = np.zeros((2,) + shape + (2, 3))
+    axes[PLANE_H, ..., 0, 0] = 1.0
+    axes[PLANE_H, ..., 1, 1] = 1.0
+    axes[PLANE_V, ..., 1, 2] = 1.0
+    if vertical_plane == "xz":
+        axes[PLANE_V, ..., 0, 0] = 1.0
+    elif vertical_plane == "relvel":
+        wh = np.linalg.norm(w[..., :2], axis=-1)
+        ok = wh > EPS
+        axes[PLANE_V, ..., 0, 0] = np.where(ok, w[..., 0] / np.where(ok, wh, 1.0), 1.0)
+        axes[PLANE_V, ..., 0, 1] = np.where(ok, w[..., 1] / np.where(ok, wh, 1.0), 0.0)
+    else:
+        raise ValueError(f"vertical_plane must be 'xz' or 'relvel', got {vertical_plane!r}")
+    return axes
+
+
+def project(v, axes):
+    """Coordinates of 3-D vectors in the planes given by :func:`plane_axes`.
+
+    Args:
+        v: (..., 3) vectors, broadcastable against the axes' leading shape.
+        axes: (2, ..., 2, 3) from :func:`plane_axes`.
+
+    Returns:
+        (2, ..., 2) in-plane coordinates (a, b) for the horizontal and vertical planes.
+    """
+    return np.einsum("...ij,...j->...i", axes, v)
+
+
+def escape_union(lo, hi, use):
+    """Escape rotations from the union of blocked intervals (Eq. 12-18, spec 5.5 and A7-A8).
+
+    Rotating w by any angle in ``(lo_k, hi_k)`` leaves it inside cone k. The escape rotations are
+    the outer edges of the connected component of the union of the used intervals that contains
+    0: the outermost left (sigma_L >= 0) and right (sigma_R <= 0) tangents of overlapping cones.
+    For one obstacle this is Eq. (10) with the signed angle; when no cone contains w both are 0
+    ("no change", Eq. 7). K passes chain any number of overlapping cones (K is small and fixed).
+
+    Args:
+        lo, hi: (..., K) interval bounds [rad], lo < hi.
+        use: (..., K) bool, which intervals take part.
+
+    Returns:
+        (sigma_L, sigma_R, n_used): (...,) escape rotations [rad] and the number of intervals
+        that form the component (0 when w is in no cone).
+    """
+    k = lo.shape[-1]
+    s_l = np.zeros(lo.shape[:-1])
+    s_r = np.zeros(lo.shape[:-1])
+    for _ in range(max(k, 1)):
+        in_l = use & (lo < s_l[..., None]) & (s_l[..., None] < hi)
+        s_l = np.maximum(s_l, np.where(in_l, hi, -np.inf).max(-1, initial=-np.inf))
+        in_r = use & (lo < s_r[..., None]) & (s_r[..., None] < hi)
+        s_r = np.minimum(s_r, np.where(in_r, lo, np.inf).min(-1, initial=np.inf))
+    n_used = np.sum(use & (lo < s_l[..., None]) & (hi > s_r[..., None]) & (s_l - s_r > 0)[..., None], axis=-1)
+    return s_l, s_r, n_used
+
+
+def heading_for_relative_velocity(direction, obs_vel_h, v_h, psi):
+    """Heading that gives a desired relative-velocity direction, exact (spec 5.6, A12-A13).
+
+    Solves ``v_u - v_o = lam * e`` with ``|v_u| = v_h`` and ``lam > 0`` for the UAV heading, where
+    ``e = (cos(direction), sin(direction))``: ``lam = -b +- sqrt(b^2 - c)`` with ``b = v_o.e`` and
+    ``c = |v_o|^2 - v_h^2``. Of the valid roots the one nearest the current heading is taken. When
+    no root exists (obstacle at least as fast as the UAV) the boundary of the reachable
+    relative-velocity cone nearest e is used and the result is flagged unreachable.
+
+    Args:
+        direction: (...,) desired direction of w in the XY plane [rad].
+        obs_vel_h: (..., 2) horizontal obstacle velocity [m/s].
+        v_h: (...,) UAV horizontal speed v cos(gamma) [m/s].
+        psi: (...,) current heading [rad].
+
+    Returns:
+        (psi_star, reachable): commanded heading [rad] and a bool flag, both (...,).
+    """
+    e = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
+    b = np.sum(obs_vel_h * e, axis=-1)
+    vo2 = np.sum(obs_vel_h * obs_vel_h, axis=-1)
+    c = vo2 - v_h * v_h
+    disc = b * b - c
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    lam = np.stack([-b + sq, -b - sq], axis=-1)  # (..., 2)
+    valid = (disc >= 0.0)[..., None] & (lam > EPS)
+    cand = obs_vel_h[..., None, :] + lam[..., None] * e[..., None, :]  # (..., 2, 2)
+    psi_c = np.arctan2(cand[..., 1], cand[..., 0])
+    err = np.where(valid, np.abs(wrap_angle(psi_c - psi[..., None])), np.inf)
+    j = np.argmin(err, axis=-1)
+    psi_root = np.take_along_axis(psi_c, j[..., None], -1)[..., 0]
+    reachable = valid.any(-1)
+    # Fallback: the reachable w directions form a cone of half-angle asin(v_h/|v_o|) about -v_o.
+    vo_n = np.sqrt(vo2)
+    ang_back = np.arctan2(-obs_vel_h[..., 1], -obs_vel_h[..., 0])
+    half = np.arcsin(np.clip(v_h / np.maximum(vo_n, EPS), 0.0, 1.0))
+    side = np.where(wrap_angle(direction - ang_back) >= 0.0, 1.0, -1.0)
+    eb_ang = ang_back + side * half
+    e_b = np.stack([np.cos(eb_ang), np.sin(eb_ang)], axis=-1)
+    lam_b = -np.sum(obs_vel_h * e_b, axis=-1)
+    vb = obs_vel_h + lam_b[..., None] * e_b
+    psi_fb = np.where(vo_n > v_h + EPS, np.arctan2(vb[..., 1], vb[..., 0]),
+                      np.arctan2(obs_vel_h[..., 1], obs_vel_h[..., 0]))
+    return np.where(reachable, psi_root, psi_fb), reachable
