@@ -154,6 +154,17 @@ def project(v, axes):
     return np.einsum("...ij,...j->...i", axes, v)
 
 
+def project_planes(v, w, vertical_plane="xz"):
+    """In-plane coordinates of v in the horizontal and vertical planes, (2, ..., 2).
+
+    Same as ``project(v, plane_axes(w, vertical_plane))``; the default XZ plane is a plain
+    component selection (x, y) and (x, z).
+    """
+    if vertical_plane == "xz":
+        return np.moveaxis(v[..., [[0, 1], [0, 2]]], -2, 0)
+    return project(v, plane_axes(w, vertical_plane))
+
+
 def escape_union(lo, hi, use):
     """Escape rotations from the union of blocked intervals (Eq. 12-18, spec 5.5 and A7-A8).
 
@@ -201,6 +212,9 @@ def heading_for_relative_velocity(direction, obs_vel_h, v_h, psi):
     Returns:
         (psi_star, reachable): commanded heading [rad] and a bool flag, both (...,).
     """
+    direction = np.asarray(direction, dtype=float)
+    obs_vel_h = np.asarray(obs_vel_h, dtype=float)
+    psi = np.asarray(psi, dtype=float)  # scalar (0-d) inputs are valid "(...,)" shapes
     e = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
     b = np.sum(obs_vel_h * e, axis=-1)
     vo2 = np.sum(obs_vel_h * obs_vel_h, axis=-1)

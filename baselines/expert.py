@@ -1,0 +1,327 @@
+"""The paper's controller as a batched scripted policy (spec.md section 5).
+
+Collision-cone avoidance (Eq. 7-21) with the exact heading solver, the Lyapunov guidance law
+(Eq. 23), the margin S for the choice of plane and direction (Eq. 26, Remarks 3.1-3.2), command
+sharing and splitting (Remark 3.3, Eq. 37-43), friendly-collision prevention (Remark 3.4,
+Eq. 44), goal tracking and formation keeping (spec 5.12).
+
+The controller reads the world state, not one UAV's observation (Assumption 2: lossless
+communication), and is stateful (avoidance latches, completion timers, groups, split flags): it
+keeps batched arrays of its own. Everything is vectorised over (B envs, N UAVs, K obstacles);
+the only Python loops are over the K cone-merge passes of :func:`escape_union`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from uav_formation_env.config import EnvConfig
+from uav_formation_env.dynamics import guidance_command, velocity
+from uav_formation_env.envelope import margin
+from uav_formation_env.formation import slot_positions
+from uav_formation_env.geometry import (EPS, cone_half_angle, cross2, detection_angle,
+                                        escape_union, heading_for_relative_velocity, is_opening,
+                                        is_threat, line_of_sight, project_planes,
+                                        relative_velocity, wrap_angle)
+from uav_formation_env.state import WorldState
+
+#: Plane codes of the latched decision (-1: not avoiding).
+IDLE, H, V, BOTH = -1, 0, 1, 2
+#: Side codes on a plane's side axis: the left / up escape (sigma_L >= 0) and right / down.
+LEFT_UP, RIGHT_DOWN = 0, 1
+HEADING_SOLVERS = ("exact", "rotate_sigma")
+VERTICAL_PLANES = ("xz", "relvel")
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Parameters of the paper's controller (spec.md section 2 defaults)."""
+
+    k_psi: float = 1.0               #: heading gain of Eq. (23) [1/s]
+    k_gamma: float = 1.0             #: flight-path gain of Eq. (23) [1/s]
+    guidance_margin: float = 1.05    #: d_g = m d_C, the radius the cones are built on (spec A15)
+    t_m: float = 5.0                 #: completion time margin of Def. 3.3 [s]
+    heading_solver: str = "exact"    #: "exact" (spec 5.6) or "rotate_sigma" (paper-literal ablation)
+    shared_detection: bool = True    #: a detection by one UAV is a detection by all (spec A17)
+    tie_tol_s: float = 1.0           #: |S_L - S_R| below this is the symmetric case [m]
+    tie_tol_phi: float = 1e-6        #: |phi_s| below this is the symmetric case [rad]
+    vertical_plane: str = "xz"       #: "xz" (paper) or "relvel" (general headings)
+    goal_radius: float = 500.0       #: commands freeze within this distance of the goal [m]
+    friendly_requires_closing: bool = False  #: Eq. (44) only while the pair is closing
+
+    def __post_init__(self):
+        for name in ("k_psi", "k_gamma", "t_m", "goal_radius"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("tie_tol_s", "tie_tol_phi"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.guidance_margin) and self.guidance_margin >= 1.0):
+            raise ValueError(f"ExpertConfig.guidance_margin must be >= 1, got {self.guidance_margin!r}")
+        if self.heading_solver not in HEADING_SOLVERS:
+            raise ValueError(f"ExpertConfig.heading_solver must be one of {HEADING_SOLVERS}, "
+                             f"got {self.heading_solver!r}")
+        if self.vertical_plane not in VERTICAL_PLANES:
+            raise ValueError(f"ExpertConfig.vertical_plane must be one of {VERTICAL_PLANES}, "
+                             f"got {self.vertical_plane!r}")
+
+
+def _take(a, idx, axis):
+    """``take_along_axis`` that drops the taken axis."""
+    return np.squeeze(np.take_along_axis(a, np.expand_dims(idx, axis), axis), axis)
+
+
+def _most_demanding(delta, use):
+    """Per side, the change of the obstacle that needs the largest one (spec 5.6), (..., K) -> (...)."""
+    k = np.argmax(np.where(use, np.abs(delta), -1.0), axis=-1)
+    return np.where(use.any(-1), _take(delta, k, -1), 0.0)
+
+
+class CollisionConeExpert:
+    """Batched collision-cone expert. Call :meth:`reset` with the initial state, then :meth:`act`.
+
+    ``act`` returns the Eq. (4) setpoints (B, N, 2) and leaves its decisions in :attr:`info`:
+    plane and sides, S_paper (Eq. 26) and S_dec per plane, groups and leaders, split flags,
+    friendly-collision activations and the per-(UAV, obstacle) events.
+    """
+
+    def __init__(self, config: EnvConfig, expert_config: ExpertConfig | None = None):
+        self.env_config = config
+        self.config = expert_config or ExpertConfig()
+        self.info: dict[str, np.ndarray] = {}
+        self._shape = None
+
+    # ----------------------------------------------------------------------------------------
+    def reset(self, state: WorldState, rows=None) -> None:
+        """Clear the controller's memory, for every env or only for the env indices ``rows``."""
+        b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
+        if rows is None or self._shape != (b, n, k):
+            self._shape = (b, n, k)
+            self._avoiding = np.zeros((b, n, k), bool)
+            self._timer = np.zeros((b, n, k))
+            self._plane = np.full((b, n), IDLE)
+            self._side = np.zeros((2, b, n), np.int64)
+            self._turn = np.zeros((2, b, n), np.int64)
+            self._group = np.zeros((b, n), np.int64)
+            self._main = np.zeros(b, np.int64)
+            self._split = np.zeros((b, n), bool)
+            self._episode = np.zeros((b, n), bool)
+            self._first = np.full(b, -1)
+            self._d_first = np.full((b, n), np.inf)
+            return
+        rows = np.asarray(rows)
+        for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode"):
+            getattr(self, name)[rows] = 0
+        self._plane[rows] = IDLE
+        self._side[:, rows] = 0
+        self._turn[:, rows] = 0
+        self._first[rows] = -1
+        self._d_first[rows] = np.inf
+
+    # ----------------------------------------------------------------------------------------
+    def act(self, state: WorldState) -> np.ndarray:
+        """Setpoints ``u = (u_psi, u_gamma)`` (B, N, 2) [rad] from the (possibly delayed) state."""
+        if self._shape != (state.batch_size, state.n_uavs, state.n_obstacles):
+            raise RuntimeError("CollisionConeExpert.act: call reset(state) first with a state of "
+                               f"this shape; got (B, N, K) = {(state.batch_size, state.n_uavs, state.n_obstacles)}")
+        c, e = self.config, self.env_config
+        d_c, d_rg, dt = e.sensor.d_c, e.sensor.d_rg, e.dynamics.dt
+        r_lim, q_lim, g_max = e.dynamics.r_lim, e.dynamics.q_lim, e.dynamics.gamma_max
+        d_g = c.guidance_margin * d_c
+        b, n, _ = self._shape
+        rows = np.arange(b)[:, None]
+        psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
+
+        # 5.2 relative geometry (Eq. 8, 9) ---------------------------------------------------
+        vel = velocity(state.uav_speed, psi, gam)                      # (B,N,3)
+        r = line_of_sight(pos, state.obs_pos)                          # (B,N,K,3)
+        w = relative_velocity(vel, state.obs_vel)
+        dist = np.linalg.norm(r, axis=-1)
+        wn = np.linalg.norm(w, axis=-1)
+        cphi, phi = detection_angle(r, w)
+        valid = state.obs_mask[:, None, :]
+
+        # 5.3 threat, latch and completion (Eq. 19-21, Def. 3.3) ------------------------------
+        detected = (dist < d_rg) & valid                               # Eq. (2)
+        if c.shared_detection:
+            detected = detected.any(1, keepdims=True)
+        threat = detected & valid & (wn > EPS) & is_threat(cphi, dist, phi, d_c)
+        new = threat & ~self._avoiding
+        avoiding = self._avoiding | new
+        opening = is_opening(cphi)
+        timer = np.where(avoiding & opening, self._timer + dt, 0.0)
+        done = avoiding & opening & (timer >= c.t_m - 1e-9)
+        avoiding &= ~done
+        timer = np.where(done, 0.0, timer)
+        episode = avoiding.any(-1)                                     # (B,N)
+        event = new.any(-1)
+
+        # 5.4 plane projections: axis 0 is the plane (H = XY, V = XZ) --------------------------
+        vu = np.broadcast_to(vel[:, :, None, :], w.shape)
+        r_p = project_planes(r, w, c.vertical_plane)                   # (2,B,N,K,2)
+        w_p = project_planes(w, w, c.vertical_plane)
+        vu_p = project_planes(vu, w, c.vertical_plane)
+        vo_p = vu_p - w_p
+        d_p = np.linalg.norm(r_p, axis=-1)                             # (2,B,N,K)
+        w_pn = np.linalg.norm(w_p, axis=-1)
+        dot_p = np.sum(r_p * w_p, axis=-1)
+        phi_s = np.arctan2(cross2(r_p, w_p), dot_p)
+        aphi = np.abs(phi_s)
+        closing = dot_p > 0.0
+        cpa_p = d_p * np.sin(aphi)
+        ontrack = closing & (cpa_p < d_c)
+        entry = d_p * np.cos(aphi) - np.sqrt(np.maximum(d_c * d_c - cpa_p * cpa_p, 0.0))
+
+        # 5.5 cones and escape rotations (Eq. 10-18, 29, 32) ---------------------------------
+        beta = cone_half_angle(d_p, d_g)
+        use = avoiding & closing & valid                               # (2,B,N,K)
+        s_l, s_r, n_int = escape_union(-beta - phi_s, beta - phi_s, use)
+        sigma = np.stack([s_l, s_r], axis=1)                           # (2P,2s,B,N)
+
+        # 5.6 steering change per plane and side ---------------------------------------------
+        if c.heading_solver == "exact":
+            alpha = np.arctan2(w_p[H, ..., 1], w_p[H, ..., 0])[None] + sigma[H][..., None]
+            v_h = (state.uav_speed * np.cos(gam))[None, :, :, None]
+            psi_star, reach_k = heading_for_relative_velocity(
+                alpha, vo_p[H][None], np.broadcast_to(v_h, alpha.shape),
+                np.broadcast_to(psi[None, :, :, None], alpha.shape))
+            d_psi = _most_demanding(wrap_angle(psi_star - psi[None, :, :, None]), use[H][None])
+            reach_h = (reach_k | ~use[H][None]).all(-1)
+        else:
+            d_psi, reach_h = sigma[H].copy(), np.ones((2, b, n), bool)
+        d_psi = np.where(sigma[H] == 0.0, 0.0, d_psi)
+        g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
+        safe_g = np.where(np.abs(g) > EPS, g, 1.0)
+        d_gam_k = np.where(np.abs(g) > EPS, sigma[V][..., None] / safe_g, np.inf)
+        d_gam_k = np.where(sigma[V][..., None] == 0.0, 0.0, d_gam_k)
+        d_gam = _most_demanding(d_gam_k, use[V][None])
+        reach_v = np.abs(gam[None] + d_gam) <= g_max + 1e-12
+        delta = np.stack([d_psi, d_gam])                               # (2P,2s,B,N)
+        reach = np.stack([reach_h, reach_v])
+
+        # 5.8 margins: S_paper (Eq. 26, logged) and S_dec (decisions) -------------------------
+        rate = np.array([r_lim, q_lim])
+        s_paper = margin(d_p, aphi, w_pn, rate[:, None, None, None], d_c)
+        s_paper = np.where(valid & closing, s_paper, np.nan)
+        on = (use & ontrack)[:, None]
+        finite_delta = np.where(np.isfinite(delta), np.abs(delta), 0.0)
+        term = entry[:, None] - w_pn[:, None] * finite_delta[..., None] / rate[:, None, None, None, None]
+        s_dec = np.where(on, term, np.inf).min(-1)
+        s_dec = np.where(reach, s_dec, -np.inf)                        # (2P,2s,B,N)
+
+        # 5.9 decisions at events: plane (Remark 3.1), side (Remark 3.2) ----------------------
+        s_best = s_dec.max(1)                                          # (2P,B,N)
+        plane_new = np.where(s_best[H] > 0, H, np.where(s_best[V] > 0, V, BOTH))
+        s_a, s_b = s_dec[:, LEFT_UP], s_dec[:, RIGHT_DOWN]
+        with np.errstate(invalid="ignore"):
+            tie = (np.abs(s_a - s_b) <= c.tie_tol_s) | (s_a == s_b)
+        tie |= use.any(-1) & (np.where(use, aphi, -np.inf).max(-1) <= c.tie_tol_phi)
+        d_a, d_b = delta[:, LEFT_UP], delta[:, RIGHT_DOWN]
+        tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
+                             np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
+        side_new = np.where(tie, tie_side, np.where(s_a >= s_b, LEFT_UP, RIGHT_DOWN))
+        d_new = _take(delta, side_new, 1)
+        turn_new = np.where(d_new > 0, 1, np.where(d_new < 0, -1, np.where(side_new == LEFT_UP, 1, -1)))
+        plane = np.where(episode, np.where(event, plane_new, self._plane), IDLE)
+        side = np.where(event[None], side_new, self._side)
+        turn = np.where(event[None], turn_new, self._turn)
+        unavoidable = event & (plane_new == BOTH)
+
+        # 5.10 grouping, splitting (Remark 3.3, Eq. 38-43) ------------------------------------
+        key = np.where(plane == H, 1 + (turn[H] > 0),
+                       np.where(plane == V, 3 + (turn[V] > 0), 5 + 2 * (turn[H] > 0) + (turn[V] > 0)))
+        key = np.where(episode, key, 0)
+        env_event = event.any(1)
+        same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
+        counts = np.where(episode, same_new.sum(-1), -1)
+        main_idx = np.where(episode[:, 0], 0, np.argmax(counts, axis=1))
+        main_new = key[np.arange(b), main_idx]
+        group = np.where(env_event[:, None] & episode, key, self._group)
+        main = np.where(env_event, main_new, self._main)
+        split = self._split | (env_event[:, None] & episode & (key != main_new[:, None]))
+        same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
+        group = np.where((same & episode[:, None, :]).any(-1), group, 0)
+        main = np.where(((group == main[:, None]) & episode).any(-1), main, 0)
+        split &= episode.any(1, keepdims=True)
+
+        # group leader: S_min of the members still avoiding (Eq. 38), every step
+        s_own = np.stack([_take(s_dec[P], side[P], 0) for P in (H, V)])  # (2P,B,N)
+        s_sel = np.where(plane == V, s_own[V], np.where(plane == BOTH, s_own.min(0), s_own[H]))
+        s_sel = np.clip(s_sel, -1e300, 1e300)
+        same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
+        lead = np.argmin(np.where(same & episode[:, None, :], s_sel[:, None, :], np.inf), axis=-1)
+        in_main = (group == main[:, None]) & episode & (main > 0)[:, None]
+        main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
+
+        # 5.12 nominal guidance: goal tracking (leader) and slot tracking (followers) ----------
+        to_goal = state.goal[:, None, :] - pos
+        dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
+        near = dist_h < c.goal_radius
+        psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
+        gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
+        if n > 1:
+            lookahead = e.formation.lookahead
+            slot = slot_positions(pos[:, 0], psi[:, 0], state.slots)   # (B,N,3)
+            aim = slot[..., :2] + lookahead * np.stack([np.cos(psi[:, :1]), np.sin(psi[:, :1])], -1)
+            psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
+            gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
+            follower = np.arange(n) > 0
+            psi_nom = np.where(follower, psi_f, psi_nom)
+            gam_nom = np.where(follower, gam_f, gam_nom)
+
+        # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
+        avoid_h = (plane == H) | (plane == BOTH)
+        avoid_v = (plane == V) | (plane == BOTH)
+        psi_hat = np.where(avoid_h, psi + _take(delta[H], side[H], 0), psi_nom)
+        gam_hat = np.where(avoid_v, np.clip(gam + _take(delta[V], side[V], 0), -g_max, g_max),
+                           gam_nom)
+        u_psi = guidance_command(psi, psi_hat, c.k_psi, e.dynamics.tau_psi, wrap=True)
+        u_gam = guidance_command(gam, gam_hat, c.k_gamma, e.dynamics.tau_gamma)
+
+        # 5.10 sharing: members copy their group leader, idle members the main group's leader
+        in_group = group > 0
+        g_plane = (group - 1) // 2
+        idle = ~episode & ~in_group & ~split & (main > 0)[:, None]
+        m_plane = ((main - 1) // 2)[:, None]
+        src = np.where(idle, main_lead[:, None], lead)
+        copy_h = (in_group & (g_plane != V)) | (idle & (m_plane != V))
+        copy_v = (in_group & (g_plane != H)) | (idle & (m_plane != H))
+        u_psi = np.where(copy_h, u_psi[rows, src], u_psi)
+        u_gam = np.where(copy_v, u_gam[rows, src], u_gam)
+
+        # 5.11 friendly-collision prevention (Remark 3.4, Eq. 44) -----------------------------
+        fleet = episode.any(1)
+        first = np.where(fleet & ~self._episode.any(1), -1, self._first)
+        ended = self._episode & ~episode
+        first = np.where((first < 0) & ended.any(1), np.argmax(ended, axis=1), first)
+        f_idx = np.maximum(first, 0)
+        d_first = np.linalg.norm(pos - pos[np.arange(b), f_idx][:, None], axis=-1)
+        friendly = ((first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
+                    & (d_first <= e.formation.d_fs))
+        if c.friendly_requires_closing:
+            friendly &= d_first < self._d_first
+        u_psi = np.where(friendly, u_psi[np.arange(b), f_idx][:, None], u_psi)
+        u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
+
+        # memory and log ---------------------------------------------------------------------
+        self._avoiding, self._timer, self._episode = avoiding, timer, episode
+        self._plane, self._side, self._turn = plane, side, turn
+        self._group, self._main, self._split = group, main, split
+        self._first, self._d_first = first, d_first
+        plane_idx = np.where(plane == V, V, H)
+        self.info = {
+            "plane": plane, "side_h": side[H], "side_v": side[V],
+            "turn_dir": np.where(episode, _take(turn, plane_idx, 0), 0),
+            "episode": episode, "avoiding": avoiding, "decide": new, "done": done,
+            "unavoidable": unavoidable, "S_paper_h": s_paper[H], "S_paper_v": s_paper[V],
+            "S_dec": np.moveaxis(s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(delta, (0, 1), (2, 3)),
+            "phi_s_h": phi_s[H], "n_intervals": _take(n_int, plane_idx, 0),
+            "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
+            "friendly_active": friendly, "first_done": first,
+        }
+        return np.stack([u_psi, u_gam], axis=-1)

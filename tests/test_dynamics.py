@@ -1,0 +1,279 @@
+"""Dynamics Eq. (3)-(6), attitude loop Eq. (4), guidance Eq. (23) and the batched core."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from uav_formation_env import FormationSim, initial_state, make_scenario
+from uav_formation_env import dynamics as dyn
+from uav_formation_env.state import HISTORY_FIELDS
+
+DEG = math.pi / 180.0
+R_LIM, Q_LIM = 10 * DEG, 5 * DEG
+
+
+# ---------------------------------------------------------------- Eq. 3, 5, 6
+
+def test_velocity_hand_values():
+    v = dyn.velocity(56.0, 0.0, 0.0)
+    np.testing.assert_allclose(v, [56.0, 0.0, 0.0], atol=1e-12)
+    v = dyn.velocity(56.0, math.pi / 2, 0.0)                # psi = 90 deg: +y (left / north)
+    np.testing.assert_allclose(v, [0.0, 56.0, 0.0], atol=1e-12)
+    v = dyn.velocity(100.0, 0.0, 30 * DEG)                  # gamma > 0 climbs
+    np.testing.assert_allclose(v, [100 * math.sqrt(3) / 2, 0.0, 50.0], atol=1e-12)
+    v = dyn.velocity(10.0, math.pi / 4, -math.pi / 6)
+    c = 10.0 * math.cos(math.pi / 6)
+    np.testing.assert_allclose(v, [c / math.sqrt(2), c / math.sqrt(2), -5.0], atol=1e-12)
+
+
+@given(st.floats(1.0, 300.0), st.floats(-4.0, 4.0), st.floats(-1.5, 1.5))
+def test_velocity_norm_and_components(speed, psi, gamma):
+    v = dyn.velocity(speed, psi, gamma)
+    assert np.linalg.norm(v) == pytest.approx(speed, rel=1e-12)
+    # Eq. 5-6: horizontal part v cos(gamma), vertical part v sin(gamma)
+    assert np.hypot(v[0], v[1]) == pytest.approx(speed * math.cos(gamma), rel=1e-9, abs=1e-9)
+    assert v[2] == pytest.approx(speed * math.sin(gamma), rel=1e-12, abs=1e-12)
+
+
+def test_velocity_batched_shape():
+    v = dyn.velocity(np.full((4, 3), 56.0), np.zeros((4, 3)), np.zeros((4, 3)))
+    assert v.shape == (4, 3, 3)
+
+
+# ---------------------------------------------------------------- Eq. 4 attitude rates
+
+def test_attitude_rates_linear_region():
+    psi_dot, gam_dot = dyn.attitude_rates(0.1, 0.02, 0.0, 0.0, 0.5, 0.5, 1.0, 1.0)
+    assert psi_dot == pytest.approx(0.2)
+    assert gam_dot == pytest.approx(0.04)
+    psi_dot, gam_dot = dyn.attitude_rates(1.0, -0.3, 1.2, -0.1, 2.0, 4.0, 10.0, 10.0)
+    assert psi_dot == pytest.approx(-0.1)
+    assert gam_dot == pytest.approx(-0.05)
+
+
+def test_attitude_rates_saturation():
+    psi_dot, gam_dot = dyn.attitude_rates(1.0, 0.5, 0.0, 0.0, 0.5, 0.5, R_LIM, Q_LIM)
+    assert psi_dot == pytest.approx(R_LIM)
+    assert gam_dot == pytest.approx(Q_LIM)
+    psi_dot, gam_dot = dyn.attitude_rates(-1.0, -0.5, 0.0, 0.0, 0.5, 0.5, R_LIM, Q_LIM)
+    assert psi_dot == pytest.approx(-R_LIM)
+    assert gam_dot == pytest.approx(-Q_LIM)
+
+
+def test_attitude_rates_heading_error_wrapped():
+    # u_psi - psi = 350 deg is a -10 deg error: turn right, not left
+    psi_dot, _ = dyn.attitude_rates(350 * DEG, 0.0, 0.0, 0.0, 0.5, 0.5, 1.0, 1.0)
+    assert psi_dot == pytest.approx(-20 * DEG)            # -10 deg / 0.5 s
+    psi_dot, _ = dyn.attitude_rates(175 * DEG, 0.0, -175 * DEG, 0.0, 0.5, 0.5, R_LIM, Q_LIM)
+    assert psi_dot == pytest.approx(-R_LIM)               # error -10 deg, saturated right turn
+    psi_dot, _ = dyn.attitude_rates(-175 * DEG, 0.0, 175 * DEG, 0.0, 1.0, 1.0, 1.0, 1.0)
+    assert psi_dot == pytest.approx(10 * DEG)
+    # the flight-path error is not wrapped (it is not periodic)
+    _, gam_dot = dyn.attitude_rates(0.0, 350 * DEG, 0.0, 0.0, 1.0, 1.0, 100.0, 100.0)
+    assert gam_dot == pytest.approx(350 * DEG)
+
+
+# ---------------------------------------------------------------- Euler step
+
+def test_euler_step_hand_values():
+    pos = np.array([10.0, -5.0, 100.0])
+    pos2, psi2, gam2, gam_rate = dyn.euler_step(pos, math.pi / 2, 0.0, 56.0, 0.1, 0.05, 0.5,
+                                                30 * DEG)
+    np.testing.assert_allclose(pos2, [10.0, 23.0, 100.0], atol=1e-12)  # velocity at the OLD state
+    assert psi2 == pytest.approx(math.pi / 2 + 0.05)
+    assert gam2 == pytest.approx(0.025)
+    assert gam_rate == pytest.approx(0.05)
+
+
+def test_euler_step_wraps_heading():
+    _, psi2, _, _ = dyn.euler_step(np.zeros(3), math.pi - 0.001, 0.0, 56.0, 0.1, 0.0, 0.05, 0.5)
+    assert psi2 == pytest.approx(-math.pi + 0.004)
+
+
+def test_euler_step_clips_gamma_and_reports_realised_rate():
+    gmax = 30 * DEG
+    _, _, gam2, rate = dyn.euler_step(np.zeros(3), 0.0, gmax - 0.001, 56.0, 0.0, Q_LIM, 0.05, gmax)
+    assert gam2 == pytest.approx(gmax)
+    assert rate == pytest.approx(0.001 / 0.05)            # less than the commanded q_lim
+    _, _, gam2, rate = dyn.euler_step(np.zeros(3), 0.0, -gmax, 56.0, 0.0, -Q_LIM, 0.05, gmax)
+    assert gam2 == pytest.approx(-gmax)
+    assert rate == pytest.approx(0.0)
+
+
+# ---------------------------------------------------------------- Eq. 23 guidance
+
+def test_guidance_command_k_tau_one_gives_setpoint():
+    assert dyn.guidance_command(0.3, 1.1, 2.0, 0.5) == pytest.approx(1.1)
+    assert dyn.guidance_command(-0.2, 0.4, 1.0, 1.0, wrap=True) == pytest.approx(0.4)
+    # across the +-pi seam the command equals x_hat modulo 2 pi and lies on the short side
+    u = dyn.guidance_command(3.1, -3.1, 1.0, 1.0, wrap=True)
+    assert u == pytest.approx(2 * math.pi - 3.1)
+    assert float(dyn.wrap_angle(u - (-3.1))) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_guidance_command_general_gain():
+    # u = x - k tau (x - x_hat)
+    assert dyn.guidance_command(1.0, 0.0, 1.0, 0.5) == pytest.approx(0.5)
+    assert dyn.guidance_command(0.0, 0.2, 1.0, 0.25) == pytest.approx(0.05)
+    # without wrap the raw difference is used
+    assert dyn.guidance_command(3.1, -3.1, 1.0, 0.5) == pytest.approx(0.0)
+    assert dyn.guidance_command(3.1, -3.1, 1.0, 0.5, wrap=True) == pytest.approx(
+        3.1 + 0.5 * (2 * math.pi - 6.2))
+
+
+def test_guidance_closed_loop_is_first_order():
+    # Eq. 4 with Eq. 23 and no saturation: psi_dot = k (psi_hat - psi)
+    k, tau = 1.0, 0.5
+    psi, psi_hat = 0.2, 0.25
+    u = dyn.guidance_command(psi, psi_hat, k, tau, wrap=True)
+    psi_dot, _ = dyn.attitude_rates(u, 0.0, psi, 0.0, tau, tau, 10.0, 10.0)
+    assert psi_dot == pytest.approx(k * (psi_hat - psi))
+
+
+# ---------------------------------------------------------------- FormationSim properties
+
+def _random_state(rng, b, n=3, k=2, delay_steps=0):
+    return initial_state(
+        uav_pos=rng.uniform(-5000, 5000, (b, n, 3)), uav_psi=rng.uniform(-math.pi, math.pi, (b, n)),
+        uav_gamma=rng.uniform(-0.5, 0.5, (b, n)), uav_speed=rng.uniform(30, 90, (b, n)),
+        obs_pos=rng.uniform(-9000, 9000, (b, k, 3)), obs_vel=rng.uniform(-80, 80, (b, k, 3)),
+        obs_mask=rng.random((b, k)) < 0.7, goal=rng.uniform(0, 3e4, (b, 3)),
+        slots=rng.uniform(-2000, 2000, (b, n, 3)), delay_steps=delay_steps)
+
+
+def _arrays(state):
+    return {f.name: np.array(getattr(state, f.name), copy=True) for f in dataclasses.fields(state)}
+
+
+def _row(state, i):
+    return dataclasses.replace(state, **{f.name: getattr(state, f.name)[i:i + 1]
+                                         for f in dataclasses.fields(state)})
+
+
+SIM = FormationSim(make_scenario("paper_iv_b"))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1),
+       cmd=hnp.arrays(np.float64, (4, 3, 2), elements=st.floats(-50.0, 50.0)))
+def test_realised_rates_within_limits(seed, cmd):
+    state = _random_state(np.random.default_rng(seed), 4)
+    tr = SIM.step(state, cmd)
+    s = tr.state
+    assert np.all(np.abs(s.psi_rate) <= R_LIM + 1e-12)
+    assert np.all(np.abs(s.gamma_rate) <= Q_LIM + 1e-12)
+    # the state change agrees with the reported rates
+    dpsi = dyn.wrap_angle(s.uav_psi - state.uav_psi) / 0.05
+    assert np.all(np.abs(dpsi) <= R_LIM + 1e-9)
+    np.testing.assert_allclose((s.uav_gamma - state.uav_gamma) / 0.05, s.gamma_rate, atol=1e-9)
+    assert np.all(np.abs(s.uav_gamma) <= 30 * DEG + 1e-12)
+
+
+def test_rates_saturate_for_large_commands():
+    state = SIM.reset(2)
+    cmd = np.zeros((2, 3, 2))
+    cmd[0, :, 0] = 1.0        # 57 deg left: far beyond what 0.05 s at 10 deg/s gives
+    cmd[1, :, 0] = -1.0
+    cmd[0, :, 1] = 0.5
+    cmd[1, :, 1] = -0.5
+    s = SIM.step(state, cmd).state
+    np.testing.assert_allclose(s.psi_rate[0], R_LIM)
+    np.testing.assert_allclose(s.psi_rate[1], -R_LIM)
+    np.testing.assert_allclose(s.gamma_rate[0], Q_LIM, rtol=1e-9)
+    np.testing.assert_allclose(s.gamma_rate[1], -Q_LIM, rtol=1e-9)
+    np.testing.assert_allclose(s.uav_psi[0], R_LIM * 0.05)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), b=st.integers(2, 5), delay=st.sampled_from([0, 3]))
+def test_batched_step_equals_single_steps(seed, b, delay):
+    rng = np.random.default_rng(seed)
+    state = _random_state(rng, b, delay_steps=delay)
+    for _ in range(4):            # several steps so the delay buffer is exercised too
+        cmd = rng.uniform(-4, 4, (b, 3, 2))
+        batched = SIM.step(state, cmd)
+        for i in range(b):
+            single = SIM.step(_row(state, i), cmd[i:i + 1])
+            for f in dataclasses.fields(batched.state):
+                np.testing.assert_array_equal(getattr(batched.state, f.name)[i:i + 1],
+                                              getattr(single.state, f.name), err_msg=f.name)
+            np.testing.assert_array_equal(batched.d_obs[i:i + 1], single.d_obs)
+            np.testing.assert_array_equal(batched.d_uav[i:i + 1], single.d_uav)
+        state = batched.state
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), delay=st.sampled_from([0, 2]))
+def test_step_does_not_mutate_input(seed, delay):
+    rng = np.random.default_rng(seed)
+    state = _random_state(rng, 3, delay_steps=delay)
+    state = SIM.step(state, rng.uniform(-1, 1, (3, 3, 2))).state
+    before = _arrays(state)
+    cmd = rng.uniform(-4, 4, (3, 3, 2))
+    cmd_before = cmd.copy()
+    nxt = SIM.step(state, cmd).state
+    for name, arr in before.items():
+        np.testing.assert_array_equal(getattr(state, name), arr, err_msg=name)
+    np.testing.assert_array_equal(cmd, cmd_before)
+    # and the step really moved something
+    assert not np.array_equal(nxt.uav_pos, state.uav_pos)
+    assert (nxt.t == state.t + 1).all()
+
+
+def test_step_separations():
+    state = SIM.reset(1)
+    tr = SIM.step(state, np.zeros((1, 3, 2)))
+    # paper_iv_b: UAV 1 flies +x at 56 m/s; obstacle 1 at (14000, 1200) moves at (-56, 0)
+    p_u = np.array([56 * 0.05, 0.0, 0.0])
+    p_o = np.array([14000 - 56 * 0.05, 1200.0, 0.0])
+    assert tr.d_obs[0, 0, 0] == pytest.approx(np.linalg.norm(p_o - p_u))
+    assert np.isinf(np.diagonal(tr.d_uav[0])).all()
+    assert tr.d_uav[0, 0, 1] == pytest.approx(1800.0, abs=1e-6)
+
+
+def test_step_rejects_bad_commands():
+    state = SIM.reset(2)
+    with pytest.raises(ValueError, match="shape"):
+        SIM.step(state, np.zeros((2, 3)))
+    bad = np.zeros((2, 3, 2))
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        SIM.step(state, bad)
+
+
+# ---------------------------------------------------------------- delay buffer (spec 5.13)
+
+def test_delay_buffer_indexing():
+    cfg = make_scenario("paper_delay_1_5")
+    assert cfg.delay_steps == 30
+    sim = FormationSim(cfg)
+    state = sim.reset(2)
+    assert state.delay_steps == 30
+    history = [state]
+    rng = np.random.default_rng(0)
+    for s in range(1, 75):
+        cmd = np.stack([rng.uniform(-2, 2, (2, 3)), rng.uniform(-0.3, 0.3, (2, 3))], axis=-1)
+        state = sim.step(state, cmd).state
+        history.append(state)
+        d = sim.observed(state)
+        ref = history[max(s - 30, 0)]
+        assert (d.t == max(s - 30, 0)).all()
+        for f, _ in HISTORY_FIELDS:
+            np.testing.assert_array_equal(getattr(d, f), getattr(ref, f), err_msg=f"{f} s={s}")
+        # constant fields are passed through
+        np.testing.assert_array_equal(d.obs_vel, state.obs_vel)
+    # the delayed state really lags: after 74 steps it is not the current one
+    assert not np.array_equal(sim.observed(state).uav_pos, state.uav_pos)
+    assert not np.array_equal(history[43].uav_pos, history[44].uav_pos)
+
+
+def test_no_delay_observed_is_current():
+    sim = FormationSim(make_scenario("paper_left_back"))
+    state = sim.reset(1)
+    state = sim.step(state, np.zeros((1, 3, 2))).state
+    assert sim.observed(state) is state
