@@ -150,7 +150,9 @@ def test_is_threat():
     ]
     phi = np.array([c[0] for c in cases])
     dist = np.array([c[1] for c in cases])
-    out = g.is_threat(np.cos(phi), dist, phi, d_c)
+    cos_phi = np.cos(phi)
+    cos_phi[3] = 0.0          # exactly perpendicular (np.cos(pi/2) is 6e-17, not 0)
+    out = g.is_threat(cos_phi, dist, phi, d_c)
     assert out.tolist() == [c[2] for c in cases]
 
 
@@ -368,7 +370,7 @@ def test_heading_overtaking_sign_flip():
     assert ok
     psi_star = float(psi_star)
     assert psi_star < 0.0                         # ... which needs a RIGHT heading turn
-    ang, lam, w = _w_dir(psi_star, vo, 56.0)
+    ang, lam, _w = _w_dir(psi_star, vo, 56.0)
     assert float(g.wrap_angle(ang - direction)) == pytest.approx(0.0, abs=1e-12)
     assert lam > 0
     # first order: d(theta_w)/d(psi) = w.v_u / |w|^2 = -28*56/784 = -2, so dpsi ~ -sigma/2
@@ -385,7 +387,7 @@ def test_heading_picks_root_nearest_current_heading():
     assert abs(float(near0)) < 0.1
     # the other root (v_u ~ (-56, ...)) is the one near psi = 3
     assert abs(float(g.wrap_angle(near_pi - math.pi))) < 0.3
-    ang, lam, _ = _w_dir(float(near_pi), vo, 56.0)
+    ang, _lam, _ = _w_dir(float(near_pi), vo, 56.0)
     assert float(g.wrap_angle(ang - direction)) == pytest.approx(0.0, abs=1e-12)
 
 
@@ -400,7 +402,7 @@ def test_heading_unreachable_fallback(direction, boundary):
     vo = np.array([84.0, 0.0])
     psi_star, ok = g.heading_for_relative_velocity(direction, vo, 56.0, 0.0)
     assert not ok
-    ang, lam, w = _w_dir(float(psi_star), vo, 56.0)
+    ang, lam, _w = _w_dir(float(psi_star), vo, 56.0)
     assert float(g.wrap_angle(ang - boundary)) == pytest.approx(0.0, abs=1e-9)
     # tangent point of the reachable circle: |w| = |v_o| cos(half-angle)
     assert lam == pytest.approx(84.0 * math.cos(math.asin(56 / 84)), rel=1e-9)
