@@ -15,6 +15,7 @@ from .envelope import required_clearance, required_clearance_eq30
 DPI = 110
 KM = 1e-3
 _OBS_STYLES = ("-", "--", ":", "-.")
+_OBS_COLORS = ("0.25", "C5", "C4", "C8")
 
 
 def _pyplot():
@@ -38,6 +39,11 @@ def _uav_color(n):
     return f"C{n % 10}"
 
 
+def _uav_lw(n):
+    """Thinner lines for later UAVs, so UAVs flying in lockstep stay visible."""
+    return max(2.4 - 0.6 * n, 0.8)
+
+
 def _legend_right(ax, **kw):
     """Legend outside the axes on the right, so it never covers data."""
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0, **kw)
@@ -48,29 +54,31 @@ def _trajectories(plt, traj, title):
     uav, obs, d_obs = traj["uav_pos"] * KM, traj["obs_pos"] * KM, traj["d_obs"]
     t, d_c, goal = traj["t"], float(traj["d_C"]) * KM, np.asarray(traj["goal"]) * KM
     n_uav, n_obs = uav.shape[1], obs.shape[1]
-    fig, axes = plt.subplots(2, 1, figsize=(11, 10), gridspec_kw={"height_ratios": [2.2, 1]})
-    for ax, (j, name) in zip(axes, ((1, "y"), (2, "z"))):
+    fig, axes = plt.subplots(2, 1, figsize=(11, 10), layout="constrained",
+                             gridspec_kw={"height_ratios": [2.2, 1]})
+    for ax, (j, name) in zip(axes, ((1, "y"), (2, "z")), strict=True):
         for n in range(n_uav):
-            ax.plot(uav[:, n, 0], uav[:, n, j], color=_uav_color(n), lw=1.4, label=f"UAV {n + 1}")
+            ax.plot(uav[:, n, 0], uav[:, n, j], color=_uav_color(n), lw=_uav_lw(n) * 0.7,
+                    label=f"UAV {n + 1}")
             ax.plot(uav[0, n, 0], uav[0, n, j], "o", color=_uav_color(n), ms=6)
         for k in range(n_obs):
             i = int(np.argmin(d_obs[:, :, k].min(axis=1)))  # closest approach to any UAV
-            ax.plot(obs[:, k, 0], obs[:, k, j], "--", color="0.35", lw=1.0, label=f"Obstacle {k + 1}")
-            ax.plot(obs[0, k, 0], obs[0, k, j], "s", color="0.35", ms=6)
-            ax.add_patch(plt.Circle((obs[i, k, 0], obs[i, k, j]), d_c, fill=False, color="red",
-                                    lw=1.0, ls="-" if k == 0 else "-."))
-            ax.plot(obs[i, k, 0], obs[i, k, j], "x", color="red", ms=7)
+            c, ls, (x0, y0) = _OBS_COLORS[k % 4], ("--", "-.", ":")[k % 3], obs[i, k, [0, j]]
+            ax.plot(obs[:, k, 0], obs[:, k, j], ls=ls, color=c, lw=1.2, label=f"Obstacle {k + 1}")
+            ax.plot(obs[0, k, 0], obs[0, k, j], "s", color=c, ms=6)
+            ax.add_patch(plt.Circle((x0, y0), d_c, fill=False, color="red", lw=1.0, ls=ls))
+            ax.plot(x0, y0, "x", color="red", ms=7)
             ax.scatter(uav[i, :, 0], uav[i, :, j], facecolors="none",
                        edgecolors=[_uav_color(n) for n in range(n_uav)], s=45, zorder=3)
-            ax.annotate(f"t = {t[i]:.0f} s", (obs[i, k, 0], obs[i, k, j] + d_c), fontsize=8,
-                        color="red", ha="center", va="bottom")
+            if j == 1:
+                ax.annotate(f"Obstacle {k + 1}, t = {t[i]:.0f} s", (x0 + 0.72 * d_c,
+                            y0 + 0.72 * d_c), fontsize=8, color="red", ha="left", va="bottom")
         ax.plot(goal[0], goal[j], "*", color="k", ms=11, label="goal")
         ax.plot([], [], "o", mfc="none", mec="k", label="UAVs at closest approach")
-        ax.plot([], [], "r-", lw=1.0, label=f"d_C = {d_c:g} km around obstacle")
+        ax.plot([], [], "r--", lw=1.0, label=f"d_C = {d_c:g} km at closest approach")
         ax.set(xlabel="x [km]", ylabel=f"{name} [km]")
         ax.grid(alpha=0.3)
-        ax.autoscale_view()
-    axes[0].set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="datalim")
     axes[0].set_title("top view (XY plane); o / s: start of UAV / obstacle")
     axes[1].set_title("side view (XZ plane)")
     _legend_right(axes[0])
@@ -86,7 +94,8 @@ def _distances(plt, traj, title):
         for k in range(d.shape[2]):
             ax.plot(t, d[:, n, k], color=_uav_color(n), ls=_OBS_STYLES[k % 4],
                     label=f"UAV {n + 1} - Obstacle {k + 1}")
-    ax.axhline(float(traj["d_C"]) * KM, color="red", lw=1.2, label="d_C")
+    ax.axhline(float(traj["d_C"]) * KM, color="red", lw=1.2,
+               label=f"d_C = {traj['d_C'] * KM:g} km")
     ax.set(xlabel="t [s]", ylabel="distance [km]", title=f"{title}: UAV-obstacle distances")
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
@@ -97,16 +106,17 @@ def _distances(plt, traj, title):
 def _rates(plt, traj, title):
     """Yaw and flight-path rates [deg/s] vs time with the +-r_lim / +-q_lim lines."""
     t = traj["t"]
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True, layout="constrained")
     for ax, key, lim, name in ((axes[0], "psi_rate", "r_lim", "yaw rate"),
                                (axes[1], "gamma_rate", "q_lim", "flight-path (pitch) rate")):
         rate = np.degrees(traj[key])
         for n in range(rate.shape[1]):
-            ax.plot(t, rate[:, n], color=_uav_color(n), lw=1.0, label=f"UAV {n + 1}")
+            ax.plot(t, rate[:, n], color=_uav_color(n), lw=_uav_lw(n), label=f"UAV {n + 1}")
         lim_deg = np.degrees(float(traj[lim]))
         ax.axhline(lim_deg, color="k", ls="--", lw=0.9, label=f"±{lim} = {lim_deg:g} deg/s")
         ax.axhline(-lim_deg, color="k", ls="--", lw=0.9)
-        ax.set(ylabel=f"{name} [deg/s]", ylim=(-1.25 * lim_deg, 1.25 * lim_deg))
+        top = max(1.25 * lim_deg, 1.05 * np.abs(rate).max())
+        ax.set(ylabel=f"{name} [deg/s]", ylim=(-top, top))
         ax.grid(alpha=0.3)
         _legend_right(ax)
     axes[1].set_xlabel("t [s]")
@@ -118,9 +128,10 @@ def _inter_uav(plt, traj, title):
     """Distances between every UAV pair vs time with the d_FS line."""
     t, d = traj["t"], traj["d_uav"] * KM
     fig, ax = plt.subplots(figsize=(10, 5))
-    for i, j in zip(*np.triu_indices(d.shape[1], 1)):
+    for i, j in zip(*np.triu_indices(d.shape[1], 1), strict=True):
         ax.plot(t, d[:, i, j], label=f"UAV {i + 1} - UAV {j + 1}")
-    ax.axhline(float(traj["d_FS"]) * KM, color="k", ls="--", lw=1.0, label="d_FS")
+    ax.axhline(float(traj["d_FS"]) * KM, color="k", ls="--", lw=1.0,
+               label=f"d_FS = {traj['d_FS'] * KM:g} km")
     ax.set(xlabel="t [s]", ylabel="distance [km]", title=f"{title}: inter-UAV distances")
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
@@ -131,7 +142,7 @@ def _inter_uav(plt, traj, title):
 def _margin(plt, traj, title):
     """S in the XY and XZ planes vs time per (UAV, obstacle); dots at decision instants."""
     t, decide = traj["t"], np.asarray(traj["decide"], dtype=bool)
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True, layout="constrained")
     for ax, key, plane in ((axes[0], "S_H", "XY"), (axes[1], "S_V", "XZ")):
         s = traj[key] * KM
         for n in range(s.shape[1]):
@@ -140,14 +151,16 @@ def _margin(plt, traj, title):
                 if not ok.any():
                     continue
                 c, dots = _uav_color(n), decide[:, n, k] & ok
-                ax.plot(t, s[:, n, k], color=c, ls=_OBS_STYLES[k % 4], lw=1.0,
+                alone = ok & ~np.r_[False, ok[:-1]] & ~np.r_[ok[1:], False]  # no line drawn
+                ax.plot(t, s[:, n, k], color=c, ls=_OBS_STYLES[k % 4], lw=_uav_lw(n) * 0.7,
                         label=f"UAV {n + 1} - Obstacle {k + 1}")
-                ax.plot(t[dots], s[dots, n, k], "o", color=c, ms=5)
+                ax.plot(t[alone], s[alone, n, k], ".", color=c, ms=4)
+                ax.plot(t[dots], s[dots, n, k], "o", color=c, mfc="none", ms=7, mew=1.5)
         if not np.isfinite(s).any():
             ax.text(0.5, 0.5, "S undefined (no collision course)", transform=ax.transAxes,
                     ha="center", va="center", color="0.4")
         ax.axhline(0.0, color="k", lw=0.9)
-        ax.plot([], [], "ko", ms=5, label="decision")
+        ax.plot([], [], "ko", mfc="none", ms=7, mew=1.5, label="decision instant")
         ax.set(ylabel=f"S ({plane} plane) [km]")
         ax.grid(alpha=0.3)
         _legend_right(ax)
@@ -200,30 +213,34 @@ def save_envelope_figure(path, d_c=2900.0, sigma_deg=20.0, w=400.0,
     plt = _pyplot()
     phi = np.linspace(-np.pi / 2, np.pi / 2, 721)
     rate = np.radians(rate_deg)
-    curves = (("Eq. (28), σ = %g°" % sigma_deg,
+    curves = ((f"Eq. (28), σ = {sigma_deg:g}°",
                required_clearance(np.abs(phi), np.radians(sigma_deg), w, rate, d_c), "C0", "-"),
               ("Eq. (30), σ = asin(d_C/D) − |φ|",
                required_clearance_eq30(np.abs(phi), w, rate, d_c), "C1", "--"))
-    fig, ax = plt.subplots(figsize=(9, 7))
+    fig, ax = plt.subplots(figsize=(10, 7), layout="constrained")
     ax.add_patch(plt.Circle((0, 0), d_c, color="red", alpha=0.12, label=f"d_C = {d_c:,.0f} m"))
     ax.add_patch(plt.Circle((0, 0), d_c, color="red", fill=False, lw=1.2))
-    for y in (-d_c, d_c):
-        ax.axhline(y, color="0.5", ls=":", lw=0.9)
+    for y, lab in ((-d_c, "collision-course limit |D sin φ| = d_C"), (d_c, None)):
+        ax.axhline(y, color="0.5", ls=":", lw=0.9, label=lab)
     for label, dist, color, ls in curves:
+        dist = np.maximum(dist, d_c)  # "d_C is chosen as the lower boundary"
         x, y = dist * np.cos(phi), dist * np.sin(phi)
         x, y = (np.where(dist * np.sin(np.abs(phi)) < d_c, v, np.nan) for v in (x, y))
         head_on = float(dist[len(phi) // 2])
         ax.plot(x, y, color=color, ls=ls, lw=1.8, label=label)
         ax.plot(head_on, 0.0, "o", color=color)
-        ax.annotate(f"{head_on:,.1f} m", (head_on, 0.0), xytext=(8, 8 if ls == "-" else -16),
+        text = f"{head_on:,.0f} m" if abs(head_on - round(head_on)) < 0.05 else f"{head_on:,.1f} m"
+        ax.annotate(f"head-on:\n{text}", (head_on, 0.0), xytext=(-70 if ls == "-" else 8, 8),
                     textcoords="offset points", color=color, fontsize=10)
     ax.plot(0, 0, "kx", label="obstacle")
     ax.set_aspect("equal")
-    ax.set(xlabel="D cos φ [m]  (UAV relative to obstacle; relative velocity along −x)", ylabel="D sin φ [m]",
+    ax.set(xlabel="D cos φ [m]  (UAV relative to obstacle; relative velocity along −x)",
+           ylabel="D sin φ [m]",
            title=f"Fig. 6 envelope: d_C = {d_c:,.0f} m, σ = {sigma_deg:g}°, "
                  f"|v_ou| = {w:g} m/s, rate limit = {rate_deg:g} deg/s")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=9)
+    ax.set_xlim(-1.1 * d_c, None)
+    _legend_right(ax)
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return _save(fig, path)
