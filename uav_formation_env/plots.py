@@ -44,6 +44,11 @@ def _uav_lw(n):
     return max(2.4 - 0.6 * n, 0.8)
 
 
+def _title(title, what):
+    """Figure title: the caller's title (if any) above what the figure shows."""
+    return f"{title}\n{what}" if title else what
+
+
 def _legend_right(ax, **kw):
     """Legend outside the axes on the right, so it never covers data."""
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0, **kw)
@@ -82,7 +87,8 @@ def _trajectories(plt, traj, title):
     axes[0].set_title("top view (XY plane); o / s: start of UAV / obstacle")
     axes[1].set_title("side view (XZ plane)")
     _legend_right(axes[0])
-    fig.suptitle(title)
+    if title:
+        fig.suptitle(title)
     return fig
 
 
@@ -96,7 +102,7 @@ def _distances(plt, traj, title):
                     label=f"UAV {n + 1} - Obstacle {k + 1}")
     ax.axhline(float(traj["d_C"]) * KM, color="red", lw=1.2,
                label=f"d_C = {traj['d_C'] * KM:g} km")
-    ax.set(xlabel="t [s]", ylabel="distance [km]", title=f"{title}: UAV-obstacle distances")
+    ax.set(xlabel="t [s]", ylabel="distance [km]", title=_title(title, "UAV-obstacle distances"))
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
     _legend_right(ax)
@@ -120,7 +126,7 @@ def _rates(plt, traj, title):
         ax.grid(alpha=0.3)
         _legend_right(ax)
     axes[1].set_xlabel("t [s]")
-    axes[0].set_title(f"{title}: angular rates")
+    axes[0].set_title(_title(title, "angular rates"))
     return fig
 
 
@@ -132,7 +138,7 @@ def _inter_uav(plt, traj, title):
         ax.plot(t, d[:, i, j], label=f"UAV {i + 1} - UAV {j + 1}")
     ax.axhline(float(traj["d_FS"]) * KM, color="k", ls="--", lw=1.0,
                label=f"d_FS = {traj['d_FS'] * KM:g} km")
-    ax.set(xlabel="t [s]", ylabel="distance [km]", title=f"{title}: inter-UAV distances")
+    ax.set(xlabel="t [s]", ylabel="distance [km]", title=_title(title, "inter-UAV distances"))
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
     _legend_right(ax)
@@ -165,7 +171,7 @@ def _margin(plt, traj, title):
         ax.grid(alpha=0.3)
         _legend_right(ax)
     axes[1].set_xlabel("t [s]")
-    axes[0].set_title(f"{title}: collision-avoidance margin S")
+    axes[0].set_title(_title(title, "collision-avoidance margin S"))
     return fig
 
 
