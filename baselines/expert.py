@@ -23,9 +23,9 @@ from uav_formation_env.dynamics import guidance_command, velocity
 from uav_formation_env.envelope import margin
 from uav_formation_env.formation import slot_positions
 from uav_formation_env.geometry import (EPS, cone_half_angle, cross2, detection_angle,
-                                        escape_union, heading_for_relative_velocity, is_opening,
-                                        is_threat, line_of_sight, project_planes,
-                                        relative_velocity, wrap_angle)
+                                        escape_union, heading_change, is_opening,
+                                        is_threat, line_of_sight, norm, project_planes,
+                                        relative_velocity)
 from uav_formation_env.state import WorldState
 
 #: Plane codes of the latched decision (-1: not avoiding).
@@ -141,8 +141,8 @@ class CollisionConeExpert:
         vel = velocity(state.uav_speed, psi, gam)                      # (B,N,3)
         r = line_of_sight(pos, state.obs_pos)                          # (B,N,K,3)
         w = relative_velocity(vel, state.obs_vel)
-        dist = np.linalg.norm(r, axis=-1)
-        wn = np.linalg.norm(w, axis=-1)
+        dist = norm(r)
+        wn = norm(w)
         cphi, phi = detection_angle(r, w)
         valid = state.obs_mask[:, None, :]
 
@@ -167,8 +167,8 @@ class CollisionConeExpert:
         w_p = project_planes(w, w, c.vertical_plane)
         vu_p = project_planes(vu, w, c.vertical_plane)
         vo_p = vu_p - w_p
-        d_p = np.linalg.norm(r_p, axis=-1)                             # (2,B,N,K)
-        w_pn = np.linalg.norm(w_p, axis=-1)
+        d_p = norm(r_p)                             # (2,B,N,K)
+        w_pn = norm(w_p)
         dot_p = np.sum(r_p * w_p, axis=-1)
         phi_s = np.arctan2(cross2(r_p, w_p), dot_p)
         aphi = np.abs(phi_s)
@@ -185,12 +185,14 @@ class CollisionConeExpert:
 
         # 5.6 steering change per plane and side ---------------------------------------------
         if c.heading_solver == "exact":
-            alpha = np.arctan2(w_p[H, ..., 1], w_p[H, ..., 0])[None] + sigma[H][..., None]
-            v_h = (state.uav_speed * np.cos(gam))[None, :, :, None]
-            psi_star, reach_k = heading_for_relative_velocity(
-                alpha, vo_p[H][None], np.broadcast_to(v_h, alpha.shape),
-                np.broadcast_to(psi[None, :, :, None], alpha.shape))
-            d_psi = _most_demanding(wrap_angle(psi_star - psi[None, :, :, None]), use[H][None])
+            # target direction of w: w_H rotated by sigma_s (unit vector, no trig per obstacle)
+            wx, wy = w_p[H, ..., 0], w_p[H, ..., 1]
+            inv = 1.0 / np.maximum(w_pn[H], EPS)
+            cs, sn = np.cos(sigma[H])[..., None], np.sin(sigma[H])[..., None]   # (2s,B,N,1)
+            d_psi_k, reach_k = heading_change(
+                (cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv, vo_p[H],
+                (state.uav_speed * np.cos(gam))[..., None], psi[..., None])
+            d_psi = _most_demanding(d_psi_k, use[H][None])
             reach_h = (reach_k | ~use[H][None]).all(-1)
         else:
             d_psi, reach_h = sigma[H].copy(), np.ones((2, b, n), bool)
@@ -300,7 +302,7 @@ class CollisionConeExpert:
         ended = self._episode & ~episode
         first = np.where((first < 0) & ended.any(1), np.argmax(ended, axis=1), first)
         f_idx = np.maximum(first, 0)
-        d_first = np.linalg.norm(pos - pos[np.arange(b), f_idx][:, None], axis=-1)
+        d_first = norm(pos - pos[np.arange(b), f_idx][:, None])
         friendly = ((first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
                     & (d_first <= e.formation.d_fs))
         if c.friendly_requires_closing:

@@ -149,11 +149,11 @@ def scenario_checks(name: str, tr: dict, refs: dict | None = None) -> list[Check
         dec = _decisions(tr)
         t0 = dec[:, 0].min()
         window = slice(t0, t0 + int(round(60.0 / float(tr["dt"]))))
-        psi_min = np.degrees(tr["uav_psi"][window].min())
+        psi_min = np.degrees(np.unwrap(tr["uav_psi"], axis=0)[window].min())
         out += [_all_decisions(tr, H), _no_split(tr), _band(tr, 0.80, 1.15, 1800.0),
                 Check("left tangent chosen, heading turns right (A12)",
                       (tr["side_h"][dec[:, 0], dec[:, 1]] == LEFT_UP).all() and psi_min < -5.0,
-                      f"psi min {psi_min:+.1f} deg within 60 s of the decision")]
+                      f"unwrapped psi min {psi_min:+.1f} deg within 60 s of the decision")]
         if name != "paper_left_back":
             base = refs["paper_left_back"]
             dev = np.linalg.norm(tr["uav_pos"] - base["uav_pos"], axis=-1).max()

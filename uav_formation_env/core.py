@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import dynamics
+from .geometry import norm, wrap_angle
 from .config import EnvConfig
 from .state import HISTORY_FIELDS, WorldState, initial_state
 
@@ -34,9 +35,9 @@ class Transition:
 
 def separations(state: WorldState):
     """UAV-obstacle (B, N, K) and UAV-UAV (B, N, N) distances [m]; inf where undefined."""
-    d_obs = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)
+    d_obs = norm(state.obs_pos[:, None] - state.uav_pos[:, :, None])
     d_obs = np.where(state.obs_mask[:, None, :], d_obs, np.inf)
-    d_uav = np.linalg.norm(state.uav_pos[:, :, None] - state.uav_pos[:, None], axis=-1)
+    d_uav = norm(state.uav_pos[:, :, None] - state.uav_pos[:, None])
     n = state.n_uavs
     d_uav[:, np.arange(n), np.arange(n)] = np.inf
     return d_obs, d_uav
@@ -68,7 +69,7 @@ class FormationSim:
         if (np.abs(sc.uav_gamma) > gm).any():
             raise ValueError(f"ScenarioConfig.uav_gamma must be within +-gamma_max = {gm} rad")
         return initial_state(
-            uav_pos=tile(sc.uav_pos), uav_psi=tile(dynamics.wrap_angle(sc.uav_psi)),
+            uav_pos=tile(sc.uav_pos), uav_psi=tile(wrap_angle(sc.uav_psi)),
             uav_gamma=tile(sc.uav_gamma), uav_speed=np.full((b, sc.n_uavs), self.config.dynamics.speed),
             obs_pos=tile(sc.obs_pos), obs_vel=tile(sc.obs_vel), obs_mask=np.ones((b, k), bool),
             goal=tile(sc.goal), slots=tile(sc.slots), delay_steps=self.config.delay_steps)

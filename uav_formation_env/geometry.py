@@ -19,8 +19,18 @@ PLANE_H, PLANE_V = 0, 1
 
 
 def wrap_angle(a):
-    """Wrap angles to [-pi, pi) (spec section 4): ``(a + pi) mod 2pi - pi``."""
-    return np.mod(np.asarray(a) + np.pi, 2.0 * np.pi) - np.pi
+    """Wrap angles to [-pi, pi) (spec section 4), the value of ``(a + pi) mod 2pi - pi``.
+
+    Computed by rounding, which is several times faster than a floating-point mod.
+    """
+    a = np.asarray(a, dtype=float)
+    w = a - (2.0 * np.pi) * np.round(a / (2.0 * np.pi))
+    return np.where(w >= np.pi, w - 2.0 * np.pi, w)
+
+
+def norm(v):
+    """Euclidean norm over the last axis (faster than ``np.linalg.norm`` for short vectors)."""
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
 def line_of_sight(uav_pos, obs_pos):
@@ -62,8 +72,8 @@ def detection_angle(r, w):
     Returns:
         (cos_phi, phi): both (...,); cos_phi is 0 in the zero-vector cases.
     """
-    dn = np.linalg.norm(r, axis=-1)
-    wn = np.linalg.norm(w, axis=-1)
+    dn = norm(r)
+    wn = norm(w)
     ok = (dn > EPS) & (wn > EPS)
     cphi = np.where(ok, np.sum(r * w, axis=-1) / np.where(ok, dn * wn, 1.0), 0.0)
     cphi = np.clip(cphi, -1.0, 1.0)
@@ -132,7 +142,7 @@ def plane_axes(w, vertical_plane="xz"):
     if vertical_plane == "xz":
         axes[PLANE_V, ..., 0, 0] = 1.0
     elif vertical_plane == "relvel":
-        wh = np.linalg.norm(w[..., :2], axis=-1)
+        wh = norm(w[..., :2])
         ok = wh > EPS
         axes[PLANE_V, ..., 0, 0] = np.where(ok, w[..., 0] / np.where(ok, wh, 1.0), 1.0)
         axes[PLANE_V, ..., 0, 1] = np.where(ok, w[..., 1] / np.where(ok, wh, 1.0), 0.0)
@@ -182,62 +192,81 @@ def escape_union(lo, hi, use):
         (sigma_L, sigma_R, n_used): (...,) escape rotations [rad] and the number of intervals
         that form the component (0 when w is in no cone).
     """
-    k = lo.shape[-1]
+    # Obstacles on the leading axis: the per-pass reductions then run over contiguous rows.
+    lo_k = np.ascontiguousarray(np.moveaxis(np.where(use, lo, np.inf), -1, 0))
+    hi_k = np.ascontiguousarray(np.moveaxis(np.where(use, hi, -np.inf), -1, 0))
     s_l = np.zeros(lo.shape[:-1])
     s_r = np.zeros(lo.shape[:-1])
-    for _ in range(max(k, 1)):
-        in_l = use & (lo < s_l[..., None]) & (s_l[..., None] < hi)
-        s_l = np.maximum(s_l, np.where(in_l, hi, -np.inf).max(-1, initial=-np.inf))
-        in_r = use & (lo < s_r[..., None]) & (s_r[..., None] < hi)
-        s_r = np.minimum(s_r, np.where(in_r, lo, np.inf).min(-1, initial=np.inf))
-    n_used = np.sum(use & (lo < s_l[..., None]) & (hi > s_r[..., None]) & (s_l - s_r > 0)[..., None], axis=-1)
+    for _ in range(lo.shape[-1]):  # each pass can add one more chained cone; stop when stable
+        new_l = np.where((lo_k < s_l) & (s_l < hi_k), hi_k, -np.inf).max(0)
+        new_r = np.where((lo_k < s_r) & (s_r < hi_k), lo_k, np.inf).min(0)
+        grown = (new_l > s_l) | (new_r < s_r)
+        s_l = np.maximum(s_l, new_l)
+        s_r = np.minimum(s_r, new_r)
+        if not grown.any():
+            break
+    n_used = ((lo_k < s_l) & (hi_k > s_r) & (s_l > s_r)).sum(0)
     return s_l, s_r, n_used
 
 
-def heading_for_relative_velocity(direction, obs_vel_h, v_h, psi):
-    """Heading that gives a desired relative-velocity direction, exact (spec 5.6, A12-A13).
+def heading_change(ex, ey, obs_vel_h, v_h, psi):
+    """Heading change that gives a desired relative-velocity direction, exact (spec 5.6, A12-A13).
 
-    Solves ``v_u - v_o = lam * e`` with ``|v_u| = v_h`` and ``lam > 0`` for the UAV heading, where
-    ``e = (cos(direction), sin(direction))``: ``lam = -b +- sqrt(b^2 - c)`` with ``b = v_o.e`` and
-    ``c = |v_o|^2 - v_h^2``. Of the valid roots the one nearest the current heading is taken. When
-    no root exists (obstacle at least as fast as the UAV) the boundary of the reachable
-    relative-velocity cone nearest e is used and the result is flagged unreachable.
+    Solves ``v_u - v_o = lam * e`` with ``|v_u| = v_h`` and ``lam > 0`` for the UAV velocity, where
+    ``e = (ex, ey)`` is a unit vector: ``lam = -b +- sqrt(b^2 - c)`` with ``b = v_o.e`` and
+    ``c = |v_o|^2 - v_h^2``. Of the valid roots the one nearest the current heading is taken (the
+    larger ``v_u . (cos psi, sin psi)``). When no root exists (an obstacle at least as fast as the
+    UAV) the boundary of the reachable relative-velocity cone nearest e is flown, where v_u is
+    perpendicular to it, and the result is flagged unreachable.
 
     Args:
-        direction: (...,) desired direction of w in the XY plane [rad].
+        ex, ey: (...,) unit vector of the desired direction of w in the XY plane.
         obs_vel_h: (..., 2) horizontal obstacle velocity [m/s].
         v_h: (...,) UAV horizontal speed v cos(gamma) [m/s].
         psi: (...,) current heading [rad].
 
     Returns:
-        (psi_star, reachable): commanded heading [rad] and a bool flag, both (...,).
+        (d_psi, reachable): the heading change ``wrap(psi* - psi)`` [rad] and a bool flag.
     """
-    direction = np.asarray(direction, dtype=float)
     obs_vel_h = np.asarray(obs_vel_h, dtype=float)
     psi = np.asarray(psi, dtype=float)  # scalar (0-d) inputs are valid "(...,)" shapes
-    e = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
-    b = np.sum(obs_vel_h * e, axis=-1)
-    vo2 = np.sum(obs_vel_h * obs_vel_h, axis=-1)
-    c = vo2 - v_h * v_h
-    disc = b * b - c
+    vx, vy = obs_vel_h[..., 0], obs_vel_h[..., 1]
+    cp, sp = np.cos(psi), np.sin(psi)
+    b = vx * ex + vy * ey
+    vo2 = vx * vx + vy * vy
+    disc = b * b - (vo2 - v_h * v_h)
     sq = np.sqrt(np.maximum(disc, 0.0))
-    lam = np.stack([-b + sq, -b - sq], axis=-1)  # (..., 2)
-    valid = (disc >= 0.0)[..., None] & (lam > EPS)
-    cand = obs_vel_h[..., None, :] + lam[..., None] * e[..., None, :]  # (..., 2, 2)
-    psi_c = np.arctan2(cand[..., 1], cand[..., 0])
-    err = np.where(valid, np.abs(wrap_angle(psi_c - psi[..., None])), np.inf)
-    j = np.argmin(err, axis=-1)
-    psi_root = np.take_along_axis(psi_c, j[..., None], -1)[..., 0]
-    reachable = valid.any(-1)
-    # Fallback: the reachable w directions form a cone of half-angle asin(v_h/|v_o|) about -v_o.
-    vo_n = np.sqrt(vo2)
-    ang_back = np.arctan2(-obs_vel_h[..., 1], -obs_vel_h[..., 0])
-    half = np.arcsin(np.clip(v_h / np.maximum(vo_n, EPS), 0.0, 1.0))
-    side = np.where(wrap_angle(direction - ang_back) >= 0.0, 1.0, -1.0)
-    eb_ang = ang_back + side * half
-    e_b = np.stack([np.cos(eb_ang), np.sin(eb_ang)], axis=-1)
-    lam_b = -np.sum(obs_vel_h * e_b, axis=-1)
-    vb = obs_vel_h + lam_b[..., None] * e_b
-    psi_fb = np.where(vo_n > v_h + EPS, np.arctan2(vb[..., 1], vb[..., 0]),
-                      np.arctan2(obs_vel_h[..., 1], obs_vel_h[..., 0]))
-    return np.where(reachable, psi_root, psi_fb), reachable
+    lam1, lam2 = -b + sq, -b - sq  # lam1 >= lam2: a valid lam2 implies a valid lam1
+    reachable = (disc >= 0.0) & (lam1 > EPS)
+    valid2 = (disc >= 0.0) & (lam2 > EPS)
+    # Both candidates have speed v_h, so the one nearer the heading has the larger dot product.
+    along = cp * ex + sp * ey
+    lam = np.where(valid2 & (lam2 * along > lam1 * along), lam2, lam1)
+    ux, uy = vx + lam * ex, vy + lam * ey
+    if not reachable.all():
+        vo_n = np.sqrt(vo2)
+        ang_back = np.arctan2(-vy, -vx)
+        half = np.arcsin(np.clip(v_h / np.maximum(vo_n, EPS), 0.0, 1.0))
+        eb = ang_back + np.where(ex * np.sin(ang_back) - ey * np.cos(ang_back) <= 0.0, half, -half)
+        ebx, eby = np.cos(eb), np.sin(eb)
+        lam_b = -(vx * ebx + vy * eby)
+        faster = vo_n > v_h + EPS
+        ux = np.where(reachable, ux, np.where(faster, vx + lam_b * ebx, vx))
+        uy = np.where(reachable, uy, np.where(faster, vy + lam_b * eby, vy))
+    d_psi = np.arctan2(cp * uy - sp * ux, cp * ux + sp * uy)
+    return d_psi, reachable
+
+
+def heading_for_relative_velocity(direction, obs_vel_h, v_h, psi):
+    """Commanded heading psi* for a desired direction of w [rad]; see :func:`heading_change`.
+
+    Args:
+        direction: (...,) desired direction of w in the XY plane [rad]; other args as there.
+
+    Returns:
+        (psi_star, reachable), both (...,).
+    """
+    direction = np.asarray(direction, dtype=float)
+    psi = np.asarray(psi, dtype=float)
+    d_psi, reachable = heading_change(np.cos(direction), np.sin(direction), obs_vel_h, v_h, psi)
+    return wrap_angle(psi + d_psi), reachable
