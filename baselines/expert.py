@@ -22,10 +22,20 @@ from uav_formation_env.config import EnvConfig
 from uav_formation_env.dynamics import guidance_command, velocity
 from uav_formation_env.envelope import margin
 from uav_formation_env.formation import slot_positions
-from uav_formation_env.geometry import (EPS, cone_half_angle, cross2, detection_angle,
-                                        escape_union, heading_change, is_opening,
-                                        is_threat, line_of_sight, norm, project_planes,
-                                        relative_velocity)
+from uav_formation_env.geometry import (
+    EPS,
+    cone_half_angle,
+    cross2,
+    detection_angle,
+    escape_union,
+    heading_change,
+    is_opening,
+    is_threat,
+    line_of_sight,
+    norm,
+    project_planes,
+    relative_velocity,
+)
 from uav_formation_env.state import WorldState
 
 #: Plane codes of the latched decision (-1: not avoiding).

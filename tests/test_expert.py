@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from baselines.expert import BOTH, H, V, CollisionConeExpert, ExpertConfig
+from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V
 from training.simulate import run_scenario
 from uav_formation_env import FormationSim, ScenarioConfig, initial_state, make_scenario
 
@@ -44,7 +44,7 @@ def test_batched_expert_equals_single_runs():
     names = ["paper_iv_d_1800", "paper_keep_1800", "paper_right_front"]
     configs = [make_scenario(n) for n in names]
     singles = [FormationSim(c).reset(1) for c in configs]
-    cat = lambda f: np.concatenate([getattr(s, f) for s in singles])  # noqa: E731
+    cat = lambda f: np.concatenate([getattr(s, f) for s in singles])
     batch = initial_state(cat("uav_pos"), cat("uav_psi"), cat("uav_gamma"), cat("uav_speed"),
                           cat("obs_pos"), cat("obs_vel"), cat("obs_mask"), cat("goal"), cat("slots"))
     sim = FormationSim(configs[0])

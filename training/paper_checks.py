@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from baselines.expert import BOTH, H, LEFT_UP, V
+from baselines.expert import BOTH, LEFT_UP, H, V
 
 #: Scenarios whose checks compare against other scenarios' trajectories.
 REFERENCES = {"paper_delay_1_5": ("paper_left_back",),

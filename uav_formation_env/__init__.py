@@ -6,7 +6,19 @@ from .core import FormationSim, Transition, separations
 from .scenarios import SCENARIOS, make_scenario, scenario_names
 from .state import WorldState, initial_state
 
-__all__ = ["DynamicsConfig", "EnvConfig", "FormationConfig", "FormationSim", "SCENARIOS",
-           "ScenarioConfig", "SensorConfig", "Transition", "WorldState", "initial_state",
-           "make_scenario", "scenario_names", "separations"]
+__all__ = [
+           "SCENARIOS",
+           "DynamicsConfig",
+           "EnvConfig",
+           "FormationConfig",
+           "FormationSim",
+           "ScenarioConfig",
+           "SensorConfig",
+           "Transition",
+           "WorldState",
+           "initial_state",
+           "make_scenario",
+           "scenario_names",
+           "separations",
+]
 __version__ = "0.1.0"

@@ -147,7 +147,7 @@ class EnvConfig:
         """Steps in an episode, ``ceil(t_end / dt)``."""
         return int(math.ceil(self.scenario.t_end / self.dynamics.dt - 1e-9))
 
-    def replace(self, **changes) -> "EnvConfig":
+    def replace(self, **changes) -> EnvConfig:
         """Copy with fields of this config or of any sub-config replaced by name.
 
         ``cfg.replace(d_rg=5000.0, delay_s=1.5)`` finds ``d_rg`` in :class:`SensorConfig`.

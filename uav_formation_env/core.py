@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import dynamics
-from .geometry import norm, wrap_angle
 from .config import EnvConfig
+from .geometry import norm, wrap_angle
 from .state import HISTORY_FIELDS, WorldState, initial_state
 
 
@@ -63,7 +63,7 @@ class FormationSim:
         if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         sc, b = self.config.scenario, batch_size
-        tile = lambda a: np.repeat(np.asarray(a, dtype=float)[None], b, axis=0)  # noqa: E731
+        tile = lambda a: np.repeat(np.asarray(a, dtype=float)[None], b, axis=0)
         k = sc.n_obstacles
         gm = self.config.dynamics.gamma_max
         if (np.abs(sc.uav_gamma) > gm).any():

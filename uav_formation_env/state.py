@@ -88,7 +88,7 @@ class WorldState:
     def delay_steps(self) -> int:
         return self.hist_uav_psi.shape[1]
 
-    def delayed(self) -> "WorldState":
+    def delayed(self) -> WorldState:
         """The snapshot the guidance sees: the state ``H`` steps ago (spec 5.13).
 
         Before ``H`` steps have passed it is the initial state. With H = 0 it is ``self``.
@@ -102,7 +102,7 @@ class WorldState:
         snap = {f: getattr(self, hf)[rows, slot] for f, hf in HISTORY_FIELDS}
         return dataclasses.replace(self, t=np.maximum(self.t - h, 0), **snap, validate=False)
 
-    def with_history(self, h: int) -> "WorldState":
+    def with_history(self, h: int) -> WorldState:
         """Copy with a delay buffer of ``h`` steps, every slot filled with this state."""
         hist = {hf: np.repeat(getattr(self, f)[:, None], h, axis=1) for f, hf in HISTORY_FIELDS}
         return dataclasses.replace(self, **hist)
@@ -111,7 +111,7 @@ class WorldState:
 def initial_state(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_mask, goal, slots,
                   delay_steps: int = 0) -> WorldState:
     """Build and validate a WorldState at t = 0 from batched arrays (shapes as in WorldState)."""
-    f = lambda a: np.array(a, dtype=float)  # noqa: E731  (copies: the state owns its arrays)
+    f = lambda a: np.array(a, dtype=float)
     uav_psi = f(uav_psi)
     b, n = uav_psi.shape if uav_psi.ndim == 2 else (None, None)
     if b is None:
