@@ -1,0 +1,1 @@
+"""Running, checking and (later) training policies; the ``uav-formation`` command line."""
