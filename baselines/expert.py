@@ -18,24 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
 from uav_formation_env.config import EnvConfig
-from uav_formation_env.dynamics import guidance_command, velocity
-from uav_formation_env.envelope import margin
+from uav_formation_env.dynamics import guidance_command
 from uav_formation_env.formation import slot_positions
-from uav_formation_env.geometry import (
-    EPS,
-    cone_half_angle,
-    cross2,
-    detection_angle,
-    escape_union,
-    heading_change,
-    is_opening,
-    is_threat,
-    line_of_sight,
-    norm,
-    project_planes,
-    relative_velocity,
-)
+from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
 from uav_formation_env.state import WorldState
 
 #: Plane codes of the latched decision (-1: not avoiding).
@@ -79,17 +66,6 @@ class ExpertConfig:
         if self.vertical_plane not in VERTICAL_PLANES:
             raise ValueError(f"ExpertConfig.vertical_plane must be one of {VERTICAL_PLANES}, "
                              f"got {self.vertical_plane!r}")
-
-
-def _take(a, idx, axis):
-    """``take_along_axis`` that drops the taken axis."""
-    return np.squeeze(np.take_along_axis(a, np.expand_dims(idx, axis), axis), axis)
-
-
-def _most_demanding(delta, use):
-    """Per side, the change of the obstacle that needs the largest one (spec 5.6), (..., K) -> (...)."""
-    k = np.argmax(np.where(use, np.abs(delta), -1.0), axis=-1)
-    return np.where(use.any(-1), _take(delta, k, -1), 0.0)
 
 
 class CollisionConeExpert:
@@ -141,19 +117,15 @@ class CollisionConeExpert:
                                f"this shape; got (B, N, K) = {(state.batch_size, state.n_uavs, state.n_obstacles)}")
         c, e = self.config, self.env_config
         d_c, d_rg, dt = e.sensor.d_c, e.sensor.d_rg, e.dynamics.dt
-        r_lim, q_lim, g_max = e.dynamics.r_lim, e.dynamics.q_lim, e.dynamics.gamma_max
+        g_max = e.dynamics.gamma_max
         d_g = c.guidance_margin * d_c
         b, n, _ = self._shape
         rows = np.arange(b)[:, None]
         psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
 
         # 5.2 relative geometry (Eq. 8, 9) ---------------------------------------------------
-        vel = velocity(state.uav_speed, psi, gam)                      # (B,N,3)
-        r = line_of_sight(pos, state.obs_pos)                          # (B,N,K,3)
-        w = relative_velocity(vel, state.obs_vel)
-        dist = norm(r)
-        wn = norm(w)
-        cphi, phi = detection_angle(r, w)
+        geo = relative_geometry(state)
+        dist, wn, cphi, phi = geo.dist, geo.wn, geo.cphi, geo.phi
         valid = state.obs_mask[:, None, :]
 
         # 5.3 threat, latch and completion (Eq. 19-21, Def. 3.3) ------------------------------
@@ -171,60 +143,11 @@ class CollisionConeExpert:
         episode = avoiding.any(-1)                                     # (B,N)
         event = new.any(-1)
 
-        # 5.4 plane projections: axis 0 is the plane (H = XY, V = XZ) --------------------------
-        vu = np.broadcast_to(vel[:, :, None, :], w.shape)
-        r_p = project_planes(r, w, c.vertical_plane)                   # (2,B,N,K,2)
-        w_p = project_planes(w, w, c.vertical_plane)
-        vu_p = project_planes(vu, w, c.vertical_plane)
-        vo_p = vu_p - w_p
-        d_p = norm(r_p)                             # (2,B,N,K)
-        w_pn = norm(w_p)
-        dot_p = np.sum(r_p * w_p, axis=-1)
-        phi_s = np.arctan2(cross2(r_p, w_p), dot_p)
-        aphi = np.abs(phi_s)
-        closing = dot_p > 0.0
-        cpa_p = d_p * np.sin(aphi)
-        ontrack = closing & (cpa_p < d_c)
-        entry = d_p * np.cos(aphi) - np.sqrt(np.maximum(d_c * d_c - cpa_p * cpa_p, 0.0))
-
-        # 5.5 cones and escape rotations (Eq. 10-18, 29, 32) ---------------------------------
-        beta = cone_half_angle(d_p, d_g)
-        use = avoiding & closing & valid                               # (2,B,N,K)
-        s_l, s_r, n_int = escape_union(-beta - phi_s, beta - phi_s, use)
-        sigma = np.stack([s_l, s_r], axis=1)                           # (2P,2s,B,N)
-
-        # 5.6 steering change per plane and side ---------------------------------------------
-        if c.heading_solver == "exact":
-            # target direction of w: w_H rotated by sigma_s (unit vector, no trig per obstacle)
-            wx, wy = w_p[H, ..., 0], w_p[H, ..., 1]
-            inv = 1.0 / np.maximum(w_pn[H], EPS)
-            cs, sn = np.cos(sigma[H])[..., None], np.sin(sigma[H])[..., None]   # (2s,B,N,1)
-            d_psi_k, reach_k = heading_change(
-                (cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv, vo_p[H],
-                (state.uav_speed * np.cos(gam))[..., None], psi[..., None])
-            d_psi = _most_demanding(d_psi_k, use[H][None])
-            reach_h = (reach_k | ~use[H][None]).all(-1)
-        else:
-            d_psi, reach_h = sigma[H].copy(), np.ones((2, b, n), bool)
-        d_psi = np.where(sigma[H] == 0.0, 0.0, d_psi)
-        g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
-        safe_g = np.where(np.abs(g) > EPS, g, 1.0)
-        d_gam_k = np.where(np.abs(g) > EPS, sigma[V][..., None] / safe_g, np.inf)
-        d_gam_k = np.where(sigma[V][..., None] == 0.0, 0.0, d_gam_k)
-        d_gam = _most_demanding(d_gam_k, use[V][None])
-        reach_v = np.abs(gam[None] + d_gam) <= g_max + 1e-12
-        delta = np.stack([d_psi, d_gam])                               # (2P,2s,B,N)
-        reach = np.stack([reach_h, reach_v])
-
-        # 5.8 margins: S_paper (Eq. 26, logged) and S_dec (decisions) -------------------------
-        rate = np.array([r_lim, q_lim])
-        s_paper = margin(d_p, aphi, w_pn, rate[:, None, None, None], d_c)
-        s_paper = np.where(valid & closing, s_paper, np.nan)
-        on = (use & ontrack)[:, None]
-        finite_delta = np.where(np.isfinite(delta), np.abs(delta), 0.0)
-        term = entry[:, None] - w_pn[:, None] * finite_delta[..., None] / rate[:, None, None, None, None]
-        s_dec = np.where(on, term, np.inf).min(-1)
-        s_dec = np.where(reach, s_dec, -np.inf)                        # (2P,2s,B,N)
+        # 5.4-5.8 planes, cones, escape rotations, steering changes and margins --------------
+        cone = analyze_cones(state, geo, avoiding, d_c, d_g, e.dynamics, c.heading_solver,
+                             c.vertical_plane)
+        use, aphi, phi_s, delta, s_dec = cone.use, cone.aphi, cone.phi_s, cone.delta, cone.s_dec
+        s_paper, n_int = cone.s_paper, cone.n_int
 
         # 5.9 decisions at events: plane (Remark 3.1), side (Remark 3.2) ----------------------
         s_best = s_dec.max(1)                                          # (2P,B,N)
@@ -237,7 +160,7 @@ class CollisionConeExpert:
         tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
                              np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
         side_new = np.where(tie, tie_side, np.where(s_a >= s_b, LEFT_UP, RIGHT_DOWN))
-        d_new = _take(delta, side_new, 1)
+        d_new = take_along(delta, side_new, 1)
         turn_new = np.where(d_new > 0, 1, np.where(d_new < 0, -1, np.where(side_new == LEFT_UP, 1, -1)))
         plane = np.where(episode, np.where(event, plane_new, self._plane), IDLE)
         side = np.where(event[None], side_new, self._side)
@@ -262,7 +185,7 @@ class CollisionConeExpert:
         split &= episode.any(1, keepdims=True)
 
         # group leader: S_min of the members still avoiding (Eq. 38), every step
-        s_own = np.stack([_take(s_dec[P], side[P], 0) for P in (H, V)])  # (2P,B,N)
+        s_own = np.stack([take_along(s_dec[P], side[P], 0) for P in (H, V)])  # (2P,B,N)
         s_sel = np.where(plane == V, s_own[V], np.where(plane == BOTH, s_own.min(0), s_own[H]))
         s_sel = np.clip(s_sel, -1e300, 1e300)
         same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
@@ -289,8 +212,8 @@ class CollisionConeExpert:
         # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
         avoid_h = (plane == H) | (plane == BOTH)
         avoid_v = (plane == V) | (plane == BOTH)
-        psi_hat = np.where(avoid_h, psi + _take(delta[H], side[H], 0), psi_nom)
-        gam_hat = np.where(avoid_v, np.clip(gam + _take(delta[V], side[V], 0), -g_max, g_max),
+        psi_hat = np.where(avoid_h, psi + take_along(delta[H], side[H], 0), psi_nom)
+        gam_hat = np.where(avoid_v, np.clip(gam + take_along(delta[V], side[V], 0), -g_max, g_max),
                            gam_nom)
         u_psi = guidance_command(psi, psi_hat, c.k_psi, e.dynamics.tau_psi, wrap=True)
         u_gam = guidance_command(gam, gam_hat, c.k_gamma, e.dynamics.tau_gamma)
@@ -328,11 +251,11 @@ class CollisionConeExpert:
         plane_idx = np.where(plane == V, V, H)
         self.info = {
             "plane": plane, "side_h": side[H], "side_v": side[V],
-            "turn_dir": np.where(episode, _take(turn, plane_idx, 0), 0),
+            "turn_dir": np.where(episode, take_along(turn, plane_idx, 0), 0),
             "episode": episode, "avoiding": avoiding, "decide": new, "done": done,
             "unavoidable": unavoidable, "S_paper_h": s_paper[H], "S_paper_v": s_paper[V],
             "S_dec": np.moveaxis(s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(delta, (0, 1), (2, 3)),
-            "phi_s_h": phi_s[H], "n_intervals": _take(n_int, plane_idx, 0),
+            "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),
             "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
             "friendly_active": friendly, "first_done": first,
         }

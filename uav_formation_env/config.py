@@ -84,6 +84,7 @@ class ScenarioConfig:
     goal: np.ndarray
     slots: np.ndarray
     t_end: float = 500.0  #: episode length [s]
+    info: dict = field(default_factory=dict, compare=False)  #: encounter metadata (labels, S)
 
     def __post_init__(self):
         def arr(name, shape):
@@ -112,6 +113,19 @@ class ScenarioConfig:
     @property
     def n_uavs(self) -> int:
         return self.uav_pos.shape[0]
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (arrays as lists); :meth:`from_dict` inverts it."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ScenarioConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown ScenarioConfig field(s) {sorted(unknown)}")
+        return cls(**d)
 
     @property
     def n_obstacles(self) -> int:
@@ -170,3 +184,60 @@ class EnvConfig:
             allowed |= {f.name for f in dataclasses.fields(self)}
             raise ValueError(f"unknown config field(s) {sorted(remaining)}; allowed: {sorted(allowed)}")
         return dataclasses.replace(self, **out)
+
+
+APPROACHES = ("head_on", "crossing", "overtaking", "from_behind", "static")
+
+
+@dataclass(frozen=True)
+class EncounterConfig:
+    """Ranges of the random encounter generator (``scenario="random"``).
+
+    Every obstacle is aimed at a point on one UAV's straight path (its collision point), offset
+    across the relative track by ``cpa_offset`` and vertically by ``altitude_offset`` (3-D
+    encounters only), and starts ``start_range`` x d_RG from that UAV. Approach types (relative
+    to the formation's track): ``head_on`` (obstacle heading 180 +- 20 deg), ``crossing``
+    (+-45..135 deg), ``overtaking`` (the UAV catches a slower obstacle, 0 +- 20 deg),
+    ``from_behind`` (a faster obstacle catches the formation, 10..50 deg either side), ``static``.
+    ``fast_fraction`` of the moving head-on and crossing obstacles are faster than the UAV
+    (1..``max_speed_ratio`` x): the stratum where the paper's method fails (spec section 9).
+    """
+
+    n_uavs: tuple = (1, 6)               #: inclusive range of formation sizes
+    shapes: tuple = ("v", "line_abreast", "echelon_left", "echelon_right", "diamond")
+    spacing: tuple = (1200.0, 3600.0)    #: formation spacing range [m]
+    n_obstacles: tuple = (0, 8)          #: inclusive range
+    approach_weights: tuple = (0.25, 0.35, 0.1, 0.15, 0.15)  #: weights of APPROACHES, in order
+    max_speed_ratio: float = 1.5         #: obstacle speed / UAV speed, upper bound
+    fast_fraction: float = 0.4           #: share of head-on / crossing obstacles faster than the UAV
+    cpa_offset: tuple = (-2500.0, 2500.0)     #: lateral offset of the obstacle's track [m]
+    p_3d: float = 0.3                    #: probability that an encounter has altitude offsets
+    altitude_offset: tuple = (-800.0, 800.0)  #: vertical offset range in 3-D encounters [m]
+    start_range: tuple = (1.2, 1.8)      #: initial obstacle distance in units of d_RG
+    max_encounter_time: float = 240.0    #: latest time an obstacle reaches its point [s]
+    goal_margin: float = 90.0            #: goal lies this many seconds of flight past the last point [s]
+
+    def __post_init__(self):
+        def rng(name, lo, hi, integer=False):
+            v = getattr(self, name)
+            ok = (isinstance(v, tuple) and len(v) == 2 and all(np.isfinite(x) for x in v)
+                  and lo <= v[0] <= v[1] <= hi and (not integer or all(float(x).is_integer() for x in v)))
+            _check(ok, f"EncounterConfig.{name}", f"a (low, high) tuple within [{lo}, {hi}]", v)
+
+        rng("n_uavs", 1, 6, True)
+        rng("n_obstacles", 0, 8, True)
+        rng("spacing", 100.0, 20000.0)
+        rng("cpa_offset", -1e5, 1e5)
+        rng("altitude_offset", -1e4, 1e4)
+        rng("start_range", 1.0, 10.0)
+        w = self.approach_weights
+        _check(len(w) == len(APPROACHES) and all(x >= 0 for x in w) and sum(w) > 0,
+               "EncounterConfig.approach_weights", f"{len(APPROACHES)} weights >= 0 for {APPROACHES}", w)
+        _check(isinstance(self.shapes, tuple) and len(self.shapes) > 0, "EncounterConfig.shapes",
+               "a non-empty tuple of formation shapes", self.shapes)
+        for name, lo, hi in (("max_speed_ratio", 1.0, 5.0), ("fast_fraction", 0.0, 1.0),
+                             ("p_3d", 0.0, 1.0), ("max_encounter_time", 10.0, 3600.0),
+                             ("goal_margin", 0.0, 3600.0)):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and lo <= v <= hi, f"EncounterConfig.{name}",
+                   f"in [{lo}, {hi}]", v)

@@ -1,0 +1,165 @@
+"""Collision-cone analysis of a world state (spec.md 5.2 and 5.4-5.8), shared by the expert, the
+encounter labels and the observation's cone features.
+
+``relative_geometry`` is Eq. (8)-(9) for every (UAV, obstacle) pair; ``analyze_cones`` projects
+onto the horizontal (XY) and vertical (XZ) planes, builds the cones on the guidance radius, merges
+the blocked intervals of the obstacles being avoided (Eq. 10-18), turns the escape rotations into
+steering changes (exact heading solver, first-order flight-path mapping) and evaluates the
+margins S_paper (Eq. 26) and S_dec (spec 5.8). Everything is batched; the only loop is the
+cone-merge passes of :func:`escape_union`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import velocity
+from .envelope import margin
+from .geometry import (
+    EPS,
+    PLANE_H,
+    PLANE_V,
+    cone_half_angle,
+    cross2,
+    detection_angle,
+    escape_union,
+    heading_change,
+    line_of_sight,
+    norm,
+    project_planes,
+    relative_velocity,
+)
+from .state import WorldState
+
+H, V = PLANE_H, PLANE_V
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Relative geometry (5.2). r, w: (B,N,K,3); vel: (B,N,3); dist, wn, cphi, phi: (B,N,K)."""
+
+    r: np.ndarray
+    w: np.ndarray
+    vel: np.ndarray
+    dist: np.ndarray
+    wn: np.ndarray
+    cphi: np.ndarray
+    phi: np.ndarray
+
+
+@dataclass(frozen=True)
+class ConeAnalysis:
+    """Per-plane cone quantities. Leading axis P (H, V); side axis s (left/up, right/down).
+
+    Attributes:
+        phi_s, aphi, d_p, w_pn, beta: (P,B,N,K) signed / unsigned detection angle, in-plane
+            distance and relative speed, cone half-angle on the guidance radius.
+        closing, ontrack, use: (P,B,N,K) bool; ``use`` = avoided, closing and real.
+        sigma: (P,s,B,N) escape rotations; n_int: (P,B,N) cones merged.
+        delta: (P,s,B,N) steering change (delta psi, delta gamma) [rad]; reach: (P,s,B,N) bool.
+        s_paper: (P,B,N,K) Eq. (26) with d_C, NaN where undefined; s_dec: (P,s,B,N) [m].
+    """
+
+    phi_s: np.ndarray
+    aphi: np.ndarray
+    d_p: np.ndarray
+    w_pn: np.ndarray
+    beta: np.ndarray
+    closing: np.ndarray
+    ontrack: np.ndarray
+    use: np.ndarray
+    sigma: np.ndarray
+    n_int: np.ndarray
+    delta: np.ndarray
+    reach: np.ndarray
+    s_paper: np.ndarray
+    s_dec: np.ndarray
+
+
+def take_along(a, idx, axis):
+    """``take_along_axis`` that drops the taken axis."""
+    return np.squeeze(np.take_along_axis(a, np.expand_dims(idx, axis), axis), axis)
+
+
+def _most_demanding(delta, use):
+    """Per side, the change of the obstacle that needs the largest one (5.6): (..., K) -> (...)."""
+    k = np.argmax(np.where(use, np.abs(delta), -1.0), axis=-1)
+    return np.where(use.any(-1), take_along(delta, k, -1), 0.0)
+
+
+def relative_geometry(state: WorldState) -> Geometry:
+    """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2)."""
+    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
+    r = line_of_sight(state.uav_pos, state.obs_pos)
+    w = relative_velocity(vel, state.obs_vel)
+    dist, wn = norm(r), norm(w)
+    cphi, phi = detection_angle(r, w)
+    return Geometry(r, w, vel, dist, wn, cphi, phi)
+
+
+def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
+                  heading_solver="exact", vertical_plane="xz") -> ConeAnalysis:
+    """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
+
+    Args:
+        state: the world state the guidance sees; geo: its :func:`relative_geometry`.
+        avoiding: (B,N,K) bool, the obstacles each UAV is avoiding (the cones that are merged).
+        d_c: collision radius (margins); d_g: guidance radius (cones) [m].
+        dynamics: DynamicsConfig (rate limits, gamma_max).
+        heading_solver: "exact" (5.6) or "rotate_sigma" (paper-literal: delta psi = sigma).
+        vertical_plane: "xz" or "relvel" (see :func:`geometry.plane_axes`).
+    """
+    psi, gam = state.uav_psi, state.uav_gamma
+    b, n = psi.shape
+    valid = state.obs_mask[:, None, :]
+    # 5.4 projections: axis 0 is the plane
+    vu = np.broadcast_to(geo.vel[:, :, None, :], geo.w.shape)
+    r_p = project_planes(geo.r, geo.w, vertical_plane)                 # (P,B,N,K,2)
+    w_p = project_planes(geo.w, geo.w, vertical_plane)
+    vu_p = project_planes(vu, geo.w, vertical_plane)
+    vo_p = vu_p - w_p
+    d_p, w_pn = norm(r_p), norm(w_p)
+    dot_p = np.sum(r_p * w_p, axis=-1)
+    phi_s = np.arctan2(cross2(r_p, w_p), dot_p)
+    aphi = np.abs(phi_s)
+    closing = dot_p > 0.0
+    cpa_p = d_p * np.sin(aphi)
+    ontrack = closing & (cpa_p < d_c)
+    entry = d_p * np.cos(aphi) - np.sqrt(np.maximum(d_c * d_c - cpa_p * cpa_p, 0.0))
+    # 5.5 cones on the guidance radius and the union of the blocked intervals
+    beta = cone_half_angle(d_p, d_g)
+    use = avoiding & closing & valid
+    s_l, s_r, n_int = escape_union(-beta - phi_s, beta - phi_s, use)
+    sigma = np.stack([s_l, s_r], axis=1)                               # (P,s,B,N)
+    # 5.6 steering change per plane and side
+    if heading_solver == "exact":
+        wx, wy = w_p[H, ..., 0], w_p[H, ..., 1]
+        inv = 1.0 / np.maximum(w_pn[H], EPS)
+        cs, sn = np.cos(sigma[H])[..., None], np.sin(sigma[H])[..., None]   # w_H rotated by sigma
+        d_psi_k, reach_k = heading_change((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
+                                          vo_p[H], (state.uav_speed * np.cos(gam))[..., None],
+                                          psi[..., None])
+        d_psi = _most_demanding(d_psi_k, use[H][None])
+        reach_h = (reach_k | ~use[H][None]).all(-1)
+    else:
+        d_psi, reach_h = sigma[H].copy(), np.ones((2, b, n), bool)
+    d_psi = np.where(sigma[H] == 0.0, 0.0, d_psi)
+    g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
+    safe_g = np.where(np.abs(g) > EPS, g, 1.0)
+    d_gam_k = np.where(np.abs(g) > EPS, sigma[V][..., None] / safe_g, np.inf)
+    d_gam_k = np.where(sigma[V][..., None] == 0.0, 0.0, d_gam_k)
+    d_gam = _most_demanding(d_gam_k, use[V][None])
+    reach_v = np.abs(gam[None] + d_gam) <= dynamics.gamma_max + 1e-12
+    delta = np.stack([d_psi, d_gam])
+    reach = np.stack([reach_h, reach_v])
+    # 5.8 margins: S_paper (Eq. 26, with d_C) and S_dec (the actual steering change)
+    rate = np.array([dynamics.r_lim, dynamics.q_lim])
+    s_paper = np.where(valid & closing, margin(d_p, aphi, w_pn, rate[:, None, None, None], d_c), np.nan)
+    on = (use & ontrack)[:, None]
+    finite_delta = np.where(np.isfinite(delta), np.abs(delta), 0.0)
+    term = entry[:, None] - w_pn[:, None] * finite_delta[..., None] / rate[:, None, None, None, None]
+    s_dec = np.where(reach, np.where(on, term, np.inf).min(-1), -np.inf)
+    return ConeAnalysis(phi_s, aphi, d_p, w_pn, beta, closing, ontrack, use, sigma, n_int, delta,
+                        reach, s_paper, s_dec)
