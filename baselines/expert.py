@@ -126,7 +126,9 @@ class CollisionConeExpert:
         # 5.2 relative geometry (Eq. 8, 9) ---------------------------------------------------
         geo = relative_geometry(state)
         dist, wn, cphi, phi = geo.dist, geo.wn, geo.cphi, geo.phi
-        valid = state.obs_mask[:, None, :]
+        alive = state.alive
+        valid = state.obs_mask[:, None, :] & alive[:, :, None]
+        lead0 = np.argmax(alive, axis=1)                               # formation leader: first alive
 
         # 5.3 threat, latch and completion (Eq. 19-21, Def. 3.3) ------------------------------
         detected = (dist < d_rg) & valid                               # Eq. (2)
@@ -134,7 +136,7 @@ class CollisionConeExpert:
             detected = detected.any(1, keepdims=True)
         threat = detected & valid & (wn > EPS) & is_threat(cphi, dist, phi, d_c)
         new = threat & ~self._avoiding
-        avoiding = self._avoiding | new
+        avoiding = (self._avoiding | new) & alive[:, :, None]
         opening = is_opening(cphi)
         timer = np.where(avoiding & opening, self._timer + dt, 0.0)
         done = avoiding & opening & (timer >= c.t_m - 1e-9)
@@ -174,7 +176,7 @@ class CollisionConeExpert:
         env_event = event.any(1)
         same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
         counts = np.where(episode, same_new.sum(-1), -1)
-        main_idx = np.where(episode[:, 0], 0, np.argmax(counts, axis=1))
+        main_idx = np.where(episode[np.arange(b), lead0], lead0, np.argmax(counts, axis=1))
         main_new = key[np.arange(b), main_idx]
         group = np.where(env_event[:, None] & episode, key, self._group)
         main = np.where(env_event, main_new, self._main)
@@ -194,18 +196,20 @@ class CollisionConeExpert:
         main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
 
         # 5.12 nominal guidance: goal tracking (leader) and slot tracking (followers) ----------
-        to_goal = state.goal[:, None, :] - pos
+        to_goal = state.uav_goal - pos
         dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
         near = dist_h < c.goal_radius
         psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
         gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
         if n > 1:
             lookahead = e.formation.lookahead
-            slot = slot_positions(pos[:, 0], psi[:, 0], state.slots)   # (B,N,3)
-            aim = slot[..., :2] + lookahead * np.stack([np.cos(psi[:, :1]), np.sin(psi[:, :1])], -1)
+            psi_l = psi[np.arange(b), lead0][:, None]
+            slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
+                                  state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
+            aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
             psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
             gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
-            follower = np.arange(n) > 0
+            follower = np.arange(n) != lead0[:, None]
             psi_nom = np.where(follower, psi_f, psi_nom)
             gam_nom = np.where(follower, gam_f, gam_nom)
 
@@ -221,7 +225,7 @@ class CollisionConeExpert:
         # 5.10 sharing: members copy their group leader, idle members the main group's leader
         in_group = group > 0
         g_plane = (group - 1) // 2
-        idle = ~episode & ~in_group & ~split & (main > 0)[:, None]
+        idle = alive & ~episode & ~in_group & ~split & (main > 0)[:, None]
         m_plane = ((main - 1) // 2)[:, None]
         src = np.where(idle, main_lead[:, None], lead)
         copy_h = (in_group & (g_plane != V)) | (idle & (m_plane != V))
@@ -232,11 +236,11 @@ class CollisionConeExpert:
         # 5.11 friendly-collision prevention (Remark 3.4, Eq. 44) -----------------------------
         fleet = episode.any(1)
         first = np.where(fleet & ~self._episode.any(1), -1, self._first)
-        ended = self._episode & ~episode
+        ended = self._episode & ~episode & alive
         first = np.where((first < 0) & ended.any(1), np.argmax(ended, axis=1), first)
         f_idx = np.maximum(first, 0)
         d_first = norm(pos - pos[np.arange(b), f_idx][:, None])
-        friendly = ((first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
+        friendly = (alive & (first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
                     & (d_first <= e.formation.d_fs))
         if c.friendly_requires_closing:
             friendly &= d_first < self._d_first

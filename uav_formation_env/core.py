@@ -34,10 +34,13 @@ class Transition:
 
 
 def separations(state: WorldState):
-    """UAV-obstacle (B, N, K) and UAV-UAV (B, N, N) distances [m]; inf where undefined."""
+    """UAV-obstacle (B, N, K) and UAV-UAV (B, N, N) distances [m]; inf for padded obstacle
+    slots, UAVs that are not alive and the diagonal."""
     d_obs = norm(state.obs_pos[:, None] - state.uav_pos[:, :, None])
-    d_obs = np.where(state.obs_mask[:, None, :], d_obs, np.inf)
+    alive = state.alive
+    d_obs = np.where(state.obs_mask[:, None, :] & alive[:, :, None], d_obs, np.inf)
     d_uav = norm(state.uav_pos[:, :, None] - state.uav_pos[:, None])
+    d_uav = np.where(alive[:, :, None] & alive[:, None, :], d_uav, np.inf)
     n = state.n_uavs
     d_uav[:, np.arange(n), np.arange(n)] = np.inf
     return d_obs, d_uav
@@ -96,6 +99,13 @@ class FormationSim:
         pos, psi, gamma, gamma_dot = dynamics.euler_step(
             state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, psi_dot, gamma_dot,
             self._dt, self._gamma_max)
+        alive = state.alive
+        if not alive.all():  # UAVs that left the episode stay where they are
+            pos = np.where(alive[..., None], pos, state.uav_pos)
+            psi = np.where(alive, psi, state.uav_psi)
+            gamma = np.where(alive, gamma, state.uav_gamma)
+            psi_dot = np.where(alive, psi_dot, 0.0)
+            gamma_dot = np.where(alive, gamma_dot, 0.0)
         new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
                    gamma_rate=gamma_dot, obs_pos=state.obs_pos + state.obs_vel * self._dt)
         h = state.delay_steps
