@@ -133,16 +133,87 @@ class ScenarioConfig:
 
 
 @dataclass(frozen=True)
+class ObsConfig:
+    """Ego-centric observation (see :class:`uav_formation_env.observations.ObsLayout`)."""
+
+    k_obstacles: int = 4         #: nearest detected obstacles observed
+    n_others: int = 5            #: other UAVs observed (nearest first)
+    cone_features: bool = False  #: add phi_s, beta, CPA, S_H, S_V per observed obstacle
+
+    def __post_init__(self):
+        for name, hi in (("k_obstacles", 64), ("n_others", 64)):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, np.integer)) and 0 <= v <= hi, f"ObsConfig.{name}",
+                   f"an integer in [0, {hi}]", v)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the named reward terms; every weighted term is reported in ``info``.
+
+    Terms per UAV and decision: ``progress`` (closing on the own goal, 1 = straight at it at full
+    speed), ``formation`` (minus the slot error over the formation spacing, capped at 1),
+    ``separation`` (minus the intrusion into the warning band d_C .. warn_factor x d_C of the
+    nearest obstacle, 0..1), ``friendly`` (the same for the nearest UAV between friendly_radius
+    and d_FS), ``control`` (minus the mean squared normalised action), ``goal`` (1 on reaching the
+    goal region), ``collision`` (minus 1 on a loss of separation), ``expert_agreement`` (minus the
+    mean squared difference from the expert's action; the expert runs only when this weight is
+    not 0).
+    """
+
+    progress: float = 1.0
+    formation: float = 0.2
+    separation: float = 1.0
+    friendly: float = 0.5
+    control: float = 0.05
+    goal: float = 10.0
+    collision: float = 20.0
+    expert_agreement: float = 0.0
+    warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            _check(isinstance(v, (int, float)) and math.isfinite(v), f"RewardConfig.{f.name}",
+                   "a finite number", v)
+        _check(self.warn_factor > 1.0, "RewardConfig.warn_factor", "> 1", self.warn_factor)
+
+    @property
+    def terms(self) -> tuple:
+        return ("progress", "formation", "separation", "friendly", "control", "goal", "collision",
+                "expert_agreement")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Episode rules: loss of separation, success, and who leaves the episode when."""
+
+    terminate_on_loss: bool = True  #: a loss of separation ends the episode for every UAV
+    friendly_radius: float = 500.0  #: UAV-UAV distance below which friendly separation is lost [m]
+    goal_radius: float = 500.0      #: a UAV within this of its own goal has arrived [m]
+
+    def __post_init__(self):
+        _positive(self, "friendly_radius", "goal_radius")
+
+
+@dataclass(frozen=True)
 class EnvConfig:
-    """Everything the simulation core needs: models, sensors, formation, scenario, delay."""
+    """Everything an environment needs: models, sensors, formation, scenario, delay, and the
+    learning interface (decision interval, observation, reward, episode rules)."""
 
     scenario: ScenarioConfig
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     delay_s: float = 0.0  #: command delay tau_d (Sec. IV-C): guidance acts on the state this old [s]
+    decision_interval: int = 1  #: physics steps per policy decision (the action is held)
+    obs: ObsConfig = field(default_factory=ObsConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
 
     def __post_init__(self):
+        _check(isinstance(self.decision_interval, (int, np.integer)) and self.decision_interval >= 1,
+               "EnvConfig.decision_interval", "an integer >= 1", self.decision_interval)
         _check(isinstance(self.delay_s, (int, float)) and math.isfinite(self.delay_s)
                and self.delay_s >= 0, "EnvConfig.delay_s", "a finite number >= 0 s", self.delay_s)
         n = self.delay_s / self.dynamics.dt
@@ -173,7 +244,7 @@ class EnvConfig:
         out = {k: remaining.pop(k) for k in [f.name for f in dataclasses.fields(self)]
                if k in remaining}
         allowed = set(out)
-        for sub in ("dynamics", "sensor", "formation", "scenario"):
+        for sub in ("dynamics", "sensor", "formation", "obs", "reward", "episode", "scenario"):
             obj = out.get(sub, getattr(self, sub))
             names = [f.name for f in dataclasses.fields(obj)]
             allowed |= set(names)

@@ -10,8 +10,13 @@ import math
 
 import numpy as np
 
-from .config import DynamicsConfig, EnvConfig, ScenarioConfig
+from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, ScenarioConfig
+from .cones import analyze_cones, relative_geometry
+from .dynamics import velocity
 from .formation import slot_offsets
+from .geometry import is_threat
+from .reachability import LABELS, M_HOLD, best_separation, label
+from .state import initial_state
 
 GOAL = (30000.0, 0.0, 0.0)
 
@@ -71,3 +76,150 @@ def make_scenario(name: str, **overrides) -> EnvConfig:
     if name == "unit_vertical":
         dyn = DynamicsConfig(r_lim=math.radians(0.5), gamma_max=math.radians(40.0))
     return EnvConfig(scenario=scenario, dynamics=dyn, delay_s=delay).replace(**overrides)
+
+
+# ------------------------------------------------------------------------------------------------
+# Random encounters (scenario="random")
+
+_FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
+
+
+def _obstacle_velocity(rng, approach, enc, v):
+    """Obstacle velocity for an approach type, relative to a formation flying along +x."""
+    deg = np.radians
+    if approach == "static":
+        return np.zeros(3), 0.0
+    if approach == "overtaking":
+        chi, ratio = rng.uniform(-deg(20), deg(20)), rng.uniform(0.2, 0.6)
+    elif approach == "from_behind":
+        chi = rng.choice([-1.0, 1.0]) * rng.uniform(deg(10), deg(50))
+        ratio = rng.uniform(1.2, max(enc.max_speed_ratio, 1.2))
+    else:
+        chi = (np.pi + rng.uniform(-deg(20), deg(20)) if approach == "head_on"
+               else rng.choice([-1.0, 1.0]) * rng.uniform(deg(45), deg(135)))
+        fast = rng.random() < enc.fast_fraction
+        ratio = rng.uniform(1.0, enc.max_speed_ratio) if fast else rng.uniform(0.3, 1.0)
+    return ratio * v * np.array([np.cos(chi), np.sin(chi), 0.0]), ratio
+
+
+def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: EnvConfig,
+                     name: str = "random", max_tries: int = 200) -> ScenarioConfig:
+    """Draw one random encounter (see :class:`EncounterConfig`); deterministic given ``rng``.
+
+    The formation starts with its leader at the origin flying +x (observations are ego-centric, so
+    the frame costs nothing); each obstacle is aimed at a point on one member's straight path and
+    starts beyond d_RG of every UAV. The result's ``info`` holds the approach types, speed ratios
+    and, from :func:`encounter_labels`, the margins at detection and the avoidability label.
+    """
+    v, d_rg = config.dynamics.speed, config.sensor.d_rg
+    n = int(rng.integers(enc.n_uavs[0], enc.n_uavs[1] + 1))
+    if n == 1:
+        shape, spacing = "single", 0.0
+        slots = slot_offsets("single", 1, 1.0)
+    else:
+        shapes = [s for s in enc.shapes if _FIXED_SIZE.get(s, n) == n] or ["v"]
+        shape, spacing = str(rng.choice(shapes)), float(rng.uniform(*enc.spacing))
+        slots = slot_offsets(shape, n, spacing)
+    k = int(rng.integers(enc.n_obstacles[0], enc.n_obstacles[1] + 1))
+    three_d = bool(rng.random() < enc.p_3d)
+    weights = np.asarray(enc.approach_weights, float) / np.sum(enc.approach_weights)
+    v_u = np.array([v, 0.0, 0.0])
+    obs_pos, obs_vel, approaches, ratios, times = [], [], [], [], []
+    for _ in range(k):  # generation time, not the step: a loop over obstacles is fine here
+        for _ in range(max_tries):
+            approach = str(rng.choice(APPROACHES, p=weights))
+            vel, ratio = _obstacle_velocity(rng, approach, enc, v)
+            w = v_u - vel
+            wn = np.linalg.norm(w)
+            t_c = rng.uniform(*enc.start_range) * d_rg / max(wn, 1e-9)
+            if wn < 1.0 or t_c > enc.max_encounter_time:
+                continue
+            across = np.array([-w[1], w[0], 0.0]) / max(np.hypot(w[0], w[1]), 1e-9)
+            offset = across * rng.uniform(*enc.cpa_offset)
+            if three_d:
+                offset[2] = rng.uniform(*enc.altitude_offset)
+            target = slots[int(rng.integers(n))]
+            pos = target + v_u * t_c + offset - vel * t_c
+            if np.linalg.norm(pos[None] - slots, axis=-1).min() > 1.05 * d_rg:
+                break
+        else:
+            raise RuntimeError(f"could not place obstacle {len(obs_pos)} in {max_tries} tries; "
+                               "widen EncounterConfig.max_encounter_time or start_range")
+        obs_pos.append(pos)
+        obs_vel.append(vel)
+        approaches.append(approach)
+        ratios.append(round(float(ratio), 4))
+        times.append(float(t_c))
+    t_last = max(times, default=60.0)
+    goal = np.array([v * (t_last + enc.goal_margin), 0.0, 0.0])
+    t_end = float(np.ceil((goal[0] / v) * 1.3 + 60.0))
+    info = {"shape": shape, "spacing": round(spacing, 2), "three_d": three_d,
+            "approach": approaches, "speed_ratio": ratios}
+    return ScenarioConfig(name=name, uav_pos=slots.copy(), uav_psi=np.zeros(n), uav_gamma=np.zeros(n),
+                          obs_pos=np.array(obs_pos, float).reshape(k, 3),
+                          obs_vel=np.array(obs_vel, float).reshape(k, 3), goal=goal, slots=slots,
+                          t_end=t_end, info=info)
+
+
+def _detection_time(scenario: ScenarioConfig, speed: float, d_rg: float) -> float:
+    """First time any UAV comes within d_RG of any obstacle in straight flight (inf if never)."""
+    if scenario.n_obstacles == 0:
+        return np.inf
+    vel = velocity(np.full(scenario.n_uavs, speed), scenario.uav_psi, scenario.uav_gamma)
+    r0 = scenario.obs_pos[None] - scenario.uav_pos[:, None]        # (N,K,3)
+    w = vel[:, None] - scenario.obs_vel[None]
+    a = np.sum(w * w, -1)
+    b = np.sum(r0 * w, -1)
+    c = np.sum(r0 * r0, -1) - d_rg * d_rg
+    disc = b * b - a * c
+    ok = (a > 1e-12) & (disc >= 0)
+    t = np.where(ok, (b - np.sqrt(np.maximum(disc, 0))) / np.where(a > 1e-12, a, 1.0), np.inf)
+    t = np.where(c <= 0, 0.0, np.where(t >= 0, t, np.inf))
+    return float(t.min())
+
+
+def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margin: float = 1.05) -> dict:
+    """The margins at detection and the avoidability label of an encounter (spec section 9).
+
+    From the state at first detection in straight flight: ``S_paper_h`` / ``S_paper_v`` (Eq. 26,
+    smallest over the threatened UAV-obstacle pairs), ``S_dec`` (spec 5.8, the best plane and side
+    of the most constrained threatened UAV), the best minimum distance over the rate-limited
+    manoeuvres of :mod:`reachability` per UAV, the label (``feasible`` / ``marginal`` /
+    ``infeasible``, worst UAV) and ``counterfactual_loss`` (straight flight loses separation).
+    S values are None where no pair is threatened or the margin is undefined.
+    """
+    dyn, sen = config.dynamics, config.sensor
+    t_det = _detection_time(scenario, dyn.speed, sen.d_rg)
+    out = {"t_detect": None, "threat": False, "S_paper_h": None, "S_paper_v": None, "S_dec": None,
+           "best_min_distance": None, "label": "feasible", "counterfactual_loss": False}
+    if not np.isfinite(t_det):
+        return out
+    n, k = scenario.n_uavs, scenario.n_obstacles
+    vel = velocity(np.full(n, dyn.speed), scenario.uav_psi, scenario.uav_gamma)
+    state = initial_state(
+        (scenario.uav_pos + vel * t_det)[None], scenario.uav_psi[None], scenario.uav_gamma[None],
+        np.full((1, n), dyn.speed), (scenario.obs_pos + scenario.obs_vel * t_det)[None],
+        scenario.obs_vel[None], np.ones((1, k), bool), scenario.goal[None], scenario.slots[None])
+    geo = relative_geometry(state)
+    detected = (geo.dist <= sen.d_rg + 1.0).any(1, keepdims=True)     # shared detection (spec 5.3)
+    threat = detected & is_threat(geo.cphi, geo.dist, geo.phi, sen.d_c) & (geo.wn > 1e-9)
+    cone = analyze_cones(state, geo, threat, sen.d_c, guidance_margin * sen.d_c, dyn)
+    horizon = max(scenario.t_end - t_det, 1.0)
+    best = best_separation(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed,
+                           state.obs_pos, state.obs_vel, state.obs_mask, dyn, min(horizon, 600.0),
+                           dt=1.0)[0]                                  # (N, M)
+    labels = label(best.max(-1), sen.d_c)
+    hold = np.minimum(best[:, M_HOLD], np.linalg.norm(                 # straight flight up to now
+        scenario.obs_pos[None] - scenario.uav_pos[:, None], axis=-1).min(-1))
+    out.update(t_detect=round(t_det, 3), threat=bool(threat.any()),
+               best_min_distance=[round(float(x), 1) for x in best.max(-1)],
+               label=LABELS[int(labels.max())], counterfactual_loss=bool((hold <= sen.d_c).any()))
+    if threat.any():
+        s_p = cone.s_paper[:, 0][:, threat[0]]                         # (P, pairs)
+        if np.isfinite(s_p[0]).any():
+            out["S_paper_h"] = round(float(np.nanmin(s_p[0])), 1)
+        if np.isfinite(s_p[1]).any():
+            out["S_paper_v"] = round(float(np.nanmin(s_p[1])), 1)
+        s_dec = cone.s_dec[:, :, 0].max(axis=(0, 1))[threat[0].any(-1)]   # best plane/side per UAV
+        out["S_dec"] = float(np.clip(s_dec.min(), -1e9, 1e9).round(1))
+    return out
