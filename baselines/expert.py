@@ -13,13 +13,12 @@ the only Python loops are over the K cone-merge passes of :func:`escape_union`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
-from uav_formation_env.config import EnvConfig
+from uav_formation_env.config import EnvConfig, check_bool, is_real
 from uav_formation_env.dynamics import guidance_command
 from uav_formation_env.formation import slot_positions
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
@@ -46,20 +45,21 @@ class ExpertConfig:
     tie_tol_s: float = 1.0           #: |S_L - S_R| below this is the symmetric case [m]
     tie_tol_phi: float = 1e-6        #: |phi_s| below this is the symmetric case [rad]
     vertical_plane: str = "xz"       #: "xz" (paper) or "relvel" (general headings)
-    goal_radius: float = 500.0       #: commands freeze within this distance of the goal [m]
+    freeze_radius: float = 500.0       #: commands freeze within this distance of the goal [m]
     friendly_requires_closing: bool = False  #: Eq. (44) only while the pair is closing
 
     def __post_init__(self):
-        for name in ("k_psi", "k_gamma", "t_m", "goal_radius"):
+        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (is_real(v) and v > 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
         for name in ("tie_tol_s", "tie_tol_phi"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (is_real(v) and v >= 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
-        if not (math.isfinite(self.guidance_margin) and self.guidance_margin >= 1.0):
-            raise ValueError(f"ExpertConfig.guidance_margin must be >= 1, got {self.guidance_margin!r}")
+        if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
+            raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
+        check_bool(self, "shared_detection", "friendly_requires_closing")
         if self.heading_solver not in HEADING_SOLVERS:
             raise ValueError(f"ExpertConfig.heading_solver must be one of {HEADING_SOLVERS}, "
                              f"got {self.heading_solver!r}")
@@ -99,8 +99,12 @@ class CollisionConeExpert:
             self._episode = np.zeros((b, n), bool)
             self._first = np.full(b, -1)
             self._d_first = np.full((b, n), np.inf)
+            self._t_seen = state.t - 1                  # the first act advances the timers by dt
             return
         rows = np.asarray(rows)
+        for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode", "_plane", "_side",
+                     "_turn", "_first", "_d_first", "_t_seen"):
+            setattr(self, name, getattr(self, name).copy())  # info keeps the arrays it was given
         for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode"):
             getattr(self, name)[rows] = 0
         self._plane[rows] = IDLE
@@ -108,6 +112,7 @@ class CollisionConeExpert:
         self._turn[:, rows] = 0
         self._first[rows] = -1
         self._d_first[rows] = np.inf
+        self._t_seen[rows] = state.t[rows] - 1
 
     # ----------------------------------------------------------------------------------------
     def act(self, state: WorldState) -> np.ndarray:
@@ -136,9 +141,10 @@ class CollisionConeExpert:
             detected = detected.any(1, keepdims=True)
         threat = detected & valid & (wn > EPS) & is_threat(cphi, dist, phi, d_c)
         new = threat & ~self._avoiding
-        avoiding = (self._avoiding | new) & alive[:, :, None]
+        avoiding = (self._avoiding & valid) | new                     # a masked slot drops out
         opening = is_opening(cphi)
-        timer = np.where(avoiding & opening, self._timer + dt, 0.0)
+        elapsed = (state.t - self._t_seen)[:, None, None] * dt         # decision interval, delay
+        timer = np.where(avoiding & opening, self._timer + elapsed, 0.0)
         done = avoiding & opening & (timer >= c.t_m - 1e-9)
         avoiding &= ~done
         timer = np.where(done, 0.0, timer)
@@ -157,7 +163,7 @@ class CollisionConeExpert:
         s_a, s_b = s_dec[:, LEFT_UP], s_dec[:, RIGHT_DOWN]
         with np.errstate(invalid="ignore"):
             tie = (np.abs(s_a - s_b) <= c.tie_tol_s) | (s_a == s_b)
-        tie |= use.any(-1) & (np.where(use, aphi, -np.inf).max(-1) <= c.tie_tol_phi)
+        tie |= use.any(-1) & (np.where(use, aphi, -np.inf).max(-1, initial=-np.inf) <= c.tie_tol_phi)
         d_a, d_b = delta[:, LEFT_UP], delta[:, RIGHT_DOWN]
         tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
                              np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
@@ -198,7 +204,7 @@ class CollisionConeExpert:
         # 5.12 nominal guidance: goal tracking (leader) and slot tracking (followers) ----------
         to_goal = state.uav_goal - pos
         dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
-        near = dist_h < c.goal_radius
+        near = dist_h < c.freeze_radius
         psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
         gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
         if n > 1:
@@ -243,7 +249,7 @@ class CollisionConeExpert:
         friendly = (alive & (first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
                     & (d_first <= e.formation.d_fs))
         if c.friendly_requires_closing:
-            friendly &= d_first < self._d_first
+            friendly &= (d_first < self._d_first) & (first == self._first)[:, None]
         u_psi = np.where(friendly, u_psi[np.arange(b), f_idx][:, None], u_psi)
         u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
 
@@ -251,12 +257,13 @@ class CollisionConeExpert:
         self._avoiding, self._timer, self._episode = avoiding, timer, episode
         self._plane, self._side, self._turn = plane, side, turn
         self._group, self._main, self._split = group, main, split
-        self._first, self._d_first = first, d_first
+        self._first, self._d_first, self._t_seen = first, d_first, state.t.copy()
         plane_idx = np.where(plane == V, V, H)
         self.info = {
             "plane": plane, "side_h": side[H], "side_v": side[V],
             "turn_dir": np.where(episode, take_along(turn, plane_idx, 0), 0),
-            "episode": episode, "avoiding": avoiding, "decide": new, "done": done,
+            "episode": episode, "detected": np.broadcast_to(detected, avoiding.shape),
+            "avoiding": avoiding, "decide": new, "done": done,
             "unavoidable": unavoidable, "S_paper_h": s_paper[H], "S_paper_v": s_paper[V],
             "S_dec": np.moveaxis(s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(delta, (0, 1), (2, 3)),
             "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),

@@ -1,6 +1,5 @@
 """Dynamics Eq. (3)-(6), attitude loop Eq. (4), guidance Eq. (23) and the batched core."""
 
-import dataclasses
 import math
 
 import numpy as np
@@ -147,12 +146,11 @@ def _random_state(rng, b, n=3, k=2, delay_steps=0):
 
 
 def _arrays(state):
-    return {f.name: np.array(getattr(state, f.name), copy=True) for f in dataclasses.fields(state)}
+    return {name: np.array(a, copy=True) for name, a in state.arrays().items()}
 
 
 def _row(state, i):
-    return dataclasses.replace(state, **{f.name: getattr(state, f.name)[i:i + 1]
-                                         for f in dataclasses.fields(state)})
+    return state.take(slice(i, i + 1))
 
 
 SIM = FormationSim(make_scenario("paper_iv_b"))
@@ -199,9 +197,9 @@ def test_batched_step_equals_single_steps(seed, b, delay):
         batched = SIM.step(state, cmd)
         for i in range(b):
             single = SIM.step(_row(state, i), cmd[i:i + 1])
-            for f in dataclasses.fields(batched.state):
-                np.testing.assert_array_equal(getattr(batched.state, f.name)[i:i + 1],
-                                              getattr(single.state, f.name), err_msg=f.name)
+            single_arrays = single.state.arrays()
+            for name, a in batched.state.arrays().items():
+                np.testing.assert_array_equal(a[i:i + 1], single_arrays[name], err_msg=name)
             np.testing.assert_array_equal(batched.d_obs[i:i + 1], single.d_obs)
             np.testing.assert_array_equal(batched.d_uav[i:i + 1], single.d_uav)
         state = batched.state
@@ -217,8 +215,9 @@ def test_step_does_not_mutate_input(seed, delay):
     cmd = rng.uniform(-4, 4, (3, 3, 2))
     cmd_before = cmd.copy()
     nxt = SIM.step(state, cmd).state
+    after = state.arrays()
     for name, arr in before.items():
-        np.testing.assert_array_equal(getattr(state, name), arr, err_msg=name)
+        np.testing.assert_array_equal(after[name], arr, err_msg=name)
     np.testing.assert_array_equal(cmd, cmd_before)
     # and the step really moved something
     assert not np.array_equal(nxt.uav_pos, state.uav_pos)
@@ -263,7 +262,7 @@ def test_delay_buffer_indexing():
         d = sim.observed(state)
         ref = history[max(s - 30, 0)]
         assert (d.t == max(s - 30, 0)).all()
-        for f, _ in HISTORY_FIELDS:
+        for f in HISTORY_FIELDS:
             np.testing.assert_array_equal(getattr(d, f), getattr(ref, f), err_msg=f"{f} s={s}")
         # constant fields are passed through
         np.testing.assert_array_equal(d.obs_vel, state.obs_vel)

@@ -106,3 +106,57 @@ def test_relvel_plane_equals_xz_for_the_paper_runs(paper_runs):
     """The general vertical plane coincides with XZ when everything flies along x (spec 4)."""
     tr = run_scenario("unit_vertical", ExpertConfig(vertical_plane="relvel"))
     np.testing.assert_allclose(tr["uav_pos"], paper_runs["unit_vertical"]["uav_pos"], atol=1e-6)
+
+
+def test_no_obstacles_flies_nominal():
+    """K = 0: goal and slot tracking only, no decisions, formation stays put."""
+    cfg = make_scenario("paper_keep_1800", obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), t_end=60.0)
+    tr = run_scenario(cfg)
+    assert not tr["episode"].any()
+    np.testing.assert_allclose(tr["uav_psi"], 0.0, atol=1e-12)
+    np.testing.assert_allclose(tr["d_uav"][:, 0, 1], 1800.0, atol=1e-6)
+
+
+def test_padded_obstacle_slots_change_nothing():
+    """Masked obstacle slots with garbage in them leave every command unchanged."""
+    cfg = make_scenario("paper_iv_d_1800")
+    sim = FormationSim(cfg)
+    base = sim.reset(1)
+    pad = initial_state(base.uav_pos, base.uav_psi, base.uav_gamma, base.uav_speed,
+                        np.concatenate([base.obs_pos, [[[3000.0, 0, 0], [0.0, 0, 0]]]], 1),
+                        np.concatenate([base.obs_vel, [[[-56.0, 0, 0], [0.0, 0, 0]]]], 1),
+                        np.array([[True, False, False]]), base.goal, base.slots)
+    e1, e2 = CollisionConeExpert(cfg), CollisionConeExpert(cfg)
+    e1.reset(base)
+    e2.reset(pad)
+    for _ in range(2400):
+        u1, u2 = e1.act(base), e2.act(pad)
+        np.testing.assert_array_equal(u1, u2)
+        base, pad = sim.step(base, u1).state, sim.step(pad, u2).state
+    assert e1.info["split"].any()
+
+
+def test_masking_a_slot_releases_its_latch():
+    """An obstacle slot that becomes invalid mid-avoidance stops being avoided."""
+    cfg = make_scenario("paper_keep_1800")
+    sim, expert = FormationSim(cfg), CollisionConeExpert(cfg)
+    state = sim.reset(1)
+    expert.reset(state)
+    for _ in range(1600):  # 80 s: avoiding
+        state = sim.step(state, expert.act(state)).state
+    assert expert.info["episode"].all()
+    state = dataclasses.replace(state, obs_mask=np.zeros((1, 1), bool))
+    expert.act(state)
+    assert not expert.info["episode"].any() and not expert.info["avoiding"].any()
+
+
+def test_reset_rows_keeps_logged_info():
+    cfg = make_scenario("paper_iv_d")
+    sim, expert = FormationSim(cfg), CollisionConeExpert(cfg)
+    state = sim.reset(2)
+    expert.reset(state)
+    for _ in range(1600):
+        state = sim.step(state, expert.act(state)).state
+    logged = expert.info["avoiding"]
+    expert.reset(state, rows=[0])
+    assert logged[0].any() and not expert._avoiding[0].any() and expert._avoiding[1].any()

@@ -62,4 +62,7 @@ def test_rotate_sigma_ablation_fails_left_back():
 def test_shared_detection_is_what_makes_iv_d_split():
     """Spec A17: with per-UAV detection the leader turns first, the others copy, nobody splits."""
     tr = run_scenario("paper_iv_d", ExpertConfig(shared_detection=False))
+    dec = np.argwhere(tr["decide"])
+    assert len(dec) >= 2 and (tr["turn_dir"][dec[:, 0], dec[:, 1]] == -1).all()  # all go right
     assert not tr["split"].any()
+    assert tr["d_obs"].min() > 2900.0

@@ -114,15 +114,15 @@ def cmd_simulate(args) -> int:
             seconds[name] = time.perf_counter() - t0
     for name in names:
         tr = trajs[name]
-        checks = scenario_checks(name, tr, {r: trajs[r] for r in REFERENCES.get(name, ())})
-        rows.append((name, checks))
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(folder / "trajectory.npz", **tr)
-        (folder / "summary.json").write_text(
-            json.dumps(_summary(name, configs[name], tr, checks, seconds[name]), indent=2))
         if not args.no_figures:
             save_scenario_figures(tr, folder, title=f"{name}: {SCENARIOS[name]}")
+        checks = scenario_checks(name, tr, {r: trajs[r] for r in REFERENCES.get(name, ())})
+        rows.append((name, checks))
+        (folder / "summary.json").write_text(
+            json.dumps(_summary(name, configs[name], tr, checks, seconds[name]), indent=2))
     if not args.no_figures:
         save_envelope_figure(out / "envelope.png")
     _print_table(rows)

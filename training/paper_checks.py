@@ -127,6 +127,10 @@ def scenario_checks(name: str, tr: dict, refs: dict | None = None) -> list[Check
     """All checks of one scenario. ``refs`` maps the REFERENCES names to their trajectories."""
     out = _common(tr)
     refs = refs or {}
+    n_dec = len(_decisions(tr))
+    out.append(Check("at least one avoidance decision", n_dec > 0, f"{n_dec} decisions"))
+    if n_dec == 0:  # every paper scenario has an encounter; the specific checks need one
+        return out
     if name == "paper_iv_b":
         dec = _decisions(tr)
         done = np.argwhere(tr["done"][:, 0])

@@ -85,6 +85,8 @@ def take_along(a, idx, axis):
 
 def _most_demanding(delta, use):
     """Per side, the change of the obstacle that needs the largest one (5.6): (..., K) -> (...)."""
+    if delta.shape[-1] == 0:
+        return np.zeros(np.broadcast_shapes(delta.shape, use.shape)[:-1])
     k = np.argmax(np.where(use, np.abs(delta), -1.0), axis=-1)
     return np.where(use.any(-1), take_along(delta, k, -1), 0.0)
 
@@ -160,6 +162,6 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     on = (use & ontrack)[:, None]
     finite_delta = np.where(np.isfinite(delta), np.abs(delta), 0.0)
     term = entry[:, None] - w_pn[:, None] * finite_delta[..., None] / rate[:, None, None, None, None]
-    s_dec = np.where(reach, np.where(on, term, np.inf).min(-1), -np.inf)
+    s_dec = np.where(reach, np.where(on, term, np.inf).min(-1, initial=np.inf), -np.inf)
     return ConeAnalysis(phi_s, aphi, d_p, w_pn, beta, closing, ontrack, use, sigma, n_int, delta,
                         reach, s_paper, s_dec)

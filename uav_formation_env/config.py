@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,11 +19,21 @@ def _check(cond, name, allowed, value):
         raise ValueError(f"{name} must be {allowed}, got {value!r}")
 
 
+def is_real(v) -> bool:
+    """A finite real number (bools are not numbers here)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) and math.isfinite(v)
+
+
+def check_bool(obj, *names):
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (bool, np.bool_)), f"{type(obj).__name__}.{n}", "True or False", v)
+
+
 def _positive(obj, *names):
     for n in names:
         v = getattr(obj, n)
-        _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0,
-               f"{type(obj).__name__}.{n}", "a finite number > 0", v)
+        _check(is_real(v) and v > 0, f"{type(obj).__name__}.{n}", "a finite number > 0", v)
 
 
 @dataclass(frozen=True)
@@ -141,6 +152,7 @@ class ObsConfig:
     cone_features: bool = False  #: add phi_s, beta, CPA, S_H, S_V per observed obstacle
 
     def __post_init__(self):
+        check_bool(self, "cone_features")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)
             _check(isinstance(v, (int, np.integer)) and 0 <= v <= hi, f"ObsConfig.{name}",
@@ -155,7 +167,7 @@ class RewardConfig:
     speed), ``formation`` (minus the slot error over the formation spacing, capped at 1),
     ``separation`` (minus the intrusion into the warning band d_C .. warn_factor x d_C of the
     nearest obstacle, 0..1), ``friendly`` (the same for the nearest UAV between friendly_radius
-    and d_FS), ``control`` (minus the mean squared normalised action), ``goal`` (1 on reaching the
+    and d_FS), ``control`` (minus the mean squared normalised action), ``arrival`` (1 on reaching the
     goal region), ``collision`` (minus 1 on a loss of separation), ``expert_agreement`` (minus the
     mean squared difference from the expert's action; the expert runs only when this weight is
     not 0).
@@ -166,7 +178,7 @@ class RewardConfig:
     separation: float = 1.0
     friendly: float = 0.5
     control: float = 0.05
-    goal: float = 10.0
+    arrival: float = 10.0
     collision: float = 20.0
     expert_agreement: float = 0.0
     warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
@@ -174,13 +186,12 @@ class RewardConfig:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            _check(isinstance(v, (int, float)) and math.isfinite(v), f"RewardConfig.{f.name}",
-                   "a finite number", v)
+            _check(is_real(v), f"RewardConfig.{f.name}", "a finite number", v)
         _check(self.warn_factor > 1.0, "RewardConfig.warn_factor", "> 1", self.warn_factor)
 
     @property
     def terms(self) -> tuple:
-        return ("progress", "formation", "separation", "friendly", "control", "goal", "collision",
+        return ("progress", "formation", "separation", "friendly", "control", "arrival", "collision",
                 "expert_agreement")
 
 
@@ -193,6 +204,7 @@ class EpisodeConfig:
     goal_radius: float = 500.0      #: a UAV within this of its own goal has arrived [m]
 
     def __post_init__(self):
+        check_bool(self, "terminate_on_loss")
         _positive(self, "friendly_radius", "goal_radius")
 
 
@@ -212,10 +224,19 @@ class EnvConfig:
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
 
     def __post_init__(self):
-        _check(isinstance(self.decision_interval, (int, np.integer)) and self.decision_interval >= 1,
+        for name, cls in (("scenario", ScenarioConfig), ("dynamics", DynamicsConfig), ("sensor", SensorConfig),
+                          ("formation", FormationConfig), ("obs", ObsConfig), ("reward", RewardConfig),
+                          ("episode", EpisodeConfig)):
+            _check(isinstance(getattr(self, name), cls), f"EnvConfig.{name}", f"a {cls.__name__}",
+                   getattr(self, name))
+        _check(isinstance(self.decision_interval, (int, np.integer)) and not isinstance(self.decision_interval, bool)
+               and self.decision_interval >= 1,
                "EnvConfig.decision_interval", "an integer >= 1", self.decision_interval)
-        _check(isinstance(self.delay_s, (int, float)) and math.isfinite(self.delay_s)
-               and self.delay_s >= 0, "EnvConfig.delay_s", "a finite number >= 0 s", self.delay_s)
+        _check(is_real(self.delay_s) and self.delay_s >= 0, "EnvConfig.delay_s", "a finite number >= 0 s",
+               self.delay_s)
+        g_max = self.dynamics.gamma_max
+        _check(bool((np.abs(self.scenario.uav_gamma) <= g_max).all()), "ScenarioConfig.uav_gamma",
+               f"within +-gamma_max = {g_max:.4f} rad", self.scenario.uav_gamma.tolist())
         n = self.delay_s / self.dynamics.dt
         _check(abs(n - round(n)) < 1e-6, "EnvConfig.delay_s",
                f"a multiple of dt = {self.dynamics.dt} s", self.delay_s)
@@ -246,6 +267,8 @@ class EnvConfig:
         allowed = set(out)
         for sub in ("dynamics", "sensor", "formation", "obs", "reward", "episode", "scenario"):
             obj = out.get(sub, getattr(self, sub))
+            if not dataclasses.is_dataclass(obj):  # a bad value given for a whole sub-config
+                continue
             names = [f.name for f in dataclasses.fields(obj)]
             allowed |= set(names)
             own = {k: remaining.pop(k) for k in names if k in remaining}
@@ -310,5 +333,5 @@ class EncounterConfig:
                              ("p_3d", 0.0, 1.0), ("max_encounter_time", 10.0, 3600.0),
                              ("goal_margin", 0.0, 3600.0)):
             v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and lo <= v <= hi, f"EncounterConfig.{name}",
+            _check(is_real(v) and lo <= v <= hi, f"EncounterConfig.{name}",
                    f"in [{lo}, {hi}]", v)

@@ -15,7 +15,7 @@ import numpy as np
 from . import dynamics
 from .config import EnvConfig
 from .geometry import norm, wrap_angle
-from .state import HISTORY_FIELDS, WorldState, initial_state
+from .state import WorldState, initial_state
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,8 @@ class Transition:
 
 
 def separations(state: WorldState):
-    """UAV-obstacle (B, N, K) and UAV-UAV (B, N, N) distances [m]; inf for padded obstacle
+    """Separations of Def. 2.1-2.2: ``||r_u - r_o||`` of Eq. (1)-(2) for every UAV-obstacle pair
+    (B, N, K) and the UAV-UAV distances of Eq. (44) (B, N, N) [m]; inf for padded obstacle
     slots, UAVs that are not alive and the diagonal."""
     d_obs = norm(state.obs_pos[:, None] - state.uav_pos[:, :, None])
     alive = state.alive
@@ -68,9 +69,6 @@ class FormationSim:
         sc, b = self.config.scenario, batch_size
         tile = lambda a: np.repeat(np.asarray(a, dtype=float)[None], b, axis=0)
         k = sc.n_obstacles
-        gm = self.config.dynamics.gamma_max
-        if (np.abs(sc.uav_gamma) > gm).any():
-            raise ValueError(f"ScenarioConfig.uav_gamma must be within +-gamma_max = {gm} rad")
         return initial_state(
             uav_pos=tile(sc.uav_pos), uav_psi=tile(wrap_angle(sc.uav_psi)),
             uav_gamma=tile(sc.uav_gamma), uav_speed=np.full((b, sc.n_uavs), self.config.dynamics.speed),
@@ -108,13 +106,8 @@ class FormationSim:
             gamma_dot = np.where(alive, gamma_dot, 0.0)
         new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
                    gamma_rate=gamma_dot, obs_pos=state.obs_pos + state.obs_vel * self._dt)
-        h = state.delay_steps
-        if h:
-            rows, slot = np.arange(state.batch_size), state.t % h
-            for f, hf in HISTORY_FIELDS:
-                buf = getattr(state, hf).copy()
-                buf[rows, slot] = getattr(state, f)
-                new[hf] = buf
+        if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
+            new["history"] = state.history[1:] + (state.snapshot(),)
         nxt = dataclasses.replace(state, **new, validate=False)
         d_obs, d_uav = separations(nxt)
         return Transition(nxt, d_obs, d_uav)

@@ -47,7 +47,8 @@ def line_of_sight(uav_pos, obs_pos):
 
 
 def relative_velocity(uav_vel, obs_vel):
-    """Relative velocity w = v_u - v_o for every (UAV, obstacle) pair.
+    """Relative velocity w = v_u - v_o for every (UAV, obstacle) pair (the v_ou of Eq. 8, 19, 26,
+    both vectors negated: spec section 4).
 
     Args:
         uav_vel: (..., N, 3) UAV velocities [m/s].

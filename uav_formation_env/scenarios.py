@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, ScenarioConfig
 from .cones import analyze_cones, relative_geometry
+from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, ScenarioConfig
 from .dynamics import velocity
 from .formation import slot_offsets
 from .geometry import is_threat

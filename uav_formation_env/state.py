@@ -1,8 +1,10 @@
 """WorldState: the batched state of B envs x N UAVs x K obstacles, as plain data.
 
 Float64 arrays with a leading env axis B. Obstacle slots are padded; ``obs_mask`` says which are
-real. With a command delay the state carries a ring buffer of the last ``H = delay steps``
-snapshots (spec 5.13), so :meth:`WorldState.delayed` is a pure function of the state.
+real. With a command delay the state carries the last ``H = delay steps`` snapshots of the moving
+fields, oldest first (spec 5.13), so :meth:`WorldState.delayed` is a pure function of the state.
+The history is a tuple of arrays that are never written to: a step appends one snapshot and drops
+one, copying no array.
 """
 
 from __future__ import annotations
@@ -12,15 +14,13 @@ from dataclasses import InitVar, dataclass
 
 import numpy as np
 
-#: Per-UAV / per-obstacle fields kept in the delay ring buffer, as (field, history field).
-HISTORY_FIELDS = (("uav_pos", "hist_uav_pos"), ("uav_psi", "hist_uav_psi"),
-                  ("uav_gamma", "hist_uav_gamma"), ("psi_rate", "hist_psi_rate"),
-                  ("gamma_rate", "hist_gamma_rate"), ("obs_pos", "hist_obs_pos"))
+#: The moving fields a delay snapshot holds.
+HISTORY_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "psi_rate", "gamma_rate", "obs_pos")
 
 
 @dataclass(frozen=True)
 class WorldState:
-    """Batched world state. Shapes: B envs, N UAVs, K obstacle slots, H delay steps.
+    """Batched world state. Shapes: B envs, N UAVs, K obstacle slots.
 
     Attributes:
         t: (B,) int, steps since reset.
@@ -31,7 +31,8 @@ class WorldState:
             left, up); uav_goal: (B, N, 3) each UAV's own goal point (its slot at the goal).
         alive: (B, N) bool, UAVs still flying (a UAV that left the episode is frozen in place and
             ignored by separations and the expert).
-        hist_*: (B, H, ...) snapshots of steps t-H .. t-1, slot ``s % H`` holding step s.
+        history: tuple of H dicts {field: array} for HISTORY_FIELDS, the states of steps
+            t-H .. t-1, oldest first.
     """
 
     t: np.ndarray
@@ -48,35 +49,34 @@ class WorldState:
     slots: np.ndarray
     uav_goal: np.ndarray
     alive: np.ndarray
-    hist_uav_pos: np.ndarray
-    hist_uav_psi: np.ndarray
-    hist_uav_gamma: np.ndarray
-    hist_psi_rate: np.ndarray
-    hist_gamma_rate: np.ndarray
-    hist_obs_pos: np.ndarray
+    history: tuple = ()
     validate: InitVar[bool] = True
 
     def __post_init__(self, validate):
         if not validate:
             return
+        if np.ndim(self.uav_psi) != 2 or np.ndim(self.obs_mask) != 2:
+            raise ValueError("WorldState.uav_psi and WorldState.obs_mask must be 2-D (B, N) and (B, K), "
+                             f"got shapes {np.shape(self.uav_psi)} and {np.shape(self.obs_mask)}")
         b, n = np.shape(self.uav_psi)
         k = np.shape(self.obs_mask)[1]
-        h = np.shape(self.hist_uav_psi)[1]
-        shapes = {"t": (b,), "uav_pos": (b, n, 3), "uav_psi": (b, n), "uav_gamma": (b, n),
-                  "uav_speed": (b, n), "psi_rate": (b, n), "gamma_rate": (b, n),
-                  "obs_pos": (b, k, 3), "obs_vel": (b, k, 3), "obs_mask": (b, k), "goal": (b, 3),
-                  "slots": (b, n, 3), "uav_goal": (b, n, 3), "alive": (b, n),
-                  "hist_uav_pos": (b, h, n, 3), "hist_uav_psi": (b, h, n),
-                  "hist_uav_gamma": (b, h, n), "hist_psi_rate": (b, h, n),
-                  "hist_gamma_rate": (b, h, n), "hist_obs_pos": (b, h, k, 3)}
+        shapes = self._shapes(b, n, k)
         for name, shape in shapes.items():
-            a = getattr(self, name)
-            if np.shape(a) != shape:
-                raise ValueError(f"WorldState.{name} must have shape {shape}, got {np.shape(a)}")
-            if name not in ("t", "obs_mask", "alive") and not np.isfinite(a).all():
-                raise ValueError(f"WorldState.{name} must be finite (no NaN or inf)")
+            _check_array(f"WorldState.{name}", getattr(self, name), shape, name)
+        for i, snap in enumerate(self.history):
+            if set(snap) != set(HISTORY_FIELDS):
+                raise ValueError(f"WorldState.history[{i}] must hold exactly {HISTORY_FIELDS}")
+            for name in HISTORY_FIELDS:
+                _check_array(f"WorldState.history[{i}].{name}", snap[name], shapes[name], name)
         if (self.uav_speed <= 0).any():
             raise ValueError("WorldState.uav_speed must be > 0 m/s")
+
+    @staticmethod
+    def _shapes(b, n, k):
+        return {"t": (b,), "uav_pos": (b, n, 3), "uav_psi": (b, n), "uav_gamma": (b, n),
+                "uav_speed": (b, n), "psi_rate": (b, n), "gamma_rate": (b, n), "obs_pos": (b, k, 3),
+                "obs_vel": (b, k, 3), "obs_mask": (b, k), "goal": (b, 3), "slots": (b, n, 3),
+                "uav_goal": (b, n, 3), "alive": (b, n)}
 
     @property
     def batch_size(self) -> int:
@@ -92,7 +92,11 @@ class WorldState:
 
     @property
     def delay_steps(self) -> int:
-        return self.hist_uav_psi.shape[1]
+        return len(self.history)
+
+    def snapshot(self) -> dict:
+        """The moving fields of this state, as a history entry."""
+        return {f: getattr(self, f) for f in HISTORY_FIELDS}
 
     def delayed(self) -> WorldState:
         """The snapshot the guidance sees: the state ``H`` steps ago (spec 5.13).
@@ -103,15 +107,59 @@ class WorldState:
         h = self.delay_steps
         if h == 0:
             return self
-        rows = np.arange(self.batch_size)
-        slot = self.t % h
-        snap = {f: getattr(self, hf)[rows, slot] for f, hf in HISTORY_FIELDS}
-        return dataclasses.replace(self, t=np.maximum(self.t - h, 0), **snap, validate=False)
+        return dataclasses.replace(self, t=np.maximum(self.t - h, 0), **self.history[0], history=(),
+                                   validate=False)
 
     def with_history(self, h: int) -> WorldState:
-        """Copy with a delay buffer of ``h`` steps, every slot filled with this state."""
-        hist = {hf: np.repeat(getattr(self, f)[:, None], h, axis=1) for f, hf in HISTORY_FIELDS}
-        return dataclasses.replace(self, **hist)
+        """Copy with a delay buffer of ``h`` steps, every slot holding this state."""
+        if not (isinstance(h, (int, np.integer)) and h >= 0):
+            raise ValueError(f"delay_steps must be an integer >= 0, got {h!r}")
+        return dataclasses.replace(self, history=(self.snapshot(),) * h)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array of the state by name, history entries as ``history[i].field``."""
+        out = {name: getattr(self, name) for name in self._shapes(0, 0, 0)}
+        for i, snap in enumerate(self.history):
+            out.update({f"history[{i}].{f}": a for f, a in snap.items()})
+        return out
+
+    def take(self, rows) -> WorldState:
+        """The envs ``rows`` (an index array or slice) as a state of their own."""
+        fields = {name: getattr(self, name)[rows] for name in self._shapes(0, 0, 0)}
+        history = tuple({f: a[rows] for f, a in snap.items()} for snap in self.history)
+        return dataclasses.replace(self, **fields, history=history, validate=False)
+
+    def put(self, rows, other: WorldState) -> WorldState:
+        """A new state with the envs ``rows`` replaced by ``other`` (same N, K and delay)."""
+        if (other.n_uavs, other.n_obstacles, other.delay_steps) != (self.n_uavs, self.n_obstacles,
+                                                                    self.delay_steps):
+            raise ValueError("WorldState.put: (N, K, delay steps) differ: "
+                             f"{(other.n_uavs, other.n_obstacles, other.delay_steps)} vs "
+                             f"{(self.n_uavs, self.n_obstacles, self.delay_steps)}")
+
+        def put(a, b):
+            a = a.copy()
+            a[rows] = b
+            return a
+
+        fields = {name: put(getattr(self, name), getattr(other, name)) for name in self._shapes(0, 0, 0)}
+        history = tuple({f: put(a, o[f]) for f, a in snap.items()}
+                        for snap, o in zip(self.history, other.history, strict=True))
+        return dataclasses.replace(self, **fields, history=history, validate=False)
+
+
+def _check_array(label, a, shape, name):
+    if np.shape(a) != shape:
+        raise ValueError(f"{label} must have shape {shape}, got {np.shape(a)}")
+    a = np.asarray(a)
+    if name in ("obs_mask", "alive"):
+        if a.dtype != bool:
+            raise ValueError(f"{label} must be a bool array, got dtype {a.dtype}")
+    elif name == "t":
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"{label} must be an integer array, got dtype {a.dtype}")
+    elif not np.isfinite(a).all():
+        raise ValueError(f"{label} must be finite (no NaN or inf)")
 
 
 def initial_state(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_mask, goal, slots,
@@ -121,14 +169,15 @@ def initial_state(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_
     ``uav_goal`` defaults to each UAV's slot around the goal, in the leader's initial heading
     frame; ``alive`` to all True.
     """
-    f = lambda a: np.array(a, dtype=float)
+    def f(a):
+        return np.array(a, dtype=float)  # copies: the state owns its arrays
+
     uav_psi = f(uav_psi)
-    b, n = uav_psi.shape if uav_psi.ndim == 2 else (None, None)
-    if b is None:
-        raise ValueError(f"WorldState.uav_psi must have shape (B, N), got {uav_psi.shape}")
     obs_mask = np.array(obs_mask, dtype=bool)
-    k = obs_mask.shape[1] if obs_mask.ndim == 2 else 0
-    zeros = np.zeros((b, n))
+    if uav_psi.ndim != 2 or obs_mask.ndim != 2:
+        raise ValueError("WorldState.uav_psi and WorldState.obs_mask must be 2-D (B, N) and (B, K), "
+                         f"got shapes {uav_psi.shape} and {obs_mask.shape}")
+    b, n = uav_psi.shape
     goal, slots = f(goal), f(slots)
     for name, a, shape in (("goal", goal, (b, 3)), ("slots", slots, (b, n, 3))):
         if a.shape != shape:
@@ -137,12 +186,10 @@ def initial_state(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_
         c, s = np.cos(uav_psi[:, :1]), np.sin(uav_psi[:, :1])
         uav_goal = goal[:, None, :] + np.stack([c * slots[..., 0] - s * slots[..., 1],
                                                 s * slots[..., 0] + c * slots[..., 1], slots[..., 2]], -1)
-    alive = np.ones((b, n), bool) if alive is None else np.array(alive, dtype=bool)
+    zeros = np.zeros((b, n))
     state = WorldState(
         t=np.zeros(b, dtype=np.int64), uav_pos=f(uav_pos), uav_psi=uav_psi, uav_gamma=f(uav_gamma),
         uav_speed=f(uav_speed), psi_rate=zeros, gamma_rate=zeros.copy(), obs_pos=f(obs_pos),
-        obs_vel=f(obs_vel), obs_mask=obs_mask, goal=goal, slots=slots, uav_goal=f(uav_goal), alive=alive,
-        hist_uav_pos=np.zeros((b, 0, n, 3)), hist_uav_psi=np.zeros((b, 0, n)),
-        hist_uav_gamma=np.zeros((b, 0, n)), hist_psi_rate=np.zeros((b, 0, n)),
-        hist_gamma_rate=np.zeros((b, 0, n)), hist_obs_pos=np.zeros((b, 0, k, 3)))
+        obs_vel=f(obs_vel), obs_mask=obs_mask, goal=goal, slots=slots, uav_goal=f(uav_goal),
+        alive=np.ones((b, n), bool) if alive is None else np.array(alive, dtype=bool))
     return state.with_history(delay_steps) if delay_steps else state
