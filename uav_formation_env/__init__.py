@@ -6,6 +6,20 @@ from .core import FormationSim, Transition, separations
 from .scenarios import SCENARIOS, make_scenario, scenario_names
 from .state import WorldState, initial_state
 
+
+def parallel_env(*args, **kwargs):
+    """PettingZoo ParallelEnv; see :func:`uav_formation_env.parallel_env.parallel_env`."""
+    from .parallel_env import parallel_env as make
+
+    return make(*args, **kwargs)
+
+
+def env(*args, **kwargs):
+    """PettingZoo AEC env; see :func:`uav_formation_env.parallel_env.env`."""
+    from .parallel_env import env as make
+
+    return make(*args, **kwargs)
+
 __all__ = [
            "SCENARIOS",
            "DynamicsConfig",

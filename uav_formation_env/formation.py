@@ -95,3 +95,27 @@ def formation_error(uav_pos, leader_psi, offsets):
     """
     slots = slot_positions(uav_pos[..., 0, :], leader_psi, offsets)
     return np.linalg.norm(uav_pos - slots, axis=-1)
+
+
+def shape_error(uav_pos, offsets, alive=None):
+    """Formation shape error per UAV: mean |d_ij - d0_ij| over the other UAVs [m].
+
+    d_ij are the current and d0_ij the nominal (slot) distances, so the error is blind to where
+    the formation is and which way it points: a formation that turns or translates rigidly,
+    as command sharing makes it (Remark 3.3), has zero error; a split UAV has a large one.
+
+    Args:
+        uav_pos: (..., N, 3) positions; offsets: (..., N, 3) slot offsets.
+        alive: optional (..., N) bool; UAVs not alive neither have nor cause an error.
+
+    Returns:
+        (..., N) errors (0 for a UAV with no alive partner).
+    """
+    d = np.linalg.norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :], axis=-1)
+    d0 = np.linalg.norm(offsets[..., :, None, :] - offsets[..., None, :, :], axis=-1)
+    n = uav_pos.shape[-2]
+    pair = ~np.eye(n, dtype=bool)
+    if alive is not None:
+        pair = pair & alive[..., :, None] & alive[..., None, :]
+    cnt = pair.sum(-1)
+    return np.where(cnt > 0, np.where(pair, np.abs(d - d0), 0.0).sum(-1) / np.maximum(cnt, 1), 0.0)

@@ -1,0 +1,377 @@
+"""BatchedEnv: B episodes over the batched core, the one mechanism behind every adapter.
+
+It draws or builds each env's encounter, maps normalised actions to setpoints, runs
+``decision_interval`` physics steps per decision, applies the episode rules (loss of
+separation, arrival, time limit), computes the named reward terms, observations and the
+per-episode metrics. The PettingZoo ParallelEnv (B = 1), the SB3 VecEnv (B envs x N rows) and
+the single-agent Gymnasium env are thin wrappers around it. Per-step work is batched; the only
+Python loops are over the physics substeps of one decision and, at reset, over the envs being
+reset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .actions import action_scale, actions_from_setpoints, setpoints_from_actions
+from .cones import analyze_cones, relative_geometry
+from .config import EncounterConfig, EnvConfig, ScenarioConfig
+from .core import FormationSim
+from .formation import shape_error
+from .observations import ObsLayout, observe
+from .rewards import reward_terms
+from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
+from .state import WorldState, initial_state
+
+
+def random_config(**overrides) -> EnvConfig:
+    """Defaults for random encounters: spec section 2 parameters, a decision every 0.5 s."""
+    return make_scenario("paper_iv_b", decision_interval=10, **overrides)
+
+
+def _pad_state(sc: ScenarioConfig, speed: float, n_max: int, k_max: int, delay_steps: int) -> WorldState:
+    """One env's initial state with N padded to n_max (not alive) and K to k_max (masked)."""
+    n, k = sc.n_uavs, sc.n_obstacles
+    if n > n_max or k > k_max:
+        raise ValueError(f"scenario {sc.name!r} has {n} UAVs and {k} obstacles; this env holds at most "
+                         f"{n_max} UAVs and {k_max} obstacles")
+
+    def pad(a, m, axis_len):
+        out = np.zeros((axis_len,) + a.shape[1:])
+        out[:m] = a
+        return out[None]
+
+    alive = np.zeros((1, n_max), bool)
+    alive[0, :n] = True
+    mask = np.zeros((1, k_max), bool)
+    mask[0, :k] = True
+    # padded UAVs sit far below the formation (never alive, so never seen by anything)
+    pos = pad(sc.uav_pos, n, n_max)
+    pos[0, n:, 2] = -1e6
+    state = initial_state(pos, pad(sc.uav_psi, n, n_max), pad(sc.uav_gamma, n, n_max),
+                          np.full((1, n_max), speed), pad(sc.obs_pos, k, k_max), pad(sc.obs_vel, k, k_max),
+                          mask, sc.goal[None], pad(sc.slots, n, n_max), alive=alive)
+    return state.with_history(delay_steps) if delay_steps else state
+
+
+class BatchedEnv:
+    """B formation-flight episodes stepped together.
+
+    Args:
+        scenario: a paper scenario name (see ``SCENARIOS``), ``"random"`` or a ScenarioConfig.
+        n_envs: B.
+        config: the EnvConfig whose parameters apply (its scenario is the default encounter for a
+            paper name). Defaults: ``make_scenario(name)`` for a paper name, :func:`random_config`
+            otherwise.
+        encounter: EncounterConfig of the random generator.
+        labels: compute each encounter's margins at detection and avoidability label at reset.
+        max_uavs, max_obstacles: padding (defaults: the scenario's or the generator's maxima).
+    """
+
+    def __init__(self, scenario="random", n_envs: int = 1, config: EnvConfig | None = None,
+                 encounter: EncounterConfig | None = None, labels: bool = True,
+                 max_uavs: int | None = None, max_obstacles: int | None = None):
+        if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        if isinstance(scenario, str) and scenario != "random" and scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; expected 'random' or one of {list(SCENARIOS)}")
+        if not isinstance(scenario, (str, ScenarioConfig)):
+            raise ValueError(f"scenario must be a name or a ScenarioConfig, got {type(scenario).__name__}")
+        if config is not None and not isinstance(config, EnvConfig):
+            raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
+        if encounter is not None and not isinstance(encounter, EncounterConfig):
+            raise ValueError(f"encounter must be an EncounterConfig, got {type(encounter).__name__}")
+        if config is None:
+            config = make_scenario(scenario) if isinstance(scenario, str) and scenario != "random" \
+                else random_config()
+        if isinstance(scenario, ScenarioConfig):
+            config = dataclasses.replace(config, scenario=scenario)
+        self.source = scenario
+        self.config = config
+        self.encounter = encounter or EncounterConfig()
+        self.labels = labels
+        random = scenario == "random"
+        self.n_max = max_uavs or (self.encounter.n_uavs[1] if random else config.scenario.n_uavs)
+        self.k_max = max_obstacles or (self.encounter.n_obstacles[1] if random else config.scenario.n_obstacles)
+        self.n_envs = int(n_envs)
+        self.sim = FormationSim(config)
+        self.layout = ObsLayout.from_config(config)
+        self.scale = action_scale(config)
+        self.rngs = [np.random.default_rng() for _ in range(self.n_envs)]
+        self.scenarios: list[ScenarioConfig | None] = [None] * self.n_envs
+        self.state: WorldState | None = None
+        self._expert = None
+        if config.reward.expert_agreement != 0.0:
+            from baselines.expert import CollisionConeExpert  # the reward reference (optional)
+
+            self._expert = CollisionConeExpert(config)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def world_state(self) -> WorldState:
+        """What a policy sees: the state ``delay_s`` ago (identity without delay)."""
+        self._require_reset()
+        return self.sim.observed(self.state)
+
+    @property
+    def active(self) -> np.ndarray:
+        """(B, N) UAVs still in their episode."""
+        self._require_reset()
+        return self.state.alive
+
+    def _require_reset(self):
+        if self.state is None:
+            raise RuntimeError("call reset() before step() or reading the state")
+
+    def _draw(self, b: int, choice) -> ScenarioConfig:
+        if choice is None:
+            choice = self.source
+        if isinstance(choice, ScenarioConfig):
+            sc = choice
+        elif choice == "random":
+            sc = sample_encounter(self.rngs[b], self.encounter, self.config)
+        elif isinstance(choice, str) and choice in SCENARIOS:
+            sc = (self.config.scenario if choice == self.source else make_scenario(choice).scenario)
+        else:
+            raise ValueError(f"options['scenario'] must be 'random', a paper scenario name {list(SCENARIOS)} "
+                             f"or a ScenarioConfig, got {choice!r}")
+        if self.labels and "label" not in sc.info:
+            sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, self.config)})
+        return sc
+
+    def reset(self, rows=None, seeds=None, options: dict | None = None):
+        """Start new episodes in the envs ``rows`` (default: all).
+
+        Args:
+            rows: env indices; seeds: one seed (or None) per row, re-seeding that env's generator
+                (None keeps its stream going, as Gymnasium does); options: {"scenario": name,
+                "random" or a ScenarioConfig} for these rows; other keys are ignored.
+
+        Returns:
+            (B, N, obs_dim) observations of every env.
+        """
+        rows = np.arange(self.n_envs) if rows is None else np.atleast_1d(np.asarray(rows, dtype=int))
+        if seeds is not None and len(seeds) != len(rows):
+            raise ValueError(f"seeds must have one entry per reset env ({len(rows)}), got {len(seeds)}")
+        options = options or {}  # other keys are ignored, as Gymnasium envs do
+        parts = []
+        for j, b in enumerate(rows):  # reset time, not the per-step path
+            if seeds is not None and seeds[j] is not None:
+                s = seeds[j]
+                if not (isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0):
+                    raise ValueError(f"seed must be an integer >= 0 or None, got {s!r}")
+                self.rngs[b] = np.random.default_rng(int(s))
+            sc = self._draw(b, options.get("scenario"))
+            self.scenarios[b] = sc
+            parts.append(_pad_state(sc, self.config.dynamics.speed, self.n_max, self.k_max,
+                                    self.config.delay_steps))
+        fresh = _concat(parts)
+        if self.state is None and len(rows) != self.n_envs:
+            raise ValueError("the first reset() must start every env (rows=None)")
+        self.state = fresh if self.state is None else self.state.put(rows, fresh)
+        self._reset_accumulators(rows)
+        if self._expert is not None:
+            self._expert.reset(self.world_state, rows=rows)
+        return self.observe()
+
+    def _reset_accumulators(self, rows):
+        b, n = self.n_envs, self.n_max
+        if not hasattr(self, "_acc"):
+            self._acc = {
+                "min_obs": np.full(b, np.inf), "min_uav": np.full(b, np.inf),
+                "lost_obs": np.zeros((b, n), bool), "lost_fr": np.zeros((b, n), bool),
+                "arrived": np.zeros((b, n), bool), "arrive_t": np.full((b, n), np.inf),
+                "ferr_sum": np.zeros(b), "ferr_max": np.zeros(b), "ferr_n": np.zeros(b),
+                "path": np.zeros((b, n)), "straight": np.ones((b, n)), "effort_sum": np.zeros(b),
+                "effort_n": np.zeros(b), "sat": np.zeros(b), "sat_n": np.zeros(b),
+                "split_now": np.zeros((b, n), bool), "split_ever": np.zeros((b, n), bool),
+                "split_t0": np.zeros((b, n)), "rejoin_sum": np.zeros(b), "rejoin_n": np.zeros(b),
+                "ep_return": np.zeros((b, n)), "ep_len": np.zeros((b, n), np.int64),
+                "d_goal": np.zeros((b, n)), "limit": np.zeros(b, np.int64), "scale": np.ones((b, 1)),
+                "real": np.zeros((b, n), bool),
+            }
+        acc, st = self._acc, self.state
+        for key, val in (("min_obs", np.inf), ("min_uav", np.inf), ("lost_obs", False), ("lost_fr", False),
+                         ("arrived", False), ("arrive_t", np.inf), ("ferr_sum", 0), ("ferr_max", 0),
+                         ("ferr_n", 0), ("path", 0), ("effort_sum", 0), ("effort_n", 0), ("sat", 0),
+                         ("sat_n", 0), ("split_now", False), ("split_ever", False), ("split_t0", 0),
+                         ("rejoin_sum", 0), ("rejoin_n", 0), ("ep_return", 0), ("ep_len", 0)):
+            acc[key][rows] = val
+        acc["real"][rows] = st.alive[rows]
+        acc["straight"][rows] = np.maximum(np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1), 1.0)
+        acc["d_goal"][rows] = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
+        dt = self.config.dynamics.dt
+        acc["limit"][rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
+        for r in rows:
+            sl = self.scenarios[r].slots
+            d = np.linalg.norm(sl[:, None] - sl[None], axis=-1)[np.triu_indices(len(sl), 1)]
+            acc["scale"][r] = d.min() if d.size else 1000.0
+
+    # ------------------------------------------------------------------------------------------
+    def observe(self) -> np.ndarray:
+        """(B, N, obs_dim) float32 observations of the state the policy sees."""
+        ws = self.world_state
+        cone = None
+        if self.layout.cone_features:
+            geo = relative_geometry(ws)
+            c = self.config
+            cone = analyze_cones(ws, geo, np.zeros(geo.dist.shape, bool), c.sensor.d_c,
+                                 1.05 * c.sensor.d_c, c.dynamics)
+        return observe(ws, self.config, self.layout, cone)
+
+    def expert_actions(self, expert) -> np.ndarray:
+        """(B, N, 2) normalised actions of a CollisionConeExpert acting on the observed state."""
+        ws = self.world_state
+        return actions_from_setpoints(expert.act(ws), ws, self.scale)
+
+    def _formation_error(self, st: WorldState) -> np.ndarray:
+        """(B, N) formation shape error of the alive UAVs (see formation.shape_error)."""
+        return shape_error(st.uav_pos, st.slots, st.alive)
+
+    def step(self, actions):
+        """One decision: ``decision_interval`` physics steps under the normalised actions.
+
+        Args:
+            actions: (B, N, 2) in [-1, 1] (finite values outside are clipped); rows of UAVs not in
+                their episode are ignored.
+
+        Returns:
+            (obs, rewards, terminated, truncated, info): (B, N, D), (B, N), (B, N), (B, N) and a
+            dict of (B, N) arrays (``reward_terms``, separations, events) plus ``episode_metrics``,
+            a list with a dict for every env whose episode ended in this step (else None).
+        """
+        self._require_reset()
+        a = np.asarray(actions, dtype=float)
+        if a.shape != (self.n_envs, self.n_max, 2):
+            raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
+        active0 = self.state.alive.copy()
+        bad = ~np.isfinite(a).all(-1) & active0
+        if bad.any():
+            b, i = np.argwhere(bad)[0]
+            raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
+        a = np.clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
+        cfg, acc = self.config, self._acc
+        d_c, fr, g_r = cfg.sensor.d_c, cfg.episode.friendly_radius, cfg.episode.goal_radius
+        r_lim, q_lim, dt = cfg.dynamics.r_lim, cfg.dynamics.q_lim, cfg.dynamics.dt
+        agreement = None
+        if self._expert is not None:
+            agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
+        arrived = np.zeros_like(active0)
+        lost = np.zeros_like(active0)
+        timeout = np.zeros(self.n_envs, bool)
+        d_obs_min = np.full(active0.shape, np.inf)
+        d_uav_min = np.full(active0.shape, np.inf)
+        st = self.state
+        for _ in range(cfg.decision_interval):
+            alive = st.alive
+            tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
+            st = tr.state
+            near_obs, near_uav = tr.d_obs.min(-1, initial=np.inf), tr.d_uav.min(-1, initial=np.inf)
+            d_obs_min = np.minimum(d_obs_min, near_obs)
+            d_uav_min = np.minimum(d_uav_min, near_uav)
+            lost_obs, lost_fr = alive & (near_obs < d_c), alive & (near_uav < fr)
+            acc["lost_obs"] |= lost_obs
+            acc["lost_fr"] |= lost_fr
+            acc["min_obs"] = np.minimum(acc["min_obs"], near_obs.min(-1))
+            acc["min_uav"] = np.minimum(acc["min_uav"], near_uav.min(-1))
+            acc["path"] += alive * st.uav_speed * dt
+            sat = (np.abs(st.psi_rate) >= r_lim * (1 - 1e-6)) | (np.abs(st.gamma_rate) >= q_lim * (1 - 1e-6))
+            acc["sat"] += (sat & alive).sum(-1)
+            acc["sat_n"] += alive.sum(-1)
+            here = alive & (np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1) < g_r)
+            acc["arrive_t"] = np.where(here, st.t[:, None] * dt, acc["arrive_t"])
+            acc["arrived"] |= here
+            arrived |= here
+            lost |= lost_obs | lost_fr
+            leave = here | lost_obs | lost_fr
+            if cfg.episode.terminate_on_loss:
+                leave |= (lost_obs | lost_fr).any(-1, keepdims=True) & alive
+            timeout |= alive.any(-1) & (st.t >= acc["limit"])
+            st = dataclasses.replace(st, alive=alive & ~leave & ~timeout[:, None], validate=False)
+            if not st.alive.any():
+                break
+        self.state = st
+        alive = st.alive
+        terminated = active0 & ~alive & ~(timeout[:, None] & ~arrived & ~lost)
+        truncated = active0 & ~alive & ~terminated
+        # rewards
+        d_goal = np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1)
+        ferr = self._formation_error(st)
+        terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
+                             formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
+                             actions=a, arrived=arrived, lost=lost, agreement=agreement)
+        terms = {k: np.where(active0, v, 0.0) for k, v in terms.items()}
+        reward = sum(terms.values())
+        acc["d_goal"] = d_goal
+        acc["ep_return"] += reward
+        acc["ep_len"] += active0
+        # formation error, effort and splits per decision
+        followers = active0 & (acc["real"].sum(-1, keepdims=True) > 1)
+        acc["ferr_sum"] += np.where(followers, ferr, 0).sum(-1)
+        acc["ferr_n"] += followers.sum(-1)
+        acc["ferr_max"] = np.maximum(acc["ferr_max"], np.where(followers, ferr, 0).max(-1))
+        acc["effort_sum"] += np.where(active0, np.mean(a * a, -1), 0).sum(-1)
+        acc["effort_n"] += active0.sum(-1)
+        t_now = st.t[:, None] * dt
+        start = followers & ~acc["split_now"] & (ferr > 0.5 * acc["scale"])
+        back = acc["split_now"] & active0 & (ferr < 0.2 * acc["scale"])
+        acc["split_t0"] = np.where(start, t_now, acc["split_t0"])
+        acc["rejoin_sum"] += np.where(back, t_now - acc["split_t0"], 0).sum(-1)
+        acc["rejoin_n"] += back.sum(-1)
+        acc["split_now"] = (acc["split_now"] | start) & ~back
+        acc["split_ever"] |= start
+        ended = active0.any(-1) & ~alive.any(-1)
+        info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
+                "arrived": arrived, "lost_separation": lost,
+                "episode_metrics": [self._metrics(b) if ended[b] else None for b in range(self.n_envs)]}
+        return self.observe(), reward, terminated, truncated, info
+
+    def _metrics(self, b: int) -> dict:
+        """The episode metrics of env b (called once, at its episode end)."""
+        acc, sc = self._acc, self.scenarios[b]
+        real = acc["real"][b]
+        arrived = acc["arrived"][b] & real
+        lost_o, lost_f = acc["lost_obs"][b] & real, acc["lost_fr"][b] & real
+        success = bool(arrived[real].all() and not lost_o.any() and not lost_f.any())
+
+        def num(x):
+            return None if not np.isfinite(x) else round(float(x), 4)
+
+        info = sc.info
+        return {
+            "success": success,
+            "separation_loss": bool(lost_o.any() or lost_f.any()),
+            "separation_loss_obstacle": int(lost_o.sum()), "separation_loss_friendly": int(lost_f.sum()),
+            "min_separation_obstacle_m": num(acc["min_obs"][b]), "min_separation_uav_m": num(acc["min_uav"][b]),
+            "formation_error_mean_m": num(acc["ferr_sum"][b] / acc["ferr_n"][b]) if acc["ferr_n"][b] else None,
+            "formation_error_max_m": num(acc["ferr_max"][b]) if acc["ferr_n"][b] else None,
+            "time_to_goal_s": num(acc["arrive_t"][b][real].max()) if success else None,
+            "path_efficiency": (num(np.mean(acc["path"][b][arrived] / acc["straight"][b][arrived]))
+                                if arrived.any() else None),
+            "control_effort": num(acc["effort_sum"][b] / max(acc["effort_n"][b], 1)),
+            "rate_saturation_fraction": num(acc["sat"][b] / max(acc["sat_n"][b], 1)),
+            "splits": int(acc["split_ever"][b].sum()),
+            "rejoin_time_s": num(acc["rejoin_sum"][b] / acc["rejoin_n"][b]) if acc["rejoin_n"][b] else None,
+            "episode_length_s": round(float(self.state.t[b] * self.config.dynamics.dt), 3),
+            "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
+            "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
+            "scenario": sc.name, "n_uavs": int(real.sum()), "n_obstacles": int(sc.n_obstacles),
+            "approach": info.get("approach"), "speed_ratio": info.get("speed_ratio"),
+        }
+
+    def episode_stats(self, b: int):
+        """(return per UAV, length per UAV in decisions) of env b's current episode."""
+        return self._acc["ep_return"][b].copy(), self._acc["ep_len"][b].copy()
+
+
+def _concat(states: list[WorldState]) -> WorldState:
+    """Stack single-env states along the env axis."""
+    first = states[0]
+    names = [f.name for f in dataclasses.fields(first) if f.name != "history"]
+    fields = {n: np.concatenate([getattr(s, n) for s in states]) for n in names}
+    history = tuple({f: np.concatenate([s.history[i][f] for s in states]) for f in first.history[i]}
+                    for i in range(first.delay_steps))
+    return dataclasses.replace(first, **fields, history=history, validate=False)

@@ -1,0 +1,167 @@
+"""PettingZoo ParallelEnv over the batched core (B = 1). Dicts exist only at this edge."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from .batch_env import BatchedEnv
+from .config import EncounterConfig, EnvConfig
+from .render import render_frame
+
+
+class UAVFormationParallelEnv(ParallelEnv):
+    """UAV formation flight with collision avoidance, one agent per UAV.
+
+    Actions: ``Box(-1, 1, (2,))`` per UAV, normalised heading-rate and flight-path-rate commands
+    (see :mod:`uav_formation_env.actions`; finite values outside [-1, 1] are clipped, NaN or inf
+    raise ``ValueError``). Observations: the ego-centric vector of :class:`ObsLayout`
+    (``env.layout``). ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
+    ``state()`` is the global state for centralised critics. The expert acts from
+    ``env.world_state`` (Assumption 2).
+    """
+
+    metadata = {"name": "uav_formation_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+                "is_parallelizable": True}
+
+    def __init__(self, scenario="random", config: EnvConfig | None = None, render_mode: str | None = None,
+                 encounter: EncounterConfig | None = None, labels: bool = True):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        self.core = BatchedEnv(scenario, 1, config, encounter, labels=labels)
+        self.render_mode = render_mode
+        self.possible_agents = [f"uav_{i}" for i in range(self.core.n_max)]
+        self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agents: list[str] = []
+        self._obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
+        self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.state_space = spaces.Box(-1.0, 1.0, (7 * (self.core.n_max + self.core.k_max),), np.float32)
+        self._trail: list[np.ndarray] = []
+        self._ended = True
+
+    @property
+    def config(self) -> EnvConfig:
+        return self.core.config
+
+    @property
+    def layout(self):
+        return self.core.layout
+
+    @property
+    def world_state(self):
+        """The WorldState the policy (and the expert) sees: ``delay_s`` old."""
+        return self.core.world_state
+
+    @property
+    def scenario(self):
+        """The ScenarioConfig of the current episode (its ``info`` carries the encounter labels)."""
+        return self.core.scenarios[0]
+
+    @functools.cache  # noqa: B019  (one space object per agent, as PettingZoo asks)
+    def observation_space(self, agent):
+        return self._obs_space
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent):
+        return self._act_space
+
+    def reset(self, seed=None, options=None):
+        obs = self.core.reset(seeds=[seed], options=options)[0]
+        alive = self.core.active[0]
+        self.agents = [a for a, i in self.agent_name_mapping.items() if alive[i]]
+        self._trail = [self.core.state.uav_pos[0].copy()]
+        self._ended = False
+        return ({a: obs[self.agent_name_mapping[a]] for a in self.agents},
+                {a: {} for a in self.agents})
+
+    def step(self, actions):
+        if self._ended or not self.agents:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+        unknown = set(actions) - set(self.agents)
+        missing = set(self.agents) - set(actions)
+        if unknown or missing:
+            raise ValueError(f"actions must have exactly the live agents {self.agents}; "
+                             f"unknown {sorted(unknown)}, missing {sorted(missing)}")
+        arr = np.zeros((1, self.core.n_max, 2))
+        for agent, act in actions.items():
+            a = np.asarray(act, dtype=float)
+            if a.shape != (2,):
+                raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
+            arr[0, self.agent_name_mapping[agent]] = a
+        obs, rew, term, trunc, info = self.core.step(arr)
+        idx = self.agent_name_mapping
+        metrics = info["episode_metrics"][0]
+        infos = {}
+        for a in self.agents:
+            i = idx[a]
+            infos[a] = {"reward_terms": {k: float(v[0, i]) for k, v in info["reward_terms"].items()},
+                        "d_obs_min": float(info["d_obs_min"][0, i]), "d_uav_min": float(info["d_uav_min"][0, i])}
+            if metrics is not None:
+                infos[a]["is_success"] = metrics["success"]
+                infos[a]["episode_metrics"] = metrics
+        out = ({a: obs[0, idx[a]] for a in self.agents}, {a: float(rew[0, idx[a]]) for a in self.agents},
+               {a: bool(term[0, idx[a]]) for a in self.agents}, {a: bool(trunc[0, idx[a]]) for a in self.agents},
+               infos)
+        self.agents = [a for a in self.agents if not (term[0, idx[a]] or trunc[0, idx[a]])]
+        self._ended = not self.agents
+        self._trail.append(self.core.state.uav_pos[0].copy())
+        if self.render_mode == "human":
+            self.render()
+        return out
+
+    def state(self) -> np.ndarray:
+        """Global state (7 per UAV slot, 7 per obstacle slot) in the world frame, in [-1, 1]:
+        UAV position / (10 d_RG), cos psi, sin psi, gamma / gamma_max, alive; obstacle position /
+        (10 d_RG), velocity / v_ref, real."""
+        st = self.core.state
+        scale = 10 * self.config.sensor.d_rg
+        uav = np.concatenate([st.uav_pos[0] / scale, np.cos(st.uav_psi[0])[:, None], np.sin(st.uav_psi[0])[:, None],
+                              (st.uav_gamma[0] / self.config.dynamics.gamma_max)[:, None], st.alive[0][:, None]], -1)
+        obs = np.concatenate([st.obs_pos[0] / scale, st.obs_vel[0] / self.config.dynamics.speed,
+                              st.obs_mask[0][:, None]], -1)
+        return np.clip(np.concatenate([uav.ravel(), obs.ravel()]), -1, 1).astype(np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self.core.state is None:
+            raise RuntimeError("render() before reset()")
+        frame = render_frame(self.core.state, 0, self.config.sensor.d_c, self._trail[-2000:],
+                             title=f"{self.scenario.name}  t = {self.core.state.t[0] * self.config.dynamics.dt:.1f} s")
+        if self.render_mode == "rgb_array":
+            return frame
+        import matplotlib.pyplot as plt
+
+        plt.figure("uav_formation_v0")
+        plt.clf()
+        plt.imshow(frame)
+        plt.axis("off")
+        plt.pause(1.0 / self.metadata["render_fps"])
+        return None
+
+    def close(self):
+        if self.render_mode == "human":
+            import matplotlib.pyplot as plt
+
+            plt.close("uav_formation_v0")
+
+
+def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode: str | None = None,
+                 **kwargs) -> UAVFormationParallelEnv:
+    """The PettingZoo ParallelEnv (see :class:`UAVFormationParallelEnv`)."""
+    return UAVFormationParallelEnv(scenario=scenario, config=config, render_mode=render_mode, **kwargs)
+
+
+def env(scenario="random", config: EnvConfig | None = None, render_mode: str | None = None, **kwargs):
+    """The AEC form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``)."""
+    from pettingzoo.utils import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(scenario, config, render_mode, **kwargs))
