@@ -20,6 +20,15 @@ def env(*args, **kwargs):
 
     return make(*args, **kwargs)
 
+def _register():
+    import gymnasium
+
+    if "uav_formation/SingleUAV-v0" not in gymnasium.registry:
+        gymnasium.register(id="uav_formation/SingleUAV-v0", entry_point="uav_formation_env.single_env:SingleUAVEnv")
+
+
+_register()
+
 __all__ = [
            "SCENARIOS",
            "DynamicsConfig",

@@ -1,0 +1,123 @@
+"""SB3 VecEnv over the batched core: one row per (env, UAV), for parameter-shared training.
+
+Row ``b * N + i`` is UAV i of env b (N = the env's UAV slots). Env b is seeded ``seed + b``.
+An env resets in the same step its last agent leaves; the rows then carry
+``terminal_observation`` and ``TimeLimit.truncated`` in their infos (and SB3's ``episode``
+summary with ``is_success`` and ``episode_metrics``). A UAV that leaves before the others
+(arrival, or loss of separation with ``terminate_on_loss=False``) and padding rows of smaller
+formations are *inactive*: they return a zero observation, reward 0 and ``done=True`` on every
+step until their env resets, so no value is bootstrapped through them. No SuperSuit.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.config import EncounterConfig, EnvConfig
+
+
+class FormationVecEnv(VecEnv):
+    """SB3 VecEnv with ``n_envs * N`` rows over one :class:`BatchedEnv`."""
+
+    render_mode = None
+
+    def __init__(self, scenario="random", n_envs: int = 8, seed: int | None = None,
+                 config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
+                 labels: bool = True):
+        self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels)
+        self.n_uavs = self.core.n_max
+        obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
+        act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        super().__init__(n_envs * self.n_uavs, obs_space, act_space)
+        self._seed_base = seed
+        self._actions = None
+        self._t0 = np.full(n_envs, time.time())
+
+    # -- seeding and reset ----------------------------------------------------------------------
+    def seed(self, seed: int | None = None):
+        """Seed env b with ``seed + b`` at the next reset; returns the per-row seeds."""
+        self._seed_base = seed
+        return [None if seed is None else seed + r // self.n_uavs for r in range(self.num_envs)]
+
+    def reset(self):
+        b = self.core.n_envs
+        seeds = None if self._seed_base is None else [self._seed_base + i for i in range(b)]
+        self._seed_base = None  # seeds apply once, as in SB3
+        obs = self.core.reset(seeds=seeds)
+        self._t0[:] = time.time()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._flat(obs)
+
+    def _flat(self, obs):
+        return np.where(self.core.active[..., None], obs, 0.0).reshape(self.num_envs, -1).astype(np.float32)
+
+    # -- stepping -------------------------------------------------------------------------------
+    def step_async(self, actions):
+        self._actions = np.asarray(actions, dtype=float)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        a = self._actions.reshape(self.core.n_envs, self.n_uavs, 2)
+        self._actions = None
+        active0 = self.core.active.copy()
+        obs, rew, term, trunc, info = self.core.step(np.where(active0[..., None], a, 0.0))
+        n = self.n_uavs
+        done_agent = term | trunc
+        flat_obs = self._flat(obs)
+        rewards = np.where(active0, rew, 0.0).reshape(-1).astype(np.float32)
+        dones = (~active0 | done_agent).reshape(-1)
+        infos = [{} for _ in range(self.num_envs)]
+        for b, i in np.argwhere(done_agent):  # rows whose agent ended now
+            r = b * n + i
+            ret, length = self.core.episode_stats(b)
+            infos[r]["terminal_observation"] = obs[b, i].astype(np.float32)
+            infos[r]["TimeLimit.truncated"] = bool(trunc[b, i] and not term[b, i])
+            infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(time.time() - self._t0[b], 6)}
+        for r in np.flatnonzero(~active0.reshape(-1)):
+            infos[r]["inactive"] = True
+            infos[r]["terminal_observation"] = np.zeros(self.observation_space.shape, np.float32)
+        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+        for b in ended:
+            for i in range(n):
+                infos[b * n + i]["is_success"] = info["episode_metrics"][b]["success"]
+                infos[b * n + i]["episode_metrics"] = info["episode_metrics"][b]
+        if ended:  # same-step auto-reset; the env's generator stream continues
+            obs = self.core.reset(rows=ended)
+            self._t0[ended] = time.time()
+            flat_obs = self._flat(obs)
+        return flat_obs, rewards, dones, infos
+
+    # -- VecEnv plumbing ------------------------------------------------------------------------
+    def close(self):
+        return None
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None):
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        result = getattr(self.core, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+    def _get_indices(self, indices):
+        if indices is None:
+            return range(self.num_envs)
+        return [indices] if isinstance(indices, int) else list(indices)
+
+
+def make_vec_env(scenario="random", n_envs: int = 8, seed: int | None = None, **kwargs) -> FormationVecEnv:
+    """SB3 VecEnv with ``n_envs`` envs x N UAV rows; env b seeded ``seed + b``."""
+    env = FormationVecEnv(scenario, n_envs, seed=None, **kwargs)
+    env.seed(seed)
+    return env
