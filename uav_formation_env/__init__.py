@@ -8,15 +8,15 @@ from .state import WorldState, initial_state
 
 
 def parallel_env(*args, **kwargs):
-    """PettingZoo ParallelEnv; see :func:`uav_formation_env.parallel_env.parallel_env`."""
-    from .parallel_env import parallel_env as make
+    """PettingZoo ParallelEnv; see :func:`uav_formation_env.pettingzoo_env.parallel_env`."""
+    from .pettingzoo_env import parallel_env as make
 
     return make(*args, **kwargs)
 
 
 def env(*args, **kwargs):
-    """PettingZoo AEC env; see :func:`uav_formation_env.parallel_env.env`."""
-    from .parallel_env import env as make
+    """PettingZoo AEC env; see :func:`uav_formation_env.pettingzoo_env.env`."""
+    from .pettingzoo_env import env as make
 
     return make(*args, **kwargs)
 

@@ -1,0 +1,275 @@
+"""Contracts of the learning interface: PettingZoo, SB3 VecEnv, Gymnasium, and the expert in the env."""
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test, render_test
+
+import uav_formation_env as ufe
+from baselines import CollisionConeExpert
+from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.config import EncounterConfig, EnvConfig, RewardConfig
+from uav_formation_env.observations import ObsLayout
+
+
+def _random_actions(env, rng):
+    return {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
+
+
+def test_parallel_api_random_and_paper():
+    parallel_api_test(ufe.parallel_env("random"), num_cycles=1000)
+    parallel_api_test(ufe.parallel_env("paper_iv_d"), num_cycles=1000)
+
+
+def test_render_on_aec():
+    render_test(lambda render_mode=None: ufe.env("random", render_mode=render_mode))
+    env = ufe.parallel_env("paper_iv_b", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3 and frame.std() > 0
+
+
+def _episode(seed, n_max=None):
+    env = ufe.parallel_env("random")
+    rng = np.random.default_rng(123)
+    obs, _ = env.reset(seed=seed)
+    stream = [obs]
+    while env.agents and (n_max is None or len(stream) < n_max):
+        out = env.step(_random_actions(env, rng))
+        stream.append(out)
+    return stream
+
+
+def _flatten(stream):
+    vals = []
+    for item in stream:
+        for d in (item if isinstance(item, tuple) else (item,)):
+            for k in sorted(d):
+                v = d[k]
+                if isinstance(v, dict):
+                    v = [v[x] for x in sorted(v) if isinstance(v[x], (int, float, bool))]
+                vals.append(np.asarray(v, dtype=float).ravel())
+    return np.concatenate(vals)
+
+
+def test_full_episode_determinism():
+    a, b = _episode(7), _episode(7)
+    assert len(a) == len(b) > 10
+    np.testing.assert_array_equal(_flatten(a), _flatten(b))
+    c = _episode(8, n_max=len(a))
+    assert not np.array_equal(_flatten(a[:1]), _flatten(c[:1]))
+
+
+def test_obs_in_space_over_10000_steps():
+    env = ufe.parallel_env("random", config=ufe.make_scenario("paper_iv_b", decision_interval=4,
+                                                              cone_features=True))
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    space = env.observation_space("uav_0")
+    steps = episodes = 0
+    while steps < 10_000:
+        for o in obs.values():
+            assert space.contains(o)
+        obs, rew, term, trunc, infos = env.step(_random_actions(env, rng))
+        assert all(np.isfinite(r) for r in rew.values())
+        for info in infos.values():
+            assert all(np.isfinite(v) for v in info["reward_terms"].values())
+        steps += 1
+        if not env.agents:
+            episodes += 1
+            obs, _ = env.reset()
+    assert episodes > 5
+
+
+def test_episode_end_infos_carry_metrics():
+    env = ufe.parallel_env("random")
+    rng = np.random.default_rng(1)
+    env.reset(seed=3)
+    last = None
+    while env.agents:
+        last = env.step(_random_actions(env, rng))
+    infos = last[4]
+    m = next(iter(infos.values()))["episode_metrics"]
+    for key in ("success", "separation_loss_obstacle", "separation_loss_friendly", "min_separation_obstacle_m",
+                "min_separation_uav_m", "formation_error_mean_m", "formation_error_max_m", "time_to_goal_s",
+                "path_efficiency", "control_effort", "rate_saturation_fraction", "splits", "rejoin_time_s",
+                "envelope_label", "counterfactual_loss"):
+        assert key in m
+    assert all("is_success" in i for i in infos.values())
+    assert m["envelope_label"] in ("feasible", "marginal", "infeasible")
+
+
+def test_vecenv_block_equals_parallel_env_with_seed_plus_b():
+    from training import make_vec_env
+
+    n_envs, seed = 3, 11
+    venv = make_vec_env("random", n_envs=n_envs, seed=seed)
+    n = venv.n_uavs
+    obs = venv.reset()
+    pes = [ufe.parallel_env("random") for _ in range(n_envs)]
+    pobs = [pe.reset(seed=seed + b)[0] for b, pe in enumerate(pes)]
+    rng = np.random.default_rng(0)
+    running = [True] * n_envs
+    steps = 0
+    while any(running):
+        for b, pe in enumerate(pes):
+            if running[b]:
+                for agent, o in pobs[b].items():
+                    np.testing.assert_array_equal(obs[b * n + pe.agent_name_mapping[agent]], o)
+        actions = rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32)
+        obs, rew, done, infos = venv.step(actions)
+        steps += 1
+        for b, pe in enumerate(pes):
+            if not running[b]:
+                continue
+            live = list(pe.agents)
+            pobs[b], prew, pterm, ptrunc, pinfo = pe.step(
+                {a: actions[b * n + pe.agent_name_mapping[a]] for a in live})
+            for a in live:
+                r = b * n + pe.agent_name_mapping[a]
+                assert rew[r] == pytest.approx(prew[a], rel=1e-6, abs=1e-6)
+                assert done[r] == (pterm[a] or ptrunc[a])
+                if pterm[a] or ptrunc[a]:
+                    np.testing.assert_array_equal(infos[r]["terminal_observation"], pobs[b][a])
+                    assert infos[r]["TimeLimit.truncated"] == (ptrunc[a] and not pterm[a])
+            if not pe.agents:
+                running[b] = False
+    assert steps > 10
+
+
+def test_vecenv_inactive_rows_and_autoreset():
+    from training import make_vec_env
+
+    venv = make_vec_env("random", n_envs=2, seed=0, encounter=EncounterConfig(n_uavs=(1, 3)))
+    obs = venv.reset()
+    inactive = ~venv.core.active.reshape(-1)
+    assert inactive.any()  # padding rows of formations smaller than 3
+    assert (obs[inactive] == 0).all()
+    resets = 0
+    for _ in range(400):
+        obs, rew, done, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
+        assert (rew[[i.get("inactive", False) for i in infos]] == 0).all()
+        assert all(d for d, i in zip(done, infos) if i.get("inactive"))
+        resets += sum("episode_metrics" in i for i in infos[::venv.n_uavs])
+    assert resets >= 1
+
+
+def test_single_agent_env_checker():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("uav_formation/SingleUAV-v0")
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and info["encounter"]["label"] in ("feasible", "marginal",
+                                                                                   "infeasible")
+
+
+def test_ppo_runs_2048_steps_on_the_vecenv():
+    from stable_baselines3 import PPO
+
+    from training import make_vec_env
+
+    venv = make_vec_env("random", n_envs=4, seed=0)
+    model = PPO("MlpPolicy", venv, seed=0, n_steps=128, batch_size=256, n_epochs=1, verbose=0)
+    model.learn(2048)
+    assert model.num_timesteps >= 2048
+
+
+def test_expert_through_env_reproduces_direct_runs(paper_runs):
+    """Spec 5.13 / design: the expert acting through the normalised actions of the env flies exactly
+    the trajectories of the expert driving the core, on every paper scenario (delays included)."""
+    groups = [("paper_iv_b", ["paper_iv_b", "paper_right_front", "paper_left_back", "paper_iv_d",
+                              "paper_iv_d_1800", "paper_keep_1800", "unit_head_on_tie"]),
+              ("paper_delay_1_5", ["paper_delay_1_5"]), ("paper_delay_3_0", ["paper_delay_3_0"]),
+              ("unit_vertical", ["unit_vertical"])]
+    for base, names in groups:
+        env = BatchedEnv(base, len(names), labels=False, max_uavs=3, max_obstacles=2)
+        env.reset()
+        for b, name in enumerate(names):
+            env.reset(rows=[b], options={"scenario": name})
+        expert = CollisionConeExpert(env.config)
+        expert.reset(env.world_state)
+        traj = []
+        while env.active.any():
+            traj.append(env.state.uav_pos.copy())
+            env.step(env.expert_actions(expert))
+        traj = np.array(traj)
+        for b, name in enumerate(names):
+            ref = paper_runs[name]["uav_pos"]
+            n = ref.shape[1]
+            assert traj.shape[0] == ref.shape[0]
+            np.testing.assert_allclose(traj[:, b, :n], ref, atol=1e-6, err_msg=name)
+
+
+# ------------------------------------------------------------------------------------ bad input
+
+def test_bad_actions_and_call_order():
+    env = ufe.parallel_env("paper_iv_b")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({"uav_0": np.zeros(2)})
+    env.reset(seed=0)
+    good = {a: np.zeros(2) for a in env.agents}
+    with pytest.raises(ValueError, match="uav_1"):
+        env.step({**good, "uav_1": np.array([np.nan, 0.0])})
+    with pytest.raises(ValueError, match="uav_2"):
+        env.step({**good, "uav_2": np.array([0.0, np.inf])})
+    with pytest.raises(ValueError, match="shape"):
+        env.step({**good, "uav_0": np.zeros(3)})
+    with pytest.raises(ValueError, match="missing"):
+        env.step({"uav_0": np.zeros(2)})
+    with pytest.raises(ValueError, match="unknown"):
+        env.step({**good, "uav_9": np.zeros(2)})
+
+
+def test_out_of_range_actions_are_clipped():
+    e1, e2 = ufe.parallel_env("paper_iv_b"), ufe.parallel_env("paper_iv_b")
+    e1.reset(seed=0)
+    e2.reset(seed=0)
+    for _ in range(20):
+        o1 = e1.step({a: np.array([5.0, -7.0]) for a in e1.agents})[0]
+        o2 = e2.step({a: np.array([1.0, -1.0]) for a in e2.agents})[0]
+        for a in o1:
+            np.testing.assert_array_equal(o1[a], o2[a])
+
+
+def test_step_after_the_episode_ended():
+    env = ufe.parallel_env("paper_iv_b", config=ufe.make_scenario("paper_iv_b", t_end=1.0))
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.zeros(2) for a in env.agents})
+    with pytest.raises(RuntimeError, match="ended"):
+        env.step({"uav_0": np.zeros(2)})
+
+
+def test_invalid_config_and_encounter():
+    with pytest.raises(ValueError, match="EncounterConfig.n_uavs"):
+        EncounterConfig(n_uavs=(0, 3))
+    with pytest.raises(ValueError, match="EncounterConfig.max_speed_ratio"):
+        EncounterConfig(max_speed_ratio=9.0)
+    with pytest.raises(ValueError, match="RewardConfig.progress"):
+        RewardConfig(progress=float("nan"))
+    with pytest.raises(ValueError, match="EnvConfig.decision_interval"):
+        ufe.make_scenario("paper_iv_b", decision_interval=0)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        ufe.parallel_env("nope")
+    with pytest.raises(ValueError, match="render_mode"):
+        ufe.parallel_env("random", render_mode="video")
+    with pytest.raises(ValueError, match="EnvConfig"):
+        ufe.parallel_env("random", config="paper_iv_b")
+    env = ufe.parallel_env("paper_iv_b")
+    with pytest.raises(ValueError, match="options"):
+        env.reset(seed=0, options={"scenario": "nope"})
+    with pytest.raises(ValueError, match="at most"):  # 3-UAV env cannot hold a 6-UAV encounter
+        env.reset(seed=0, options={"scenario": ufe.make_scenario("unit_vertical").scenario.__class__(
+            name="big", uav_pos=np.zeros((6, 3)), uav_psi=np.zeros(6), uav_gamma=np.zeros(6),
+            obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.ones(3), slots=np.zeros((6, 3)))})
+    assert isinstance(env.config, EnvConfig)
+
+
+def test_obs_layout_names_and_table():
+    layout = ObsLayout(k_obstacles=4, n_others=5, cone_features=True)
+    assert layout.size == 4 + 4 + 4 + 4 * 8 + 4 * 5 + 5 * 8
+    assert layout["obstacle", 1] == slice(12 + 8, 12 + 16)
+    with pytest.raises(KeyError):
+        layout["nope"]
+    assert "`cone`" in layout.table()
