@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import EnvConfig
+from .dynamics import velocity
 from .formation import slot_positions
 from .state import WorldState
 
@@ -80,9 +81,14 @@ class ObsLayout:
         return "\n".join(rows)
 
 
-def _body(v, c, s):
-    """World vectors (..., 3) into the heading frame given cos/sin of psi (broadcastable)."""
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1], v[..., 2]], -1)
+def _nearest(rel, valid, count):
+    """Indices (B, N, count) of the ``count`` nearest valid items per UAV, their distances and flags."""
+    dist = np.sqrt(np.einsum("...i,...i->...", rel, rel))
+    key = np.where(valid, dist, np.inf)
+    order = np.argsort(key, axis=-1, kind="stable")[..., :count]
+    b, n = key.shape[:2]
+    d = key[np.arange(b)[:, None, None], np.arange(n)[None, :, None], order]
+    return order, d, np.isfinite(d)
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) -> np.ndarray:
@@ -97,62 +103,50 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) 
     """
     d, sen = config.dynamics, config.sensor
     b, n = state.uav_psi.shape
-    rows = np.arange(b)
     d_rg, v_ref = sen.d_rg, d.speed
-    c, s = np.cos(state.uav_psi), np.sin(state.uav_psi)
-    cb, sb = c[..., None], s[..., None]
+    bi, ni = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
+    alive, pos = state.alive, state.uav_pos
     out = np.zeros((b, n, layout.size))
-    alive = state.alive
     out[..., layout["own"]] = np.stack([state.uav_gamma / d.gamma_max, state.uav_speed / v_ref,
                                         state.psi_rate / d.r_lim, state.gamma_rate / d.q_lim], -1)
-    to_goal = _body(state.uav_goal - state.uav_pos, c, s)
-    dist_goal = np.linalg.norm(to_goal, axis=-1, keepdims=True)
-    out[..., layout["goal"]] = np.concatenate([to_goal / np.maximum(dist_goal, 1e-9),
-                                               dist_goal / (10 * d_rg)], -1)
+    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
     lead = np.argmax(alive, axis=1)
-    slots = slot_positions(state.uav_pos[rows, lead], state.uav_psi[rows, lead],
-                           state.slots - state.slots[rows, lead][:, None])
-    out[..., layout["slot"]] = np.concatenate(
-        [_body(slots - state.uav_pos, c, s) / d_rg, (np.arange(n) == lead[:, None])[..., None]], -1)
-    vel = np.stack([state.uav_speed * np.cos(state.uav_gamma) * c,
-                    state.uav_speed * np.cos(state.uav_gamma) * s,
-                    state.uav_speed * np.sin(state.uav_gamma)], -1)
-
-    def items(rel_pos, rel_vel, valid, count, extra=None):
-        """Nearest ``count`` valid items per UAV: (B, N, count, 8) and the chosen indices."""
-        dist = np.linalg.norm(rel_pos, axis=-1)
-        key = np.where(valid, dist, np.inf)
-        order = np.argsort(key, axis=-1, kind="stable")[..., :count]
-        take = lambda a: np.take_along_axis(a, order[..., None] if a.ndim == 4 else order, 2)  # noqa: E731
-        ok = np.isfinite(take(key))
-        feats = np.concatenate([_body(take(rel_pos), cb, sb) / d_rg, _body(take(rel_vel), cb, sb) / v_ref,
-                                (take(dist) / d_rg)[..., None], ok[..., None]], -1)
-        return np.where(ok[..., None], feats, 0.0), order, ok
-
-    k_obs = layout.k_obstacles
-    if k_obs and state.n_obstacles:
-        rel = state.obs_pos[:, None] - state.uav_pos[:, :, None]          # (B,N,K,3)
-        relv = state.obs_vel[:, None] - vel[:, :, None]
-        detected = ((np.linalg.norm(rel, axis=-1) < d_rg) & alive[:, :, None]).any(1, keepdims=True)
-        valid = detected & state.obs_mask[:, None, :]
-        feats, order, ok = items(rel, relv, valid, min(k_obs, state.n_obstacles))
-        m = feats.shape[2]
-        out[..., layout["obstacle"]][..., : m * 8] = feats.reshape(b, n, m * 8)
-        if layout.cone_features:
-            if cone is None:
-                raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
-            pick = lambda a: np.take_along_axis(a, order, 2)  # noqa: E731
-            cf = np.stack([pick(cone.phi_s[0]) / np.pi, pick(cone.beta[0]) / (np.pi / 2),
-                           pick(cone.d_p[0] * np.sin(cone.aphi[0])) / d_rg,
-                           np.nan_to_num(pick(cone.s_paper[0]) / d_rg),
-                           np.nan_to_num(pick(cone.s_paper[1]) / d_rg)], -1)
-            out[..., layout["cone"]][..., : m * 5] = np.where(ok[..., None], cf, 0.0).reshape(b, n, m * 5)
-    if layout.n_others and n > 1:
-        rel = state.uav_pos[:, None] - state.uav_pos[:, :, None]          # (B,N,N,3) j rel. to i
-        relv = vel[:, None] - vel[:, :, None]
-        valid = alive[:, None, :] & ~np.eye(n, dtype=bool)[None]
-        feats, _, _ = items(rel, relv, valid, min(layout.n_others, n))
-        m = feats.shape[2]
-        out[..., layout["other"]][..., : m * 8] = feats.reshape(b, n, m * 8)
-    out = np.where(alive[..., None], out, 0.0)
+    rows = np.arange(b)
+    slots = slot_positions(pos[rows, lead], state.uav_psi[rows, lead], state.slots - state.slots[rows, lead][:, None])
+    # every vector to express in the heading frame, (B, N, M, 3), rotated at once; scaled after
+    vecs = [(state.uav_goal - pos)[:, :, None], (slots - pos)[:, :, None]]
+    m_obs = min(layout.k_obstacles, state.n_obstacles)
+    m_oth = min(layout.n_others, n) if n > 1 else 0
+    if m_obs:
+        rel = state.obs_pos[:, None] - pos[:, :, None]                  # (B,N,K,3)
+        detected = ((np.einsum("...i,...i->...", rel, rel) < d_rg * d_rg) & alive[:, :, None]).any(1, keepdims=True)
+        o_idx, o_dist, o_ok = _nearest(rel, detected & state.obs_mask[:, None, :], m_obs)
+        vecs += [rel[bi, ni, o_idx], (state.obs_vel[:, None] - vel[:, :, None])[bi, ni, o_idx]]
+    if m_oth:
+        rel_u = pos[:, None] - pos[:, :, None]                            # (B,N,N,3): j seen from i
+        u_idx, u_dist, u_ok = _nearest(rel_u, alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth)
+        vecs += [rel_u[bi, ni, u_idx], (vel[:, None] - vel[:, :, None])[bi, ni, u_idx]]
+    v = np.concatenate(vecs, axis=2)
+    c, s = np.cos(state.uav_psi)[..., None], np.sin(state.uav_psi)[..., None]
+    body = np.stack([c * v[..., 0] + s * v[..., 1], c * v[..., 1] - s * v[..., 0], v[..., 2]], -1)
+    goal = body[:, :, 0]
+    dist_goal = np.sqrt(np.einsum("...i,...i->...", goal, goal))[..., None]
+    out[..., layout["goal"]] = np.concatenate([goal / np.maximum(dist_goal, 1e-9), dist_goal / (10 * d_rg)], -1)
+    out[..., layout["slot"]] = np.concatenate([body[:, :, 1] / d_rg, (np.arange(n) == lead[:, None])[..., None]], -1)
+    j = 2
+    for count, dist, ok, block in ((m_obs, o_dist if m_obs else None, o_ok if m_obs else None, "obstacle"),
+                                   (m_oth, u_dist if m_oth else None, u_ok if m_oth else None, "other")):
+        if not count:
+            continue
+        feats = np.concatenate([body[:, :, j:j + count] / d_rg, body[:, :, j + count:j + 2 * count] / v_ref,
+                                np.where(ok, dist, 0.0)[..., None] / d_rg, ok[..., None]], -1)
+        out[..., layout[block]][..., : count * 8] = np.where(ok[..., None], feats, 0.0).reshape(b, n, count * 8)
+        j += 2 * count
+    if layout.cone_features and m_obs:
+        if cone is None:
+            raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
+        cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / d_rg,
+                       np.nan_to_num(cone.s_paper[0] / d_rg), np.nan_to_num(cone.s_paper[1] / d_rg)], -1)[bi, ni, o_idx]
+        out[..., layout["cone"]][..., : m_obs * 5] = np.where(o_ok[..., None], cf, 0.0).reshape(b, n, m_obs * 5)
+    out *= alive[..., None]
     return np.clip(out, -1.0, 1.0).astype(np.float32)
