@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
+from uav_formation_env._memory import keep_freed_memory
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
 
@@ -29,6 +30,7 @@ class FormationVecEnv(VecEnv):
     def __init__(self, scenario="random", n_envs: int = 8, seed: int | None = None,
                  config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
                  labels: bool = True):
+        keep_freed_memory()  # large per-step temporaries reuse heap memory (see _memory.py)
         self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels)
         self.n_uavs = self.core.n_max
         obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)

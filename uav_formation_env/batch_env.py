@@ -191,7 +191,7 @@ class BatchedEnv:
                 "split_t0": np.zeros((b, n)), "rejoin_sum": np.zeros(b), "rejoin_n": np.zeros(b),
                 "ep_return": np.zeros((b, n)), "ep_len": np.zeros((b, n), np.int64),
                 "d_goal": np.zeros((b, n)), "limit": np.zeros(b, np.int64), "scale": np.ones((b, 1)),
-                "real": np.zeros((b, n), bool),
+                "real": np.zeros((b, n), bool), "d0": np.zeros((b, n, n)),
             }
         acc, st = self._acc, self.state
         for key, val in (("min_obs", np.inf), ("min_uav", np.inf), ("lost_obs", False), ("lost_fr", False),
@@ -201,6 +201,7 @@ class BatchedEnv:
                          ("rejoin_sum", 0), ("rejoin_n", 0), ("ep_return", 0), ("ep_len", 0)):
             acc[key][rows] = val
         acc["real"][rows] = st.alive[rows]
+        acc["d0"][rows] = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
         acc["straight"][rows] = np.maximum(np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1), 1.0)
         acc["d_goal"][rows] = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
         dt = self.config.dynamics.dt
@@ -229,7 +230,7 @@ class BatchedEnv:
 
     def _formation_error(self, st: WorldState) -> np.ndarray:
         """(B, N) formation shape error of the alive UAVs (see formation.shape_error)."""
-        return shape_error(st.uav_pos, st.slots, st.alive)
+        return shape_error(st.uav_pos, st.slots, st.alive, nominal=self._acc["d0"])
 
     def step(self, actions):
         """One decision: ``decision_interval`` physics steps under the normalised actions.

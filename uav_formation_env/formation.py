@@ -97,7 +97,7 @@ def formation_error(uav_pos, leader_psi, offsets):
     return np.linalg.norm(uav_pos - slots, axis=-1)
 
 
-def shape_error(uav_pos, offsets, alive=None):
+def shape_error(uav_pos, offsets, alive=None, nominal=None):
     """Formation shape error per UAV: mean |d_ij - d0_ij| over the other UAVs [m].
 
     d_ij are the current and d0_ij the nominal (slot) distances, so the error is blind to where
@@ -107,12 +107,15 @@ def shape_error(uav_pos, offsets, alive=None):
     Args:
         uav_pos: (..., N, 3) positions; offsets: (..., N, 3) slot offsets.
         alive: optional (..., N) bool; UAVs not alive neither have nor cause an error.
+        nominal: optional (..., N, N) precomputed slot distances d0 (they are constant).
 
     Returns:
         (..., N) errors (0 for a UAV with no alive partner).
     """
     d = np.linalg.norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :], axis=-1)
-    d0 = np.linalg.norm(offsets[..., :, None, :] - offsets[..., None, :, :], axis=-1)
+    if nominal is None:
+        nominal = np.linalg.norm(offsets[..., :, None, :] - offsets[..., None, :, :], axis=-1)
+    d0 = nominal
     n = uav_pos.shape[-2]
     pair = ~np.eye(n, dtype=bool)
     if alive is not None:

@@ -81,14 +81,31 @@ class ObsLayout:
         return "\n".join(rows)
 
 
-def _nearest(rel, valid, count):
-    """Indices (B, N, count) of the ``count`` nearest valid items per UAV, their distances and flags."""
+def _nearest_features(rel, relv, valid, count, c, s, d_rg, v_ref):
+    """Features (B, N, count, 8) of the ``count`` nearest valid items per UAV, nearest first.
+
+    Relative position / d_RG and velocity / v_ref in the heading frame, distance / d_RG, valid;
+    zeros for empty slots. Also returns the chosen item indices and validity (B, N, count).
+    """
+    b, n, k = rel.shape[:3]
     dist = np.sqrt(np.einsum("...i,...i->...", rel, rel))
     key = np.where(valid, dist, np.inf)
     order = np.argsort(key, axis=-1, kind="stable")[..., :count]
-    b, n = key.shape[:2]
-    d = key[np.arange(b)[:, None, None], np.arange(n)[None, :, None], order]
-    return order, d, np.isfinite(d)
+    flat = ((np.arange(b)[:, None, None] * n + np.arange(n)[None, :, None]) * k + order).ravel()
+    g = np.concatenate([rel, relv, key[..., None]], -1).reshape(-1, 7).take(flat, axis=0)
+    g = g.reshape(b, n, count, 7)
+    ok = np.isfinite(g[..., 6])
+    cc, ss = c[..., None], s[..., None]
+    out = np.empty((b, n, count, 8), rel.dtype)
+    for j, scale in ((0, d_rg), (3, v_ref)):  # position, velocity: rotate by -psi, then scale
+        x, y = g[..., j], g[..., j + 1]
+        out[..., j] = (cc * x + ss * y) / scale
+        out[..., j + 1] = (cc * y - ss * x) / scale
+        out[..., j + 2] = g[..., j + 2] / scale
+    out[..., 6] = np.where(ok, g[..., 6], 0.0) / d_rg
+    out[..., 7] = ok
+    out *= ok[..., None]
+    return out, order, ok
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) -> np.ndarray:
@@ -104,49 +121,54 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) 
     d, sen = config.dynamics, config.sensor
     b, n = state.uav_psi.shape
     d_rg, v_ref = sen.d_rg, d.speed
-    bi, ni = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
-    alive, pos = state.alive, state.uav_pos
-    out = np.zeros((b, n, layout.size))
-    out[..., layout["own"]] = np.stack([state.uav_gamma / d.gamma_max, state.uav_speed / v_ref,
-                                        state.psi_rate / d.r_lim, state.gamma_rate / d.q_lim], -1)
-    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
-    lead = np.argmax(alive, axis=1)
+    f32 = np.float32  # observations are float32: compute them so (half the memory traffic)
+    alive, pos = state.alive, state.uav_pos.astype(f32)
     rows = np.arange(b)
-    slots = slot_positions(pos[rows, lead], state.uav_psi[rows, lead], state.slots - state.slots[rows, lead][:, None])
-    # every vector to express in the heading frame, (B, N, M, 3), rotated at once; scaled after
-    vecs = [(state.uav_goal - pos)[:, :, None], (slots - pos)[:, :, None]]
+    out = np.zeros((b, n, layout.size), f32)
+    own = layout["own"].start
+    out[..., own] = state.uav_gamma / d.gamma_max
+    out[..., own + 1] = state.uav_speed / v_ref
+    out[..., own + 2] = state.psi_rate / d.r_lim
+    out[..., own + 3] = state.gamma_rate / d.q_lim
+    c, s = np.cos(state.uav_psi).astype(f32), np.sin(state.uav_psi).astype(f32)
+    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma).astype(f32)
+    lead = np.argmax(alive, axis=1)
+    slots = slot_positions(state.uav_pos[rows, lead], state.uav_psi[rows, lead],
+                           state.slots - state.slots[rows, lead][:, None])
+    for block, vec in (("goal", (state.uav_goal - state.uav_pos).astype(f32)),
+                       ("slot", (slots - state.uav_pos).astype(f32))):
+        x, y, z = c * vec[..., 0] + s * vec[..., 1], c * vec[..., 1] - s * vec[..., 0], vec[..., 2]
+        i = layout[block].start
+        if block == "goal":
+            dist = np.sqrt(x * x + y * y + z * z)
+            inv = 1.0 / np.maximum(dist, 1e-9)
+            out[..., i], out[..., i + 1], out[..., i + 2] = x * inv, y * inv, z * inv
+            out[..., i + 3] = dist / (10 * d_rg)
+        else:
+            out[..., i], out[..., i + 1], out[..., i + 2] = x / d_rg, y / d_rg, z / d_rg
+            out[..., i + 3] = np.arange(n) == lead[:, None]
     m_obs = min(layout.k_obstacles, state.n_obstacles)
-    m_oth = min(layout.n_others, n) if n > 1 else 0
     if m_obs:
-        rel = state.obs_pos[:, None] - pos[:, :, None]                  # (B,N,K,3)
+        rel = state.obs_pos.astype(f32)[:, None] - pos[:, :, None]      # (B,N,K,3)
         detected = ((np.einsum("...i,...i->...", rel, rel) < d_rg * d_rg) & alive[:, :, None]).any(1, keepdims=True)
-        o_idx, o_dist, o_ok = _nearest(rel, detected & state.obs_mask[:, None, :], m_obs)
-        vecs += [rel[bi, ni, o_idx], (state.obs_vel[:, None] - vel[:, :, None])[bi, ni, o_idx]]
+        feats, o_idx, o_ok = _nearest_features(rel, state.obs_vel.astype(f32)[:, None] - vel[:, :, None],
+                                               detected & state.obs_mask[:, None, :], m_obs, c, s, d_rg, v_ref)
+        i = layout["obstacle"].start
+        out[..., i:i + m_obs * 8] = feats.reshape(b, n, m_obs * 8)
+        if layout.cone_features:
+            if cone is None:
+                raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
+            bi, ni = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
+            cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / d_rg,
+                           np.nan_to_num(cone.s_paper[0] / d_rg), np.nan_to_num(cone.s_paper[1] / d_rg)], -1)
+            cf = cf[bi, ni, o_idx] * o_ok[..., None]
+            i = layout["cone"].start
+            out[..., i:i + m_obs * 5] = cf.reshape(b, n, m_obs * 5)
+    m_oth = min(layout.n_others, n) if n > 1 else 0
     if m_oth:
-        rel_u = pos[:, None] - pos[:, :, None]                            # (B,N,N,3): j seen from i
-        u_idx, u_dist, u_ok = _nearest(rel_u, alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth)
-        vecs += [rel_u[bi, ni, u_idx], (vel[:, None] - vel[:, :, None])[bi, ni, u_idx]]
-    v = np.concatenate(vecs, axis=2)
-    c, s = np.cos(state.uav_psi)[..., None], np.sin(state.uav_psi)[..., None]
-    body = np.stack([c * v[..., 0] + s * v[..., 1], c * v[..., 1] - s * v[..., 0], v[..., 2]], -1)
-    goal = body[:, :, 0]
-    dist_goal = np.sqrt(np.einsum("...i,...i->...", goal, goal))[..., None]
-    out[..., layout["goal"]] = np.concatenate([goal / np.maximum(dist_goal, 1e-9), dist_goal / (10 * d_rg)], -1)
-    out[..., layout["slot"]] = np.concatenate([body[:, :, 1] / d_rg, (np.arange(n) == lead[:, None])[..., None]], -1)
-    j = 2
-    for count, dist, ok, block in ((m_obs, o_dist if m_obs else None, o_ok if m_obs else None, "obstacle"),
-                                   (m_oth, u_dist if m_oth else None, u_ok if m_oth else None, "other")):
-        if not count:
-            continue
-        feats = np.concatenate([body[:, :, j:j + count] / d_rg, body[:, :, j + count:j + 2 * count] / v_ref,
-                                np.where(ok, dist, 0.0)[..., None] / d_rg, ok[..., None]], -1)
-        out[..., layout[block]][..., : count * 8] = np.where(ok[..., None], feats, 0.0).reshape(b, n, count * 8)
-        j += 2 * count
-    if layout.cone_features and m_obs:
-        if cone is None:
-            raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
-        cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / d_rg,
-                       np.nan_to_num(cone.s_paper[0] / d_rg), np.nan_to_num(cone.s_paper[1] / d_rg)], -1)[bi, ni, o_idx]
-        out[..., layout["cone"]][..., : m_obs * 5] = np.where(o_ok[..., None], cf, 0.0).reshape(b, n, m_obs * 5)
+        feats, _, _ = _nearest_features(pos[:, None] - pos[:, :, None], vel[:, None] - vel[:, :, None],
+                                        alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth, c, s, d_rg, v_ref)
+        i = layout["other"].start
+        out[..., i:i + m_oth * 8] = feats.reshape(b, n, m_oth * 8)
     out *= alive[..., None]
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
+    return np.clip(out, -1.0, 1.0, out=out)
