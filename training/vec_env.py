@@ -68,32 +68,36 @@ class FormationVecEnv(VecEnv):
         a = self._actions.reshape(self.core.n_envs, self.n_uavs, 2)
         self._actions = None
         active0 = self.core.active.copy()
-        obs, rew, term, trunc, info = self.core.step(np.where(active0[..., None], a, 0.0))
+        _, rew, term, trunc, info = self.core.step(np.where(active0[..., None], a, 0.0), observe=False)
         n = self.n_uavs
         done_agent = term | trunc
-        flat_obs = self._flat(obs)
+        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+        final = self.core.observe(rows=ended) if ended else None      # before the same-step reset
+        stats = {b: self.core.episode_stats(b) for b in ended}
+        t_ep = time.time() - self._t0
+        if ended:  # the env's generator stream continues
+            self.core.reset(rows=ended, observe=False)
+            self._t0[ended] = time.time()
+        obs = self.core.observe()
+        where_ended = {b: j for j, b in enumerate(ended)}
         rewards = np.where(active0, rew, 0.0).reshape(-1).astype(np.float32)
         dones = (~active0 | done_agent).reshape(-1)
         infos = [{} for _ in range(self.num_envs)]
         for b, i in np.argwhere(done_agent):  # rows whose agent ended now
             r = b * n + i
-            ret, length = self.core.episode_stats(b)
-            infos[r]["terminal_observation"] = obs[b, i].astype(np.float32)
+            ret, length = stats[b] if b in stats else self.core.episode_stats(b)
+            infos[r]["terminal_observation"] = final[where_ended[b], i] if b in where_ended else obs[b, i]
             infos[r]["TimeLimit.truncated"] = bool(trunc[b, i] and not term[b, i])
-            infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(time.time() - self._t0[b], 6)}
+            infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(float(t_ep[b]), 6)}
+        zero = np.zeros(self.observation_space.shape, np.float32)
         for r in np.flatnonzero(~active0.reshape(-1)):
             infos[r]["inactive"] = True
-            infos[r]["terminal_observation"] = np.zeros(self.observation_space.shape, np.float32)
-        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+            infos[r]["terminal_observation"] = zero
         for b in ended:
             for i in range(n):
                 infos[b * n + i]["is_success"] = info["episode_metrics"][b]["success"]
                 infos[b * n + i]["episode_metrics"] = info["episode_metrics"][b]
-        if ended:  # same-step auto-reset; the env's generator stream continues
-            obs = self.core.reset(rows=ended)
-            self._t0[ended] = time.time()
-            flat_obs = self._flat(obs)
-        return flat_obs, rewards, dones, infos
+        return self._flat(obs), rewards, dones, infos
 
     # -- VecEnv plumbing ------------------------------------------------------------------------
     def close(self):

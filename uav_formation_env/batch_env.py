@@ -142,7 +142,7 @@ class BatchedEnv:
             sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, self.config)})
         return sc
 
-    def reset(self, rows=None, seeds=None, options: dict | None = None):
+    def reset(self, rows=None, seeds=None, options: dict | None = None, observe: bool = True):
         """Start new episodes in the envs ``rows`` (default: all).
 
         Args:
@@ -151,7 +151,7 @@ class BatchedEnv:
                 "random" or a ScenarioConfig} for these rows; other keys are ignored.
 
         Returns:
-            (B, N, obs_dim) observations of every env.
+            (B, N, obs_dim) observations of every env (None with ``observe=False``).
         """
         rows = np.arange(self.n_envs) if rows is None else np.atleast_1d(np.asarray(rows, dtype=int))
         if seeds is not None and len(seeds) != len(rows):
@@ -175,7 +175,7 @@ class BatchedEnv:
         self._reset_accumulators(rows)
         if self._expert is not None:
             self._expert.reset(self.world_state, rows=rows)
-        return self.observe()
+        return self.observe() if observe else None
 
     def _reset_accumulators(self, rows):
         b, n = self.n_envs, self.n_max
@@ -212,9 +212,9 @@ class BatchedEnv:
             acc["scale"][r] = d.min() if d.size else 1000.0
 
     # ------------------------------------------------------------------------------------------
-    def observe(self) -> np.ndarray:
-        """(B, N, obs_dim) float32 observations of the state the policy sees."""
-        ws = self.world_state
+    def observe(self, rows=None) -> np.ndarray:
+        """(B, N, obs_dim) float32 observations of the state the policy sees (only envs ``rows``)."""
+        ws = self.world_state if rows is None else self.world_state.take(np.asarray(rows))
         cone = None
         if self.layout.cone_features:
             geo = relative_geometry(ws)
@@ -232,7 +232,7 @@ class BatchedEnv:
         """(B, N) formation shape error of the alive UAVs (see formation.shape_error)."""
         return shape_error(st.uav_pos, st.slots, st.alive, nominal=self._acc["d0"])
 
-    def step(self, actions):
+    def step(self, actions, observe: bool = True):
         """One decision: ``decision_interval`` physics steps under the normalised actions.
 
         Args:
@@ -240,7 +240,8 @@ class BatchedEnv:
                 their episode are ignored.
 
         Returns:
-            (obs, rewards, terminated, truncated, info): (B, N, D), (B, N), (B, N), (B, N) and a
+            (obs, rewards, terminated, truncated, info): (B, N, D) (None with ``observe=False``),
+            (B, N), (B, N), (B, N) and a
             dict of (B, N) arrays (``reward_terms``, separations, events) plus ``episode_metrics``,
             a list with a dict for every env whose episode ended in this step (else None).
         """
@@ -301,9 +302,10 @@ class BatchedEnv:
         # rewards
         d_goal = np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1)
         ferr = self._formation_error(st)
+        effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
-                             actions=a, arrived=arrived, lost=lost, agreement=agreement)
+                             effort=effort, arrived=arrived, lost=lost, agreement=agreement)
         terms = {k: np.where(active0, v, 0.0) for k, v in terms.items()}
         reward = sum(terms.values())
         acc["d_goal"] = d_goal
@@ -314,7 +316,7 @@ class BatchedEnv:
         acc["ferr_sum"] += np.where(followers, ferr, 0).sum(-1)
         acc["ferr_n"] += followers.sum(-1)
         acc["ferr_max"] = np.maximum(acc["ferr_max"], np.where(followers, ferr, 0).max(-1))
-        acc["effort_sum"] += np.where(active0, np.mean(a * a, -1), 0).sum(-1)
+        acc["effort_sum"] += (effort * active0).sum(-1)
         acc["effort_n"] += active0.sum(-1)
         t_now = st.t[:, None] * dt
         start = followers & ~acc["split_now"] & (ferr > 0.5 * acc["scale"])
@@ -328,7 +330,7 @@ class BatchedEnv:
         info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
                 "arrived": arrived, "lost_separation": lost,
                 "episode_metrics": [self._metrics(b) if ended[b] else None for b in range(self.n_envs)]}
-        return self.observe(), reward, terminated, truncated, info
+        return (self.observe() if observe else None), reward, terminated, truncated, info
 
     def _metrics(self, b: int) -> dict:
         """The episode metrics of env b (called once, at its episode end)."""

@@ -8,14 +8,14 @@ from .config import EnvConfig
 
 
 def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scale, d_obs_min,
-                 d_uav_min, actions, arrived, lost, agreement=None) -> dict[str, np.ndarray]:
+                 d_uav_min, effort, arrived, lost, agreement=None) -> dict[str, np.ndarray]:
     """Weighted reward terms per UAV, each (B, N).
 
     Args:
         progress_m: (B, N) metres closed on the own goal over the decision.
         formation_err: (B, N) distance from the own slot [m]; formation_scale: (B, 1) spacing [m].
         d_obs_min, d_uav_min: (B, N) nearest obstacle / UAV distance [m] (inf if none).
-        actions: (B, N, 2) normalised actions; arrived, lost: (B, N) bool events of the decision.
+        effort: (B, N) mean squared normalised action; arrived, lost: (B, N) bool events.
         agreement: (B, N) mean squared action difference from the expert, or None.
     """
     w, d = config.reward, config.dynamics
@@ -28,7 +28,7 @@ def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scal
         "formation": -w.formation * np.minimum(formation_err / formation_scale, 1.0),
         "separation": -w.separation * np.clip((warn - d_obs_min) / (warn - d_c), 0.0, 1.0),
         "friendly": -w.friendly * np.clip((d_fs - d_uav_min) / max(d_fs - fr, 1e-9), 0.0, 1.0),
-        "control": -w.control * np.mean(np.square(actions), axis=-1),
+        "control": -w.control * effort,
         "arrival": w.arrival * arrived,
         "collision": -w.collision * lost,
         "expert_agreement": (-w.expert_agreement * agreement if agreement is not None
