@@ -130,6 +130,7 @@ def test_vecenv_block_equals_parallel_env_with_seed_plus_b():
                 assert done[r] == (pterm[a] or ptrunc[a])
                 if pterm[a] or ptrunc[a]:
                     np.testing.assert_array_equal(infos[r]["terminal_observation"], pobs[b][a])
+                    assert np.abs(pobs[b][a]).sum() > 0  # a real last observation, not padding zeros
                     assert infos[r]["TimeLimit.truncated"] == (ptrunc[a] and not pterm[a])
             if not pe.agents:
                 running[b] = False
@@ -190,7 +191,8 @@ def test_expert_through_env_reproduces_direct_runs(paper_runs):
         expert = CollisionConeExpert(env.config)
         expert.reset(env.world_state)
         traj = []
-        while env.active.any():
+        steps = paper_runs[names[0]]["uav_pos"].shape[0]       # the paper runs' 500 s
+        while env.active.any() and len(traj) < steps:
             traj.append(env.state.uav_pos.copy())
             env.step(env.expert_actions(expert))
         traj = np.array(traj)
@@ -273,3 +275,64 @@ def test_obs_layout_names_and_table():
     with pytest.raises(KeyError):
         layout["nope"]
     assert "`cone`" in layout.table()
+
+
+def test_metrics_on_a_straight_flight_to_a_near_goal():
+    """One UAV, no obstacles, goal 2 km ahead: success, time and path efficiency by hand."""
+    sc = ufe.ScenarioConfig(name="straight", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
+                            obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.array([2000.0, 0, 0]),
+                            slots=np.zeros((1, 3)), t_end=100.0)
+    for b in (1, 2):  # the same figures when another env keeps running
+        env = BatchedEnv(sc, b, labels=False, max_obstacles=1)
+        env.reset()
+        metrics = None
+        while metrics is None:
+            _, _, term, trunc, info = env.step(np.zeros((b, 1, 2)))
+            metrics = info["episode_metrics"][0]
+        assert metrics["success"] and term[0, 0] and not trunc[0, 0]
+        assert metrics["time_to_goal_s"] == pytest.approx(1500.0 / 56.0, abs=0.06)
+        assert metrics["episode_length_s"] == pytest.approx(metrics["time_to_goal_s"], abs=1e-9)
+        assert metrics["path_efficiency"] == pytest.approx(1.0, abs=0.01)
+        assert metrics["separation_loss_obstacle"] == 0 and metrics["splits"] == 0
+
+
+def test_time_limit_is_a_truncation_with_a_real_terminal_observation():
+    from training import make_vec_env
+
+    venv = make_vec_env("paper_iv_b", n_envs=2, seed=0, config=ufe.make_scenario("paper_iv_b", t_end=20.0))
+    venv.reset()
+    while True:
+        obs, rew, done, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
+        if done.any():
+            break
+    assert done.all() and all(i["TimeLimit.truncated"] for i in infos)
+    assert all(np.abs(i["terminal_observation"]).sum() > 0 for i in infos)
+
+
+def test_fast_closing_speeds_stay_distinct_in_the_observation():
+    """Relative velocities are scaled by 2.5 v: head-on obstacles at 0.3, 1.0 and 1.5 v differ."""
+    feats = []
+    for speed in (16.8, 56.0, 84.0):
+        sc = ufe.ScenarioConfig(name="head_on", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
+                                obs_pos=np.array([[5000.0, 0, 0]]), obs_vel=np.array([[-speed, 0, 0]]),
+                                goal=np.array([30000.0, 0, 0]), slots=np.zeros((1, 3)))
+        env = BatchedEnv(sc, 1, labels=False)
+        obs = env.reset()[0, 0]
+        feats.append(obs[env.layout["obstacle", 0]][3])  # forward relative velocity
+    assert feats[0] > feats[1] > feats[2] >= -1.0  # 1.5 v head-on closes at exactly 2.5 v
+
+
+def test_named_scenario_with_other_parameters_is_refused():
+    env = ufe.parallel_env("paper_iv_b")
+    with pytest.raises(ValueError, match="delay_s"):
+        env.reset(seed=0, options={"scenario": "paper_delay_3_0"})
+
+
+def test_expert_agreement_needs_a_reference_policy():
+    cfg = ufe.make_scenario("paper_iv_b", expert_agreement=1.0)
+    with pytest.raises(ValueError, match="reference_policy"):
+        BatchedEnv("paper_iv_b", 1, cfg)
+    env = BatchedEnv("paper_iv_b", 1, cfg, reference_policy=CollisionConeExpert(cfg), labels=False)
+    env.reset()
+    _, _, _, _, info = env.step(np.ones((1, 3, 2)))
+    assert (info["reward_terms"]["expert_agreement"] < 0).all()

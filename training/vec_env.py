@@ -1,5 +1,8 @@
 """SB3 VecEnv over the batched core: one row per (env, UAV), for parameter-shared training.
 
+Encounter labels (margins at detection, avoidability) cost about 25 ms per reset, so they are off
+by default here (``labels=True`` turns them on; suite entries carry theirs).
+
 Row ``b * N + i`` is UAV i of env b (N = the env's UAV slots). Env b is seeded ``seed + b``.
 An env resets in the same step its last agent leaves; the rows then carry
 ``terminal_observation`` and ``TimeLimit.truncated`` in their infos (and SB3's ``episode``
@@ -29,9 +32,10 @@ class FormationVecEnv(VecEnv):
 
     def __init__(self, scenario="random", n_envs: int = 8, seed: int | None = None,
                  config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
-                 labels: bool = True):
+                 labels: bool = False, reference_policy=None):
         keep_freed_memory()  # large per-step temporaries reuse heap memory (see _memory.py)
-        self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels)
+        self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels,
+                               reference_policy=reference_policy)
         self.n_uavs = self.core.n_max
         obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -60,7 +64,15 @@ class FormationVecEnv(VecEnv):
 
     # -- stepping -------------------------------------------------------------------------------
     def step_async(self, actions):
-        self._actions = np.asarray(actions, dtype=float)
+        a = np.asarray(actions, dtype=float)
+        if a.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), one row per (env, UAV), got {a.shape}")
+        bad = ~np.isfinite(a).all(-1) & self.core.active.reshape(-1)
+        if bad.any():
+            r = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"action of row {r} (env {r // self.n_uavs}, UAV {r % self.n_uavs}) is not finite: "
+                             f"{a[r].tolist()}")
+        self._actions = a
 
     def step_wait(self):
         if self._actions is None:
@@ -72,13 +84,16 @@ class FormationVecEnv(VecEnv):
         n = self.n_uavs
         done_agent = term | trunc
         ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
-        final = self.core.observe(rows=ended) if ended else None      # before the same-step reset
+        # last observations of the agents that ended (the ended envs' before the same-step reset)
+        final = self.core.observe(rows=ended, mask=active0[ended]) if ended else None
         stats = {b: self.core.episode_stats(b) for b in ended}
         t_ep = time.time() - self._t0
         if ended:  # the env's generator stream continues
             self.core.reset(rows=ended, observe=False)
             self._t0[ended] = time.time()
-        obs = self.core.observe()
+        mask = active0.copy()               # agents that just left keep a real last observation
+        mask[ended] = self.core.active[ended]
+        obs = self.core.observe(mask=mask)
         where_ended = {b: j for j, b in enumerate(ended)}
         rewards = np.where(active0, rew, 0.0).reshape(-1).astype(np.float32)
         dones = (~active0 | done_agent).reshape(-1)

@@ -69,11 +69,13 @@ class BatchedEnv:
         encounter: EncounterConfig of the random generator.
         labels: compute each encounter's margins at detection and avoidability label at reset.
         max_uavs, max_obstacles: padding (defaults: the scenario's or the generator's maxima).
+        reference_policy: the policy of the ``expert_agreement`` reward term (e.g. a
+            ``baselines.CollisionConeExpert``); needed when that weight is not 0.
     """
 
     def __init__(self, scenario="random", n_envs: int = 1, config: EnvConfig | None = None,
                  encounter: EncounterConfig | None = None, labels: bool = True,
-                 max_uavs: int | None = None, max_obstacles: int | None = None):
+                 max_uavs: int | None = None, max_obstacles: int | None = None, reference_policy=None):
         if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
         if isinstance(scenario, str) and scenario != "random" and scenario not in SCENARIOS:
@@ -94,8 +96,13 @@ class BatchedEnv:
         self.encounter = encounter or EncounterConfig()
         self.labels = labels
         random = scenario == "random"
-        self.n_max = max_uavs or (self.encounter.n_uavs[1] if random else config.scenario.n_uavs)
-        self.k_max = max_obstacles or (self.encounter.n_obstacles[1] if random else config.scenario.n_obstacles)
+        for name, v in (("max_uavs", max_uavs), ("max_obstacles", max_obstacles)):
+            if v is not None and not (isinstance(v, (int, np.integer)) and v >= (1 if name == "max_uavs" else 0)):
+                raise ValueError(f"{name} must be None or an integer >= {1 if name == 'max_uavs' else 0}, got {v!r}")
+        self.n_max = max_uavs if max_uavs is not None else (
+            self.encounter.n_uavs[1] if random else config.scenario.n_uavs)
+        self.k_max = max_obstacles if max_obstacles is not None else (
+            self.encounter.n_obstacles[1] if random else config.scenario.n_obstacles)
         self.n_envs = int(n_envs)
         self.sim = FormationSim(config)
         self.layout = ObsLayout.from_config(config)
@@ -103,11 +110,10 @@ class BatchedEnv:
         self.rngs = [np.random.default_rng() for _ in range(self.n_envs)]
         self.scenarios: list[ScenarioConfig | None] = [None] * self.n_envs
         self.state: WorldState | None = None
-        self._expert = None
-        if config.reward.expert_agreement != 0.0:
-            from baselines.expert import CollisionConeExpert  # the reward reference (optional)
-
-            self._expert = CollisionConeExpert(config)
+        self._expert = reference_policy
+        if config.reward.expert_agreement != 0.0 and reference_policy is None:
+            raise ValueError("RewardConfig.expert_agreement is not 0: pass reference_policy= (e.g. "
+                             "baselines.CollisionConeExpert(config)) to score agreement with it")
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -134,10 +140,20 @@ class BatchedEnv:
         elif choice == "random":
             sc = sample_encounter(self.rngs[b], self.encounter, self.config)
         elif isinstance(choice, str) and choice in SCENARIOS:
-            sc = (self.config.scenario if choice == self.source else make_scenario(choice).scenario)
+            if choice == self.source:
+                sc = self.config.scenario
+            else:
+                own = make_scenario(choice)
+                for field in ("dynamics", "sensor", "formation", "delay_s"):
+                    if getattr(own, field) != getattr(self.config, field):
+                        raise ValueError(
+                            f"options['scenario'] = {choice!r} has its own {field} ({getattr(own, field)}); this env "
+                            f"runs with {getattr(self.config, field)}: create an env with scenario={choice!r}")
+                sc = own.scenario
         else:
             raise ValueError(f"options['scenario'] must be 'random', a paper scenario name {list(SCENARIOS)} "
                              f"or a ScenarioConfig, got {choice!r}")
+        dataclasses.replace(self.config, scenario=sc)  # validates the encounter against this config
         if self.labels and "label" not in sc.info:
             sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, self.config)})
         return sc
@@ -191,7 +207,7 @@ class BatchedEnv:
                 "split_t0": np.zeros((b, n)), "rejoin_sum": np.zeros(b), "rejoin_n": np.zeros(b),
                 "ep_return": np.zeros((b, n)), "ep_len": np.zeros((b, n), np.int64),
                 "d_goal": np.zeros((b, n)), "limit": np.zeros(b, np.int64), "scale": np.ones((b, 1)),
-                "real": np.zeros((b, n), bool), "d0": np.zeros((b, n, n)),
+                "real": np.zeros((b, n), bool), "d0": np.zeros((b, n, n)), "end_t": np.zeros(b, np.int64),
             }
         acc, st = self._acc, self.state
         for key, val in (("min_obs", np.inf), ("min_uav", np.inf), ("lost_obs", False), ("lost_fr", False),
@@ -212,8 +228,9 @@ class BatchedEnv:
             acc["scale"][r] = d.min() if d.size else 1000.0
 
     # ------------------------------------------------------------------------------------------
-    def observe(self, rows=None) -> np.ndarray:
-        """(B, N, obs_dim) float32 observations of the state the policy sees (only envs ``rows``)."""
+    def observe(self, rows=None, mask=None) -> np.ndarray:
+        """(B, N, obs_dim) float32 observations of the state the policy sees (only envs ``rows``;
+        ``mask`` (B, N): the UAVs to observe, default the alive ones)."""
         ws = self.world_state if rows is None else self.world_state.take(np.asarray(rows))
         cone = None
         if self.layout.cone_features:
@@ -221,7 +238,7 @@ class BatchedEnv:
             c = self.config
             cone = analyze_cones(ws, geo, np.zeros(geo.dist.shape, bool), c.sensor.d_c,
                                  1.05 * c.sensor.d_c, c.dynamics)
-        return observe(ws, self.config, self.layout, cone)
+        return observe(ws, self.config, self.layout, cone, mask=mask)
 
     def expert_actions(self, expert) -> np.ndarray:
         """(B, N, 2) normalised actions of a CollisionConeExpert acting on the observed state."""
@@ -270,7 +287,12 @@ class BatchedEnv:
         for _ in range(cfg.decision_interval):
             alive = st.alive
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
-            st = tr.state
+            running = alive.any(-1)
+            if running.all():
+                st = tr.state
+            else:  # an env whose episode ended earlier in this decision stays exactly as it ended
+                idle = np.flatnonzero(~running)
+                st = tr.state.put(idle, st.take(idle))
             near_obs, near_uav = tr.d_obs.min(-1, initial=np.inf), tr.d_uav.min(-1, initial=np.inf)
             d_obs_min = np.minimum(d_obs_min, near_obs)
             d_uav_min = np.minimum(d_uav_min, near_uav)
@@ -292,12 +314,15 @@ class BatchedEnv:
             if cfg.episode.terminate_on_loss:
                 leave |= (lost_obs | lost_fr).any(-1, keepdims=True) & alive
             timeout |= alive.any(-1) & (st.t >= acc["limit"])
-            st = dataclasses.replace(st, alive=alive & ~leave & ~timeout[:, None], validate=False)
+            still = alive & ~leave & ~timeout[:, None]
+            acc["end_t"] = np.where(alive.any(-1) & ~still.any(-1), st.t, acc["end_t"])
+            st = dataclasses.replace(st, alive=still, validate=False)
             if not st.alive.any():
                 break
         self.state = st
         alive = st.alive
-        terminated = active0 & ~alive & ~(timeout[:, None] & ~arrived & ~lost)
+        env_lost = lost.any(-1, keepdims=True) & cfg.episode.terminate_on_loss
+        terminated = active0 & ~alive & (arrived | lost | env_lost | ~timeout[:, None])
         truncated = active0 & ~alive & ~terminated
         # rewards
         d_goal = np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1)
@@ -330,7 +355,8 @@ class BatchedEnv:
         info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
                 "arrived": arrived, "lost_separation": lost,
                 "episode_metrics": [self._metrics(b) if ended[b] else None for b in range(self.n_envs)]}
-        return (self.observe() if observe else None), reward, terminated, truncated, info
+        # the last observation of a UAV that left in this decision is a real one, not zeros
+        return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
 
     def _metrics(self, b: int) -> dict:
         """The episode metrics of env b (called once, at its episode end)."""
@@ -352,13 +378,13 @@ class BatchedEnv:
             "formation_error_mean_m": num(acc["ferr_sum"][b] / acc["ferr_n"][b]) if acc["ferr_n"][b] else None,
             "formation_error_max_m": num(acc["ferr_max"][b]) if acc["ferr_n"][b] else None,
             "time_to_goal_s": num(acc["arrive_t"][b][real].max()) if success else None,
-            "path_efficiency": (num(np.mean(acc["path"][b][arrived] / acc["straight"][b][arrived]))
-                                if arrived.any() else None),
+            "path_efficiency": (num(np.mean(acc["path"][b][arrived] / np.maximum(
+                acc["straight"][b][arrived] - self.config.episode.goal_radius, 1.0))) if arrived.any() else None),
             "control_effort": num(acc["effort_sum"][b] / max(acc["effort_n"][b], 1)),
             "rate_saturation_fraction": num(acc["sat"][b] / max(acc["sat_n"][b], 1)),
             "splits": int(acc["split_ever"][b].sum()),
             "rejoin_time_s": num(acc["rejoin_sum"][b] / acc["rejoin_n"][b]) if acc["rejoin_n"][b] else None,
-            "episode_length_s": round(float(self.state.t[b] * self.config.dynamics.dt), 3),
+            "episode_length_s": round(float(acc["end_t"][b] * self.config.dynamics.dt), 3),
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
             "scenario": sc.name, "n_uavs": int(real.sum()), "n_obstacles": int(sc.n_obstacles),

@@ -150,9 +150,12 @@ class ObsConfig:
     k_obstacles: int = 4         #: nearest detected obstacles observed
     n_others: int = 5            #: other UAVs observed (nearest first)
     cone_features: bool = False  #: add phi_s, beta, CPA, S_H, S_V per observed obstacle
+    position_scale: float = 4.0  #: relative positions are divided by this x d_RG
+    velocity_scale: float = 2.5  #: relative velocities are divided by this x the UAV speed
 
     def __post_init__(self):
         check_bool(self, "cone_features")
+        _positive(self, "position_scale", "velocity_scale")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)
             _check(isinstance(v, (int, np.integer)) and 0 <= v <= hi, f"ObsConfig.{name}",
@@ -242,6 +245,8 @@ class EnvConfig:
                f"a multiple of dt = {self.dynamics.dt} s", self.delay_s)
         _check(self.formation.d_fs < self.sensor.d_c, "FormationConfig.d_fs",
                f"< d_c = {self.sensor.d_c} m (Remark 3.4)", self.formation.d_fs)
+        _check(self.episode.friendly_radius < self.formation.d_fs, "EpisodeConfig.friendly_radius",
+               f"< d_fs = {self.formation.d_fs} m", self.episode.friendly_radius)
 
     @property
     def delay_steps(self) -> int:
@@ -324,11 +329,16 @@ class EncounterConfig:
         rng("cpa_offset", -1e5, 1e5)
         rng("altitude_offset", -1e4, 1e4)
         rng("start_range", 1.0, 10.0)
+        _check(self.start_range[1] > 1.06, "EncounterConfig.start_range",
+               "a range reaching above 1.06 (obstacles start beyond 1.05 d_RG of every UAV)", self.start_range)
         w = self.approach_weights
         _check(len(w) == len(APPROACHES) and all(x >= 0 for x in w) and sum(w) > 0,
                "EncounterConfig.approach_weights", f"{len(APPROACHES)} weights >= 0 for {APPROACHES}", w)
         _check(isinstance(self.shapes, tuple) and len(self.shapes) > 0, "EncounterConfig.shapes",
                "a non-empty tuple of formation shapes", self.shapes)
+        _check(w[APPROACHES.index("from_behind")] == 0 or self.max_speed_ratio >= 1.2,
+               "EncounterConfig.max_speed_ratio", ">= 1.2 when from_behind obstacles are drawn (they must be "
+               "faster than the UAV)", self.max_speed_ratio)
         for name, lo, hi in (("max_speed_ratio", 1.0, 5.0), ("fast_fraction", 0.0, 1.0),
                              ("p_3d", 0.0, 1.0), ("max_encounter_time", 10.0, 3600.0),
                              ("goal_margin", 0.0, 3600.0)):

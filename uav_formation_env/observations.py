@@ -1,7 +1,10 @@
 """Ego-centric observations with named slices (ObsLayout) and ``observe``.
 
 Vectors are expressed in each UAV's heading frame (forward, left, up): rotated by -psi about z.
-Positions are divided by d_RG, velocities by the UAV speed; every entry is clipped to [-1, 1],
+Relative positions and distances are divided by P = position_scale x d_RG and relative
+velocities by W = velocity_scale x v_ref (ObsConfig, defaults 4 d_RG and 2.5 v: the span of a
+large formation plus detection, and a head-on closing speed with a 1.5 x obstacle), so they do
+not saturate; every entry is clipped to [-1, 1],
 the declared Box, so an observation is always inside its space. Obstacles are the k nearest
 *detected* ones (within d_RG of any UAV of the formation, Assumption 2), nearest first; other UAVs
 are the nearest alive ones. Empty slots are zeros with their ``valid`` flag 0.
@@ -22,10 +25,10 @@ from .state import WorldState
 _BLOCKS = {
     "own": ("gamma / gamma_max, speed / v_ref, psi_rate / r_lim, gamma_rate / q_lim", 4),
     "goal": ("unit vector to the own goal (forward, left, up), distance / (10 d_RG)", 4),
-    "slot": ("offset to the own formation slot (forward, left, up) / d_RG, is_leader", 4),
-    "obstacle": ("relative position / d_RG (3), relative velocity / v_ref (3), distance / d_RG, valid", 8),
+    "slot": ("offset to the own formation slot (forward, left, up) / P, is_leader", 4),
+    "obstacle": ("relative position / P (3), relative velocity / W (3), distance / P, valid", 8),
     "cone": ("phi_s_H / pi, beta_H / (pi/2), CPA / d_RG, S_H / d_RG, S_V / d_RG (0 where undefined)", 5),
-    "other": ("relative position / d_RG (3), relative velocity / v_ref (3), distance / d_RG, valid", 8),
+    "other": ("relative position / P (3), relative velocity / W (3), distance / P, valid", 8),
 }
 
 
@@ -108,7 +111,7 @@ def _nearest_features(rel, relv, valid, count, c, s, d_rg, v_ref):
     return out, order, ok
 
 
-def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) -> np.ndarray:
+def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
     """Observation of every UAV, (B, N, layout.size) float32 in [-1, 1].
 
     Args:
@@ -117,17 +120,20 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) 
         layout: the ObsLayout.
         cone: optional :class:`uav_formation_env.cones.ConeAnalysis` of ``state`` (required when
             ``layout.cone_features``).
+        mask: (B, N) bool, the UAVs to observe and to count as present (default ``state.alive``;
+            the env passes the UAVs that were in the episode at the start of the decision, so the
+            last observation of a UAV that just left is a real one).
     """
     d, sen = config.dynamics, config.sensor
     b, n = state.uav_psi.shape
-    d_rg, v_ref = sen.d_rg, d.speed
+    d_rg, v_ref = sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale
     f32 = np.float32  # observations are float32: compute them so (half the memory traffic)
-    alive, pos = state.alive, state.uav_pos.astype(f32)
+    alive, pos = (state.alive if mask is None else mask), state.uav_pos.astype(f32)
     rows = np.arange(b)
     out = np.zeros((b, n, layout.size), f32)
     own = layout["own"].start
     out[..., own] = state.uav_gamma / d.gamma_max
-    out[..., own + 1] = state.uav_speed / v_ref
+    out[..., own + 1] = state.uav_speed / d.speed
     out[..., own + 2] = state.psi_rate / d.r_lim
     out[..., own + 3] = state.gamma_rate / d.q_lim
     c, s = np.cos(state.uav_psi).astype(f32), np.sin(state.uav_psi).astype(f32)
@@ -143,14 +149,15 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) 
             dist = np.sqrt(x * x + y * y + z * z)
             inv = 1.0 / np.maximum(dist, 1e-9)
             out[..., i], out[..., i + 1], out[..., i + 2] = x * inv, y * inv, z * inv
-            out[..., i + 3] = dist / (10 * d_rg)
+            out[..., i + 3] = dist / (10 * sen.d_rg)
         else:
             out[..., i], out[..., i + 1], out[..., i + 2] = x / d_rg, y / d_rg, z / d_rg
             out[..., i + 3] = np.arange(n) == lead[:, None]
     m_obs = min(layout.k_obstacles, state.n_obstacles)
     if m_obs:
         rel = state.obs_pos.astype(f32)[:, None] - pos[:, :, None]      # (B,N,K,3)
-        detected = ((np.einsum("...i,...i->...", rel, rel) < d_rg * d_rg) & alive[:, :, None]).any(1, keepdims=True)
+        r_det = sen.d_rg
+        detected = ((np.einsum("...i,...i->...", rel, rel) < r_det * r_det) & alive[:, :, None]).any(1, keepdims=True)
         feats, o_idx, o_ok = _nearest_features(rel, state.obs_vel.astype(f32)[:, None] - vel[:, :, None],
                                                detected & state.obs_mask[:, None, :], m_obs, c, s, d_rg, v_ref)
         i = layout["obstacle"].start
@@ -159,8 +166,9 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None) 
             if cone is None:
                 raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
             bi, ni = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
-            cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / d_rg,
-                           np.nan_to_num(cone.s_paper[0] / d_rg), np.nan_to_num(cone.s_paper[1] / d_rg)], -1)
+            r0 = sen.d_rg
+            cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
+                           np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)], -1)
             cf = cf[bi, ni, o_idx] * o_ok[..., None]
             i = layout["cone"].start
             out[..., i:i + m_obs * 5] = cf.reshape(b, n, m_obs * 5)

@@ -7,7 +7,7 @@ new version (``_v1``), and a test regenerates the head of every random suite to 
 the generator still agree.
 
 Suites:
-    ``paper_v0``: the ten paper scenarios with their parameters.
+    ``paper_v0``: the ten paper scenarios with their parameters, flown for 650 s (PAPER_T_END).
     ``encounters_v0``: 1,000 random encounters from a pool of 3,000 (1,800 with 1-4 obstacles,
         1,200 harder ones with 4-8 obstacles starting just outside d_RG): every marginal and
         infeasible one (up to 150 of each), then an equal share per primary approach type x obstacle
@@ -36,6 +36,9 @@ from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encoun
 SUITE_DIR = Path(__file__).parent / "suites"
 SUITES = ("paper_v0", "encounters_v0", "dense_v0", "vertical_v0")
 SPEED_BANDS = ("slower", "equal", "faster")
+#: Episode length of the paper_v0 entries [s]: the formation reaches its goal region at about
+#: 527 s, after the 500 s the paper reproduction flies, so evaluation episodes can end in success.
+PAPER_T_END = 650.0
 
 #: The generator settings of each random suite (recorded in the file too).
 _GENERATORS = {
@@ -111,7 +114,8 @@ def build_suite(name: str, progress=None) -> dict:
             if scen == "unit_vertical":
                 over.update(r_lim=cfg.dynamics.r_lim, gamma_max=cfg.dynamics.gamma_max)
             over["decision_interval"] = 1
-            sc = cfg.scenario
+            # 650 s instead of the simulate job's 500 s: the goal region is ~527 s of flight away
+            sc = dataclasses.replace(cfg.scenario, t_end=PAPER_T_END)
             sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, cfg)})
             entries.append({"scenario": sc.to_dict(), "overrides": over})
         return {"name": name, "version": 0, "generator": "paper scenarios, spec.md section 7",
