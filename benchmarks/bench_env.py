@@ -38,9 +38,8 @@ def _median_rate(fn, units, repeats, seconds):
     return statistics.median(rates)
 
 
-def ours_parallel(di, repeats, seconds):
-    env = ufe.parallel_env("random", config=ufe.make_scenario("paper_iv_b", decision_interval=di),
-                           encounter=ENC, labels=False)
+def _parallel_rate(env, repeats, seconds):
+    """Median steps/s of a PettingZoo ParallelEnv under random actions (reset when it ends)."""
     env.reset(seed=0)
 
     def step():
@@ -49,20 +48,17 @@ def ours_parallel(di, repeats, seconds):
         env.step({a: env.action_space(a).sample() for a in env.agents})
 
     return _median_rate(step, 1, repeats, seconds)
+
+
+def ours_parallel(di, repeats, seconds):
+    return _parallel_rate(ufe.parallel_env("random", config=ufe.make_scenario("paper_iv_b", decision_interval=di),
+                                           encounter=ENC, labels=False), repeats, seconds)
 
 
 def mpe2_parallel(repeats, seconds):
     from mpe2 import simple_spread_v3
 
-    env = simple_spread_v3.parallel_env(N=3, max_cycles=25, continuous_actions=True)
-    env.reset(seed=0)
-
-    def step():
-        if not env.agents:
-            env.reset()
-        env.step({a: env.action_space(a).sample() for a in env.agents})
-
-    return _median_rate(step, 1, repeats, seconds)
+    return _parallel_rate(simple_spread_v3.parallel_env(N=3, max_cycles=25, continuous_actions=True), repeats, seconds)
 
 
 def ours_vec(b, di, repeats, seconds):

@@ -62,13 +62,19 @@ def test_batched_expert_equals_single_runs():
     assert big.info["split"].any()
 
 
-def test_reset_rows_clears_only_those_envs():
-    cfg = make_scenario("paper_iv_d")
+def _fly(name, batch, steps):
+    """The expert driving the core for ``steps`` steps: (config, sim, expert, state)."""
+    cfg = make_scenario(name)
     sim, expert = FormationSim(cfg), CollisionConeExpert(cfg)
-    state = sim.reset(2)
+    state = sim.reset(batch)
     expert.reset(state)
-    for _ in range(1600):
+    for _ in range(steps):
         state = sim.step(state, expert.act(state)).state
+    return cfg, sim, expert, state
+
+
+def test_reset_rows_clears_only_those_envs():
+    _, _, expert, state = _fly("paper_iv_d", 2, 1600)
     assert expert.info["episode"].all()
     expert.reset(state, rows=[1])
     assert expert._avoiding[0].any() and not expert._avoiding[1].any()
@@ -138,12 +144,7 @@ def test_padded_obstacle_slots_change_nothing():
 
 def test_masking_a_slot_releases_its_latch():
     """An obstacle slot that becomes invalid mid-avoidance stops being avoided."""
-    cfg = make_scenario("paper_keep_1800")
-    sim, expert = FormationSim(cfg), CollisionConeExpert(cfg)
-    state = sim.reset(1)
-    expert.reset(state)
-    for _ in range(1600):  # 80 s: avoiding
-        state = sim.step(state, expert.act(state)).state
+    _, _, expert, state = _fly("paper_keep_1800", 1, 1600)  # 80 s: avoiding
     assert expert.info["episode"].all()
     state = dataclasses.replace(state, obs_mask=np.zeros((1, 1), bool))
     expert.act(state)
@@ -151,12 +152,7 @@ def test_masking_a_slot_releases_its_latch():
 
 
 def test_reset_rows_keeps_logged_info():
-    cfg = make_scenario("paper_iv_d")
-    sim, expert = FormationSim(cfg), CollisionConeExpert(cfg)
-    state = sim.reset(2)
-    expert.reset(state)
-    for _ in range(1600):
-        state = sim.step(state, expert.act(state)).state
+    _, _, expert, state = _fly("paper_iv_d", 2, 1600)
     logged = expert.info["avoiding"]
     expert.reset(state, rows=[0])
     assert logged[0].any() and not expert._avoiding[0].any() and expert._avoiding[1].any()
