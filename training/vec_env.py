@@ -80,7 +80,7 @@ class FormationVecEnv(VecEnv):
         a = self._actions.reshape(self.core.n_envs, self.n_uavs, 2)
         self._actions = None
         active0 = self.core.active.copy()
-        _, rew, term, trunc, info = self.core.step(np.where(active0[..., None], a, 0.0), observe=False)
+        _, rew, term, trunc, info = self.core.step(a, observe=False)  # rows not in an episode are ignored
         n = self.n_uavs
         done_agent = term | trunc
         ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]

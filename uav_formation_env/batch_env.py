@@ -193,39 +193,40 @@ class BatchedEnv:
             self._expert.reset(self.world_state, rows=rows)
         return self.observe() if observe else None
 
+    #: Per-episode accumulators: name -> (per-UAV?, dtype, value at reset).
+    _ACCUMULATORS = {
+        "min_obs": (False, float, np.inf), "min_uav": (False, float, np.inf), "lost_obs": (True, bool, False),
+        "lost_fr": (True, bool, False), "arrived": (True, bool, False), "arrive_t": (True, float, np.inf),
+        "ferr_sum": (False, float, 0), "ferr_max": (False, float, 0), "ferr_n": (False, float, 0),
+        "path": (True, float, 0), "effort_sum": (False, float, 0), "effort_n": (False, float, 0),
+        "sat": (False, float, 0), "sat_n": (False, float, 0), "split_now": (True, bool, False),
+        "split_ever": (True, bool, False), "split_t0": (True, float, 0), "rejoin_sum": (False, float, 0),
+        "rejoin_n": (False, float, 0), "ep_return": (True, float, 0), "ep_len": (True, np.int64, 0),
+        "end_t": (False, np.int64, 0),
+    }
+
     def _reset_accumulators(self, rows):
         b, n = self.n_envs, self.n_max
         if not hasattr(self, "_acc"):
-            self._acc = {
-                "min_obs": np.full(b, np.inf), "min_uav": np.full(b, np.inf),
-                "lost_obs": np.zeros((b, n), bool), "lost_fr": np.zeros((b, n), bool),
-                "arrived": np.zeros((b, n), bool), "arrive_t": np.full((b, n), np.inf),
-                "ferr_sum": np.zeros(b), "ferr_max": np.zeros(b), "ferr_n": np.zeros(b),
-                "path": np.zeros((b, n)), "straight": np.ones((b, n)), "effort_sum": np.zeros(b),
-                "effort_n": np.zeros(b), "sat": np.zeros(b), "sat_n": np.zeros(b),
-                "split_now": np.zeros((b, n), bool), "split_ever": np.zeros((b, n), bool),
-                "split_t0": np.zeros((b, n)), "rejoin_sum": np.zeros(b), "rejoin_n": np.zeros(b),
-                "ep_return": np.zeros((b, n)), "ep_len": np.zeros((b, n), np.int64),
-                "d_goal": np.zeros((b, n)), "limit": np.zeros(b, np.int64), "scale": np.ones((b, 1)),
-                "real": np.zeros((b, n), bool), "d0": np.zeros((b, n, n)), "end_t": np.zeros(b, np.int64),
-            }
+            self._acc = {k: np.zeros((b, n) if per_uav else b, dtype)
+                         for k, (per_uav, dtype, _) in self._ACCUMULATORS.items()}
+            self._acc.update(straight=np.ones((b, n)), d_goal=np.zeros((b, n)), limit=np.zeros(b, np.int64),
+                             scale=np.ones((b, 1)), real=np.zeros((b, n), bool), d0=np.zeros((b, n, n)))
         acc, st = self._acc, self.state
-        for key, val in (("min_obs", np.inf), ("min_uav", np.inf), ("lost_obs", False), ("lost_fr", False),
-                         ("arrived", False), ("arrive_t", np.inf), ("ferr_sum", 0), ("ferr_max", 0),
-                         ("ferr_n", 0), ("path", 0), ("effort_sum", 0), ("effort_n", 0), ("sat", 0),
-                         ("sat_n", 0), ("split_now", False), ("split_ever", False), ("split_t0", 0),
-                         ("rejoin_sum", 0), ("rejoin_n", 0), ("ep_return", 0), ("ep_len", 0)):
-            acc[key][rows] = val
-        acc["real"][rows] = st.alive[rows]
-        acc["d0"][rows] = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
-        acc["straight"][rows] = np.maximum(np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1), 1.0)
-        acc["d_goal"][rows] = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
+        for key, (_, _, value) in self._ACCUMULATORS.items():
+            acc[key][rows] = value
+        real = st.alive[rows]
+        acc["real"][rows] = real
+        d0 = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
+        acc["d0"][rows] = d0
+        pairs = real[:, :, None] & real[:, None, :] & ~np.eye(n, dtype=bool)
+        spacing = np.where(pairs, d0, np.inf).min(axis=(1, 2))     # nearest-neighbour slot distance
+        acc["scale"][rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
+        to_goal = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
+        acc["straight"][rows] = np.maximum(to_goal, 1.0)
+        acc["d_goal"][rows] = to_goal
         dt = self.config.dynamics.dt
         acc["limit"][rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
-        for r in rows:
-            sl = self.scenarios[r].slots
-            d = np.linalg.norm(sl[:, None] - sl[None], axis=-1)[np.triu_indices(len(sl), 1)]
-            acc["scale"][r] = d.min() if d.size else 1000.0
 
     # ------------------------------------------------------------------------------------------
     def observe(self, rows=None, mask=None) -> np.ndarray:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Shapes that exist for one formation size only.
+FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
 SHAPES = ("triangle", "obtuse120", "line_abreast", "echelon_left", "echelon_right", "v", "diamond",
           "single")
 
@@ -46,9 +48,8 @@ def slot_offsets(shape, n, spacing):
         raise ValueError(f"formation size n must be an integer >= 1, got {n!r}")
     if not spacing > 0:
         raise ValueError(f"formation spacing must be > 0 m, got {spacing!r}")
-    fixed = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
-    if shape in fixed and n != fixed[shape]:
-        raise ValueError(f"formation shape {shape!r} needs n = {fixed[shape]}, got {n}")
+    if shape in FIXED_SIZE and n != FIXED_SIZE[shape]:
+        raise ValueError(f"formation shape {shape!r} needs n = {FIXED_SIZE[shape]}, got {n}")
     if shape in ("triangle", "v"):
         return _v_offsets(n, spacing, np.deg2rad(30.0))
     if shape == "obtuse120":

@@ -92,21 +92,26 @@ def _trajectories(plt, traj, title):
     return fig
 
 
-def _distances(plt, traj, title):
-    """UAV-obstacle distances vs time with the d_C line."""
-    t, d = traj["t"], traj["d_obs"] * KM
+def _distance_figure(plt, t, series, limit, limit_style, name):
+    """Distances [km] vs time, one line per (label, values, style kwargs), with a limit line."""
     fig, ax = plt.subplots(figsize=(10, 5))
-    for n in range(d.shape[1]):
-        for k in range(d.shape[2]):
-            ax.plot(t, d[:, n, k], color=_uav_color(n), ls=_OBS_STYLES[k % 4],
-                    label=f"UAV {n + 1} - Obstacle {k + 1}")
-    ax.axhline(float(traj["d_C"]) * KM, color="red", lw=1.2,
-               label=f"d_C = {traj['d_C'] * KM:g} km")
-    ax.set(xlabel="t [s]", ylabel="distance [km]", title=_title(title, "UAV-obstacle distances"))
+    for label, values, style in series:
+        ax.plot(t, values, label=label, **style)
+    ax.axhline(limit[1], label=limit[0], **limit_style)
+    ax.set(xlabel="t [s]", ylabel="distance [km]", title=name)
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
     _legend_right(ax)
     return fig
+
+
+def _distances(plt, traj, title):
+    """UAV-obstacle distances vs time with the d_C line."""
+    d = traj["d_obs"] * KM
+    series = [(f"UAV {n + 1} - Obstacle {k + 1}", d[:, n, k], {"color": _uav_color(n), "ls": _OBS_STYLES[k % 4]})
+              for n in range(d.shape[1]) for k in range(d.shape[2])]
+    return _distance_figure(plt, traj["t"], series, (f"d_C = {traj['d_C'] * KM:g} km", float(traj["d_C"]) * KM),
+                            {"color": "red", "lw": 1.2}, _title(title, "UAV-obstacle distances"))
 
 
 def _rates(plt, traj, title):
@@ -132,17 +137,11 @@ def _rates(plt, traj, title):
 
 def _inter_uav(plt, traj, title):
     """Distances between every UAV pair vs time with the d_FS line."""
-    t, d = traj["t"], traj["d_uav"] * KM
-    fig, ax = plt.subplots(figsize=(10, 5))
-    for i, j in zip(*np.triu_indices(d.shape[1], 1), strict=True):
-        ax.plot(t, d[:, i, j], label=f"UAV {i + 1} - UAV {j + 1}")
-    ax.axhline(float(traj["d_FS"]) * KM, color="k", ls="--", lw=1.0,
-               label=f"d_FS = {traj['d_FS'] * KM:g} km")
-    ax.set(xlabel="t [s]", ylabel="distance [km]", title=_title(title, "inter-UAV distances"))
-    ax.set_ylim(bottom=0.0)
-    ax.grid(alpha=0.3)
-    _legend_right(ax)
-    return fig
+    d = traj["d_uav"] * KM
+    series = [(f"UAV {i + 1} - UAV {j + 1}", d[:, i, j], {})
+              for i, j in zip(*np.triu_indices(d.shape[1], 1), strict=True)]
+    return _distance_figure(plt, traj["t"], series, (f"d_FS = {traj['d_FS'] * KM:g} km", float(traj["d_FS"]) * KM),
+                            {"color": "k", "ls": "--", "lw": 1.0}, _title(title, "inter-UAV distances"))
 
 
 def _margin(plt, traj, title):

@@ -13,7 +13,7 @@ import numpy as np
 from .cones import analyze_cones, relative_geometry
 from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, ScenarioConfig
 from .dynamics import velocity
-from .formation import slot_offsets
+from .formation import FIXED_SIZE, slot_offsets
 from .geometry import is_threat
 from .reachability import LABELS, M_HOLD, best_separation, label
 from .state import initial_state
@@ -81,9 +81,6 @@ def make_scenario(name: str, **overrides) -> EnvConfig:
 # ------------------------------------------------------------------------------------------------
 # Random encounters (scenario="random")
 
-_FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
-
-
 def _obstacle_velocity(rng, approach, enc, v):
     """Obstacle velocity for an approach type, relative to a formation flying along +x."""
     deg = np.radians
@@ -117,7 +114,7 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
         shape, spacing = "single", 0.0
         slots = slot_offsets("single", 1, 1.0)
     else:
-        shapes = [s for s in enc.shapes if _FIXED_SIZE.get(s, n) == n] or ["v"]
+        shapes = [s for s in enc.shapes if FIXED_SIZE.get(s, n) == n] or ["v"]
         shape, spacing = str(rng.choice(shapes)), float(rng.uniform(*enc.spacing))
         slots = slot_offsets(shape, n, spacing)
     k = int(rng.integers(enc.n_obstacles[0], enc.n_obstacles[1] + 1))
