@@ -202,22 +202,7 @@ class CollisionConeExpert:
         main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
 
         # 5.12 nominal guidance: goal tracking (leader) and slot tracking (followers) ----------
-        to_goal = state.uav_goal - pos
-        dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
-        near = dist_h < c.freeze_radius
-        psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
-        gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
-        if n > 1:
-            lookahead = e.formation.lookahead
-            psi_l = psi[np.arange(b), lead0][:, None]
-            slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
-                                  state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
-            aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
-            psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
-            gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
-            follower = np.arange(n) != lead0[:, None]
-            psi_nom = np.where(follower, psi_f, psi_nom)
-            gam_nom = np.where(follower, gam_f, gam_nom)
+        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
 
         # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
         avoid_h = (plane == H) | (plane == BOTH)
@@ -271,3 +256,41 @@ class CollisionConeExpert:
             "friendly_active": friendly, "first_done": first,
         }
         return np.stack([u_psi, u_gam], axis=-1)
+
+
+def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: float):
+    """Desired angles of the nominal guidance (spec 5.12, 5.7): what the expert flies when idle.
+
+    The leader (first alive UAV) tracks its goal point, holding its angles within
+    ``freeze_radius`` (horizontal) of it; followers track their slot ``L_ah`` ahead of the
+    leader's heading frame.
+
+    Args:
+        state: the world state the guidance sees.
+        env_config: EnvConfig (gamma_max, formation lookahead).
+        freeze_radius: commands freeze within this horizontal distance of the own goal [m].
+
+    Returns:
+        (psi_hat, gamma_hat), each (B, N) [rad].
+    """
+    g_max = env_config.dynamics.gamma_max
+    b, n = state.uav_psi.shape
+    psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
+    lead0 = np.argmax(state.alive, axis=1)                          # formation leader: first alive
+    to_goal = state.uav_goal - pos
+    dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
+    near = dist_h < freeze_radius
+    psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
+    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
+    if n > 1:
+        lookahead = env_config.formation.lookahead
+        psi_l = psi[np.arange(b), lead0][:, None]
+        slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
+                              state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
+        aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
+        psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
+        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
+        follower = np.arange(n) != lead0[:, None]
+        psi_nom = np.where(follower, psi_f, psi_nom)
+        gam_nom = np.where(follower, gam_f, gam_nom)
+    return psi_nom, gam_nom
