@@ -21,6 +21,7 @@ from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
 from .formation import shape_error
+from .geometry import norm, reduce_last
 from .observations import ObsLayout, observe
 from .rewards import reward_terms
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
@@ -211,12 +212,14 @@ class BatchedEnv:
             self._acc = {k: np.zeros((b, n) if per_uav else b, dtype)
                          for k, (per_uav, dtype, _) in self._ACCUMULATORS.items()}
             self._acc.update(straight=np.ones((b, n)), d_goal=np.zeros((b, n)), limit=np.zeros(b, np.int64),
-                             scale=np.ones((b, 1)), real=np.zeros((b, n), bool), d0=np.zeros((b, n, n)))
+                             scale=np.ones((b, 1)), real=np.zeros((b, n), bool),
+                             formation=np.zeros((b, 1), bool), d0=np.zeros((b, n, n)))
         acc, st = self._acc, self.state
         for key, (_, _, value) in self._ACCUMULATORS.items():
             acc[key][rows] = value
         real = st.alive[rows]
         acc["real"][rows] = real
+        acc["formation"][rows, 0] = real.sum(-1) > 1
         d0 = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
         acc["d0"][rows] = d0
         pairs = real[:, :, None] & real[:, None, :] & ~np.eye(n, dtype=bool)
@@ -246,10 +249,6 @@ class BatchedEnv:
         ws = self.world_state
         return actions_from_setpoints(expert.act(ws), ws, self.scale)
 
-    def _formation_error(self, st: WorldState) -> np.ndarray:
-        """(B, N) formation shape error of the alive UAVs (see formation.shape_error)."""
-        return shape_error(st.uav_pos, st.slots, st.alive, nominal=self._acc["d0"])
-
     def step(self, actions, observe: bool = True):
         """One decision: ``decision_interval`` physics steps under the normalised actions.
 
@@ -268,7 +267,7 @@ class BatchedEnv:
         if a.shape != (self.n_envs, self.n_max, 2):
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
         active0 = self.state.alive.copy()
-        bad = ~np.isfinite(a).all(-1) & active0
+        bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
         if bad.any():
             b, i = np.argwhere(bad)[0]
             raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
@@ -288,46 +287,47 @@ class BatchedEnv:
         for _ in range(cfg.decision_interval):
             alive = st.alive
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
-            running = alive.any(-1)
+            running = reduce_last(np.logical_or, alive)
             if running.all():
                 st = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
                 idle = np.flatnonzero(~running)
                 st = tr.state.put(idle, st.take(idle))
-            near_obs, near_uav = tr.d_obs.min(-1, initial=np.inf), tr.d_uav.min(-1, initial=np.inf)
+            near_obs = reduce_last(np.minimum, tr.d_obs, initial=np.inf)
+            near_uav = reduce_last(np.minimum, tr.d_uav, initial=np.inf)
             d_obs_min = np.minimum(d_obs_min, near_obs)
             d_uav_min = np.minimum(d_uav_min, near_uav)
             lost_obs, lost_fr = alive & (near_obs < d_c), alive & (near_uav < fr)
             acc["lost_obs"] |= lost_obs
             acc["lost_fr"] |= lost_fr
-            acc["min_obs"] = np.minimum(acc["min_obs"], near_obs.min(-1))
-            acc["min_uav"] = np.minimum(acc["min_uav"], near_uav.min(-1))
+            acc["min_obs"] = np.minimum(acc["min_obs"], reduce_last(np.minimum, near_obs))
+            acc["min_uav"] = np.minimum(acc["min_uav"], reduce_last(np.minimum, near_uav))
             acc["path"] += alive * st.uav_speed * dt
             sat = (np.abs(st.psi_rate) >= r_lim * (1 - 1e-6)) | (np.abs(st.gamma_rate) >= q_lim * (1 - 1e-6))
-            acc["sat"] += (sat & alive).sum(-1)
-            acc["sat_n"] += alive.sum(-1)
-            here = alive & (np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1) < g_r)
+            acc["sat"] += reduce_last(np.add, sat & alive)
+            acc["sat_n"] += reduce_last(np.add, alive)
+            here = alive & (norm(st.uav_goal - st.uav_pos) < g_r)
             acc["arrive_t"] = np.where(here, st.t[:, None] * dt, acc["arrive_t"])
             acc["arrived"] |= here
             arrived |= here
             lost |= lost_obs | lost_fr
             leave = here | lost_obs | lost_fr
             if cfg.episode.terminate_on_loss:
-                leave |= (lost_obs | lost_fr).any(-1, keepdims=True) & alive
-            timeout |= alive.any(-1) & (st.t >= acc["limit"])
+                leave |= reduce_last(np.logical_or, lost_obs | lost_fr)[:, None] & alive
+            timeout |= running & (st.t >= acc["limit"])
             still = alive & ~leave & ~timeout[:, None]
-            acc["end_t"] = np.where(alive.any(-1) & ~still.any(-1), st.t, acc["end_t"])
+            acc["end_t"] = np.where(running & ~reduce_last(np.logical_or, still), st.t, acc["end_t"])
             st = dataclasses.replace(st, alive=still, validate=False)
             if not st.alive.any():
                 break
         self.state = st
         alive = st.alive
-        env_lost = lost.any(-1, keepdims=True) & cfg.episode.terminate_on_loss
+        env_lost = reduce_last(np.logical_or, lost)[:, None] & cfg.episode.terminate_on_loss
         terminated = active0 & ~alive & (arrived | lost | env_lost | ~timeout[:, None])
         truncated = active0 & ~alive & ~terminated
         # rewards
-        d_goal = np.linalg.norm(st.uav_goal - st.uav_pos, axis=-1)
-        ferr = self._formation_error(st)
+        d_goal = norm(st.uav_goal - st.uav_pos)
+        ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc["d0"], distances=tr.d_uav)
         effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
@@ -338,21 +338,21 @@ class BatchedEnv:
         acc["ep_return"] += reward
         acc["ep_len"] += active0
         # formation error, effort and splits per decision
-        followers = active0 & (acc["real"].sum(-1, keepdims=True) > 1)
-        acc["ferr_sum"] += np.where(followers, ferr, 0).sum(-1)
-        acc["ferr_n"] += followers.sum(-1)
-        acc["ferr_max"] = np.maximum(acc["ferr_max"], np.where(followers, ferr, 0).max(-1))
-        acc["effort_sum"] += (effort * active0).sum(-1)
-        acc["effort_n"] += active0.sum(-1)
+        followers = active0 & acc["formation"]
+        acc["ferr_sum"] += reduce_last(np.add, np.where(followers, ferr, 0))
+        acc["ferr_n"] += reduce_last(np.add, followers)
+        acc["ferr_max"] = np.maximum(acc["ferr_max"], reduce_last(np.maximum, np.where(followers, ferr, 0)))
+        acc["effort_sum"] += reduce_last(np.add, effort * active0)
+        acc["effort_n"] += reduce_last(np.add, active0)
         t_now = st.t[:, None] * dt
         start = followers & ~acc["split_now"] & (ferr > 0.5 * acc["scale"])
         back = acc["split_now"] & active0 & (ferr < 0.2 * acc["scale"])
         acc["split_t0"] = np.where(start, t_now, acc["split_t0"])
-        acc["rejoin_sum"] += np.where(back, t_now - acc["split_t0"], 0).sum(-1)
-        acc["rejoin_n"] += back.sum(-1)
+        acc["rejoin_sum"] += reduce_last(np.add, np.where(back, t_now - acc["split_t0"], 0))
+        acc["rejoin_n"] += reduce_last(np.add, back)
         acc["split_now"] = (acc["split_now"] | start) & ~back
         acc["split_ever"] |= start
-        ended = active0.any(-1) & ~alive.any(-1)
+        ended = reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive)
         info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
                 "arrived": arrived, "lost_separation": lost,
                 "episode_metrics": [self._metrics(b) if ended[b] else None for b in range(self.n_envs)]}

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import dynamics
 from .config import EnvConfig
-from .geometry import norm, wrap_angle
+from .geometry import pairwise_distance, wrap_angle
 from .state import WorldState, initial_state
 
 
@@ -37,10 +37,10 @@ def separations(state: WorldState):
     """Separations of Def. 2.1-2.2: ``||r_u - r_o||`` of Eq. (1)-(2) for every UAV-obstacle pair
     (B, N, K) and the UAV-UAV distances of Eq. (44) (B, N, N) [m]; inf for padded obstacle
     slots, UAVs that are not alive and the diagonal."""
-    d_obs = norm(state.obs_pos[:, None] - state.uav_pos[:, :, None])
+    d_obs = pairwise_distance(state.uav_pos, state.obs_pos)
     alive = state.alive
     d_obs = np.where(state.obs_mask[:, None, :] & alive[:, :, None], d_obs, np.inf)
-    d_uav = norm(state.uav_pos[:, :, None] - state.uav_pos[:, None])
+    d_uav = pairwise_distance(state.uav_pos, state.uav_pos)
     d_uav = np.where(alive[:, :, None] & alive[:, None, :], d_uav, np.inf)
     n = state.n_uavs
     d_uav[:, np.arange(n), np.arange(n)] = np.inf

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import norm, reduce_last
+
 #: Shapes that exist for one formation size only.
 FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
 SHAPES = ("triangle", "obtuse120", "line_abreast", "echelon_left", "echelon_right", "v", "diamond",
@@ -98,7 +100,7 @@ def formation_error(uav_pos, leader_psi, offsets):
     return np.linalg.norm(uav_pos - slots, axis=-1)
 
 
-def shape_error(uav_pos, offsets, alive=None, nominal=None):
+def shape_error(uav_pos, offsets, alive=None, nominal=None, distances=None):
     """Formation shape error per UAV: mean |d_ij - d0_ij| over the other UAVs [m].
 
     d_ij are the current and d0_ij the nominal (slot) distances, so the error is blind to where
@@ -109,17 +111,18 @@ def shape_error(uav_pos, offsets, alive=None, nominal=None):
         uav_pos: (..., N, 3) positions; offsets: (..., N, 3) slot offsets.
         alive: optional (..., N) bool; UAVs not alive neither have nor cause an error.
         nominal: optional (..., N, N) precomputed slot distances d0 (they are constant).
+        distances: optional (..., N, N) current UAV-UAV distances (any value where a pair is not
+            alive, e.g. the core's separations), so they are not computed twice.
 
     Returns:
         (..., N) errors (0 for a UAV with no alive partner).
     """
-    d = np.linalg.norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :], axis=-1)
-    if nominal is None:
-        nominal = np.linalg.norm(offsets[..., :, None, :] - offsets[..., None, :, :], axis=-1)
-    d0 = nominal
+    d = distances if distances is not None else norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :])
+    d0 = nominal if nominal is not None else norm(offsets[..., :, None, :] - offsets[..., None, :, :])
     n = uav_pos.shape[-2]
     pair = ~np.eye(n, dtype=bool)
     if alive is not None:
         pair = pair & alive[..., :, None] & alive[..., None, :]
-    cnt = pair.sum(-1)
-    return np.where(cnt > 0, np.where(pair, np.abs(d - d0), 0.0).sum(-1) / np.maximum(cnt, 1), 0.0)
+    cnt = reduce_last(np.add, pair)
+    total = reduce_last(np.add, np.where(pair, np.abs(d - d0), 0.0))
+    return np.where(cnt > 0, total / np.maximum(cnt, 1), 0.0)

@@ -28,6 +28,32 @@ def wrap_angle(a):
     return np.where(w >= np.pi, w - 2.0 * np.pi, w)
 
 
+def reduce_last(ufunc, x, initial=None):
+    """``ufunc.reduce(x, axis=-1)`` (e.g. ``np.minimum``, ``np.add``, ``np.logical_or``), same values.
+
+    NumPy reduces a short trailing axis (obstacles, UAVs, coordinates) one outer element at a time,
+    10 to 40 times slower at B = 1024 than a leading axis, which it reduces with whole-array
+    operations. So this reduces a contiguous transposed copy along axis 0.
+    """
+    x = np.asarray(x)
+    if x.size <= 64:  # few outer elements (B = 1): the copy would cost more than it saves
+        return ufunc.reduce(x, axis=-1) if initial is None else ufunc.reduce(x, axis=-1, initial=initial)
+    xt = np.ascontiguousarray(np.moveaxis(x, -1, 0))
+    return ufunc.reduce(xt, axis=0) if initial is None else ufunc.reduce(xt, axis=0, initial=initial)
+
+
+def pairwise_distance(a, b):
+    """(..., N, K) distances ``||b_k - a_n||`` between points a (..., N, 3) and b (..., K, 3) [m].
+
+    Summed per coordinate, with no (..., N, K, 3) temporary: about 4 times faster at B = 1024.
+    """
+    sq = 0.0
+    for c in range(a.shape[-1]):  # the 3 coordinates
+        d = b[..., None, :, c] - a[..., :, None, c]
+        sq = sq + d * d
+    return np.sqrt(sq)
+
+
 def norm(v):
     """Euclidean norm over the last axis (faster than ``np.linalg.norm`` for short vectors)."""
     return np.sqrt(np.einsum("...i,...i->...", v, v))
