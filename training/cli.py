@@ -18,6 +18,7 @@ import numpy as np
 from baselines.expert import ExpertConfig
 from uav_formation_env.scenarios import SCENARIOS, make_scenario, scenario_names
 
+from . import evaluate
 from .paper_checks import REFERENCES, scenario_checks
 from .simulate import run_scenario
 
@@ -146,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "--set heading_solver=rotate_sigma (repeatable)")
     sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sim.set_defaults(func=cmd_simulate)
+    evaluate.register(sub)
     return parser
 
 

@@ -1,0 +1,135 @@
+"""Policy names for the command line: baselines, the shipped learned models, or a model file.
+
+``resolve_policy(spec)`` turns what a user types after ``--policy`` into an object of the policy
+protocol (``baselines.policy``): a baseline name (``baselines.make_policy``), ``bc_dagger`` or
+``ppo`` (the models shipped in ``training/models/<name>/model.zip``), or the path of a model zip
+written by ``uav-formation train`` (``training.learned.load_policy``). The baselines and the learned
+models are imported on first use, so evaluation of the expert needs neither torch nor SB3.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+#: The learned models shipped with the package: name -> model zip (its run folder holds
+#: ``config.json`` and ``progress.csv``).
+MODELS_DIR = Path(__file__).parent / "models"
+SHIPPED_MODELS = {"bc_dagger": MODELS_DIR / "bc_dagger" / "model.zip", "ppo": MODELS_DIR / "ppo" / "model.zip"}
+#: Baseline names, in report order (``baselines.POLICY_NAMES`` when the baselines define it).
+BASELINE_NAMES = ("expert", "search", "goal", "apf", "orca")
+
+
+def baseline_names() -> tuple[str, ...]:
+    """Every baseline name the ``baselines`` package knows (installed or not)."""
+    import baselines
+
+    return tuple(getattr(baselines, "POLICY_NAMES", BASELINE_NAMES))
+
+
+def available_baselines() -> list[str]:
+    """Baselines that can be built here: ``baselines.available_policies()`` (orca needs its extra);
+    only ``expert`` while ``baselines.make_policy`` does not exist."""
+    import baselines
+
+    if hasattr(baselines, "available_policies"):
+        return list(baselines.available_policies())
+    return ["expert"]
+
+
+def available_models() -> list[str]:
+    """Shipped learned models whose zip exists and whose loader (``training.learned``) imports."""
+    present = [name for name, path in SHIPPED_MODELS.items() if path.is_file()]
+    if not present:
+        return []
+    try:
+        import training.learned  # noqa: F401  (torch and SB3: the train extra)
+    except ImportError:
+        return []
+    return present
+
+
+def policy_choices() -> list[str]:
+    """The names ``--policy`` accepts besides a path."""
+    return list(baseline_names()) + list(SHIPPED_MODELS)
+
+
+def _load_model(path: Path, name: str):
+    try:
+        from training.learned import load_policy
+    except ImportError as exc:
+        raise ValueError(f"policy {name!r} is a learned model, but training.learned cannot be imported ({exc}); "
+                         "install the train extra (pip install -e '.[train]')") from exc
+    try:
+        return load_policy(path, name=name)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from exc
+
+
+def resolve_policy(spec: str):
+    """The policy named by ``spec``.
+
+    Args:
+        spec: a baseline name (expert, search, goal, apf, orca), ``bc_dagger`` or ``ppo`` (the
+            shipped models), or the path of an existing model zip (or run folder with model.zip).
+
+    Returns:
+        An object with ``name``, ``reset(env, rows)`` and ``act(env, obs)``.
+
+    Raises:
+        ValueError: unknown name and no such path (the message lists the choices), a baseline that
+            is not installed, a shipped model that is missing, or a model file that does not load.
+    """
+    if not isinstance(spec, str) or not spec:
+        raise ValueError(f"policy must be a non-empty name or path, got {spec!r}")
+    names = baseline_names()
+    if spec in names:
+        import baselines
+
+        if hasattr(baselines, "make_policy"):
+            return baselines.make_policy(spec)
+        if spec == "expert":
+            from baselines.policy import ExpertPolicy
+
+            return ExpertPolicy()
+        raise ValueError(f"baseline {spec!r} is not available yet (baselines.make_policy is missing); "
+                         "available: expert")
+    if spec in SHIPPED_MODELS:
+        path = SHIPPED_MODELS[spec]
+        if not path.is_file():
+            raise ValueError(f"the shipped model {spec!r} is not there yet: no file {path} "
+                             f"(train it with uav-formation train, or pass the path of a model zip)")
+        return _load_model(path, spec)
+    path = Path(spec)
+    if path.exists():
+        return _load_model(path, policy_label(spec))
+    raise ValueError(f"unknown policy {spec!r}; expected one of {policy_choices()} or the path of an existing "
+                     f"model zip (no file or folder {str(path)!r})")
+
+
+def policy_label(spec: str) -> str:
+    """A short name for tables and folders: the name itself, or a model path's run folder / stem."""
+    if spec in policy_choices():
+        return spec
+    path = Path(spec)
+    stem = path.stem if path.suffix == ".zip" else path.name
+    return path.parent.name if stem in ("model", "checkpoint") and path.parent.name else stem
+
+
+def needs_obs(policy) -> bool:
+    """Whether ``policy.act`` reads ``obs``: its ``needs_obs`` attribute, else False for the scripted
+    policies (``SetpointPolicy`` subclasses read ``env.world_state``) and True for anything else."""
+    flag = getattr(policy, "needs_obs", None)
+    if flag is not None:
+        return bool(flag)
+    from baselines.policy import SetpointPolicy
+
+    return not isinstance(policy, SetpointPolicy)
+
+
+def is_learned(policy) -> bool:
+    """A trained model: a ``training.learned.LearnedPolicy`` or any policy with ``learned = True``."""
+    if getattr(policy, "learned", False):
+        return True
+    learned = sys.modules.get("training.learned")  # loaded whenever a LearnedPolicy exists
+    return learned is not None and isinstance(policy, learned.LearnedPolicy)
