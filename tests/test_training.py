@@ -1,0 +1,286 @@
+"""Training: BC, DAgger, PPO, bc-ppo through ``uav-formation train``; learned policies; resume."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("stable_baselines3")
+
+from baselines.policy import ExpertPolicy  # noqa: E402
+from training import imitation  # noqa: E402
+from training.cli import main  # noqa: E402
+from training.imitation import BCTrainer, as_tensors, beta_schedule, collect  # noqa: E402
+from training.learned import LearnedPolicy, load_model, load_policy  # noqa: E402
+from uav_formation_env.batch_env import BatchedEnv, random_config  # noqa: E402
+
+TINY_PPO = ["--n-envs", "2", "--set", "n_steps=32", "--set", "batch_size=128", "--set", "n_epochs=2"]
+ROLLOUT = 2 * 6 * 32  # rows x n_steps
+
+
+def rows(folder):
+    with open(folder / "progress.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def params(folder, which="model.zip"):
+    return {k: v.clone() for k, v in load_model(folder / which).policy.state_dict().items()}
+
+
+def same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def train(*argv):
+    assert main(["train", *map(str, argv)]) == 0
+
+
+@pytest.fixture(scope="module")
+def bc_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "bc"
+    train("bc", "--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "epochs=3",
+          "--set", "eval_episodes=2")
+    return out
+
+
+# -- behaviour cloning -----------------------------------------------------------------------------
+def test_bc_run_writes_its_folder(bc_run):
+    cfg = json.loads((bc_run / "config.json").read_text())
+    assert cfg["algo"] == "bc" and cfg["params"]["epochs"] == 3 and cfg["params"]["seed"] == 3
+    assert cfg["params"]["net_arch"] == [64, 64] and cfg["params"]["learning_rate"] == 1e-3
+    assert cfg["sessions"][0]["command"].startswith("uav-formation train bc --out")
+    assert "--set epochs=3" in cfg["sessions"][0]["command"]
+    assert cfg["env_config"]["decision_interval"] == 10
+    for name in ("model.zip", "checkpoint.zip", "state.json", "trainer.pt", "data/part_000.npz"):
+        assert (bc_run / name).is_file(), name
+    assert (bc_run / "model.zip").stat().st_size < 1_000_000
+    assert list((bc_run / "tb").glob("events.out.tfevents.*"))
+    r = rows(bc_run)
+    assert [int(x["epoch"]) for x in r] == [1, 2, 3]
+    assert all(int(x["timesteps"]) >= 2000 and float(x["wall_time_s"]) > 0 for x in r)
+    assert r[0]["success_rate"] == "" and 0.0 <= float(r[-1]["success_rate"]) <= 1.0  # evaluated at the end
+    state = json.loads((bc_run / "state.json").read_text())
+    assert state["finished"] and state["epoch"] == 3
+    assert same(params(bc_run), params(bc_run, "checkpoint.zip"))
+
+
+def test_bc_loss_decreases_on_expert_data():
+    ro = collect(ExpertPolicy(), 4000, n_envs=4, seed=11)
+    env = BatchedEnv("random", 1, labels=False)
+    from stable_baselines3 import PPO
+
+    from training.vec_env import make_vec_env
+
+    model = PPO("MlpPolicy", make_vec_env("random", 1, seed=0), seed=0, device="cpu")
+    trainer = BCTrainer(model.policy, learning_rate=1e-3, batch_size=256, seed=0)
+    obs, lab = as_tensors(ro.obs, ro.labels)
+    before = trainer.loss(obs, lab)
+    losses = [trainer.epoch(obs, lab) for _ in range(6)]
+    after = trainer.loss(obs, lab)
+    assert losses[-1] < losses[0] and after < 0.5 * before, (before, losses, after)
+    assert ro.obs.shape[1] == env.layout.size and np.abs(ro.labels).max() <= 1.0
+
+
+def test_same_seed_same_model_other_seed_other_model(tmp_path, bc_run):
+    args = ["--timesteps", 2000, "--n-envs", 4, "--set", "epochs=3", "--set", "eval_episodes=0"]
+    train("bc", "--out", tmp_path / "a", "--seed", 3, *args)
+    train("bc", "--out", tmp_path / "b", "--seed", 4, *args)
+    assert same(params(tmp_path / "a"), params(bc_run))
+    assert not same(params(tmp_path / "b"), params(bc_run))
+
+
+def test_bc_resume_equals_an_uninterrupted_run(tmp_path, bc_run):
+    out = tmp_path / "r"
+    base = ["--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "eval_episodes=2"]
+    train("bc", *base, "--set", "epochs=1")
+    assert not same(params(out), params(bc_run))
+    train("bc", *base, "--set", "epochs=3", "--resume")
+    assert same(params(out), params(bc_run))  # weights, optimizer and shuffling state all restored
+    assert [x["epoch"] for x in rows(out)] == ["1", "2", "3"]
+    assert len(json.loads((out / "config.json").read_text())["sessions"]) == 2
+
+
+# -- DAgger ------------------------------------------------------------------------------------------
+def test_beta_schedule():
+    assert [beta_schedule(i, 1.0, 0.5) for i in range(4)] == [1.0, 0.5, 0.25, 0.125]
+    assert beta_schedule(0, 0.3, 0.1) == 1.0 and math.isclose(beta_schedule(2, 0.8, 0.5), 0.2)
+    with pytest.raises(ValueError, match="beta0"):
+        beta_schedule(1, 1.5, 0.5)
+
+
+def test_dagger_labels_are_the_teachers_actions_on_the_visited_states(bc_run):
+    """Replay the recorded trajectory with a fresh teacher: every stored label is its action there."""
+    learner = load_policy(bc_run)
+    b = 3
+    ro = collect(ExpertPolicy(), 3000, n_envs=b, seed=39, learner=learner, beta=0.5, trace=True)
+    used = np.array(ro.learner_used)
+    assert used.any() and (~used).any()        # both policies flew
+    assert ro.episodes                          # an episode ended: the reset path is replayed too
+    env = BatchedEnv("random", b, labels=False)
+    obs = env.reset(seeds=[39 + i for i in range(b)])
+    teacher = ExpertPolicy()
+    teacher.reset(env, np.arange(b))
+    at, differs = 0, False
+    for t, executed in enumerate(ro.executed):
+        label = teacher.act(env, obs)
+        mine = learner.act(env, obs)
+        active = env.active
+        k = int(active.sum())
+        np.testing.assert_array_equal(ro.obs[at:at + k], obs[active])
+        np.testing.assert_array_equal(ro.labels[at:at + k], label[active].astype(np.float32))
+        expect = np.where(used[t][:, None, None], mine, label)
+        np.testing.assert_array_equal(executed[active], expect[active])
+        differs |= bool(np.any(executed[active] != label[active]))
+        at += k
+        _, _, _, _, info = env.step(executed, observe=False)
+        ended = [i for i, m in enumerate(info["episode_metrics"]) if m is not None]
+        if ended:
+            env.reset(rows=ended, observe=False)
+            teacher.reset(env, np.asarray(ended))
+        obs = env.observe()
+    assert at == len(ro.obs) and differs  # labels are not simply the executed actions
+
+
+def test_collect_rejects_bad_input():
+    with pytest.raises(ValueError, match="beta"):
+        collect(ExpertPolicy(), 10, beta=1.5)
+    with pytest.raises(ValueError, match="learner"):
+        collect(ExpertPolicy(), 10, beta=0.5)
+    with pytest.raises(ValueError, match="n_samples"):
+        collect(ExpertPolicy(), 0)
+    with pytest.raises(ValueError, match="unknown teacher 'nobody'"):
+        imitation.make_teacher("nobody")
+
+
+DAGGER = ["--timesteps", 3000, "--n-envs", 3, "--seed", 1, "--dagger-iters", 3, "--set", "epochs=2",
+          "--set", "eval_episodes=2"]
+
+
+def test_dagger_run_and_interrupted_resume(tmp_path, monkeypatch):
+    train("dagger", "--out", tmp_path / "full", *DAGGER)
+    r = rows(tmp_path / "full")
+    assert [x["iteration"] for x in r] == ["0", "1", "2"]
+    assert [float(x["beta"]) for x in r] == [1.0, 0.5, 0.25]
+    assert r[0]["new_data_loss"] == "" and float(r[1]["new_data_loss"]) > 0
+    assert [int(x["timesteps"]) for x in r] == sorted(int(x["timesteps"]) for x in r)
+    assert int(r[-1]["timesteps"]) >= 3000 and all(x["success_rate"] != "" for x in r)
+    assert load_policy(tmp_path / "full").name == "full"
+
+    real = imitation.dagger_iteration
+
+    def crash_at_2(it, *a, **k):
+        if it == 2:
+            raise KeyboardInterrupt
+        return real(it, *a, **k)
+
+    monkeypatch.setattr(imitation, "dagger_iteration", crash_at_2)
+    assert main(["train", "dagger", "--out", str(tmp_path / "cut"), *map(str, DAGGER)]) == 130
+    assert not (tmp_path / "cut" / "model.zip").exists()
+    assert json.loads((tmp_path / "cut" / "state.json").read_text())["iteration"] == 2
+    monkeypatch.setattr(imitation, "dagger_iteration", real)
+    train("dagger", "--out", tmp_path / "cut", *DAGGER, "--resume")
+    assert same(params(tmp_path / "cut"), params(tmp_path / "full"))
+    assert [x["iteration"] for x in rows(tmp_path / "cut")] == ["0", "1", "2"]
+
+
+# -- PPO and bc-ppo ----------------------------------------------------------------------------------
+def test_ppo_run_and_resume_to_a_larger_budget(tmp_path):
+    out = tmp_path / "ppo"
+    train("ppo", "--out", out, "--timesteps", 2 * ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1")
+    r = rows(out)
+    assert [int(x["timesteps"]) for x in r] == [ROLLOUT, 2 * ROLLOUT]
+    assert all(x["phase"] == "ppo" and x["loss"] != "" and x["approx_kl"] != "" for x in r)
+    assert load_model(out / "model.zip").num_timesteps == 2 * ROLLOUT
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    train("ppo", "--out", out, "--timesteps", 3 * ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1", "--resume")
+    assert [int(x["timesteps"]) for x in rows(out)] == [ROLLOUT, 2 * ROLLOUT, 3 * ROLLOUT]
+    assert load_model(out / "model.zip").num_timesteps == 3 * ROLLOUT  # continued, not restarted
+    assert json.loads((out / "state.json").read_text())["timesteps"] == 3 * ROLLOUT
+
+
+def test_bc_ppo_warms_up_the_critic_with_the_cloned_actor_frozen(tmp_path, bc_run):
+    out = tmp_path / "warm"
+    train("bc-ppo", "--out", out, "--init", bc_run / "model.zip", "--timesteps", 2 * ROLLOUT, *TINY_PPO,
+          "--set", "vf_warmup_rollouts=2", "--set", "log_std_init=-1.5")
+    bc, warm = params(bc_run), params(out)
+    actor = [k for k in bc if k.startswith(("mlp_extractor.policy_net", "action_net"))]
+    critic = [k for k in bc if k.startswith(("mlp_extractor.value_net", "value_net"))]
+    assert actor and critic
+    assert all(torch.equal(bc[k], warm[k]) for k in actor)          # the clone is untouched
+    assert not all(torch.equal(bc[k], warm[k]) for k in critic)     # the critic learnt
+    assert torch.allclose(warm["log_std"], torch.full((2,), -1.5))
+    assert [x["phase"] for x in rows(out)] == ["warmup", "warmup"]
+    train("bc-ppo", "--out", out, "--timesteps", 3 * ROLLOUT, "--resume")
+    assert [x["phase"] for x in rows(out)] == ["warmup", "warmup", "ppo"]
+    assert not all(torch.equal(bc[k], params(out)[k]) for k in actor)  # PPO now updates the actor
+    assert load_model(out).uav_formation["algo"] == "bc-ppo"
+
+
+def test_train_cli_errors(tmp_path, bc_run, capsys):
+    assert main(["train", "bc-ppo", "--out", str(tmp_path / "x")]) == 2
+    assert "--init" in capsys.readouterr().err
+    assert main(["train", "bc", "--out", str(bc_run)]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["train", "bc", "--out", str(bc_run), "--resume", "--set", "learning_rate=0.1"]) == 2
+    assert "learning_rate" in capsys.readouterr().err
+    assert main(["train", "bc", "--out", str(tmp_path / "y"), "--set", "epochs=0"]) == 2
+    assert "epochs must be an integer >= 1" in capsys.readouterr().err
+    assert main(["train", "bc", "--out", str(tmp_path / "z"), "--set", "no_such_field=1"]) == 2
+    assert "no_such_field" in capsys.readouterr().err
+    assert main(["train", "ppo", "--out", str(tmp_path / "w"), "--teacher", "expert"]) == 2
+    assert "--teacher does not apply to train ppo" in capsys.readouterr().err
+    assert main(["train", "bc-ppo", "--out", str(tmp_path / "v"), "--init", str(tmp_path / "none.zip")]) == 2
+    assert "none.zip" in capsys.readouterr().err and not (tmp_path / "v").exists()
+    assert main(["train", "dagger", "--out", str(tmp_path / "u"), "--resume"]) == 2
+    assert "no run to resume" in capsys.readouterr().err
+
+
+# -- learned policies --------------------------------------------------------------------------------
+def test_load_policy_errors(tmp_path, bc_run):
+    with pytest.raises(FileNotFoundError, match="missing.zip"):
+        load_policy(tmp_path / "missing.zip")
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"not a zip at all")
+    with pytest.raises(ValueError, match="junk.zip: not a model saved by uav-formation train"):
+        load_policy(junk)
+    from stable_baselines3 import PPO
+
+    from training.vec_env import make_vec_env
+
+    PPO("MlpPolicy", make_vec_env("random", 1, seed=0), device="cpu").save(tmp_path / "plain.zip")
+    with pytest.raises(ValueError, match="plain.zip: not a model saved by uav-formation train"):
+        load_policy(tmp_path / "plain.zip")
+    pol = load_policy(bc_run / "model.zip")
+    cone = BatchedEnv("random", 2, random_config(cone_features=True), labels=False)
+    cone.reset(seeds=[0, 1])
+    with pytest.raises(ValueError, match=r"expects observations of size 84, this env gives 104 \(ObsLayout"):
+        pol.reset(cone, np.arange(2))
+    swapped = BatchedEnv("random", 2, random_config(k_obstacles=5, n_others=4), labels=False)  # also 84 entries
+    swapped.reset(seeds=[0, 1])
+    with pytest.raises(ValueError, match="was trained on ObsConfig"):
+        pol.reset(swapped, np.arange(2))
+    ok = BatchedEnv("random", 2, pol.env_config(random_config(cone_features=True)), labels=False)
+    ok.reset(seeds=[0, 1])
+    pol.reset(ok, np.arange(2))  # the model's own observation config fits
+
+
+def test_learned_policy_acts_like_the_sb3_mean_clipped(bc_run):
+    model = load_model(bc_run)
+    with torch.no_grad():
+        model.policy.action_net.weight.mul_(50.0)  # push some means outside [-1, 1]
+    pol = LearnedPolicy(model.policy, name="x")
+    env = BatchedEnv("random", 5, labels=False)
+    obs = env.reset(seeds=list(range(5)))
+    pol.reset(env, np.arange(5))
+    a = pol.act(env, obs)
+    assert a.shape == (5, env.n_max, 2) and np.all(np.abs(a) <= 1.0)
+    assert np.any(np.abs(a) == 1.0) and np.any(np.abs(a) < 1.0)
+    flat, _ = model.predict(obs.reshape(-1, obs.shape[-1]), deterministic=True)  # SB3: mean, clipped
+    np.testing.assert_allclose(a.reshape(-1, 2), flat, atol=1e-6)
+    obs2, *_ = env.step(a)
+    assert obs2.shape == obs.shape
+    with pytest.raises(ValueError, match="obs must have shape"):
+        pol.act(env, obs[..., :10])

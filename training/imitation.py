@@ -1,0 +1,284 @@
+"""Behaviour cloning and DAgger from a scripted teacher (default: the paper's expert).
+
+Data: a teacher policy flies B random encounters (``BatchedEnv("random", B)``); every decision
+of every *active* UAV gives one sample (its observation (D,), the teacher's action (2,)). The
+teacher is stateful (avoidance latches, completion timers, groups), so it acts at every decision
+of every episode it watches, also when another policy's action is executed: its action at the
+state actually visited is the label.
+
+BC fits an SB3 ``ActorCriticPolicy`` (the class PPO trains, so the weights initialise PPO) by
+regressing its Gaussian mean on the teacher action. DAgger (Ross et al., 2011) then rolls out a
+per-env, per-decision mixture of teacher and learner, has the teacher relabel every visited
+state, aggregates the data and retrains.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from baselines.policy import ExpertPolicy
+from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.config import EncounterConfig, EnvConfig
+
+from .learned import LearnedPolicy, action_mean
+
+#: Teachers accepted by name without ``baselines.make_policy``.
+BUILTIN_TEACHERS = ("expert",)
+
+
+def make_teacher(teacher="expert"):
+    """A teacher policy: a policy object, ``"expert"``, or a name known to ``baselines.make_policy``.
+
+    Raises:
+        ValueError: an unknown name.
+    """
+    if not isinstance(teacher, str):
+        if not (hasattr(teacher, "reset") and hasattr(teacher, "act")):
+            raise ValueError(f"teacher must be a policy (reset, act) or a name, got {type(teacher).__name__}")
+        return teacher
+    if teacher == "expert":
+        return ExpertPolicy()
+    try:  # scripted baselines beyond the expert are optional; import them only when asked for
+        from baselines import make_policy
+    except ImportError:
+        raise ValueError(f"unknown teacher {teacher!r}; this checkout has only {list(BUILTIN_TEACHERS)} "
+                         f"(no baselines.make_policy)") from None
+    return make_policy(teacher)
+
+
+@dataclasses.dataclass
+class Rollouts:
+    """Samples recorded while a (mixture) policy flew random encounters.
+
+    Attributes:
+        obs: (M, D) float32 observations of the active UAVs, decision by decision, rows in
+            (env, UAV) order within a decision.
+        labels: (M, 2) float32 teacher actions on those observations.
+        episodes: ``episode_metrics`` of every episode that ended during the collection.
+        executed: with ``trace=True``, the (B, N, 2) actions stepped at each decision.
+        learner_used: with ``trace=True``, (B,) bool per decision: the learner's action was executed.
+    """
+
+    obs: np.ndarray
+    labels: np.ndarray
+    episodes: list
+    executed: list | None = None
+    learner_used: list | None = None
+
+    @property
+    def success_rate(self) -> float | None:
+        """Share of the ended episodes that succeeded (None: no episode ended)."""
+        return float(np.mean([m["success"] for m in self.episodes])) if self.episodes else None
+
+
+def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config: EnvConfig | None = None,
+            encounter: EncounterConfig | None = None, learner=None, beta: float = 1.0, trace: bool = False,
+            progress=None) -> Rollouts:
+    """Fly random encounters and record (observation, teacher action) for every active UAV.
+
+    At each decision each env executes the teacher's action with probability ``beta``, else the
+    learner's (one draw per env and decision); the teacher acts on every decision either way.
+    An env whose episode ends starts the next encounter of its own generator stream at once.
+
+    Args:
+        teacher: a policy (the labeller). n_samples: stop after the decision that reaches this
+            many samples (so M >= n_samples, whole decisions). n_envs: B. seed: env b is seeded
+            ``seed + b``; the mixture draws use a generator seeded from ``(seed, 1)``.
+        config, encounter: the env and encounter generator configs (defaults: random encounters).
+        learner: the policy mixed in (needed when ``beta < 1``). beta: teacher probability in [0, 1].
+        trace: also record the executed actions and mixture draws (for replays and tests).
+        progress: called with the number of new samples after each decision (e.g. tqdm.update).
+
+    Raises:
+        ValueError: a bad count, beta outside [0, 1], or beta < 1 without a learner.
+    """
+    if not (isinstance(n_samples, (int, np.integer)) and n_samples >= 1):
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if not (isinstance(beta, (int, float)) and 0.0 <= beta <= 1.0):
+        raise ValueError(f"beta must be a number in [0, 1], got {beta!r}")
+    if beta < 1.0 and learner is None:
+        raise ValueError(f"beta = {beta} < 1 mixes in a learner: pass learner=")
+    env = BatchedEnv("random", n_envs, config, encounter, labels=False)
+    obs = env.reset(seeds=[seed + b for b in range(n_envs)])
+    everyone = np.arange(n_envs)
+    policies = [teacher] if learner is None else [teacher, learner]
+    for pol in policies:
+        pol.reset(env, everyone)
+    mix = np.random.default_rng([seed, 1])
+    xs, ys, episodes, executed, used = [], [], [], [], []
+    count = 0
+    while count < n_samples:
+        label = teacher.act(env, obs)
+        action = label
+        if learner is not None:
+            use_learner = mix.random(n_envs) >= beta
+            if use_learner.any():
+                action = np.where(use_learner[:, None, None], learner.act(env, obs), label)
+            if trace:
+                used.append(use_learner)
+        active = env.active
+        xs.append(obs[active])
+        ys.append(label[active].astype(np.float32))
+        if trace:
+            executed.append(np.array(action, dtype=float))
+        n_new = int(active.sum())
+        count += n_new
+        _, _, _, _, info = env.step(action, observe=False)
+        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+        episodes += [info["episode_metrics"][b] for b in ended]
+        if ended:  # the next encounter of each ended env's own stream
+            env.reset(rows=ended, observe=False)
+            for pol in policies:
+                pol.reset(env, np.asarray(ended))
+        obs = env.observe()
+        if progress is not None:
+            progress(n_new)
+    return Rollouts(np.concatenate(xs).astype(np.float32), np.concatenate(ys), episodes,
+                    executed if trace else None, used if trace and learner is not None else None)
+
+
+def success_rate(policy, n_episodes: int, *, seed: int, config: EnvConfig | None = None,
+                 encounter: EncounterConfig | None = None) -> float:
+    """Share of ``n_episodes`` random encounters (env b seeded ``seed + b``, one episode each) that
+    ``policy`` flies to success. One batch of ``n_episodes`` envs, so long episodes count as much
+    as short ones."""
+    env = BatchedEnv("random", n_episodes, config, encounter, labels=False)
+    obs = env.reset(seeds=[seed + b for b in range(n_episodes)])
+    policy.reset(env, np.arange(n_episodes))
+    success = np.zeros(n_episodes, bool)
+    while env.active.any():
+        obs, _, _, _, info = env.step(policy.act(env, obs))
+        for b, m in enumerate(info["episode_metrics"]):
+            if m is not None:
+                success[b] = m["success"]
+    return float(success.mean())
+
+
+def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
+    """The parameters that shape the action mean (not the critic, not log_std)."""
+    modules = [policy.pi_features_extractor, policy.mlp_extractor.policy_net, policy.action_net]
+    seen, out = set(), []
+    for m in modules:
+        for p in m.parameters():
+            if id(p) not in seen:
+                seen.add(id(p))
+                out.append(p)
+    return out
+
+
+class BCTrainer:
+    """Behaviour cloning of an SB3 actor-critic: MSE between its Gaussian mean and the teacher action.
+
+    Why MSE on the mean and not the Gaussian NLL: the teacher is deterministic, so the NLL would
+    drive log_std towards -inf and couple the fit of the mean to it; MSE is the NLL at a fixed
+    std, leaves log_std for PPO to set (bc-ppo sets it explicitly), and regresses saturated
+    teacher actions to exactly +-1, keeping the mean inside the action box where PPO's Gaussian
+    exploration is not swallowed by clipping. Only the actor's parameters are trained.
+
+    Args:
+        policy: the ActorCriticPolicy to train in place.
+        learning_rate: Adam step size. batch_size: samples per minibatch.
+        seed: seeds the torch generator that shuffles the minibatches.
+    """
+
+    def __init__(self, policy: ActorCriticPolicy, learning_rate: float = 1e-3, batch_size: int = 1024, seed: int = 0):
+        if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f"learning_rate must be a finite number > 0, got {learning_rate!r}")
+        self.policy = policy
+        self.batch_size = int(batch_size)
+        self.optimizer = torch.optim.Adam(actor_parameters(policy), lr=float(learning_rate))
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def epoch(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
+        """One pass over (obs (M, D), labels (M, 2)) in shuffled minibatches; mean minibatch loss."""
+        self.policy.set_training_mode(True)
+        order = torch.randperm(len(obs), generator=self.generator)
+        total, n = 0.0, 0
+        for start in range(0, len(obs), self.batch_size):
+            idx = order[start:start + self.batch_size]
+            loss = torch.mean((action_mean(self.policy, obs[idx]) - labels[idx]) ** 2)
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            total += float(loss.detach()) * len(idx)
+            n += len(idx)
+        self.policy.set_training_mode(False)
+        return total / n
+
+    def loss(self, obs: torch.Tensor, labels: torch.Tensor, chunk: int = 65536) -> float:
+        """Mean squared error of the current mean on (obs, labels), no update."""
+        with torch.no_grad():
+            err = sum(float(torch.sum((action_mean(self.policy, obs[i:i + chunk]) - labels[i:i + chunk]) ** 2))
+                      for i in range(0, len(obs), chunk))
+        return err / (2 * len(obs))
+
+    def state_dict(self) -> dict:
+        """Optimizer and shuffling-generator state (to resume exactly)."""
+        return {"optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+
+
+def as_tensors(obs: np.ndarray, labels: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """float32 torch views of a dataset (M, D), (M, 2)."""
+    return torch.from_numpy(np.ascontiguousarray(obs, np.float32)), torch.from_numpy(
+        np.ascontiguousarray(labels, np.float32))
+
+
+def beta_schedule(iteration: int, beta0: float = 1.0, decay: float = 0.5) -> float:
+    """Teacher probability of DAgger iteration i: ``beta0 * decay**i`` (iteration 0 is pure teacher: 1).
+
+    With the defaults: 1 (BC data), 0.5, 0.25, 0.125, ...
+    """
+    if not (0.0 <= beta0 <= 1.0 and 0.0 <= decay <= 1.0):
+        raise ValueError(f"beta0 and decay must be in [0, 1], got beta0={beta0!r}, decay={decay!r}")
+    return 1.0 if iteration == 0 else float(beta0 * decay ** iteration)
+
+
+def dagger_iteration(iteration: int, trainer: BCTrainer, teacher, dataset: tuple | None, *, samples: int,
+                     epochs: int, n_envs: int, seed: int, beta0: float = 1.0, decay: float = 0.5,
+                     config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
+                     progress=None, on_epoch=None):
+    """One DAgger iteration: collect with the mixture, relabel by the teacher, aggregate, retrain.
+
+    Iteration 0 collects pure teacher data (BC). Iteration i >= 1 mixes in the current learner
+    with teacher probability ``beta_schedule(i, beta0, decay)``; the envs are seeded
+    ``seed + 100_003 * i + b`` so every iteration flies new encounters. Training warm-starts
+    from the current weights and runs ``epochs`` epochs over the whole aggregate.
+
+    Args:
+        dataset: the aggregate so far, (obs (M, D), labels (M, 2)) numpy arrays, or None.
+        on_epoch: called with (epoch, loss) after each epoch.
+
+    Returns:
+        (dataset, info): the new aggregate and a dict with iteration, beta, samples,
+        new_data_loss (the learner's loss on the new states before retraining; None at
+        iteration 0), loss (last epoch), rollout_success_rate (the mixture's).
+    """
+    beta = beta_schedule(iteration, beta0, decay)
+    learner = None if iteration == 0 else LearnedPolicy(trainer.policy, name="dagger")
+    ro = collect(teacher, samples, n_envs=n_envs, seed=seed + 100_003 * iteration, config=config,
+                 encounter=encounter, learner=learner, beta=beta, progress=progress)
+    new_loss = None if iteration == 0 else trainer.loss(*as_tensors(ro.obs, ro.labels))
+    if dataset is None:
+        dataset = (ro.obs, ro.labels)
+    else:
+        dataset = (np.concatenate([dataset[0], ro.obs]), np.concatenate([dataset[1], ro.labels]))
+    obs_t, lab_t = as_tensors(*dataset)
+    loss = None
+    for e in range(epochs):
+        loss = trainer.epoch(obs_t, lab_t)
+        if on_epoch is not None:
+            on_epoch(e, loss)
+    return dataset, {"iteration": iteration, "beta": beta, "samples": len(dataset[0]), "new_samples": len(ro.obs),
+                     "new_data_loss": new_loss, "loss": loss, "rollout_success_rate": ro.success_rate,
+                     "rollout_episodes": len(ro.episodes)}

@@ -1,0 +1,145 @@
+"""Trained models behind the policy protocol (``baselines.policy``): one file format, one loader.
+
+Every model ``uav-formation train`` writes (BC, DAgger, PPO, BC-initialised PPO) is a
+Stable-Baselines3 ``PPO.save`` zip whose policy is an SB3 ``ActorCriticPolicy``, so one loader
+reads them all and a cloned policy can initialise PPO. The zip carries a ``uav_formation``
+metadata dict (format version, algorithm, the observation config the model was trained on); the
+run's ``config.json`` sits beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+
+from uav_formation_env.config import EnvConfig, ObsConfig
+
+#: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
+MODEL_FORMAT = 1
+#: Attribute of the SB3 model that holds the metadata (SB3 saves and restores plain attributes).
+META_ATTR = "uav_formation"
+
+
+def model_metadata(algo: str, config: EnvConfig) -> dict:
+    """The metadata dict stored in a model zip: format, algorithm and observation config."""
+    return {"format": MODEL_FORMAT, "algo": algo, "obs": dataclasses.asdict(config.obs),
+            "decision_interval": int(config.decision_interval)}
+
+
+def action_mean(policy: ActorCriticPolicy, obs: torch.Tensor) -> torch.Tensor:
+    """The Gaussian mean of the policy's action distribution (M, 2) for observations (M, D).
+
+    This is the deterministic action before clipping; behaviour cloning regresses it.
+    """
+    features = BasePolicy.extract_features(policy, obs, policy.pi_features_extractor)
+    return policy.action_net(policy.mlp_extractor.forward_actor(features))
+
+
+class LearnedPolicy:
+    """A trained SB3 actor-critic as a policy: the clipped Gaussian mean, one batched forward.
+
+    Args:
+        policy: the SB3 ``ActorCriticPolicy`` (e.g. ``model.policy``).
+        name: the policy's name in tables.
+        obs_config: the observation config the policy was trained on (checked at ``reset``);
+            None skips the layout check (the observation size is still checked).
+    """
+
+    def __init__(self, policy: ActorCriticPolicy, name: str = "learned", obs_config: ObsConfig | None = None):
+        if not isinstance(policy, ActorCriticPolicy):
+            raise ValueError(f"policy must be an SB3 ActorCriticPolicy, got {type(policy).__name__}")
+        self.policy = policy
+        self.name = name
+        self.obs_config = obs_config
+        self.obs_size = int(policy.observation_space.shape[0])
+
+    def env_config(self, config: EnvConfig) -> EnvConfig:
+        """``config`` with this model's observation config (build evaluation envs with it)."""
+        return config if self.obs_config is None else dataclasses.replace(config, obs=self.obs_config)
+
+    def reset(self, env, rows) -> None:
+        """Check that ``env`` produces the observations this model was trained on (stateless otherwise).
+
+        Raises:
+            ValueError: the observation size or the observation config differ.
+        """
+        size = env.layout.size
+        if size != self.obs_size:
+            raise ValueError(f"model {self.name!r} expects observations of size {self.obs_size}, this env gives "
+                             f"{size} ({env.layout}); build the env with the model's observation config "
+                             f"{self.obs_config}")
+        if self.obs_config is not None and env.config.obs != self.obs_config:
+            raise ValueError(f"model {self.name!r} was trained on {self.obs_config}, this env observes "
+                             f"{env.config.obs} ({env.layout})")
+
+    def act(self, env, obs: np.ndarray) -> np.ndarray:
+        """(B, N, 2) actions in [-1, 1] from observations (B, N, D)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 3 or obs.shape[-1] != self.obs_size:
+            raise ValueError(f"obs must have shape (B, N, {self.obs_size}), got {obs.shape}")
+        b, n, d = obs.shape
+        with torch.no_grad():
+            mean = action_mean(self.policy, torch.from_numpy(obs.reshape(b * n, d)))
+        return np.clip(mean.numpy().astype(np.float64), -1.0, 1.0).reshape(b, n, 2)
+
+
+def _model_file(path: Path) -> Path:
+    if path.is_dir():
+        path = path / "model.zip"
+    if not path.is_file():
+        raise FileNotFoundError(f"no model file at {path} (expected a model.zip written by uav-formation train, "
+                                f"or its run folder)")
+    return path
+
+
+def load_model(path, env=None, **kwargs):
+    """Load a model zip written by ``uav-formation train`` (a PPO object; its ``uav_formation`` metadata set).
+
+    Args:
+        path: the zip, or a run folder holding ``model.zip``.
+        env: passed to ``PPO.load`` (needed to continue training).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: not a model saved by uav-formation train.
+    """
+    from stable_baselines3 import PPO
+
+    file = _model_file(Path(path))
+    try:
+        model = PPO.load(file, env=env, device="cpu", **kwargs)
+    except Exception as exc:  # SB3 raises many kinds on a damaged zip; name the file instead
+        raise ValueError(f"{file}: not a model saved by uav-formation train ({type(exc).__name__}: {exc})") from exc
+    meta = getattr(model, META_ATTR, None)
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT or not isinstance(meta.get("obs"), dict):
+        raise ValueError(f"{file}: not a model saved by uav-formation train (no '{META_ATTR}' metadata of "
+                         f"format {MODEL_FORMAT})")
+    if not isinstance(model.policy, ActorCriticPolicy) or model.action_space.shape != (2,):
+        raise ValueError(f"{file}: not a model saved by uav-formation train (policy {type(model.policy).__name__}, "
+                         f"action space {model.action_space})")
+    return model
+
+
+def load_policy(path, name: str | None = None) -> LearnedPolicy:
+    """A :class:`LearnedPolicy` from a model zip (or run folder) written by ``uav-formation train``.
+
+    Args:
+        path: ``runs/NAME/model.zip``, ``runs/NAME/checkpoint.zip`` or the folder ``runs/NAME``.
+        name: the policy's name (default: the run folder's name, or the file's stem).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: not a model saved by uav-formation train.
+    """
+    file = _model_file(Path(path))
+    model = load_model(file)
+    meta = getattr(model, META_ATTR)
+    try:
+        obs_config = ObsConfig(**meta["obs"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{file}: not a model saved by uav-formation train (bad observation config: {exc})") from exc
+    default = file.parent.name if file.name in ("model.zip", "checkpoint.zip") else file.stem
+    model.policy.set_training_mode(False)
+    return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config)

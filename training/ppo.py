@@ -1,0 +1,179 @@
+"""Parameter-shared PPO (Stable-Baselines3) on the formation VecEnv, and PPO initialised from BC.
+
+Rows of :func:`training.make_vec_env` are (env, UAV) pairs, so one policy flies every UAV. A
+timestep is one row-decision: B envs x N UAV slots per env step (padding and inactive rows
+included; they return a zero observation, reward 0 and ``done=True``, so they bootstrap nothing
+and their advantages are 0 once the critic has learnt V(0) = 0).
+
+Hyper-parameters (:data:`PPO_DEFAULTS`), for a decision every 0.5 s and episodes of a few hundred
+to ~2,000 decisions:
+
+* ``gamma = 0.995``: a horizon of ~200 decisions (100 s), the time from detecting an obstacle
+  (d_RG = 6 km at a closing speed of 40-150 m/s) to completing the avoidance, so the
+  separation and collision terms reach back to the decision that causes them.
+* ``gae_lambda = 0.95``, ``n_steps = 256`` decisions per row (128 s of flight, a whole
+  avoidance) x 16 envs x 6 rows = 24,576 samples per rollout, ``batch_size = 4,096``
+  (6 minibatches), ``n_epochs = 5``, ``learning_rate = 3e-4``, ``clip_range = 0.2``,
+  ``max_grad_norm = 0.5``, ``ent_coef = 0`` (the Gaussian's own std explores).
+* ``net_arch = [64, 64]`` for the actor and the critic (separate networks; ~10k parameters
+  each, a model zip of ~100 kB).
+
+BC-initialised PPO (``bc-ppo``, :data:`BC_PPO_DEFAULTS`) loads the cloned actor and sets
+``log_std = -1.2`` (std 0.3 of the +-1 action range): std 1 (PPO's default) would replace the
+cloned mean by noise at the start, and the first returns would train the critic on behaviour
+that is not the policy's. It then trains only the critic for ``vf_warmup_rollouts`` rollouts
+(the actor frozen): the cloned critic head is untrained, and policy-gradient steps on the
+advantages of a random critic are noise that degrades the clone before the critic is any good.
+A smaller learning rate (1e-4) and ``target_kl = 0.02`` (SB3 stops an update's epochs early past
+1.5 x target_kl) keep the updates close to the clone.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+from .imitation import actor_parameters
+
+#: PPO hyper-parameters (see the module docstring for why).
+PPO_DEFAULTS = {
+    "learning_rate": 3e-4, "n_steps": 256, "batch_size": 4096, "n_epochs": 5, "gamma": 0.995,
+    "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5,
+    "target_kl": None, "log_std_init": 0.0, "net_arch": [64, 64],
+}
+#: Overrides of PPO_DEFAULTS for BC-initialised PPO, plus its own parameters.
+BC_PPO_DEFAULTS = {**PPO_DEFAULTS, "learning_rate": 1e-4, "target_kl": 0.02, "log_std_init": -1.2,
+                   "vf_warmup_rollouts": 3}
+_SB3_KEYS = ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
+             "ent_coef", "vf_coef", "max_grad_norm", "target_kl")
+
+
+def make_ppo(env, params: dict, seed: int, tb_folder=None) -> PPO:
+    """A fresh SB3 PPO on ``env`` with ``params`` (keys of PPO_DEFAULTS) and ``seed``.
+
+    Raises:
+        ValueError: a bad hyper-parameter (SB3's own assertions are turned into ValueError).
+    """
+    rows = env.num_envs * params["n_steps"]
+    if params["batch_size"] > rows:
+        raise ValueError(f"batch_size = {params['batch_size']} exceeds the rollout size n_steps x rows = "
+                         f"{params['n_steps']} x {env.num_envs} = {rows}")
+    try:
+        model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
+                    policy_kwargs={"net_arch": list(params["net_arch"]), "log_std_init": params["log_std_init"]},
+                    **{k: params[k] for k in _SB3_KEYS})
+    except (AssertionError, TypeError) as exc:
+        raise ValueError(f"bad PPO hyper-parameter: {exc}") from exc
+    if tb_folder is not None:
+        from stable_baselines3.common.logger import configure
+
+        model.set_logger(configure(str(tb_folder), ["tensorboard"]))
+    return model
+
+
+def init_from(model: PPO, source: PPO, log_std: float) -> None:
+    """Copy ``source``'s policy weights (BC or DAgger) into ``model``, then set ``log_std``.
+
+    Raises:
+        ValueError: the two policies differ in architecture or spaces.
+    """
+    if source.observation_space.shape != model.observation_space.shape:
+        raise ValueError(f"--init model observes {source.observation_space.shape}, this env gives "
+                         f"{model.observation_space.shape}")
+    try:
+        model.policy.load_state_dict(source.policy.state_dict(), strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"--init model's network differs from this PPO's (set net_arch to the BC run's): "
+                         f"{exc}") from exc
+    with torch.no_grad():
+        model.policy.log_std.fill_(float(log_std))
+
+
+def freeze_actor(model: PPO, frozen: bool) -> None:
+    """Freeze (or unfreeze) the actor and log_std, so PPO's update trains only the critic."""
+    for p in actor_parameters(model.policy) + [model.policy.log_std]:
+        p.requires_grad_(not frozen)
+
+
+class RolloutLog(BaseCallback):
+    """One progress row per PPO rollout and update, a checkpoint every ``checkpoint_every`` rollouts.
+
+    Episode statistics are those of the episodes that ended in the rollout: ``ep_rew_mean`` is
+    the mean per-UAV return, ``success_rate`` the share of env episodes that succeeded. The row
+    is written at the start of the next rollout (or at the end of training), when SB3's logger
+    holds the losses of the update that followed the rollout.
+
+    Args:
+        n_uavs: rows per env (N). write_row: called with the row dict.
+        checkpoint: called with the model every ``checkpoint_every`` rollouts and at the end.
+        wall_offset: wall time already spent by earlier sessions of this run [s].
+        phase: label of the rows (``warmup`` or ``ppo``).
+        progress: a tqdm bar to advance by the timesteps.
+    """
+
+    LOSSES = {"loss": "train/loss", "policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
+              "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
+              "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance",
+              "std": "train/std"}
+
+    def __init__(self, n_uavs: int, write_row, checkpoint, checkpoint_every: int = 1, wall_offset: float = 0.0,
+                 phase: str = "ppo", progress=None, rollouts_done: int = 0):
+        super().__init__()
+        self.n = n_uavs
+        self.write_row = write_row
+        self.checkpoint = checkpoint
+        self.every = max(int(checkpoint_every), 1)
+        self.wall_offset = wall_offset
+        self.phase = phase
+        self.bar = progress
+        self.rollouts = rollouts_done
+        self._pending = None
+        self._t0 = time.perf_counter()
+        self._returns, self._lengths, self._success = [], [], []
+
+    def wall_time(self) -> float:
+        return self.wall_offset + time.perf_counter() - self._t0
+
+    def _on_rollout_start(self) -> None:
+        self._flush()
+
+    def _on_training_end(self) -> None:
+        self._flush()
+
+    def _flush(self):
+        if self._pending is None:
+            return
+        values = self.logger.name_to_value
+        row = {**self._pending, **{k: values.get(v) for k, v in self.LOSSES.items()}}
+        self._pending = None
+        self.rollouts += 1
+        row["rollout"] = self.rollouts
+        self.write_row(row)
+        if self.rollouts % self.every == 0:
+            self.checkpoint(self.model, self.rollouts, self.wall_time())
+
+    def _on_step(self) -> bool:
+        dones, infos = self.locals["dones"], self.locals["infos"]
+        for r in np.flatnonzero(dones):  # only rows whose agent ended now carry these keys
+            info = infos[r]
+            if "episode" in info:
+                self._returns.append(info["episode"]["r"])
+                self._lengths.append(info["episode"]["l"])
+            if r % self.n == 0 and "episode_metrics" in info:
+                self._success.append(bool(info["episode_metrics"]["success"]))
+        if self.bar is not None:
+            self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._pending = {
+            "phase": self.phase, "timesteps": int(self.num_timesteps), "wall_time_s": round(self.wall_time(), 2),
+            "ep_rew_mean": float(np.mean(self._returns)) if self._returns else None,
+            "ep_len_mean": float(np.mean(self._lengths)) if self._lengths else None,
+            "success_rate": float(np.mean(self._success)) if self._success else None,
+            "episodes": len(self._success)}
+        self._returns, self._lengths, self._success = [], [], []

@@ -1,0 +1,605 @@
+"""``uav-formation train {ppo,bc,dagger,bc-ppo}``: train a policy into a run folder, resumably.
+
+A run folder ``--out runs/NAME`` holds:
+
+* ``config.json``: the algorithm, every parameter (defaults resolved), the env and encounter
+  overrides, the full EnvConfig, the command line of every session, library versions;
+* ``model.zip``: the final model (SB3 ``PPO.save`` format for every algorithm, see
+  :mod:`training.learned`; load it with ``training.learned.load_policy``);
+* ``checkpoint.zip`` + ``state.json``: the latest checkpoint (every BC epoch, every DAgger
+  iteration, every ``checkpoint_every`` PPO rollouts) and where the run stands, so ``--resume``
+  continues an interrupted run (``trainer.pt``: the BC optimizer and shuffling state;
+  ``dataset.npz``: the (aggregated) imitation data);
+* ``progress.csv``: one row per BC epoch / DAgger iteration / PPO rollout (columns
+  :data:`COLUMNS`: ``iteration``, ``timesteps``, ``wall_time_s``, ``loss``, ``ep_rew_mean``,
+  ``success_rate``, ...); ``tb/``: TensorBoard logs.
+
+``--timesteps`` is the sample budget: teacher samples (UAV-decisions) for ``bc``, samples over
+all iterations for ``dagger`` (split equally), row-decisions for ``ppo`` / ``bc-ppo``. On
+``--resume`` the saved parameters apply; only the budget (``--timesteps``, ``--dagger-iters``,
+``--set epochs=``) may be raised, to extend a finished run.
+
+Torch, SB3 and the env are imported when a run starts, so this module is cheap to import.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ALGOS = ("ppo", "bc", "dagger", "bc-ppo")
+
+_COMMON = {"net_arch": [64, 64], "threads": 1}
+_IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-3, "batch_size": 1024,
+              "eval_episodes": 64}
+
+
+def _ppo_defaults(bc_init: bool) -> dict:
+    from .ppo import BC_PPO_DEFAULTS, PPO_DEFAULTS
+
+    return {**_COMMON, **(BC_PPO_DEFAULTS if bc_init else PPO_DEFAULTS), "checkpoint_every": 4}
+
+
+def defaults(algo: str) -> dict:
+    """Every parameter of ``algo`` with its default (``--set KEY=VALUE`` overrides any of them)."""
+    if algo == "bc":
+        return {**_IMITATION, "timesteps": 200_000, "n_envs": 32, "seed": 0}
+    if algo == "dagger":
+        return {**_IMITATION, "epochs": 10, "timesteps": 1_200_000, "n_envs": 32, "seed": 0, "dagger_iters": 6,
+                "beta0": 1.0, "beta_decay": 0.5}
+    if algo in ("ppo", "bc-ppo"):
+        out = {**_ppo_defaults(algo == "bc-ppo"), "timesteps": 2_000_000, "n_envs": 16, "seed": 0}
+        if algo == "bc-ppo":
+            out["init"] = None
+        return out
+    raise ValueError(f"unknown algorithm {algo!r}; expected one of {list(ALGOS)}")
+
+
+#: progress.csv columns per algorithm (``compare`` reads these names).
+COLUMNS = {
+    "bc": ["iteration", "epoch", "timesteps", "wall_time_s", "loss", "success_rate"],
+    "dagger": ["iteration", "timesteps", "wall_time_s", "beta", "new_samples", "loss", "new_data_loss",
+               "success_rate", "rollout_success_rate", "rollout_episodes"],
+    "ppo": ["iteration", "timesteps", "wall_time_s", "phase", "ep_rew_mean", "ep_len_mean", "success_rate",
+            "episodes", "loss", "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction",
+            "explained_variance", "std"],
+}
+COLUMNS["bc-ppo"] = COLUMNS["ppo"]
+#: Parameters a --resume may raise (the budget); every other one must match the saved run.
+_EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _check_params(algo: str, p: dict) -> None:
+    """Raise ValueError naming the first parameter outside its range."""
+    def need(ok, key, allowed):
+        if not ok:
+            raise ValueError(f"{key} must be {allowed}, got {p[key]!r}")
+
+    def integer(key, lo):
+        v = p[key]
+        need(isinstance(v, int) and not isinstance(v, bool) and v >= lo, key, f"an integer >= {lo}")
+
+    def number(key, lo, hi, lo_open=False):
+        v = p[key]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) \
+            and (v > lo if lo_open else v >= lo) and v <= hi
+        need(ok, key, f"a number in {'(' if lo_open else '['}{lo}, {hi}]")
+
+    for key in ("timesteps", "n_envs", "threads"):
+        integer(key, 1)
+    integer("seed", 0)
+    need(isinstance(p["net_arch"], list) and len(p["net_arch"]) >= 1
+         and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in p["net_arch"]),
+         "net_arch", "a list of layer widths >= 1, e.g. [64, 64]")
+    number("learning_rate", 0.0, 1.0, lo_open=True)
+    integer("batch_size", 1)
+    if algo in ("bc", "dagger"):
+        integer("epochs", 1)
+        integer("eval_episodes", 0)
+        need(isinstance(p["teacher"], str), "teacher", "a policy name, e.g. expert")
+    if algo == "dagger":
+        integer("dagger_iters", 1)
+        number("beta0", 0.0, 1.0)
+        number("beta_decay", 0.0, 1.0)
+    if algo in ("ppo", "bc-ppo"):
+        integer("n_steps", 2)
+        integer("n_epochs", 1)
+        integer("checkpoint_every", 1)
+        number("gamma", 0.0, 1.0)
+        number("gae_lambda", 0.0, 1.0)
+        number("clip_range", 0.0, 10.0, lo_open=True)
+        number("ent_coef", 0.0, 10.0)
+        number("vf_coef", 0.0, 100.0)
+        number("max_grad_norm", 0.0, 1e6, lo_open=True)
+        number("log_std_init", -20.0, 5.0)
+        if p["target_kl"] is not None:
+            number("target_kl", 0.0, 10.0, lo_open=True)
+    if algo == "bc-ppo":
+        integer("vf_warmup_rollouts", 0)
+        need(isinstance(p["init"], str), "init", "the path of a BC or DAgger model (--init runs/NAME/model.zip)")
+
+
+def _split_set(algo: str, pairs: list[str], params: dict):
+    """``--set KEY=VALUE`` pairs into (training params, env overrides, encounter overrides)."""
+    from uav_formation_env.config import EncounterConfig
+
+    enc_fields = {f.name for f in dataclasses.fields(EncounterConfig)}
+    env, enc = {}, {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
+        v = _parse_value(value)
+        if key in params:
+            params[key] = v
+        elif key in enc_fields:
+            enc[key] = tuple(v) if isinstance(v, list) else v
+        else:
+            env[key] = v
+    return env, enc
+
+
+class Run:
+    """The run folder: config, progress rows, checkpoints, state (written atomically)."""
+
+    def __init__(self, out: Path, algo: str):
+        self.out = out
+        self.algo = algo
+        self.columns = COLUMNS[algo]
+
+    def path(self, name: str) -> Path:
+        return self.out / name
+
+    def write_json(self, name: str, data: dict) -> None:
+        tmp = self.path(name + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2, default=_jsonable))
+        os.replace(tmp, self.path(name))
+
+    def read_json(self, name: str) -> dict:
+        return json.loads(self.path(name).read_text())
+
+    def write_row(self, row: dict) -> None:
+        file = self.path("progress.csv")
+        new = not file.exists()
+        with file.open("a", newline="") as f:
+            w = csv.DictWriter(f, self.columns, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow({k: ("" if row.get(k) is None else _fmt(row[k])) for k in self.columns})
+
+    def truncate_progress(self, state: dict | None) -> None:
+        """Drop the progress rows written after the checkpoint ``state`` (all of them for None):
+        a resumed run writes them again."""
+        file = self.path("progress.csv")
+        if not file.exists():
+            return
+        with file.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        if state is None:
+            keep = []
+        elif self.algo == "bc":
+            keep = [r for r in rows if int(r["epoch"]) <= state["epoch"]]
+        elif self.algo == "dagger":
+            keep = [r for r in rows if int(r["iteration"]) < state["iteration"]]
+        else:
+            keep = [r for r in rows if int(r["timesteps"]) <= state["timesteps"]]
+        with file.open("w", newline="") as f:
+            w = csv.DictWriter(f, self.columns)
+            w.writeheader()
+            w.writerows(keep)
+
+    def save_model(self, model, name: str) -> None:
+        """``model.save`` to ``name`` atomically (a crash mid-write leaves the old file)."""
+        tmp = self.path(name[:-4] + ".tmp.zip")
+        model.save(tmp)
+        os.replace(tmp, self.path(name))
+
+
+def _fmt(v):
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return str(x)
+
+
+def _command(args) -> str:
+    """The command line of this session, rebuilt from the parsed arguments."""
+    parts = ["uav-formation", "train", args.algo, "--out", args.out]
+    for flag in ("timesteps", "seed", "n_envs", "teacher", "init", "dagger_iters"):
+        v = getattr(args, flag)
+        if v is not None:
+            parts += ["--" + flag.replace("_", "-"), str(v)]
+    if args.resume:
+        parts.append("--resume")
+    for pair in args.set or []:
+        parts += ["--set", pair]
+    return shlex.join(parts)
+
+
+def _given(args) -> dict:
+    """Parameters given by flags (None: not given)."""
+    flags = {k: getattr(args, k) for k in ("timesteps", "seed", "n_envs", "teacher", "init", "dagger_iters")}
+    return {k: v for k, v in flags.items() if v is not None}
+
+
+def _setup(args) -> tuple[Run, dict, bool]:
+    """Create or reopen the run folder; returns (run, config dict, resuming from a checkpoint)."""
+    out = Path(args.out)
+    run = Run(out, args.algo)
+    given = _given(args)
+    for key in given:
+        if key not in defaults(args.algo):
+            raise ValueError(f"--{key.replace('_', '-')} does not apply to train {args.algo}")
+    if args.resume:
+        if not run.path("config.json").exists():
+            raise ValueError(f"--resume: {out} holds no run to resume (no config.json)")
+        config = run.read_json("config.json")
+        if config["algo"] != args.algo:
+            raise ValueError(f"--resume: {out} is a {config['algo']!r} run, not {args.algo!r}")
+        params = dict(config["params"])
+        asked = dict(params)
+        asked.update(given)
+        env, enc = _split_set(args.algo, args.set or [], asked)
+        saved = {**config["env_overrides"], **_tuples(config["encounter_overrides"])}
+        for key, v in {**env, **enc}.items():
+            if saved.get(key) != v:
+                raise ValueError(f"--resume: --set {key}={v!r} differs from the run's "
+                                 f"{saved.get(key, '(not set)')!r}")
+        for key, v in asked.items():
+            if v != params[key]:
+                if key not in _EXTENDABLE:
+                    raise ValueError(f"--resume: {key} = {v!r} differs from the run's {params[key]!r} "
+                                     f"(only {', '.join(_EXTENDABLE)} may change on resume)")
+                if v < params[key]:
+                    raise ValueError(f"--resume: {key} can only grow ({params[key]} -> {v})")
+        if args.algo == "dagger" and asked["dagger_iters"] != params["dagger_iters"]:
+            asked["timesteps"] = params["samples_per_iter"] * asked["dagger_iters"]  # same samples per iteration
+        _check_params(args.algo, asked)
+        config["params"] = asked
+        config["sessions"].append({"command": _command(args), "argv": sys.argv, "started": time.time()})
+        run.write_json("config.json", config)
+        resuming = run.path("state.json").exists()  # else it stopped before its first checkpoint: start over
+        run.truncate_progress(run.read_json("state.json") if resuming else None)
+        return run, config, resuming
+    if run.path("config.json").exists():
+        raise ValueError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
+    params = defaults(args.algo)
+    params.update(given)
+    env, enc = _split_set(args.algo, args.set or [], params)
+    _check_params(args.algo, params)
+    if args.algo == "dagger":
+        params["samples_per_iter"] = max(params["timesteps"] // params["dagger_iters"], 1)
+    env_config, encounter = _env_configs(env, enc)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"algo": args.algo, "params": params, "env_overrides": env, "encounter_overrides": enc,
+              "env_config": dataclasses.asdict(env_config), "encounter_config": dataclasses.asdict(encounter),
+              "sessions": [{"command": _command(args), "argv": sys.argv, "started": time.time()}],
+              "versions": _versions()}
+    run.write_json("config.json", config)
+    return run, config, False
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _env_configs(env: dict, enc: dict):
+    from uav_formation_env.batch_env import random_config
+    from uav_formation_env.config import EncounterConfig
+
+    try:
+        encounter = EncounterConfig(**enc)
+    except TypeError as exc:
+        raise ValueError(f"bad encounter override: {exc}") from exc
+    return random_config(**env), encounter
+
+
+def _versions() -> dict:
+    import stable_baselines3
+    import torch
+
+    return {"numpy": np.__version__, "torch": torch.__version__, "stable_baselines3": stable_baselines3.__version__,
+            "python": sys.version.split()[0]}
+
+
+# ---------------------------------------------------------------------------------------------
+# BC and DAgger
+
+def _bc_model(env_config, params, algo):
+    """An SB3 PPO object whose ActorCriticPolicy BC trains (the one save format, see learned.py)."""
+    from stable_baselines3 import PPO
+
+    from .learned import META_ATTR, model_metadata
+    from .vec_env import make_vec_env
+
+    env = make_vec_env("random", n_envs=1, seed=params["seed"], config=env_config)
+    model = PPO("MlpPolicy", env, seed=params["seed"], device="cpu",
+                policy_kwargs={"net_arch": list(params["net_arch"])})
+    setattr(model, META_ATTR, model_metadata(algo, env_config))
+    return model
+
+
+def _logger(run: Run):
+    from stable_baselines3.common.logger import configure
+
+    return configure(str(run.path("tb")), ["tensorboard"])
+
+
+def _save_checkpoint_imitation(run: Run, model, trainer, state: dict, new_data=None) -> None:
+    """checkpoint.zip, trainer.pt (optimizer, shuffling state), the new data part, then state.json."""
+    import torch
+
+    run.save_model(model, "checkpoint.zip")
+    torch.save(trainer.state_dict(), run.path("trainer.pt.tmp"))
+    os.replace(run.path("trainer.pt.tmp"), run.path("trainer.pt"))
+    if new_data is not None:  # one file per collection: the aggregate is never rewritten
+        run.path("data").mkdir(exist_ok=True)
+        part = run.path(f"data/part_{state['data_parts']:03d}.npz")
+        with open(part.with_suffix(".tmp"), "wb") as f:
+            np.savez(f, obs=new_data[0], labels=new_data[1])
+        os.replace(part.with_suffix(".tmp"), part)
+        state["data_parts"] += 1
+    run.write_json("state.json", state)
+
+
+def _restore_imitation(run: Run, model, trainer):
+    """(dataset, state) of the last checkpoint, with the model and trainer restored in place."""
+    import torch
+
+    from .learned import load_model
+
+    state = run.read_json("state.json")
+    saved = load_model(run.path("checkpoint.zip"))
+    model.policy.load_state_dict(saved.policy.state_dict())
+    trainer.load_state_dict(torch.load(run.path("trainer.pt"), weights_only=False))
+    parts = [np.load(run.path(f"data/part_{k:03d}.npz")) for k in range(state["data_parts"])]
+    dataset = (np.concatenate([d["obs"] for d in parts]), np.concatenate([d["labels"] for d in parts])) \
+        if parts else None
+    return dataset, state
+
+
+def _evaluate(model, params, env_config, encounter) -> float | None:
+    from .imitation import success_rate
+    from .learned import LearnedPolicy
+
+    if params["eval_episodes"] == 0:
+        return None
+    # fixed evaluation encounters, disjoint from the training seeds (seed + b, seed + 100_003 i + b)
+    return success_rate(LearnedPolicy(model.policy), params["eval_episodes"], seed=10_000_019 + params["seed"],
+                        config=env_config, encounter=encounter)
+
+
+def train_bc(run: Run, config: dict, resuming: bool) -> None:
+    """Behaviour cloning: collect ``timesteps`` teacher samples, then ``epochs`` epochs of MSE."""
+    from tqdm import tqdm
+
+    from .imitation import BCTrainer, as_tensors, collect, make_teacher
+
+    p = config["params"]
+    env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
+    model = _bc_model(env_config, p, config["algo"])
+    trainer = BCTrainer(model.policy, p["learning_rate"], p["batch_size"], seed=p["seed"])
+    logger = _logger(run)
+    if resuming:
+        dataset, state = _restore_imitation(run, model, trainer)
+    else:
+        teacher = make_teacher(p["teacher"])
+        with tqdm(total=p["timesteps"], unit="sample", desc=f"bc: {p['teacher']} data") as bar:
+            t0 = time.perf_counter()
+            ro = collect(teacher, p["timesteps"], n_envs=p["n_envs"], seed=p["seed"], config=env_config,
+                         encounter=encounter, progress=bar.update)
+        dataset = (ro.obs, ro.labels)
+        state = {"epoch": 0, "wall_time_s": time.perf_counter() - t0, "data_parts": 0, "samples": len(ro.obs),
+                 "teacher_success_rate": ro.success_rate, "teacher_episodes": len(ro.episodes), "finished": False}
+        _save_checkpoint_imitation(run, model, trainer, state, new_data=dataset)
+    obs, labels = as_tensors(*dataset)
+    t0, wall0 = time.perf_counter(), state["wall_time_s"]
+    with tqdm(total=p["epochs"], initial=state["epoch"], unit="epoch", desc="bc: train") as bar:
+        for epoch in range(state["epoch"], p["epochs"]):
+            loss = trainer.epoch(obs, labels)
+            last = epoch + 1 == p["epochs"]
+            sr = _evaluate(model, p, env_config, encounter) if last else None
+            wall = wall0 + time.perf_counter() - t0
+            run.write_row({"iteration": epoch + 1, "epoch": epoch + 1, "timesteps": len(obs), "wall_time_s": wall,
+                           "loss": loss, "success_rate": sr})
+            logger.record("bc/loss", loss)
+            if sr is not None:
+                logger.record("eval/success_rate", sr)
+            logger.dump(epoch + 1)
+            state.update(epoch=epoch + 1, wall_time_s=wall, success_rate=sr)
+            _save_checkpoint_imitation(run, model, trainer, state)
+            bar.set_postfix(loss=f"{loss:.4g}")
+            bar.update(1)
+    _finish(run, model, state)
+
+
+def train_dagger(run: Run, config: dict, resuming: bool) -> None:
+    """DAgger: iteration 0 = BC on teacher data; then mixture rollouts, relabel, aggregate, retrain."""
+    from tqdm import tqdm
+
+    from .imitation import BCTrainer, dagger_iteration, make_teacher
+
+    p = config["params"]
+    env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
+    model = _bc_model(env_config, p, config["algo"])
+    trainer = BCTrainer(model.policy, p["learning_rate"], p["batch_size"], seed=p["seed"])
+    teacher = make_teacher(p["teacher"])
+    logger = _logger(run)
+    dataset, state = None, {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
+    if resuming:
+        dataset, state = _restore_imitation(run, model, trainer)
+    per_iter = p["samples_per_iter"]
+    t0, wall0 = time.perf_counter(), state["wall_time_s"]
+    with tqdm(total=per_iter * p["dagger_iters"], initial=per_iter * state["iteration"], unit="sample",
+              desc="dagger") as bar:
+        for it in range(state["iteration"], p["dagger_iters"]):
+            bar.set_description(f"dagger iteration {it}")
+            dataset, info = dagger_iteration(it, trainer, teacher, dataset, samples=per_iter, epochs=p["epochs"],
+                                             n_envs=p["n_envs"], seed=p["seed"], beta0=p["beta0"],
+                                             decay=p["beta_decay"], config=env_config, encounter=encounter,
+                                             progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+            sr = _evaluate(model, p, env_config, encounter)
+            wall = wall0 + time.perf_counter() - t0
+            row = {**info, "timesteps": info["samples"], "wall_time_s": wall, "success_rate": sr}
+            run.write_row(row)
+            for key in ("loss", "new_data_loss", "beta", "rollout_success_rate"):
+                if row[key] is not None:
+                    logger.record(f"dagger/{key}", row[key])
+            if sr is not None:
+                logger.record("eval/success_rate", sr)
+            logger.dump(it)
+            state.update(iteration=it + 1, wall_time_s=wall, samples=len(dataset[0]), success_rate=sr)
+            new = info["new_samples"]
+            _save_checkpoint_imitation(run, model, trainer, state, new_data=(dataset[0][-new:], dataset[1][-new:]))
+            bar.set_postfix(loss=f"{info['loss']:.4g}", success="-" if sr is None else f"{sr:.2f}")
+    _finish(run, model, state)
+
+
+def _finish(run: Run, model, state: dict) -> None:
+    run.save_model(model, "model.zip")
+    state["finished"] = True
+    run.write_json("state.json", state)
+    print(f"wrote {run.path('model.zip')} (progress.csv, config.json, tb/ beside it)")
+
+
+# ---------------------------------------------------------------------------------------------
+# PPO and BC-initialised PPO
+
+def train_ppo(run: Run, config: dict, resuming: bool) -> None:
+    """PPO (or bc-ppo) to ``timesteps`` row-decisions, checkpointing every ``checkpoint_every`` rollouts."""
+    from stable_baselines3.common.logger import configure
+    from tqdm import tqdm
+
+    from .learned import META_ATTR, load_model, model_metadata
+    from .ppo import RolloutLog, freeze_actor, init_from, make_ppo
+    from .vec_env import make_vec_env
+
+    p = config["params"]
+    algo = config["algo"]
+    env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
+    state = run.read_json("state.json") if resuming else {"timesteps": 0, "rollouts": 0, "wall_time_s": 0.0,
+                                                          "sessions": 0, "finished": False}
+    # a resumed session flies new encounters: its envs (seed + b) and sampling are seeded per session
+    seed = p["seed"] + 1_000_003 * (len(config["sessions"]) - 1)
+    env = make_vec_env("random", n_envs=p["n_envs"], seed=seed, config=env_config, encounter=encounter)
+    if resuming:
+        model = load_model(run.path("checkpoint.zip"), env=env)
+        model.set_random_seed(seed)
+        model.set_logger(configure(str(run.path("tb")), ["tensorboard"]))
+    else:
+        model = make_ppo(env, p, p["seed"], tb_folder=run.path("tb"))
+        setattr(model, META_ATTR, model_metadata(algo, env_config))
+        if algo == "bc-ppo":
+            source = load_model(p["init"])
+            meta = getattr(source, META_ATTR)
+            if meta["obs"] != dataclasses.asdict(env_config.obs):
+                raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
+                                 f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
+            init_from(model, source, p["log_std_init"])
+    rows_per_rollout = env.num_envs * p["n_steps"]
+    warmup = p.get("vf_warmup_rollouts", 0) * rows_per_rollout
+    total = p["timesteps"]
+
+    def checkpoint(m, rollouts, wall):
+        run.save_model(m, "checkpoint.zip")
+        state.update(timesteps=int(m.num_timesteps), rollouts=rollouts, wall_time_s=wall)
+        run.write_json("state.json", state)
+
+    state["finished"] = False
+    with tqdm(total=total, initial=min(model.num_timesteps, total), unit="step", desc=f"{algo}") as bar:
+        wall = state["wall_time_s"]
+        for phase, until in (("warmup", min(warmup, total)), ("ppo", total)):
+            if model.num_timesteps >= until:
+                continue
+            freeze_actor(model, phase == "warmup")
+            log = RolloutLog(env.n_uavs, run.write_row, checkpoint, p["checkpoint_every"], wall_offset=wall,
+                             phase=phase, progress=bar, rollouts_done=state["rollouts"])
+            model.learn(until - model.num_timesteps, callback=log, reset_num_timesteps=False, tb_log_name=algo)
+            wall = log.wall_time()
+            checkpoint(model, log.rollouts, wall)
+    freeze_actor(model, False)
+    _finish(run, model, state)
+
+
+_RUNNERS = {"bc": train_bc, "dagger": train_dagger, "ppo": train_ppo, "bc-ppo": train_ppo}
+
+
+def cmd_train(args) -> int:
+    """The ``train`` subcommand."""
+    if args.algo == "bc-ppo" and args.init is None and not args.resume:
+        raise ValueError("train bc-ppo needs --init PATH: a model written by train bc or train dagger")
+    if args.init is not None and args.algo != "bc-ppo":
+        raise ValueError("--init applies to train bc-ppo only")
+    if args.init is not None:
+        init = Path(args.init) / "model.zip" if Path(args.init).is_dir() else Path(args.init)
+        if not init.is_file():
+            raise ValueError(f"--init {args.init}: no model file at {init}")
+    try:
+        run, config, resuming = _setup(args)
+        if resuming and run.read_json("state.json").get("finished") and not _extends(run, config):
+            print(f"{run.out} is already finished at its budget; raise --timesteps / --dagger-iters / "
+                  f"--set epochs= to extend it")
+            return 0
+        import torch
+
+        torch.set_num_threads(config["params"]["threads"])
+        _RUNNERS[args.algo](run, config, resuming)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from exc
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: continue with the same command and --resume (checkpoint in {args.out})",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
+def _extends(run: Run, config: dict) -> bool:
+    """A finished run's state is below the (raised) budget."""
+    s, p = run.read_json("state.json"), config["params"]
+    if config["algo"] == "bc":
+        return s["epoch"] < p["epochs"]
+    if config["algo"] == "dagger":
+        return s["iteration"] < p["dagger_iters"]
+    return s["timesteps"] < p["timesteps"]
+
+
+def register(subparsers) -> None:
+    """Add ``train`` to the ``uav-formation`` subcommands."""
+    t = subparsers.add_parser("train", help="train a policy (ppo, bc, dagger, bc-ppo) into a run folder",
+                              description=__doc__.splitlines()[0])
+    t.add_argument("algo", choices=ALGOS, help="ppo, bc (behaviour cloning), dagger, bc-ppo (PPO from a BC model)")
+    t.add_argument("--out", required=True, help="run folder, e.g. runs/NAME")
+    t.add_argument("--timesteps", type=int, help="sample budget (bc: teacher samples; dagger: samples over all "
+                                                 "iterations; ppo: row-decisions)")
+    t.add_argument("--seed", type=int, help="seed of the envs, the network initialisation and the minibatches")
+    t.add_argument("--n-envs", type=int, dest="n_envs", help="parallel envs B (ppo rows: B x 6 UAV slots)")
+    t.add_argument("--teacher", help="bc / dagger teacher: expert, or a name of baselines.make_policy (e.g. search)")
+    t.add_argument("--init", help="bc-ppo: the BC or DAgger model to start from (runs/NAME/model.zip)")
+    t.add_argument("--dagger-iters", type=int, dest="dagger_iters",
+                   help="dagger iterations, iteration 0 = BC on teacher data")
+    t.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a training parameter (e.g. epochs=30, learning_rate=1e-4, net_arch=[128,128]) "
+                        "or an env / encounter config field (e.g. cone_features=true) (repeatable)")
+    t.set_defaults(func=cmd_train)
