@@ -48,9 +48,8 @@ decisions of active UAVs, with a the learner's clipped action and e the shadow's
 
 * ``mae_heading`` / ``mae_flight_path``: mean |a - e| per channel; ``rms_*``: sqrt(mean (a - e)^2).
 * At decisions where the shadow is avoiding (``expert.info["plane"] != IDLE``): ``same_side`` is
-  the fraction where sign(a) on the avoidance channel (heading for planes H and BOTH, flight path
-  for V) equals the shadow's latched turn direction (``info["turn_dir"]``: +1 left / up,
-  -1 right / down, the sign of its steering change at the decision).
+  the fraction where sign(a) = sign(e) on the avoidance channel (heading for planes H and BOTH,
+  flight path for V): both turning left (up), both right (down), or both holding (0).
 * ``same_plane``: at avoiding decisions in plane H or V (BOTH has no single plane and is left
   out), the fraction where the learner's dominant channel (argmax |a|, heading on a tie) is that
   plane.
@@ -281,7 +280,7 @@ class ExpertShadow:
         plane = info["plane"]
         avoid = on & (plane != IDLE)
         channel = np.where(plane == V, 1, 0)
-        side = np.sign(take_along(a, channel, -1)) == info["turn_dir"]
+        side = np.sign(take_along(a, channel, -1)) == np.sign(take_along(e, channel, -1))
         planar = avoid & (plane != BOTH)
         dominant = np.where(np.abs(a[..., 1]) > np.abs(a[..., 0]), 1, 0)
         self.n_avoid += avoid.sum(-1)
@@ -429,7 +428,8 @@ def run_suite_entries(policy, entries: list, workers: int = 1) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
-def _check_args(suite, workers, limit):
+def check_args(suite, workers, limit):
+    """Raise ValueError naming a bad suite name, worker count or limit."""
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; expected one of {list(SUITES)}")
     if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
@@ -493,7 +493,7 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
     Raises:
         ValueError: unknown suite or policy, bad workers / limit.
     """
-    _check_args(suite, workers, limit)
+    check_args(suite, workers, limit)
     policy = resolve_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec
     name = policy_label(policy_spec) if isinstance(policy_spec, str) else getattr(policy, "name", type(policy).__name__)
     entries = suite_entries(suite, limit)
@@ -540,7 +540,8 @@ def write_results(result: dict, rows: list[dict], out: Path) -> list[Path]:
     return [out / "results.csv", out / "results.json", out / "results.md"]
 
 
-def _fmt(stat: dict | None, pct: bool = False) -> str:
+def fmt_stat(stat: dict | None, pct: bool = False) -> str:
+    """A stat's value for a table ('-' when None); rates in percent with ``pct``."""
     if stat is None or stat["value"] is None:
         return "-"
     scale, unit = (100.0, " %") if pct else (1.0, "")
@@ -549,7 +550,8 @@ def _fmt(stat: dict | None, pct: bool = False) -> str:
     return f"{v:.{digits}f}{unit}"
 
 
-def _fmt_ci(stat: dict | None, pct: bool = False) -> str:
+def fmt_ci(stat: dict | None, pct: bool = False) -> str:
+    """A stat's 95 % interval as '[lo, hi]' ('-' when None)."""
     if stat is None or stat["ci95"] is None:
         return "-"
     scale = 100.0 if pct else 1.0
@@ -575,7 +577,7 @@ def overall_rows(result: dict) -> list[list[str]]:
     for m in METRICS:
         s, pct = result["overall"][m], m in RATE_METRICS
         ratio = norm.get(m)
-        rows.append([METRIC_LABELS[m], _fmt(s, pct), _fmt_ci(s, pct), str(s["n"]),
+        rows.append([METRIC_LABELS[m], fmt_stat(s, pct), fmt_ci(s, pct), str(s["n"]),
                      "-" if ratio is None else f"{ratio:.3f}"])
     return rows
 
@@ -586,8 +588,8 @@ def strata_rows(result: dict) -> list[list[str]]:
     for group, title in (("by_label", "label"), ("by_approach", "approach"), ("by_speed_band", "speed")):
         for cell, agg in result[group].items():
             s, loss = agg["success_rate"], agg["separation_loss_rate"]
-            rows.append([f"{title}={cell}", str(s["n"]), _fmt(s, True), _fmt_ci(s, True), _fmt(loss, True),
-                         _fmt_ci(loss, True), _fmt(agg["min_separation_m"])])
+            rows.append([f"{title}={cell}", str(s["n"]), fmt_stat(s, True), fmt_ci(s, True), fmt_stat(loss, True),
+                         fmt_ci(loss, True), fmt_stat(agg["min_separation_m"])])
     return rows
 
 
@@ -595,11 +597,12 @@ def agreement_rows(result: dict) -> list[list[str]]:
     ag = result.get("expert_agreement")
     if not ag:
         return []
-    return [[k, _fmt(ag[k], k.startswith("same")), _fmt_ci(ag[k], k.startswith("same")), str(ag[k]["n"])]
+    return [[k, fmt_stat(ag[k], k.startswith("same")), fmt_ci(ag[k], k.startswith("same")), str(ag[k]["n"])]
             for k in AGREEMENT_KEYS]
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
@@ -611,21 +614,21 @@ def markdown_report(result: dict) -> str:
              f"95 % intervals: rates {result['intervals']['rates']}; means {result['intervals']['means']}. "
              "A mean over entries that have the metric (n of them); '/ expert' is the value divided by the "
              "expert's on the same entries.", "",
-             _md_table(["metric", "value", "95 % CI", "n", "/ expert"], overall_rows(result)), ""]
+             md_table(["metric", "value", "95 % CI", "n", "/ expert"], overall_rows(result)), ""]
     norm = result.get("normalised")
     if norm:
         s = norm["success_given_expert_success"]
-        parts += [f"Success on the entries the expert solves: {_fmt(s, True)} {_fmt_ci(s, True)} (n = {s['n']}).",
+        parts += [f"Success on the entries the expert solves: {fmt_stat(s, True)} {fmt_ci(s, True)} (n = {s['n']}).",
                   ""]
     parts += ["## Strata", "", "speed: band of the primary obstacle's speed over the UAV's (faster: > 1.05).", "",
-              _md_table(["stratum", "n", "success", "95 % CI", "separation loss", "95 % CI", "min separation [m]"],
+              md_table(["stratum", "n", "success", "95 % CI", "separation loss", "95 % CI", "min separation [m]"],
                         strata_rows(result)), ""]
     if result.get("expert_agreement"):
         ag = result["expert_agreement"]
         parts += ["## Expert agreement", "",
                   f"{ag['decisions']} decisions, {ag['avoid_decisions']} with the expert shadow avoiding "
                   f"({ag['plane_decisions']} in plane H or V).", "",
-                  _md_table(["statistic", "value", "95 % CI", "n"], agreement_rows(result)), ""]
+                  md_table(["statistic", "value", "95 % CI", "n"], agreement_rows(result)), ""]
     return "\n".join(parts)
 
 
@@ -659,7 +662,7 @@ def print_tables(result: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 # command line
 def cmd_evaluate(args) -> int:
-    _check_args(args.suite, args.workers, args.limit)
+    check_args(args.suite, args.workers, args.limit)
     out = Path(args.out) if args.out else Path("reports/eval") / f"{policy_label(args.policy)}_{args.suite}"
     result = evaluate(args.policy, args.suite, workers=args.workers, limit=args.limit, out=out)
     print_tables(result)
