@@ -18,9 +18,10 @@ import numpy as np
 from baselines.expert import ExpertConfig
 from uav_formation_env.scenarios import SCENARIOS, make_scenario, scenario_names
 
-from . import evaluate
+from . import compare, evaluate
 from .paper_checks import REFERENCES, scenario_checks
 from .simulate import run_scenario
+from .train import register as register_train
 
 PLANE_NAMES = {-1: "idle", 0: "H", 1: "V", 2: "BOTH"}
 
@@ -148,6 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sim.set_defaults(func=cmd_simulate)
     evaluate.register(sub)
+    compare.register(sub)
+    register_train(sub)
     return parser
 
 
