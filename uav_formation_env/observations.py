@@ -84,31 +84,40 @@ class ObsLayout:
         return "\n".join(rows)
 
 
-def _nearest_features(rel, relv, valid, count, c, s, d_rg, v_ref):
+def _relative(pos_t, vel_t, item_pos_t, item_vel_t):
+    """(6, B, N, K) relative positions and velocities (x, y, z, vx, vy, vz) of K items seen from N
+    UAVs, and the (B, N, K) distances; inputs coordinate-major: (3, B, N) UAVs, (3, B, K) items.
+
+    Coordinate-major arrays keep every operation contiguous (several times faster at B = 1024).
+    """
+    comp = np.concatenate([item_pos_t[:, :, None, :] - pos_t[:, :, :, None],
+                           item_vel_t[:, :, None, :] - vel_t[:, :, :, None]])
+    return comp, np.sqrt(comp[0] * comp[0] + comp[1] * comp[1] + comp[2] * comp[2])
+
+
+def _nearest_features(comp, dist, valid, count, c, s, p_scale, v_scale):
     """Features (B, N, count, 8) of the ``count`` nearest valid items per UAV, nearest first.
 
-    Relative position / d_RG and velocity / v_ref in the heading frame, distance / d_RG, valid;
-    zeros for empty slots. Also returns the chosen item indices and validity (B, N, count).
+    Relative position / p_scale and velocity / v_scale in the heading frame, distance / p_scale,
+    valid; zeros for empty slots. ``comp`` and ``dist`` come from :func:`_relative`. Also returns
+    the chosen item indices and validity (B, N, count).
     """
-    b, n, k = rel.shape[:3]
-    dist = np.sqrt(np.einsum("...i,...i->...", rel, rel))
-    key = np.where(valid, dist, np.inf)
-    order = np.argsort(key, axis=-1, kind="stable")[..., :count]
+    _, b, n, k = comp.shape
+    order = np.argsort(np.where(valid, dist, np.inf), axis=-1, kind="stable")[..., :count]
     flat = ((np.arange(b)[:, None, None] * n + np.arange(n)[None, :, None]) * k + order).ravel()
-    g = np.concatenate([rel, relv, key[..., None]], -1).reshape(-1, 7).take(flat, axis=0)
-    g = g.reshape(b, n, count, 7)
-    ok = np.isfinite(g[..., 6])
-    cc, ss = c[..., None], s[..., None]
-    out = np.empty((b, n, count, 8), rel.dtype)
-    for j, scale in ((0, d_rg), (3, v_ref)):  # position, velocity: rotate by -psi, then scale
-        x, y = g[..., j], g[..., j + 1]
-        out[..., j] = (cc * x + ss * y) / scale
-        out[..., j + 1] = (cc * y - ss * x) / scale
-        out[..., j + 2] = g[..., j + 2] / scale
-    out[..., 6] = np.where(ok, g[..., 6], 0.0) / d_rg
-    out[..., 7] = ok
-    out *= ok[..., None]
-    return out, order, ok
+    g = comp.reshape(6, -1).take(flat, axis=1).reshape(6, b, n, count)
+    ok = np.broadcast_to(valid, dist.shape).reshape(-1).take(flat).reshape(b, n, count)
+    okf = ok.astype(comp.dtype)
+    cc, ss = c[..., None] * okf, s[..., None] * okf  # the rotation also zeroes the empty slots
+    res = np.empty((8, b, n, count), comp.dtype)
+    for j, scale in ((0, p_scale), (3, v_scale)):  # position, velocity: rotate by -psi, then scale
+        x, y = g[j], g[j + 1]
+        res[j] = (cc * x + ss * y) / scale
+        res[j + 1] = (cc * y - ss * x) / scale
+        res[j + 2] = g[j + 2] * okf / scale
+    res[6] = dist.reshape(-1).take(flat).reshape(b, n, count) * okf / p_scale
+    res[7] = okf
+    return np.moveaxis(res, 0, -1), order, ok
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
@@ -153,13 +162,14 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         else:
             out[..., i], out[..., i + 1], out[..., i + 2] = x / d_rg, y / d_rg, z / d_rg
             out[..., i + 3] = np.arange(n) == lead[:, None]
+    pos_t, vel_t = np.ascontiguousarray(np.moveaxis(pos, -1, 0)), np.ascontiguousarray(np.moveaxis(vel, -1, 0))
     m_obs = min(layout.k_obstacles, state.n_obstacles)
     if m_obs:
-        rel = state.obs_pos.astype(f32)[:, None] - pos[:, :, None]      # (B,N,K,3)
-        r_det = sen.d_rg
-        detected = ((np.einsum("...i,...i->...", rel, rel) < r_det * r_det) & alive[:, :, None]).any(1, keepdims=True)
-        feats, o_idx, o_ok = _nearest_features(rel, state.obs_vel.astype(f32)[:, None] - vel[:, :, None],
-                                               detected & state.obs_mask[:, None, :], m_obs, c, s, d_rg, v_ref)
+        comp, dist = _relative(pos_t, vel_t, np.moveaxis(state.obs_pos, -1, 0).astype(f32),
+                               np.moveaxis(state.obs_vel, -1, 0).astype(f32))
+        detected = ((dist < sen.d_rg) & alive[:, :, None]).any(1, keepdims=True)
+        feats, o_idx, o_ok = _nearest_features(comp, dist, detected & state.obs_mask[:, None, :], m_obs, c, s,
+                                               d_rg, v_ref)
         i = layout["obstacle"].start
         out[..., i:i + m_obs * 8] = feats.reshape(b, n, m_obs * 8)
         if layout.cone_features:
@@ -174,9 +184,10 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             out[..., i:i + m_obs * 5] = cf.reshape(b, n, m_obs * 5)
     m_oth = min(layout.n_others, n) if n > 1 else 0
     if m_oth:
-        feats, _, _ = _nearest_features(pos[:, None] - pos[:, :, None], vel[:, None] - vel[:, :, None],
-                                        alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth, c, s, d_rg, v_ref)
+        comp, dist = _relative(pos_t, vel_t, pos_t, vel_t)
+        feats, _, _ = _nearest_features(comp, dist, alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth, c, s,
+                                        d_rg, v_ref)
         i = layout["other"].start
         out[..., i:i + m_oth * 8] = feats.reshape(b, n, m_oth * 8)
-    out *= alive[..., None]
+    out *= alive[..., None].astype(f32)
     return np.clip(out, -1.0, 1.0, out=out)
