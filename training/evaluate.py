@@ -498,7 +498,9 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
     name = policy_label(policy_spec) if isinstance(policy_spec, str) else getattr(policy, "name", type(policy).__name__)
     entries = suite_entries(suite, limit)
     t0 = time.perf_counter()
-    rows = run_suite_entries(policy_spec if isinstance(policy_spec, str) else policy, entries, workers)
+    # workers resolve a name themselves (no pickled model); one process reuses the resolved policy
+    source = policy_spec if isinstance(policy_spec, str) and workers > 1 else policy
+    rows = run_suite_entries(source, entries, workers)
     seconds = time.perf_counter() - t0
     out = None if out is None else Path(out)
     if normalised and expert_rows is None:
