@@ -297,3 +297,30 @@ def test_corrupt_model_file_is_a_value_error(tmp_path):
     bad.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="not a model"):
         resolve_policy(str(bad))
+
+
+def test_learned_model_path_is_evaluated_with_the_expert_shadow(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from training import make_vec_env
+    from training.learned import META_ATTR, LearnedPolicy, model_metadata
+    from uav_formation_env.batch_env import random_config
+
+    model = PPO("MlpPolicy", make_vec_env("random", n_envs=1, seed=0), seed=0, device="cpu", n_steps=64)
+    setattr(model, META_ATTR, model_metadata("ppo", random_config()))
+    run = tmp_path / "tiny_run"
+    run.mkdir()
+    model.save(run / "model.zip")
+    policy = resolve_policy(str(run / "model.zip"))
+    assert isinstance(policy, LearnedPolicy) and policy.name == "tiny_run" and needs_obs(policy)
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--policy", str(run / "model.zip"), "--suite", "encounters_v0", "--limit", "1",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert data["policy"] == "tiny_run"
+    ag = data["expert_agreement"]
+    assert ag["decisions"] > 0 and 0.0 <= ag["mae_heading"]["value"] <= 2.0
+    assert (out / "expert_reference.json").is_file()                      # the expert run, cached
+    assert "agree_mae_heading" in (out / "results.csv").read_text().splitlines()[0]
+    assert "expert agreement" in capsys.readouterr().out
