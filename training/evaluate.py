@@ -407,15 +407,27 @@ def _tasks(policy, entries: list, workers: int) -> list[tuple]:
     return tasks
 
 
-def run_suite_entries(policy, entries: list, workers: int = 1) -> list[dict]:
+#: How chunks run: ``process`` (this process or a ProcessPoolExecutor), ``ray`` (Ray tasks, the ray extra).
+BACKENDS = ("process", "ray")
+
+
+def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process") -> list[dict]:
     """Rows of every entry (``load_suite`` pairs), in entry order, with ``workers`` processes.
 
     Args:
         policy: a policy name / path (resolved in every worker) or a policy object (each chunk gets
             its own copy, so no state leaks between chunks whatever ``workers``).
+        backend: ``process``, or ``ray``: the same chunks as Ray tasks on a local Ray instance of
+            ``workers`` CPUs (``training.ray_backend.ray_map``; same rows).
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
     tasks = _tasks(policy, entries, workers)
-    if workers == 1 or len(tasks) == 1:
+    if backend == "ray":
+        from .ray_backend import ray_map
+
+        results = ray_map(_run_task, tasks, num_cpus=workers)
+    elif workers == 1 or len(tasks) == 1:
         own = resolve_policy(policy) if isinstance(policy, str) else policy
         results = [_run_task((copy.deepcopy(own),) + t[1:]) for t in tasks]
     else:
@@ -448,7 +460,8 @@ def _suite_hash(suite: str) -> str:
     return hashlib.sha256((SUITE_DIR / f"{suite}.json").read_bytes()).hexdigest()
 
 
-def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cache: Path | None = None) -> list[dict]:
+def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cache: Path | None = None,
+                     backend: str = "process") -> list[dict]:
     """The expert's rows on the suite's first ``limit`` entries, read from / written to ``cache``."""
     entries = suite_entries(suite, limit)
     key = {"suite": suite, "suite_sha256": _suite_hash(suite), "indices": list(range(len(entries)))}
@@ -459,7 +472,7 @@ def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cac
                 return data["rows"]
         except (json.JSONDecodeError, KeyError, TypeError):
             pass  # a damaged cache is recomputed
-    rows = run_suite_entries("expert", entries, workers)
+    rows = run_suite_entries("expert", entries, workers, backend)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps({**key, "rows": rows}))
@@ -473,7 +486,7 @@ def _is_reference_expert(policy) -> bool:
 
 
 def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None, out=None,
-             expert_rows: list[dict] | None = None, normalised: bool = True) -> dict:
+             expert_rows: list[dict] | None = None, normalised: bool = True, backend: str = "process") -> dict:
     """Run a policy on every entry of a suite and aggregate.
 
     Args:
@@ -484,6 +497,7 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
         out: folder for results.csv / results.json / results.md (None: write nothing).
         expert_rows: the expert's rows on the same entries (skips computing them).
         normalised: compute the expert-normalised scores (runs the expert once if needed).
+        backend: ``process`` or ``ray`` (:func:`run_suite_entries`).
 
     Returns:
         The content of results.json (policy, suite, n_entries, intervals, overall, by_label,
@@ -500,7 +514,7 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
     t0 = time.perf_counter()
     # workers resolve a name themselves (no pickled model); one process reuses the resolved policy
     source = policy_spec if isinstance(policy_spec, str) and workers > 1 else policy
-    rows = run_suite_entries(source, entries, workers)
+    rows = run_suite_entries(source, entries, workers, backend)
     seconds = time.perf_counter() - t0
     out = None if out is None else Path(out)
     if normalised and expert_rows is None:
@@ -508,7 +522,7 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
             expert_rows = rows
         else:
             cache = None if out is None else out / "expert_reference.json"
-            expert_rows = expert_reference(suite, limit, workers, cache)
+            expert_rows = expert_reference(suite, limit, workers, cache, backend)
     result = {"policy": name, "suite": suite, "n_entries": len(rows), "limit": limit,
               "intervals": {"rates": "Wilson score, z = 1.96",
                             "means": f"percentile bootstrap over entries, {BOOTSTRAP_RESAMPLES} resamples, "
@@ -666,7 +680,7 @@ def print_tables(result: dict) -> None:
 def cmd_evaluate(args) -> int:
     check_args(args.suite, args.workers, args.limit)
     out = Path(args.out) if args.out else Path("reports/eval") / f"{policy_label(args.policy)}_{args.suite}"
-    result = evaluate(args.policy, args.suite, workers=args.workers, limit=args.limit, out=out)
+    result = evaluate(args.policy, args.suite, workers=args.workers, limit=args.limit, out=out, backend=args.backend)
     print_tables(result)
     print(f"{result['n_entries']} entries in {result['seconds']:.1f} s with {args.workers} worker(s)")
     print("wrote " + ", ".join(str(f) for f in result["files"]))
@@ -681,6 +695,8 @@ def register(subparsers) -> None:
     p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path")
     p.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    p.add_argument("--backend", choices=BACKENDS, default="process",
+                   help="process (default) or ray: chunks as Ray tasks (needs the ray extra)")
     p.add_argument("--limit", type=int, default=None, help="only the first N entries")
     p.add_argument("--out", default=None, help="output folder (default reports/eval/<policy>_<suite>)")
     p.set_defaults(func=cmd_evaluate)
