@@ -92,7 +92,7 @@ def read_progress(path: Path) -> dict[str, np.ndarray]:
 
 
 def learning_curves(runs: dict[str, Path], path: Path) -> Path:
-    """Mean episode return, success rate and losses against training progress, one line per run.
+    """Mean episode return, success rate and training loss against training progress, one line per run.
 
     The x axis is ``timesteps`` when the file has it, else ``iteration`` (DAgger rounds), else the row.
 
@@ -100,12 +100,10 @@ def learning_curves(runs: dict[str, Path], path: Path) -> Path:
         ValueError: a progress file cannot be read, or none has a y column to plot.
     """
     data = {name: read_progress(p) for name, p in runs.items()}
-    panels = [("ep_rew_mean", "mean episode return"), ("success_rate", "success rate")]
-    loss_keys = sorted({k for d in data.values() for k in d if "loss" in k})
-    panels += [(k, k) for k in loss_keys]
+    panels = [("ep_rew_mean", "mean episode return"), ("success_rate", "success rate"), ("loss", "training loss")]
     panels = [(k, t) for k, t in panels if any(k in d and np.isfinite(d[k]).any() for d in data.values())]
     if not panels:
-        raise ValueError(f"none of {[str(p) for p in runs.values()]} has ep_rew_mean, success_rate or a loss column")
+        raise ValueError(f"none of {[str(p) for p in runs.values()]} has an ep_rew_mean, success_rate or loss column")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.2), squeeze=False)
     for ax, (key, title) in zip(axes[0], panels):
         for i, (name, d) in enumerate(data.items()):
