@@ -161,6 +161,26 @@ def test_rllib_sampling_stops_asking_a_uav_that_arrived():
     assert ep.module_for("uav_0") == ep.module_for("uav_1") == POLICY_ID
 
 
+def test_rllib_ppo_survives_uavs_missing_from_a_sample():
+    """Random encounters of 1-6 UAVs: with seed 0 the second sample is a 1-UAV encounter after a
+    6-UAV one (RLlib 2.60's agent-step counting crashed exactly there); the UAV-decision count
+    still adds up."""
+    params = {**ray_backend.defaults(), "train_batch_size": 300, "minibatch_size": 150, "num_epochs": 1,
+              "hidden": [32, 32]}
+    algo = ray_backend.build_ppo_config("random", 0, params).build_algo()
+    try:
+        per_iter, totals = [], []
+        for i in range(2):
+            er = algo.train()["env_runners"]
+            per_iter.append({a: int(v) for a, v in er["num_agent_steps_sampled"].items() if math.isfinite(float(v))})
+            totals.append(ray_backend._progress_row(i + 1, {"env_runners": er}, 0.0)["timesteps"])
+    finally:
+        algo.stop()
+    assert set(per_iter[0]) - set(per_iter[1])  # some UAV of the first sample is missing from the second
+    assert totals[0] == sum(per_iter[0].values()) and totals[1] == totals[0] + sum(per_iter[1].values())
+    assert max(per_iter[1].values()) == 300  # an iteration is train_batch_size formation decisions
+
+
 def test_ray_backend_of_evaluate_matches_the_process_backend():
     kwargs = {"workers": 2, "limit": 4, "normalised": False}
     by_process = evaluate("expert", "encounters_v0", backend="process", **kwargs)

@@ -37,10 +37,14 @@ Run folder of :func:`train_rllib_ppo`:
   shared module alone is ``checkpoint/learner_group/learner/rl_module/shared``);
 * ``progress.csv``: one row per ``Algorithm.train()`` iteration, columns :data:`COLUMNS`.
   ``timesteps`` counts UAV-decisions (agent steps, like the SB3 VecEnv's rows), ``env_steps``
-  decisions of whole formations; ``ep_rew_mean`` is the return of one UAV (the mean over the
-  UAVs of an episode, over every chunk RLlib cut the episode into), averaged over the last 100
-  episodes like RLlib's own ``episode_return_mean`` (the formation's: the sum over its UAVs);
-  ``success_rate`` over the same episodes.
+  decisions of whole formations (``train_batch_size`` counts these: RLlib 2.60's agent-step
+  counting fails when the set of UAVs changes between samples); ``ep_rew_mean`` is the return of
+  one UAV (the mean over the UAVs of an episode, summed over every chunk RLlib cut the episode
+  into), averaged over the same episodes as RLlib's own ``episode_return_mean`` (the formation's
+  return: the sum over its UAVs): in ray 2.60 the episodes that ended in this iteration (at most
+  the last 100; RLlib clears its windowed means at every reduce, and with several EnvRunners takes
+  the mean of their means); ``success_rate`` over the same episodes. An iteration in which no
+  episode ended leaves these cells empty.
 """
 
 from __future__ import annotations
@@ -65,7 +69,7 @@ COLUMNS = ["iteration", "timesteps", "env_steps", "wall_time_s", "ep_rew_mean", 
            "success_rate", "episodes", "policy_loss", "vf_loss", "entropy", "mean_kl"]
 #: The most CPUs this module asks Ray for by default (the machine is shared).
 DEFAULT_NUM_CPUS = 2
-#: Episodes the per-UAV return and success rate are averaged over (RLlib's smoothing window).
+#: At most this many episodes per iteration enter the episode metrics (RLlib's smoothing window).
 SMOOTHING = 100
 
 
@@ -242,8 +246,8 @@ def _callbacks_class():
     from ray.rllib.callbacks.callbacks import RLlibCallback
 
     class UAVMetrics(RLlibCallback):
-        """Per-episode mean UAV return and success into the EnvRunner metrics, one value per episode
-        over the same window as RLlib's ``episode_return_mean``."""
+        """Per-episode mean UAV return and success into the EnvRunner metrics: one value per episode,
+        the same window as RLlib's ``episode_return_mean``."""
 
         def on_episode_end(self, *, episode, prev_episode_chunks=None, env_runner=None, metrics_logger=None,
                            **kwargs):
@@ -298,7 +302,7 @@ def _check_params(timesteps, seed, p: dict) -> None:
 
 
 def build_ppo_config(scenario, seed: int, params: dict):
-    """The RLlib ``PPOConfig``: new API stack, one shared module, batches counted in UAV-decisions."""
+    """The RLlib ``PPOConfig``: new API stack, one shared module, batches counted in formation decisions."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -316,7 +320,9 @@ def build_ppo_config(scenario, seed: int, params: dict):
             .env_runners(num_env_runners=params["num_env_runners"],
                          num_envs_per_env_runner=params["num_envs_per_env_runner"], num_cpus_per_env_runner=1)
             .learners(num_learners=0)
-            .multi_agent(policies={POLICY_ID}, policy_mapping_fn=shared_policy_mapping, count_steps_by="agent_steps")
+            # env steps: RLlib 2.60 counting agent steps crashes (int(NaN)) once a UAV id seen in an earlier
+            # sample is missing from the current one, as in random encounters of 1-6 UAVs
+            .multi_agent(policies={POLICY_ID}, policy_mapping_fn=shared_policy_mapping, count_steps_by="env_steps")
             .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec(
                 model_config=DefaultModelConfig(fcnet_hiddens=hidden, head_fcnet_hiddens=[]))}))
             .training(train_batch_size_per_learner=params["train_batch_size"],
@@ -339,7 +345,9 @@ def _metric(x):
 def _progress_row(iteration: int, result: dict, wall: float) -> dict:
     er = result.get("env_runners", {})
     lr = result.get("learners", {}).get(POLICY_ID, {})
-    return {"iteration": iteration, "timesteps": int(sum((er.get("num_agent_steps_sampled_lifetime") or {}).values())),
+    # every UAV maps to the one module: its lifetime steps are all the UAV-decisions sampled
+    uav_steps = er.get("num_module_steps_sampled_lifetime", {}).get(POLICY_ID, 0)
+    return {"iteration": iteration, "timesteps": int(uav_steps),
             "env_steps": int(er.get("num_env_steps_sampled_lifetime", 0)), "wall_time_s": round(wall, 3),
             "ep_rew_mean": _metric(er.get("uav_return")), "episode_return_mean": _metric(er.get("episode_return_mean")),
             "ep_len_mean": _metric(er.get("episode_len_mean")), "success_rate": _metric(er.get("success")),
@@ -365,7 +373,8 @@ def train_rllib_ppo(out, timesteps: int, seed: int = 0, scenario="random", num_e
     Args:
         out: run folder (created; must not already hold a ``config.json``).
         timesteps: budget in UAV-decisions (agent steps); training stops at the first iteration
-            that reaches it (an iteration samples ``train_batch_size`` of them).
+            that reaches it. An iteration samples ``train_batch_size`` formation decisions (env
+            steps), 1-6 UAV-decisions each.
         seed: RLlib's seed (torch, env resets: env ``i`` of runner ``w`` gets a seed derived from it).
         scenario: ``"random"`` (a new encounter every episode), a paper scenario name or a
             ScenarioConfig (every episode the same encounter).
