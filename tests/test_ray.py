@@ -161,13 +161,23 @@ def test_rllib_sampling_stops_asking_a_uav_that_arrived():
     assert ep.module_for("uav_0") == ep.module_for("uav_1") == POLICY_ID
 
 
+def far_leader():
+    """Six UAVs 3 km apart: uav_1-5 start 100 m short of their goal radius (they leave within a few
+    decisions whatever the actions), uav_0 has 39.5 km to go (it flies until t_end = 300 s)."""
+    y = 3000.0 * np.arange(6)
+    x = np.where(np.arange(6) == 0, 0.0, 40000.0 - 600.0)
+    return ufe.ScenarioConfig(
+        name="far_leader", uav_pos=np.stack([x, y, np.zeros(6)], 1), uav_psi=np.zeros(6), uav_gamma=np.zeros(6),
+        obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.array([40000.0, 0, 0]),
+        slots=np.stack([np.zeros(6), y, np.zeros(6)], 1), t_end=300.0)
+
+
 def test_rllib_ppo_survives_uavs_missing_from_a_sample():
-    """Random encounters of 1-6 UAVs: with seed 0 the second sample is a 1-UAV encounter after a
-    6-UAV one (RLlib 2.60's agent-step counting crashed exactly there); the UAV-decision count
-    still adds up."""
-    params = {**ray_backend.defaults(), "train_batch_size": 300, "minibatch_size": 150, "num_epochs": 1,
+    """The second sample holds only uav_0 after a first one with all six (RLlib 2.60's agent-step
+    counting crashed there: int(NaN)); the UAV-decision count still adds up."""
+    params = {**ray_backend.defaults(), "train_batch_size": 100, "minibatch_size": 50, "num_epochs": 1,
               "hidden": [32, 32]}
-    algo = ray_backend.build_ppo_config("random", 0, params).build_algo()
+    algo = ray_backend.build_ppo_config(far_leader(), 0, params).build_algo()
     try:
         per_iter, totals = [], []
         for i in range(2):
@@ -176,9 +186,9 @@ def test_rllib_ppo_survives_uavs_missing_from_a_sample():
             totals.append(ray_backend._progress_row(i + 1, {"env_runners": er}, 0.0)["timesteps"])
     finally:
         algo.stop()
-    assert set(per_iter[0]) - set(per_iter[1])  # some UAV of the first sample is missing from the second
-    assert totals[0] == sum(per_iter[0].values()) and totals[1] == totals[0] + sum(per_iter[1].values())
-    assert max(per_iter[1].values()) == 300  # an iteration is train_batch_size formation decisions
+    assert set(per_iter[0]) == {f"uav_{i}" for i in range(6)} and per_iter[0]["uav_0"] == 100
+    assert per_iter[1] == {"uav_0": 100}  # a sample is train_batch_size formation decisions
+    assert totals[0] == sum(per_iter[0].values()) and totals[1] == totals[0] + 100
 
 
 def test_ray_backend_of_evaluate_matches_the_process_backend():

@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -82,7 +83,7 @@ def _import_ray():
         import ray
     except ImportError as exc:
         raise RayUnavailableError(f"the Ray backend needs the ray extra: {INSTALL_HINT} (in its own venv: "
-                          f"ray[rllib] pins gymnasium 1.2.2); import failed: {exc}") from exc
+                                  f"ray[rllib] pins gymnasium 1.2.2); import failed: {exc}") from exc
     return ray
 
 
@@ -153,6 +154,7 @@ def _apply(fn, item):
 
 # ---------------------------------------------------------------------------------------------
 # the environment
+@functools.cache  # one class per process (classes are built lazily: ray is optional)
 def _wrapper_class():
     import gymnasium as gym
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
@@ -242,6 +244,7 @@ def shared_policy_mapping(agent_id, *args, **kwargs) -> str:
     return POLICY_ID
 
 
+@functools.cache  # one class per process (classes are built lazily: ray is optional)
 def _callbacks_class():
     from ray.rllib.callbacks.callbacks import RLlibCallback
 
