@@ -67,21 +67,25 @@ def test_bc_run_writes_its_folder(bc_run):
     assert same(params(bc_run), params(bc_run, "checkpoint.zip"))
 
 
-def test_bc_loss_decreases_on_expert_data():
-    ro = collect(ExpertPolicy(), 4000, n_envs=4, seed=11)
-    env = BatchedEnv("random", 1, labels=False)
+@pytest.mark.parametrize("loss, factor", [("mse", 0.3), ("l1", 0.9)])
+def test_bc_loss_decreases_on_expert_data(loss, factor):
     from stable_baselines3 import PPO
 
+    from training.learned import normalizer_kwargs
     from training.vec_env import make_vec_env
 
-    model = PPO("MlpPolicy", make_vec_env("random", 1, seed=0), seed=0, device="cpu")
-    trainer = BCTrainer(model.policy, learning_rate=1e-3, batch_size=256, seed=0)
+    ro = collect(ExpertPolicy(), 4000, n_envs=4, seed=11)
+    assert ro.obs.shape == (len(ro.labels), 84) and np.abs(ro.labels).max() <= 1.0
+    model = PPO("MlpPolicy", make_vec_env("random", 1, seed=0), seed=0, device="cpu",
+                policy_kwargs=normalizer_kwargs(ro.obs))
+    trainer = BCTrainer(model.policy, learning_rate=1e-3, batch_size=256, seed=0, loss=loss)
     obs, lab = as_tensors(ro.obs, ro.labels)
     before = trainer.loss(obs, lab)
     losses = [trainer.epoch(obs, lab) for _ in range(6)]
     after = trainer.loss(obs, lab)
-    assert losses[-1] < losses[0] and after < 0.5 * before, (before, losses, after)
-    assert ro.obs.shape[1] == env.layout.size and np.abs(ro.labels).max() <= 1.0
+    assert losses[-1] < losses[0] and after < factor * before, (before, losses, after)
+    zero = np.mean(ro.labels ** 2) if loss == "mse" else np.mean(np.abs(ro.labels))
+    assert after < zero  # better than always flying straight
 
 
 def test_same_seed_same_model_other_seed_other_model(tmp_path, bc_run):
@@ -169,18 +173,18 @@ def test_dagger_run_and_interrupted_resume(tmp_path, monkeypatch):
     assert int(r[-1]["timesteps"]) >= 3000 and all(x["success_rate"] != "" for x in r)
     assert load_policy(tmp_path / "full").name == "full"
 
-    real = imitation.dagger_iteration
+    real = imitation.DAgger.iteration
 
-    def crash_at_2(it, *a, **k):
-        if it == 2:
+    def crash_at_2(self, i, *a, **k):
+        if i == 2:
             raise KeyboardInterrupt
-        return real(it, *a, **k)
+        return real(self, i, *a, **k)
 
-    monkeypatch.setattr(imitation, "dagger_iteration", crash_at_2)
+    monkeypatch.setattr(imitation.DAgger, "iteration", crash_at_2)
     assert main(["train", "dagger", "--out", str(tmp_path / "cut"), *map(str, DAGGER)]) == 130
     assert not (tmp_path / "cut" / "model.zip").exists()
     assert json.loads((tmp_path / "cut" / "state.json").read_text())["iteration"] == 2
-    monkeypatch.setattr(imitation, "dagger_iteration", real)
+    monkeypatch.setattr(imitation.DAgger, "iteration", real)
     train("dagger", "--out", tmp_path / "cut", *DAGGER, "--resume")
     assert same(params(tmp_path / "cut"), params(tmp_path / "full"))
     assert [x["iteration"] for x in rows(tmp_path / "cut")] == ["0", "1", "2"]
@@ -212,6 +216,8 @@ def test_bc_ppo_warms_up_the_critic_with_the_cloned_actor_frozen(tmp_path, bc_ru
     assert all(torch.equal(bc[k], warm[k]) for k in actor)          # the clone is untouched
     assert not all(torch.equal(bc[k], warm[k]) for k in critic)     # the critic learnt
     assert torch.allclose(warm["log_std"], torch.full((2,), -1.5))
+    assert torch.equal(warm["features_extractor.std"], bc["features_extractor.std"])  # the clone's normaliser
+    assert not torch.all(bc["features_extractor.std"] == 1.0)
     assert [x["phase"] for x in rows(out)] == ["warmup", "warmup"]
     train("bc-ppo", "--out", out, "--timesteps", 3 * ROLLOUT, "--resume")
     assert [x["phase"] for x in rows(out)] == ["warmup", "warmup", "ppo"]
@@ -270,7 +276,7 @@ def test_load_policy_errors(tmp_path, bc_run):
 def test_learned_policy_acts_like_the_sb3_mean_clipped(bc_run):
     model = load_model(bc_run)
     with torch.no_grad():
-        model.policy.action_net.weight.mul_(50.0)  # push some means outside [-1, 1]
+        model.policy.action_net.weight.mul_(1000.0)  # push some means outside [-1, 1]
     pol = LearnedPolicy(model.policy, name="x")
     env = BatchedEnv("random", 5, labels=False)
     obs = env.reset(seeds=list(range(5)))

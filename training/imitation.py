@@ -48,7 +48,10 @@ def make_teacher(teacher="expert"):
     except ImportError:
         raise ValueError(f"unknown teacher {teacher!r}; this checkout has only {list(BUILTIN_TEACHERS)} "
                          f"(no baselines.make_policy)") from None
-    return make_policy(teacher)
+    try:
+        return make_policy(teacher)
+    except (ValueError, ImportError) as exc:
+        raise ValueError(f"unknown teacher {teacher!r}: {exc}") from exc
 
 
 @dataclasses.dataclass
@@ -171,53 +174,71 @@ def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
     return out
 
 
-class BCTrainer:
-    """Behaviour cloning of an SB3 actor-critic: MSE between its Gaussian mean and the teacher action.
+#: Behaviour-cloning losses on the action mean m against the teacher action y.
+BC_LOSSES = ("mse", "l1")
 
-    Why MSE on the mean and not the Gaussian NLL: the teacher is deterministic, so the NLL would
-    drive log_std towards -inf and couple the fit of the mean to it; MSE is the NLL at a fixed
-    std, leaves log_std for PPO to set (bc-ppo sets it explicitly), and regresses saturated
-    teacher actions to exactly +-1, keeping the mean inside the action box where PPO's Gaussian
-    exploration is not swallowed by clipping. Only the actor's parameters are trained.
+
+class BCTrainer:
+    """Behaviour cloning of an SB3 actor-critic: its Gaussian mean regressed on the teacher action.
+
+    Not the Gaussian NLL: the teacher is deterministic, so the NLL would drive log_std towards
+    -inf and couple the fit of the mean to it; a loss on the mean alone leaves log_std for PPO to
+    set (bc-ppo sets it explicitly). Two losses:
+
+    * ``"mse"``: mean squared error (the NLL at a fixed std). Where the observation does not
+      determine the teacher's side (it decides on the world state, latched), MSE predicts the
+      average of -1 and +1: no avoidance at all.
+    * ``"l1"``: mean absolute error, whose minimiser is the conditional median: the majority side
+      at full rate, so an ambiguous encounter is still avoided.
+
+    Only the actor's parameters are trained.
 
     Args:
         policy: the ActorCriticPolicy to train in place.
-        learning_rate: Adam step size. batch_size: samples per minibatch.
+        learning_rate: Adam step size. batch_size: samples per minibatch. loss: one of BC_LOSSES.
         seed: seeds the torch generator that shuffles the minibatches.
     """
 
-    def __init__(self, policy: ActorCriticPolicy, learning_rate: float = 1e-3, batch_size: int = 1024, seed: int = 0):
+    def __init__(self, policy: ActorCriticPolicy, learning_rate: float = 1e-3, batch_size: int = 1024,
+                 seed: int = 0, loss: str = "l1"):
         if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
             raise ValueError(f"learning_rate must be a finite number > 0, got {learning_rate!r}")
+        if loss not in BC_LOSSES:
+            raise ValueError(f"loss must be one of {BC_LOSSES}, got {loss!r}")
         self.policy = policy
         self.batch_size = int(batch_size)
+        self.loss_name = loss
         self.optimizer = torch.optim.Adam(actor_parameters(policy), lr=float(learning_rate))
         self.generator = torch.Generator().manual_seed(int(seed))
 
+    def _loss(self, mean: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Sum over the batch and both action channels."""
+        err = mean - labels
+        return torch.sum(err * err) if self.loss_name == "mse" else torch.sum(torch.abs(err))
+
     def epoch(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
-        """One pass over (obs (M, D), labels (M, 2)) in shuffled minibatches; mean minibatch loss."""
+        """One pass over (obs (M, D), labels (M, 2)) in shuffled minibatches; mean loss per entry."""
         self.policy.set_training_mode(True)
         order = torch.randperm(len(obs), generator=self.generator)
-        total, n = 0.0, 0
+        total = 0.0
         for start in range(0, len(obs), self.batch_size):
             idx = order[start:start + self.batch_size]
-            loss = torch.mean((action_mean(self.policy, obs[idx]) - labels[idx]) ** 2)
+            loss = self._loss(action_mean(self.policy, obs[idx]), labels[idx])
             self.optimizer.zero_grad()
-            loss.backward()
+            (loss / (2 * len(idx))).backward()
             self.optimizer.step()
-            total += float(loss.detach()) * len(idx)
-            n += len(idx)
+            total += float(loss.detach())
         self.policy.set_training_mode(False)
-        return total / n
+        return total / (2 * len(obs))
 
     def loss(self, obs: torch.Tensor, labels: torch.Tensor, chunk: int = 65536) -> float:
-        """Mean squared error of the current mean on (obs, labels), no update."""
+        """Mean loss per entry of the current mean on (obs, labels), no update."""
         with torch.no_grad():
-            err = sum(float(torch.sum((action_mean(self.policy, obs[i:i + chunk]) - labels[i:i + chunk]) ** 2))
-                      for i in range(0, len(obs), chunk))
-        return err / (2 * len(obs))
+            total = sum(float(self._loss(action_mean(self.policy, obs[i:i + chunk]), labels[i:i + chunk]))
+                        for i in range(0, len(obs), chunk))
+        return total / (2 * len(obs))
 
     def state_dict(self) -> dict:
         """Optimizer and shuffling-generator state (to resume exactly)."""
@@ -244,41 +265,68 @@ def beta_schedule(iteration: int, beta0: float = 1.0, decay: float = 0.5) -> flo
     return 1.0 if iteration == 0 else float(beta0 * decay ** iteration)
 
 
-def dagger_iteration(iteration: int, trainer: BCTrainer, teacher, dataset: tuple | None, *, samples: int,
-                     epochs: int, n_envs: int, seed: int, beta0: float = 1.0, decay: float = 0.5,
-                     config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
-                     progress=None, on_epoch=None):
-    """One DAgger iteration: collect with the mixture, relabel by the teacher, aggregate, retrain.
+def dagger_seed(seed: int, iteration: int) -> int:
+    """Env seed base of DAgger iteration i (env b: + b): every iteration flies new encounters."""
+    return seed + 100_003 * iteration
 
-    Iteration 0 collects pure teacher data (BC). Iteration i >= 1 mixes in the current learner
-    with teacher probability ``beta_schedule(i, beta0, decay)``; the envs are seeded
-    ``seed + 100_003 * i + b`` so every iteration flies new encounters. Training warm-starts
-    from the current weights and runs ``epochs`` epochs over the whole aggregate.
+
+class DAgger:
+    """DAgger (Ross et al., 2011) with a scripted teacher, one :meth:`iteration` at a time.
+
+    Iteration 0 collects pure teacher data and builds the learner (``make_trainer`` gets those
+    observations, e.g. for the observation statistics). Iteration i >= 1 flies the mixture with
+    teacher probability ``beta_schedule(i, beta0, decay)``, the teacher labelling every visited
+    state. The data of all iterations are aggregated; training warm-starts from the current
+    weights and runs ``epochs`` epochs over the whole aggregate.
 
     Args:
-        dataset: the aggregate so far, (obs (M, D), labels (M, 2)) numpy arrays, or None.
-        on_epoch: called with (epoch, loss) after each epoch.
-
-    Returns:
-        (dataset, info): the new aggregate and a dict with iteration, beta, samples,
-        new_data_loss (the learner's loss on the new states before retraining; None at
-        iteration 0), loss (last epoch), rollout_success_rate (the mixture's).
+        teacher: the labelling policy. make_trainer: (obs (M, D)) -> BCTrainer of a new learner.
+        samples: samples collected per iteration. epochs: epochs per iteration. n_envs: B.
+        seed: iteration i's envs are seeded ``dagger_seed(seed, i) + b``.
+        beta0, decay: the teacher-probability schedule. config, encounter: env configs.
     """
-    beta = beta_schedule(iteration, beta0, decay)
-    learner = None if iteration == 0 else LearnedPolicy(trainer.policy, name="dagger")
-    ro = collect(teacher, samples, n_envs=n_envs, seed=seed + 100_003 * iteration, config=config,
-                 encounter=encounter, learner=learner, beta=beta, progress=progress)
-    new_loss = None if iteration == 0 else trainer.loss(*as_tensors(ro.obs, ro.labels))
-    if dataset is None:
-        dataset = (ro.obs, ro.labels)
-    else:
-        dataset = (np.concatenate([dataset[0], ro.obs]), np.concatenate([dataset[1], ro.labels]))
-    obs_t, lab_t = as_tensors(*dataset)
-    loss = None
-    for e in range(epochs):
-        loss = trainer.epoch(obs_t, lab_t)
-        if on_epoch is not None:
-            on_epoch(e, loss)
-    return dataset, {"iteration": iteration, "beta": beta, "samples": len(dataset[0]), "new_samples": len(ro.obs),
-                     "new_data_loss": new_loss, "loss": loss, "rollout_success_rate": ro.success_rate,
-                     "rollout_episodes": len(ro.episodes)}
+
+    def __init__(self, teacher, make_trainer, *, samples: int, epochs: int, n_envs: int, seed: int,
+                 beta0: float = 1.0, decay: float = 0.5, config: EnvConfig | None = None,
+                 encounter: EncounterConfig | None = None):
+        beta_schedule(1, beta0, decay)  # validates
+        self.teacher, self.make_trainer = teacher, make_trainer
+        self.samples, self.epochs, self.n_envs, self.seed = samples, epochs, n_envs, seed
+        self.beta0, self.decay, self.config, self.encounter = beta0, decay, config, encounter
+        self.trainer: BCTrainer | None = None
+        self.dataset: tuple[np.ndarray, np.ndarray] | None = None
+
+    def iteration(self, i: int, progress=None, on_epoch=None) -> dict:
+        """Run iteration i (collect, relabel, aggregate, retrain).
+
+        Args:
+            progress: called with the number of new samples per decision. on_epoch: called with
+                (epoch, loss) after each epoch.
+
+        Returns:
+            iteration, beta, samples (aggregate size), new_samples, new_data_loss (the learner's
+            loss on the new states before retraining; None at iteration 0), loss (last epoch),
+            rollout_success_rate and rollout_episodes (the mixture's episodes).
+        """
+        if (i == 0) != (self.trainer is None):
+            raise ValueError(f"DAgger iteration {i}: iteration 0 must come first and only once")
+        beta = beta_schedule(i, self.beta0, self.decay)
+        learner = None if i == 0 else LearnedPolicy(self.trainer.policy, name="dagger")
+        ro = collect(self.teacher, self.samples, n_envs=self.n_envs, seed=dagger_seed(self.seed, i),
+                     config=self.config, encounter=self.encounter, learner=learner, beta=beta, progress=progress)
+        if self.trainer is None:
+            self.trainer = self.make_trainer(ro.obs)
+        new_loss = None if i == 0 else self.trainer.loss(*as_tensors(ro.obs, ro.labels))
+        if self.dataset is None:
+            self.dataset = (ro.obs, ro.labels)
+        else:
+            self.dataset = (np.concatenate([self.dataset[0], ro.obs]), np.concatenate([self.dataset[1], ro.labels]))
+        obs_t, lab_t = as_tensors(*self.dataset)
+        loss = None
+        for e in range(self.epochs):
+            loss = self.trainer.epoch(obs_t, lab_t)
+            if on_epoch is not None:
+                on_epoch(e, loss)
+        return {"iteration": i, "beta": beta, "samples": len(self.dataset[0]), "new_samples": len(ro.obs),
+                "new_data_loss": new_loss, "loss": loss, "rollout_success_rate": ro.success_rate,
+                "rollout_episodes": len(ro.episodes)}

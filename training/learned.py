@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from uav_formation_env.config import EnvConfig, ObsConfig
 
@@ -28,6 +30,45 @@ def model_metadata(algo: str, config: EnvConfig) -> dict:
     """The metadata dict stored in a model zip: format, algorithm and observation config."""
     return {"format": MODEL_FORMAT, "algo": algo, "obs": dataclasses.asdict(config.obs),
             "decision_interval": int(config.decision_interval)}
+
+
+class ObsNormalizer(BaseFeaturesExtractor):
+    """Features ``(obs - mean) / std`` with a fixed per-entry mean and std (buffers, saved with the weights).
+
+    The observation entries differ in spread by orders of magnitude (formation-slot offsets are a
+    few hundredths of P, unit vectors span [-1, 1]); standardising them with the teacher data's
+    statistics lets one learning rate fit all of them. Being part of the policy, it travels with
+    the model into PPO and evaluation, which still feed the env's raw observations.
+
+    Args:
+        observation_space: the (D,) Box. mean, std: (D,) sequences; std > 0.
+    """
+
+    def __init__(self, observation_space: spaces.Box, mean=None, std=None):
+        d = int(observation_space.shape[0])
+        super().__init__(observation_space, d)
+        mean = np.zeros(d) if mean is None else np.asarray(mean, float)
+        std = np.ones(d) if std is None else np.asarray(std, float)
+        if mean.shape != (d,) or std.shape != (d,) or not (np.isfinite(mean).all() and (std > 0).all()):
+            raise ValueError(f"ObsNormalizer: mean and std must be finite ({d},) arrays with std > 0, got shapes "
+                             f"{mean.shape}, {std.shape}")
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return (observations - self.mean) / self.std
+
+
+def normalizer_kwargs(obs: np.ndarray, min_std: float = 0.02) -> dict:
+    """SB3 ``policy_kwargs`` entries for an :class:`ObsNormalizer` fitted to observations (M, D).
+
+    ``min_std`` caps the gain of rarely non-zero entries (e.g. the valid flag of the 4th obstacle)
+    at 1 / min_std, so a state unseen in the data cannot blow up the first layer's input.
+    """
+    obs = np.asarray(obs, dtype=np.float64)
+    return {"features_extractor_class": ObsNormalizer,
+            "features_extractor_kwargs": {"mean": obs.mean(0).tolist(),
+                                          "std": np.maximum(obs.std(0), min_std).tolist()}}
 
 
 def action_mean(policy: ActorCriticPolicy, obs: torch.Tensor) -> torch.Tensor:

@@ -52,8 +52,11 @@ _SB3_KEYS = ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae
              "ent_coef", "vf_coef", "max_grad_norm", "target_kl")
 
 
-def make_ppo(env, params: dict, seed: int, tb_folder=None) -> PPO:
+def make_ppo(env, params: dict, seed: int, tb_folder=None, policy_kwargs: dict | None = None) -> PPO:
     """A fresh SB3 PPO on ``env`` with ``params`` (keys of PPO_DEFAULTS) and ``seed``.
+
+    ``policy_kwargs`` (e.g. a BC model's: its net_arch and observation normaliser) replace the
+    ones built from ``params``.
 
     Raises:
         ValueError: a bad hyper-parameter (SB3's own assertions are turned into ValueError).
@@ -64,7 +67,8 @@ def make_ppo(env, params: dict, seed: int, tb_folder=None) -> PPO:
                          f"{params['n_steps']} x {env.num_envs} = {rows}")
     try:
         model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
-                    policy_kwargs={"net_arch": list(params["net_arch"]), "log_std_init": params["log_std_init"]},
+                    policy_kwargs={"net_arch": list(params["net_arch"]), **(policy_kwargs or {}),
+                                   "log_std_init": params["log_std_init"]},
                     **{k: params[k] for k in _SB3_KEYS})
     except (AssertionError, TypeError) as exc:
         raise ValueError(f"bad PPO hyper-parameter: {exc}") from exc

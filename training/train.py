@@ -40,7 +40,7 @@ ALGOS = ("ppo", "bc", "dagger", "bc-ppo")
 
 _COMMON = {"net_arch": [64, 64], "threads": 1}
 _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-3, "batch_size": 1024,
-              "eval_episodes": 64}
+              "loss": "l1", "normalize": True, "eval_episodes": 64}
 
 
 def _ppo_defaults(bc_init: bool) -> dict:
@@ -113,6 +113,8 @@ def _check_params(algo: str, p: dict) -> None:
         integer("epochs", 1)
         integer("eval_episodes", 0)
         need(isinstance(p["teacher"], str), "teacher", "a policy name, e.g. expert")
+        need(p["loss"] in ("mse", "l1"), "loss", "one of 'mse', 'l1'")
+        need(isinstance(p["normalize"], bool), "normalize", "true or false")
     if algo == "dagger":
         integer("dagger_iters", 1)
         number("beta0", 0.0, 1.0)
@@ -326,18 +328,25 @@ def _versions() -> dict:
 # ---------------------------------------------------------------------------------------------
 # BC and DAgger
 
-def _bc_model(env_config, params, algo):
-    """An SB3 PPO object whose ActorCriticPolicy BC trains (the one save format, see learned.py)."""
+def _bc_model(env_config, params: dict, algo: str, obs: np.ndarray):
+    """An SB3 PPO object whose ActorCriticPolicy BC trains (the one save format, see learned.py),
+    with an observation normaliser fitted to the teacher's observations ``obs`` (M, D)."""
     from stable_baselines3 import PPO
 
-    from .learned import META_ATTR, model_metadata
+    from .learned import META_ATTR, model_metadata, normalizer_kwargs
     from .vec_env import make_vec_env
 
     env = make_vec_env("random", n_envs=1, seed=params["seed"], config=env_config)
-    model = PPO("MlpPolicy", env, seed=params["seed"], device="cpu",
-                policy_kwargs={"net_arch": list(params["net_arch"])})
+    kwargs = {"net_arch": list(params["net_arch"]), **(normalizer_kwargs(obs) if params["normalize"] else {})}
+    model = PPO("MlpPolicy", env, seed=params["seed"], device="cpu", policy_kwargs=kwargs)
     setattr(model, META_ATTR, model_metadata(algo, env_config))
     return model
+
+
+def _trainer(model, p: dict):
+    from .imitation import BCTrainer
+
+    return BCTrainer(model.policy, p["learning_rate"], p["batch_size"], seed=p["seed"], loss=p["loss"])
 
 
 def _logger(run: Run):
@@ -363,20 +372,19 @@ def _save_checkpoint_imitation(run: Run, model, trainer, state: dict, new_data=N
     run.write_json("state.json", state)
 
 
-def _restore_imitation(run: Run, model, trainer):
-    """(dataset, state) of the last checkpoint, with the model and trainer restored in place."""
+def _restore_imitation(run: Run, p: dict):
+    """(model, trainer, dataset, state) of the last checkpoint."""
     import torch
 
     from .learned import load_model
 
     state = run.read_json("state.json")
-    saved = load_model(run.path("checkpoint.zip"))
-    model.policy.load_state_dict(saved.policy.state_dict())
+    model = load_model(run.path("checkpoint.zip"))
+    trainer = _trainer(model, p)
     trainer.load_state_dict(torch.load(run.path("trainer.pt"), weights_only=False))
     parts = [np.load(run.path(f"data/part_{k:03d}.npz")) for k in range(state["data_parts"])]
-    dataset = (np.concatenate([d["obs"] for d in parts]), np.concatenate([d["labels"] for d in parts])) \
-        if parts else None
-    return dataset, state
+    dataset = (np.concatenate([d["obs"] for d in parts]), np.concatenate([d["labels"] for d in parts]))
+    return model, trainer, dataset, state
 
 
 def _evaluate(model, params, env_config, encounter) -> float | None:
@@ -391,25 +399,25 @@ def _evaluate(model, params, env_config, encounter) -> float | None:
 
 
 def train_bc(run: Run, config: dict, resuming: bool) -> None:
-    """Behaviour cloning: collect ``timesteps`` teacher samples, then ``epochs`` epochs of MSE."""
+    """Behaviour cloning: collect ``timesteps`` teacher samples, then ``epochs`` epochs."""
     from tqdm import tqdm
 
-    from .imitation import BCTrainer, as_tensors, collect, make_teacher
+    from .imitation import as_tensors, collect, make_teacher
 
     p = config["params"]
     env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
-    model = _bc_model(env_config, p, config["algo"])
-    trainer = BCTrainer(model.policy, p["learning_rate"], p["batch_size"], seed=p["seed"])
     logger = _logger(run)
     if resuming:
-        dataset, state = _restore_imitation(run, model, trainer)
+        model, trainer, dataset, state = _restore_imitation(run, p)
     else:
         teacher = make_teacher(p["teacher"])
         with tqdm(total=p["timesteps"], unit="sample", desc=f"bc: {p['teacher']} data") as bar:
             t0 = time.perf_counter()
             ro = collect(teacher, p["timesteps"], n_envs=p["n_envs"], seed=p["seed"], config=env_config,
-                         encounter=encounter, progress=bar.update)
+                         encounter=encounter, progress=lambda k: bar.update(min(k, bar.total - bar.n)))
         dataset = (ro.obs, ro.labels)
+        model = _bc_model(env_config, p, "bc", ro.obs)
+        trainer = _trainer(model, p)
         state = {"epoch": 0, "wall_time_s": time.perf_counter() - t0, "data_parts": 0, "samples": len(ro.obs),
                  "teacher_success_rate": ro.success_rate, "teacher_episodes": len(ro.episodes), "finished": False}
         _save_checkpoint_imitation(run, model, trainer, state, new_data=dataset)
@@ -438,27 +446,31 @@ def train_dagger(run: Run, config: dict, resuming: bool) -> None:
     """DAgger: iteration 0 = BC on teacher data; then mixture rollouts, relabel, aggregate, retrain."""
     from tqdm import tqdm
 
-    from .imitation import BCTrainer, dagger_iteration, make_teacher
+    from . import imitation
 
     p = config["params"]
     env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
-    model = _bc_model(env_config, p, config["algo"])
-    trainer = BCTrainer(model.policy, p["learning_rate"], p["batch_size"], seed=p["seed"])
-    teacher = make_teacher(p["teacher"])
+    held = {}
+
+    def make_trainer(obs):
+        held["model"] = _bc_model(env_config, p, "dagger", obs)
+        return _trainer(held["model"], p)
+
+    dagger = imitation.DAgger(imitation.make_teacher(p["teacher"]), make_trainer, samples=p["samples_per_iter"],
+                              epochs=p["epochs"], n_envs=p["n_envs"], seed=p["seed"], beta0=p["beta0"],
+                              decay=p["beta_decay"], config=env_config, encounter=encounter)
     logger = _logger(run)
-    dataset, state = None, {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
+    state = {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
     if resuming:
-        dataset, state = _restore_imitation(run, model, trainer)
+        held["model"], dagger.trainer, dagger.dataset, state = _restore_imitation(run, p)
     per_iter = p["samples_per_iter"]
     t0, wall0 = time.perf_counter(), state["wall_time_s"]
     with tqdm(total=per_iter * p["dagger_iters"], initial=per_iter * state["iteration"], unit="sample",
               desc="dagger") as bar:
         for it in range(state["iteration"], p["dagger_iters"]):
             bar.set_description(f"dagger iteration {it}")
-            dataset, info = dagger_iteration(it, trainer, teacher, dataset, samples=per_iter, epochs=p["epochs"],
-                                             n_envs=p["n_envs"], seed=p["seed"], beta0=p["beta0"],
-                                             decay=p["beta_decay"], config=env_config, encounter=encounter,
-                                             progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+            info = dagger.iteration(it, progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+            model = held["model"]
             sr = _evaluate(model, p, env_config, encounter)
             wall = wall0 + time.perf_counter() - t0
             row = {**info, "timesteps": info["samples"], "wall_time_s": wall, "success_rate": sr}
@@ -469,11 +481,12 @@ def train_dagger(run: Run, config: dict, resuming: bool) -> None:
             if sr is not None:
                 logger.record("eval/success_rate", sr)
             logger.dump(it)
-            state.update(iteration=it + 1, wall_time_s=wall, samples=len(dataset[0]), success_rate=sr)
+            state.update(iteration=it + 1, wall_time_s=wall, samples=info["samples"], success_rate=sr)
             new = info["new_samples"]
-            _save_checkpoint_imitation(run, model, trainer, state, new_data=(dataset[0][-new:], dataset[1][-new:]))
+            _save_checkpoint_imitation(run, model, dagger.trainer, state,
+                                       new_data=(dagger.dataset[0][-new:], dagger.dataset[1][-new:]))
             bar.set_postfix(loss=f"{info['loss']:.4g}", success="-" if sr is None else f"{sr:.2f}")
-    _finish(run, model, state)
+    _finish(run, held["model"], state)
 
 
 def _finish(run: Run, model, state: dict) -> None:
@@ -507,16 +520,23 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
         model = load_model(run.path("checkpoint.zip"), env=env)
         model.set_random_seed(seed)
         model.set_logger(configure(str(run.path("tb")), ["tensorboard"]))
+    elif algo == "bc-ppo":
+        source = load_model(p["init"])
+        meta = getattr(source, META_ATTR)
+        if meta["obs"] != dataclasses.asdict(env_config.obs):
+            raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
+                             f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
+        # the clone's network (net_arch, observation normaliser) replaces net_arch of the params
+        kwargs = {k: v for k, v in source.policy_kwargs.items() if k != "log_std_init"}
+        config["init_policy"] = {"algo": meta["algo"], "net_arch": kwargs.get("net_arch"),
+                                 "normalizer": "features_extractor_class" in kwargs}
+        run.write_json("config.json", config)
+        model = make_ppo(env, p, p["seed"], tb_folder=run.path("tb"), policy_kwargs=kwargs)
+        setattr(model, META_ATTR, model_metadata(algo, env_config))
+        init_from(model, source, p["log_std_init"])
     else:
         model = make_ppo(env, p, p["seed"], tb_folder=run.path("tb"))
         setattr(model, META_ATTR, model_metadata(algo, env_config))
-        if algo == "bc-ppo":
-            source = load_model(p["init"])
-            meta = getattr(source, META_ATTR)
-            if meta["obs"] != dataclasses.asdict(env_config.obs):
-                raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
-                                 f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
-            init_from(model, source, p["log_std_init"])
     rows_per_rollout = env.num_envs * p["n_steps"]
     warmup = p.get("vf_warmup_rollouts", 0) * rows_per_rollout
     total = p["timesteps"]
