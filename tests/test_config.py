@@ -209,3 +209,17 @@ def test_scenario_arrays_are_read_only():
     sc = make_scenario("paper_iv_b").scenario
     with pytest.raises(ValueError):
         sc.obs_pos[0, 0] = 1.0
+
+
+def test_scenario_dict_round_trip_with_and_without_obstacles():
+    import json
+
+    from uav_formation_env.config import ScenarioConfig
+
+    sc = make_scenario("paper_iv_d").scenario
+    empty = dataclasses.replace(sc, obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)))
+    for s in (sc, empty):
+        back = ScenarioConfig.from_dict(json.loads(json.dumps(s.to_dict())))
+        assert back.n_obstacles == s.n_obstacles
+        np.testing.assert_array_equal(back.uav_pos, s.uav_pos)
+        np.testing.assert_array_equal(back.obs_pos.reshape(-1, 3), s.obs_pos)

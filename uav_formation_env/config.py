@@ -136,6 +136,10 @@ class ScenarioConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown ScenarioConfig field(s) {sorted(unknown)}")
+        d = dict(d)
+        for key in ("obs_pos", "obs_vel"):  # no obstacles: to_dict wrote [] for a (0, 3) array
+            if key in d and isinstance(d[key], (list, tuple)) and len(d[key]) == 0:
+                d[key] = np.zeros((0, 3))
         return cls(**d)
 
     @property
