@@ -289,6 +289,7 @@ class ExpertShadow:
         self.n_plane += (planar & (dominant == plane)).sum(-1)
 
     def row(self, b: int) -> dict:
+        """Env b's agreement columns (``agree_*``; fractions None without a decision to count)."""
         n = self.n[b]
         frac = lambda k, d: float(k / d) if d else None
         return {"agree_decisions": int(n), "agree_mae_heading": frac(self.abs[b, 0], n),
