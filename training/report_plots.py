@@ -158,7 +158,7 @@ def trajectory_overlay(trajs: dict[str, dict], goal: np.ndarray, d_c: float, pat
         ax.plot(_km(goal[0]), _km(goal[j]), "*", color="k", ms=10, label="goal")
         ax.set_xlabel("x [km]")
         ax.set_ylabel(lab)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.grid(alpha=0.3)
     top.set_title("top view (x-y); dotted: d_C at each flight's closest approach", fontsize=9)
     side.set_title("side view (x-z)", fontsize=9)
@@ -183,7 +183,8 @@ def encounter_gif(trajs: dict[str, dict], goal: np.ndarray, d_c: float, path: Pa
     allpos = np.concatenate([tr["uav_pos"].reshape(-1, 3) for tr in trajs.values()]
                             + [longest["obs_pos"].reshape(-1, 3), goal[None]])
     lo, hi = _km(allpos.min(0)) - d_c / 1000, _km(allpos.max(0)) + d_c / 1000
-    fig, ax = plt.subplots(figsize=(5.0, 4.4))
+    span = hi - lo
+    fig, ax = plt.subplots(figsize=(5.0, float(np.clip(5.0 * span[1] / span[0], 2.5, 6.0)) + 0.6))  # data aspect
 
     def draw(f):
         ax.clear()
