@@ -148,6 +148,25 @@ def test_dagger_labels_are_the_teachers_actions_on_the_visited_states(bc_run):
     assert at == len(ro.obs) and differs  # labels are not simply the executed actions
 
 
+def test_record_every_keeps_the_staggered_decisions_of_the_same_rollout():
+    full = collect(ExpertPolicy(), 600, n_envs=3, seed=2, trace=True)
+    sub = collect(ExpertPolicy(), 200, n_envs=3, seed=2, record_every=3)
+    env = BatchedEnv("random", 3, labels=False)  # which rows were active at each decision of the full run
+    env.reset(seeds=[2, 3, 4])
+    keep = []
+    for t, executed in enumerate(full.executed):
+        active = env.active
+        keep.append(((t + np.arange(3)) % 3 == 0)[:, None].repeat(env.n_max, 1)[active])
+        _, _, _, _, info = env.step(executed, observe=False)
+        ended = [i for i, m in enumerate(info["episode_metrics"]) if m is not None]
+        if ended:
+            env.reset(rows=ended, observe=False)
+    keep = np.concatenate(keep)
+    assert len(sub.obs) >= 200 and keep.sum() >= len(sub.obs)
+    np.testing.assert_array_equal(sub.obs, full.obs[keep][:len(sub.obs)])
+    np.testing.assert_array_equal(sub.labels, full.labels[keep][:len(sub.obs)])
+
+
 def test_collect_rejects_bad_input():
     with pytest.raises(ValueError, match="beta"):
         collect(ExpertPolicy(), 10, beta=1.5)
@@ -155,6 +174,8 @@ def test_collect_rejects_bad_input():
         collect(ExpertPolicy(), 10, beta=0.5)
     with pytest.raises(ValueError, match="n_samples"):
         collect(ExpertPolicy(), 0)
+    with pytest.raises(ValueError, match="record_every"):
+        collect(ExpertPolicy(), 10, record_every=0)
     with pytest.raises(ValueError, match="unknown teacher 'nobody'"):
         imitation.make_teacher("nobody")
 

@@ -80,8 +80,8 @@ class Rollouts:
 
 
 def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config: EnvConfig | None = None,
-            encounter: EncounterConfig | None = None, learner=None, beta: float = 1.0, trace: bool = False,
-            progress=None) -> Rollouts:
+            encounter: EncounterConfig | None = None, learner=None, beta: float = 1.0, record_every: int = 1,
+            trace: bool = False, progress=None) -> Rollouts:
     """Fly random encounters and record (observation, teacher action) for every active UAV.
 
     At each decision each env executes the teacher's action with probability ``beta``, else the
@@ -94,6 +94,10 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
             ``seed + b``; the mixture draws use a generator seeded from ``(seed, 1)``.
         config, encounter: the env and encounter generator configs (defaults: random encounters).
         learner: the policy mixed in (needed when ``beta < 1``). beta: teacher probability in [0, 1].
+        record_every: record env b's samples only at decisions t with ``(t + b) % record_every == 0``
+            (the policies still act at every decision). Decisions 0.5 s apart are near duplicates,
+            so recording every k-th spreads the same number of samples over k times as many
+            encounters: the learner generalises over encounters, not over the frames of a few.
         trace: also record the executed actions and mixture draws (for replays and tests).
         progress: called with the number of new samples after each decision (e.g. tqdm.update).
 
@@ -106,6 +110,8 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
         raise ValueError(f"beta must be a number in [0, 1], got {beta!r}")
     if beta < 1.0 and learner is None:
         raise ValueError(f"beta = {beta} < 1 mixes in a learner: pass learner=")
+    if not (isinstance(record_every, (int, np.integer)) and record_every >= 1):
+        raise ValueError(f"record_every must be an integer >= 1, got {record_every!r}")
     env = BatchedEnv("random", n_envs, config, encounter, labels=False)
     obs = env.reset(seeds=[seed + b for b in range(n_envs)])
     everyone = np.arange(n_envs)
@@ -114,7 +120,8 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
         pol.reset(env, everyone)
     mix = np.random.default_rng([seed, 1])
     xs, ys, episodes, executed, used = [], [], [], [], []
-    count = 0
+    count, t = 0, 0
+    stagger = np.arange(n_envs)
     while count < n_samples:
         label = teacher.act(env, obs)
         action = label
@@ -124,7 +131,8 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
                 action = np.where(use_learner[:, None, None], learner.act(env, obs), label)
             if trace:
                 used.append(use_learner)
-        active = env.active
+        active = env.active & ((t + stagger) % record_every == 0)[:, None]
+        t += 1
         xs.append(obs[active])
         ys.append(label[active].astype(np.float32))
         if trace:
@@ -185,11 +193,13 @@ class BCTrainer:
     -inf and couple the fit of the mean to it; a loss on the mean alone leaves log_std for PPO to
     set (bc-ppo sets it explicitly). Two losses:
 
-    * ``"mse"``: mean squared error (the NLL at a fixed std). Where the observation does not
-      determine the teacher's side (it decides on the world state, latched), MSE predicts the
-      average of -1 and +1: no avoidance at all.
+    * ``"mse"`` (default): mean squared error (the NLL at a fixed std). Where the observation
+      does not determine the teacher's side (it decides on the world state, latched), it predicts
+      the average of -1 and +1, a weaker turn.
     * ``"l1"``: mean absolute error, whose minimiser is the conditional median: the majority side
-      at full rate, so an ambiguous encounter is still avoided.
+      at full rate. Its gradient has the same size for small and large errors, so it fits the
+      small corrections of formation keeping and goal tracking worse; in a 4-iteration DAgger
+      (1.2 M samples, [128, 128]) L1 flew 0-5 % of 64 random encounters to success, MSE 12.5 %.
 
     Only the actor's parameters are trained.
 
@@ -200,7 +210,7 @@ class BCTrainer:
     """
 
     def __init__(self, policy: ActorCriticPolicy, learning_rate: float = 1e-3, batch_size: int = 1024,
-                 seed: int = 0, loss: str = "l1"):
+                 seed: int = 0, loss: str = "mse"):
         if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
@@ -283,16 +293,18 @@ class DAgger:
         teacher: the labelling policy. make_trainer: (obs (M, D)) -> BCTrainer of a new learner.
         samples: samples collected per iteration. epochs: epochs per iteration. n_envs: B.
         seed: iteration i's envs are seeded ``dagger_seed(seed, i) + b``.
-        beta0, decay: the teacher-probability schedule. config, encounter: env configs.
+        beta0, decay: the teacher-probability schedule. record_every: see :func:`collect`.
+        config, encounter: env configs.
     """
 
     def __init__(self, teacher, make_trainer, *, samples: int, epochs: int, n_envs: int, seed: int,
-                 beta0: float = 1.0, decay: float = 0.5, config: EnvConfig | None = None,
+                 beta0: float = 1.0, decay: float = 0.5, record_every: int = 1, config: EnvConfig | None = None,
                  encounter: EncounterConfig | None = None):
         beta_schedule(1, beta0, decay)  # validates
         self.teacher, self.make_trainer = teacher, make_trainer
         self.samples, self.epochs, self.n_envs, self.seed = samples, epochs, n_envs, seed
         self.beta0, self.decay, self.config, self.encounter = beta0, decay, config, encounter
+        self.record_every = record_every
         self.trainer: BCTrainer | None = None
         self.dataset: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -313,7 +325,8 @@ class DAgger:
         beta = beta_schedule(i, self.beta0, self.decay)
         learner = None if i == 0 else LearnedPolicy(self.trainer.policy, name="dagger")
         ro = collect(self.teacher, self.samples, n_envs=self.n_envs, seed=dagger_seed(self.seed, i),
-                     config=self.config, encounter=self.encounter, learner=learner, beta=beta, progress=progress)
+                     config=self.config, encounter=self.encounter, learner=learner, beta=beta,
+                     record_every=self.record_every, progress=progress)
         if self.trainer is None:
             self.trainer = self.make_trainer(ro.obs)
         new_loss = None if i == 0 else self.trainer.loss(*as_tensors(ro.obs, ro.labels))

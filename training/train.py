@@ -40,7 +40,7 @@ ALGOS = ("ppo", "bc", "dagger", "bc-ppo")
 
 _COMMON = {"net_arch": [64, 64], "threads": 1}
 _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-3, "batch_size": 1024,
-              "loss": "l1", "normalize": True, "eval_episodes": 64}
+              "loss": "mse", "normalize": True, "record_every": 4, "eval_episodes": 64}
 
 
 def _ppo_defaults(bc_init: bool) -> dict:
@@ -114,6 +114,7 @@ def _check_params(algo: str, p: dict) -> None:
         integer("eval_episodes", 0)
         need(isinstance(p["teacher"], str), "teacher", "a policy name, e.g. expert")
         need(p["loss"] in ("mse", "l1"), "loss", "one of 'mse', 'l1'")
+        integer("record_every", 1)
         need(isinstance(p["normalize"], bool), "normalize", "true or false")
     if algo == "dagger":
         integer("dagger_iters", 1)
@@ -414,7 +415,8 @@ def train_bc(run: Run, config: dict, resuming: bool) -> None:
         with tqdm(total=p["timesteps"], unit="sample", desc=f"bc: {p['teacher']} data") as bar:
             t0 = time.perf_counter()
             ro = collect(teacher, p["timesteps"], n_envs=p["n_envs"], seed=p["seed"], config=env_config,
-                         encounter=encounter, progress=lambda k: bar.update(min(k, bar.total - bar.n)))
+                         encounter=encounter, record_every=p["record_every"],
+                         progress=lambda k: bar.update(min(k, bar.total - bar.n)))
         dataset = (ro.obs, ro.labels)
         model = _bc_model(env_config, p, "bc", ro.obs)
         trainer = _trainer(model, p)
@@ -458,7 +460,8 @@ def train_dagger(run: Run, config: dict, resuming: bool) -> None:
 
     dagger = imitation.DAgger(imitation.make_teacher(p["teacher"]), make_trainer, samples=p["samples_per_iter"],
                               epochs=p["epochs"], n_envs=p["n_envs"], seed=p["seed"], beta0=p["beta0"],
-                              decay=p["beta_decay"], config=env_config, encounter=encounter)
+                              decay=p["beta_decay"], record_every=p["record_every"], config=env_config,
+                              encounter=encounter)
     logger = _logger(run)
     state = {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
     if resuming:
