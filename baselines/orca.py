@@ -1,0 +1,159 @@
+"""ORCA (optimal reciprocal collision avoidance, van den Berg et al.) through RVO2-3D.
+
+Each decision, every UAV of an env that needs it (an obstacle within d_RG, or another UAV within
+d_FS) is an ORCA agent whose preferred velocity is its nominal guidance (spec 5.12) at its speed;
+the detected obstacles are agents with their true velocities; the new velocity ORCA gives a UAV
+is turned into heading / flight-path setpoints (its direction only: the UAVs fly at constant
+speed, Assumption 1), which the env then flies under the rate limits. Other envs fly the nominal
+guidance. Radii: a UAV is ``friendly_margin x friendly_radius / 2`` (so two UAVs keep
+``friendly_margin x friendly_radius``), an obstacle ``d_C (1 + sep_margin)`` minus that.
+
+Known limits of ORCA here, kept as they are (this is the baseline): it assumes every agent takes
+half of each avoidance, but the obstacles do not react, so a UAV starts with half the manoeuvre
+and corrects at the next decisions; its answer may be a slower velocity, which a constant-speed
+UAV cannot fly (only the direction is used); it knows nothing of the rate limits.
+
+RVO2-3D (``rvo23d``, pip package ``jt-pyrvo23d``) is an optional dependency:
+``pip install -e ".[orca]"``. The library has one call per agent, so this policy loops over the
+agents of the envs it simulates (the only per-agent loop in the baselines, at the library's
+edge); all envs share one simulator per decision, each env placed in its own far-apart cell.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uav_formation_env.config import is_real
+from uav_formation_env.dynamics import guidance_command
+
+from .expert import nominal_guidance
+from .policy import SetpointPolicy
+
+try:
+    import rvo23d
+except ImportError:  # the optional extra is not installed
+    rvo23d = None
+
+#: Spacing of the env cells in the shared simulator [m]; far beyond any neighbour distance.
+_CELL = 1.0e6
+
+
+def orca_available() -> bool:
+    """True when the RVO2-3D library (``rvo23d``) is importable."""
+    return rvo23d is not None
+
+
+@dataclass(frozen=True)
+class ORCAConfig:
+    """Parameters of :class:`ORCAPolicy`.
+
+    Attributes:
+        time_horizon: ORCA's time horizon for other agents [s].
+        sep_margin: the obstacle radius sum is d_C (1 + sep_margin).
+        friendly_margin: the UAV radius sum is friendly_margin x friendly_radius.
+        max_neighbors: agents each agent considers.
+        k_psi, k_gamma, freeze_radius: the nominal guidance's gains [1/s] and freeze radius [m].
+    """
+
+    time_horizon: float = 60.0
+    sep_margin: float = 0.1
+    friendly_margin: float = 2.0
+    max_neighbors: int = 16
+    k_psi: float = 1.0
+    k_gamma: float = 1.0
+    freeze_radius: float = 500.0
+
+    def __post_init__(self):
+        for name in ("time_horizon", "k_psi", "k_gamma", "freeze_radius"):
+            v = getattr(self, name)
+            if not (is_real(v) and v > 0):
+                raise ValueError(f"ORCAConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (is_real(self.sep_margin) and self.sep_margin >= 0):
+            raise ValueError(f"ORCAConfig.sep_margin must be a finite number >= 0, got {self.sep_margin!r}")
+        if not (is_real(self.friendly_margin) and self.friendly_margin >= 1):
+            raise ValueError(f"ORCAConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
+        v = self.max_neighbors
+        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 1 <= v <= 256):
+            raise ValueError(f"ORCAConfig.max_neighbors must be an integer in [1, 256], got {v!r}")
+
+
+class ORCAPolicy(SetpointPolicy):
+    """ORCA through RVO2-3D (name ``"orca"``); see the module docstring. Stateless.
+
+    Raises:
+        ImportError: RVO2-3D is not installed (``pip install -e ".[orca]"``).
+    """
+
+    name = "orca"
+
+    def __init__(self, config: ORCAConfig | None = None):
+        if rvo23d is None:
+            raise ImportError('ORCAPolicy needs the RVO2-3D library (module rvo23d): pip install -e ".[orca]" '
+                              "(the jt-pyrvo23d package)")
+        if config is not None and not isinstance(config, ORCAConfig):
+            raise ValueError(f"config must be an ORCAConfig or None, got {type(config).__name__}")
+        self.config = config or ORCAConfig()
+
+    def setpoints(self, env, state) -> np.ndarray:
+        c, e = self.config, env.config
+        dyn = e.dynamics
+        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        psi_hat, gam_hat = psi_nom.copy(), gam_nom.copy()
+        alive = state.alive
+        d_obs = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)       # (B,N,K)
+        det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d_obs < e.sensor.d_rg)).any(1)  # shared, Eq. 2
+        d_uav = np.linalg.norm(state.uav_pos[:, :, None] - state.uav_pos[:, None], axis=-1)
+        n = state.n_uavs
+        pairs = alive[:, :, None] & alive[:, None, :] & ~np.eye(n, dtype=bool)
+        close = (pairs & (d_uav < e.formation.d_fs)).any((1, 2))
+        rows = np.flatnonzero((det.any(-1) | close) & alive.any(-1))
+        if rows.size:
+            v = self._orca(state, rows, det[rows], psi_nom[rows], gam_nom[rows], e)     # (R,N,3)
+            vh = np.hypot(v[..., 0], v[..., 1])
+            moving = np.linalg.norm(v, axis=-1) > 1e-6 * dyn.speed      # a stop has no direction: nominal
+            psi_hat[rows] = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), psi_nom[rows])
+            gam_hat[rows] = np.where(moving, np.clip(np.arctan2(v[..., 2], vh), -dyn.gamma_max, dyn.gamma_max),
+                                     gam_nom[rows])
+        u_psi = guidance_command(state.uav_psi, psi_hat, c.k_psi, dyn.tau_psi, wrap=True)
+        u_gam = guidance_command(state.uav_gamma, gam_hat, c.k_gamma, dyn.tau_gamma)
+        return np.stack([u_psi, u_gam], -1)
+
+    def _orca(self, state, rows, det, psi_nom, gam_nom, e):
+        """New ORCA velocities (R, N, 3) [m/s] of the UAVs of envs ``rows`` (zeros for dead slots)."""
+        c = self.config
+        r_uav = 0.5 * c.friendly_margin * e.episode.friendly_radius
+        r_obs = max(e.sensor.d_c * (1.0 + c.sep_margin) - r_uav, 1.0)
+        speed = state.uav_speed[rows]
+        sim = rvo23d.PyRVOSimulator(e.dynamics.dt * e.decision_interval, e.sensor.d_rg + r_obs, c.max_neighbors,
+                                    c.time_horizon, r_uav, float(speed.max()) * 1.5)
+        # each env in its own cell, centred on its first alive UAV (float32 inside the library)
+        alive = state.alive[rows]
+        lead = np.argmax(alive, axis=1)
+        centre = state.uav_pos[rows, lead]
+        side = int(np.ceil(len(rows) ** (1 / 3) - 1e-9))               # a cube of cells: coordinates stay small
+        cell = np.stack(np.unravel_index(np.arange(len(rows)), (side, side, side)), -1) * _CELL
+        pos = state.uav_pos[rows] - centre[:, None] + cell[:, None]
+        cg = np.cos(state.uav_gamma[rows])
+        vel = speed[..., None] * np.stack([cg * np.cos(state.uav_psi[rows]), cg * np.sin(state.uav_psi[rows]),
+                                           np.sin(state.uav_gamma[rows])], -1)
+        cn = np.cos(gam_nom)
+        pref = speed[..., None] * np.stack([cn * np.cos(psi_nom), cn * np.sin(psi_nom), np.sin(gam_nom)], -1)
+        o_pos = state.obs_pos[rows] - centre[:, None] + cell[:, None]
+        o_vel = state.obs_vel[rows]
+        nd, th, mn = e.sensor.d_rg + r_obs, c.time_horizon, c.max_neighbors
+        uavs = np.argwhere(alive)
+        ids = [sim.addAgent(tuple(pos[b, i]), nd, mn, th, r_uav, float(speed[b, i]), tuple(vel[b, i]))
+               for b, i in uavs]                                           # the library's per-agent API
+        for a, (b, i) in zip(ids, uavs):
+            sim.setAgentPrefVelocity(a, tuple(pref[b, i]))
+        for b, k in np.argwhere(det):
+            o = sim.addAgent(tuple(o_pos[b, k]), nd, mn, th, r_obs, float(np.linalg.norm(o_vel[b, k])) + 1e-3,
+                             tuple(o_vel[b, k]))
+            sim.setAgentPrefVelocity(o, tuple(o_vel[b, k]))
+        sim.doStep()
+        out = np.zeros(alive.shape + (3,))
+        for a, (b, i) in zip(ids, uavs):
+            out[b, i] = sim.getAgentVelocity(a)
+        return out

@@ -1,0 +1,496 @@
+"""Search over rate-limited manoeuvres: the reachability test (spec.md section 9) used as a policy.
+
+At a decision, for every env with a detected obstacle (shared detection, Eq. 2), every UAV flies
+candidate manoeuvres forward against the constant-velocity obstacles. A candidate is a target of
+:func:`~uav_formation_env.reachability.manoeuvres` (a heading in 10 deg steps all round, relative
+to the formation leader's goal direction, or a climb / dive to +-gamma_max, +-gamma_max / 2),
+reached at the rate limits and held for one of ``hold_s`` seconds, then the nominal guidance
+(the leader to its goal, the followers to their slots, spec 5.12); or the nominal guidance
+alone; or the current plan. The choice, per env:
+
+1. **Formation manoeuvre**: every UAV on the same candidate (for a heading, one absolute
+   heading: the formation turns together). The cheapest that keeps every UAV beyond
+   ``d_C (1 + sep_margin)`` from the obstacles (or, if one is nearer already, never nearer than
+   now) and every pair beyond ``friendly_margin x friendly_radius`` over the horizon.
+2. **Split**: each UAV its own cheapest safe candidate (its largest separation if none is safe);
+   a second forward pass checks the chosen paths against each other, and in every pair that
+   would come within the friendly margin, the UAV of lower priority (higher index) re-chooses
+   with the other UAVs' chosen paths as moving obstacles. Taken when no formation manoeuvre is
+   safe, or when it is cheaper than the best one by more than ``split_cost``.
+
+Cost: the mean distance of the UAVs to their goals at the end of the horizon [m] (0 once
+arrived: a detour costs what it delays the arrival), plus ``switch_cost`` per UAV that changes
+its committed side (left / right / up / down), minus ``keep_bonus`` for the current plan, so the
+choice does not chatter and a re-plan does not keep restarting a hold.
+
+Work is spent only where it is needed. Without a detected obstacle the nominal guidance (the
+:class:`~baselines.simple.GoalPolicy` commands) is flown with no search. With one, every
+``replan_s`` (and at once on a new detection) a two-candidate pass checks the nominal guidance
+and the current plan: the nominal guidance is flown if it is safe, the current plan is kept if
+it is safe and younger than ``refresh_s``, and only otherwise is the full set searched.
+
+The forward model is the core's (Eq. 3-4 under the rate and flight-path limits) on a coarse
+step: each step turns toward the target by at most ``r_lim dt`` (the rate-saturated first-order
+loop without its 0.5 s tail, so a coarse step cannot overshoot) and moves along the mid-step
+direction; a UAV within goal_radius of its goal has arrived and leaves. A held target is the
+Eq. (4) setpoint itself, so at the suites' 0.5 s decision interval (= tau) the env realises
+exactly the modelled turn.
+
+Batched over (envs, UAVs, candidates, obstacles); the only Python loops are over the forward
+simulation's time steps. The search covers only the envs being re-planned, their detected
+obstacles and the UAV slots alive in them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from uav_formation_env.config import is_real
+from uav_formation_env.dynamics import guidance_command
+from uav_formation_env.geometry import wrap_angle
+from uav_formation_env.reachability import manoeuvres
+
+from .expert import nominal_guidance
+from .policy import SetpointPolicy
+
+#: Plan modes per env.
+NOMINAL, FORMATION, SPLIT = 0, 1, 2
+#: Candidate indices before the manoeuvre set: the nominal guidance, the current plan.
+C_NOM, C_PREV = 0, 1
+#: |heading deviation| below which a candidate counts as on course (no side) [rad].
+_ON_COURSE = np.radians(5.0)
+#: Far-away coordinate for slots that take no part in a distance [m].
+_FAR = 1e12
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Parameters of :class:`SearchPolicy`.
+
+    Attributes:
+        sep_margin: a candidate is safe when it keeps the obstacles beyond d_C (1 + sep_margin).
+        keep_margin: the current plan stays safe while it keeps them beyond d_C (1 + keep_margin)
+            (hysteresis: a plan is not dropped for a prediction that moved by a few metres).
+        friendly_margin: ... and every other UAV beyond friendly_margin x friendly_radius.
+        hold_s: how long a manoeuvre's target is held before the nominal guidance takes over [s]
+            (``math.inf``: to the end of the horizon).
+        plan_dt: step of the forward simulation [s].
+        horizon_min, horizon_max: the horizon is the latest closest approach of a detected
+            obstacle to the UAVs' straight nominal course plus ``horizon_pad``, clipped to this
+            range [s].
+        horizon_pad: [s].
+        replan_s: the nominal guidance and the current plan are checked this often [s].
+        refresh_s: a plan that is still safe is searched again after this long [s].
+        switch_cost: cost of a UAV changing its committed side [m of goal distance].
+        keep_bonus: cost advantage of the current plan over a new one [m].
+        split_cost: a split must be cheaper than the best formation manoeuvre by this much [m].
+        heading_step_deg: heading step of the manoeuvre set [deg].
+        k_psi, k_gamma, freeze_radius: the nominal guidance's gains [1/s] and freeze radius [m]
+            (as the expert's).
+    """
+
+    sep_margin: float = 0.1
+    keep_margin: float = 0.05
+    friendly_margin: float = 2.0
+    hold_s: tuple = (10.0, 30.0, math.inf)
+    plan_dt: float = 3.0
+    horizon_min: float = 60.0
+    horizon_max: float = 120.0
+    horizon_pad: float = 30.0
+    replan_s: float = 1.0
+    refresh_s: float = 4.0
+    switch_cost: float = 500.0
+    keep_bonus: float = 500.0
+    split_cost: float = 2000.0
+    heading_step_deg: float = 10.0
+    k_psi: float = 1.0
+    k_gamma: float = 1.0
+    freeze_radius: float = 500.0
+
+    def __post_init__(self):
+        if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
+            raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
+                             f"got {self.keep_margin!r}")
+        for name in ("sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad"):
+            v = getattr(self, name)
+            if not (is_real(v) and v >= 0):
+                raise ValueError(f"SearchConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("plan_dt", "horizon_min", "replan_s", "refresh_s", "k_psi", "k_gamma", "freeze_radius"):
+            v = getattr(self, name)
+            if not (is_real(v) and v > 0):
+                raise ValueError(f"SearchConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (is_real(self.friendly_margin) and self.friendly_margin >= 1.0):
+            raise ValueError(f"SearchConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
+        if not (is_real(self.horizon_max) and self.horizon_min <= self.horizon_max <= 3600.0):
+            raise ValueError(f"SearchConfig.horizon_max must be in [horizon_min = {self.horizon_min}, 3600] s, "
+                             f"got {self.horizon_max!r}")
+        if not (is_real(self.heading_step_deg) and 1.0 <= self.heading_step_deg <= 90.0):
+            raise ValueError(f"SearchConfig.heading_step_deg must be in [1, 90] deg, got {self.heading_step_deg!r}")
+        h = self.hold_s
+        if not (isinstance(h, tuple) and len(h) >= 1 and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 and not math.isnan(x) for x in h)):
+            raise ValueError(f"SearchConfig.hold_s must be a non-empty tuple of numbers > 0 (math.inf allowed), "
+                             f"got {h!r}")
+
+
+def _take(a, idx):
+    """``a[p, i, idx[p, i]]`` for a (P, N, M, ...) array and (P, N) indices."""
+    return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=2)[:, :, 0]
+
+
+class SearchPolicy(SetpointPolicy):
+    """Manoeuvre search over the reachability test's forward simulation (name ``"search"``).
+
+    See the module docstring. Stateful (plans, side commitments, detections): call
+    :meth:`reset` after the env's reset.
+
+    Args:
+        config: a :class:`SearchConfig`.
+    """
+
+    name = "search"
+
+    def __init__(self, config: SearchConfig | None = None):
+        if config is not None and not isinstance(config, SearchConfig):
+            raise ValueError(f"config must be a SearchConfig or None, got {type(config).__name__}")
+        self.config = config or SearchConfig()
+        self._shape = None
+        self.counts = {"checked": 0, "searched": 0, "split": 0}   #: env re-plans by kind (diagnostics)
+        self.info: dict = {}       #: the last full search: envs, UAV slots, choices, costs, separations
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, env, rows) -> None:
+        ws = env.world_state
+        b, n, k = ws.batch_size, ws.n_uavs, ws.n_obstacles
+        if self._shape != (b, n, k) or self._env_config is not env.config:
+            self._shape = (b, n, k)
+            self._env_config = env.config
+            self._mode = np.zeros(b, np.int64)
+            self._target = np.zeros((b, n, 2))           # held (psi, gamma) setpoints [rad]
+            self._hold_end = np.zeros((b, n))            # when a held target is released [s]
+            self._own = np.ones((b, n), bool)            # UAV flies its nominal guidance
+            self._side = np.zeros((b, n), np.int64)
+            self._last = np.full(b, -(10 ** 9), np.int64)      # step of the last check
+            self._searched = np.full(b, -np.inf)                # time of the last full search [s]
+            self._det = np.zeros((b, k), bool)
+            self.counts = dict.fromkeys(self.counts, 0)
+            return
+        rows = np.asarray(rows, dtype=int)
+        self._mode[rows] = NOMINAL
+        self._target[rows] = 0.0
+        self._hold_end[rows] = 0.0
+        self._own[rows] = True
+        self._side[rows] = 0
+        self._last[rows] = -(10 ** 9)
+        self._searched[rows] = -np.inf
+        self._det[rows] = False
+
+    # ------------------------------------------------------------------------------------------
+    def setpoints(self, env, state) -> np.ndarray:
+        if self._shape != (state.batch_size, state.n_uavs, state.n_obstacles):
+            raise RuntimeError("SearchPolicy.act: call reset(env, rows) after the env's reset")
+        c, e = self.config, env.config
+        dyn = e.dynamics
+        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        u_nom = np.stack([guidance_command(state.uav_psi, psi_nom, c.k_psi, dyn.tau_psi, wrap=True),
+                          guidance_command(state.uav_gamma, gam_nom, c.k_gamma, dyn.tau_gamma)], -1)
+        alive = state.alive
+        d = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)      # (B,N,K)
+        det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)  # shared, Eq. 2
+        threat = det.any(-1) & alive.any(-1)
+        new = (det & ~self._det).any(-1)
+        period = max(int(round(c.replan_s / dyn.dt)), 1)
+        due = threat & (new | (state.t - self._last >= period))
+        calm = ~threat                                  # nothing detected: nominal, commitments dropped
+        self._mode[calm] = NOMINAL
+        self._own[calm] = True
+        self._side[calm] = 0
+        self._det = det
+        now = state.t * dyn.dt
+        self._own |= now[:, None] >= self._hold_end     # a released target: back to the nominal guidance
+        rows = np.flatnonzero(due)
+        if rows.size:
+            self._plan(state, rows, det[rows], new[rows], psi_nom[rows], gam_nom[rows], now[rows])
+            self._last[rows] = state.t[rows]
+        return np.where(self._own[..., None], u_nom, self._target)
+
+    # ------------------------------------------------------------------------------------------
+    def _plan(self, state, rows, det, new, psi_nom, gam_nom, now):
+        """Check or re-plan the envs ``rows`` (P,). det: (P, K); new: (P,) a new detection;
+        psi_nom, gam_nom: (P, N) nominal angles [rad]; now: (P,) [s]."""
+        c, e = self.config, self._env_config
+        s = state.take(rows)
+        cols = np.flatnonzero(s.alive.any(0))            # UAV slots alive somewhere in these envs
+        s = dataclasses.replace(s, **{f: getattr(s, f)[:, cols] for f in _UAV_FIELDS}, history=(), validate=False)
+        psi_nom, gam_nom = psi_nom[:, cols], gam_nom[:, cols]
+        kd = int(det.sum(-1).max())                      # the detected obstacles only, compacted
+        order = np.argsort(~det, axis=1, kind="stable")[:, :kd]
+        obs_pos = np.take_along_axis(s.obs_pos, order[..., None], 1)
+        obs_vel = np.take_along_axis(s.obs_vel, order[..., None], 1)
+        valid = np.take_along_axis(det, order, 1)
+        d_now = np.linalg.norm(obs_pos[:, None] - s.uav_pos[:, :, None], axis=-1)
+        d_now = np.where(valid[:, None, :], d_now, np.inf).min(-1, initial=np.inf)       # (P,N)
+        d_req = np.minimum(e.sensor.d_c * (1.0 + c.sep_margin), d_now)
+        d_keep = np.minimum(e.sensor.d_c * (1.0 + c.keep_margin), d_now)   # the current plan: hysteresis
+        fr_safe = c.friendly_margin * e.episode.friendly_radius
+        model = _Model(s, e, obs_pos, obs_vel, valid, self._horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom), c)
+        alive = s.alive
+        tpsi, tgam, hold = self._candidates(psi_nom, gam_nom, alive, rows, cols, now, e.dynamics.gamma_max)
+
+        # the nominal guidance and the current plan first
+        sep, fr, _ = model.fly(tpsi[..., :2], tgam[..., :2], hold[..., :2])
+        req = np.stack([d_req, d_keep], -1)
+        safe = (((sep >= req) & (fr >= fr_safe)) | ~alive[..., None]).all(1)               # (P,2)
+        nominal = safe[:, C_NOM]
+        keep = ~nominal & safe[:, C_PREV] & (self._mode[rows] != NOMINAL) & ~new & (
+            now - self._searched[rows] < c.refresh_s)
+        self.counts["checked"] += len(rows)
+        r_nom = rows[nominal]
+        self._mode[r_nom] = NOMINAL
+        self._own[r_nom] = True
+        self._side[r_nom] = 0
+        sub = np.flatnonzero(~nominal & ~keep)
+        if not sub.size:
+            return
+        self.counts["searched"] += sub.size
+        rows, now, alive, model = rows[sub], now[sub], alive[sub], model.take(sub)
+        tpsi, tgam, hold = tpsi[sub], tgam[sub], hold[sub]
+        req = np.repeat(d_req[sub][..., None], tpsi.shape[2], -1)
+        req[..., C_PREV] = d_keep[sub]
+        psi_nom, gam_nom = psi_nom[sub], gam_nom[sub]
+        sep, fr, d_goal = model.fly(tpsi, tgam, hold)
+        side = _side_code(tpsi, tgam, psi_nom, gam_nom)
+        prev_side = self._side[rows][:, cols][..., None]
+        cost = d_goal + c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))   # (P,N,M) [m]
+        cost[..., C_PREV] -= np.where(self._own[rows][:, cols], 0.0, c.keep_bonus)           # commitment
+        cost = np.where(alive[..., None], cost, 0.0)
+        ok = (sep >= req) | ~alive[..., None]
+        n_alive = np.maximum(alive.sum(-1), 1)
+        # 1. one candidate for the whole formation
+        form_ok = (ok & ((fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
+        form_cost = np.where(form_ok, cost.sum(1) / n_alive[:, None], np.inf)
+        m_form = np.argmin(form_cost, axis=-1)
+        best_form = form_cost[np.arange(len(rows)), m_form]
+        # 2. split: each UAV its own cheapest safe candidate, else its largest separation
+        own = np.where(ok.any(-1), np.argmin(np.where(ok, cost, np.inf), axis=-1), np.argmax(sep, axis=-1))
+        split = (alive.sum(-1) > 1) & (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form)
+        split |= ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
+        choice = np.where(split[:, None], own, m_form[:, None])
+        multi = np.flatnonzero(split & (alive.sum(-1) > 1))
+        if multi.size:
+            choice[multi] = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
+                                     sep[multi], ok[multi], cost[multi], req[multi], fr_safe)
+            back = np.isfinite(best_form[multi]) & (
+                _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi])
+            choice[multi[back]] = m_form[multi[back], None]      # the resolved split no longer pays
+            split[multi[back]] = False
+        self.counts["split"] += int((split & (alive.sum(-1) > 1)).sum())
+        on_nom = (choice == C_NOM) | ~alive
+        self._mode[rows] = np.where(split & (alive.sum(-1) > 1), SPLIT, np.where(on_nom.all(-1), NOMINAL, FORMATION))
+        r, cc = rows[:, None], cols[None, :]
+        self._own[r, cc] = on_nom
+        self._target[r, cc] = np.stack([_take(tpsi, choice), _take(tgam, choice)], -1)
+        self._hold_end[r, cc] = now[:, None] + _take(hold, choice)
+        self._side[r, cc] = np.where(on_nom, 0, _take(side, choice))
+        self._searched[rows] = now
+        self.info = {"rows": rows, "cols": cols, "choice": choice, "split": split, "target": self._target[r, cc],
+                     "hold": _take(hold, choice), "cost": _take(cost, choice), "sep": _take(sep, choice),
+                     "best_formation_cost": best_form, "horizon": model.horizon}
+
+    def _candidates(self, psi_nom, gam_nom, alive, rows, cols, now, gamma_max):
+        """Targets (P, N, M): heading, flight-path angle [rad] and hold [s] of every candidate.
+
+        Order: the nominal guidance (hold 0), the current plan (its remaining hold), then the
+        manoeuvre set once per hold of ``hold_s``; headings from the leader's goal direction.
+        """
+        p, n = psi_nom.shape
+        man = manoeuvres(gamma_max, self.config.heading_step_deg)
+        turns = man[:, 1] == 0.0
+        n_t, n_v = int(turns.sum()), int((~turns).sum())
+        ref = psi_nom[np.arange(p), np.argmax(alive, 1)]
+        own = self._own[rows][:, cols]
+        prev_psi = np.where(own, psi_nom, self._target[rows][:, cols, 0])
+        prev_gam = np.where(own, gam_nom, self._target[rows][:, cols, 1])
+        prev_hold = np.where(own, 0.0, np.maximum(self._hold_end[rows][:, cols] - now[:, None], 0.0))
+        one_psi = np.concatenate([np.broadcast_to(wrap_angle(ref[:, None, None] + man[turns, 0]), (p, n, n_t)),
+                                  np.repeat(psi_nom[..., None], n_v, -1)], -1)
+        one_gam = np.concatenate([np.repeat(gam_nom[..., None], n_t, -1),
+                                  np.broadcast_to(man[~turns, 1], (p, n, n_v))], -1)
+        holds = np.asarray(self.config.hold_s, float)
+        k = len(holds)
+        tpsi = np.concatenate([psi_nom[..., None], prev_psi[..., None], np.tile(one_psi, k)], -1)
+        tgam = np.concatenate([gam_nom[..., None], prev_gam[..., None], np.tile(one_gam, k)], -1)
+        hold = np.concatenate([np.zeros((p, n, 1)), prev_hold[..., None],
+                               np.broadcast_to(np.repeat(holds, n_t + n_v), (p, n, k * (n_t + n_v)))], -1)
+        return tpsi, tgam, hold
+
+    def _horizon(self, s, obs_pos, obs_vel, valid, psi_nom, gam_nom):
+        """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
+        nominal guidance in a straight line, plus the pad [s]. It rests on the nominal course, not
+        the current one, so a manoeuvre in progress does not move it."""
+        c = self.config
+        cg = np.cos(gam_nom)
+        vel = s.uav_speed[..., None] * np.stack([cg * np.cos(psi_nom), cg * np.sin(psi_nom), np.sin(gam_nom)], -1)
+        r = obs_pos[:, None] - s.uav_pos[:, :, None]                            # (P,N,K,3)
+        w = obs_vel[:, None] - vel[:, :, None]
+        t = np.sum(-r * w, -1) / np.maximum(np.sum(w * w, -1), 1e-9)
+        t = np.where(valid[:, None, :] & s.alive[..., None], np.clip(t, 0.0, None), 0.0)
+        return np.clip(t.max(axis=(1, 2), initial=0.0) + c.horizon_pad, c.horizon_min, c.horizon_max)
+
+
+#: WorldState fields with a UAV axis (compacted to the alive slots for the search).
+_UAV_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "uav_speed", "psi_rate", "gamma_rate", "slots", "uav_goal",
+               "alive")
+
+
+def _side_code(tpsi, tgam, psi_nom, gam_nom):
+    """Side of every candidate: +-1 left / right of the nominal heading, +-2 up / down, 0 on course."""
+    dev = wrap_angle(tpsi - psi_nom[..., None])
+    dgam = tgam - gam_nom[..., None]
+    side = np.where(np.abs(dgam) > np.abs(dev), 2 * np.sign(dgam), np.where(np.abs(dev) > _ON_COURSE, np.sign(dev), 0))
+    return side.astype(np.int64)
+
+
+def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
+    """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
+    priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
+    Returns the new choice (P, N)."""
+    n = choice.shape[1]
+    alive = model.alive
+    fr_other, pair = model.fly_against(tpsi, tgam, hold, choice)
+    conflict = (pair < fr_safe) & alive[:, :, None] & alive[:, None, :]
+    redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
+    good = ok & (fr_other >= fr_safe)
+    score = np.minimum(sep / req, fr_other / fr_safe)                  # best effort: the worst margin
+    best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
+    return np.where(redo, best, choice)
+
+
+class _Model:
+    """The coarse forward model of P envs: compacted state, detected obstacles, horizons (P,).
+
+    Positions are kept per component, and the minima over obstacles and over other UAVs run
+    over a leading axis (elementwise minima of whole blocks, not reductions of a tiny axis).
+    """
+
+    def __init__(self, s, config, obs_pos, obs_vel, valid, horizon, search_config):
+        self.s, self.config, self.search = s, config, search_config
+        self.obs_pos, self.obs_vel, self.valid, self.horizon = obs_pos, obs_vel, valid, horizon
+        self.alive = s.alive
+        self.dt = search_config.plan_dt
+
+    def take(self, sub):
+        return _Model(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
+                      self.horizon[sub], self.search)
+
+    def _steps(self, tpsi, tgam, hold):
+        """Yield (k, within (P,1,1), (x, y, z) (P,N,M) each, here (P,N,M)) per forward step.
+
+        A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance:
+        the leader (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of
+        the leader on the same candidate (spec 5.12). Single precision: positions to a few mm.
+        """
+        dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
+        f32 = lambda a: np.asarray(a, np.float32)
+        g_r2 = e.episode.goal_radius ** 2
+        p, n, m = tpsi.shape
+        rep = lambda a: np.repeat(f32(a)[:, :, None], m, axis=2)
+        x, y, z = (rep(s.uav_pos[..., i]) for i in range(3))
+        psi, gam = rep(s.uav_psi), rep(s.uav_gamma)
+        tpsi, tgam, hold = f32(tpsi), f32(tgam), f32(hold)
+        step = f32(s.uav_speed * dt)[..., None]
+        gx, gy, gz = (f32(s.uav_goal[..., i])[..., None] for i in range(3))
+        lead = np.argmax(s.alive, axis=1)
+        rows = np.arange(p)
+        off = f32(s.slots - s.slots[rows, lead][:, None])                       # slots from the leader
+        fwd, left, up = (off[..., i][..., None] for i in range(3))
+        follower = (np.arange(n)[None] != lead[:, None])[..., None]
+        look = np.float32(e.formation.lookahead)
+        here = np.broadcast_to(self.alive[..., None], tpsi.shape).copy()       # alive and not arrived
+        r_max, q_max, g_max = (np.float32(v) for v in (dyn.r_lim * dt, dyn.q_lim * dt, dyn.gamma_max))
+        two_pi = np.float32(2 * np.pi)
+        for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
+            # where the nominal guidance aims: the goal (leader), the slot's lookahead point (followers)
+            ax, ay, az, dh = gx, gy, gz - z, None
+            if n > 1:
+                xl, yl, zl, pl = (a[rows, lead][:, None] for a in (x, y, z, psi))    # (P,1,M)
+                cl, sl = np.cos(pl), np.sin(pl)
+                ax = np.where(follower, xl + cl * (fwd + look) - sl * left, gx)
+                ay = np.where(follower, yl + sl * (fwd + look) + cl * left, gy)
+                az = np.where(follower, zl + up - z, az)
+            dh = np.hypot(gx - x, gy - y)
+            if n > 1:
+                dh = np.where(follower, look, dh)
+            held = (k - 1) * dt < hold
+            t_psi = np.where(held, tpsi, np.arctan2(ay - y, ax - x))
+            t_gam = np.where(held, tgam, np.clip(np.arctan2(az, dh), -g_max, g_max))
+            err = t_psi - psi
+            err -= two_pi * np.round(err / two_pi)                          # wrapped heading error
+            dpsi = np.clip(err, -r_max, r_max)
+            new_gam = np.clip(gam + np.clip(t_gam - gam, -q_max, q_max), -g_max, g_max)
+            mp, mg = psi + np.float32(0.5) * dpsi, np.float32(0.5) * (gam + new_gam)
+            h = np.where(here, step * np.cos(mg), 0)
+            x, y = x + h * np.cos(mp), y + h * np.sin(mp)
+            z = z + np.where(here, step * np.sin(mg), 0)
+            psi, gam = psi + dpsi, new_gam
+            here &= (gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2 >= g_r2
+            yield k, (k * dt <= self.horizon + 1e-9)[:, None, None], (x, y, z), here
+
+    def fly(self, tpsi, tgam, hold):
+        """Fly every (UAV, candidate) (P, N, M) forward.
+
+        Returns:
+            sep: (P, N, M) minimum distance to the detected obstacles over (0, horizon] [m];
+            fr: (P, N, M) minimum distance to any other UAV flying the same candidate [m];
+            d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
+        """
+        p, n, m = tpsi.shape
+        sep2 = np.full((p, n, m), np.inf, np.float32)
+        fr2 = np.full((p, n, m), np.inf, np.float32)
+        d_goal = np.zeros((p, n, m), np.float32)
+        last = np.ceil(self.horizon / self.dt - 1e-9).astype(int)[:, None, None]
+        diag = np.eye(n, dtype=bool)[:, None, :, None]                                  # (Nj,1,Ni,1)
+        o = np.moveaxis(np.where(self.valid[..., None], self.obs_pos, _FAR), 1, 0).astype(np.float32)   # (K,P,3)
+        ov = np.moveaxis(self.obs_vel, 1, 0).astype(np.float32)
+        g = [self.s.uav_goal[..., i][..., None].astype(np.float32) for i in range(3)]
+        for k, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
+            live = within & here
+            if self.obs_pos.shape[1]:
+                t = np.float32(k * self.dt)
+                ox, oy, oz = ((o[..., i] + ov[..., i] * t)[:, :, None, None] for i in range(3))   # (K,P,1,1)
+                d2 = ((ox - x) ** 2 + (oy - y) ** 2 + (oz - z) ** 2).min(0)
+                sep2 = np.where(live, np.minimum(sep2, d2), sep2)
+            if n > 1:   # UAV j on the same candidate; j = i, or j gone, is far
+                xj, yj, zj = (np.moveaxis(np.where(here, a, _FAR), 1, 0)[:, :, None, :] for a in (x, y, z))
+                du2 = np.where(diag, np.inf, (xj - x) ** 2 + (yj - y) ** 2 + (zj - z) ** 2).min(0)
+                fr2 = np.where(live, np.minimum(fr2, du2), fr2)
+            if (k == last).any():
+                dist = np.sqrt((g[0] - x) ** 2 + (g[1] - y) ** 2 + (g[2] - z) ** 2)
+                d_goal = np.where(k == last, np.where(here, dist, 0), d_goal)
+        return np.sqrt(sep2).astype(float), np.sqrt(fr2).astype(float), d_goal.astype(float)
+
+    def fly_against(self, tpsi, tgam, hold, choice):
+        """Every (UAV, candidate) against the other UAVs on their chosen candidates (P, N).
+
+        Returns:
+            fr_other: (P, N, M) minimum distance to any other UAV on its chosen path [m];
+            pair: (P, N, N) minimum distance between the chosen paths of each pair [m].
+        """
+        p, n, m = tpsi.shape
+        fr2 = np.full((p, n, m), np.inf, np.float32)
+        pair2 = np.full((p, n, n), np.inf, np.float32)
+        diag = np.eye(n, dtype=bool)
+        for _, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
+            h_c = _take(here, choice)                                                    # (P,N)
+            c = [np.where(h_c, _take(a, choice), _FAR) for a in (x, y, z)]              # chosen paths (P,N)
+            cj = [np.moveaxis(a, 1, 0)[:, :, None, None] for a in c]                     # (Nj,P,1,1)
+            d2 = (cj[0] - x) ** 2 + (cj[1] - y) ** 2 + (cj[2] - z) ** 2                   # (Nj,P,Ni,M)
+            d2 = np.where(diag[:, None, :, None], np.inf, d2).min(0)
+            fr2 = np.where(within & here, np.minimum(fr2, d2), fr2)
+            dc2 = sum((a[:, :, None] - a[:, None, :]) ** 2 for a in c)
+            pair2 = np.where(within[..., 0:1] & ~diag, np.minimum(pair2, dc2), pair2)
+        return np.sqrt(fr2).astype(float), np.sqrt(pair2).astype(float)

@@ -1,0 +1,44 @@
+"""The no-avoidance counterfactual: the expert's nominal guidance and nothing else.
+
+:class:`GoalPolicy` flies goal tracking (leader) and slot keeping (followers) exactly as the
+collision-cone expert does when no obstacle is a threat (spec.md 5.12 and 5.7): the same
+:func:`~baselines.expert.nominal_guidance` and the same Eq. (23) guidance law, with no cones,
+no sharing and no friendly-collision rule. Without obstacles it reproduces the expert; with
+obstacles it flies straight through them, the baseline every avoider is measured against.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uav_formation_env.dynamics import guidance_command
+
+from .expert import ExpertConfig, nominal_guidance
+from .policy import SetpointPolicy
+
+
+def nominal_setpoints(state, env_config, expert_config: ExpertConfig) -> np.ndarray:
+    """Eq. (23) setpoints (B, N, 2) [rad] of the nominal guidance (spec 5.12) from ``state``."""
+    psi_hat, gam_hat = nominal_guidance(state, env_config, expert_config.freeze_radius)
+    d = env_config.dynamics
+    u_psi = guidance_command(state.uav_psi, psi_hat, expert_config.k_psi, d.tau_psi, wrap=True)
+    u_gam = guidance_command(state.uav_gamma, gam_hat, expert_config.k_gamma, d.tau_gamma)
+    return np.stack([u_psi, u_gam], axis=-1)
+
+
+class GoalPolicy(SetpointPolicy):
+    """Goal tracking and formation keeping with no avoidance (name ``"goal"``); stateless.
+
+    Args:
+        expert_config: the gains (k_psi, k_gamma) and freeze radius it shares with the expert.
+    """
+
+    name = "goal"
+
+    def __init__(self, expert_config: ExpertConfig | None = None):
+        if expert_config is not None and not isinstance(expert_config, ExpertConfig):
+            raise ValueError(f"expert_config must be an ExpertConfig or None, got {type(expert_config).__name__}")
+        self.expert_config = expert_config or ExpertConfig()
+
+    def setpoints(self, env, state) -> np.ndarray:
+        return nominal_setpoints(state, env.config, self.expert_config)
