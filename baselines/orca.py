@@ -14,9 +14,10 @@ and corrects at the next decisions; its answer may be a slower velocity, which a
 UAV cannot fly (only the direction is used); it knows nothing of the rate limits.
 
 RVO2-3D (``rvo23d``, pip package ``jt-pyrvo23d``) is an optional dependency:
-``pip install -e ".[orca]"``. The library has one call per agent, so this policy loops over the
-agents of the envs it simulates (the only per-agent loop in the baselines, at the library's
-edge); all envs share one simulator per decision, each env placed in its own far-apart cell.
+``pip install -e ".[orca]"``. The library simulates one scene with one call per agent, so this
+policy loops over the envs it simulates and their agents: the only per-env loop of the baselines,
+kept at the library's edge (geometry, preferred velocities and the mapping back are batched).
+One simulator per env keeps each env's answer independent of its batch.
 """
 
 from __future__ import annotations
@@ -35,10 +36,6 @@ try:
     import rvo23d
 except ImportError:  # the optional extra is not installed
     rvo23d = None
-
-#: Spacing of the env cells in the shared simulator [m]; far beyond any neighbour distance.
-_CELL = 1.0e6
-
 
 def orca_available() -> bool:
     """True when the RVO2-3D library (``rvo23d``) is importable."""
@@ -125,35 +122,33 @@ class ORCAPolicy(SetpointPolicy):
         c = self.config
         r_uav = 0.5 * c.friendly_margin * e.episode.friendly_radius
         r_obs = max(e.sensor.d_c * (1.0 + c.sep_margin) - r_uav, 1.0)
-        speed = state.uav_speed[rows]
-        sim = rvo23d.PyRVOSimulator(e.dynamics.dt * e.decision_interval, e.sensor.d_rg + r_obs, c.max_neighbors,
-                                    c.time_horizon, r_uav, float(speed.max()) * 1.5)
-        # each env in its own cell, centred on its first alive UAV (float32 inside the library)
+        nd, th, mn = e.sensor.d_rg + r_obs, c.time_horizon, c.max_neighbors
         alive = state.alive[rows]
-        lead = np.argmax(alive, axis=1)
-        centre = state.uav_pos[rows, lead]
-        side = int(np.ceil(len(rows) ** (1 / 3) - 1e-9))               # a cube of cells: coordinates stay small
-        cell = np.stack(np.unravel_index(np.arange(len(rows)), (side, side, side)), -1) * _CELL
-        pos = state.uav_pos[rows] - centre[:, None] + cell[:, None]
+        speed = state.uav_speed[rows]
+        # positions relative to each env's first alive UAV (the library computes in float32)
+        centre = state.uav_pos[rows, np.argmax(alive, axis=1)][:, None]
+        pos = state.uav_pos[rows] - centre
+        o_pos = state.obs_pos[rows] - centre
+        o_vel = state.obs_vel[rows]
         cg = np.cos(state.uav_gamma[rows])
         vel = speed[..., None] * np.stack([cg * np.cos(state.uav_psi[rows]), cg * np.sin(state.uav_psi[rows]),
                                            np.sin(state.uav_gamma[rows])], -1)
         cn = np.cos(gam_nom)
         pref = speed[..., None] * np.stack([cn * np.cos(psi_nom), cn * np.sin(psi_nom), np.sin(gam_nom)], -1)
-        o_pos = state.obs_pos[rows] - centre[:, None] + cell[:, None]
-        o_vel = state.obs_vel[rows]
-        nd, th, mn = e.sensor.d_rg + r_obs, c.time_horizon, c.max_neighbors
-        uavs = np.argwhere(alive)
-        ids = [sim.addAgent(tuple(pos[b, i]), nd, mn, th, r_uav, float(speed[b, i]), tuple(vel[b, i]))
-               for b, i in uavs]                                           # the library's per-agent API
-        for a, (b, i) in zip(ids, uavs):
-            sim.setAgentPrefVelocity(a, tuple(pref[b, i]))
-        for b, k in np.argwhere(det):
-            o = sim.addAgent(tuple(o_pos[b, k]), nd, mn, th, r_obs, float(np.linalg.norm(o_vel[b, k])) + 1e-3,
-                             tuple(o_vel[b, k]))
-            sim.setAgentPrefVelocity(o, tuple(o_vel[b, k]))
-        sim.doStep()
         out = np.zeros(alive.shape + (3,))
-        for a, (b, i) in zip(ids, uavs):
-            out[b, i] = sim.getAgentVelocity(a)
+        dt = e.dynamics.dt * e.decision_interval
+        for b in range(len(rows)):       # the library's API: one simulator per env, one call per agent
+            sim = rvo23d.PyRVOSimulator(dt, nd, mn, th, r_uav, float(speed[b].max()))
+            uavs = np.flatnonzero(alive[b])
+            ids = [sim.addAgent(tuple(pos[b, i]), nd, mn, th, r_uav, float(speed[b, i]), tuple(vel[b, i]))
+                   for i in uavs]
+            for a, i in zip(ids, uavs):
+                sim.setAgentPrefVelocity(a, tuple(pref[b, i]))
+            for k in np.flatnonzero(det[b]):
+                o = sim.addAgent(tuple(o_pos[b, k]), nd, mn, th, r_obs, float(np.linalg.norm(o_vel[b, k])) + 1e-3,
+                                 tuple(o_vel[b, k]))
+                sim.setAgentPrefVelocity(o, tuple(o_vel[b, k]))
+            sim.doStep()
+            for a, i in zip(ids, uavs):
+                out[b, i] = sim.getAgentVelocity(a)
         return out
