@@ -222,6 +222,7 @@ def test_ppo_run_and_resume_to_a_larger_budget(tmp_path):
     assert list((out / "tb").glob("events.out.tfevents.*"))
     train("ppo", "--out", out, "--timesteps", 3 * ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1", "--resume")
     assert [int(x["timesteps"]) for x in rows(out)] == [ROLLOUT, 2 * ROLLOUT, 3 * ROLLOUT]
+    assert [x["iteration"] for x in rows(out)] == ["1", "2", "3"]
     assert load_model(out / "model.zip").num_timesteps == 3 * ROLLOUT  # continued, not restarted
     assert json.loads((out / "state.json").read_text())["timesteps"] == 3 * ROLLOUT
 

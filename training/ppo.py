@@ -155,7 +155,7 @@ class RolloutLog(BaseCallback):
         row = {**self._pending, **{k: values.get(v) for k, v in self.LOSSES.items()}}
         self._pending = None
         self.rollouts += 1
-        row["rollout"] = self.rollouts
+        row["iteration"] = self.rollouts
         self.write_row(row)
         if self.rollouts % self.every == 0:
             self.checkpoint(self.model, self.rollouts, self.wall_time())

@@ -9,13 +9,15 @@ A run folder ``--out runs/NAME`` holds:
 * ``checkpoint.zip`` + ``state.json``: the latest checkpoint (every BC epoch, every DAgger
   iteration, every ``checkpoint_every`` PPO rollouts) and where the run stands, so ``--resume``
   continues an interrupted run (``trainer.pt``: the BC optimizer and shuffling state;
-  ``dataset.npz``: the (aggregated) imitation data);
+  ``data/part_NNN.npz``: the imitation data of each collection, aggregated on resume; large
+  and not needed to use the model);
 * ``progress.csv``: one row per BC epoch / DAgger iteration / PPO rollout (columns
   :data:`COLUMNS`: ``iteration``, ``timesteps``, ``wall_time_s``, ``loss``, ``ep_rew_mean``,
   ``success_rate``, ...); ``tb/``: TensorBoard logs.
 
-``--timesteps`` is the sample budget: teacher samples (UAV-decisions) for ``bc``, samples over
-all iterations for ``dagger`` (split equally), row-decisions for ``ppo`` / ``bc-ppo``. On
+``--timesteps`` is the sample budget: recorded teacher samples (UAV-decisions; every
+``record_every``-th decision is recorded) for ``bc``, recorded samples over all iterations for
+``dagger`` (split equally), row-decisions for ``ppo`` / ``bc-ppo``. On
 ``--resume`` the saved parameters apply; only the budget (``--timesteps``, ``--dagger-iters``,
 ``--set epochs=``) may be raised, to extend a finished run.
 
