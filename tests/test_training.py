@@ -41,8 +41,8 @@ def train(*argv):
 @pytest.fixture(scope="module")
 def bc_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "bc"
-    train("bc", "--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "epochs=3",
-          "--set", "eval_episodes=2")
+    train("bc", "--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "net_arch=[32,32]",
+          "--set", "epochs=3", "--set", "eval_episodes=2")
     return out
 
 
@@ -50,7 +50,7 @@ def bc_run(tmp_path_factory):
 def test_bc_run_writes_its_folder(bc_run):
     cfg = json.loads((bc_run / "config.json").read_text())
     assert cfg["algo"] == "bc" and cfg["params"]["epochs"] == 3 and cfg["params"]["seed"] == 3
-    assert cfg["params"]["net_arch"] == [64, 64] and cfg["params"]["learning_rate"] == 1e-3
+    assert cfg["params"]["net_arch"] == [32, 32] and cfg["params"]["learning_rate"] == 1e-3
     assert cfg["sessions"][0]["command"].startswith("uav-formation train bc --out")
     assert "--set epochs=3" in cfg["sessions"][0]["command"]
     assert cfg["env_config"]["decision_interval"] == 10
@@ -89,7 +89,8 @@ def test_bc_loss_decreases_on_expert_data(loss, factor):
 
 
 def test_same_seed_same_model_other_seed_other_model(tmp_path, bc_run):
-    args = ["--timesteps", 2000, "--n-envs", 4, "--set", "epochs=3", "--set", "eval_episodes=0"]
+    args = ["--timesteps", 2000, "--n-envs", 4, "--set", "epochs=3", "--set", "eval_episodes=0",
+            "--set", "net_arch=[32,32]"]
     train("bc", "--out", tmp_path / "a", "--seed", 3, *args)
     train("bc", "--out", tmp_path / "b", "--seed", 4, *args)
     assert same(params(tmp_path / "a"), params(bc_run))
@@ -98,7 +99,8 @@ def test_same_seed_same_model_other_seed_other_model(tmp_path, bc_run):
 
 def test_bc_resume_equals_an_uninterrupted_run(tmp_path, bc_run):
     out = tmp_path / "r"
-    base = ["--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "eval_episodes=2"]
+    base = ["--out", out, "--timesteps", 2000, "--n-envs", 4, "--seed", 3, "--set", "eval_episodes=2",
+            "--set", "net_arch=[32,32]"]
     train("bc", *base, "--set", "epochs=1")
     assert not same(params(out), params(bc_run))
     train("bc", *base, "--set", "epochs=3", "--resume")
@@ -241,6 +243,10 @@ def test_bc_ppo_warms_up_the_critic_with_the_cloned_actor_frozen(tmp_path, bc_ru
     assert torch.equal(warm["features_extractor.std"], bc["features_extractor.std"])  # the clone's normaliser
     assert not torch.all(bc["features_extractor.std"] == 1.0)
     assert [x["phase"] for x in rows(out)] == ["warmup", "warmup"]
+    cfg = json.loads((out / "config.json").read_text())
+    assert "net_arch" not in cfg["params"] and cfg["init_policy"] == {"algo": "bc", "net_arch": [32, 32],
+                                                                       "normalizer": True}
+    assert warm["mlp_extractor.policy_net.0.weight"].shape == (32, 84)
     train("bc-ppo", "--out", out, "--timesteps", 3 * ROLLOUT, "--resume")
     assert [x["phase"] for x in rows(out)] == ["warmup", "warmup", "ppo"]
     assert not all(torch.equal(bc[k], params(out)[k]) for k in actor)  # PPO now updates the actor

@@ -46,8 +46,8 @@ PPO_DEFAULTS = {
     "target_kl": None, "log_std_init": 0.0, "net_arch": [64, 64],
 }
 #: Overrides of PPO_DEFAULTS for BC-initialised PPO, plus its own parameters.
-BC_PPO_DEFAULTS = {**PPO_DEFAULTS, "learning_rate": 1e-4, "target_kl": 0.02, "log_std_init": -1.2,
-                   "vf_warmup_rollouts": 3}
+BC_PPO_DEFAULTS = {**{k: v for k, v in PPO_DEFAULTS.items() if k != "net_arch"}, "learning_rate": 1e-4,
+                   "target_kl": 0.02, "log_std_init": -1.2, "vf_warmup_rollouts": 3}
 _SB3_KEYS = ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
              "ent_coef", "vf_coef", "max_grad_norm", "target_kl")
 
@@ -67,8 +67,8 @@ def make_ppo(env, params: dict, seed: int, tb_folder=None, policy_kwargs: dict |
                          f"{params['n_steps']} x {env.num_envs} = {rows}")
     try:
         model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
-                    policy_kwargs={"net_arch": list(params["net_arch"]), **(policy_kwargs or {}),
-                                   "log_std_init": params["log_std_init"]},
+                    policy_kwargs={**({"net_arch": list(params["net_arch"])} if "net_arch" in params else {}),
+                                   **(policy_kwargs or {}), "log_std_init": params["log_std_init"]},
                     **{k: params[k] for k in _SB3_KEYS})
     except (AssertionError, TypeError) as exc:
         raise ValueError(f"bad PPO hyper-parameter: {exc}") from exc
@@ -91,8 +91,7 @@ def init_from(model: PPO, source: PPO, log_std: float) -> None:
     try:
         model.policy.load_state_dict(source.policy.state_dict(), strict=True)
     except RuntimeError as exc:
-        raise ValueError(f"--init model's network differs from this PPO's (set net_arch to the BC run's): "
-                         f"{exc}") from exc
+        raise ValueError(f"--init model's network differs from this PPO's: {exc}") from exc
     with torch.no_grad():
         model.policy.log_std.fill_(float(log_std))
 

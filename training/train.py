@@ -48,7 +48,10 @@ _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-
 def _ppo_defaults(bc_init: bool) -> dict:
     from .ppo import BC_PPO_DEFAULTS, PPO_DEFAULTS
 
-    return {**_COMMON, **(BC_PPO_DEFAULTS if bc_init else PPO_DEFAULTS), "checkpoint_every": 4}
+    out = {**_COMMON, **(BC_PPO_DEFAULTS if bc_init else PPO_DEFAULTS), "checkpoint_every": 4}
+    if bc_init:  # the network (net_arch, normaliser) is the --init model's
+        del out["net_arch"]
+    return out
 
 
 def defaults(algo: str) -> dict:
@@ -106,9 +109,10 @@ def _check_params(algo: str, p: dict) -> None:
     for key in ("timesteps", "n_envs", "threads"):
         integer(key, 1)
     integer("seed", 0)
-    need(isinstance(p["net_arch"], list) and len(p["net_arch"]) >= 1
-         and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in p["net_arch"]),
-         "net_arch", "a list of layer widths >= 1, e.g. [64, 64]")
+    if "net_arch" in p:
+        need(isinstance(p["net_arch"], list) and len(p["net_arch"]) >= 1
+             and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in p["net_arch"]),
+             "net_arch", "a list of layer widths >= 1, e.g. [64, 64]")
     number("learning_rate", 0.0, 1.0, lo_open=True)
     integer("batch_size", 1)
     if algo in ("bc", "dagger"):
@@ -531,7 +535,7 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
         if meta["obs"] != dataclasses.asdict(env_config.obs):
             raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
                              f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
-        # the clone's network (net_arch, observation normaliser) replaces net_arch of the params
+        # the clone's network: its net_arch and observation normaliser
         kwargs = {k: v for k, v in source.policy_kwargs.items() if k != "log_std_init"}
         config["init_policy"] = {"algo": meta["algo"], "net_arch": kwargs.get("net_arch"),
                                  "normalizer": "features_extractor_class" in kwargs}
