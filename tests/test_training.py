@@ -268,6 +268,8 @@ def test_train_cli_errors(tmp_path, bc_run, capsys):
     assert "--teacher does not apply to train ppo" in capsys.readouterr().err
     assert main(["train", "bc-ppo", "--out", str(tmp_path / "v"), "--init", str(tmp_path / "none.zip")]) == 2
     assert "none.zip" in capsys.readouterr().err and not (tmp_path / "v").exists()
+    assert main(["train", "bc", "--out", str(tmp_path / "t"), "--teacher", "nobody"]) == 2
+    assert "unknown teacher 'nobody'" in capsys.readouterr().err and not (tmp_path / "t").exists()
     assert main(["train", "dagger", "--out", str(tmp_path / "u"), "--resume"]) == 2
     assert "no run to resume" in capsys.readouterr().err
 

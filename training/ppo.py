@@ -26,6 +26,13 @@ that is not the policy's. It then trains only the critic for ``vf_warmup_rollout
 advantages of a random critic are noise that degrades the clone before the critic is any good.
 A smaller learning rate (1e-4) and ``target_kl = 0.02`` (SB3 stops an update's epochs early past
 1.5 x target_kl) keep the updates close to the clone.
+
+Measured with the default RewardConfig (64 random encounters, per-UAV return / success): the
+expert 125 / 30 %, a DAgger clone 128 / 27 %, that clone after 6 M steps of bc-ppo 135 / 9 %.
+The return rises while the success falls: the ``separation`` band term costs the expert about
+-67 per UAV over a normal avoidance, more than the -20 of a ``collision``, and a loss of
+separation ends the other UAVs' episodes at no cost to them. Set the weights with ``--set``
+(e.g. ``collision=100 separation=0.2``: 13.5 % instead of 0.5 % on encounters_v0[:200]).
 """
 
 from __future__ import annotations

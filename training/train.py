@@ -297,6 +297,10 @@ def _setup(args) -> tuple[Run, dict, bool]:
     params.update(given)
     env, enc = _split_set(args.algo, args.set or [], params)
     _check_params(args.algo, params)
+    if args.algo in ("bc", "dagger"):  # an unknown teacher fails before the run folder exists
+        from .imitation import make_teacher
+
+        make_teacher(params["teacher"])
     if args.algo == "dagger":
         params["samples_per_iter"] = max(params["timesteps"] // params["dagger_iters"], 1)
     env_config, encounter = _env_configs(env, enc)
