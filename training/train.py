@@ -56,11 +56,13 @@ def _ppo_defaults(bc_init: bool) -> dict:
 
 def defaults(algo: str) -> dict:
     """Every parameter of ``algo`` with its default (``--set KEY=VALUE`` overrides any of them)."""
+    # imitation defaults: the measured DAgger run (8.6 min on 2 busy cores, 19 % on encounters_v0[:200]
+    # with cone_features=true, the expert 30 %): 8 iterations x 220k samples, 4 epochs, [128, 128]
     if algo == "bc":
-        return {**_IMITATION, "timesteps": 200_000, "n_envs": 32, "seed": 0}
+        return {**_IMITATION, "net_arch": [128, 128], "epochs": 10, "timesteps": 300_000, "n_envs": 128, "seed": 0}
     if algo == "dagger":
-        return {**_IMITATION, "epochs": 10, "timesteps": 1_200_000, "n_envs": 32, "seed": 0, "dagger_iters": 6,
-                "beta0": 1.0, "beta_decay": 0.5}
+        return {**_IMITATION, "net_arch": [128, 128], "epochs": 4, "timesteps": 1_760_000, "n_envs": 128,
+                "seed": 0, "dagger_iters": 8, "beta0": 1.0, "beta_decay": 0.5}
     if algo in ("ppo", "bc-ppo"):
         out = {**_ppo_defaults(algo == "bc-ppo"), "timesteps": 2_000_000, "n_envs": 16, "seed": 0}
         if algo == "bc-ppo":
