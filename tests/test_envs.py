@@ -336,3 +336,18 @@ def test_expert_agreement_needs_a_reference_policy():
     env.reset()
     _, _, _, _, info = env.step(np.ones((1, 3, 2)))
     assert (info["reward_terms"]["expert_agreement"] < 0).all()
+
+
+def test_loss_of_separation_costs_the_whole_formation():
+    """With terminate_on_loss, every UAV of the formation gets the collision penalty at the loss."""
+    env = BatchedEnv("paper_iv_b", 1, labels=False)
+    env.reset(seeds=[0], observe=False)
+    weight = env.config.reward.collision
+    while env.active.any():
+        active0 = env.active.copy()
+        _, reward, term, _, info = env.step(np.zeros((1, 3, 2)), observe=False)  # straight: no avoidance
+    lost = info["lost_separation"][0]
+    assert lost.any() and not lost.all()                   # one UAV lost separation, not all of them
+    assert term[0][active0[0]].all()
+    np.testing.assert_array_equal(info["reward_terms"]["collision"][0][active0[0]], -weight)
+    assert weight >= 100 and env.config.reward.separation <= 0.1

@@ -331,7 +331,7 @@ class BatchedEnv:
         effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
-                             effort=effort, arrived=arrived, lost=lost, agreement=agreement)
+                             effort=effort, arrived=arrived, lost=lost | (env_lost & active0), agreement=agreement)
         terms = {k: np.where(active0, v, 0.0) for k, v in terms.items()}
         reward = sum(terms.values())
         acc["d_goal"] = d_goal

@@ -175,18 +175,24 @@ class RewardConfig:
     ``separation`` (minus the intrusion into the warning band d_C .. warn_factor x d_C of the
     nearest obstacle, 0..1), ``friendly`` (the same for the nearest UAV between friendly_radius
     and d_FS), ``control`` (minus the mean squared normalised action), ``arrival`` (1 on reaching the
-    goal region), ``collision`` (minus 1 on a loss of separation), ``expert_agreement`` (minus the
-    mean squared difference from the expert's action; the expert runs only when this weight is
-    not 0).
+    goal region), ``collision`` (minus 1 on a loss of separation; with ``terminate_on_loss`` for
+    every UAV of the formation, whose episode it ends: success is the formation's, so is this
+    failure), ``expert_agreement`` (minus the mean squared difference from the expert's action;
+    the expert runs only when this weight is not 0).
+
+    The weights make a loss of separation cost more than any avoidance: the expert's usual pass
+    at 2,900-3,050 m sits deep in the warning band for about 70 decisions (about -0.9 each with a
+    separation weight of 1), so with weights 1 and 20 a policy gained return by ending the
+    episode early in a loss (measured: return up, success 30 % -> 9 % after PPO).
     """
 
     progress: float = 1.0
     formation: float = 0.2
-    separation: float = 1.0
+    separation: float = 0.1
     friendly: float = 0.5
     control: float = 0.05
     arrival: float = 10.0
-    collision: float = 20.0
+    collision: float = 100.0
     expert_agreement: float = 0.0
     warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
 
