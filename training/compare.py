@@ -291,9 +291,10 @@ def cmd_compare(args) -> int:
 def register(subparsers) -> None:
     """Add ``uav-formation compare`` to the CLI's subparsers."""
     p = subparsers.add_parser("compare", help="evaluate every available policy on a suite; report.md with figures")
-    p.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
+    p.add_argument("--suite", default="encounters_v0",
+                   help=f"one of {', '.join(SUITES)} (default encounters_v0)")
     p.add_argument("--out", default="reports/compare", help="output folder (default reports/compare)")
-    p.add_argument("--workers", type=int, default=1, help="processes per evaluation (default 1)")
+    p.add_argument("--workers", type=int, default=2, help="processes per evaluation (default 2)")
     p.add_argument("--limit", type=int, default=None, help="only the first N entries")
     p.add_argument("--policies", default=None,
                    help="comma-separated names or model paths (default: every available policy; the expert is "
