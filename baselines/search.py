@@ -77,7 +77,8 @@ class SearchConfig:
             (hysteresis: a plan is not dropped for a prediction that moved by a few metres).
         friendly_margin: ... and every other UAV beyond friendly_margin x friendly_radius.
         hold_s: how long a manoeuvre's target is held before the nominal guidance takes over [s]
-            (``math.inf``: to the end of the horizon).
+            (``math.inf``: to the end of the horizon); rounded up to whole ``plan_dt`` steps, the
+            forward model's time grid, so a fresh plan is flown as it was modelled.
         plan_dt: step of the forward simulation [s].
         horizon_min, horizon_max: the horizon is the latest closest approach of a detected
             obstacle to the UAVs' straight nominal course plus ``horizon_pad``, clipped to this
@@ -93,19 +94,19 @@ class SearchConfig:
             (as the expert's).
     """
 
-    sep_margin: float = 0.1
-    keep_margin: float = 0.05
+    sep_margin: float = 0.05
+    keep_margin: float = 0.03
     friendly_margin: float = 2.0
-    hold_s: tuple = (10.0, 30.0, math.inf)
+    hold_s: tuple = (10.0, 20.0, 40.0, math.inf)
     plan_dt: float = 3.0
     horizon_min: float = 60.0
     horizon_max: float = 120.0
     horizon_pad: float = 30.0
     replan_s: float = 1.0
-    refresh_s: float = 4.0
+    refresh_s: float = 8.0
     switch_cost: float = 500.0
     keep_bonus: float = 500.0
-    split_cost: float = 2000.0
+    split_cost: float = 500.0
     heading_step_deg: float = 10.0
     k_psi: float = 1.0
     k_gamma: float = 1.0
@@ -135,6 +136,11 @@ class SearchConfig:
                 isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 and not math.isnan(x) for x in h)):
             raise ValueError(f"SearchConfig.hold_s must be a non-empty tuple of numbers > 0 (math.inf allowed), "
                              f"got {h!r}")
+
+
+def _gather(a, slot):
+    """``a[p, slot[p, j]]`` for a (P, N, ...) array and (P, n) slot indices: (P, n, ...)."""
+    return np.take_along_axis(a, slot.reshape(slot.shape + (1,) * (a.ndim - 2)), axis=1)
 
 
 def _take(a, idx):
@@ -214,19 +220,32 @@ class SearchPolicy(SetpointPolicy):
         self._own |= now[:, None] >= self._hold_end     # a released target: back to the nominal guidance
         rows = np.flatnonzero(due)
         if rows.size:
-            self._plan(state, rows, det[rows], new[rows], psi_nom[rows], gam_nom[rows], now[rows])
             self._last[rows] = state.t[rows]
+            search = np.zeros(len(alive), bool)
+            search[self._plan(state, rows, det[rows], new[rows], psi_nom[rows], gam_nom[rows], now[rows])] = True
+            count = alive.sum(-1)
+            for n_alive in np.unique(count[search]):   # at most N groups: no UAV slot is searched in vain
+                rows = np.flatnonzero(search & (count == n_alive))
+                self._plan(state, rows, det[rows], new[rows], psi_nom[rows], gam_nom[rows], now[rows], check=False)
         return np.where(self._own[..., None], u_nom, self._target)
 
     # ------------------------------------------------------------------------------------------
-    def _plan(self, state, rows, det, new, psi_nom, gam_nom, now):
-        """Check or re-plan the envs ``rows`` (P,). det: (P, K); new: (P,) a new detection;
-        psi_nom, gam_nom: (P, N) nominal angles [rad]; now: (P,) [s]."""
+    def _plan(self, state, rows, det, new, psi_nom, gam_nom, now, check=True):
+        """Check (``check``) or search the envs ``rows`` (P,). det: (P, K); new: (P,) a new
+        detection; psi_nom, gam_nom: (P, N) nominal angles [rad]; now: (P,) [s].
+
+        A check flies the nominal guidance and the current plan, takes the nominal guidance or
+        keeps the plan where it may, and returns the envs that need a search. A search flies the
+        whole candidate set and stores the plans.
+        """
         c, e = self.config, self._env_config
         s = state.take(rows)
-        cols = np.flatnonzero(s.alive.any(0))            # UAV slots alive somewhere in these envs
-        s = dataclasses.replace(s, **{f: getattr(s, f)[:, cols] for f in _UAV_FIELDS}, history=(), validate=False)
-        psi_nom, gam_nom = psi_nom[:, cols], gam_nom[:, cols]
+        # each env's alive UAV slots, in order (searched envs have the same number alive)
+        n_alive = int(s.alive.sum(-1).max())
+        slot = np.argsort(~s.alive, axis=1, kind="stable")[:, :n_alive]                  # (P,n)
+        s = dataclasses.replace(s, **{f: _gather(getattr(s, f), slot) for f in _UAV_FIELDS}, history=(),
+                                validate=False)
+        psi_nom, gam_nom = _gather(psi_nom, slot), _gather(gam_nom, slot)
         kd = int(det.sum(-1).max())                      # the detected obstacles only, compacted
         order = np.argsort(~det, axis=1, kind="stable")[:, :kd]
         obs_pos = np.take_along_axis(s.obs_pos, order[..., None], 1)
@@ -239,10 +258,16 @@ class SearchPolicy(SetpointPolicy):
         fr_safe = c.friendly_margin * e.episode.friendly_radius
         model = _Model(s, e, obs_pos, obs_vel, valid, self._horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom), c)
         alive = s.alive
-        tpsi, tgam, hold = self._candidates(psi_nom, gam_nom, alive, rows, cols, now, e.dynamics.gamma_max)
+        tpsi, tgam, hold = self._candidates(psi_nom, gam_nom, alive, rows, slot, now, e.dynamics.gamma_max,
+                                            full=not check)
+        if check:
+            return self._check(rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now)
+        self._search(rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now)
 
-        # the nominal guidance and the current plan first
-        sep, fr, _ = model.fly(tpsi[..., :2], tgam[..., :2], hold[..., :2])
+    def _check(self, rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now):
+        """The nominal guidance and the current plan of envs ``rows``; returns those to search."""
+        c, alive = self.config, model.alive
+        sep, fr, _ = model.fly(tpsi, tgam, hold)
         req = np.stack([d_req, d_keep], -1)
         safe = (((sep >= req) & (fr >= fr_safe)) | ~alive[..., None]).all(1)               # (P,2)
         nominal = safe[:, C_NOM]
@@ -253,20 +278,19 @@ class SearchPolicy(SetpointPolicy):
         self._mode[r_nom] = NOMINAL
         self._own[r_nom] = True
         self._side[r_nom] = 0
-        sub = np.flatnonzero(~nominal & ~keep)
-        if not sub.size:
-            return
-        self.counts["searched"] += sub.size
-        rows, now, alive, model = rows[sub], now[sub], alive[sub], model.take(sub)
-        tpsi, tgam, hold = tpsi[sub], tgam[sub], hold[sub]
-        req = np.repeat(d_req[sub][..., None], tpsi.shape[2], -1)
-        req[..., C_PREV] = d_keep[sub]
-        psi_nom, gam_nom = psi_nom[sub], gam_nom[sub]
+        return rows[~nominal & ~keep]
+
+    def _search(self, rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now):
+        """Fly every candidate for envs ``rows`` (P,) and store the chosen plans."""
+        c, alive = self.config, model.alive
+        self.counts["searched"] += len(rows)
+        req = np.repeat(d_req[..., None], tpsi.shape[2], -1)
+        req[..., C_PREV] = d_keep
         sep, fr, d_goal = model.fly(tpsi, tgam, hold)
         side = _side_code(tpsi, tgam, psi_nom, gam_nom)
-        prev_side = self._side[rows][:, cols][..., None]
+        prev_side = _gather(self._side[rows], slot)[..., None]
         cost = d_goal + c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))   # (P,N,M) [m]
-        cost[..., C_PREV] -= np.where(self._own[rows][:, cols], 0.0, c.keep_bonus)           # commitment
+        cost[..., C_PREV] -= np.where(_gather(self._own[rows], slot), 0.0, c.keep_bonus)      # commitment
         cost = np.where(alive[..., None], cost, 0.0)
         ok = (sep >= req) | ~alive[..., None]
         n_alive = np.maximum(alive.sum(-1), 1)
@@ -291,36 +315,41 @@ class SearchPolicy(SetpointPolicy):
         self.counts["split"] += int((split & (alive.sum(-1) > 1)).sum())
         on_nom = (choice == C_NOM) | ~alive
         self._mode[rows] = np.where(split & (alive.sum(-1) > 1), SPLIT, np.where(on_nom.all(-1), NOMINAL, FORMATION))
-        r, cc = rows[:, None], cols[None, :]
+        r, cc = rows[:, None], slot
         self._own[r, cc] = on_nom
         self._target[r, cc] = np.stack([_take(tpsi, choice), _take(tgam, choice)], -1)
         self._hold_end[r, cc] = now[:, None] + _take(hold, choice)
         self._side[r, cc] = np.where(on_nom, 0, _take(side, choice))
         self._searched[rows] = now
-        self.info = {"rows": rows, "cols": cols, "choice": choice, "split": split, "target": self._target[r, cc],
+        self.info = {"rows": rows, "slots": slot, "choice": choice, "split": split, "target": self._target[r, cc],
                      "hold": _take(hold, choice), "cost": _take(cost, choice), "sep": _take(sep, choice),
                      "best_formation_cost": best_form, "horizon": model.horizon}
 
-    def _candidates(self, psi_nom, gam_nom, alive, rows, cols, now, gamma_max):
+    def _candidates(self, psi_nom, gam_nom, alive, rows, slot, now, gamma_max, full=True):
         """Targets (P, N, M): heading, flight-path angle [rad] and hold [s] of every candidate.
 
-        Order: the nominal guidance (hold 0), the current plan (its remaining hold), then the
-        manoeuvre set once per hold of ``hold_s``; headings from the leader's goal direction.
+        Order: the nominal guidance (hold 0), the current plan (its remaining hold), then (if
+        ``full``) the manoeuvre set once per hold of ``hold_s``; headings from the leader's goal
+        direction.
         """
         p, n = psi_nom.shape
         man = manoeuvres(gamma_max, self.config.heading_step_deg)
         turns = man[:, 1] == 0.0
         n_t, n_v = int(turns.sum()), int((~turns).sum())
         ref = psi_nom[np.arange(p), np.argmax(alive, 1)]
-        own = self._own[rows][:, cols]
-        prev_psi = np.where(own, psi_nom, self._target[rows][:, cols, 0])
-        prev_gam = np.where(own, gam_nom, self._target[rows][:, cols, 1])
-        prev_hold = np.where(own, 0.0, np.maximum(self._hold_end[rows][:, cols] - now[:, None], 0.0))
+        own = _gather(self._own[rows], slot)
+        target = _gather(self._target[rows], slot)
+        prev_psi = np.where(own, psi_nom, target[..., 0])
+        prev_gam = np.where(own, gam_nom, target[..., 1])
+        prev_hold = np.where(own, 0.0, np.maximum(_gather(self._hold_end[rows], slot) - now[:, None], 0.0))
+        if not full:
+            return np.stack([psi_nom, prev_psi], -1), np.stack([gam_nom, prev_gam], -1), \
+                np.stack([np.zeros_like(prev_hold), prev_hold], -1)
         one_psi = np.concatenate([np.broadcast_to(wrap_angle(ref[:, None, None] + man[turns, 0]), (p, n, n_t)),
                                   np.repeat(psi_nom[..., None], n_v, -1)], -1)
         one_gam = np.concatenate([np.repeat(gam_nom[..., None], n_t, -1),
                                   np.broadcast_to(man[~turns, 1], (p, n, n_v))], -1)
-        holds = np.asarray(self.config.hold_s, float)
+        holds = np.ceil(np.asarray(self.config.hold_s, float) / self.config.plan_dt - 1e-9) * self.config.plan_dt
         k = len(holds)
         tpsi = np.concatenate([psi_nom[..., None], prev_psi[..., None], np.tile(one_psi, k)], -1)
         tgam = np.concatenate([gam_nom[..., None], prev_gam[..., None], np.tile(one_gam, k)], -1)
@@ -359,6 +388,19 @@ def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
     """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
     priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
     Returns the new choice (P, N)."""
+    pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
+    _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
+    conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
+    if not conf.size:
+        return choice
+    out = choice.copy()
+    out[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf], ok[conf],
+                      cost[conf], req[conf], fr_safe)
+    return out
+
+
+def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
+    """The re-choice of :func:`_resolve` for envs with a conflict."""
     n = choice.shape[1]
     alive = model.alive
     fr_other, pair = model.fly_against(tpsi, tgam, hold, choice)
@@ -393,10 +435,13 @@ class _Model:
         A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance:
         the leader (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of
         the leader on the same candidate (spec 5.12). Single precision: positions to a few mm.
+        Written with plain ufuncs: at these array sizes numpy's Python-level wrappers would cost
+        as much as the arithmetic.
         """
         dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
         f32 = lambda a: np.asarray(a, np.float32)
-        g_r2 = e.episode.goal_radius ** 2
+        mini, maxi = np.minimum, np.maximum
+        g_r2 = np.float32(e.episode.goal_radius ** 2)
         p, n, m = tpsi.shape
         rep = lambda a: np.repeat(f32(a)[:, :, None], m, axis=2)
         x, y, z = (rep(s.uav_pos[..., i]) for i in range(3))
@@ -407,38 +452,39 @@ class _Model:
         lead = np.argmax(s.alive, axis=1)
         rows = np.arange(p)
         off = f32(s.slots - s.slots[rows, lead][:, None])                       # slots from the leader
-        fwd, left, up = (off[..., i][..., None] for i in range(3))
-        follower = (np.arange(n)[None] != lead[:, None])[..., None]
         look = np.float32(e.formation.lookahead)
+        fwd, left, up = off[..., 0][..., None] + look, off[..., 1][..., None], off[..., 2][..., None]
+        follower = (np.arange(n)[None] != lead[:, None])[..., None]
         here = np.broadcast_to(self.alive[..., None], tpsi.shape).copy()       # alive and not arrived
         r_max, q_max, g_max = (np.float32(v) for v in (dyn.r_lim * dt, dyn.q_lim * dt, dyn.gamma_max))
-        two_pi = np.float32(2 * np.pi)
+        two_pi, half = np.float32(2 * np.pi), np.float32(0.5)
+        horizon = self.horizon[:, None, None] + 1e-9
         for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
             # where the nominal guidance aims: the goal (leader), the slot's lookahead point (followers)
-            ax, ay, az, dh = gx, gy, gz - z, None
+            ex, ey, ez = gx - x, gy - y, gz - z
+            dh = np.hypot(ex, ey)
             if n > 1:
-                xl, yl, zl, pl = (a[rows, lead][:, None] for a in (x, y, z, psi))    # (P,1,M)
+                xl, yl, zl, pl = x[rows, lead][:, None], y[rows, lead][:, None], z[rows, lead][:, None], \
+                    psi[rows, lead][:, None]                                          # (P,1,M)
                 cl, sl = np.cos(pl), np.sin(pl)
-                ax = np.where(follower, xl + cl * (fwd + look) - sl * left, gx)
-                ay = np.where(follower, yl + sl * (fwd + look) + cl * left, gy)
-                az = np.where(follower, zl + up - z, az)
-            dh = np.hypot(gx - x, gy - y)
-            if n > 1:
+                ex = np.where(follower, xl + cl * fwd - sl * left - x, ex)
+                ey = np.where(follower, yl + sl * fwd + cl * left - y, ey)
+                ez = np.where(follower, zl + up - z, ez)
                 dh = np.where(follower, look, dh)
             held = (k - 1) * dt < hold
-            t_psi = np.where(held, tpsi, np.arctan2(ay - y, ax - x))
-            t_gam = np.where(held, tgam, np.clip(np.arctan2(az, dh), -g_max, g_max))
+            t_psi = np.where(held, tpsi, np.arctan2(ey, ex))
+            t_gam = np.where(held, tgam, mini(maxi(np.arctan2(ez, dh), -g_max), g_max))
             err = t_psi - psi
-            err -= two_pi * np.round(err / two_pi)                          # wrapped heading error
-            dpsi = np.clip(err, -r_max, r_max)
-            new_gam = np.clip(gam + np.clip(t_gam - gam, -q_max, q_max), -g_max, g_max)
-            mp, mg = psi + np.float32(0.5) * dpsi, np.float32(0.5) * (gam + new_gam)
-            h = np.where(here, step * np.cos(mg), 0)
-            x, y = x + h * np.cos(mp), y + h * np.sin(mp)
-            z = z + np.where(here, step * np.sin(mg), 0)
+            err -= two_pi * np.rint(err / two_pi)                           # wrapped heading error
+            dpsi = mini(maxi(err, -r_max), r_max)
+            new_gam = mini(maxi(gam + mini(maxi(t_gam - gam, -q_max), q_max), -g_max), g_max)
+            mp, mg = psi + half * dpsi, half * (gam + new_gam)
+            sh = step * here
+            h = sh * np.cos(mg)
+            x, y, z = x + h * np.cos(mp), y + h * np.sin(mp), z + sh * np.sin(mg)
             psi, gam = psi + dpsi, new_gam
             here &= (gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2 >= g_r2
-            yield k, (k * dt <= self.horizon + 1e-9)[:, None, None], (x, y, z), here
+            yield k, k * dt <= horizon, (x, y, z), here
 
     def fly(self, tpsi, tgam, hold):
         """Fly every (UAV, candidate) (P, N, M) forward.
@@ -454,18 +500,20 @@ class _Model:
         d_goal = np.zeros((p, n, m), np.float32)
         last = np.ceil(self.horizon / self.dt - 1e-9).astype(int)[:, None, None]
         diag = np.eye(n, dtype=bool)[:, None, :, None]                                  # (Nj,1,Ni,1)
-        o = np.moveaxis(np.where(self.valid[..., None], self.obs_pos, _FAR), 1, 0).astype(np.float32)   # (K,P,3)
-        ov = np.moveaxis(self.obs_vel, 1, 0).astype(np.float32)
+        o = np.where(self.valid[..., None], self.obs_pos, _FAR).astype(np.float32).transpose(1, 0, 2)  # (K,P,3)
+        ov = self.obs_vel.astype(np.float32).transpose(1, 0, 2)
+        o0 = [o[..., i][:, :, None, None] for i in range(3)]                             # (K,P,1,1)
+        v0 = [ov[..., i][:, :, None, None] for i in range(3)]
         g = [self.s.uav_goal[..., i][..., None].astype(np.float32) for i in range(3)]
         for k, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
             live = within & here
             if self.obs_pos.shape[1]:
                 t = np.float32(k * self.dt)
-                ox, oy, oz = ((o[..., i] + ov[..., i] * t)[:, :, None, None] for i in range(3))   # (K,P,1,1)
-                d2 = ((ox - x) ** 2 + (oy - y) ** 2 + (oz - z) ** 2).min(0)
+                d2 = ((o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2
+                      + (o0[2] + v0[2] * t - z) ** 2).min(0)
                 sep2 = np.where(live, np.minimum(sep2, d2), sep2)
             if n > 1:   # UAV j on the same candidate; j = i, or j gone, is far
-                xj, yj, zj = (np.moveaxis(np.where(here, a, _FAR), 1, 0)[:, :, None, :] for a in (x, y, z))
+                xj, yj, zj = (np.where(here, a, _FAR).transpose(1, 0, 2)[:, :, None, :] for a in (x, y, z))
                 du2 = np.where(diag, np.inf, (xj - x) ** 2 + (yj - y) ** 2 + (zj - z) ** 2).min(0)
                 fr2 = np.where(live, np.minimum(fr2, du2), fr2)
             if (k == last).any():
@@ -484,13 +532,15 @@ class _Model:
         fr2 = np.full((p, n, m), np.inf, np.float32)
         pair2 = np.full((p, n, n), np.inf, np.float32)
         diag = np.eye(n, dtype=bool)
+        pi, ni = np.arange(p)[:, None], np.arange(n)[None]
         for _, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
-            h_c = _take(here, choice)                                                    # (P,N)
-            c = [np.where(h_c, _take(a, choice), _FAR) for a in (x, y, z)]              # chosen paths (P,N)
-            cj = [np.moveaxis(a, 1, 0)[:, :, None, None] for a in c]                     # (Nj,P,1,1)
+            h_c = here[pi, ni, choice]                                                   # (P,N)
+            c = [np.where(h_c, a[pi, ni, choice], _FAR) for a in (x, y, z)]             # chosen paths (P,N)
+            cj = [a.T[:, :, None, None] for a in c]                                      # (Nj,P,1,1)
             d2 = (cj[0] - x) ** 2 + (cj[1] - y) ** 2 + (cj[2] - z) ** 2                   # (Nj,P,Ni,M)
             d2 = np.where(diag[:, None, :, None], np.inf, d2).min(0)
             fr2 = np.where(within & here, np.minimum(fr2, d2), fr2)
-            dc2 = sum((a[:, :, None] - a[:, None, :]) ** 2 for a in c)
-            pair2 = np.where(within[..., 0:1] & ~diag, np.minimum(pair2, dc2), pair2)
+            dc2 = (c[0][:, :, None] - c[0][:, None]) ** 2 + (c[1][:, :, None] - c[1][:, None]) ** 2 \
+                + (c[2][:, :, None] - c[2][:, None]) ** 2
+            pair2 = np.where(within & ~diag, np.minimum(pair2, dc2), pair2)
         return np.sqrt(fr2).astype(float), np.sqrt(pair2).astype(float)

@@ -266,7 +266,7 @@ def test_orca_without_its_library(monkeypatch):
     (SearchConfig, "plan_dt", 0.0, r"SearchConfig.plan_dt must be a finite number > 0"),
     (SearchConfig, "hold_s", (), r"SearchConfig.hold_s must be a non-empty tuple"),
     (SearchConfig, "hold_s", (10.0, -1.0), r"SearchConfig.hold_s must be a non-empty tuple"),
-    (SearchConfig, "keep_margin", 0.2, r"SearchConfig.keep_margin must be in \[0, sep_margin = 0.1\]"),
+    (SearchConfig, "keep_margin", 0.2, r"SearchConfig.keep_margin must be in \[0, sep_margin = 0.05\]"),
     (SearchConfig, "horizon_max", 10.0, r"SearchConfig.horizon_max must be in \[horizon_min = 60.0, 3600\]"),
     (SearchConfig, "friendly_margin", 0.5, r"SearchConfig.friendly_margin must be a number >= 1"),
     (SearchConfig, "heading_step_deg", 0.0, r"SearchConfig.heading_step_deg must be in \[1, 90\]"),
