@@ -71,11 +71,16 @@ _FAR = 1e12
 class SearchConfig:
     """Parameters of :class:`SearchPolicy`.
 
+    The defaults of the margins, holds, refresh and split cost were chosen by comparing a few
+    variants on every fifth entry of ``encounters_v0`` (success 43 % -> 59 % there); the other
+    suites played no part in the choice.
+
     Attributes:
-        sep_margin: a candidate is safe when it keeps the obstacles beyond d_C (1 + sep_margin).
-        keep_margin: the current plan stays safe while it keeps them beyond d_C (1 + keep_margin)
-            (hysteresis: a plan is not dropped for a prediction that moved by a few metres).
+        sep_margin: a candidate is safe when it keeps the obstacles beyond d_C (1 + sep_margin),
         friendly_margin: ... and every other UAV beyond friendly_margin x friendly_radius.
+        keep_margin: the current plan stays safe while it keeps the obstacles beyond
+            d_C (1 + keep_margin) (hysteresis: a plan is not dropped for a prediction that moved
+            by a few metres).
         hold_s: how long a manoeuvre's target is held before the nominal guidance takes over [s]
             (``math.inf``: to the end of the horizon); rounded up to whole ``plan_dt`` steps, the
             forward model's time grid, so a fresh plan is flown as it was modelled.
@@ -113,13 +118,13 @@ class SearchConfig:
     freeze_radius: float = 500.0
 
     def __post_init__(self):
-        if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
-            raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
-                             f"got {self.keep_margin!r}")
         for name in ("sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad"):
             v = getattr(self, name)
             if not (is_real(v) and v >= 0):
                 raise ValueError(f"SearchConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
+            raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
+                             f"got {self.keep_margin!r}")
         for name in ("plan_dt", "horizon_min", "replan_s", "refresh_s", "k_psi", "k_gamma", "freeze_radius"):
             v = getattr(self, name)
             if not (is_real(v) and v > 0):

@@ -208,6 +208,20 @@ def test_search_avoids_a_faster_crossing_obstacle_the_expert_loses():
     assert srch[0]["success"] and srch[0]["min_separation_obstacle_m"] > d_c
 
 
+def test_search_commits_to_its_manoeuvres():
+    """Over 150 s of 8 encounters with 2-4 obstacles each, the search's turn rate reverses far
+    less often than the expert's (measured: 3.1 against 12.4 reversals per UAV, at most 12)."""
+    seeds = list(range(100, 108))
+    counts = {}
+    for policy in (SearchPolicy(), ExpertPolicy()):
+        env = _random_env(seeds)
+        real = [(b, i) for b in range(len(seeds)) for i in range(env.scenarios[b].n_uavs)]
+        _, _, rate, _ = _fly(policy, env, decisions=300)
+        counts[policy.name] = np.array([_sign_changes(rate[:, b, i]) for b, i in real])
+    assert counts["search"].mean() < 0.5 * counts["expert"].mean()
+    assert counts["search"].max() <= 25
+
+
 def test_search_keeps_the_formation_apart_and_flies_nominal_when_calm():
     """A 3-UAV triangle meeting a head-on obstacle: no loss of separation (obstacle or friendly)
     and, before anything is detected, exactly the GoalPolicy's actions."""
