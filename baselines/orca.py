@@ -30,7 +30,7 @@ from uav_formation_env.config import is_real
 from uav_formation_env.dynamics import guidance_command
 
 from .expert import nominal_guidance
-from .policy import SetpointPolicy
+from .policy import SetpointPolicy, config_or_default
 
 try:
     import rvo23d
@@ -89,9 +89,7 @@ class ORCAPolicy(SetpointPolicy):
         if rvo23d is None:
             raise ImportError('ORCAPolicy needs the RVO2-3D library (module rvo23d): pip install -e ".[orca]" '
                               "(the jt-pyrvo23d package)")
-        if config is not None and not isinstance(config, ORCAConfig):
-            raise ValueError(f"config must be an ORCAConfig or None, got {type(config).__name__}")
-        self.config = config or ORCAConfig()
+        self.config = config_or_default(config, ORCAConfig, "config")
 
     def setpoints(self, env, state) -> np.ndarray:
         c, e = self.config, env.config

@@ -14,6 +14,7 @@ interface, so a policy that works here works in the ParallelEnv and the VecEnv t
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -21,6 +22,16 @@ import numpy as np
 from uav_formation_env.actions import actions_from_setpoints
 
 from .expert import CollisionConeExpert, ExpertConfig
+
+
+def config_or_default(config, cls, field: str = "config"):
+    """``config`` if it is a ``cls``, ``cls()`` if it is None; else a ValueError naming the field."""
+    if config is None:
+        return cls()
+    if not isinstance(config, cls):
+        raise ValueError(f"{field} must be a{'n' if cls.__name__[0] in 'AEIOU' else ''} {cls.__name__} or None, "
+                         f"got {type(config).__name__}")
+    return config
 
 
 @runtime_checkable
@@ -34,7 +45,7 @@ class Policy(Protocol):
     def act(self, env, obs: np.ndarray) -> np.ndarray: ...
 
 
-class SetpointPolicy:
+class SetpointPolicy(ABC):
     """Base of scripted policies that compute Eq. (4) setpoints ``u`` (B, N, 2) from the world state.
 
     Subclasses implement ``setpoints(env, state)``; the base maps them to normalised actions with
@@ -43,11 +54,12 @@ class SetpointPolicy:
 
     name = "setpoint"
 
-    def reset(self, env, rows) -> None:
+    def reset(self, env, rows) -> None:  # noqa: B027 (stateless by default; stateful ones override it)
         pass
 
+    @abstractmethod
     def setpoints(self, env, state) -> np.ndarray:
-        raise NotImplementedError
+        """(B, N, 2) setpoints (u_psi, u_gamma) [rad] from the world state the policy sees."""
 
     def act(self, env, obs) -> np.ndarray:
         ws = env.world_state

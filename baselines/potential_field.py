@@ -27,7 +27,7 @@ from uav_formation_env.config import is_real
 from uav_formation_env.dynamics import guidance_command
 
 from .expert import nominal_guidance
-from .policy import SetpointPolicy
+from .policy import SetpointPolicy, config_or_default
 
 #: Smallest clearance fraction x used in the repulsion (inside the collision radius it saturates).
 _X_MIN = 1e-2
@@ -97,9 +97,7 @@ class PotentialFieldPolicy(SetpointPolicy):
     name = "apf"
 
     def __init__(self, config: APFConfig | None = None):
-        if config is not None and not isinstance(config, APFConfig):
-            raise ValueError(f"config must be an APFConfig or None, got {type(config).__name__}")
-        self.config = config or APFConfig()
+        self.config = config_or_default(config, APFConfig, "config")
 
     def field(self, env, state) -> np.ndarray:
         """(B, N, 3) resultant of the attraction and the repulsions (world frame)."""

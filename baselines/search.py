@@ -55,7 +55,7 @@ from uav_formation_env.geometry import wrap_angle
 from uav_formation_env.reachability import manoeuvres
 
 from .expert import nominal_guidance
-from .policy import SetpointPolicy
+from .policy import SetpointPolicy, config_or_default
 
 #: Plan modes per env.
 NOMINAL, FORMATION, SPLIT = 0, 1, 2
@@ -166,9 +166,7 @@ class SearchPolicy(SetpointPolicy):
     name = "search"
 
     def __init__(self, config: SearchConfig | None = None):
-        if config is not None and not isinstance(config, SearchConfig):
-            raise ValueError(f"config must be a SearchConfig or None, got {type(config).__name__}")
-        self.config = config or SearchConfig()
+        self.config = config_or_default(config, SearchConfig, "config")
         self._shape = None
         self.counts = {"checked": 0, "searched": 0, "split": 0}   #: env re-plans by kind (diagnostics)
         self.info: dict = {}       #: the last full search: envs, UAV slots, choices, costs, separations

@@ -14,7 +14,7 @@ import numpy as np
 from uav_formation_env.dynamics import guidance_command
 
 from .expert import ExpertConfig, nominal_guidance
-from .policy import SetpointPolicy
+from .policy import SetpointPolicy, config_or_default
 
 
 def nominal_setpoints(state, env_config, expert_config: ExpertConfig) -> np.ndarray:
@@ -36,9 +36,7 @@ class GoalPolicy(SetpointPolicy):
     name = "goal"
 
     def __init__(self, expert_config: ExpertConfig | None = None):
-        if expert_config is not None and not isinstance(expert_config, ExpertConfig):
-            raise ValueError(f"expert_config must be an ExpertConfig or None, got {type(expert_config).__name__}")
-        self.expert_config = expert_config or ExpertConfig()
+        self.expert_config = config_or_default(expert_config, ExpertConfig, "expert_config")
 
     def setpoints(self, env, state) -> np.ndarray:
         return nominal_setpoints(state, env.config, self.expert_config)

@@ -33,15 +33,23 @@ def _parse_value(text: str):
         return text
 
 
-def _split_overrides(pairs: list[str]):
-    """``KEY=VALUE`` pairs into (env overrides, expert overrides)."""
-    expert_fields = {f.name for f in dataclasses.fields(ExpertConfig)}
-    env, expert = {}, {}
+def parse_set(pairs: list[str]) -> list[tuple[str, object]]:
+    """``--set KEY=VALUE`` pairs as (key, value), the value parsed as JSON when it is JSON."""
+    out = []
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
-        (expert if key in expert_fields else env)[key] = _parse_value(value)
+        out.append((key, _parse_value(value)))
+    return out
+
+
+def _split_overrides(pairs: list[str]):
+    """``KEY=VALUE`` pairs into (env overrides, expert overrides)."""
+    expert_fields = {f.name for f in dataclasses.fields(ExpertConfig)}
+    env, expert = {}, {}
+    for key, value in parse_set(pairs):
+        (expert if key in expert_fields else env)[key] = value
     return env, expert
 
 

@@ -85,13 +85,6 @@ COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 _EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
 
 
-def _parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def _check_params(algo: str, p: dict) -> None:
     """Raise ValueError naming the first parameter outside its range."""
     def need(ok, key, allowed):
@@ -150,13 +143,11 @@ def _split_set(algo: str, pairs: list[str], params: dict):
     """``--set KEY=VALUE`` pairs into (training params, env overrides, encounter overrides)."""
     from uav_formation_env.config import EncounterConfig
 
+    from .cli import parse_set  # cli imports this module at start-up
+
     enc_fields = {f.name for f in dataclasses.fields(EncounterConfig)}
     env, enc = {}, {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
-        v = _parse_value(value)
+    for key, v in parse_set(pairs):
         if key in params:
             params[key] = v
         elif key in enc_fields:
