@@ -229,6 +229,21 @@ def test_ppo_run_and_resume_to_a_larger_budget(tmp_path):
     assert json.loads((out / "state.json").read_text())["timesteps"] == 3 * ROLLOUT
 
 
+def test_ppo_keeps_the_policy_of_the_best_held_out_success(tmp_path):
+    out = tmp_path / "best"
+    train("ppo", "--out", out, "--timesteps", 3 * ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1",
+          "--set", "eval_every=1", "--set", "eval_episodes=2")
+    scores = [float(x["eval_success_rate"]) for x in rows(out)]
+    assert len(scores) == 3 and all(s in (0.0, 0.5, 1.0) for s in scores)
+    state = json.loads((out / "state.json").read_text())
+    first_best = scores.index(max(scores)) + 1                    # ties keep the earlier policy
+    assert (state["best_rollout"], state["best_eval"]) == (first_best, max(scores))
+    assert state["best_timesteps"] == first_best * ROLLOUT
+    assert same(params(out), params(out, "best_model.zip"))
+    assert load_model(out / "final_model.zip").num_timesteps == 3 * ROLLOUT
+    assert same(params(out), params(out, "final_model.zip")) == (first_best == 3)
+
+
 def test_bc_ppo_warms_up_the_critic_with_the_cloned_actor_frozen(tmp_path, bc_run):
     out = tmp_path / "warm"
     train("bc-ppo", "--out", out, "--init", bc_run / "model.zip", "--timesteps", 2 * ROLLOUT, *TINY_PPO,

@@ -123,6 +123,8 @@ class RolloutLog(BaseCallback):
         wall_offset: wall time already spent by earlier sessions of this run [s].
         phase: label of the rows (``warmup`` or ``ppo``).
         progress: a tqdm bar to advance by the timesteps.
+        validate: called with (model, rollouts done) before each row is written; its return
+            value (None: no evaluation this rollout) is the row's ``eval_success_rate``.
     """
 
     LOSSES = {"loss": "train/loss", "policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
@@ -131,7 +133,7 @@ class RolloutLog(BaseCallback):
               "std": "train/std"}
 
     def __init__(self, n_uavs: int, write_row, checkpoint, checkpoint_every: int = 1, wall_offset: float = 0.0,
-                 phase: str = "ppo", progress=None, rollouts_done: int = 0):
+                 phase: str = "ppo", progress=None, rollouts_done: int = 0, validate=None):
         super().__init__()
         self.n = n_uavs
         self.write_row = write_row
@@ -141,6 +143,7 @@ class RolloutLog(BaseCallback):
         self.phase = phase
         self.bar = progress
         self.rollouts = rollouts_done
+        self.validate = validate
         self._pending = None
         self._t0 = time.perf_counter()
         self._returns, self._lengths, self._success = [], [], []
@@ -162,6 +165,8 @@ class RolloutLog(BaseCallback):
         self._pending = None
         self.rollouts += 1
         row["iteration"] = self.rollouts
+        if self.validate is not None:
+            row["eval_success_rate"] = self.validate(self.model, self.rollouts)
         self.write_row(row)
         if self.rollouts % self.every == 0:
             self.checkpoint(self.model, self.rollouts, self.wall_time())

@@ -5,7 +5,10 @@ A run folder ``--out runs/NAME`` holds:
 * ``config.json``: the algorithm, every parameter (defaults resolved), the env and encounter
   overrides, the full EnvConfig, the command line of every session, library versions;
 * ``model.zip``: the final model (SB3 ``PPO.save`` format for every algorithm, see
-  :mod:`training.learned`; load it with ``training.learned.load_policy``);
+  :mod:`training.learned`; load it with ``training.learned.load_policy``). For ``ppo`` /
+  ``bc-ppo`` with ``keep_best`` (the default) it is the policy of the best held-out success
+  (``eval_every`` / ``eval_episodes``, column ``eval_success_rate``; also ``best_model.zip``),
+  the last weights are ``final_model.zip``;
 * ``checkpoint.zip`` + ``state.json``: the latest checkpoint (every BC epoch, every DAgger
   iteration, every ``checkpoint_every`` PPO rollouts) and where the run stands, so ``--resume``
   continues an interrupted run (``trainer.pt``: the BC optimizer and shuffling state;
@@ -48,7 +51,10 @@ _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-
 def _ppo_defaults(bc_init: bool) -> dict:
     from .ppo import BC_PPO_DEFAULTS, PPO_DEFAULTS
 
-    out = {**_COMMON, **(BC_PPO_DEFAULTS if bc_init else PPO_DEFAULTS), "checkpoint_every": 4}
+    # every eval_every PPO rollouts: the deterministic policy on eval_episodes held-out random
+    # encounters; keep_best makes model.zip the best of those (SB3 EvalCallback's best_model.zip)
+    out = {**_COMMON, **(BC_PPO_DEFAULTS if bc_init else PPO_DEFAULTS), "checkpoint_every": 4,
+           "eval_every": 8, "eval_episodes": 64, "keep_best": True}
     if bc_init:  # the network (net_arch, normaliser) is the --init model's
         del out["net_arch"]
     return out
@@ -78,7 +84,7 @@ COLUMNS = {
                "success_rate", "rollout_success_rate", "rollout_episodes"],
     "ppo": ["iteration", "timesteps", "wall_time_s", "phase", "ep_rew_mean", "ep_len_mean", "success_rate",
             "episodes", "loss", "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction",
-            "explained_variance", "std"],
+            "explained_variance", "std", "eval_success_rate"],
 }
 COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 #: Parameters a --resume may raise (the budget); every other one must match the saved run.
@@ -125,6 +131,9 @@ def _check_params(algo: str, p: dict) -> None:
         integer("n_steps", 2)
         integer("n_epochs", 1)
         integer("checkpoint_every", 1)
+        integer("eval_every", 0)
+        integer("eval_episodes", 0)
+        need(isinstance(p["keep_best"], bool), "keep_best", "true or false")
         number("gamma", 0.0, 1.0)
         number("gae_lambda", 0.0, 1.0)
         number("clip_range", 0.0, 10.0, lo_open=True)
@@ -552,6 +561,17 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
         state.update(timesteps=int(m.num_timesteps), rollouts=rollouts, wall_time_s=wall)
         run.write_json("state.json", state)
 
+    def validate(m, rollouts):
+        """Held-out success every eval_every PPO rollouts; a new best is saved as best_model.zip."""
+        if not (p["eval_every"] and p["eval_episodes"]) or rollouts % p["eval_every"]:
+            return None
+        score = _evaluate(m, p, env_config, encounter)
+        if score > state.get("best_eval", -1.0):
+            state.update(best_eval=score, best_rollout=rollouts, best_timesteps=int(m.num_timesteps))
+            run.save_model(m, "best_model.zip")
+            run.write_json("state.json", state)
+        return score
+
     state["finished"] = False
     with tqdm(total=total, initial=min(model.num_timesteps, total), unit="step", desc=f"{algo}") as bar:
         wall = state["wall_time_s"]
@@ -560,11 +580,18 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
                 continue
             freeze_actor(model, phase == "warmup")
             log = RolloutLog(env.n_uavs, run.write_row, checkpoint, p["checkpoint_every"], wall_offset=wall,
-                             phase=phase, progress=bar, rollouts_done=state["rollouts"])
+                             phase=phase, progress=bar, rollouts_done=state["rollouts"],
+                             validate=validate if phase == "ppo" else None)
             model.learn(until - model.num_timesteps, callback=log, reset_num_timesteps=False, tb_log_name=algo)
             wall = log.wall_time()
             checkpoint(model, log.rollouts, wall)
     freeze_actor(model, False)
+    if p["keep_best"] and run.path("best_model.zip").exists():
+        run.save_model(model, "final_model.zip")
+        print(f"model.zip: the best held-out success, {state['best_eval']:.3f} after {state['best_timesteps']:,} "
+              f"steps (the last weights: final_model.zip)")
+        from .learned import load_model
+        model = load_model(run.path("best_model.zip"))
     _finish(run, model, state)
 
 
