@@ -84,40 +84,65 @@ class ObsLayout:
         return "\n".join(rows)
 
 
-def _relative(pos_t, vel_t, item_pos_t, item_vel_t):
-    """(6, B, N, K) relative positions and velocities (x, y, z, vx, vy, vz) of K items seen from N
-    UAVs, and the (B, N, K) distances; inputs coordinate-major: (3, B, N) UAVs, (3, B, K) items.
+def _env_last(a, dtype=None):
+    """C-contiguous copy of ``a`` with its axes reversed, e.g. (B, N, 3) -> (3, N, B)."""
+    return np.ascontiguousarray(a.T, dtype=dtype)
 
-    Coordinate-major arrays keep every operation contiguous (several times faster at B = 1024).
+
+def _relative(pos_t, vel_t, item_pos_t, item_vel_t):
+    """(6, K, N, B) relative positions and velocities (x, y, z, vx, vy, vz) of K items seen from N
+    UAVs, and the (K, N, B) distances; inputs env-last: (3, N, B) UAVs, (3, K, B) items.
+
+    With the env axis last every operation runs over contiguous rows of B (a short trailing
+    axis of K or N would make NumPy loop over tiny rows: several times slower at B = 1024).
     """
-    comp = np.concatenate([item_pos_t[:, :, None, :] - pos_t[:, :, :, None],
-                           item_vel_t[:, :, None, :] - vel_t[:, :, :, None]])
+    comp = np.empty((6, item_pos_t.shape[1]) + pos_t.shape[1:], pos_t.dtype)
+    np.subtract(item_pos_t[:, :, None], pos_t[:, None], out=comp[:3])
+    np.subtract(item_vel_t[:, :, None], vel_t[:, None], out=comp[3:])
     return comp, np.sqrt(comp[0] * comp[0] + comp[1] * comp[1] + comp[2] * comp[2])
 
 
-def _nearest_features(comp, dist, valid, count, c, s, p_scale, v_scale):
-    """Features (B, N, count, 8) of the ``count`` nearest valid items per UAV, nearest first.
+def _nearest(key, count):
+    """Flat indices into ``key`` (K, N, B) of the ``count`` smallest keys per UAV, smallest
+    first, (count, N, B).
 
-    Relative position / p_scale and velocity / v_scale in the heading frame, distance / p_scale,
-    valid; zeros for empty slots. ``comp`` and ``dist`` come from :func:`_relative`. Also returns
-    the chosen item indices and validity (B, N, count).
+    The order of a stable ``argsort`` over the item axis (ties by index), from pairwise ranks:
+    with items leading this is a few whole-array operations, where a sort of each short row
+    of K costs about 40 ns per row.
     """
-    _, b, n, k = comp.shape
-    order = np.argsort(np.where(valid, dist, np.inf), axis=-1, kind="stable")[..., :count]
-    flat = ((np.arange(b)[:, None, None] * n + np.arange(n)[None, :, None]) * k + order).ravel()
-    g = comp.reshape(6, -1).take(flat, axis=1).reshape(6, b, n, count)
-    ok = np.broadcast_to(valid, dist.shape).reshape(-1).take(flat).reshape(b, n, count)
+    k, m = key.shape[0], key[0].size
+    item = np.arange(k)
+    before = (key[:, None] < key[None]) | ((key[:, None] == key[None]) & (item[:, None] < item)[:, :, None, None])
+    rank = before.sum(0)  # (K, N, B): how many items come before item j
+    flat = np.empty(key.size, np.intp)
+    flat[(rank * m + np.arange(m).reshape(key.shape[1:])).ravel()] = np.arange(key.size)  # the m-th is ...
+    return flat[:count * m].reshape((count,) + key.shape[1:])
+
+
+def _nearest_features(comp, dist, valid, count, c, s, p_scale, v_scale, out):
+    """Features of the ``count`` nearest valid items per UAV, nearest first, into ``out``.
+
+    ``out`` (count * 8, N, B): for each item relative position / p_scale and velocity / v_scale
+    in the heading frame, distance / p_scale, valid; zeros for empty slots. ``comp`` and
+    ``dist`` come from :func:`_relative`, ``valid`` broadcasts to ``dist``; ``c``, ``s`` (N, B)
+    are cos and sin of the headings. Returns the flat indices of the chosen items into a
+    (K, N, B) array and their validity, both (count, N, B).
+    """
+    _, k, n, b = comp.shape
+    flat = _nearest(np.where(valid, dist, np.inf), count).ravel()
+    g = comp.reshape(6, -1).take(flat, axis=1).reshape(6, count, n, b)
+    ok = np.broadcast_to(valid, dist.shape).reshape(-1).take(flat).reshape(count, n, b)
     okf = ok.astype(comp.dtype)
-    cc, ss = c[..., None] * okf, s[..., None] * okf  # the rotation also zeroes the empty slots
-    res = np.empty((8, b, n, count), comp.dtype)
+    cc, ss = c * okf, s * okf  # the rotation also zeroes the empty slots
+    res = np.moveaxis(out.reshape(count, 8, n, b), 1, 0)  # (8, count, N, B) view of out
     for j, scale in ((0, p_scale), (3, v_scale)):  # position, velocity: rotate by -psi, then scale
         x, y = g[j], g[j + 1]
         res[j] = (cc * x + ss * y) / scale
         res[j + 1] = (cc * y - ss * x) / scale
         res[j + 2] = g[j + 2] * okf / scale
-    res[6] = dist.reshape(-1).take(flat).reshape(b, n, count) * okf / p_scale
+    res[6] = dist.reshape(-1).take(flat).reshape(count, n, b) * okf / p_scale
     res[7] = okf
-    return np.moveaxis(res, 0, -1), order, ok
+    return flat.reshape(count, n, b), ok
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
@@ -132,62 +157,64 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         mask: (B, N) bool, the UAVs to observe and to count as present (default ``state.alive``;
             the env passes the UAVs that were in the episode at the start of the decision, so the
             last observation of a UAV that just left is a real one).
+
+    Computed env-last, (entries, N, B), and transposed once at the end (see :func:`_relative`).
     """
     d, sen = config.dynamics, config.sensor
     b, n = state.uav_psi.shape
     d_rg, v_ref = sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale
     f32 = np.float32  # observations are float32: compute them so (half the memory traffic)
-    alive, pos = (state.alive if mask is None else mask), state.uav_pos.astype(f32)
-    rows = np.arange(b)
-    out = np.zeros((b, n, layout.size), f32)
+    alive = state.alive if mask is None else mask
+    alive_t = _env_last(alive)
+    out = np.zeros((layout.size, n, b), f32)
     own = layout["own"].start
-    out[..., own] = state.uav_gamma / d.gamma_max
-    out[..., own + 1] = state.uav_speed / d.speed
-    out[..., own + 2] = state.psi_rate / d.r_lim
-    out[..., own + 3] = state.gamma_rate / d.q_lim
-    c, s = np.cos(state.uav_psi).astype(f32), np.sin(state.uav_psi).astype(f32)
-    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma).astype(f32)
+    out[own] = state.uav_gamma.T / d.gamma_max
+    out[own + 1] = state.uav_speed.T / d.speed
+    out[own + 2] = state.psi_rate.T / d.r_lim
+    out[own + 3] = state.gamma_rate.T / d.q_lim
+    psi = _env_last(state.uav_psi)
+    c, s = np.cos(psi).astype(f32), np.sin(psi).astype(f32)
+    vel_t = _env_last(velocity(state.uav_speed, state.uav_psi, state.uav_gamma), f32)
+    rows = np.arange(b)
     lead = np.argmax(alive, axis=1)
     slots = slot_positions(state.uav_pos[rows, lead], state.uav_psi[rows, lead],
                            state.slots - state.slots[rows, lead][:, None])
-    for block, vec in (("goal", (state.uav_goal - state.uav_pos).astype(f32)),
-                       ("slot", (slots - state.uav_pos).astype(f32))):
-        x, y, z = c * vec[..., 0] + s * vec[..., 1], c * vec[..., 1] - s * vec[..., 0], vec[..., 2]
+    for block, vec in (("goal", _env_last(state.uav_goal - state.uav_pos, f32)),
+                       ("slot", _env_last(slots - state.uav_pos, f32))):
+        x, y, z = c * vec[0] + s * vec[1], c * vec[1] - s * vec[0], vec[2]
         i = layout[block].start
         if block == "goal":
             dist = np.sqrt(x * x + y * y + z * z)
             inv = 1.0 / np.maximum(dist, 1e-9)
-            out[..., i], out[..., i + 1], out[..., i + 2] = x * inv, y * inv, z * inv
-            out[..., i + 3] = dist / (10 * sen.d_rg)
+            out[i], out[i + 1], out[i + 2] = x * inv, y * inv, z * inv
+            out[i + 3] = dist / (10 * sen.d_rg)
         else:
-            out[..., i], out[..., i + 1], out[..., i + 2] = x / d_rg, y / d_rg, z / d_rg
-            out[..., i + 3] = np.arange(n) == lead[:, None]
-    pos_t, vel_t = np.ascontiguousarray(np.moveaxis(pos, -1, 0)), np.ascontiguousarray(np.moveaxis(vel, -1, 0))
+            out[i], out[i + 1], out[i + 2] = x / d_rg, y / d_rg, z / d_rg
+            out[i + 3] = np.arange(n)[:, None] == lead
+    pos_t = _env_last(state.uav_pos, f32)
     m_obs = min(layout.k_obstacles, state.n_obstacles)
     if m_obs:
-        comp, dist = _relative(pos_t, vel_t, np.moveaxis(state.obs_pos, -1, 0).astype(f32),
-                               np.moveaxis(state.obs_vel, -1, 0).astype(f32))
-        detected = ((dist < sen.d_rg) & alive[:, :, None]).any(1, keepdims=True)
-        feats, o_idx, o_ok = _nearest_features(comp, dist, detected & state.obs_mask[:, None, :], m_obs, c, s,
-                                               d_rg, v_ref)
+        comp, dist = _relative(pos_t, vel_t, _env_last(state.obs_pos, f32), _env_last(state.obs_vel, f32))
+        detected = ((dist < sen.d_rg) & alive_t).any(1, keepdims=True)  # by any UAV of the env
         i = layout["obstacle"].start
-        out[..., i:i + m_obs * 8] = feats.reshape(b, n, m_obs * 8)
+        o_idx, o_ok = _nearest_features(comp, dist, detected & _env_last(state.obs_mask)[:, None], m_obs, c, s,
+                                        d_rg, v_ref, out[i:i + m_obs * 8])
         if layout.cone_features:
             if cone is None:
                 raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
-            bi, ni = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
             r0 = sen.d_rg
-            cf = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
-                           np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)], -1)
-            cf = cf[bi, ni, o_idx] * o_ok[..., None]
+            cf = (cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
+                  np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0))
             i = layout["cone"].start
-            out[..., i:i + m_obs * 5] = cf.reshape(b, n, m_obs * 5)
+            res = np.moveaxis(out[i:i + m_obs * 5].reshape(m_obs, 5, n, b), 1, 0)
+            for j, f in enumerate(cf):
+                res[j] = _env_last(f).reshape(-1).take(o_idx) * o_ok
     m_oth = min(layout.n_others, n) if n > 1 else 0
     if m_oth:
         comp, dist = _relative(pos_t, vel_t, pos_t, vel_t)
-        feats, _, _ = _nearest_features(comp, dist, alive[:, None, :] & ~np.eye(n, dtype=bool)[None], m_oth, c, s,
-                                        d_rg, v_ref)
         i = layout["other"].start
-        out[..., i:i + m_oth * 8] = feats.reshape(b, n, m_oth * 8)
-    out *= alive[..., None].astype(f32)
-    return np.clip(out, -1.0, 1.0, out=out)
+        _nearest_features(comp, dist, alive_t[:, None] & ~np.eye(n, dtype=bool)[:, :, None], m_oth, c, s,
+                          d_rg, v_ref, out[i:i + m_oth * 8])
+    out *= alive_t.astype(f32)
+    np.clip(out, -1.0, 1.0, out=out)
+    return np.ascontiguousarray(out.T)
