@@ -23,6 +23,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from uav_formation_env._memory import keep_freed_memory
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
+from uav_formation_env.geometry import reduce_last
 
 
 class FormationVecEnv(VecEnv):
@@ -60,18 +61,22 @@ class FormationVecEnv(VecEnv):
         return self._flat(obs)
 
     def _flat(self, obs):
-        return np.where(self.core.active[..., None], obs, 0.0).reshape(self.num_envs, -1).astype(np.float32)
+        """(rows, obs_dim) view of the core's fresh float32 observations, zeroed in place where the
+        UAV is not active."""
+        obs[~self.core.active] = 0.0
+        return obs.reshape(self.num_envs, -1)
 
     # -- stepping -------------------------------------------------------------------------------
     def step_async(self, actions):
         a = np.asarray(actions, dtype=float)
         if a.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), one row per (env, UAV), got {a.shape}")
-        bad = ~np.isfinite(a).all(-1) & self.core.active.reshape(-1)
-        if bad.any():
-            r = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"action of row {r} (env {r // self.n_uavs}, UAV {r % self.n_uavs}) is not finite: "
-                             f"{a[r].tolist()}")
+        if not np.isfinite(a).all():  # rows not in an episode may hold anything
+            bad = ~np.isfinite(a).all(-1) & self.core.active.reshape(-1)
+            if bad.any():
+                r = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"action of row {r} (env {r // self.n_uavs}, UAV {r % self.n_uavs}) is not "
+                                 f"finite: {a[r].tolist()}")
         self._actions = a
 
     def step_wait(self):
@@ -83,7 +88,8 @@ class FormationVecEnv(VecEnv):
         _, rew, term, trunc, info = self.core.step(a, observe=False)  # rows not in an episode are ignored
         n = self.n_uavs
         done_agent = term | trunc
-        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+        ended = np.flatnonzero(reduce_last(np.logical_or, active0)
+                               & ~reduce_last(np.logical_or, self.core.active)).tolist()  # the episode_metrics envs
         # last observations of the agents that ended (the ended envs' before the same-step reset)
         final = self.core.observe(rows=ended, mask=active0[ended]) if ended else None
         stats = {b: self.core.episode_stats(b) for b in ended}
@@ -101,7 +107,7 @@ class FormationVecEnv(VecEnv):
         for b, i in np.argwhere(done_agent):  # rows whose agent ended now
             r = b * n + i
             ret, length = stats[b] if b in stats else self.core.episode_stats(b)
-            infos[r]["terminal_observation"] = final[where_ended[b], i] if b in where_ended else obs[b, i]
+            infos[r]["terminal_observation"] = final[where_ended[b], i] if b in where_ended else obs[b, i].copy()
             infos[r]["TimeLimit.truncated"] = bool(trunc[b, i] and not term[b, i])
             infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(float(t_ep[b]), 6)}
         zero = np.zeros(self.observation_space.shape, np.float32)

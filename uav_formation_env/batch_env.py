@@ -267,10 +267,11 @@ class BatchedEnv:
         if a.shape != (self.n_envs, self.n_max, 2):
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
         active0 = self.state.alive.copy()
-        bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
-        if bad.any():
-            b, i = np.argwhere(bad)[0]
-            raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
+        if not np.isfinite(a).all():  # rows not in an episode may hold anything
+            bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
+            if bad.any():
+                b, i = np.argwhere(bad)[0]
+                raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
         a = np.clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
         cfg, acc = self.config, self._acc
         d_c, fr, g_r = cfg.sensor.d_c, cfg.episode.friendly_radius, cfg.episode.goal_radius
@@ -352,10 +353,11 @@ class BatchedEnv:
         acc["rejoin_n"] += reduce_last(np.add, back)
         acc["split_now"] = (acc["split_now"] | start) & ~back
         acc["split_ever"] |= start
-        ended = reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive)
+        metrics = [None] * self.n_envs
+        for b in np.flatnonzero(reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive)):
+            metrics[b] = self._metrics(b)  # the envs whose episode ended now
         info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
-                "arrived": arrived, "lost_separation": lost,
-                "episode_metrics": [self._metrics(b) if ended[b] else None for b in range(self.n_envs)]}
+                "arrived": arrived, "lost_separation": lost, "episode_metrics": metrics}
         # the last observation of a UAV that left in this decision is a real one, not zeros
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
 
