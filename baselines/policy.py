@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from uav_formation_env.actions import actions_from_setpoints
+from uav_formation_env.actions import commands_from_setpoints
 
 from .expert import CollisionConeExpert, ExpertConfig
 
@@ -61,9 +61,14 @@ class SetpointPolicy(ABC):
     def setpoints(self, env, state) -> np.ndarray:
         """(B, N, 2) setpoints (u_psi, u_gamma) [rad] from the world state the policy sees."""
 
-    def act(self, env, obs) -> np.ndarray:
+    def commands(self, env, obs) -> np.ndarray:
+        """(B, N, 2) normalised commands before the clip to [-1, 1] (|c| > 1: the rate saturates;
+        imitation learns from these, see ``training.imitation.collect``)."""
         ws = env.world_state
-        return actions_from_setpoints(self.setpoints(env, ws), ws, env.scale)
+        return commands_from_setpoints(self.setpoints(env, ws), ws, env.scale)
+
+    def act(self, env, obs) -> np.ndarray:
+        return np.clip(self.commands(env, obs), -1.0, 1.0)
 
 
 class ExpertPolicy(SetpointPolicy):

@@ -169,6 +169,19 @@ def test_record_every_keeps_the_staggered_decisions_of_the_same_rollout():
     np.testing.assert_array_equal(sub.labels, full.labels[keep][:len(sub.obs)])
 
 
+def test_label_clip_keeps_how_far_the_teacher_is_from_its_target():
+    clipped = collect(ExpertPolicy(), 3000, n_envs=3, seed=2, trace=True)
+    wide = collect(ExpertPolicy(), 3000, n_envs=3, seed=2, label_clip=4.0, trace=True)
+    for a, b in zip(clipped.executed, wide.executed):  # the same flight: the env executes the clipped command
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(clipped.obs, wide.obs)
+    np.testing.assert_array_equal(clipped.labels, np.clip(wide.labels, -1.0, 1.0))
+    assert np.abs(wide.labels).max() == 4.0 and np.abs(clipped.labels).max() == 1.0
+    assert ((np.abs(wide.labels) > 1.0) & (np.abs(wide.labels) < 4.0)).any()  # turns near their target
+    with pytest.raises(ValueError, match="label_clip"):
+        collect(ExpertPolicy(), 10, label_clip=0.5)
+
+
 def test_collect_rejects_bad_input():
     with pytest.raises(ValueError, match="beta"):
         collect(ExpertPolicy(), 10, beta=1.5)

@@ -81,7 +81,7 @@ class Rollouts:
 
 def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config: EnvConfig | None = None,
             encounter: EncounterConfig | None = None, learner=None, beta: float = 1.0, record_every: int = 1,
-            trace: bool = False, progress=None) -> Rollouts:
+            label_clip: float = 1.0, trace: bool = False, progress=None) -> Rollouts:
     """Fly random encounters and record (observation, teacher action) for every active UAV.
 
     At each decision each env executes the teacher's action with probability ``beta``, else the
@@ -98,6 +98,15 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
             (the policies still act at every decision). Decisions 0.5 s apart are near duplicates,
             so recording every k-th spreads the same number of samples over k times as many
             encounters: the learner generalises over encounters, not over the frames of a few.
+        label_clip: labels are the teacher's commands clipped to [-label_clip, label_clip] (the
+            env clips what it executes to [-1, 1]). A scripted teacher's command saturates the
+            rate for most of an avoidance turn (it is many action units from its target heading);
+            clipped at 1, the turn and the small corrections near its end give similar labels, and
+            a regression that is unsure whether to turn averages them into a weak turn (measured:
+            the clone turned at 0.4-0.7 of the rate where the expert turned at 1, and lost
+            separation). With label_clip > 1 the label says how far the target is, and the
+            clone's clipped mean saturates where the teacher's would. Teachers without
+            ``commands`` (e.g. learned ones) give their actions.
         trace: also record the executed actions and mixture draws (for replays and tests).
         progress: called with the number of new samples after each decision (e.g. tqdm.update).
 
@@ -112,6 +121,9 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
         raise ValueError(f"beta = {beta} < 1 mixes in a learner: pass learner=")
     if not (isinstance(record_every, (int, np.integer)) and record_every >= 1):
         raise ValueError(f"record_every must be an integer >= 1, got {record_every!r}")
+    if not (isinstance(label_clip, (int, float)) and math.isfinite(label_clip) and label_clip >= 1.0):
+        raise ValueError(f"label_clip must be a finite number >= 1, got {label_clip!r}")
+    commands = getattr(teacher, "commands", teacher.act)
     env = BatchedEnv("random", n_envs, config, encounter, labels=False)
     obs = env.reset(seeds=[seed + b for b in range(n_envs)])
     everyone = np.arange(n_envs)
@@ -123,12 +135,13 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
     count, t = 0, 0
     stagger = np.arange(n_envs)
     while count < n_samples:
-        label = teacher.act(env, obs)
-        action = label
+        raw = commands(env, obs)
+        action = np.clip(raw, -1.0, 1.0)
+        label = np.clip(raw, -label_clip, label_clip)
         if learner is not None:
             use_learner = mix.random(n_envs) >= beta
             if use_learner.any():
-                action = np.where(use_learner[:, None, None], learner.act(env, obs), label)
+                action = np.where(use_learner[:, None, None], learner.act(env, obs), action)
             if trace:
                 used.append(use_learner)
         active = env.active & ((t + stagger) % record_every == 0)[:, None]
@@ -293,18 +306,19 @@ class DAgger:
         teacher: the labelling policy. make_trainer: (obs (M, D)) -> BCTrainer of a new learner.
         samples: samples collected per iteration. epochs: epochs per iteration. n_envs: B.
         seed: iteration i's envs are seeded ``dagger_seed(seed, i) + b``.
-        beta0, decay: the teacher-probability schedule. record_every: see :func:`collect`.
+        beta0, decay: the teacher-probability schedule. record_every, label_clip: see :func:`collect`.
         config, encounter: env configs.
     """
 
     def __init__(self, teacher, make_trainer, *, samples: int, epochs: int, n_envs: int, seed: int,
-                 beta0: float = 1.0, decay: float = 0.5, record_every: int = 1, config: EnvConfig | None = None,
+                 beta0: float = 1.0, decay: float = 0.5, record_every: int = 1, label_clip: float = 1.0,
+                 config: EnvConfig | None = None,
                  encounter: EncounterConfig | None = None):
         beta_schedule(1, beta0, decay)  # validates
         self.teacher, self.make_trainer = teacher, make_trainer
         self.samples, self.epochs, self.n_envs, self.seed = samples, epochs, n_envs, seed
         self.beta0, self.decay, self.config, self.encounter = beta0, decay, config, encounter
-        self.record_every = record_every
+        self.record_every, self.label_clip = record_every, label_clip
         self.trainer: BCTrainer | None = None
         self.dataset: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -326,7 +340,7 @@ class DAgger:
         learner = None if i == 0 else LearnedPolicy(self.trainer.policy, name="dagger")
         ro = collect(self.teacher, self.samples, n_envs=self.n_envs, seed=dagger_seed(self.seed, i),
                      config=self.config, encounter=self.encounter, learner=learner, beta=beta,
-                     record_every=self.record_every, progress=progress)
+                     record_every=self.record_every, label_clip=self.label_clip, progress=progress)
         if self.trainer is None:
             self.trainer = self.make_trainer(ro.obs)
         new_loss = None if i == 0 else self.trainer.loss(*as_tensors(ro.obs, ro.labels))

@@ -45,7 +45,7 @@ ALGOS = ("ppo", "bc", "dagger", "bc-ppo")
 
 _COMMON = {"net_arch": [64, 64], "threads": 1}
 _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-3, "batch_size": 1024,
-              "loss": "mse", "normalize": True, "record_every": 4, "eval_episodes": 64}
+              "loss": "mse", "normalize": True, "record_every": 4, "label_clip": 1.0, "eval_episodes": 64}
 
 
 def _ppo_defaults(bc_init: bool) -> dict:
@@ -87,6 +87,8 @@ COLUMNS = {
             "explained_variance", "std", "eval_success_rate"],
 }
 COLUMNS["bc-ppo"] = COLUMNS["ppo"]
+#: Parameters added after runs were saved, with the value those runs used (filled in on --resume).
+_LEGACY = {"label_clip": 1.0, "eval_every": 0, "keep_best": False}
 #: Parameters a --resume may raise (the budget); every other one must match the saved run.
 _EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
 
@@ -122,6 +124,7 @@ def _check_params(algo: str, p: dict) -> None:
         need(isinstance(p["teacher"], str), "teacher", "a policy name, e.g. expert")
         need(p["loss"] in ("mse", "l1"), "loss", "one of 'mse', 'l1'")
         integer("record_every", 1)
+        number("label_clip", 1.0, 1e3)
         need(isinstance(p["normalize"], bool), "normalize", "true or false")
     if algo == "dagger":
         integer("dagger_iters", 1)
@@ -268,7 +271,7 @@ def _setup(args) -> tuple[Run, dict, bool]:
         config = run.read_json("config.json")
         if config["algo"] != args.algo:
             raise ValueError(f"--resume: {out} is a {config['algo']!r} run, not {args.algo!r}")
-        params = dict(config["params"])
+        params = {**{k: v for k, v in _LEGACY.items() if k in defaults(args.algo)}, **config["params"]}
         asked = dict(params)
         asked.update(given)
         env, enc = _split_set(args.algo, args.set or [], asked)
@@ -427,7 +430,7 @@ def train_bc(run: Run, config: dict, resuming: bool) -> None:
         with tqdm(total=p["timesteps"], unit="sample", desc=f"bc: {p['teacher']} data") as bar:
             t0 = time.perf_counter()
             ro = collect(teacher, p["timesteps"], n_envs=p["n_envs"], seed=p["seed"], config=env_config,
-                         encounter=encounter, record_every=p["record_every"],
+                         encounter=encounter, record_every=p["record_every"], label_clip=p["label_clip"],
                          progress=lambda k: bar.update(min(k, bar.total - bar.n)))
         dataset = (ro.obs, ro.labels)
         model = _bc_model(env_config, p, "bc", ro.obs)
@@ -472,7 +475,8 @@ def train_dagger(run: Run, config: dict, resuming: bool) -> None:
 
     dagger = imitation.DAgger(imitation.make_teacher(p["teacher"]), make_trainer, samples=p["samples_per_iter"],
                               epochs=p["epochs"], n_envs=p["n_envs"], seed=p["seed"], beta0=p["beta0"],
-                              decay=p["beta_decay"], record_every=p["record_every"], config=env_config,
+                              decay=p["beta_decay"], record_every=p["record_every"], label_clip=p["label_clip"],
+                              config=env_config,
                               encounter=encounter)
     logger = _logger(run)
     state = {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}

@@ -32,7 +32,13 @@ def setpoints_from_actions(actions, observed: WorldState, scale) -> np.ndarray:
                      observed.uav_gamma + a[..., 1] * scale[1]], -1)
 
 
+def commands_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
+    """(B, N, 2) normalised commands before the clip to [-1, 1]: how many action units the
+    setpoints u (B, N, 2) lie from the observed attitude (|c| > 1: the rate saturates)."""
+    return np.stack([wrap_angle(u[..., 0] - observed.uav_psi) / scale[0],
+                     (u[..., 1] - observed.uav_gamma) / scale[1]], -1)
+
+
 def actions_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
     """(B, N, 2) normalised actions that reproduce setpoints u (B, N, 2) from the observed state."""
-    return np.clip(np.stack([wrap_angle(u[..., 0] - observed.uav_psi) / scale[0],
-                             (u[..., 1] - observed.uav_gamma) / scale[1]], -1), -1.0, 1.0)
+    return np.clip(commands_from_setpoints(u, observed, scale), -1.0, 1.0)
