@@ -307,7 +307,8 @@ class BatchedEnv:
             sat = (np.abs(st.psi_rate) >= r_lim * (1 - 1e-6)) | (np.abs(st.gamma_rate) >= q_lim * (1 - 1e-6))
             acc["sat"] += reduce_last(np.add, sat & alive)
             acc["sat_n"] += reduce_last(np.add, alive)
-            here = alive & (norm(st.uav_goal - st.uav_pos) < g_r)
+            d_goal = norm(st.uav_goal - st.uav_pos)
+            here = alive & (d_goal < g_r)
             acc["arrive_t"] = np.where(here, st.t[:, None] * dt, acc["arrive_t"])
             acc["arrived"] |= here
             arrived |= here
@@ -318,7 +319,7 @@ class BatchedEnv:
             timeout |= running & (st.t >= acc["limit"])
             still = alive & ~leave & ~timeout[:, None]
             acc["end_t"] = np.where(running & ~reduce_last(np.logical_or, still), st.t, acc["end_t"])
-            st = dataclasses.replace(st, alive=still, validate=False)
+            st = st.evolve(alive=still)
             if not st.alive.any():
                 break
         self.state = st
@@ -326,8 +327,7 @@ class BatchedEnv:
         env_lost = reduce_last(np.logical_or, lost)[:, None] & cfg.episode.terminate_on_loss
         terminated = active0 & ~alive & (arrived | lost | env_lost | ~timeout[:, None])
         truncated = active0 & ~alive & ~terminated
-        # rewards
-        d_goal = norm(st.uav_goal - st.uav_pos)
+        # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc["d0"], distances=tr.d_uav)
         effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,

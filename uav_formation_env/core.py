@@ -7,7 +7,6 @@ buffer and reports every separation distance. No Python loop over envs, UAVs or 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,6 +107,6 @@ class FormationSim:
                    gamma_rate=gamma_dot, obs_pos=state.obs_pos + state.obs_vel * self._dt)
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
             new["history"] = state.history[1:] + (state.snapshot(),)
-        nxt = dataclasses.replace(state, **new, validate=False)
+        nxt = state.evolve(**new)
         d_obs, d_uav = separations(nxt)
         return Transition(nxt, d_obs, d_uav)

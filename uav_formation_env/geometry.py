@@ -24,7 +24,7 @@ def wrap_angle(a):
     Computed by rounding, which is several times faster than a floating-point mod.
     """
     a = np.asarray(a, dtype=float)
-    w = a - (2.0 * np.pi) * np.round(a / (2.0 * np.pi))
+    w = a - (2.0 * np.pi) * np.rint(a / (2.0 * np.pi))
     return np.where(w >= np.pi, w - 2.0 * np.pi, w)
 
 

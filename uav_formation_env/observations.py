@@ -13,6 +13,7 @@ are the nearest alive ones. Empty slots are zeros with their ``valid`` flag 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -61,6 +62,11 @@ class ObsLayout:
     @property
     def size(self) -> int:
         return sum(c * w for _, c, w in self.blocks)
+
+    @cached_property
+    def starts(self) -> dict[str, int]:
+        """Start index of each block by name."""
+        return {name: self[name].start for name, _, _ in self.blocks}
 
     def __getitem__(self, key) -> slice:
         name, item = (key, None) if isinstance(key, str) else key
@@ -131,10 +137,10 @@ def _nearest_features(comp, dist, valid, count, c, s, p_scale, v_scale, out):
     _, k, n, b = comp.shape
     flat = _nearest(np.where(valid, dist, np.inf), count).ravel()
     g = comp.reshape(6, -1).take(flat, axis=1).reshape(6, count, n, b)
-    ok = np.broadcast_to(valid, dist.shape).reshape(-1).take(flat).reshape(count, n, b)
+    ok = (valid | np.zeros(dist.shape, bool)).reshape(-1).take(flat).reshape(count, n, b)  # valid, full shape
     okf = ok.astype(comp.dtype)
     cc, ss = c * okf, s * okf  # the rotation also zeroes the empty slots
-    res = np.moveaxis(out.reshape(count, 8, n, b), 1, 0)  # (8, count, N, B) view of out
+    res = out.reshape(count, 8, n, b).transpose(1, 0, 2, 3)  # (8, count, N, B) view of out
     for j, scale in ((0, p_scale), (3, v_scale)):  # position, velocity: rotate by -psi, then scale
         x, y = g[j], g[j + 1]
         res[j] = (cc * x + ss * y) / scale
@@ -167,7 +173,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     alive = state.alive if mask is None else mask
     alive_t = _env_last(alive)
     out = np.zeros((layout.size, n, b), f32)
-    own = layout["own"].start
+    own = layout.starts["own"]
     out[own] = state.uav_gamma.T / d.gamma_max
     out[own + 1] = state.uav_speed.T / d.speed
     out[own + 2] = state.psi_rate.T / d.r_lim
@@ -182,7 +188,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     for block, vec in (("goal", _env_last(state.uav_goal - state.uav_pos, f32)),
                        ("slot", _env_last(slots - state.uav_pos, f32))):
         x, y, z = c * vec[0] + s * vec[1], c * vec[1] - s * vec[0], vec[2]
-        i = layout[block].start
+        i = layout.starts[block]
         if block == "goal":
             dist = np.sqrt(x * x + y * y + z * z)
             inv = 1.0 / np.maximum(dist, 1e-9)
@@ -196,7 +202,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     if m_obs:
         comp, dist = _relative(pos_t, vel_t, _env_last(state.obs_pos, f32), _env_last(state.obs_vel, f32))
         detected = ((dist < sen.d_rg) & alive_t).any(1, keepdims=True)  # by any UAV of the env
-        i = layout["obstacle"].start
+        i = layout.starts["obstacle"]
         o_idx, o_ok = _nearest_features(comp, dist, detected & _env_last(state.obs_mask)[:, None], m_obs, c, s,
                                         d_rg, v_ref, out[i:i + m_obs * 8])
         if layout.cone_features:
@@ -205,14 +211,14 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             r0 = sen.d_rg
             cf = (cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
                   np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0))
-            i = layout["cone"].start
-            res = np.moveaxis(out[i:i + m_obs * 5].reshape(m_obs, 5, n, b), 1, 0)
+            i = layout.starts["cone"]
+            res = out[i:i + m_obs * 5].reshape(m_obs, 5, n, b).transpose(1, 0, 2, 3)
             for j, f in enumerate(cf):
                 res[j] = _env_last(f).reshape(-1).take(o_idx) * o_ok
     m_oth = min(layout.n_others, n) if n > 1 else 0
     if m_oth:
         comp, dist = _relative(pos_t, vel_t, pos_t, vel_t)
-        i = layout["other"].start
+        i = layout.starts["other"]
         _nearest_features(comp, dist, alive_t[:, None] & ~np.eye(n, dtype=bool)[:, :, None], m_oth, c, s,
                           d_rg, v_ref, out[i:i + m_oth * 8])
     out *= alive_t.astype(f32)

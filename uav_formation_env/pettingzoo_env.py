@@ -99,18 +99,20 @@ class UAVFormationParallelEnv(ParallelEnv):
         obs, rew, term, trunc, info = self.core.step(arr)
         idx = self.agent_name_mapping
         metrics = info["episode_metrics"][0]
+        terms = {k: v[0].tolist() for k, v in info["reward_terms"].items()}  # Python floats per UAV
+        d_obs, d_uav = info["d_obs_min"][0].tolist(), info["d_uav_min"][0].tolist()
+        rew, term, trunc = rew[0].tolist(), term[0].tolist(), trunc[0].tolist()
         infos = {}
         for a in self.agents:
             i = idx[a]
-            infos[a] = {"reward_terms": {k: float(v[0, i]) for k, v in info["reward_terms"].items()},
-                        "d_obs_min": float(info["d_obs_min"][0, i]), "d_uav_min": float(info["d_uav_min"][0, i])}
+            infos[a] = {"reward_terms": {k: v[i] for k, v in terms.items()}, "d_obs_min": d_obs[i],
+                        "d_uav_min": d_uav[i]}
             if metrics is not None:
                 infos[a]["is_success"] = metrics["success"]
                 infos[a]["episode_metrics"] = metrics
-        out = ({a: obs[0, idx[a]] for a in self.agents}, {a: float(rew[0, idx[a]]) for a in self.agents},
-               {a: bool(term[0, idx[a]]) for a in self.agents}, {a: bool(trunc[0, idx[a]]) for a in self.agents},
-               infos)
-        self.agents = [a for a in self.agents if not (term[0, idx[a]] or trunc[0, idx[a]])]
+        out = ({a: obs[0, idx[a]] for a in self.agents}, {a: rew[idx[a]] for a in self.agents},
+               {a: term[idx[a]] for a in self.agents}, {a: trunc[idx[a]] for a in self.agents}, infos)
+        self.agents = [a for a in self.agents if not (term[idx[a]] or trunc[idx[a]])]
         self._ended = not self.agents
         self._trail.append(self.core.state.uav_pos[0].copy())
         if self.render_mode == "human":

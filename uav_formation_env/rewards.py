@@ -34,4 +34,4 @@ def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scal
         "expert_agreement": (-w.expert_agreement * agreement if agreement is not None
                              else np.zeros_like(progress_m)),
     }
-    return {k: v.astype(np.float64) for k, v in terms.items()}
+    return {k: v.astype(np.float64, copy=False) for k, v in terms.items()}

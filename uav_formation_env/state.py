@@ -94,6 +94,17 @@ class WorldState:
     def delay_steps(self) -> int:
         return len(self.history)
 
+    def evolve(self, **changes) -> WorldState:
+        """Copy with the fields ``changes`` replaced, not validated: for per-step updates built
+        from valid arrays (``dataclasses.replace(..., validate=False)`` at a fraction of its cost,
+        which matters at B = 1)."""
+        if not changes.keys() <= self.__dict__.keys():
+            raise TypeError(f"WorldState has no field(s) {sorted(set(changes) - set(self.__dict__))}")
+        new = object.__new__(WorldState)
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update(changes)
+        return new
+
     def snapshot(self) -> dict:
         """The moving fields of this state, as a history entry."""
         return {f: getattr(self, f) for f in HISTORY_FIELDS}
@@ -107,8 +118,7 @@ class WorldState:
         h = self.delay_steps
         if h == 0:
             return self
-        return dataclasses.replace(self, t=np.maximum(self.t - h, 0), **self.history[0], history=(),
-                                   validate=False)
+        return self.evolve(t=np.maximum(self.t - h, 0), **self.history[0], history=())
 
     def with_history(self, h: int) -> WorldState:
         """Copy with a delay buffer of ``h`` steps, every slot holding this state."""
@@ -127,7 +137,7 @@ class WorldState:
         """The envs ``rows`` (an index array or slice) as a state of their own."""
         fields = {name: getattr(self, name)[rows] for name in self._shapes(0, 0, 0)}
         history = tuple({f: a[rows] for f, a in snap.items()} for snap in self.history)
-        return dataclasses.replace(self, **fields, history=history, validate=False)
+        return self.evolve(**fields, history=history)
 
     def put(self, rows, other: WorldState) -> WorldState:
         """A new state with the envs ``rows`` replaced by ``other`` (same N, K and delay)."""
@@ -145,7 +155,7 @@ class WorldState:
         fields = {name: put(getattr(self, name), getattr(other, name)) for name in self._shapes(0, 0, 0)}
         history = tuple({f: put(a, o[f]) for f, a in snap.items()}
                         for snap, o in zip(self.history, other.history, strict=True))
-        return dataclasses.replace(self, **fields, history=history, validate=False)
+        return self.evolve(**fields, history=history)
 
 
 def _check_array(label, a, shape, name):
