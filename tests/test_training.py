@@ -348,3 +348,21 @@ def test_learned_policy_acts_like_the_sb3_mean_clipped(bc_run):
     assert obs2.shape == obs.shape
     with pytest.raises(ValueError, match="obs must have shape"):
         pol.act(env, obs[..., :10])
+
+
+def test_drop_own_rates_hides_the_own_rates_from_the_policy(tmp_path):
+    out = tmp_path / "norate"
+    train("bc", "--out", out, "--timesteps", 1000, "--n-envs", 4, "--set", "net_arch=[16,16]", "--set", "epochs=1",
+          "--set", "eval_episodes=0", "--set", "drop_own_rates=true")
+    pol = load_policy(out)
+    env = BatchedEnv("random", 4, labels=False)
+    obs = env.reset(seeds=[0, 1, 2, 3])
+    pol.reset(env, np.arange(4))
+    own = env.layout["own"]
+    rates, gamma = obs.copy(), obs.copy()
+    rates[..., own.start + 2:own.start + 4] = np.random.default_rng(0).uniform(-1, 1, rates.shape[:-1] + (2,))
+    gamma[..., own.start] += 0.5
+    np.testing.assert_array_equal(pol.act(env, rates), pol.act(env, obs))  # the rates are not seen
+    assert not np.array_equal(pol.act(env, gamma), pol.act(env, obs))     # the flight-path angle is
+    assert main(["train", "bc", "--out", str(tmp_path / "bad"), "--set", "normalize=false",
+                 "--set", "drop_own_rates=true"]) == 2

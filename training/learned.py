@@ -40,8 +40,11 @@ class ObsNormalizer(BaseFeaturesExtractor):
     statistics lets one learning rate fit all of them. Being part of the policy, it travels with
     the model into PPO and evaluation, which still feed the env's raw observations.
 
+    An entry with ``std = inf`` is dropped: its feature is 0 whatever the observation
+    (``drop_own_rates`` in training: the copycat fix, see ``normalizer_kwargs``).
+
     Args:
-        observation_space: the (D,) Box. mean, std: (D,) sequences; std > 0.
+        observation_space: the (D,) Box. mean, std: (D,) sequences; mean finite, std > 0 (inf: dropped).
     """
 
     def __init__(self, observation_space: spaces.Box, mean=None, std=None):
@@ -49,9 +52,10 @@ class ObsNormalizer(BaseFeaturesExtractor):
         super().__init__(observation_space, d)
         mean = np.zeros(d) if mean is None else np.asarray(mean, float)
         std = np.ones(d) if std is None else np.asarray(std, float)
-        if mean.shape != (d,) or std.shape != (d,) or not (np.isfinite(mean).all() and (std > 0).all()):
-            raise ValueError(f"ObsNormalizer: mean and std must be finite ({d},) arrays with std > 0, got shapes "
-                             f"{mean.shape}, {std.shape}")
+        if mean.shape != (d,) or std.shape != (d,) or not (np.isfinite(mean).all() and (std > 0).all()
+                                                            and not np.isnan(std).any()):
+            raise ValueError(f"ObsNormalizer: mean and std must be ({d},) arrays, mean finite, std > 0 (inf drops "
+                             f"an entry), got shapes {mean.shape}, {std.shape}")
         self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
 
@@ -59,16 +63,25 @@ class ObsNormalizer(BaseFeaturesExtractor):
         return (observations - self.mean) / self.std
 
 
-def normalizer_kwargs(obs: np.ndarray, min_std: float = 0.02) -> dict:
+def normalizer_kwargs(obs: np.ndarray, min_std: float = 0.02, drop=()) -> dict:
     """SB3 ``policy_kwargs`` entries for an :class:`ObsNormalizer` fitted to observations (M, D).
 
     ``min_std`` caps the gain of rarely non-zero entries (e.g. the valid flag of the 4th obstacle)
     at 1 / min_std, so a state unseen in the data cannot blow up the first layer's input.
+    ``drop``: indices of entries the policy does not see (std = inf).
     """
     obs = np.asarray(obs, dtype=np.float64)
+    std = np.maximum(obs.std(0), min_std)
+    std[list(drop)] = np.inf
     return {"features_extractor_class": ObsNormalizer,
-            "features_extractor_kwargs": {"mean": obs.mean(0).tolist(),
-                                          "std": np.maximum(obs.std(0), min_std).tolist()}}
+            "features_extractor_kwargs": {"mean": obs.mean(0).tolist(), "std": std.tolist()}}
+
+
+def own_rate_entries(layout) -> list[int]:
+    """Indices of the own turn and climb rates (psi_rate / r_lim, gamma_rate / q_lim) in the
+    observation of ``layout`` (an ObsLayout)."""
+    start = layout["own"].start
+    return [start + 2, start + 3]
 
 
 def action_mean(policy: ActorCriticPolicy, obs: torch.Tensor) -> torch.Tensor:

@@ -45,7 +45,8 @@ ALGOS = ("ppo", "bc", "dagger", "bc-ppo")
 
 _COMMON = {"net_arch": [64, 64], "threads": 1}
 _IMITATION = {**_COMMON, "teacher": "expert", "epochs": 20, "learning_rate": 1e-3, "batch_size": 1024,
-              "loss": "mse", "normalize": True, "record_every": 4, "label_clip": 1.0, "eval_episodes": 64}
+              "loss": "mse", "normalize": True, "record_every": 4, "label_clip": 1.0,
+              "drop_own_rates": False, "eval_episodes": 64}
 
 
 def _ppo_defaults(bc_init: bool) -> dict:
@@ -88,7 +89,7 @@ COLUMNS = {
 }
 COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 #: Parameters added after runs were saved, with the value those runs used (filled in on --resume).
-_LEGACY = {"label_clip": 1.0, "eval_every": 0, "keep_best": False}
+_LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "keep_best": False}
 #: Parameters a --resume may raise (the budget); every other one must match the saved run.
 _EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
 
@@ -126,6 +127,8 @@ def _check_params(algo: str, p: dict) -> None:
         integer("record_every", 1)
         number("label_clip", 1.0, 1e3)
         need(isinstance(p["normalize"], bool), "normalize", "true or false")
+        need(isinstance(p["drop_own_rates"], bool), "drop_own_rates", "true or false")
+        need(p["normalize"] or not p["drop_own_rates"], "drop_own_rates", "false when normalize is false")
     if algo == "dagger":
         integer("dagger_iters", 1)
         number("beta0", 0.0, 1.0)
@@ -349,11 +352,12 @@ def _bc_model(env_config, params: dict, algo: str, obs: np.ndarray):
     with an observation normaliser fitted to the teacher's observations ``obs`` (M, D)."""
     from stable_baselines3 import PPO
 
-    from .learned import META_ATTR, model_metadata, normalizer_kwargs
+    from .learned import META_ATTR, model_metadata, normalizer_kwargs, own_rate_entries
     from .vec_env import make_vec_env
 
     env = make_vec_env("random", n_envs=1, seed=params["seed"], config=env_config)
-    kwargs = {"net_arch": list(params["net_arch"]), **(normalizer_kwargs(obs) if params["normalize"] else {})}
+    drop = own_rate_entries(env.core.layout) if params["drop_own_rates"] else ()
+    kwargs = {"net_arch": list(params["net_arch"]), **(normalizer_kwargs(obs, drop=drop) if params["normalize"] else {})}
     model = PPO("MlpPolicy", env, seed=params["seed"], device="cpu", policy_kwargs=kwargs)
     setattr(model, META_ATTR, model_metadata(algo, env_config))
     return model
