@@ -257,6 +257,29 @@ def test_ppo_keeps_the_policy_of_the_best_held_out_success(tmp_path):
     assert same(params(out), params(out, "final_model.zip")) == (first_best == 3)
 
 
+def test_ppo_last_weights_compete_and_eval_every_follows_the_checkpoints(tmp_path):
+    out = tmp_path / "last"
+    train("ppo", "--out", out, "--timesteps", 3 * ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1",
+          "--set", "eval_every=2", "--set", "eval_episodes=2")
+    assert [x["eval_success_rate"] != "" for x in rows(out)] == [False, True, False]
+    state = json.loads((out / "state.json").read_text())
+    assert "final_eval" in state and state["best_rollout"] in (2, 3)
+    assert same(params(out), params(out, "best_model.zip"))
+    assert main(["train", "ppo", "--out", str(tmp_path / "bad"), "--set", "eval_every=6"]) == 2  # checkpoint_every 4
+
+
+def test_resume_of_a_run_saved_before_the_newer_parameters(tmp_path):
+    out = tmp_path / "old"
+    train("ppo", "--out", out, "--timesteps", ROLLOUT, *TINY_PPO, "--set", "checkpoint_every=1")
+    cfg = json.loads((out / "config.json").read_text())
+    for key in ("eval_every", "eval_episodes", "keep_best"):
+        del cfg["params"][key]
+    (out / "config.json").write_text(json.dumps(cfg))
+    train("ppo", "--out", out, "--timesteps", 2 * ROLLOUT, "--resume")
+    assert json.loads((out / "config.json").read_text())["params"]["eval_every"] == 0  # as that run had it
+    assert load_model(out / "model.zip").num_timesteps == 2 * ROLLOUT and not (out / "best_model.zip").exists()
+
+
 def test_bc_ppo_warms_up_the_critic_with_the_cloned_actor_frozen(tmp_path, bc_run):
     out = tmp_path / "warm"
     train("bc-ppo", "--out", out, "--init", bc_run / "model.zip", "--timesteps", 2 * ROLLOUT, *TINY_PPO,

@@ -40,8 +40,9 @@ class ObsNormalizer(BaseFeaturesExtractor):
     statistics lets one learning rate fit all of them. Being part of the policy, it travels with
     the model into PPO and evaluation, which still feed the env's raw observations.
 
-    An entry with ``std = inf`` is dropped: its feature is 0 whatever the observation
-    (``drop_own_rates`` in training: the copycat fix, see ``normalizer_kwargs``).
+    An entry with ``std = inf`` is dropped: its feature is 0 for every finite observation (the
+    env's are clipped to [-1, 1]); ``drop_own_rates`` in training. The critic shares this
+    extractor, so in bc-ppo it does not see the dropped entries either.
 
     Args:
         observation_space: the (D,) Box. mean, std: (D,) sequences; mean finite, std > 0 (inf: dropped).

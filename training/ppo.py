@@ -43,8 +43,11 @@ defaults (16 envs, lr 1e-4, 3 warm-up rollouts) 4 M steps gave a policy with 1.9
 encounters_v0 (the clone: 14.4 %); with 64 envs, ``n_steps=128``, ``batch_size=8192``, lr 3e-5,
 ``target_kl=0.01`` and 6 warm-up rollouts it fell from 28 % to 16 % in 4 M steps; adding 40 warm-up
 rollouts, ``log_std_init=-1.6`` and ``gamma=0.99``, from 27 % to 20 % in 7 M. From the 16-iteration
-clone the last settings (the shipped model's command) stayed between 20 % and 28 % over 6 M steps,
-ending at 22 %. ``keep_best`` (the default) keeps the best evaluated checkpoint as ``model.zip``.
+expert clone the last settings stayed between 20 % and 28 % over 6 M steps, ending at 22 %; from the
+8-iteration clone of ``search`` (the shipped model's command) they rose from 31 % to 37.5 % in the
+first 1 M steps after the 2 M of critic warm-up, then fell to 19-23 %. ``keep_best`` (the default)
+keeps the best evaluated checkpoint as ``model.zip``; the best of many evaluations on the same 64
+encounters is biased upwards, so judge it on a suite (or ``benchmarks/validation.py``).
 """
 
 from __future__ import annotations

@@ -89,7 +89,7 @@ COLUMNS = {
 }
 COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 #: Parameters added after runs were saved, with the value those runs used (filled in on --resume).
-_LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "keep_best": False}
+_LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "eval_episodes": 0, "keep_best": False}
 #: Parameters a --resume may raise (the budget); every other one must match the saved run.
 _EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
 
@@ -139,6 +139,9 @@ def _check_params(algo: str, p: dict) -> None:
         integer("checkpoint_every", 1)
         integer("eval_every", 0)
         integer("eval_episodes", 0)
+        # a best is committed with the checkpoint of its rollout, so a resume never keeps a discarded one
+        need(p["eval_every"] % p["checkpoint_every"] == 0, "eval_every",
+             f"0 or a multiple of checkpoint_every = {p['checkpoint_every']}")
         need(isinstance(p["keep_best"], bool), "keep_best", "true or false")
         number("gamma", 0.0, 1.0)
         number("gae_lambda", 0.0, 1.0)
@@ -564,21 +567,28 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
     warmup = p.get("vf_warmup_rollouts", 0) * rows_per_rollout
     total = p["timesteps"]
 
+    evaluating = bool(p["eval_every"] and p["eval_episodes"])
+    new_best = []
+
     def checkpoint(m, rollouts, wall):
+        if new_best:  # the best found in this rollout, committed with its checkpoint
+            run.save_model(m, "best_model.zip")
+            new_best.clear()
         run.save_model(m, "checkpoint.zip")
         state.update(timesteps=int(m.num_timesteps), rollouts=rollouts, wall_time_s=wall)
         run.write_json("state.json", state)
 
+    def score(m, rollouts):
+        """Held-out success of ``m``; a new best (ties keep the earlier) is saved at the next checkpoint."""
+        value = _evaluate(m, p, env_config, encounter)
+        if value > state.get("best_eval", -1.0):
+            state.update(best_eval=value, best_rollout=rollouts, best_timesteps=int(m.num_timesteps))
+            new_best.append(True)
+        return value
+
     def validate(m, rollouts):
-        """Held-out success every eval_every PPO rollouts; a new best is saved as best_model.zip."""
-        if not (p["eval_every"] and p["eval_episodes"]) or rollouts % p["eval_every"]:
-            return None
-        score = _evaluate(m, p, env_config, encounter)
-        if score > state.get("best_eval", -1.0):
-            state.update(best_eval=score, best_rollout=rollouts, best_timesteps=int(m.num_timesteps))
-            run.save_model(m, "best_model.zip")
-            run.write_json("state.json", state)
-        return score
+        """Every eval_every PPO rollouts (always a checkpoint rollout, see _check_params)."""
+        return score(m, rollouts) if evaluating and rollouts % p["eval_every"] == 0 else None
 
     state["finished"] = False
     with tqdm(total=total, initial=min(model.num_timesteps, total), unit="step", desc=f"{algo}") as bar:
@@ -594,7 +604,10 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
             wall = log.wall_time()
             checkpoint(model, log.rollouts, wall)
     freeze_actor(model, False)
-    if p["keep_best"] and run.path("best_model.zip").exists():
+    if evaluating and state["rollouts"] % p["eval_every"] and "best_eval" in state:  # the last weights compete too
+        state["final_eval"] = score(model, state["rollouts"])
+        checkpoint(model, state["rollouts"], wall)
+    if p["keep_best"] and "best_eval" in state and run.path("best_model.zip").exists():
         run.save_model(model, "final_model.zip")
         print(f"model.zip: the best held-out success, {state['best_eval']:.3f} after {state['best_timesteps']:,} "
               f"steps (the last weights: final_model.zip)")

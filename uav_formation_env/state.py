@@ -100,7 +100,7 @@ class WorldState:
         which matters at B = 1)."""
         if not changes.keys() <= self.__dict__.keys():
             raise TypeError(f"WorldState has no field(s) {sorted(set(changes) - set(self.__dict__))}")
-        new = object.__new__(WorldState)
+        new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         new.__dict__.update(changes)
         return new

@@ -1,0 +1,58 @@
+"""Success of policies on a validation set drawn like ``encounters_v0``, for choosing between models.
+
+``encounters_v0`` is the test suite: models are chosen on this set instead. It uses the suite's two
+generator variants (60 % with 1-4 obstacles, 40 % with 4-8 obstacles starting at 1.0-1.1 d_RG, 70 %
+of them faster than the UAV) with another seed and without the suite's stratified selection.
+Run: ``python benchmarks/validation.py expert bc_dagger runs/NAME/model.zip [--n 300] [--seed 777]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from training.evaluate import run_suite_entries
+from uav_formation_env.config import EncounterConfig
+from uav_formation_env.scenarios import encounter_labels, sample_encounter
+from uav_formation_env.suites import base_config
+
+#: The generator variants of encounters_v0 (uav_formation_env.suites._GENERATORS), as shares.
+VARIANTS = ((0.6, {"n_uavs": (1, 6), "n_obstacles": (1, 4)}),
+            (0.4, {"n_uavs": (1, 6), "n_obstacles": (4, 8), "start_range": (1.0, 1.1), "fast_fraction": 0.7}))
+
+
+def validation_entries(n: int = 300, seed: int = 777) -> list:
+    """``n`` (ScenarioConfig, overrides) pairs, labelled like the suites' entries."""
+    config, rng, out = base_config({}), np.random.default_rng(seed), []
+    for share, kwargs in VARIANTS:
+        enc = EncounterConfig(**kwargs)
+        for _ in range(round(n * share)):
+            sc = sample_encounter(rng, enc, config, name=f"validation_{len(out):05d}")
+            out.append((dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config)}), {}))
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("policies", nargs="+", help="policy names or model paths (as for evaluate --policy)")
+    parser.add_argument("--n", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=777)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    entries = validation_entries(args.n, args.seed)
+    for spec in args.policies:
+        t0 = time.perf_counter()
+        rows = run_suite_entries(spec, entries, workers=args.workers)
+        success = np.array([r["success"] for r in rows])
+        faster = np.array([r["speed_band"] == "faster" for r in rows])
+        loss = np.mean([bool(r["separation_loss"]) for r in rows])
+        print(f"{spec}: success {success.mean():.3f} (n = {len(rows)}), primary obstacle faster "
+              f"{success[faster].mean():.3f} (n = {faster.sum()}), separation loss {loss:.3f}, "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
