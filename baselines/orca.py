@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uav_formation_env.config import is_real
+from uav_formation_env.config import check_nonnegative, check_positive, is_real
 from uav_formation_env.dynamics import guidance_command
 
 from .expert import nominal_guidance
@@ -63,12 +63,8 @@ class ORCAConfig:
     freeze_radius: float = 500.0
 
     def __post_init__(self):
-        for name in ("time_horizon", "k_psi", "k_gamma", "freeze_radius"):
-            v = getattr(self, name)
-            if not (is_real(v) and v > 0):
-                raise ValueError(f"ORCAConfig.{name} must be a finite number > 0, got {v!r}")
-        if not (is_real(self.sep_margin) and self.sep_margin >= 0):
-            raise ValueError(f"ORCAConfig.sep_margin must be a finite number >= 0, got {self.sep_margin!r}")
+        check_positive(self, "time_horizon", "k_psi", "k_gamma", "freeze_radius")
+        check_nonnegative(self, "sep_margin")
         if not (is_real(self.friendly_margin) and self.friendly_margin >= 1):
             raise ValueError(f"ORCAConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
         v = self.max_neighbors

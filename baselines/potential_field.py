@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uav_formation_env.config import is_real
+from uav_formation_env.config import check_nonnegative, check_positive, is_real
 from uav_formation_env.dynamics import guidance_command
 
 from .expert import nominal_guidance
@@ -58,18 +58,12 @@ class APFConfig:
     freeze_radius: float = 500.0
 
     def __post_init__(self):
-        for name in ("eta", "eta_uav"):
-            v = getattr(self, name)
-            if not (is_real(v) and v >= 0):
-                raise ValueError(f"APFConfig.{name} must be a finite number >= 0, got {v!r}")
+        check_nonnegative(self, "eta", "eta_uav")
         for name in ("influence_frac", "uav_influence_frac"):
             v = getattr(self, name)
             if not (is_real(v) and 0 < v <= 1):
                 raise ValueError(f"APFConfig.{name} must be a number in (0, 1], got {v!r}")
-        for name in ("k_psi", "k_gamma", "freeze_radius"):
-            v = getattr(self, name)
-            if not (is_real(v) and v > 0):
-                raise ValueError(f"APFConfig.{name} must be a finite number > 0, got {v!r}")
+        check_positive(self, "k_psi", "k_gamma", "freeze_radius")
 
 
 def khatib_repulsion(dist, radius, influence, eta):

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uav_formation_env.config import is_real
+from uav_formation_env.config import check_nonnegative, check_positive, is_real
 from uav_formation_env.dynamics import guidance_command
 from uav_formation_env.geometry import wrap_angle
 from uav_formation_env.reachability import manoeuvres
@@ -118,17 +118,11 @@ class SearchConfig:
     freeze_radius: float = 500.0
 
     def __post_init__(self):
-        for name in ("sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad"):
-            v = getattr(self, name)
-            if not (is_real(v) and v >= 0):
-                raise ValueError(f"SearchConfig.{name} must be a finite number >= 0, got {v!r}")
+        check_nonnegative(self, "sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad")
         if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
             raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
                              f"got {self.keep_margin!r}")
-        for name in ("plan_dt", "horizon_min", "replan_s", "refresh_s", "k_psi", "k_gamma", "freeze_radius"):
-            v = getattr(self, name)
-            if not (is_real(v) and v > 0):
-                raise ValueError(f"SearchConfig.{name} must be a finite number > 0, got {v!r}")
+        check_positive(self, "plan_dt", "horizon_min", "replan_s", "refresh_s", "k_psi", "k_gamma", "freeze_radius")
         if not (is_real(self.friendly_margin) and self.friendly_margin >= 1.0):
             raise ValueError(f"SearchConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
         if not (is_real(self.horizon_max) and self.horizon_min <= self.horizon_max <= 3600.0):

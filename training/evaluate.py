@@ -336,12 +336,11 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     metrics: list[dict | None] = [None] * b_total
     frames = [_frame(env)] if record else None
     while env.active.any():
-        running = env.active.any(-1)
         actions = np.asarray(policy.act(env, obs), dtype=float)
         if shade is not None:
             shade.update(env, actions)
         obs, _, _, _, info = env.step(actions, observe=use_obs)
-        for b in np.flatnonzero(running & ~env.active.any(-1)):  # the envs that ended in this decision
+        for b in info["ended"]:
             metrics[b] = info["episode_metrics"][b]
         if record:
             frames.append(_frame(env))

@@ -153,12 +153,12 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
         n_new = int(active.sum())
         count += n_new
         _, _, _, _, info = env.step(action, observe=False)
-        ended = [b for b, m in enumerate(info["episode_metrics"]) if m is not None]
+        ended = info["ended"]
         episodes += [info["episode_metrics"][b] for b in ended]
-        if ended:  # the next encounter of each ended env's own stream
-            env.reset(rows=ended, observe=False)
+        if len(ended):  # the next encounter of each ended env's own stream
+            env.reset(rows=ended.tolist(), observe=False)
             for pol in policies:
-                pol.reset(env, np.asarray(ended))
+                pol.reset(env, ended)
         obs = env.observe()
         if progress is not None:
             progress(n_new)
@@ -177,9 +177,8 @@ def success_rate(policy, n_episodes: int, *, seed: int, config: EnvConfig | None
     success = np.zeros(n_episodes, bool)
     while env.active.any():
         obs, _, _, _, info = env.step(policy.act(env, obs))
-        for b, m in enumerate(info["episode_metrics"]):
-            if m is not None:
-                success[b] = m["success"]
+        for b in info["ended"]:
+            success[b] = info["episode_metrics"][b]["success"]
     return float(success.mean())
 
 

@@ -360,7 +360,8 @@ def _bc_model(env_config, params: dict, algo: str, obs: np.ndarray):
 
     env = make_vec_env("random", n_envs=1, seed=params["seed"], config=env_config)
     drop = own_rate_entries(env.core.layout) if params["drop_own_rates"] else ()
-    kwargs = {"net_arch": list(params["net_arch"]), **(normalizer_kwargs(obs, drop=drop) if params["normalize"] else {})}
+    normalizer = normalizer_kwargs(obs, drop=drop) if params["normalize"] else {}
+    kwargs = {"net_arch": list(params["net_arch"]), **normalizer}
     model = PPO("MlpPolicy", env, seed=params["seed"], device="cpu", policy_kwargs=kwargs)
     setattr(model, META_ATTR, model_metadata(algo, env_config))
     return model

@@ -23,7 +23,6 @@ from stable_baselines3.common.vec_env import VecEnv
 from uav_formation_env._memory import keep_freed_memory
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
-from uav_formation_env.geometry import reduce_last
 
 
 class FormationVecEnv(VecEnv):
@@ -88,8 +87,7 @@ class FormationVecEnv(VecEnv):
         _, rew, term, trunc, info = self.core.step(a, observe=False)  # rows not in an episode are ignored
         n = self.n_uavs
         done_agent = term | trunc
-        ended = np.flatnonzero(reduce_last(np.logical_or, active0)
-                               & ~reduce_last(np.logical_or, self.core.active)).tolist()  # the episode_metrics envs
+        ended = info["ended"].tolist()
         # last observations of the agents that ended (the ended envs' before the same-step reset)
         final = self.core.observe(rows=ended, mask=active0[ended]) if ended else None
         stats = {b: self.core.episode_stats(b) for b in ended}
@@ -103,17 +101,15 @@ class FormationVecEnv(VecEnv):
         where_ended = {b: j for j, b in enumerate(ended)}
         rewards = np.where(active0, rew, 0.0).reshape(-1).astype(np.float32)
         dones = (~active0 | done_agent).reshape(-1)
-        infos = [{} for _ in range(self.num_envs)]
+        zero = np.zeros(self.observation_space.shape, np.float32)
+        infos = [{"inactive": True, "terminal_observation": zero} if off else {}  # rows not in an episode
+                 for off in (~active0).reshape(-1).tolist()]
         for b, i in np.argwhere(done_agent):  # rows whose agent ended now
             r = b * n + i
             ret, length = stats[b] if b in stats else self.core.episode_stats(b)
             infos[r]["terminal_observation"] = final[where_ended[b], i] if b in where_ended else obs[b, i].copy()
             infos[r]["TimeLimit.truncated"] = bool(trunc[b, i] and not term[b, i])
             infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(float(t_ep[b]), 6)}
-        zero = np.zeros(self.observation_space.shape, np.float32)
-        for r in np.flatnonzero(~active0.reshape(-1)):
-            infos[r]["inactive"] = True
-            infos[r]["terminal_observation"] = zero
         for b in ended:
             for i in range(n):
                 infos[b * n + i]["is_success"] = info["episode_metrics"][b]["success"]

@@ -259,8 +259,9 @@ class BatchedEnv:
         Returns:
             (obs, rewards, terminated, truncated, info): (B, N, D) (None with ``observe=False``),
             (B, N), (B, N), (B, N) and a
-            dict of (B, N) arrays (``reward_terms``, separations, events) plus ``episode_metrics``,
-            a list with a dict for every env whose episode ended in this step (else None).
+            dict of (B, N) arrays (``reward_terms``, separations, events) plus ``ended`` (the int
+            indices of the envs whose episode ended in this step) and ``episode_metrics``, a list
+            with a dict for each of those envs (else None).
         """
         self._require_reset()
         a = np.asarray(actions, dtype=float)
@@ -353,11 +354,12 @@ class BatchedEnv:
         acc["rejoin_n"] += reduce_last(np.add, back)
         acc["split_now"] = (acc["split_now"] | start) & ~back
         acc["split_ever"] |= start
+        ended = np.flatnonzero(reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive))
         metrics = [None] * self.n_envs
-        for b in np.flatnonzero(reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive)):
-            metrics[b] = self._metrics(b)  # the envs whose episode ended now
+        for b in ended:  # the envs whose episode ended now
+            metrics[b] = self._metrics(b)
         info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
-                "arrived": arrived, "lost_separation": lost, "episode_metrics": metrics}
+                "arrived": arrived, "lost_separation": lost, "ended": ended, "episode_metrics": metrics}
         # the last observation of a UAV that left in this decision is a real one, not zeros
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
 

@@ -30,10 +30,18 @@ def check_bool(obj, *names):
         _check(isinstance(v, (bool, np.bool_)), f"{type(obj).__name__}.{n}", "True or False", v)
 
 
-def _positive(obj, *names):
+def check_positive(obj, *names):
+    """ValueError naming ``Class.field`` unless every field ``names`` of ``obj`` is a finite number > 0."""
     for n in names:
         v = getattr(obj, n)
         _check(is_real(v) and v > 0, f"{type(obj).__name__}.{n}", "a finite number > 0", v)
+
+
+def check_nonnegative(obj, *names):
+    """ValueError naming ``Class.field`` unless every field ``names`` of ``obj`` is a finite number >= 0."""
+    for n in names:
+        v = getattr(obj, n)
+        _check(is_real(v) and v >= 0, f"{type(obj).__name__}.{n}", "a finite number >= 0", v)
 
 
 @dataclass(frozen=True)
@@ -49,7 +57,7 @@ class DynamicsConfig:
     dt: float = 0.05                       #: integration step [s]
 
     def __post_init__(self):
-        _positive(self, "speed", "r_lim", "q_lim", "gamma_max", "tau_psi", "tau_gamma", "dt")
+        check_positive(self, "speed", "r_lim", "q_lim", "gamma_max", "tau_psi", "tau_gamma", "dt")
         _check(self.gamma_max < math.pi / 2, "DynamicsConfig.gamma_max", "in (0, pi/2) rad",
                self.gamma_max)
 
@@ -62,7 +70,7 @@ class SensorConfig:
     d_rg: float = 6000.0  #: detection radius d_RG [m]
 
     def __post_init__(self):
-        _positive(self, "d_c", "d_rg")
+        check_positive(self, "d_c", "d_rg")
         _check(self.d_rg > self.d_c, "SensorConfig.d_rg", f"> d_c = {self.d_c} m", self.d_rg)
 
 
@@ -74,7 +82,7 @@ class FormationConfig:
     lookahead: float = 3000.0  #: slot-tracking lookahead L_ah [m]
 
     def __post_init__(self):
-        _positive(self, "d_fs", "lookahead")
+        check_positive(self, "d_fs", "lookahead")
 
 
 @dataclass(frozen=True)
@@ -119,7 +127,7 @@ class ScenarioConfig:
         arr("obs_vel", (k, 3))
         arr("goal", (3,))
         arr("slots", (n, 3))
-        _positive(self, "t_end")
+        check_positive(self, "t_end")
 
     @property
     def n_uavs(self) -> int:
@@ -159,7 +167,7 @@ class ObsConfig:
 
     def __post_init__(self):
         check_bool(self, "cone_features")
-        _positive(self, "position_scale", "velocity_scale")
+        check_positive(self, "position_scale", "velocity_scale")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)
             _check(isinstance(v, (int, np.integer)) and 0 <= v <= hi, f"ObsConfig.{name}",
@@ -218,7 +226,7 @@ class EpisodeConfig:
 
     def __post_init__(self):
         check_bool(self, "terminate_on_loss")
-        _positive(self, "friendly_radius", "goal_radius")
+        check_positive(self, "friendly_radius", "goal_radius")
 
 
 @dataclass(frozen=True)
