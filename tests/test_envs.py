@@ -215,8 +215,12 @@ def test_bad_actions_and_call_order():
         env.step({**good, "uav_1": np.array([np.nan, 0.0])})
     with pytest.raises(ValueError, match="uav_2"):
         env.step({**good, "uav_2": np.array([0.0, np.inf])})
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match="uav_0 must have shape"):
         env.step({**good, "uav_0": np.zeros(3)})
+    with pytest.raises(ValueError, match="uav_1 must be 2 numbers"):
+        env.step({**good, "uav_1": [0.0, [1.0, 2.0]]})  # ragged
+    with pytest.raises(ValueError, match="uav_2 must be 2 numbers"):
+        env.step({**good, "uav_2": ["left", "up"]})
     with pytest.raises(ValueError, match="missing"):
         env.step({"uav_0": np.zeros(2)})
     with pytest.raises(ValueError, match="unknown"):
@@ -266,6 +270,18 @@ def test_invalid_config_and_encounter():
             name="big", uav_pos=np.zeros((6, 3)), uav_psi=np.zeros(6), uav_gamma=np.zeros(6),
             obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.ones(3), slots=np.zeros((6, 3)))})
     assert isinstance(env.config, EnvConfig)
+
+
+@pytest.mark.parametrize("rows", [3, 200])  # the sort (few rows) and the pairwise-rank (many rows) paths
+def test_nearest_is_a_stable_argsort_over_items(rows):
+    from uav_formation_env.observations import _nearest
+
+    rng = np.random.default_rng(0)
+    key = rng.integers(0, 4, (6, 2, rows)).astype(float)  # many ties
+    key[rng.random(key.shape) < 0.3] = np.inf
+    flat = _nearest(key, 4)
+    order = np.argsort(key.reshape(6, -1), axis=0, kind="stable")[:4]
+    np.testing.assert_array_equal(flat.reshape(4, -1), order * key[0].size + np.arange(key[0].size))
 
 
 def test_obs_layout_names_and_table():

@@ -42,6 +42,29 @@ def test_wrap_angle_property(a):
     assert abs(k - round(k)) < 1e-9
 
 
+@pytest.mark.parametrize("axis", [0, 1, 2, -1, -2])
+def test_stack_matches_numpy(axis):
+    rng = np.random.default_rng(0)
+    arrays = [rng.normal(size=(2, 3)) for _ in range(4)]
+    ref = np.stack(arrays, axis=axis)
+    out = g.stack(arrays, axis=axis)
+    assert out.dtype == ref.dtype and out.flags.c_contiguous
+    np.testing.assert_array_equal(out, ref)
+    mixed = g.stack([np.ones(3, np.float32), np.arange(3)])  # dtype promotion as np.stack does
+    assert mixed.dtype == np.stack([np.ones(3, np.float32), np.arange(3)]).dtype
+
+
+def test_clip_matches_numpy_with_nan_and_inf():
+    x = np.array([-np.inf, -2.0, -0.5, 0.0, 0.7, 3.0, np.inf, np.nan])
+    np.testing.assert_array_equal(g.clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
+
+
+def test_off_diagonal_is_cached_and_read_only():
+    m = g.off_diagonal(3)
+    np.testing.assert_array_equal(m, ~np.eye(3, dtype=bool))
+    assert g.off_diagonal(3) is m and not m.flags.writeable
+
+
 # ---------------------------------------------------------------- LOS and relative velocity
 
 def test_line_of_sight_pairs_and_sign():

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import EnvConfig
-from .geometry import wrap_angle
+from .geometry import clip, stack, wrap_angle
 from .state import WorldState
 
 
@@ -27,18 +27,18 @@ def action_scale(config: EnvConfig) -> np.ndarray:
 
 def setpoints_from_actions(actions, observed: WorldState, scale) -> np.ndarray:
     """(B, N, 2) setpoints (u_psi, u_gamma) from normalised actions in [-1, 1]."""
-    a = np.clip(actions, -1.0, 1.0)
-    return np.stack([wrap_angle(observed.uav_psi + a[..., 0] * scale[0]),
+    a = clip(actions, -1.0, 1.0)
+    return stack([wrap_angle(observed.uav_psi + a[..., 0] * scale[0]),
                      observed.uav_gamma + a[..., 1] * scale[1]], -1)
 
 
 def commands_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
     """(B, N, 2) normalised commands before the clip to [-1, 1]: how many action units the
     setpoints u (B, N, 2) lie from the observed attitude (|c| > 1: the rate saturates)."""
-    return np.stack([wrap_angle(u[..., 0] - observed.uav_psi) / scale[0],
+    return stack([wrap_angle(u[..., 0] - observed.uav_psi) / scale[0],
                      (u[..., 1] - observed.uav_gamma) / scale[1]], -1)
 
 
 def actions_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
     """(B, N, 2) normalised actions that reproduce setpoints u (B, N, 2) from the observed state."""
-    return np.clip(commands_from_setpoints(u, observed, scale), -1.0, 1.0)
+    return clip(commands_from_setpoints(u, observed, scale), -1.0, 1.0)

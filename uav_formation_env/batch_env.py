@@ -21,9 +21,9 @@ from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
 from .formation import shape_error
-from .geometry import norm, reduce_last
+from .geometry import clip, norm, reduce_last
 from .observations import ObsLayout, observe
-from .rewards import reward_terms
+from .rewards import TERMS, reward_terms
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
 from .state import WorldState, initial_state
 
@@ -196,13 +196,13 @@ class BatchedEnv:
 
     #: Per-episode accumulators: name -> (per-UAV?, dtype, value at reset).
     _ACCUMULATORS = {
-        "min_obs": (False, float, np.inf), "min_uav": (False, float, np.inf), "lost_obs": (True, bool, False),
+        "min_obs": (True, float, np.inf), "min_uav": (True, float, np.inf), "lost_obs": (True, bool, False),
         "lost_fr": (True, bool, False), "arrived": (True, bool, False), "arrive_t": (True, float, np.inf),
-        "ferr_sum": (False, float, 0), "ferr_max": (False, float, 0), "ferr_n": (False, float, 0),
-        "path": (True, float, 0), "effort_sum": (False, float, 0), "effort_n": (False, float, 0),
-        "sat": (False, float, 0), "sat_n": (False, float, 0), "split_now": (True, bool, False),
-        "split_ever": (True, bool, False), "split_t0": (True, float, 0), "rejoin_sum": (False, float, 0),
-        "rejoin_n": (False, float, 0), "ep_return": (True, float, 0), "ep_len": (True, np.int64, 0),
+        "ferr_sum": (True, float, 0), "ferr_max": (True, float, 0), "ferr_n": (True, float, 0),
+        "path": (True, float, 0), "effort_sum": (True, float, 0), "effort_n": (True, float, 0),
+        "sat": (True, float, 0), "sat_n": (True, float, 0), "split_now": (True, bool, False),
+        "split_ever": (True, bool, False), "split_t0": (True, float, 0), "rejoin_sum": (True, float, 0),
+        "rejoin_n": (True, float, 0), "ep_return": (True, float, 0), "ep_len": (True, np.int64, 0),
         "end_t": (False, np.int64, 0),
     }
 
@@ -267,29 +267,28 @@ class BatchedEnv:
         a = np.asarray(actions, dtype=float)
         if a.shape != (self.n_envs, self.n_max, 2):
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
-        active0 = self.state.alive.copy()
+        st = self.state
+        active0 = st.alive
         if not np.isfinite(a).all():  # rows not in an episode may hold anything
             bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
             if bad.any():
                 b, i = np.argwhere(bad)[0]
                 raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
-        a = np.clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
+        a = clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
         cfg, acc = self.config, self._acc
         d_c, fr, g_r = cfg.sensor.d_c, cfg.episode.friendly_radius, cfg.episode.goal_radius
-        r_lim, q_lim, dt = cfg.dynamics.r_lim, cfg.dynamics.q_lim, cfg.dynamics.dt
+        r_sat, q_sat, dt = cfg.dynamics.r_lim * (1 - 1e-6), cfg.dynamics.q_lim * (1 - 1e-6), cfg.dynamics.dt
         agreement = None
         if self._expert is not None:
             agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
-        arrived = np.zeros_like(active0)
-        lost = np.zeros_like(active0)
-        timeout = np.zeros(self.n_envs, bool)
-        d_obs_min = np.full(active0.shape, np.inf)
-        d_uav_min = np.full(active0.shape, np.inf)
-        st = self.state
+        running0 = reduce_last(np.logical_or, active0)
+        arrived = lost = False
+        timeout = False
+        d_obs_min = d_uav_min = np.inf
+        running = running0
         for _ in range(cfg.decision_interval):
             alive = st.alive
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
-            running = reduce_last(np.logical_or, alive)
             if running.all():
                 st = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
@@ -302,63 +301,67 @@ class BatchedEnv:
             lost_obs, lost_fr = alive & (near_obs < d_c), alive & (near_uav < fr)
             acc["lost_obs"] |= lost_obs
             acc["lost_fr"] |= lost_fr
-            acc["min_obs"] = np.minimum(acc["min_obs"], reduce_last(np.minimum, near_obs))
-            acc["min_uav"] = np.minimum(acc["min_uav"], reduce_last(np.minimum, near_uav))
-            acc["path"] += alive * st.uav_speed * dt
-            sat = (np.abs(st.psi_rate) >= r_lim * (1 - 1e-6)) | (np.abs(st.gamma_rate) >= q_lim * (1 - 1e-6))
-            acc["sat"] += reduce_last(np.add, sat & alive)
-            acc["sat_n"] += reduce_last(np.add, alive)
+            acc["min_obs"] = np.minimum(acc["min_obs"], near_obs)  # per UAV (inf when not alive)
+            acc["min_uav"] = np.minimum(acc["min_uav"], near_uav)
+            acc["path"] += st.uav_speed * (alive * dt)
+            acc["sat"] += ((np.abs(st.psi_rate) >= r_sat) | (np.abs(st.gamma_rate) >= q_sat)) & alive
+            acc["sat_n"] += alive
             d_goal = norm(st.uav_goal - st.uav_pos)
             here = alive & (d_goal < g_r)
             acc["arrive_t"] = np.where(here, st.t[:, None] * dt, acc["arrive_t"])
             acc["arrived"] |= here
-            arrived |= here
-            lost |= lost_obs | lost_fr
-            leave = here | lost_obs | lost_fr
+            arrived = arrived | here
+            loss = lost_obs | lost_fr
+            lost = lost | loss
+            leave = here | loss
             if cfg.episode.terminate_on_loss:
-                leave |= reduce_last(np.logical_or, lost_obs | lost_fr)[:, None] & alive
-            timeout |= running & (st.t >= acc["limit"])
-            still = alive & ~leave & ~timeout[:, None]
-            acc["end_t"] = np.where(running & ~reduce_last(np.logical_or, still), st.t, acc["end_t"])
+                leave = leave | reduce_last(np.logical_or, loss)[:, None] & alive
+            timeout = timeout | running & (st.t >= acc["limit"])
+            still = alive & ~(leave | timeout[:, None])
+            was_running, running = running, reduce_last(np.logical_or, still)
+            acc["end_t"] = np.where(was_running & ~running, st.t, acc["end_t"])
             st = st.evolve(alive=still)
-            if not st.alive.any():
+            if not running.any():
                 break
         self.state = st
         alive = st.alive
         env_lost = reduce_last(np.logical_or, lost)[:, None] & cfg.episode.terminate_on_loss
-        terminated = active0 & ~alive & (arrived | lost | env_lost | ~timeout[:, None])
-        truncated = active0 & ~alive & ~terminated
+        left = active0 & ~alive
+        terminated = left & (arrived | lost | env_lost | ~timeout[:, None])
+        truncated = left & ~terminated
         # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc["d0"], distances=tr.d_uav)
-        effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action
+        effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action (0 if not active)
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
                              effort=effort, arrived=arrived, lost=lost | (env_lost & active0), agreement=agreement)
-        terms = {k: np.where(active0, v, 0.0) for k, v in terms.items()}
-        reward = sum(terms.values())
+        terms = np.where(active0, terms, 0.0)
+        reward = np.add.reduce(terms, axis=0)
         acc["d_goal"] = d_goal
         acc["ep_return"] += reward
         acc["ep_len"] += active0
-        # formation error, effort and splits per decision
+        # formation error, effort and splits per decision, per UAV (summed over UAVs at the end)
         followers = active0 & acc["formation"]
-        acc["ferr_sum"] += reduce_last(np.add, np.where(followers, ferr, 0))
-        acc["ferr_n"] += reduce_last(np.add, followers)
-        acc["ferr_max"] = np.maximum(acc["ferr_max"], reduce_last(np.maximum, np.where(followers, ferr, 0)))
-        acc["effort_sum"] += reduce_last(np.add, effort * active0)
-        acc["effort_n"] += reduce_last(np.add, active0)
+        ferr_f = np.where(followers, ferr, 0.0)
+        acc["ferr_sum"] += ferr_f
+        acc["ferr_n"] += followers
+        acc["ferr_max"] = np.maximum(acc["ferr_max"], ferr_f)
+        acc["effort_sum"] += effort
+        acc["effort_n"] += active0
         t_now = st.t[:, None] * dt
-        start = followers & ~acc["split_now"] & (ferr > 0.5 * acc["scale"])
-        back = acc["split_now"] & active0 & (ferr < 0.2 * acc["scale"])
+        split = acc["split_now"]
+        start = followers & ~split & (ferr > 0.5 * acc["scale"])
+        back = split & active0 & (ferr < 0.2 * acc["scale"])
         acc["split_t0"] = np.where(start, t_now, acc["split_t0"])
-        acc["rejoin_sum"] += reduce_last(np.add, np.where(back, t_now - acc["split_t0"], 0))
-        acc["rejoin_n"] += reduce_last(np.add, back)
-        acc["split_now"] = (acc["split_now"] | start) & ~back
+        acc["rejoin_sum"] += np.where(back, t_now - acc["split_t0"], 0.0)
+        acc["rejoin_n"] += back
+        acc["split_now"] = (split | start) & ~back
         acc["split_ever"] |= start
-        ended = np.flatnonzero(reduce_last(np.logical_or, active0) & ~reduce_last(np.logical_or, alive))
+        ended = (running0 & ~running).nonzero()[0]
         metrics = [None] * self.n_envs
         for b in ended:  # the envs whose episode ended now
             metrics[b] = self._metrics(b)
-        info = {"reward_terms": terms, "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
+        info = {"reward_terms": dict(zip(TERMS, terms)), "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
                 "arrived": arrived, "lost_separation": lost, "ended": ended, "episode_metrics": metrics}
         # the last observation of a UAV that left in this decision is a real one, not zeros
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
@@ -375,20 +378,23 @@ class BatchedEnv:
             return None if not np.isfinite(x) else round(float(x), 4)
 
         info = sc.info
+        tot = {k: acc[k][b].sum() for k in ("ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n",
+                                            "rejoin_sum", "rejoin_n")}  # the per-UAV sums, over the UAVs
         return {
             "success": success,
             "separation_loss": bool(lost_o.any() or lost_f.any()),
             "separation_loss_obstacle": int(lost_o.sum()), "separation_loss_friendly": int(lost_f.sum()),
-            "min_separation_obstacle_m": num(acc["min_obs"][b]), "min_separation_uav_m": num(acc["min_uav"][b]),
-            "formation_error_mean_m": num(acc["ferr_sum"][b] / acc["ferr_n"][b]) if acc["ferr_n"][b] else None,
-            "formation_error_max_m": num(acc["ferr_max"][b]) if acc["ferr_n"][b] else None,
+            "min_separation_obstacle_m": num(acc["min_obs"][b].min()),
+            "min_separation_uav_m": num(acc["min_uav"][b].min()),
+            "formation_error_mean_m": num(tot["ferr_sum"] / tot["ferr_n"]) if tot["ferr_n"] else None,
+            "formation_error_max_m": num(acc["ferr_max"][b].max()) if tot["ferr_n"] else None,
             "time_to_goal_s": num(acc["arrive_t"][b][real].max()) if success else None,
             "path_efficiency": (num(np.mean(acc["path"][b][arrived] / np.maximum(
                 acc["straight"][b][arrived] - self.config.episode.goal_radius, 1.0))) if arrived.any() else None),
-            "control_effort": num(acc["effort_sum"][b] / max(acc["effort_n"][b], 1)),
-            "rate_saturation_fraction": num(acc["sat"][b] / max(acc["sat_n"][b], 1)),
+            "control_effort": num(tot["effort_sum"] / max(tot["effort_n"], 1)),
+            "rate_saturation_fraction": num(tot["sat"] / max(tot["sat_n"], 1)),
             "splits": int(acc["split_ever"][b].sum()),
-            "rejoin_time_s": num(acc["rejoin_sum"][b] / acc["rejoin_n"][b]) if acc["rejoin_n"][b] else None,
+            "rejoin_time_s": num(tot["rejoin_sum"] / tot["rejoin_n"]) if tot["rejoin_n"] else None,
             "episode_length_s": round(float(acc["end_t"][b] * self.config.dynamics.dt), 3),
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),

@@ -7,6 +7,7 @@ buffer and reports every separation distance. No Python loop over envs, UAVs or 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,15 +36,26 @@ class Transition:
 def separations(state: WorldState):
     """Separations of Def. 2.1-2.2: ``||r_u - r_o||`` of Eq. (1)-(2) for every UAV-obstacle pair
     (B, N, K) and the UAV-UAV distances of Eq. (44) (B, N, N) [m]; inf for padded obstacle
-    slots, UAVs that are not alive and the diagonal."""
-    d_obs = pairwise_distance(state.uav_pos, state.obs_pos)
+    slots, UAVs that are not alive and the diagonal.
+
+    Both come from one pass over the K + N points (obstacles, then UAVs); the results are views
+    of that (B, N, K + N) array.
+    """
+    k, n = state.n_obstacles, state.n_uavs
     alive = state.alive
-    d_obs = np.where(state.obs_mask[:, None, :] & alive[:, :, None], d_obs, np.inf)
-    d_uav = pairwise_distance(state.uav_pos, state.uav_pos)
-    d_uav = np.where(alive[:, :, None] & alive[:, None, :], d_uav, np.inf)
-    n = state.n_uavs
-    d_uav[:, np.arange(n), np.arange(n)] = np.inf
-    return d_obs, d_uav
+    d = pairwise_distance(state.uav_pos, np.concatenate([state.obs_pos, state.uav_pos], 1))
+    seen = alive[:, :, None] & np.concatenate([state.obs_mask, alive], 1)[:, None, :] & _not_self(n, k)
+    d = np.where(seen, d, np.inf)
+    return d[..., :k], d[..., k:]
+
+
+@functools.cache
+def _not_self(n: int, k: int) -> np.ndarray:
+    """(N, K + N) bool, False where UAV i meets itself (column K + i)."""
+    out = np.ones((n, k + n), bool)
+    out[np.arange(n), k + np.arange(n)] = False
+    out.flags.writeable = False
+    return out
 
 
 class FormationSim:

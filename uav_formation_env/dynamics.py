@@ -7,20 +7,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import wrap_angle
+from .geometry import clip, stack, wrap_angle
 
 
-def velocity(speed, psi, gamma):
+def velocity(speed, psi, gamma, axis=-1):
     """Inertial velocity, Eq. (3), with Eq. (5)-(6): v_H = v cos(gamma), v_V = v sin(gamma).
 
     Args:
         speed, psi, gamma: (...,) ground speed [m/s], heading and flight-path angle [rad].
+        axis: where the components go in the result (0: component-first, as env-last code uses).
 
     Returns:
-        (..., 3) velocity [m/s].
+        (..., 3) velocity [m/s] (the 3 on ``axis``).
     """
     v_h = speed * np.cos(gamma)
-    return np.stack([v_h * np.cos(psi), v_h * np.sin(psi), speed * np.sin(gamma)], axis=-1)
+    return stack([v_h * np.cos(psi), v_h * np.sin(psi), speed * np.sin(gamma)], axis=axis)
 
 
 def attitude_rates(u_psi, u_gamma, psi, gamma, tau_psi, tau_gamma, r_lim, q_lim):
@@ -34,8 +35,8 @@ def attitude_rates(u_psi, u_gamma, psi, gamma, tau_psi, tau_gamma, r_lim, q_lim)
     Returns:
         (psi_dot, gamma_dot), each (...,) [rad/s].
     """
-    psi_dot = np.clip(wrap_angle(u_psi - psi) / tau_psi, -r_lim, r_lim)
-    gamma_dot = np.clip((u_gamma - gamma) / tau_gamma, -q_lim, q_lim)
+    psi_dot = clip(wrap_angle(u_psi - psi) / tau_psi, -r_lim, r_lim)
+    gamma_dot = clip((u_gamma - gamma) / tau_gamma, -q_lim, q_lim)
     return psi_dot, gamma_dot
 
 
@@ -48,7 +49,7 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
     """
     new_pos = pos + velocity(speed, psi, gamma) * dt
     new_psi = wrap_angle(psi + psi_dot * dt)
-    new_gamma = np.clip(gamma + gamma_dot * dt, -gamma_max, gamma_max)
+    new_gamma = clip(gamma + gamma_dot * dt, -gamma_max, gamma_max)
     return new_pos, new_psi, new_gamma, (new_gamma - gamma) / dt
 
 

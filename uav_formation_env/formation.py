@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import norm, reduce_last
+from .geometry import norm, off_diagonal, reduce_last, stack
 
 #: Shapes that exist for one formation size only.
 FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
@@ -82,7 +82,7 @@ def slot_positions(leader_pos, leader_psi, offsets):
     c = np.cos(leader_psi)[..., None]
     s = np.sin(leader_psi)[..., None]
     fwd, left, up = offsets[..., 0], offsets[..., 1], offsets[..., 2]
-    return leader_pos[..., None, :] + np.stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
+    return leader_pos[..., None, :] + stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
 
 
 def formation_error(uav_pos, leader_psi, offsets):
@@ -120,7 +120,7 @@ def shape_error(uav_pos, offsets, alive=None, nominal=None, distances=None):
     d = distances if distances is not None else norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :])
     d0 = nominal if nominal is not None else norm(offsets[..., :, None, :] - offsets[..., None, :, :])
     n = uav_pos.shape[-2]
-    pair = ~np.eye(n, dtype=bool)
+    pair = off_diagonal(n)
     if alive is not None:
         pair = pair & alive[..., :, None] & alive[..., None, :]
     cnt = reduce_last(np.add, pair)

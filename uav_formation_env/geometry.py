@@ -10,6 +10,8 @@ Every function is pure and batched over any leading axes; vectors sit on the las
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 EPS = 1e-9
@@ -26,6 +28,32 @@ def wrap_angle(a):
     a = np.asarray(a, dtype=float)
     w = a - (2.0 * np.pi) * np.rint(a / (2.0 * np.pi))
     return np.where(w >= np.pi, w - 2.0 * np.pi, w)
+
+
+def clip(x, lo, hi):
+    """``np.clip(x, lo, hi)``, same values (NaN too), without its Python dispatch: a few
+    microseconds a call, which add up in a step at B = 1."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+@functools.cache
+def off_diagonal(n: int) -> np.ndarray:
+    """(n, n) read-only bool, False on the diagonal (pairs of distinct UAVs); cached."""
+    out = ~np.eye(n, dtype=bool)
+    out.flags.writeable = False
+    return out
+
+
+def stack(arrays, axis=0):
+    """``np.stack(arrays, axis)`` for arrays of one shape: same values, dtype and layout, without
+    np.stack's Python dispatch (several microseconds a call at B = 1)."""
+    first = np.asarray(arrays[0])
+    ax = axis if axis >= 0 else first.ndim + 1 + axis
+    out = np.empty(first.shape[:ax] + (len(arrays),) + first.shape[ax:], np.result_type(*arrays))
+    lead = (slice(None),) * ax
+    for i, a in enumerate(arrays):  # a few arrays
+        out[lead + (i,)] = a
+    return out
 
 
 def reduce_last(ufunc, x, initial=None):

@@ -20,6 +20,7 @@ import numpy as np
 from .config import EnvConfig
 from .dynamics import velocity
 from .formation import slot_positions
+from .geometry import off_diagonal, stack
 from .state import WorldState
 
 #: Rows of the README observation table: (block, entries per item, description).
@@ -50,16 +51,16 @@ class ObsLayout:
         o = config.obs
         return cls(o.k_obstacles, o.n_others, o.cone_features)
 
-    @property
-    def blocks(self) -> list[tuple[str, int, int]]:
+    @cached_property
+    def blocks(self) -> tuple[tuple[str, int, int], ...]:
         """(name, count, width) in order."""
         out = [("own", 1, 4), ("goal", 1, 4), ("slot", 1, 4), ("obstacle", self.k_obstacles, 8)]
         if self.cone_features:
             out.append(("cone", self.k_obstacles, 5))
         out.append(("other", self.n_others, 8))
-        return out
+        return tuple(out)
 
-    @property
+    @cached_property
     def size(self) -> int:
         return sum(c * w for _, c, w in self.blocks)
 
@@ -110,13 +111,16 @@ def _relative(pos_t, vel_t, item_pos_t, item_vel_t):
 
 def _nearest(key, count):
     """Flat indices into ``key`` (K, N, B) of the ``count`` smallest keys per UAV, smallest
-    first, (count, N, B).
+    first, (count, N, B): the order of a stable ``argsort`` over the item axis (ties by index).
 
-    The order of a stable ``argsort`` over the item axis (ties by index), from pairwise ranks:
-    with items leading this is a few whole-array operations, where a sort of each short row
-    of K costs about 40 ns per row.
+    With few (UAV, env) rows (B = 1) that sort is one cheap call. With many, it sorts each short
+    row of K at about 40 ns a row, so the order comes from pairwise ranks instead: with items
+    leading, a few whole-array operations.
     """
     k, m = key.shape[0], key[0].size
+    if m <= 64:
+        order = key.reshape(k, m).argsort(axis=0, kind="stable")[:count]
+        return (order * m + np.arange(m)).reshape((count,) + key.shape[1:])
     item = np.arange(k)
     before = (key[:, None] < key[None]) | ((key[:, None] == key[None]) & (item[:, None] < item)[:, :, None, None])
     rank = before.sum(0)  # (K, N, B): how many items come before item j
@@ -125,30 +129,40 @@ def _nearest(key, count):
     return flat[:count * m].reshape((count,) + key.shape[1:])
 
 
-def _nearest_features(comp, dist, valid, count, c, s, p_scale, v_scale, out):
-    """Features of the ``count`` nearest valid items per UAV, nearest first, into ``out``.
+def _item_features(comp, dist, key, counts, c, s, p_scale, v_scale):
+    """Features of the nearest items of several groups, nearest first, in one pass.
 
-    ``out`` (count * 8, N, B): for each item relative position / p_scale and velocity / v_scale
-    in the heading frame, distance / p_scale, valid; zeros for empty slots. ``comp`` and
-    ``dist`` come from :func:`_relative`, ``valid`` broadcasts to ``dist``; ``c``, ``s`` (N, B)
-    are cos and sin of the headings. Returns the flat indices of the chosen items into a
-    (K, N, B) array and their validity, both (count, N, B).
+    Args:
+        comp, dist: (6, I, N, B) and (I, N, B) from :func:`_relative`, the I items being the
+            groups one after the other.
+        key: (I, N, B) distance where an item may be observed, inf where not.
+        counts: ((start, stop, count), ...) per group: its items and how many to report.
+        c, s: (N, B) cos and sin of the headings; p_scale, v_scale: position and velocity scales.
+
+    Returns:
+        (feat, flat, ok): feat (C, 8, N, B) float32 with C = sum of counts, for each item the
+        relative position / p_scale and velocity / v_scale in the heading frame, distance /
+        p_scale and valid, zeros for empty slots; flat (C, N, B), the flat indices of the chosen
+        items into a (I, N, B) array; ok (C, N, B), their validity.
     """
-    _, k, n, b = comp.shape
-    flat = _nearest(np.where(valid, dist, np.inf), count).ravel()
-    g = comp.reshape(6, -1).take(flat, axis=1).reshape(6, count, n, b)
-    ok = (valid | np.zeros(dist.shape, bool)).reshape(-1).take(flat).reshape(count, n, b)  # valid, full shape
+    _, _, n, b = comp.shape
+    m = n * b
+    flat = np.concatenate([_nearest(key[i0:i1], cnt) + i0 * m for i0, i1, cnt in counts])  # a few groups
+    total = flat.shape[0]
+    ok = key.reshape(-1).take(flat) < np.inf
     okf = ok.astype(comp.dtype)
+    g = comp.reshape(6, -1).take(flat.ravel(), axis=1).reshape(6, total, n, b)
     cc, ss = c * okf, s * okf  # the rotation also zeroes the empty slots
-    res = out.reshape(count, 8, n, b).transpose(1, 0, 2, 3)  # (8, count, N, B) view of out
-    for j, scale in ((0, p_scale), (3, v_scale)):  # position, velocity: rotate by -psi, then scale
-        x, y = g[j], g[j + 1]
-        res[j] = (cc * x + ss * y) / scale
-        res[j + 1] = (cc * y - ss * x) / scale
-        res[j + 2] = g[j + 2] * okf / scale
-    res[6] = dist.reshape(-1).take(flat).reshape(count, n, b) * okf / p_scale
+    feat = np.empty((total, 8, n, b), comp.dtype)
+    res = feat.transpose(1, 0, 2, 3)  # (8, C, N, B) view
+    scale = np.array([p_scale, v_scale], comp.dtype)[:, None, None, None]
+    x, y = g[0:6:3], g[1:6:3]  # (x, vx), (y, vy): rotate by -psi, then scale
+    res[0:6:3] = (cc * x + ss * y) / scale
+    res[1:6:3] = (cc * y - ss * x) / scale
+    res[2:6:3] = g[2:6:3] * okf / scale
+    res[6] = dist.reshape(-1).take(flat) * okf / p_scale
     res[7] = okf
-    return flat.reshape(count, n, b), ok
+    return feat, flat, ok
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
@@ -174,38 +188,46 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     alive_t = _env_last(alive)
     out = np.zeros((layout.size, n, b), f32)
     own = layout.starts["own"]
-    out[own] = state.uav_gamma.T / d.gamma_max
-    out[own + 1] = state.uav_speed.T / d.speed
-    out[own + 2] = state.psi_rate.T / d.r_lim
-    out[own + 3] = state.gamma_rate.T / d.q_lim
+    out[own:own + 4] = (stack([state.uav_gamma, state.uav_speed, state.psi_rate, state.gamma_rate])
+                        / np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim])[:, None, None]).transpose(0, 2, 1)
     psi = _env_last(state.uav_psi)
     c, s = np.cos(psi).astype(f32), np.sin(psi).astype(f32)
-    vel_t = _env_last(velocity(state.uav_speed, state.uav_psi, state.uav_gamma), f32)
+    vel_t = velocity(state.uav_speed.T, state.uav_psi.T, state.uav_gamma.T, axis=0).astype(f32)  # (3, N, B)
     rows = np.arange(b)
-    lead = np.argmax(alive, axis=1)
+    lead = alive.argmax(axis=1)
     slots = slot_positions(state.uav_pos[rows, lead], state.uav_psi[rows, lead],
                            state.slots - state.slots[rows, lead][:, None])
-    for block, vec in (("goal", _env_last(state.uav_goal - state.uav_pos, f32)),
-                       ("slot", _env_last(slots - state.uav_pos, f32))):
-        x, y, z = c * vec[0] + s * vec[1], c * vec[1] - s * vec[0], vec[2]
-        i = layout.starts[block]
-        if block == "goal":
-            dist = np.sqrt(x * x + y * y + z * z)
-            inv = 1.0 / np.maximum(dist, 1e-9)
-            out[i], out[i + 1], out[i + 2] = x * inv, y * inv, z * inv
-            out[i + 3] = dist / (10 * sen.d_rg)
-        else:
-            out[i], out[i + 1], out[i + 2] = x / d_rg, y / d_rg, z / d_rg
-            out[i + 3] = np.arange(n)[:, None] == lead
+    # goal and slot offsets together, (3, 2, N, B), rotated into the heading frame
+    vec = _env_last(stack([state.uav_goal - state.uav_pos, slots - state.uav_pos], axis=2), f32)
+    x, y, z = c * vec[0] + s * vec[1], c * vec[1] - s * vec[0], vec[2]
+    i = layout.starts["goal"]
+    dist = np.sqrt(x[0] * x[0] + y[0] * y[0] + z[0] * z[0])
+    inv = 1.0 / np.maximum(dist, 1e-9)
+    out[i], out[i + 1], out[i + 2] = x[0] * inv, y[0] * inv, z[0] * inv
+    out[i + 3] = dist / (10 * sen.d_rg)
+    i = layout.starts["slot"]
+    out[i], out[i + 1], out[i + 2] = x[1] / d_rg, y[1] / d_rg, z[1] / d_rg
+    out[i + 3] = np.arange(n)[:, None] == lead
     pos_t = _env_last(state.uav_pos, f32)
-    m_obs = min(layout.k_obstacles, state.n_obstacles)
-    if m_obs:
-        comp, dist = _relative(pos_t, vel_t, _env_last(state.obs_pos, f32), _env_last(state.obs_vel, f32))
-        detected = ((dist < sen.d_rg) & alive_t).any(1, keepdims=True)  # by any UAV of the env
-        i = layout.starts["obstacle"]
-        o_idx, o_ok = _nearest_features(comp, dist, detected & _env_last(state.obs_mask)[:, None], m_obs, c, s,
-                                        d_rg, v_ref, out[i:i + m_obs * 8])
-        if layout.cone_features:
+    k = state.n_obstacles
+    m_obs = min(layout.k_obstacles, k)
+    m_oth = min(layout.n_others, n) if n > 1 else 0
+    if m_obs or m_oth:  # obstacles and the other UAVs as one list of items: one pass for both
+        comp, dist = _relative(pos_t, vel_t, np.concatenate([_env_last(state.obs_pos, f32), pos_t], 1),
+                               np.concatenate([_env_last(state.obs_vel, f32), vel_t], 1))
+        detected = np.logical_or.reduce((dist[:k] < sen.d_rg) & alive_t, axis=1, keepdims=True)  # by any UAV
+        valid = np.empty((k + n, n, b), bool)
+        valid[:k] = detected & _env_last(state.obs_mask)[:, None]
+        valid[k:] = alive_t[:, None] & off_diagonal(n)[:, :, None]
+        groups = [(0, k, m_obs)] * bool(m_obs) + [(k, k + n, m_oth)] * bool(m_oth)
+        feat, flat, ok = _item_features(comp, dist, np.where(valid, dist, np.inf), groups, c, s, d_rg, v_ref)
+        if m_obs:
+            i = layout.starts["obstacle"]
+            out[i:i + m_obs * 8] = feat[:m_obs].reshape(m_obs * 8, n, b)
+        if m_oth:
+            i = layout.starts["other"]
+            out[i:i + m_oth * 8] = feat[m_obs:].reshape(m_oth * 8, n, b)
+        if m_obs and layout.cone_features:
             if cone is None:
                 raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
             r0 = sen.d_rg
@@ -213,14 +235,9 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
                   np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0))
             i = layout.starts["cone"]
             res = out[i:i + m_obs * 5].reshape(m_obs, 5, n, b).transpose(1, 0, 2, 3)
+            o_idx, o_ok = flat[:m_obs], ok[:m_obs]
             for j, f in enumerate(cf):
                 res[j] = _env_last(f).reshape(-1).take(o_idx) * o_ok
-    m_oth = min(layout.n_others, n) if n > 1 else 0
-    if m_oth:
-        comp, dist = _relative(pos_t, vel_t, pos_t, vel_t)
-        i = layout.starts["other"]
-        _nearest_features(comp, dist, alive_t[:, None] & ~np.eye(n, dtype=bool)[:, :, None], m_oth, c, s,
-                          d_rg, v_ref, out[i:i + m_oth * 8])
     out *= alive_t.astype(f32)
-    np.clip(out, -1.0, 1.0, out=out)
+    np.minimum(np.maximum(out, -1.0, out=out), 1.0, out=out)  # the clip to the Box (np.clip's wrapper is slow)
     return np.ascontiguousarray(out.T)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import functools
 
 import numpy as np
@@ -40,7 +41,7 @@ class UAVFormationParallelEnv(ParallelEnv):
         self._obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
         self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.state_space = spaces.Box(-1.0, 1.0, (7 * (self.core.n_max + self.core.k_max),), np.float32)
-        self._trail: list[np.ndarray] = []
+        self._trail: collections.deque = collections.deque()
         self._ended = True
 
     @property
@@ -73,7 +74,7 @@ class UAVFormationParallelEnv(ParallelEnv):
         obs = self.core.reset(seeds=[seed], options=options)[0]
         alive = self.core.active[0]
         self.agents = [a for a, i in self.agent_name_mapping.items() if alive[i]]
-        self._trail = [self.core.state.uav_pos[0].copy()]
+        self._trail = collections.deque([self.core.state.uav_pos[0].copy()], maxlen=2000)  # for render()
         self._ended = False
         return ({a: obs[self.agent_name_mapping[a]] for a in self.agents},
                 {a: {} for a in self.agents})
@@ -83,40 +84,49 @@ class UAVFormationParallelEnv(ParallelEnv):
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
-        unknown = set(actions) - set(self.agents)
-        missing = set(self.agents) - set(actions)
-        if unknown or missing:
-            raise ValueError(f"actions must have exactly the live agents {self.agents}; "
+        agents, idx = self.agents, self.agent_name_mapping
+        if actions.keys() != set(agents):
+            unknown, missing = set(actions) - set(agents), set(agents) - set(actions)
+            raise ValueError(f"actions must have exactly the live agents {agents}; "
                              f"unknown {sorted(unknown)}, missing {sorted(missing)}")
+        try:
+            acts = np.array([actions[a] for a in agents], dtype=float)
+        except (ValueError, TypeError):  # ragged or not numbers: find the agent below
+            acts = None
+        if acts is None or acts.shape != (len(agents), 2) or not np.isfinite(acts).all():
+            for agent in agents:
+                try:
+                    a = np.asarray(actions[agent], dtype=float)
+                except (ValueError, TypeError):
+                    raise ValueError(f"action of {agent} must be 2 numbers, got {actions[agent]!r}") from None
+                if a.shape != (2,):
+                    raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
+                if not np.isfinite(a).all():
+                    raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
+        rows = [idx[a] for a in agents]
         arr = np.zeros((1, self.core.n_max, 2))
-        for agent, act in actions.items():
-            a = np.asarray(act, dtype=float)
-            if a.shape != (2,):
-                raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
-            if not np.isfinite(a).all():
-                raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
-            arr[0, self.agent_name_mapping[agent]] = a
+        arr[0, rows] = acts
         obs, rew, term, trunc, info = self.core.step(arr)
-        idx = self.agent_name_mapping
         metrics = info["episode_metrics"][0]
-        terms = {k: v[0].tolist() for k, v in info["reward_terms"].items()}  # Python floats per UAV
+        names = list(info["reward_terms"])
+        terms = list(zip(*(v[0].tolist() for v in info["reward_terms"].values())))  # per UAV, Python floats
         d_obs, d_uav = info["d_obs_min"][0].tolist(), info["d_uav_min"][0].tolist()
         rew, term, trunc = rew[0].tolist(), term[0].tolist(), trunc[0].tolist()
-        infos = {}
-        for a in self.agents:
-            i = idx[a]
-            infos[a] = {"reward_terms": {k: v[i] for k, v in terms.items()}, "d_obs_min": d_obs[i],
-                        "d_uav_min": d_uav[i]}
-            if metrics is not None:
+        infos = {a: {"reward_terms": dict(zip(names, terms[i])), "d_obs_min": d_obs[i], "d_uav_min": d_uav[i]}
+                 for a, i in zip(agents, rows)}
+        if metrics is not None:
+            for a in agents:
                 infos[a]["is_success"] = metrics["success"]
                 infos[a]["episode_metrics"] = metrics
-        out = ({a: obs[0, idx[a]] for a in self.agents}, {a: rew[idx[a]] for a in self.agents},
-               {a: term[idx[a]] for a in self.agents}, {a: trunc[idx[a]] for a in self.agents}, infos)
-        self.agents = [a for a in self.agents if not (term[idx[a]] or trunc[idx[a]])]
+        obs = obs[0]
+        out = ({a: obs[i] for a, i in zip(agents, rows)}, {a: rew[i] for a, i in zip(agents, rows)},
+               {a: term[i] for a, i in zip(agents, rows)}, {a: trunc[i] for a, i in zip(agents, rows)}, infos)
+        self.agents = [a for a, i in zip(agents, rows) if not (term[i] or trunc[i])]
         self._ended = not self.agents
-        self._trail.append(self.core.state.uav_pos[0].copy())
-        if self.render_mode == "human":
-            self.render()
+        if self.render_mode is not None:
+            self._trail.append(self.core.state.uav_pos[0].copy())
+            if self.render_mode == "human":
+                self.render()
         return out
 
     def state(self) -> np.ndarray:
@@ -136,7 +146,7 @@ class UAVFormationParallelEnv(ParallelEnv):
             return None
         if self.core.state is None:
             raise RuntimeError("render() before reset()")
-        frame = render_frame(self.core.state, 0, self.config.sensor.d_c, self._trail[-2000:],
+        frame = render_frame(self.core.state, 0, self.config.sensor.d_c, list(self._trail),
                              title=f"{self.scenario.name}  t = {self.core.state.t[0] * self.config.dynamics.dt:.1f} s")
         if self.render_mode == "rgb_array":
             return frame

@@ -5,11 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from .config import EnvConfig
+from .geometry import clip, stack
+
+#: The reward terms, in the order of :func:`reward_terms`' rows.
+TERMS = ("progress", "formation", "separation", "friendly", "control", "arrival", "collision", "expert_agreement")
 
 
 def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scale, d_obs_min,
-                 d_uav_min, effort, arrived, lost, agreement=None) -> dict[str, np.ndarray]:
-    """Weighted reward terms per UAV, each (B, N).
+                 d_uav_min, effort, arrived, lost, agreement=None) -> np.ndarray:
+    """Weighted reward terms per UAV, (len(TERMS), B, N) float64, one row per term of ``TERMS``.
 
     Args:
         progress_m: (B, N) metres closed on the own goal over the decision.
@@ -23,15 +27,13 @@ def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scal
     fr = config.episode.friendly_radius
     per_decision = d.speed * d.dt * config.decision_interval
     warn = w.warn_factor * d_c
-    terms = {
-        "progress": w.progress * progress_m / per_decision,
-        "formation": -w.formation * np.minimum(formation_err / formation_scale, 1.0),
-        "separation": -w.separation * np.clip((warn - d_obs_min) / (warn - d_c), 0.0, 1.0),
-        "friendly": -w.friendly * np.clip((d_fs - d_uav_min) / max(d_fs - fr, 1e-9), 0.0, 1.0),
-        "control": -w.control * effort,
-        "arrival": w.arrival * arrived,
-        "collision": -w.collision * lost,
-        "expert_agreement": (-w.expert_agreement * agreement if agreement is not None
-                             else np.zeros_like(progress_m)),
-    }
-    return {k: v.astype(np.float64, copy=False) for k, v in terms.items()}
+    return stack([
+        w.progress * progress_m / per_decision,
+        -w.formation * np.minimum(formation_err / formation_scale, 1.0),
+        -w.separation * clip((warn - d_obs_min) / (warn - d_c), 0.0, 1.0),
+        -w.friendly * clip((d_fs - d_uav_min) / max(d_fs - fr, 1e-9), 0.0, 1.0),
+        -w.control * effort,
+        w.arrival * arrived,
+        -w.collision * lost,
+        -w.expert_agreement * agreement if agreement is not None else np.zeros(np.shape(progress_m)),
+    ]).astype(np.float64, copy=False)
