@@ -1,5 +1,6 @@
 """Contracts of the learning interface: PettingZoo, SB3 VecEnv, Gymnasium, and the expert in the env."""
 
+import gymnasium
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, render_test
@@ -282,6 +283,18 @@ def test_nearest_is_a_stable_argsort_over_items(rows):
     flat = _nearest(key, 4)
     order = np.argsort(key.reshape(6, -1), axis=0, kind="stable")[:4]
     np.testing.assert_array_equal(flat.reshape(4, -1), order * key[0].size + np.arange(key[0].size))
+
+
+def test_reward_is_the_in_order_sum_of_its_reported_terms():
+    # one UAV at B = 1 is the case where a NumPy reduction would add the terms pairwise
+    env = gymnasium.make("uav_formation/SingleUAV-v0")
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(3000):  # the pairwise sum differed in the last bit at step 2,663
+        _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        assert r == sum(info["reward_terms"].values())
+        if term or trunc:
+            env.reset()
 
 
 def test_obs_layout_names_and_table():

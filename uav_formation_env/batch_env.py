@@ -336,7 +336,7 @@ class BatchedEnv:
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
                              effort=effort, arrived=arrived, lost=lost | (env_lost & active0), agreement=agreement)
         terms = np.where(active0, terms, 0.0)
-        reward = np.add.reduce(terms, axis=0)
+        reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc["d_goal"] = d_goal
         acc["ep_return"] += reward
         acc["ep_len"] += active0

@@ -45,8 +45,9 @@ def off_diagonal(n: int) -> np.ndarray:
 
 
 def stack(arrays, axis=0):
-    """``np.stack(arrays, axis)`` for arrays of one shape: same values, dtype and layout, without
-    np.stack's Python dispatch (several microseconds a call at B = 1)."""
+    """``np.stack(arrays, axis)`` for a tuple or list of NumPy arrays (or NumPy scalars) of one shape:
+    same values, dtype and layout, without np.stack's Python dispatch (several microseconds a call
+    at B = 1). Unlike np.stack it does not check the shapes (a smaller array would broadcast)."""
     first = np.asarray(arrays[0])
     ax = axis if axis >= 0 else first.ndim + 1 + axis
     out = np.empty(first.shape[:ax] + (len(arrays),) + first.shape[ax:], np.result_type(*arrays))

@@ -129,25 +129,25 @@ def _nearest(key, count):
     return flat[:count * m].reshape((count,) + key.shape[1:])
 
 
-def _item_features(comp, dist, key, counts, c, s, p_scale, v_scale):
+def _item_features(comp, dist, key, groups, c, s, p_scale, v_scale):
     """Features of the nearest items of several groups, nearest first, in one pass.
 
     Args:
         comp, dist: (6, I, N, B) and (I, N, B) from :func:`_relative`, the I items being the
             groups one after the other.
         key: (I, N, B) distance where an item may be observed, inf where not.
-        counts: ((start, stop, count), ...) per group: its items and how many to report.
+        groups: ((start, stop, count), ...): each group's items and how many of them to report.
         c, s: (N, B) cos and sin of the headings; p_scale, v_scale: position and velocity scales.
 
     Returns:
-        (feat, flat, ok): feat (C, 8, N, B) float32 with C = sum of counts, for each item the
+        (feat, flat, ok): feat (C, 8, N, B) float32 with C the sum of the groups' counts, for each item the
         relative position / p_scale and velocity / v_scale in the heading frame, distance /
         p_scale and valid, zeros for empty slots; flat (C, N, B), the flat indices of the chosen
         items into a (I, N, B) array; ok (C, N, B), their validity.
     """
     _, _, n, b = comp.shape
     m = n * b
-    flat = np.concatenate([_nearest(key[i0:i1], cnt) + i0 * m for i0, i1, cnt in counts])  # a few groups
+    flat = np.concatenate([_nearest(key[i0:i1], cnt) + i0 * m for i0, i1, cnt in groups])  # a few groups
     total = flat.shape[0]
     ok = key.reshape(-1).take(flat) < np.inf
     okf = ok.astype(comp.dtype)
@@ -211,7 +211,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     pos_t = _env_last(state.uav_pos, f32)
     k = state.n_obstacles
     m_obs = min(layout.k_obstacles, k)
-    m_oth = min(layout.n_others, n) if n > 1 else 0
+    m_oth = min(layout.n_others, n - 1)  # a UAV is never its own other
     if m_obs or m_oth:  # obstacles and the other UAVs as one list of items: one pass for both
         comp, dist = _relative(pos_t, vel_t, np.concatenate([_env_last(state.obs_pos, f32), pos_t], 1),
                                np.concatenate([_env_last(state.obs_vel, f32), vel_t], 1))

@@ -103,6 +103,7 @@ class UAVFormationParallelEnv(ParallelEnv):
                     raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
                 if not np.isfinite(a).all():
                     raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
+            acts = np.array([np.asarray(actions[a], dtype=float) for a in agents])  # each one is valid
         rows = [idx[a] for a in agents]
         arr = np.zeros((1, self.core.n_max, 2))
         arr[0, rows] = acts
