@@ -282,8 +282,7 @@ class BatchedEnv:
         if self._expert is not None:
             agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)
-        arrived = lost = False
-        timeout = False
+        arrived = lost = timeout = False
         d_obs_min = d_uav_min = np.inf
         running = running0
         for _ in range(cfg.decision_interval):

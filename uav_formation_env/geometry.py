@@ -30,10 +30,10 @@ def wrap_angle(a):
     return np.where(w >= np.pi, w - 2.0 * np.pi, w)
 
 
-def clip(x, lo, hi):
-    """``np.clip(x, lo, hi)``, same values (NaN too), without its Python dispatch: a few
+def clip(x, lo, hi, out=None):
+    """``np.clip(x, lo, hi, out=out)``, same values (NaN too), without its Python dispatch: a few
     microseconds a call, which add up in a step at B = 1."""
-    return np.minimum(np.maximum(x, lo), hi)
+    return np.minimum(np.maximum(x, lo, out=out), hi, out=out)
 
 
 @functools.cache

@@ -20,7 +20,7 @@ import numpy as np
 from .config import EnvConfig
 from .dynamics import velocity
 from .formation import slot_positions
-from .geometry import off_diagonal, stack
+from .geometry import clip, off_diagonal, stack
 from .state import WorldState
 
 #: Rows of the README observation table: (block, entries per item, description).
@@ -219,7 +219,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         valid = np.empty((k + n, n, b), bool)
         valid[:k] = detected & _env_last(state.obs_mask)[:, None]
         valid[k:] = alive_t[:, None] & off_diagonal(n)[:, :, None]
-        groups = [(0, k, m_obs)] * bool(m_obs) + [(k, k + n, m_oth)] * bool(m_oth)
+        groups = [g for g in ((0, k, m_obs), (k, k + n, m_oth)) if g[2]]  # (items, how many to report)
         feat, flat, ok = _item_features(comp, dist, np.where(valid, dist, np.inf), groups, c, s, d_rg, v_ref)
         if m_obs:
             i = layout.starts["obstacle"]
@@ -239,5 +239,5 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             for j, f in enumerate(cf):
                 res[j] = _env_last(f).reshape(-1).take(o_idx) * o_ok
     out *= alive_t.astype(f32)
-    np.minimum(np.maximum(out, -1.0, out=out), 1.0, out=out)  # the clip to the Box (np.clip's wrapper is slow)
+    clip(out, -1.0, 1.0, out=out)  # to the Box
     return np.ascontiguousarray(out.T)
