@@ -273,16 +273,42 @@ def test_invalid_config_and_encounter():
     assert isinstance(env.config, EnvConfig)
 
 
-@pytest.mark.parametrize("rows", [3, 200])  # the sort (few rows) and the pairwise-rank (many rows) paths
-def test_nearest_is_a_stable_argsort_over_items(rows):
-    from uav_formation_env.observations import _nearest
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_observation_entries_by_hand(n_envs):
+    """Two UAVs flying north (+y), four obstacles: every entry of UAV 0's observation by hand.
 
-    rng = np.random.default_rng(0)
-    key = rng.integers(0, 4, (6, 2, rows)).astype(float)  # many ties
-    key[rng.random(key.shape) < 0.3] = np.inf
-    flat = _nearest(key, 4)
-    order = np.argsort(key.reshape(6, -1), axis=0, kind="stable")[:4]
-    np.testing.assert_array_equal(flat.reshape(4, -1), order * key[0].size + np.arange(key[0].size))
+    The heading frame is (forward, left, up); facing +y, forward is +y and left is -x. Obstacles
+    0 and 1 tie at 5,000 m (index order decides), obstacle 2 is nearer, obstacle 3 is beyond
+    d_RG = 6,000 m of both UAVs (not detected: its slot is zeros).
+    """
+    v, d_rg = 56.0, 6000.0
+    p_sc, w_sc = 4 * d_rg, 2.5 * v  # ObsConfig position_scale, velocity_scale
+    sc = ufe.ScenarioConfig(
+        name="by_hand", uav_pos=np.array([[0.0, 0, 0], [-300.0, 0, 0]]), uav_psi=np.full(2, np.pi / 2),
+        uav_gamma=np.zeros(2), obs_pos=np.array([[0.0, 5000, 0], [5000.0, 0, 0], [0.0, 3000, 400], [0, -9000.0, 0]]),
+        obs_vel=np.array([[0.0, -10, 0], [0.0, 0, 0], [20.0, 0, 0], [0, 0, 0]]), goal=np.array([0.0, 50000, 0]),
+        slots=np.array([[0.0, 0, 0], [0.0, 300, 0]]))
+    env = BatchedEnv(sc, n_envs, labels=False)
+    obs = env.reset()
+    assert obs.dtype == np.float32 and obs.shape == (n_envs, 2, env.layout.size)
+    o, lay = obs[-1, 0], env.layout
+    near = lambda got, want: np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    near(o[lay["own"]], [0, 1, 0, 0])
+    near(o[lay["goal"]], [1, 0, 0, 50000 / (10 * d_rg)])
+    near(o[lay["slot"]], [0, 0, 0, 1])  # the leader sits in its own slot
+    # obstacle 2 (forward 3000, up 400; closing at 56 m/s, drifting right at 20 m/s), then 0, then 1
+    near(o[lay["obstacle", 0]], [3000 / p_sc, 0, 400 / p_sc, -56 / w_sc, -20 / w_sc, 0, np.hypot(3000, 400) / p_sc, 1])
+    near(o[lay["obstacle", 1]], [5000 / p_sc, 0, 0, -66 / w_sc, 0, 0, 5000 / p_sc, 1])
+    near(o[lay["obstacle", 2]], [0, -5000 / p_sc, 0, -56 / w_sc, 0, 0, 5000 / p_sc, 1])
+    near(o[lay["obstacle", 3]], np.zeros(8))
+    near(o[lay["other", 0]], [0, 300 / p_sc, 0, 0, 0, 0, 300 / p_sc, 1])
+    near(o[lay["other"]][8:], 0.0)  # other slots beyond N - 1 are empty
+    near(obs[-1, 1][lay["slot"]], [0, 0, 0, 0])  # UAV 1 is in its slot, not the leader
+    np.testing.assert_array_equal(obs[0], obs[-1])  # every env the same
+    # a UAV that is not observed is all zeros, and the others stop seeing it
+    masked = env.observe(mask=np.array([[True, False]] * n_envs))
+    assert not masked[:, 1].any() and not masked[:, 0][:, lay["other"]].any()
+    np.testing.assert_array_equal(masked[:, 0, lay["obstacle"]], obs[:, 0, lay["obstacle"]])
 
 
 def test_reward_is_the_in_order_sum_of_its_reported_terms():

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numba
 import numpy as np
 
 from .actions import action_scale, actions_from_setpoints, setpoints_from_actions
@@ -282,80 +283,41 @@ class BatchedEnv:
         if self._expert is not None:
             agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)
-        arrived = lost = timeout = False
-        d_obs_min = d_uav_min = np.inf
-        running = running0
+        b, n = active0.shape
+        d_obs_min, d_uav_min = np.full((b, n), np.inf), np.full((b, n), np.inf)
+        arrived, lost, timeout, running = np.zeros((b, n), bool), np.zeros((b, n), bool), np.zeros(b, bool), running0.copy()
         for _ in range(cfg.decision_interval):
-            alive = st.alive
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
             if running.all():
-                st = tr.state
+                nxt = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
                 idle = np.flatnonzero(~running)
-                st = tr.state.put(idle, st.take(idle))
-            near_obs = reduce_last(np.minimum, tr.d_obs, initial=np.inf)
-            near_uav = reduce_last(np.minimum, tr.d_uav, initial=np.inf)
-            d_obs_min = np.minimum(d_obs_min, near_obs)
-            d_uav_min = np.minimum(d_uav_min, near_uav)
-            lost_obs, lost_fr = alive & (near_obs < d_c), alive & (near_uav < fr)
-            acc["lost_obs"] |= lost_obs
-            acc["lost_fr"] |= lost_fr
-            acc["min_obs"] = np.minimum(acc["min_obs"], near_obs)  # per UAV (inf when not alive)
-            acc["min_uav"] = np.minimum(acc["min_uav"], near_uav)
-            acc["path"] += st.uav_speed * (alive * dt)
-            acc["sat"] += ((np.abs(st.psi_rate) >= r_sat) | (np.abs(st.gamma_rate) >= q_sat)) & alive
-            acc["sat_n"] += alive
-            d_goal = norm(st.uav_goal - st.uav_pos)
-            here = alive & (d_goal < g_r)
-            acc["arrive_t"] = np.where(here, st.t[:, None] * dt, acc["arrive_t"])
-            acc["arrived"] |= here
-            arrived = arrived | here
-            loss = lost_obs | lost_fr
-            lost = lost | loss
-            leave = here | loss
-            if cfg.episode.terminate_on_loss:
-                leave = leave | reduce_last(np.logical_or, loss)[:, None] & alive
-            timeout = timeout | running & (st.t >= acc["limit"])
-            still = alive & ~(leave | timeout[:, None])
-            was_running, running = running, reduce_last(np.logical_or, still)
-            acc["end_t"] = np.where(was_running & ~running, st.t, acc["end_t"])
-            st = st.evolve(alive=still)
-            if not running.any():
+                nxt = tr.state.put(idle, st.take(idle))
+            still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
+            any_running = _physics_step_rules(
+                tr.d_obs, tr.d_uav, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate,
+                nxt.t, acc["limit"], d_c, fr, g_r, r_sat, q_sat, dt, cfg.episode.terminate_on_loss,
+                acc["min_obs"], acc["min_uav"], acc["lost_obs"], acc["lost_fr"], acc["path"], acc["sat"],
+                acc["sat_n"], acc["arrive_t"], acc["arrived"], acc["end_t"],
+                running, d_obs_min, d_uav_min, arrived, lost, timeout, still)
+            st = nxt.evolve(alive=still)
+            if not any_running:
                 break
         self.state = st
-        alive = st.alive
-        env_lost = reduce_last(np.logical_or, lost)[:, None] & cfg.episode.terminate_on_loss
-        left = active0 & ~alive
-        terminated = left & (arrived | lost | env_lost | ~timeout[:, None])
-        truncated = left & ~terminated
+        terminated, truncated, lost_all, effort = _decision_ends(active0, st.alive, arrived, lost, timeout, a,
+                                                                 cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc["d0"], distances=tr.d_uav)
-        effort = 0.5 * (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])  # mean squared action (0 if not active)
         terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
                              formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
-                             effort=effort, arrived=arrived, lost=lost | (env_lost & active0), agreement=agreement)
+                             effort=effort, arrived=arrived, lost=lost_all, agreement=agreement)
         terms = np.where(active0, terms, 0.0)
         reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc["d_goal"] = d_goal
-        acc["ep_return"] += reward
-        acc["ep_len"] += active0
-        # formation error, effort and splits per decision, per UAV (summed over UAVs at the end)
-        followers = active0 & acc["formation"]
-        ferr_f = np.where(followers, ferr, 0.0)
-        acc["ferr_sum"] += ferr_f
-        acc["ferr_n"] += followers
-        acc["ferr_max"] = np.maximum(acc["ferr_max"], ferr_f)
-        acc["effort_sum"] += effort
-        acc["effort_n"] += active0
-        t_now = st.t[:, None] * dt
-        split = acc["split_now"]
-        start = followers & ~split & (ferr > 0.5 * acc["scale"])
-        back = split & active0 & (ferr < 0.2 * acc["scale"])
-        acc["split_t0"] = np.where(start, t_now, acc["split_t0"])
-        acc["rejoin_sum"] += np.where(back, t_now - acc["split_t0"], 0.0)
-        acc["rejoin_n"] += back
-        acc["split_now"] = (split | start) & ~back
-        acc["split_ever"] |= start
+        _decision_accumulate(active0, ferr, effort, reward, st.t, dt, acc["formation"], acc["scale"],
+                             acc["ep_return"], acc["ep_len"], acc["ferr_sum"], acc["ferr_n"], acc["ferr_max"],
+                             acc["effort_sum"], acc["effort_n"], acc["split_now"], acc["split_ever"],
+                             acc["split_t0"], acc["rejoin_sum"], acc["rejoin_n"])
         ended = (running0 & ~running).nonzero()[0]
         metrics = [None] * self.n_envs
         for b in ended:  # the envs whose episode ended now
@@ -404,6 +366,132 @@ class BatchedEnv:
     def episode_stats(self, b: int):
         """(return per UAV, length per UAV in decisions) of env b's current episode."""
         return self._acc["ep_return"][b].copy(), self._acc["ep_len"][b].copy()
+
+
+@numba.njit(cache=True)
+def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate, t, limit, d_c, fr, g_r, r_sat,
+                        q_sat, dt, terminate_on_loss, min_obs, min_uav, lost_obs, lost_fr, path, sat, sat_n, arrive_t,
+                        arrived_ep, end_t, running, d_obs_min, d_uav_min, arrived, lost, timeout, still):
+    """The episode rules after one physics step, for every env and UAV (compiled loops).
+
+    Args:
+        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted);
+        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
+        their goals after it; speed .. t: the new state's speeds, rates and step counts; limit:
+        (B,) the time limits in steps.
+
+    Updates in place the per-UAV episode accumulators (``min_obs`` .. ``end_t``, see
+    ``BatchedEnv._ACCUMULATORS``), the decision's running values (``running`` (B,), the nearest
+    separations, ``arrived``, ``lost``, ``timeout``), and writes ``still``, the UAVs that stay in
+    their episode. Loss of separation: an obstacle
+    nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss`` it ends
+    the episode for the whole formation); arrival: within the goal radius; timeout at the limit.
+
+    Returns:
+        whether any env is still running.
+    """
+    n_env, n = alive.shape
+    loss = np.empty(n, np.bool_)
+    any_running = False
+    for b in range(n_env):
+        any_loss = False
+        for i in range(n):
+            near_obs = np.inf
+            for k in range(d_obs.shape[2]):
+                near_obs = min(near_obs, d_obs[b, i, k])
+            near_uav = np.inf
+            for j in range(n):
+                near_uav = min(near_uav, d_uav[b, i, j])
+            d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
+            d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
+            a = alive[b, i]
+            lo, lf = a and near_obs < d_c, a and near_uav < fr
+            lost_obs[b, i] |= lo
+            lost_fr[b, i] |= lf
+            min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
+            min_uav[b, i] = min(min_uav[b, i], near_uav)
+            path[b, i] += speed[b, i] * (dt if a else 0.0)
+            if a and (abs(psi_rate[b, i]) >= r_sat or abs(gamma_rate[b, i]) >= q_sat):
+                sat[b, i] += 1.0
+            if a:
+                sat_n[b, i] += 1.0
+            here = a and d_goal[b, i] < g_r
+            if here:
+                arrive_t[b, i] = t[b] * dt
+                arrived_ep[b, i] = True
+                arrived[b, i] = True
+            loss[i] = lo or lf
+            lost[b, i] |= loss[i]
+            still[b, i] = here  # "leaves", completed below
+            any_loss |= loss[i]
+        timeout[b] |= running[b] and t[b] >= limit[b]
+        was_running, running[b] = running[b], False
+        for i in range(n):
+            leave = still[b, i] or loss[i] or (terminate_on_loss and any_loss and alive[b, i])
+            still[b, i] = alive[b, i] and not (leave or timeout[b])
+            running[b] |= still[b, i]
+        if was_running and not running[b]:
+            end_t[b] = t[b]
+        any_running |= running[b]
+    return any_running
+
+
+@numba.njit(cache=True)
+def _decision_ends(active0, alive, arrived, lost, timeout, actions, terminate_on_loss):
+    """(terminated, truncated, lost, effort), each (B, N), at the end of a decision.
+
+    A UAV that left its episode terminated when it arrived, lost separation (its own or, with
+    ``terminate_on_loss``, the formation's) or left before the time limit; else it was truncated.
+    ``lost``: the UAVs that take the collision penalty; ``effort``: the mean squared action.
+    """
+    n_env, n = alive.shape
+    terminated, truncated = np.zeros((n_env, n), np.bool_), np.zeros((n_env, n), np.bool_)
+    lost_all, effort = np.empty((n_env, n), np.bool_), np.empty((n_env, n))
+    for b in range(n_env):
+        env_lost = False
+        for i in range(n):
+            env_lost |= lost[b, i]
+        env_lost &= terminate_on_loss
+        for i in range(n):
+            if active0[b, i] and not alive[b, i]:
+                terminated[b, i] = arrived[b, i] or lost[b, i] or env_lost or not timeout[b]
+                truncated[b, i] = not terminated[b, i]
+            lost_all[b, i] = lost[b, i] or (env_lost and active0[b, i])
+            a0, a1 = actions[b, i, 0], actions[b, i, 1]
+            effort[b, i] = 0.5 * (a0 * a0 + a1 * a1)
+    return terminated, truncated, lost_all, effort
+
+
+@numba.njit(cache=True)
+def _decision_accumulate(active0, ferr, effort, reward, t, dt, formation, scale, ep_return, ep_len, ferr_sum, ferr_n,
+                         ferr_max, effort_sum, effort_n, split_now, split_ever, split_t0, rejoin_sum, rejoin_n):
+    """Per-decision accumulators, per UAV, in place: return and length, formation error and
+    effort (followers of a formation only for the error), and splits: a follower splits when its
+    shape error exceeds half the slot spacing and rejoins below a fifth of it."""
+    n_env, n = active0.shape
+    for b in range(n_env):
+        t_now = t[b] * dt
+        for i in range(n):
+            act = active0[b, i]
+            ep_return[b, i] += reward[b, i]
+            ep_len[b, i] += act
+            follower = act and formation[b, 0]
+            e = ferr[b, i] if follower else 0.0
+            ferr_sum[b, i] += e
+            ferr_n[b, i] += follower
+            ferr_max[b, i] = max(ferr_max[b, i], e)
+            effort_sum[b, i] += effort[b, i]
+            effort_n[b, i] += act
+            split = split_now[b, i]
+            start = follower and not split and ferr[b, i] > 0.5 * scale[b, 0]
+            back = split and act and ferr[b, i] < 0.2 * scale[b, 0]
+            if start:
+                split_t0[b, i] = t_now
+            if back:
+                rejoin_sum[b, i] += t_now - split_t0[b, i]
+                rejoin_n[b, i] += 1.0
+            split_now[b, i] = (split or start) and not back
+            split_ever[b, i] |= start
 
 
 def _concat(states: list[WorldState]) -> WorldState:

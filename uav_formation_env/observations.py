@@ -15,12 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 
 from .config import EnvConfig
-from .dynamics import velocity
-from .formation import slot_positions
-from .geometry import clip, off_diagonal, stack
+from .geometry import stack
 from .state import WorldState
 
 #: Rows of the README observation table: (block, entries per item, description).
@@ -69,6 +68,11 @@ class ObsLayout:
         """Start index of each block by name."""
         return {name: self[name].start for name, _, _ in self.blocks}
 
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """Starts of own, goal, slot, obstacle, cone (0 without it) and other, as the kernel takes them."""
+        return np.array([self.starts.get(name, 0) for name in ("own", "goal", "slot", "obstacle", "cone", "other")])
+
     def __getitem__(self, key) -> slice:
         name, item = (key, None) if isinstance(key, str) else key
         start = 0
@@ -91,78 +95,137 @@ class ObsLayout:
         return "\n".join(rows)
 
 
-def _env_last(a, dtype=None):
-    """C-contiguous copy of ``a`` with its axes reversed, e.g. (B, N, 3) -> (3, N, B)."""
-    return np.ascontiguousarray(a.T, dtype=dtype)
+_F32 = np.float32
 
 
-def _relative(pos_t, vel_t, item_pos_t, item_vel_t):
-    """(6, K, N, B) relative positions and velocities (x, y, z, vx, vy, vz) of K items seen from N
-    UAVs, and the (K, N, B) distances; inputs env-last: (3, N, B) UAVs, (3, K, B) items.
+@numba.njit(cache=True, inline="always")
+def _stable_order(key, order, n):
+    """``order[:n]`` = the stable argsort of ``key[:n]`` (insertion sort: ties keep index order)."""
+    for j in range(n):
+        order[j] = j
+    for j in range(1, n):
+        cur, t = order[j], j - 1
+        while t >= 0 and key[order[t]] > key[cur]:
+            order[t + 1] = order[t]
+            t -= 1
+        order[t + 1] = cur
 
-    With the env axis last every operation runs over contiguous rows of B (a short trailing
-    axis of K or N would make NumPy loop over tiny rows: several times slower at B = 1024).
+
+@numba.njit(cache=True, inline="always")
+def _put_item(out, b, i, o, dx, dy, dz, wx, wy, wz, dist, ok, c, s, p_sc, v_sc):
+    """One item's 8 entries at ``out[b, i, o:o + 8]``: relative position / P and velocity / W in
+    the heading frame (rotated by -psi), distance / P and the valid flag; zeros when not ok."""
+    okf = _F32(1.0) if ok else _F32(0.0)
+    cc, ss = c * okf, s * okf
+    out[b, i, o] = (cc * dx + ss * dy) / p_sc
+    out[b, i, o + 1] = (cc * dy - ss * dx) / p_sc
+    out[b, i, o + 2] = dz * okf / p_sc
+    out[b, i, o + 3] = (cc * wx + ss * wy) / v_sc
+    out[b, i, o + 4] = (cc * wy - ss * wx) / v_sc
+    out[b, i, o + 5] = wz * okf / v_sc
+    out[b, i, o + 6] = dist * okf / p_sc
+    out[b, i, o + 7] = okf
+
+
+@numba.njit(cache=True)
+def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate, obs_pos, obs_vel, obs_mask,
+                    uav_goal, slots, mask, own_scale, d_rg, p_scale, v_scale, starts, k_obs, n_oth, cone, out):
+    """Fill ``out`` (B, N, D) float32; see :func:`observe` for the arguments and the entries.
+
+    Float32 where the observation is float32 (relative vectors, rotations, distances), float64
+    for the state-level terms (velocities, slot positions) before their cast, as NumPy would with
+    the same expressions; ``cone`` (5, B, N, K) float64 holds the cone features of every obstacle
+    (empty without them). Compiled loops over envs, UAVs and items: no Python per element.
     """
-    comp = np.empty((6, item_pos_t.shape[1]) + pos_t.shape[1:], pos_t.dtype)
-    np.subtract(item_pos_t[:, :, None], pos_t[:, None], out=comp[:3])
-    np.subtract(item_vel_t[:, :, None], vel_t[:, None], out=comp[3:])
-    return comp, np.sqrt(comp[0] * comp[0] + comp[1] * comp[1] + comp[2] * comp[2])
-
-
-def _nearest(key, count):
-    """Flat indices into ``key`` (K, N, B) of the ``count`` smallest keys per UAV, smallest
-    first, (count, N, B): the order of a stable ``argsort`` over the item axis (ties by index).
-
-    With few (UAV, env) rows (B = 1) that sort is one cheap call. With many, it sorts each short
-    row of K at about 40 ns a row, so the order comes from pairwise ranks instead: with items
-    leading, a few whole-array operations.
-    """
-    k, m = key.shape[0], key[0].size
-    if m <= 64:
-        order = key.reshape(k, m).argsort(axis=0, kind="stable")[:count]
-        return (order * m + np.arange(m)).reshape((count,) + key.shape[1:])
-    item = np.arange(k)
-    before = (key[:, None] < key[None]) | ((key[:, None] == key[None]) & (item[:, None] < item)[:, :, None, None])
-    rank = before.sum(0)  # (K, N, B): how many items come before item j
-    flat = np.empty(key.size, np.intp)
-    flat[(rank * m + np.arange(m).reshape(key.shape[1:])).ravel()] = np.arange(key.size)  # the m-th is ...
-    return flat[:count * m].reshape((count,) + key.shape[1:])
-
-
-def _item_features(comp, dist, key, groups, c, s, p_scale, v_scale):
-    """Features of the nearest items of several groups, nearest first, in one pass.
-
-    Args:
-        comp, dist: (6, I, N, B) and (I, N, B) from :func:`_relative`, the I items being the
-            groups one after the other.
-        key: (I, N, B) distance where an item may be observed, inf where not.
-        groups: ((start, stop, count), ...): each group's items and how many of them to report.
-        c, s: (N, B) cos and sin of the headings; p_scale, v_scale: position and velocity scales.
-
-    Returns:
-        (feat, flat, ok): feat (C, 8, N, B) float32 with C the sum of the groups' counts, for each item the
-        relative position / p_scale and velocity / v_scale in the heading frame, distance /
-        p_scale and valid, zeros for empty slots; flat (C, N, B), the flat indices of the chosen
-        items into a (I, N, B) array; ok (C, N, B), their validity.
-    """
-    _, _, n, b = comp.shape
-    m = n * b
-    flat = np.concatenate([_nearest(key[i0:i1], cnt) + i0 * m for i0, i1, cnt in groups])  # a few groups
-    total = flat.shape[0]
-    ok = key.reshape(-1).take(flat) < np.inf
-    okf = ok.astype(comp.dtype)
-    g = comp.reshape(6, -1).take(flat.ravel(), axis=1).reshape(6, total, n, b)
-    cc, ss = c * okf, s * okf  # the rotation also zeroes the empty slots
-    feat = np.empty((total, 8, n, b), comp.dtype)
-    res = feat.transpose(1, 0, 2, 3)  # (8, C, N, B) view
-    scale = np.array([p_scale, v_scale], comp.dtype)[:, None, None, None]
-    x, y = g[0:6:3], g[1:6:3]  # (x, vx), (y, vy): rotate by -psi, then scale
-    res[0:6:3] = (cc * x + ss * y) / scale
-    res[1:6:3] = (cc * y - ss * x) / scale
-    res[2:6:3] = g[2:6:3] * okf / scale
-    res[6] = dist.reshape(-1).take(flat) * okf / p_scale
-    res[7] = okf
-    return feat, flat, ok
+    n_env, n = uav_psi.shape
+    k = obs_mask.shape[1]
+    one, zero, inf = _F32(1.0), _F32(0.0), _F32(np.inf)
+    p_sc, v_sc, d_rg32, goal_sc = _F32(p_scale), _F32(v_scale), _F32(d_rg), _F32(10 * d_rg)
+    m_obs, m_oth = min(k_obs, k), min(n_oth, n - 1)  # a UAV is never its own other
+    i_own, i_goal, i_slot, i_obs, i_cone, i_oth = starts[0], starts[1], starts[2], starts[3], starts[4], starts[5]
+    c, s = np.empty(n, np.float32), np.empty(n, np.float32)
+    p, v = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    op, ov = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
+    d_obs = np.empty((n, k), np.float32)
+    detected = np.empty(k, np.bool_)
+    key = np.empty(max(k, n), np.float32)
+    order = np.empty(max(k, n), np.int64)
+    for b in range(n_env):
+        out[b] = zero
+        lead = 0  # the formation's leader: its first observed UAV (0 if none)
+        for i in range(n):
+            if mask[b, i]:
+                lead = i
+                break
+        cl, sl = np.cos(uav_psi[b, lead]), np.sin(uav_psi[b, lead])
+        for i in range(n):
+            psi, gam, spd = uav_psi[b, i], uav_gamma[b, i], uav_speed[b, i]
+            c[i], s[i] = _F32(np.cos(psi)), _F32(np.sin(psi))
+            v_h = spd * np.cos(gam)  # Eq. (3), (5)-(6)
+            v[i, 0], v[i, 1], v[i, 2] = _F32(v_h * np.cos(psi)), _F32(v_h * np.sin(psi)), _F32(spd * np.sin(gam))
+            for x in range(3):
+                p[i, x] = _F32(uav_pos[b, i, x])
+        for j in range(k):
+            detected[j] = False
+            for x in range(3):
+                op[j, x], ov[j, x] = _F32(obs_pos[b, j, x]), _F32(obs_vel[b, j, x])
+        for i in range(n):
+            for j in range(k):
+                dx, dy, dz = op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2]
+                d_obs[i, j] = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if mask[b, i] and d_obs[i, j] < d_rg32:
+                    detected[j] = True  # detected by any UAV of the formation (Assumption 2)
+        for i in range(n):
+            ci, si = c[i], s[i]
+            out[b, i, i_own] = _F32(uav_gamma[b, i] / own_scale[0])
+            out[b, i, i_own + 1] = _F32(uav_speed[b, i] / own_scale[1])
+            out[b, i, i_own + 2] = _F32(psi_rate[b, i] / own_scale[2])
+            out[b, i, i_own + 3] = _F32(gamma_rate[b, i] / own_scale[3])
+            g0 = _F32(uav_goal[b, i, 0] - uav_pos[b, i, 0])
+            g1 = _F32(uav_goal[b, i, 1] - uav_pos[b, i, 1])
+            gx, gy, gz = ci * g0 + si * g1, ci * g1 - si * g0, _F32(uav_goal[b, i, 2] - uav_pos[b, i, 2])
+            dist = np.sqrt(gx * gx + gy * gy + gz * gz)
+            inv = one / max(dist, _F32(1e-9))
+            out[b, i, i_goal], out[b, i, i_goal + 1], out[b, i, i_goal + 2] = gx * inv, gy * inv, gz * inv
+            out[b, i, i_goal + 3] = dist / goal_sc
+            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
+            up = slots[b, i, 2] - slots[b, lead, 2]  # the slot, p_L + R(psi_L) o (spec 5.12)
+            q0 = _F32(uav_pos[b, lead, 0] + (cl * fwd - sl * left) - uav_pos[b, i, 0])
+            q1 = _F32(uav_pos[b, lead, 1] + (sl * fwd + cl * left) - uav_pos[b, i, 1])
+            q2 = _F32(uav_pos[b, lead, 2] + up - uav_pos[b, i, 2])
+            out[b, i, i_slot] = (ci * q0 + si * q1) / p_sc
+            out[b, i, i_slot + 1] = (ci * q1 - si * q0) / p_sc
+            out[b, i, i_slot + 2] = q2 / p_sc
+            out[b, i, i_slot + 3] = one if i == lead else zero
+            if m_obs:  # the nearest detected real obstacles, nearest first
+                for j in range(k):
+                    key[j] = d_obs[i, j] if detected[j] and obs_mask[b, j] else inf
+                _stable_order(key, order, k)
+                for r in range(m_obs):
+                    j = order[r]
+                    ok = key[j] < inf
+                    _put_item(out, b, i, i_obs + 8 * r, op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2],
+                              ov[j, 0] - v[i, 0], ov[j, 1] - v[i, 1], ov[j, 2] - v[i, 2], d_obs[i, j], ok, ci, si,
+                              p_sc, v_sc)
+                    if cone.shape[0]:
+                        okd = 1.0 if ok else 0.0
+                        for f in range(5):
+                            out[b, i, i_cone + 5 * r + f] = _F32(cone[f, b, i, j] * okd)
+            if m_oth:  # the nearest other observed UAVs
+                for j in range(n):
+                    dx, dy, dz = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
+                    key[j] = np.sqrt(dx * dx + dy * dy + dz * dz) if mask[b, j] and j != i else inf
+                _stable_order(key, order, n)
+                for r in range(m_oth):
+                    j = order[r]
+                    dx, dy, dz = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
+                    _put_item(out, b, i, i_oth + 8 * r, dx, dy, dz, v[j, 0] - v[i, 0], v[j, 1] - v[i, 1],
+                              v[j, 2] - v[i, 2], np.sqrt(dx * dx + dy * dy + dz * dz), key[j] < inf, ci, si,
+                              p_sc, v_sc)
+            a = one if mask[b, i] else zero  # UAVs not observed are zeros; every entry to the Box
+            for x in range(out.shape[2]):
+                out[b, i, x] = min(max(out[b, i, x] * a, -one), one)
+    return out
 
 
 def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
@@ -178,66 +241,25 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             the env passes the UAVs that were in the episode at the start of the decision, so the
             last observation of a UAV that just left is a real one).
 
-    Computed env-last, (entries, N, B), and transposed once at the end (see :func:`_relative`).
+    The entries are computed by one compiled pass (:func:`_observe_kernel`).
     """
     d, sen = config.dynamics, config.sensor
     b, n = state.uav_psi.shape
-    d_rg, v_ref = sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale
-    f32 = np.float32  # observations are float32: compute them so (half the memory traffic)
-    alive = state.alive if mask is None else mask
-    alive_t = _env_last(alive)
-    out = np.zeros((layout.size, n, b), f32)
-    own = layout.starts["own"]
-    out[own:own + 4] = (stack([state.uav_gamma, state.uav_speed, state.psi_rate, state.gamma_rate])
-                        / np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim])[:, None, None]).transpose(0, 2, 1)
-    psi = _env_last(state.uav_psi)
-    c, s = np.cos(psi).astype(f32), np.sin(psi).astype(f32)
-    vel_t = velocity(state.uav_speed.T, state.uav_psi.T, state.uav_gamma.T, axis=0).astype(f32)  # (3, N, B)
-    rows = np.arange(b)
-    lead = alive.argmax(axis=1)
-    slots = slot_positions(state.uav_pos[rows, lead], state.uav_psi[rows, lead],
-                           state.slots - state.slots[rows, lead][:, None])
-    # goal and slot offsets together, (3, 2, N, B), rotated into the heading frame
-    vec = _env_last(stack([state.uav_goal - state.uav_pos, slots - state.uav_pos], axis=2), f32)
-    x, y, z = c * vec[0] + s * vec[1], c * vec[1] - s * vec[0], vec[2]
-    i = layout.starts["goal"]
-    dist = np.sqrt(x[0] * x[0] + y[0] * y[0] + z[0] * z[0])
-    inv = 1.0 / np.maximum(dist, 1e-9)
-    out[i], out[i + 1], out[i + 2] = x[0] * inv, y[0] * inv, z[0] * inv
-    out[i + 3] = dist / (10 * sen.d_rg)
-    i = layout.starts["slot"]
-    out[i], out[i + 1], out[i + 2] = x[1] / d_rg, y[1] / d_rg, z[1] / d_rg
-    out[i + 3] = np.arange(n)[:, None] == lead
-    pos_t = _env_last(state.uav_pos, f32)
     k = state.n_obstacles
-    m_obs = min(layout.k_obstacles, k)
-    m_oth = min(layout.n_others, n - 1)  # a UAV is never its own other
-    if m_obs or m_oth:  # obstacles and the other UAVs as one list of items: one pass for both
-        comp, dist = _relative(pos_t, vel_t, np.concatenate([_env_last(state.obs_pos, f32), pos_t], 1),
-                               np.concatenate([_env_last(state.obs_vel, f32), vel_t], 1))
-        detected = np.logical_or.reduce((dist[:k] < sen.d_rg) & alive_t, axis=1, keepdims=True)  # by any UAV
-        valid = np.empty((k + n, n, b), bool)
-        valid[:k] = detected & _env_last(state.obs_mask)[:, None]
-        valid[k:] = alive_t[:, None] & off_diagonal(n)[:, :, None]
-        groups = [g for g in ((0, k, m_obs), (k, k + n, m_oth)) if g[2]]  # (items, how many to report)
-        feat, flat, ok = _item_features(comp, dist, np.where(valid, dist, np.inf), groups, c, s, d_rg, v_ref)
-        if m_obs:
-            i = layout.starts["obstacle"]
-            out[i:i + m_obs * 8] = feat[:m_obs].reshape(m_obs * 8, n, b)
-        if m_oth:
-            i = layout.starts["other"]
-            out[i:i + m_oth * 8] = feat[m_obs:].reshape(m_oth * 8, n, b)
-        if m_obs and layout.cone_features:
-            if cone is None:
-                raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
-            r0 = sen.d_rg
-            cf = (cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
-                  np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0))
-            i = layout.starts["cone"]
-            res = out[i:i + m_obs * 5].reshape(m_obs, 5, n, b).transpose(1, 0, 2, 3)
-            o_idx, o_ok = flat[:m_obs], ok[:m_obs]
-            for j, f in enumerate(cf):
-                res[j] = _env_last(f).reshape(-1).take(o_idx) * o_ok
-    out *= alive_t.astype(f32)
-    clip(out, -1.0, 1.0, out=out)  # to the Box
-    return np.ascontiguousarray(out.T)
+    cone_f = _NO_CONE
+    if layout.cone_features and min(layout.k_obstacles, k):
+        if cone is None:
+            raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
+        r0 = sen.d_rg
+        cone_f = stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
+                        np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)])
+    starts = layout.offsets
+    return _observe_kernel(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate,
+                           state.gamma_rate, state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal,
+                           state.slots, state.alive if mask is None else mask,
+                           np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg,
+                           sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, starts,
+                           layout.k_obstacles, layout.n_others, cone_f, np.empty((b, n, layout.size), np.float32))
+
+
+_NO_CONE = np.zeros((0, 1, 1, 1))
