@@ -285,7 +285,8 @@ class BatchedEnv:
         running0 = reduce_last(np.logical_or, active0)
         b, n = active0.shape
         d_obs_min, d_uav_min = np.full((b, n), np.inf), np.full((b, n), np.inf)
-        arrived, lost, timeout, running = np.zeros((b, n), bool), np.zeros((b, n), bool), np.zeros(b, bool), running0.copy()
+        arrived, lost = np.zeros((b, n), bool), np.zeros((b, n), bool)
+        timeout, running = np.zeros(b, bool), running0.copy()
         for _ in range(cfg.decision_interval):
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
             if running.all():

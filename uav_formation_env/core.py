@@ -7,14 +7,14 @@ buffer and reports every separation distance. No Python loop over envs, UAVs or 
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from . import dynamics
 from .config import EnvConfig
-from .geometry import pairwise_distance, wrap_angle
+from .geometry import wrap_angle
 from .state import WorldState, initial_state
 
 
@@ -36,26 +36,56 @@ class Transition:
 def separations(state: WorldState):
     """Separations of Def. 2.1-2.2: ``||r_u - r_o||`` of Eq. (1)-(2) for every UAV-obstacle pair
     (B, N, K) and the UAV-UAV distances of Eq. (44) (B, N, N) [m]; inf for padded obstacle
-    slots, UAVs that are not alive and the diagonal.
-
-    Both come from one pass over the K + N points (obstacles, then UAVs); the results are views
-    of that (B, N, K + N) array.
-    """
-    k, n = state.n_obstacles, state.n_uavs
-    alive = state.alive
-    d = pairwise_distance(state.uav_pos, np.concatenate([state.obs_pos, state.uav_pos], 1))
-    seen = alive[:, :, None] & np.concatenate([state.obs_mask, alive], 1)[:, None, :] & _not_self(n, k)
-    d = np.where(seen, d, np.inf)
-    return d[..., :k], d[..., k:]
+    slots, UAVs that are not alive and the diagonal."""
+    b, n = state.alive.shape
+    d_obs, d_uav = np.empty((b, n, state.n_obstacles)), np.empty((b, n, n))
+    _separations(state.uav_pos, state.obs_pos, state.alive, state.obs_mask, d_obs, d_uav)
+    return d_obs, d_uav
 
 
-@functools.cache
-def _not_self(n: int, k: int) -> np.ndarray:
-    """(N, K + N) bool, False where UAV i meets itself (column K + i)."""
-    out = np.ones((n, k + n), bool)
-    out[np.arange(n), k + np.arange(n)] = False
-    out.flags.writeable = False
-    return out
+@numba.njit(cache=True)
+def _distance(p, q):
+    d0, d1, d2 = q[0] - p[0], q[1] - p[1], q[2] - p[2]
+    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@numba.njit(cache=True)
+def _separations(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
+    """Fill d_obs (B, N, K) and d_uav (B, N, N); see :func:`separations`."""
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            for k in range(obs_pos.shape[1]):
+                d_obs[b, i, k] = _distance(uav_pos[b, i], obs_pos[b, k]) if alive[b, i] and obs_mask[b, k] else np.inf
+            for j in range(n):
+                d_uav[b, i, j] = _distance(uav_pos[b, i], uav_pos[b, j]) if alive[b, i] and alive[b, j] and i != j \
+                    else np.inf
+
+
+@numba.njit(cache=True)
+def _step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, tau_psi, tau_gamma, r_lim, q_lim, dt,
+          gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, d_obs, d_uav):
+    """One physics step of every env into the ``_o`` arrays and the separations of the new state:
+    Eq. (4) rates (:func:`dynamics.heading_rate`, :func:`dynamics.flight_path_rate`) and the
+    Euler step of Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
+    constant-velocity obstacles (Assumption 1). The same scalar functions as the NumPy API."""
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            if alive[b, i]:
+                psi_dot = dynamics.heading_rate(u[b, i, 0], psi[b, i], tau_psi, r_lim)
+                gamma_dot = dynamics.flight_path_rate(u[b, i, 1], gamma[b, i], tau_gamma, q_lim)
+                (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
+                 gamma_rate_o[b, i]) = dynamics._euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
+                                                       speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
+                psi_rate_o[b, i] = psi_dot
+            else:
+                pos_o[b, i] = pos[b, i]
+                psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
+        for k in range(obs_pos.shape[1]):
+            for x in range(3):
+                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel[b, k, x] * dt
+    _separations(pos_o, obs_pos_o, alive, obs_mask, d_obs, d_uav)
 
 
 class FormationSim:
@@ -103,22 +133,17 @@ class FormationSim:
                              f"(B, N, [u_psi, u_gamma]), got {u.shape}")
         if not np.isfinite(u).all():
             raise ValueError("command must be finite (no NaN or inf)")
-        psi_dot, gamma_dot = dynamics.attitude_rates(u[..., 0], u[..., 1], state.uav_psi,
-                                                     state.uav_gamma, *self._p)
-        pos, psi, gamma, gamma_dot = dynamics.euler_step(
-            state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, psi_dot, gamma_dot,
-            self._dt, self._gamma_max)
-        alive = state.alive
-        if not alive.all():  # UAVs that left the episode stay where they are
-            pos = np.where(alive[..., None], pos, state.uav_pos)
-            psi = np.where(alive, psi, state.uav_psi)
-            gamma = np.where(alive, gamma, state.uav_gamma)
-            psi_dot = np.where(alive, psi_dot, 0.0)
-            gamma_dot = np.where(alive, gamma_dot, 0.0)
+        b, n = state.alive.shape
+        k = state.n_obstacles
+        pos, psi, gamma, psi_dot, gamma_dot = (np.empty((b, n, 3)), np.empty((b, n)), np.empty((b, n)),
+                                               np.empty((b, n)), np.empty((b, n)))
+        obs_pos, d_obs, d_uav = np.empty((b, k, 3)), np.empty((b, n, k)), np.empty((b, n, n))
+        _step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive, state.obs_pos,
+              state.obs_vel, state.obs_mask, *self._p, self._dt, self._gamma_max, pos, psi, gamma, psi_dot, gamma_dot,
+              obs_pos, d_obs, d_uav)
         new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
-                   gamma_rate=gamma_dot, obs_pos=state.obs_pos + state.obs_vel * self._dt)
+                   gamma_rate=gamma_dot, obs_pos=obs_pos)
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
             new["history"] = state.history[1:] + (state.snapshot(),)
         nxt = state.evolve(**new)
-        d_obs, d_uav = separations(nxt)
         return Transition(nxt, d_obs, d_uav)

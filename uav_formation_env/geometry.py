@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 EPS = 1e-9
@@ -20,14 +21,15 @@ EPS = 1e-9
 PLANE_H, PLANE_V = 0, 1
 
 
+@numba.vectorize(["float64(float64)"], cache=True)
 def wrap_angle(a):
     """Wrap angles to [-pi, pi) (spec section 4), the value of ``(a + pi) mod 2pi - pi``.
 
-    Computed by rounding, which is several times faster than a floating-point mod.
+    A compiled NumPy ufunc (any shape; a scalar gives a float64), so the compiled step calls the
+    same function. Computed by rounding, which is several times faster than a floating-point mod.
     """
-    a = np.asarray(a, dtype=float)
     w = a - (2.0 * np.pi) * np.rint(a / (2.0 * np.pi))
-    return np.where(w >= np.pi, w - 2.0 * np.pi, w)
+    return w - 2.0 * np.pi if w >= np.pi else w
 
 
 def clip(x, lo, hi, out=None):
@@ -69,18 +71,6 @@ def reduce_last(ufunc, x, initial=None):
         return ufunc.reduce(x, axis=-1) if initial is None else ufunc.reduce(x, axis=-1, initial=initial)
     xt = np.ascontiguousarray(np.moveaxis(x, -1, 0))
     return ufunc.reduce(xt, axis=0) if initial is None else ufunc.reduce(xt, axis=0, initial=initial)
-
-
-def pairwise_distance(a, b):
-    """(..., N, K) distances ``||b_k - a_n||`` between points a (..., N, 3) and b (..., K, 3) [m].
-
-    Summed per coordinate, with no (..., N, K, 3) temporary: about 4 times faster at B = 1024.
-    """
-    sq = 0.0
-    for c in range(a.shape[-1]):  # the 3 coordinates
-        d = b[..., None, :, c] - a[..., :, None, c]
-        sq = sq + d * d
-    return np.sqrt(sq)
 
 
 def norm(v):
