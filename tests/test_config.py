@@ -223,3 +223,17 @@ def test_scenario_dict_round_trip_with_and_without_obstacles():
         assert back.n_obstacles == s.n_obstacles
         np.testing.assert_array_equal(back.uav_pos, s.uav_pos)
         np.testing.assert_array_equal(back.obs_pos.reshape(-1, 3), s.obs_pos)
+
+
+def test_numpy_scalars_are_stored_as_python_floats():
+    """np.float64(6000.3) and 6000.3 give the same config and the same float32 observations (a
+    NumPy scalar would make NumPy 2 compute the observation in float64)."""
+    from uav_formation_env.batch_env import BatchedEnv
+
+    c = make_scenario("paper_iv_b", d_rg=np.float64(6000.3), speed=np.float32(56.0))
+    assert type(c.sensor.d_rg) is float and type(c.dynamics.speed) is float
+    ref = make_scenario("paper_iv_b", d_rg=6000.3, speed=56.0)
+    assert c.sensor == ref.sensor and c.dynamics == ref.dynamics
+    obs = [BatchedEnv("random", 2, config=cfg, labels=False).reset(seeds=[0, 1])
+           for cfg in (c, make_scenario("paper_iv_b", d_rg=6000.3))]
+    np.testing.assert_array_equal(obs[0], obs[1])

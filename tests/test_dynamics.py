@@ -276,3 +276,106 @@ def test_no_delay_observed_is_current():
     state = sim.reset(1)
     state = sim.step(state, np.zeros((1, 3, 2))).state
     assert sim.observed(state) is state
+
+
+def test_compiled_step_is_the_equation_functions_composed():
+    """FormationSim.step (one compiled pass) equals attitude_rates, euler_step and separations
+    called on the arrays, bit for bit: UAVs not alive stay put with zero rates, padded obstacles
+    and the diagonal are inf, obstacles move at constant velocity."""
+    rng = np.random.default_rng(0)
+    b, n, k = 5, 4, 3
+    d = SIM.config.dynamics
+    alive = rng.random((b, n)) < 0.7
+    mask = rng.random((b, k)) < 0.7
+    state = initial_state(rng.normal(0, 3000, (b, n, 3)), rng.uniform(-np.pi, np.pi, (b, n)),
+                          rng.uniform(-d.gamma_max, d.gamma_max, (b, n)), np.full((b, n), d.speed),
+                          rng.normal(0, 3000, (b, k, 3)), rng.normal(0, 50, (b, k, 3)), mask,
+                          np.zeros((b, 3)), rng.normal(0, 500, (b, n, 3)), alive=alive)
+    u = np.stack([rng.uniform(-4, 4, (b, n)), rng.uniform(-0.5, 0.5, (b, n))], -1)
+    tr = SIM.step(state, u)
+    psi_dot, gam_dot = dyn.attitude_rates(u[..., 0], u[..., 1], state.uav_psi, state.uav_gamma,
+                                          d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim)
+    pos, psi, gam, gam_rate = dyn.euler_step(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed,
+                                             psi_dot, gam_dot, d.dt, d.gamma_max)
+    s = tr.state
+    np.testing.assert_array_equal(s.uav_pos, np.where(alive[..., None], pos, state.uav_pos))
+    np.testing.assert_array_equal(s.uav_psi, np.where(alive, psi, state.uav_psi))
+    np.testing.assert_array_equal(s.uav_gamma, np.where(alive, gam, state.uav_gamma))
+    np.testing.assert_array_equal(s.psi_rate, np.where(alive, psi_dot, 0.0))
+    np.testing.assert_array_equal(s.gamma_rate, np.where(alive, gam_rate, 0.0))
+    np.testing.assert_array_equal(s.obs_pos, state.obs_pos + state.obs_vel * d.dt)
+    d_obs = np.linalg.norm(s.obs_pos[:, None] - s.uav_pos[:, :, None], axis=-1)
+    seen = alive[:, :, None] & mask[:, None, :]
+    np.testing.assert_allclose(tr.d_obs[seen], d_obs[seen], rtol=1e-14)
+    assert np.isinf(tr.d_obs[~seen]).all()
+    pair = alive[:, :, None] & alive[:, None, :] & ~np.eye(n, dtype=bool)
+    d_uav = np.linalg.norm(s.uav_pos[:, None] - s.uav_pos[:, :, None], axis=-1)
+    np.testing.assert_allclose(tr.d_uav[pair], d_uav[pair], rtol=1e-14)
+    assert np.isinf(tr.d_uav[~pair]).all()
+
+
+def test_equation_functions_broadcast_like_numpy():
+    """The compiled ufuncs take scalars, ints, float32 and any broadcastable shapes."""
+    psi_dot, gam_dot = dyn.attitude_rates(np.zeros((2, 1)), 0.0, np.full((1, 3), 0.1), np.zeros(3), 0.5, 0.5, 1, 1)
+    assert psi_dot.shape == (2, 3) and gam_dot.shape == (3,) and psi_dot.dtype == np.float64
+    np.testing.assert_allclose(psi_dot, -0.2)
+    pos, psi, gam, rate = dyn.euler_step(np.zeros((2, 4, 3)), np.float32(0.0), 0, 56, 0.1, 0.0, 0.05, 0.5)
+    assert pos.shape == (2, 4, 3) and psi.shape == gam.shape == rate.shape == (2, 4)
+    np.testing.assert_allclose(pos[..., 0], 56 * 0.05)
+    assert dyn.velocity(56, 0, 0).shape == (3,) and dyn.velocity(np.ones((2, 1)), np.zeros(3), 0.0).shape == (2, 3, 3)
+    v = dyn.wrap_angle(7)
+    assert isinstance(v, float) and v == pytest.approx(7 - 2 * math.pi)
+    assert dyn.wrap_angle(np.float32(4.0)).dtype == np.float64
+    with np.errstate(invalid="ignore"):  # the compiled ufunc reports the NaN comparison
+        assert np.isnan(dyn.wrap_angle(np.nan))
+
+
+def _compiled(obj):
+    """The Python function behind a numba njit function, ufunc or gufunc (None for anything else)."""
+    for path in ("py_func", "_dispatcher.py_func", "gufunc_builder.py_func"):
+        f = obj
+        for attr in path.split("."):
+            f = getattr(f, attr, None)
+        if callable(f):
+            return f
+    return None
+
+
+def test_compiled_functions_call_only_their_own_module():
+    """numba's on-disk cache notices edits only to the file that defines a function: a compiled
+    function that called a compiled function of another module could run a stale copy of it."""
+    import types
+
+    import uav_formation_env
+
+    pkg = uav_formation_env.__name__
+    modules = [m for name, m in sorted(__import__("sys").modules.items()) if name.startswith(pkg + ".")]
+    checked = 0
+    for mod in modules:
+        for obj in list(vars(mod).values()):
+            f = _compiled(obj)
+            if f is None or f.__module__ != mod.__name__:
+                continue
+            checked += 1
+            for name in f.__code__.co_names:
+                ref = f.__globals__.get(name)
+                assert not (isinstance(ref, types.ModuleType) and ref.__name__.startswith(pkg)), \
+                    f"{mod.__name__}.{f.__name__} reaches into module {ref.__name__}"
+                g = _compiled(ref) if ref is not None else None
+                assert g is None or g.__module__ == mod.__name__, \
+                    f"{mod.__name__}.{f.__name__} calls {g.__module__}.{g.__name__}"
+    assert checked >= 10
+
+
+def test_compiled_passes_refuse_inconsistent_shapes():
+    """The kernels index without bounds checks, so shapes are checked before them."""
+    from uav_formation_env.core import separations
+
+    with pytest.raises(ValueError, match=r"pos must have shape \(\.\.\., 3\)"):
+        dyn.euler_step(np.zeros((2, 4)), 0.0, 0.0, 56.0, 0.1, 0.1, 0.05, 0.5)
+    state = SIM.reset(2)
+    bad = state.evolve(obs_mask=np.ones((2, state.n_obstacles + 3), bool))
+    with pytest.raises(ValueError, match="WorldState.obs_pos must have shape"):
+        separations(bad)
+    with pytest.raises(ValueError, match="WorldState.slots must have shape"):
+        SIM.step(state.evolve(slots=np.zeros((2, 2, 3))), np.zeros((2, 3, 2)))

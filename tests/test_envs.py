@@ -309,6 +309,9 @@ def test_observation_entries_by_hand(n_envs):
     masked = env.observe(mask=np.array([[True, False]] * n_envs))
     assert not masked[:, 1].any() and not masked[:, 0][:, lay["other"]].any()
     np.testing.assert_array_equal(masked[:, 0, lay["obstacle"]], obs[:, 0, lay["obstacle"]])
+    np.testing.assert_array_equal(env.observe(mask=np.array([[True, False]])), masked)  # (1, N) broadcasts
+    with pytest.raises(ValueError, match=r"mask must have shape \(B, N\)"):
+        env.observe(mask=np.ones((n_envs, 3), bool))
 
 
 def test_reward_is_the_in_order_sum_of_its_reported_terms():
@@ -349,6 +352,34 @@ def test_metrics_on_a_straight_flight_to_a_near_goal():
         assert metrics["episode_length_s"] == pytest.approx(metrics["time_to_goal_s"], abs=1e-9)
         assert metrics["path_efficiency"] == pytest.approx(1.0, abs=0.01)
         assert metrics["separation_loss_obstacle"] == 0 and metrics["splits"] == 0
+
+
+def test_an_env_that_ends_inside_a_decision_stops_there():
+    """decision_interval 10: env 0 arrives between two decisions and stays exactly as it arrived
+    (its clock stops at the arrival step) while env 1, with a far goal, flies on."""
+    def straight(goal_x):
+        return ufe.ScenarioConfig(name=f"to_{goal_x:.0f}", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1),
+                                  uav_gamma=np.zeros(1), obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)),
+                                  goal=np.array([goal_x, 0, 0]), slots=np.zeros((1, 3)), t_end=100.0)
+
+    env = BatchedEnv(straight(2000.0), 2, config=ufe.make_scenario("paper_iv_b", decision_interval=10),
+                     labels=False, max_obstacles=1)
+    env.reset()
+    env.reset(rows=[1], options={"scenario": straight(50000.0)})
+    dt = env.config.dynamics.dt
+    while True:
+        _, _, term, _, info = env.step(np.zeros((2, 1, 2)))
+        if info["episode_metrics"][0] is not None:
+            break
+    m, t_end = info["episode_metrics"][0], int(env.state.t[0])
+    assert term[0, 0] and not env.state.alive[0, 0] and env.state.alive[1, 0]
+    assert t_end % 10 != 0 and env.state.t[1] % 10 == 0  # env 0 stopped inside the decision
+    assert m["time_to_goal_s"] == pytest.approx(t_end * dt) and m["episode_length_s"] == pytest.approx(t_end * dt)
+    assert m["time_to_goal_s"] == pytest.approx(1500.0 / 56.0, abs=dt)
+    pos0, t1 = env.state.uav_pos[0].copy(), int(env.state.t[1])
+    env.step(np.zeros((2, 1, 2)))
+    np.testing.assert_array_equal(env.state.uav_pos[0], pos0)
+    assert env.state.t[0] == t_end and env.state.t[1] == t1 + 10
 
 
 def test_time_limit_is_a_truncation_with_a_real_terminal_observation():

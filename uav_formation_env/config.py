@@ -35,6 +35,7 @@ def check_positive(obj, *names):
     for n in names:
         v = getattr(obj, n)
         _check(is_real(v) and v > 0, f"{type(obj).__name__}.{n}", "a finite number > 0", v)
+        _as_python_float(obj, n, v)
 
 
 def check_nonnegative(obj, *names):
@@ -42,6 +43,15 @@ def check_nonnegative(obj, *names):
     for n in names:
         v = getattr(obj, n)
         _check(is_real(v) and v >= 0, f"{type(obj).__name__}.{n}", "a finite number >= 0", v)
+        _as_python_float(obj, n, v)
+
+
+def _as_python_float(obj, name, v):
+    """Store a NumPy float as a Python float: under NumPy 2's promotion rules a NumPy scalar would
+    turn float32 observation arithmetic into float64, so 6000.0 and np.float64(6000.0) would give
+    observations that differ in the last bit."""
+    if isinstance(v, np.floating):
+        object.__setattr__(obj, name, float(v))
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from . import dynamics
 from .config import EnvConfig
-from .geometry import wrap_angle
+from .dynamics import wrap_angle
 from .state import WorldState, initial_state
 
 
@@ -37,55 +36,11 @@ def separations(state: WorldState):
     """Separations of Def. 2.1-2.2: ``||r_u - r_o||`` of Eq. (1)-(2) for every UAV-obstacle pair
     (B, N, K) and the UAV-UAV distances of Eq. (44) (B, N, N) [m]; inf for padded obstacle
     slots, UAVs that are not alive and the diagonal."""
+    state.check_shapes()
     b, n = state.alive.shape
     d_obs, d_uav = np.empty((b, n, state.n_obstacles)), np.empty((b, n, n))
-    _separations(state.uav_pos, state.obs_pos, state.alive, state.obs_mask, d_obs, d_uav)
+    dynamics.separation_distances(state.uav_pos, state.obs_pos, state.alive, state.obs_mask, d_obs, d_uav)
     return d_obs, d_uav
-
-
-@numba.njit(cache=True)
-def _distance(p, q):
-    d0, d1, d2 = q[0] - p[0], q[1] - p[1], q[2] - p[2]
-    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-
-
-@numba.njit(cache=True)
-def _separations(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
-    """Fill d_obs (B, N, K) and d_uav (B, N, N); see :func:`separations`."""
-    n_env, n = alive.shape
-    for b in range(n_env):
-        for i in range(n):
-            for k in range(obs_pos.shape[1]):
-                d_obs[b, i, k] = _distance(uav_pos[b, i], obs_pos[b, k]) if alive[b, i] and obs_mask[b, k] else np.inf
-            for j in range(n):
-                d_uav[b, i, j] = _distance(uav_pos[b, i], uav_pos[b, j]) if alive[b, i] and alive[b, j] and i != j \
-                    else np.inf
-
-
-@numba.njit(cache=True)
-def _step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, tau_psi, tau_gamma, r_lim, q_lim, dt,
-          gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, d_obs, d_uav):
-    """One physics step of every env into the ``_o`` arrays and the separations of the new state:
-    Eq. (4) rates (:func:`dynamics.heading_rate`, :func:`dynamics.flight_path_rate`) and the
-    Euler step of Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
-    constant-velocity obstacles (Assumption 1). The same scalar functions as the NumPy API."""
-    n_env, n = alive.shape
-    for b in range(n_env):
-        for i in range(n):
-            if alive[b, i]:
-                psi_dot = dynamics.heading_rate(u[b, i, 0], psi[b, i], tau_psi, r_lim)
-                gamma_dot = dynamics.flight_path_rate(u[b, i, 1], gamma[b, i], tau_gamma, q_lim)
-                (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
-                 gamma_rate_o[b, i]) = dynamics._euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
-                                                       speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
-                psi_rate_o[b, i] = psi_dot
-            else:
-                pos_o[b, i] = pos[b, i]
-                psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
-        for k in range(obs_pos.shape[1]):
-            for x in range(3):
-                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel[b, k, x] * dt
-    _separations(pos_o, obs_pos_o, alive, obs_mask, d_obs, d_uav)
 
 
 class FormationSim:
@@ -127,6 +82,7 @@ class FormationSim:
         Raises:
             ValueError: command of the wrong shape or not finite.
         """
+        state.check_shapes()
         u = np.asarray(command, dtype=float)
         if u.shape != state.uav_psi.shape + (2,):
             raise ValueError(f"command must have shape {state.uav_psi.shape + (2,)} "
@@ -138,9 +94,9 @@ class FormationSim:
         pos, psi, gamma, psi_dot, gamma_dot = (np.empty((b, n, 3)), np.empty((b, n)), np.empty((b, n)),
                                                np.empty((b, n)), np.empty((b, n)))
         obs_pos, d_obs, d_uav = np.empty((b, k, 3)), np.empty((b, n, k)), np.empty((b, n, n))
-        _step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive, state.obs_pos,
-              state.obs_vel, state.obs_mask, *self._p, self._dt, self._gamma_max, pos, psi, gamma, psi_dot, gamma_dot,
-              obs_pos, d_obs, d_uav)
+        dynamics.physics_step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
+                              state.obs_pos, state.obs_vel, state.obs_mask, *self._p, self._dt, self._gamma_max,
+                              pos, psi, gamma, psi_dot, gamma_dot, obs_pos, d_obs, d_uav)
         new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
                    gamma_rate=gamma_dot, obs_pos=obs_pos)
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)

@@ -1,6 +1,12 @@
 """Point-mass UAV dynamics, Eq. (3)-(6), first-order attitude loop Eq. (4) and guidance Eq. (23).
 
 Pure, batched over any leading axes. Angles in rad, rates in rad/s, distances in m.
+
+The physics is compiled (numba) and written once: scalar functions, with the array API
+(``wrap_angle``, ``heading_rate``, ``flight_path_rate``, ``velocity``, ``euler_step``) built on
+them and the core's one-pass :func:`physics_step` calling them. Every compiled function that
+another one calls lives in this file: numba's on-disk cache only notices edits to the file that
+defines a function, so a callee in another file could run stale.
 """
 
 from __future__ import annotations
@@ -8,7 +14,16 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .geometry import wrap_angle
+
+@numba.vectorize(["float64(float64)"], cache=True)
+def wrap_angle(a):
+    """Wrap angles to [-pi, pi) (spec section 4), the value of ``(a + pi) mod 2pi - pi``.
+
+    A compiled NumPy ufunc (any shape; a scalar gives a float64), so the compiled step calls the
+    same function. Computed by rounding, which is several times faster than a floating-point mod.
+    """
+    w = a - (2.0 * np.pi) * np.rint(a / (2.0 * np.pi))
+    return w - 2.0 * np.pi if w >= np.pi else w
 
 
 @numba.njit(cache=True)
@@ -96,7 +111,56 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
         (pos, psi, gamma, gamma_dot): new position (..., 3), heading wrapped to [-pi, pi),
         gamma clipped to [-gamma_max, gamma_max], and the realised gamma rate after that clip.
     """
+    pos = np.asarray(pos, dtype=float)
+    if pos.ndim == 0 or pos.shape[-1] != 3:  # the gufunc's core dimension is not checked against 3
+        raise ValueError(f"euler_step: pos must have shape (..., 3), got {pos.shape}")
     return _euler_gufunc(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max)
+
+
+@numba.njit(cache=True)
+def _distance(p, q):
+    d0, d1, d2 = q[0] - p[0], q[1] - p[1], q[2] - p[2]
+    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@numba.njit(cache=True)
+def separation_distances(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
+    """Fill d_obs (B, N, K) and d_uav (B, N, N), the separations of Def. 2.1-2.2 and Eq. (44) [m]:
+    UAV-obstacle and UAV-UAV distances, inf for padded obstacles, UAVs not alive and the diagonal."""
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            for k in range(obs_pos.shape[1]):
+                d_obs[b, i, k] = _distance(uav_pos[b, i], obs_pos[b, k]) if alive[b, i] and obs_mask[b, k] else np.inf
+            for j in range(n):
+                d_uav[b, i, j] = _distance(uav_pos[b, i], uav_pos[b, j]) if alive[b, i] and alive[b, j] and i != j \
+                    else np.inf
+
+
+@numba.njit(cache=True)
+def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, tau_psi, tau_gamma, r_lim, q_lim, dt,
+                 gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, d_obs, d_uav):
+    """One physics step of every env into the ``_o`` arrays and the separations of the new state:
+    Eq. (4) rates (:func:`heading_rate`, :func:`flight_path_rate`) and the Euler step of
+    Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
+    constant-velocity obstacles (Assumption 1): the scalar functions of the array API above."""
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            if alive[b, i]:
+                psi_dot = heading_rate(u[b, i, 0], psi[b, i], tau_psi, r_lim)
+                gamma_dot = flight_path_rate(u[b, i, 1], gamma[b, i], tau_gamma, q_lim)
+                (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
+                 gamma_rate_o[b, i]) = _euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
+                                                       speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
+                psi_rate_o[b, i] = psi_dot
+            else:
+                pos_o[b, i] = pos[b, i]
+                psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
+        for k in range(obs_pos.shape[1]):
+            for x in range(3):
+                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel[b, k, x] * dt
+    separation_distances(pos_o, obs_pos_o, alive, obs_mask, d_obs, d_uav)
 
 
 def guidance_command(angle, angle_hat, k, tau, wrap=False):

@@ -12,24 +12,14 @@ from __future__ import annotations
 
 import functools
 
-import numba
 import numpy as np
+
+from .dynamics import wrap_angle  # noqa: F401  (compiled with the physics that calls it; see dynamics)
 
 EPS = 1e-9
 
 #: Plane indices used on stacked plane axes: horizontal (XY, heading) and vertical (XZ, gamma).
 PLANE_H, PLANE_V = 0, 1
-
-
-@numba.vectorize(["float64(float64)"], cache=True)
-def wrap_angle(a):
-    """Wrap angles to [-pi, pi) (spec section 4), the value of ``(a + pi) mod 2pi - pi``.
-
-    A compiled NumPy ufunc (any shape; a scalar gives a float64), so the compiled step calls the
-    same function. Computed by rounding, which is several times faster than a floating-point mod.
-    """
-    w = a - (2.0 * np.pi) * np.rint(a / (2.0 * np.pi))
-    return w - 2.0 * np.pi if w >= np.pi else w
 
 
 def clip(x, lo, hi, out=None):

@@ -244,8 +244,15 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     The entries are computed by one compiled pass (:func:`_observe_kernel`).
     """
     d, sen = config.dynamics, config.sensor
+    state.check_shapes()
     b, n = state.uav_psi.shape
     k = state.n_obstacles
+    mask = state.alive if mask is None else np.asarray(mask, dtype=bool)
+    if mask.shape != (b, n):  # the kernel does not check bounds: (1, N) broadcasts, other shapes raise
+        try:
+            mask = np.broadcast_to(mask, (b, n))
+        except ValueError:
+            raise ValueError(f"observe: mask must have shape (B, N) = {(b, n)}, got {mask.shape}") from None
     cone_f = _NO_CONE
     if layout.cone_features and min(layout.k_obstacles, k):
         if cone is None:
@@ -256,7 +263,7 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     starts = layout.offsets
     return _observe_kernel(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate,
                            state.gamma_rate, state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal,
-                           state.slots, state.alive if mask is None else mask,
+                           state.slots, mask,
                            np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg,
                            sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, starts,
                            layout.k_obstacles, layout.n_others, cone_f, np.empty((b, n, layout.size), np.float32))

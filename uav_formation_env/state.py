@@ -10,12 +10,30 @@ one, copying no array.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import InitVar, dataclass
 
 import numpy as np
 
 #: The moving fields a delay snapshot holds.
 HISTORY_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "psi_rate", "gamma_rate", "obs_pos")
+
+
+@functools.cache
+def _shapes(b: int, n: int, k: int) -> dict[str, tuple]:
+    """The shape of every array field of a WorldState of B envs, N UAVs and K obstacles."""
+    return {"t": (b,), "uav_pos": (b, n, 3), "uav_psi": (b, n), "uav_gamma": (b, n),
+            "uav_speed": (b, n), "psi_rate": (b, n), "gamma_rate": (b, n), "obs_pos": (b, k, 3),
+            "obs_vel": (b, k, 3), "obs_mask": (b, k), "goal": (b, 3), "slots": (b, n, 3),
+            "uav_goal": (b, n, 3), "alive": (b, n)}
+
+
+_FIELDS = tuple(_shapes(0, 0, 0))
+
+
+@functools.cache
+def _expected(b: int, n: int, k: int) -> tuple:
+    return tuple(_shapes(b, n, k).values())
 
 
 @dataclass(frozen=True)
@@ -60,7 +78,7 @@ class WorldState:
                              f"got shapes {np.shape(self.uav_psi)} and {np.shape(self.obs_mask)}")
         b, n = np.shape(self.uav_psi)
         k = np.shape(self.obs_mask)[1]
-        shapes = self._shapes(b, n, k)
+        shapes = _shapes(b, n, k)
         for name, shape in shapes.items():
             _check_array(f"WorldState.{name}", getattr(self, name), shape, name)
         for i, snap in enumerate(self.history):
@@ -71,12 +89,20 @@ class WorldState:
         if (self.uav_speed <= 0).any():
             raise ValueError("WorldState.uav_speed must be > 0 m/s")
 
-    @staticmethod
-    def _shapes(b, n, k):
-        return {"t": (b,), "uav_pos": (b, n, 3), "uav_psi": (b, n), "uav_gamma": (b, n),
-                "uav_speed": (b, n), "psi_rate": (b, n), "gamma_rate": (b, n), "obs_pos": (b, k, 3),
-                "obs_vel": (b, k, 3), "obs_mask": (b, k), "goal": (b, 3), "slots": (b, n, 3),
-                "uav_goal": (b, n, 3), "alive": (b, n)}
+    def check_shapes(self):
+        """Raise ValueError unless every array has the shape that ``uav_psi`` (B, N) and
+        ``obs_mask`` (B, K) imply (the compiled passes index them without bounds checks; a state
+        built by :meth:`evolve` is not validated). About a microsecond."""
+        d = self.__dict__
+        try:
+            (b, n), (_, k) = d["uav_psi"].shape, d["obs_mask"].shape
+            if tuple([d[name].shape for name in _FIELDS]) == _expected(b, n, k):
+                return
+        except (AttributeError, ValueError):
+            raise ValueError("WorldState.uav_psi and obs_mask must be 2-D arrays (B, N) and (B, K)") from None
+        for name, shape in _shapes(b, n, k).items():
+            if np.shape(d[name]) != shape:
+                raise ValueError(f"WorldState.{name} must have shape {shape}, got {np.shape(d[name])}")
 
     @property
     def batch_size(self) -> int:
@@ -128,14 +154,14 @@ class WorldState:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every array of the state by name, history entries as ``history[i].field``."""
-        out = {name: getattr(self, name) for name in self._shapes(0, 0, 0)}
+        out = {name: getattr(self, name) for name in _shapes(0, 0, 0)}
         for i, snap in enumerate(self.history):
             out.update({f"history[{i}].{f}": a for f, a in snap.items()})
         return out
 
     def take(self, rows) -> WorldState:
         """The envs ``rows`` (an index array or slice) as a state of their own."""
-        fields = {name: getattr(self, name)[rows] for name in self._shapes(0, 0, 0)}
+        fields = {name: getattr(self, name)[rows] for name in _shapes(0, 0, 0)}
         history = tuple({f: a[rows] for f, a in snap.items()} for snap in self.history)
         return self.evolve(**fields, history=history)
 
@@ -152,7 +178,7 @@ class WorldState:
             a[rows] = b
             return a
 
-        fields = {name: put(getattr(self, name), getattr(other, name)) for name in self._shapes(0, 0, 0)}
+        fields = {name: put(getattr(self, name), getattr(other, name)) for name in _shapes(0, 0, 0)}
         history = tuple({f: put(a, o[f]) for f, a in snap.items()}
                         for snap, o in zip(self.history, other.history, strict=True))
         return self.evolve(**fields, history=history)
