@@ -4,9 +4,9 @@ It draws or builds each env's encounter, maps normalised actions to setpoints, r
 ``decision_interval`` physics steps per decision, applies the episode rules (loss of
 separation, arrival, time limit), computes the named reward terms, observations and the
 per-episode metrics. The PettingZoo ParallelEnv (B = 1), the SB3 VecEnv (B envs x N rows) and
-the single-agent Gymnasium env are thin wrappers around it. Per-step work is batched; the only
-Python loops are over the physics substeps of one decision and, at reset, over the envs being
-reset.
+the single-agent Gymnasium env are thin wrappers around it. The episode rules and accumulators
+are compiled loops (numba) over envs and UAVs; the only Python loops are over the physics
+substeps of one decision and, at reset, over the envs being reset.
 """
 
 from __future__ import annotations

@@ -152,7 +152,7 @@ def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, t
                 gamma_dot = flight_path_rate(u[b, i, 1], gamma[b, i], tau_gamma, q_lim)
                 (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
                  gamma_rate_o[b, i]) = _euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
-                                                       speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
+                                              speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
                 psi_rate_o[b, i] = psi_dot
             else:
                 pos_o[b, i] = pos[b, i]

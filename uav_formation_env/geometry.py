@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from .dynamics import wrap_angle  # noqa: F401  (compiled with the physics that calls it; see dynamics)
+from .dynamics import wrap_angle  # defined with the compiled physics that calls it
 
 EPS = 1e-9
 
