@@ -354,6 +354,24 @@ def test_metrics_on_a_straight_flight_to_a_near_goal():
         assert metrics["separation_loss_obstacle"] == 0 and metrics["splits"] == 0
 
 
+def test_slot_block_is_formation_slot_positions_in_the_heading_frame():
+    """The observation writes formation.slot_positions out in its kernel: the two agree."""
+    from uav_formation_env.formation import slot_positions
+
+    env = BatchedEnv("random", 8, labels=False, encounter=EncounterConfig(n_uavs=(2, 6)))
+    env.reset(seeds=list(range(8)))
+    rng = np.random.default_rng(0)
+    for _ in range(5):  # the formation turns and spreads
+        env.step(rng.uniform(-1, 1, (8, env.n_max, 2)))
+    st = env.state
+    obs = env.observe(mask=np.ones_like(st.alive))  # every slot, leader UAV 0
+    want = slot_positions(st.uav_pos[:, 0], st.uav_psi[:, 0], st.slots - st.slots[:, :1]) - st.uav_pos
+    c, s = np.cos(st.uav_psi), np.sin(st.uav_psi)
+    frame = np.stack([c * want[..., 0] + s * want[..., 1], c * want[..., 1] - s * want[..., 0], want[..., 2]], -1)
+    p_sc = env.config.obs.position_scale * env.config.sensor.d_rg
+    np.testing.assert_allclose(obs[..., env.layout["slot"]][..., :3], np.clip(frame / p_sc, -1, 1), atol=1e-6)
+
+
 def test_an_env_that_ends_inside_a_decision_stops_there():
     """decision_interval 10: env 0 arrives between two decisions and stays exactly as it arrived
     (its clock stops at the arrival step) while env 1, with a far goal, flies on."""

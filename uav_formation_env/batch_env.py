@@ -392,7 +392,7 @@ def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate
         whether any env is still running.
     """
     n_env, n = alive.shape
-    loss = np.empty(n, np.bool_)
+    loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
     any_running = False
     for b in range(n_env):
         any_loss = False
@@ -416,19 +416,18 @@ def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate
                 sat[b, i] += 1.0
             if a:
                 sat_n[b, i] += 1.0
-            here = a and d_goal[b, i] < g_r
-            if here:
+            here[i] = a and d_goal[b, i] < g_r
+            if here[i]:
                 arrive_t[b, i] = t[b] * dt
                 arrived_ep[b, i] = True
                 arrived[b, i] = True
             loss[i] = lo or lf
             lost[b, i] |= loss[i]
-            still[b, i] = here  # "leaves", completed below
             any_loss |= loss[i]
         timeout[b] |= running[b] and t[b] >= limit[b]
         was_running, running[b] = running[b], False
         for i in range(n):
-            leave = still[b, i] or loss[i] or (terminate_on_loss and any_loss and alive[b, i])
+            leave = here[i] or loss[i] or (terminate_on_loss and any_loss and alive[b, i])
             still[b, i] = alive[b, i] and not (leave or timeout[b])
             running[b] |= still[b, i]
         if was_running and not running[b]:

@@ -19,6 +19,7 @@ import numba
 import numpy as np
 
 from .config import EnvConfig
+from .dynamics import velocity
 from .geometry import stack
 from .state import WorldState
 
@@ -96,6 +97,7 @@ class ObsLayout:
 
 
 _F32 = np.float32
+_NO_CONE = np.zeros((0, 1, 1, 1))  # the cone argument without cone features
 
 
 @numba.njit(cache=True, inline="always")
@@ -128,14 +130,15 @@ def _put_item(out, b, i, o, dx, dy, dz, wx, wy, wz, dist, ok, c, s, p_sc, v_sc):
 
 
 @numba.njit(cache=True)
-def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate, obs_pos, obs_vel, obs_mask,
-                    uav_goal, slots, mask, own_scale, d_rg, p_scale, v_scale, starts, k_obs, n_oth, cone, out):
+def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate, uav_vel, obs_pos, obs_vel,
+                    obs_mask, uav_goal, slots, mask, own_scale, d_rg, p_scale, v_scale, starts, k_obs, n_oth, cone,
+                    out):
     """Fill ``out`` (B, N, D) float32; see :func:`observe` for the arguments and the entries.
 
-    Float32 where the observation is float32 (relative vectors, rotations, distances), float64
-    for the state-level terms (velocities, slot positions) before their cast, as NumPy would with
-    the same expressions; ``cone`` (5, B, N, K) float64 holds the cone features of every obstacle
-    (empty without them). Compiled loops over envs, UAVs and items: no Python per element.
+    ``uav_vel`` (B, N, 3) float64 are the velocities (``dynamics.velocity``), cast here; ``cone``
+    (5, B, N, K) float64 holds the cone features of every obstacle (empty without them). Float32
+    where the observation is float32 (relative vectors, rotations, distances), float64 for the
+    slot positions before their cast. Compiled loops over envs, UAVs and items.
     """
     n_env, n = uav_psi.shape
     k = obs_mask.shape[1]
@@ -159,12 +162,9 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
                 break
         cl, sl = np.cos(uav_psi[b, lead]), np.sin(uav_psi[b, lead])
         for i in range(n):
-            psi, gam, spd = uav_psi[b, i], uav_gamma[b, i], uav_speed[b, i]
-            c[i], s[i] = _F32(np.cos(psi)), _F32(np.sin(psi))
-            v_h = spd * np.cos(gam)  # Eq. (3), (5)-(6)
-            v[i, 0], v[i, 1], v[i, 2] = _F32(v_h * np.cos(psi)), _F32(v_h * np.sin(psi)), _F32(spd * np.sin(gam))
+            c[i], s[i] = _F32(np.cos(uav_psi[b, i])), _F32(np.sin(uav_psi[b, i]))
             for x in range(3):
-                p[i, x] = _F32(uav_pos[b, i, x])
+                p[i, x], v[i, x] = _F32(uav_pos[b, i, x]), _F32(uav_vel[b, i, x])
         for j in range(k):
             detected[j] = False
             for x in range(3):
@@ -188,11 +188,12 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
             inv = one / max(dist, _F32(1e-9))
             out[b, i, i_goal], out[b, i, i_goal + 1], out[b, i, i_goal + 2] = gx * inv, gy * inv, gz * inv
             out[b, i, i_goal + 3] = dist / goal_sc
+            # the slot, formation.slot_positions p_L + R(psi_L) o (spec 5.12), in its operation order
+            # (calling it from Python would cost 13 us a step at B = 1; a test compares the two)
             fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
-            up = slots[b, i, 2] - slots[b, lead, 2]  # the slot, p_L + R(psi_L) o (spec 5.12)
             q0 = _F32(uav_pos[b, lead, 0] + (cl * fwd - sl * left) - uav_pos[b, i, 0])
             q1 = _F32(uav_pos[b, lead, 1] + (sl * fwd + cl * left) - uav_pos[b, i, 1])
-            q2 = _F32(uav_pos[b, lead, 2] + up - uav_pos[b, i, 2])
+            q2 = _F32(uav_pos[b, lead, 2] + (slots[b, i, 2] - slots[b, lead, 2]) - uav_pos[b, i, 2])
             out[b, i, i_slot] = (ci * q0 + si * q1) / p_sc
             out[b, i, i_slot + 1] = (ci * q1 - si * q0) / p_sc
             out[b, i, i_slot + 2] = q2 / p_sc
@@ -260,13 +261,9 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         r0 = sen.d_rg
         cone_f = stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
                         np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)])
-    starts = layout.offsets
     return _observe_kernel(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate,
-                           state.gamma_rate, state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal,
-                           state.slots, mask,
+                           state.gamma_rate, velocity(state.uav_speed, state.uav_psi, state.uav_gamma),
+                           state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal, state.slots, mask,
                            np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg,
-                           sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, starts,
+                           sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, layout.offsets,
                            layout.k_obstacles, layout.n_others, cone_f, np.empty((b, n, layout.size), np.float32))
-
-
-_NO_CONE = np.zeros((0, 1, 1, 1))
