@@ -177,13 +177,20 @@ def test_ppo_runs_2048_steps_on_the_vecenv():
     assert model.num_timesteps >= 2048
 
 
-def test_expert_through_env_reproduces_direct_runs(paper_runs):
+@pytest.mark.parametrize("full", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_expert_through_env_reproduces_direct_runs(paper_runs, full):
     """Spec 5.13 / design: the expert acting through the normalised actions of the env flies exactly
-    the trajectories of the expert driving the core, on every paper scenario (delays included)."""
+    the trajectories of the expert driving the core, on every paper scenario (delays included).
+
+    The default run checks the first 150 s (detection, decisions, cone overlap and the split) of four
+    scenarios, one of them delayed; ``-m slow`` checks all ten for their whole 500 s."""
     groups = [("paper_iv_b", ["paper_iv_b", "paper_right_front", "paper_left_back", "paper_iv_d",
                               "paper_iv_d_1800", "paper_keep_1800", "unit_head_on_tie"]),
               ("paper_delay_1_5", ["paper_delay_1_5"]), ("paper_delay_3_0", ["paper_delay_3_0"]),
               ("unit_vertical", ["unit_vertical"])]
+    if not full:
+        groups = [("paper_iv_b", ["paper_iv_b", "paper_left_back", "paper_iv_d"]),
+                  ("paper_delay_1_5", ["paper_delay_1_5"])]
     for base, names in groups:
         env = BatchedEnv(base, len(names), labels=False, max_uavs=3, max_obstacles=2)
         env.reset()
@@ -192,7 +199,7 @@ def test_expert_through_env_reproduces_direct_runs(paper_runs):
         expert = CollisionConeExpert(env.config)
         expert.reset(env.world_state)
         traj = []
-        steps = paper_runs[names[0]]["uav_pos"].shape[0]       # the paper runs' 500 s
+        steps = paper_runs[names[0]]["uav_pos"].shape[0] if full else 3000   # the paper runs' 500 s, or 150 s
         while env.active.any() and len(traj) < steps:
             traj.append(env.state.uav_pos.copy())
             env.step(env.expert_actions(expert))
@@ -200,8 +207,8 @@ def test_expert_through_env_reproduces_direct_runs(paper_runs):
         for b, name in enumerate(names):
             ref = paper_runs[name]["uav_pos"]
             n = ref.shape[1]
-            assert traj.shape[0] == ref.shape[0]
-            np.testing.assert_allclose(traj[:, b, :n], ref, atol=1e-6, err_msg=name)
+            assert traj.shape[0] == (ref.shape[0] if full else steps)
+            np.testing.assert_allclose(traj[:, b, :n], ref[:len(traj)], atol=1e-6, err_msg=name)
 
 
 # ------------------------------------------------------------------------------------ bad input

@@ -1,7 +1,6 @@
 """The frozen evaluation suites: present, stratified, labelled, and still what the generator makes."""
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
@@ -61,9 +60,45 @@ def test_published_suite_equals_its_generator(name):
         sc = sample_encounter(rng, enc, config, name=f"{name}_{i:05d}")
         if sc.name in published:
             sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config)})
-            assert json.dumps(sc.to_dict()) == json.dumps(published[sc.name].to_dict())
+            assert_same_entry(sc.to_dict(), published[sc.name].to_dict(), sc.name)
             checked += 1
     assert checked >= 3
+
+
+#: Tolerances of :func:`assert_same_entry`. The suites were written on one CPU; NumPy takes other SIMD
+#: paths for sin / cos / arctan2 on others (with or without AVX-512), which moves the last bits of a
+#: float (seen: 5559.7866552 vs 5559.7866554 m). Values the generator rounds (S to 0.1 m, t_detect to
+#: 1 ms, ratios to 1e-4) can then land on the other side of a rounding step: one step is allowed.
+REL_TOL = 1e-9
+ROUNDED = {"S_paper_h": 0.1, "S_paper_v": 0.1, "S_dec": 0.1, "best_min_distance": 0.1, "t_detect": 1e-3,
+           "speed_ratio": 1e-4, "spacing": 1e-2}
+
+
+def assert_same_entry(got, want, where, step=0.0):
+    """Equal structure, equal strings and booleans (labels), numbers within REL_TOL (+ one rounding step)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for k in want:
+            assert_same_entry(got[k], want[k], f"{where}.{k}", ROUNDED.get(k, step))
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same_entry(g, w, f"{where}[{i}]", step)
+    elif isinstance(want, (bool, str)) or want is None:
+        assert got == want, f"{where}: {got!r} != {want!r}"
+    else:
+        assert abs(got - want) <= REL_TOL * max(1.0, abs(want)) + step * (1 + 1e-9), f"{where}: {got!r} != {want!r}"
+
+
+def test_entry_comparison_tolerates_last_bits_only():
+    entry = {"uav_pos": [[5559.7866552, -583.59, 0.0]], "info": {"label": "feasible", "S_dec": 12.3}}
+    assert_same_entry({"uav_pos": [[5559.7866554, -583.59, 0.0]], "info": {"label": "feasible", "S_dec": 12.4}},
+                      entry, "e")
+    for bad in ({"uav_pos": [[5559.80, -583.59, 0.0]], "info": {"label": "feasible", "S_dec": 12.3}},
+                {"uav_pos": [[5559.7866552, -583.59, 0.0]], "info": {"label": "marginal", "S_dec": 12.3}},
+                {"uav_pos": [[5559.7866552, -583.59, 0.0]], "info": {"label": "feasible", "S_dec": 12.5}}):
+        with pytest.raises(AssertionError):
+            assert_same_entry(bad, entry, "e")
 
 
 def test_suite_entries_run_in_the_env():
