@@ -329,7 +329,12 @@ class BatchedEnv:
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
 
     def _metrics(self, b: int) -> dict:
-        """The episode metrics of env b (called once, at its episode end)."""
+        """The episode metrics of env b (called once, at its episode end).
+
+        ``approach`` and ``speed_ratio`` hold one entry per obstacle slot (``k_max`` of them, the
+        same every episode, as clients that stack infos such as Tianshou need): the generator's
+        label of each real obstacle, None for padding slots and for encounters without labels.
+        """
         acc, sc = self._acc, self.scenarios[b]
         real = acc["real"][b]
         arrived = acc["arrived"][b] & real
@@ -338,6 +343,10 @@ class BatchedEnv:
 
         def num(x):
             return None if not np.isfinite(x) else round(float(x), 4)
+
+        def pad(per_obstacle):
+            per_obstacle = list(per_obstacle or ())
+            return per_obstacle + [None] * (self.k_max - len(per_obstacle))
 
         info = sc.info
         tot = {k: acc[k][b].sum() for k in ("ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n",
@@ -361,7 +370,7 @@ class BatchedEnv:
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
             "scenario": sc.name, "n_uavs": int(real.sum()), "n_obstacles": int(sc.n_obstacles),
-            "approach": info.get("approach"), "speed_ratio": info.get("speed_ratio"),
+            "approach": pad(info.get("approach")), "speed_ratio": pad(info.get("speed_ratio")),
         }
 
     def episode_stats(self, b: int):

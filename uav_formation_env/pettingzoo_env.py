@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 
 import numpy as np
@@ -23,16 +24,32 @@ class UAVFormationParallelEnv(ParallelEnv):
     (``env.layout``). ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
     ``state()`` is the global state for centralised critics. The expert acts from
     ``env.world_state`` (Assumption 2).
+
+    ``n_uavs`` (``scenario="random"`` only) fixes the formation size of every random encounter, so
+    that ``possible_agents`` are exactly the agents present at each reset: the form that TorchRL's
+    ``PettingZooWrapper`` and Tianshou's ``PettingZooEnv`` need (they assume every possible agent is
+    present at reset). It replaces the ``n_uavs`` range of ``encounter``.
+
+    ``step`` takes an action for every live agent; actions for possible agents that already left
+    the episode are ignored (as ``pettingzoo.utils.aec_to_parallel`` does), names outside
+    ``possible_agents`` are refused.
     """
 
     metadata = {"name": "uav_formation_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
                 "is_parallelizable": True}
 
     def __init__(self, scenario="random", config: EnvConfig | None = None, render_mode: str | None = None,
-                 encounter: EncounterConfig | None = None, labels: bool = True):
+                 encounter: EncounterConfig | None = None, labels: bool = True, n_uavs: int | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
+        if n_uavs is not None:
+            if not (isinstance(scenario, str) and scenario == "random"):
+                raise ValueError(f"n_uavs applies to scenario='random' only; it must be None for scenario "
+                                 f"{getattr(scenario, 'name', scenario)!r}")
+            if not (isinstance(n_uavs, (int, np.integer)) and not isinstance(n_uavs, bool) and 1 <= n_uavs <= 6):
+                raise ValueError(f"n_uavs must be None or an integer in [1, 6], got {n_uavs!r}")
+            encounter = dataclasses.replace(encounter or EncounterConfig(), n_uavs=(int(n_uavs), int(n_uavs)))
         self.core = BatchedEnv(scenario, 1, config, encounter, labels=labels)
         self.render_mode = render_mode
         self.possible_agents = [f"uav_{i}" for i in range(self.core.n_max)]
@@ -85,10 +102,11 @@ class UAVFormationParallelEnv(ParallelEnv):
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
         agents, idx = self.agents, self.agent_name_mapping
-        if actions.keys() != set(agents):
-            unknown, missing = set(actions) - set(agents), set(agents) - set(actions)
-            raise ValueError(f"actions must have exactly the live agents {agents}; "
-                             f"unknown {sorted(unknown)}, missing {sorted(missing)}")
+        if not actions.keys() >= set(agents) or not actions.keys() <= idx.keys():
+            # names of departed possible agents are fine: clients such as TorchRL act for every possible agent
+            unknown, missing = set(actions) - idx.keys(), set(agents) - set(actions)
+            raise ValueError(f"actions must have every live agent {agents} and no name outside possible_agents; "
+                             f"unknown {sorted(map(str, unknown))}, missing {sorted(missing)}")
         try:
             acts = np.array([actions[a] for a in agents], dtype=float)
         except (ValueError, TypeError):  # ragged or not numbers: find the agent below

@@ -62,5 +62,7 @@ class SingleUAVEnv(gym.Env):
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return render_frame(self.core.state, 0, self.core.config.sensor.d_c)
+            # the state counts physics steps: the title gives the time in seconds, as the ParallelEnv's does
+            t_s = self.core.state.t[0] * self.core.config.dynamics.dt
+            return render_frame(self.core.state, 0, self.core.config.sensor.d_c, title=f"t = {t_s:.1f} s")
         return None
