@@ -8,6 +8,7 @@ import pathlib
 import gymnasium as gym
 import numpy as np
 import pytest
+from pettingzoo.test import parallel_api_test
 
 import uav_formation_env as ufe
 from uav_formation_env import single_env
@@ -43,6 +44,10 @@ def test_fixed_size_random_has_exactly_n_agents_at_every_reset(n):
     aec = ufe.env("random", n_uavs=n)
     aec.reset(seed=0)
     assert aec.possible_agents == aec.agents == env.possible_agents
+
+
+def test_fixed_size_random_passes_the_pettingzoo_api_test():
+    parallel_api_test(ufe.parallel_env("random", n_uavs=2), num_cycles=50)
 
 
 def test_fixed_size_keeps_the_rest_of_the_encounter_config():

@@ -187,7 +187,8 @@ class UAVFormationParallelEnv(ParallelEnv):
 
 def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode: str | None = None,
                  **kwargs) -> UAVFormationParallelEnv:
-    """The PettingZoo ParallelEnv (see :class:`UAVFormationParallelEnv`)."""
+    """The PettingZoo ParallelEnv (see :class:`UAVFormationParallelEnv`); ``parallel_env("random", n_uavs=3)``
+    is the random scenario at a fixed formation size, for clients that need every possible agent at reset."""
     return UAVFormationParallelEnv(scenario=scenario, config=config, render_mode=render_mode, **kwargs)
 
 
