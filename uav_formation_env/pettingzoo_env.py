@@ -27,8 +27,8 @@ class UAVFormationParallelEnv(ParallelEnv):
 
     ``n_uavs`` (``scenario="random"`` only) fixes the formation size of every random encounter, so
     that ``possible_agents`` are exactly the agents present at each reset: the form that TorchRL's
-    ``PettingZooWrapper`` and Tianshou's ``PettingZooEnv`` need (they assume every possible agent is
-    present at reset). It replaces the ``n_uavs`` range of ``encounter``.
+    ``PettingZooWrapper`` needs (its reset reads an observation of every possible agent). It
+    replaces the ``n_uavs`` range of ``encounter``.
 
     ``step`` takes an action for every live agent; actions for possible agents that already left
     the episode are ignored (as ``pettingzoo.utils.aec_to_parallel`` does), names outside
