@@ -54,17 +54,20 @@ def test_bc_run_writes_its_folder(bc_run):
     assert cfg["sessions"][0]["command"].startswith("uav-formation train bc --out")
     assert "--set epochs=3" in cfg["sessions"][0]["command"]
     assert cfg["env_config"]["decision_interval"] == 10
-    for name in ("model.zip", "checkpoint.zip", "state.json", "trainer.pt", "data/part_000.npz"):
+    state = json.loads((bc_run / "state.json").read_text())
+    snap = state["checkpoint"]  # the one committed snapshot; older ones are removed
+    assert [p.name for p in (bc_run / "checkpoints").iterdir()] == [snap.split("/")[-1]]
+    for name in ("model.zip", f"{snap}/checkpoint.zip", f"{snap}/trainer.pt", "data/part_000.npz"):
         assert (bc_run / name).is_file(), name
+    assert sorted(state["sha256"]) == ["checkpoint.zip", "trainer.pt"]
     assert (bc_run / "model.zip").stat().st_size < 1_000_000
     assert list((bc_run / "tb").glob("events.out.tfevents.*"))
     r = rows(bc_run)
     assert [int(x["epoch"]) for x in r] == [1, 2, 3]
     assert all(int(x["timesteps"]) >= 2000 and float(x["wall_time_s"]) > 0 for x in r)
     assert r[0]["success_rate"] == "" and 0.0 <= float(r[-1]["success_rate"]) <= 1.0  # evaluated at the end
-    state = json.loads((bc_run / "state.json").read_text())
     assert state["finished"] and state["epoch"] == 3
-    assert same(params(bc_run), params(bc_run, "checkpoint.zip"))
+    assert same(params(bc_run), params(bc_run, f"{snap}/checkpoint.zip"))
 
 
 @pytest.mark.parametrize("loss, factor", [("mse", 0.3), ("l1", 0.9)])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,25 @@ def parse_set(pairs: list[str]) -> list[tuple[str, object]]:
             raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
         out.append((key, _parse_value(value)))
     return out
+
+
+def check_out_dir(out, flag: str = "--out") -> Path:
+    """``out`` as a Path if it is, or can be made, a writable folder; checked before any work starts.
+
+    Raises:
+        ValueError: ``out`` is a file, lies under a file, or its nearest existing folder is not writable.
+    """
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {out} is a file, not a folder")
+    existing = path
+    while not existing.exists():  # the nearest ancestor that exists is where mkdir starts
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{flag} {out} lies under {existing}, which is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {out}: cannot write in {existing} (permission denied)")
+    return path
 
 
 def _split_overrides(pairs: list[str]):
@@ -103,6 +123,7 @@ def cmd_simulate(args) -> int:
 
     if args.policy != "expert":
         raise ValueError(f"--policy must be 'expert', got {args.policy!r}")
+    out = check_out_dir(args.out)
     names = scenario_names() if args.scenario == "all" else [args.scenario]
     if names[0] not in SCENARIOS:
         raise ValueError(f"unknown scenario {args.scenario!r}; expected 'all' or one of {scenario_names()}")
@@ -113,7 +134,6 @@ def cmd_simulate(args) -> int:
         order += [r for r in REFERENCES.get(name, ()) if r not in order and r not in names]
     order += names
     configs = {name: make_scenario(name, **env_over) for name in order}
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trajs, rows, seconds = {}, [], {}
     with tqdm(total=sum(c.n_steps for c in configs.values()), unit="step", desc="simulate") as bar:
@@ -163,12 +183,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one subcommand: 0 success, 1 failed checks (simulate) or an OS error, 2 bad input, 130 Ctrl-C."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ValueError as exc:
         print(f"uav-formation: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # disk full, a folder removed under us...: the message names the file
+        print(f"uav-formation: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -146,8 +146,10 @@ def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | No
         ValueError: unknown suite or policy, bad workers / limit.
     """
     from . import report_plots  # matplotlib: only when a report is drawn
+    from .cli import check_out_dir
 
     check_args(suite, workers, limit)
+    out = check_out_dir(out)  # before any evaluation runs
     if policies is None:
         policies, notices = default_policies()
         for n in notices:
@@ -160,7 +162,6 @@ def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | No
         if label in specs:
             raise ValueError(f"two policies are named {label!r}")
         specs[label] = (p, resolve_policy(p) if isinstance(p, str) else p)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results, files = {}, []
     for name, (spec, _) in specs.items():

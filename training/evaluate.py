@@ -65,6 +65,8 @@ import csv
 import hashlib
 import json
 import math
+import os
+import signal
 import sys
 import time
 from collections import defaultdict
@@ -407,6 +409,12 @@ def _tasks(policy, entries: list, workers: int) -> list[tuple]:
     return tasks
 
 
+def _quiet_worker() -> None:
+    """Pool initializer: Ctrl-C, sent to the whole process group, ends a worker at once and without a
+    traceback; the parent alone reports the interrupt."""
+    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(128 + signum))
+
+
 #: How chunks run: ``process`` (this process or a ProcessPoolExecutor), ``ray`` (Ray tasks, the ray extra).
 BACKENDS = ("process", "ray")
 
@@ -433,7 +441,8 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
     else:
         # fork is quick and safe for NumPy; torch's thread pools are not fork-safe: spawn then
         ctx = get_context("fork" if "torch" not in sys.modules else "spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                                 initializer=_quiet_worker) as pool:
             results = list(pool.map(_run_task, tasks))
     rows = [r for chunk in results for r in chunk]
     return sorted(rows, key=lambda r: r["index"])
@@ -468,14 +477,16 @@ def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cac
     if cache is not None and cache.is_file():
         try:
             data = json.loads(cache.read_text())
-            if {k: data.get(k) for k in key} == key:
+            if {k: data.get(k) for k in key} == key and isinstance(data["rows"], list):
                 return data["rows"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            pass  # a damaged cache is recomputed
+        except (ValueError, KeyError, TypeError, AttributeError):
+            pass  # a damaged cache (not UTF-8, not JSON, not the cache's shape) is recomputed
     rows = run_suite_entries("expert", entries, workers, backend)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        cache.write_text(json.dumps({**key, "rows": rows}))
+        tmp = cache.with_name(cache.name + ".tmp")  # a crash mid-write leaves the old cache, not a torn one
+        tmp.write_text(json.dumps({**key, "rows": rows}))
+        os.replace(tmp, cache)
     return rows
 
 
@@ -508,6 +519,10 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
         ValueError: unknown suite or policy, bad workers / limit.
     """
     check_args(suite, workers, limit)
+    if out is not None:  # before the run, not after it
+        from .cli import check_out_dir
+
+        out = check_out_dir(out)
     policy = resolve_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec
     name = policy_label(policy_spec) if isinstance(policy_spec, str) else getattr(policy, "name", type(policy).__name__)
     entries = suite_entries(suite, limit)
@@ -678,8 +693,10 @@ def print_tables(result: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 # command line
 def cmd_evaluate(args) -> int:
+    from .cli import check_out_dir
+
     check_args(args.suite, args.workers, args.limit)
-    out = Path(args.out) if args.out else Path("reports/eval") / f"{policy_label(args.policy)}_{args.suite}"
+    out = check_out_dir(args.out if args.out else Path("reports/eval") / f"{policy_label(args.policy)}_{args.suite}")
     result = evaluate(args.policy, args.suite, workers=args.workers, limit=args.limit, out=out, backend=args.backend)
     print_tables(result)
     print(f"{result['n_entries']} entries in {result['seconds']:.1f} s with {args.workers} worker(s)")

@@ -31,10 +31,13 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import fcntl
+import hashlib
 import json
 import math
 import os
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -118,7 +121,7 @@ def _check_params(algo: str, p: dict) -> None:
              and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in p["net_arch"]),
              "net_arch", "a list of layer widths >= 1, e.g. [64, 64]")
     number("learning_rate", 0.0, 1.0, lo_open=True)
-    integer("batch_size", 1)
+    integer("batch_size", 2 if algo in ("ppo", "bc-ppo") else 1)  # SB3's PPO normalises advantages per batch
     if algo in ("bc", "dagger"):
         integer("epochs", 1)
         integer("eval_episodes", 0)
@@ -175,25 +178,145 @@ def _split_set(algo: str, pairs: list[str], params: dict):
     return env, enc
 
 
+#: The lock file held by the train session working in a run folder (``fcntl.flock``, released when it ends or dies).
+LOCK_FILE = "train.lock"
+#: Folder of the checkpoint snapshots, one sub-folder per commit (``state.json`` names the committed one).
+SNAPSHOTS = "checkpoints"
+#: Files and folders of which any one makes a folder a run (a new run refuses such a folder).
+_RUN_FILES = ("config.json", "state.json", "progress.csv", "model.zip", "checkpoint.zip", SNAPSHOTS)
+
+
 class Run:
-    """The run folder: config, progress rows, checkpoints, state (written atomically)."""
+    """The run folder: config, progress rows, checkpoints, state, and the lock of the session using it.
+
+    A checkpoint is one commit: its files (``checkpoint.zip``, ``trainer.pt``, ``best_model.zip``) go
+    into a fresh snapshot folder ``checkpoints/NNNNNN/`` and are flushed to disk, then ``state.json``,
+    which names that folder and the files' SHA-256, replaces the old one. A crash at any moment leaves
+    the previous (state, snapshot) pair whole, so a resume never pairs a state with another
+    checkpoint's weights.
+    """
 
     def __init__(self, out: Path, algo: str):
         self.out = out
         self.algo = algo
         self.columns = COLUMNS[algo]
+        self._lock_fd = None
 
     def path(self, name: str) -> Path:
         return self.out / name
 
+    def holds_run(self) -> bool:
+        return any(self.path(name).exists() for name in _RUN_FILES)
+
+    # -- lock ----------------------------------------------------------------------------------------
+    def lock(self) -> None:
+        """Take the folder's exclusive lock for this session (the folder must exist).
+
+        Raises:
+            ValueError: another session (of any process) holds it.
+        """
+        fd = os.open(self.path(LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip()
+            os.close(fd)
+            raise ValueError(f"--out {self.out} is in use by another train session"
+                             f"{f' (pid {holder})' if holder else ''}; wait for it to end or choose another "
+                             f"--out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the last descriptor releases the flock
+            self._lock_fd = None
+
+    # -- json ----------------------------------------------------------------------------------------
     def write_json(self, name: str, data: dict) -> None:
+        """Write ``name`` atomically and durably (a crash leaves the old file or the new one)."""
         tmp = self.path(name + ".tmp")
         tmp.write_text(json.dumps(data, indent=2, default=_jsonable))
+        _fsync(tmp)
         os.replace(tmp, self.path(name))
+        _fsync(self.out)
 
     def read_json(self, name: str) -> dict:
-        return json.loads(self.path(name).read_text())
+        """The JSON object in ``name``.
 
+        Raises:
+            ValueError: naming the file when it is not UTF-8 JSON holding an object (e.g. truncated).
+            FileNotFoundError: no such file.
+        """
+        file = self.path(name)
+        try:
+            data = json.loads(file.read_text())
+        except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
+            raise ValueError(f"{file} is damaged ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(data, dict):
+            raise ValueError(f"{file} is damaged (a JSON {type(data).__name__}, not an object)")
+        return data
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def snapshot(self, state: dict) -> Path:
+        """The folder of the checkpoint files of ``state`` (the run folder itself for runs saved before
+        snapshots)."""
+        return self.path(state.get("checkpoint", "."))
+
+    def has_checkpoint(self) -> bool:
+        """Checkpoint files exist (whatever state.json says)."""
+        snaps = self.path(SNAPSHOTS)
+        return self.path("checkpoint.zip").exists() or (snaps.is_dir() and any(snaps.iterdir()))
+
+    def verify(self, state: dict) -> None:
+        """Raise ValueError naming a checkpoint file of ``state`` that is missing or not the one committed."""
+        folder = self.snapshot(state)
+        for name, digest in state.get("sha256", {}).items():
+            file = folder / name
+            if not file.is_file():
+                raise ValueError(f"{self.path('state.json')} names {file}, which is missing")
+            if _sha256(file) != digest:
+                raise ValueError(f"{file} is not the file {self.path('state.json')} committed (its SHA-256 "
+                                 f"differs): the checkpoint is damaged")
+
+    def commit(self, state: dict, files: dict, keep: tuple = ()) -> None:
+        """Commit a checkpoint: ``files`` (name -> ``write(path)``) and ``keep`` (names carried over from
+        the last snapshot, when there) in a fresh snapshot folder, then ``state`` (updated in place with
+        the folder and the files' SHA-256) as state.json: the one commit point."""
+        generation = state.get("generation", 0) + 1
+        name = f"{SNAPSHOTS}/{generation:06d}"
+        folder = self.path(name)
+        if folder.exists():  # an uncommitted snapshot of a session that died
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        old = self.snapshot(state) if state.get("generation") or self.path("checkpoint.zip").exists() else None
+        for file, write in files.items():
+            write(folder / file)
+            _fsync(folder / file)
+        for file in keep:
+            if old is not None and (old / file).is_file():
+                os.link(old / file, folder / file)  # unchanged: the same bytes, no copy
+        _fsync(folder)
+        _fsync(self.path(SNAPSHOTS))
+        if self.path("progress.csv").exists():  # the rows up to this checkpoint are on disk before it commits
+            _fsync(self.path("progress.csv"))
+        state.update(generation=generation, checkpoint=name,
+                     sha256={f.name: _sha256(f) for f in sorted(folder.iterdir())})
+        self.write_json("state.json", state)
+        for stale in self.path(SNAPSHOTS).iterdir():
+            if stale != folder:
+                shutil.rmtree(stale)
+        for legacy in ("checkpoint.zip", "trainer.pt"):  # a run saved before snapshots, now superseded
+            self.path(legacy).unlink(missing_ok=True)
+
+    def publish(self, state: dict, name: str) -> None:
+        """Copy the committed snapshot's ``name`` into the run folder, atomically."""
+        tmp = self.path(name + ".tmp")
+        shutil.copyfile(self.snapshot(state) / name, tmp)
+        os.replace(tmp, self.path(name))
+
+    # -- progress rows -------------------------------------------------------------------------------
     def write_row(self, row: dict) -> None:
         file = self.path("progress.csv")
         new = not file.exists()
@@ -203,14 +326,44 @@ class Run:
                 w.writeheader()
             w.writerow({k: ("" if row.get(k) is None else _fmt(row[k])) for k in self.columns})
 
+    def read_progress(self) -> tuple[list[dict], str | None]:
+        """(rows, the torn last line or None) of progress.csv; a session that died mid-row leaves a last
+        line without its line end or with too few fields.
+
+        Raises:
+            ValueError: naming the file (and line): not UTF-8 text, another header, a damaged row that is
+                not the last one.
+        """
+        file = self.path("progress.csv")
+        try:
+            lines = file.read_text().splitlines(keepends=True)
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{file} is damaged (not UTF-8 text: {exc})") from exc
+        if len(lines) == 1 and not lines[0].endswith("\n"):
+            return [], lines[0]  # died while writing the header with the first row
+        if lines and next(csv.reader(lines[:1])) != self.columns:
+            raise ValueError(f"{file}, line 1: expected the {self.algo} header {','.join(self.columns)}")
+        ints = [c for c in ("iteration", "epoch", "timesteps") if c in self.columns]
+        rows = []
+        for number, line in enumerate(lines[1:], start=2):
+            values = next(csv.reader([line]), [])
+            row = dict(zip(self.columns, values))
+            if line.endswith("\n") and len(values) == len(self.columns) and all(_is_int(row[c]) for c in ints):
+                rows.append(row)
+            elif number == len(lines):
+                return rows, line
+            else:
+                raise ValueError(f"{file}, line {number}: not a progress row ({len(values)} of "
+                                 f"{len(self.columns)} fields, integer {', '.join(ints)}): {line.rstrip()!r}")
+        return rows, None
+
     def truncate_progress(self, state: dict | None) -> None:
-        """Drop the progress rows written after the checkpoint ``state`` (all of them for None):
-        a resumed run writes them again."""
+        """Keep the progress rows up to the checkpoint ``state`` (none for None): a resumed session
+        writes the later ones again. A torn last line is dropped too; both are said on stderr."""
         file = self.path("progress.csv")
         if not file.exists():
             return
-        with file.open(newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows, torn = self.read_progress()
         if state is None:
             keep = []
         elif self.algo == "bc":
@@ -219,16 +372,57 @@ class Run:
             keep = [r for r in rows if int(r["iteration"]) < state["iteration"]]
         else:
             keep = [r for r in rows if int(r["timesteps"]) <= state["timesteps"]]
-        with file.open("w", newline="") as f:
+        if torn is not None:
+            print(f"{file}: dropped its torn last line {torn.rstrip()!r} (a session ended while writing it)",
+                  file=sys.stderr)
+        if len(keep) < len(rows):
+            print(f"{file}: dropped {len(rows) - len(keep)} row(s) written after the last checkpoint; "
+                  f"this session writes them again", file=sys.stderr)
+        tmp = self.path("progress.csv.tmp")
+        with tmp.open("w", newline="") as f:
             w = csv.DictWriter(f, self.columns)
             w.writeheader()
             w.writerows(keep)
+        os.replace(tmp, file)
 
     def save_model(self, model, name: str) -> None:
         """``model.save`` to ``name`` atomically (a crash mid-write leaves the old file)."""
         tmp = self.path(name[:-4] + ".tmp.zip")
         model.save(tmp)
         os.replace(tmp, self.path(name))
+
+    def remove_new(self, before: set[str], created: bool) -> None:
+        """Remove what this session added to the folder (all of it when it ``created`` the folder)."""
+        for entry in self.out.iterdir():
+            if entry.name in before:
+                continue
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        if created:
+            self.out.rmdir()
+
+
+def _fsync(path: Path) -> None:
+    """Flush a file, or a folder's entries, to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sha256(file: Path) -> str:
+    return hashlib.sha256(file.read_bytes()).hexdigest()
+
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _fmt(v):
@@ -263,10 +457,18 @@ def _given(args) -> dict:
     return {k: v for k, v in flags.items() if v is not None}
 
 
-def _setup(args) -> tuple[Run, dict, bool]:
-    """Create or reopen the run folder; returns (run, config dict, resuming from a checkpoint)."""
-    out = Path(args.out)
-    run = Run(out, args.algo)
+def _setup(args, run: Run) -> tuple[dict, dict | None] | None:
+    """Check the arguments against the run folder and build this session's config, writing nothing.
+
+    Returns:
+        (config, state): state is the committed checkpoint's (None: start from scratch). None: a
+        resume with nothing to do (finished at its budget).
+
+    Raises:
+        ValueError: every check that can fail before training (parameters, the rollout size, the
+            --init model and its observations, the saved run, its checkpoint's files).
+    """
+    out = run.out
     given = _given(args)
     for key in given:
         if key not in defaults(args.algo):
@@ -296,13 +498,23 @@ def _setup(args) -> tuple[Run, dict, bool]:
         if args.algo == "dagger" and asked["dagger_iters"] != params["dagger_iters"]:
             asked["timesteps"] = params["samples_per_iter"] * asked["dagger_iters"]  # same samples per iteration
         _check_params(args.algo, asked)
+        state = None
+        if run.path("state.json").exists():
+            state = run.read_json("state.json")
+            run.verify(state)
+            if state.get("finished") and not _extends(args.algo, state, asked):
+                return None
+        elif run.has_checkpoint():  # starting over would silently discard it
+            raise ValueError(f"--resume: {out} holds a checkpoint but no state.json, which says what the "
+                             f"checkpoint holds; restore state.json, or delete {run.path(SNAPSHOTS)} (and "
+                             f"checkpoint.zip) to train that run again from the start")
+        if args.algo in ("ppo", "bc-ppo"):
+            _check_ppo_setup(asked, *_env_configs(config["env_overrides"], config["encounter_overrides"]),
+                             init=state is None)
         config["params"] = asked
         config["sessions"].append({"command": _command(args), "argv": sys.argv, "started": time.time()})
-        run.write_json("config.json", config)
-        resuming = run.path("state.json").exists()  # else it stopped before its first checkpoint: start over
-        run.truncate_progress(run.read_json("state.json") if resuming else None)
-        return run, config, resuming
-    if run.path("config.json").exists():
+        return config, state
+    if run.holds_run():
         raise ValueError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
     params = defaults(args.algo)
     params.update(given)
@@ -315,13 +527,29 @@ def _setup(args) -> tuple[Run, dict, bool]:
     if args.algo == "dagger":
         params["samples_per_iter"] = max(params["timesteps"] // params["dagger_iters"], 1)
     env_config, encounter = _env_configs(env, enc)
-    out.mkdir(parents=True, exist_ok=True)
+    if args.algo in ("ppo", "bc-ppo"):
+        _check_ppo_setup(params, env_config, encounter, init=True)
     config = {"algo": args.algo, "params": params, "env_overrides": env, "encounter_overrides": enc,
               "env_config": dataclasses.asdict(env_config), "encounter_config": dataclasses.asdict(encounter),
               "sessions": [{"command": _command(args), "argv": sys.argv, "started": time.time()}],
               "versions": _versions()}
-    run.write_json("config.json", config)
-    return run, config, False
+    return config, None
+
+
+def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
+    """Raise ValueError for a minibatch larger than the rollout, or (``init``: the run starts from it) an
+    --init model that does not load or observes otherwise than this run."""
+    rows = p["n_envs"] * encounter.n_uavs[1]  # make_vec_env's rows: B envs x the generator's most UAVs
+    if p["batch_size"] > p["n_steps"] * rows:
+        raise ValueError(f"batch_size = {p['batch_size']} exceeds the rollout size n_steps x rows = "
+                         f"{p['n_steps']} x {rows} = {p['n_steps'] * rows}")
+    if init and p.get("init") is not None:
+        from .learned import META_ATTR, load_model
+
+        meta = getattr(load_model(p["init"]), META_ATTR)
+        if meta["obs"] != dataclasses.asdict(env_config.obs):
+            raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
+                             f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
 
 
 def _tuples(d: dict) -> dict:
@@ -380,35 +608,35 @@ def _logger(run: Run):
 
 
 def _save_checkpoint_imitation(run: Run, model, trainer, state: dict, new_data=None) -> None:
-    """checkpoint.zip, trainer.pt (optimizer, shuffling state), the new data part, then state.json."""
+    """The new data part (``data/``, outside the snapshots: never rewritten), then one commit of
+    checkpoint.zip and trainer.pt (optimizer, shuffling state) with ``state``."""
     import torch
 
-    run.save_model(model, "checkpoint.zip")
-    torch.save(trainer.state_dict(), run.path("trainer.pt.tmp"))
-    os.replace(run.path("trainer.pt.tmp"), run.path("trainer.pt"))
-    if new_data is not None:  # one file per collection: the aggregate is never rewritten
+    if new_data is not None:  # one file per collection; a part past the committed count is written again
         run.path("data").mkdir(exist_ok=True)
         part = run.path(f"data/part_{state['data_parts']:03d}.npz")
         with open(part.with_suffix(".tmp"), "wb") as f:
             np.savez(f, obs=new_data[0], labels=new_data[1])
+        _fsync(part.with_suffix(".tmp"))
         os.replace(part.with_suffix(".tmp"), part)
+        _fsync(run.path("data"))
         state["data_parts"] += 1
-    run.write_json("state.json", state)
+    run.commit(state, {"checkpoint.zip": model.save, "trainer.pt": lambda f: torch.save(trainer.state_dict(), f)})
 
 
-def _restore_imitation(run: Run, p: dict):
-    """(model, trainer, dataset, state) of the last checkpoint."""
+def _restore_imitation(run: Run, p: dict, state: dict):
+    """(model, trainer, dataset) of the committed checkpoint ``state``."""
     import torch
 
     from .learned import load_model
 
-    state = run.read_json("state.json")
-    model = load_model(run.path("checkpoint.zip"))
+    folder = run.snapshot(state)
+    model = load_model(folder / "checkpoint.zip")
     trainer = _trainer(model, p)
-    trainer.load_state_dict(torch.load(run.path("trainer.pt"), weights_only=False))
+    trainer.load_state_dict(torch.load(folder / "trainer.pt", weights_only=False))
     parts = [np.load(run.path(f"data/part_{k:03d}.npz")) for k in range(state["data_parts"])]
     dataset = (np.concatenate([d["obs"] for d in parts]), np.concatenate([d["labels"] for d in parts]))
-    return model, trainer, dataset, state
+    return model, trainer, dataset
 
 
 def _evaluate(model, params, env_config, encounter) -> float | None:
@@ -422,7 +650,7 @@ def _evaluate(model, params, env_config, encounter) -> float | None:
                         config=env_config, encounter=encounter)
 
 
-def train_bc(run: Run, config: dict, resuming: bool) -> None:
+def train_bc(run: Run, config: dict, state: dict | None) -> None:
     """Behaviour cloning: collect ``timesteps`` teacher samples, then ``epochs`` epochs."""
     from tqdm import tqdm
 
@@ -431,8 +659,8 @@ def train_bc(run: Run, config: dict, resuming: bool) -> None:
     p = config["params"]
     env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
     logger = _logger(run)
-    if resuming:
-        model, trainer, dataset, state = _restore_imitation(run, p)
+    if state is not None:
+        model, trainer, dataset = _restore_imitation(run, p, state)
     else:
         teacher = make_teacher(p["teacher"])
         with tqdm(total=p["timesteps"], unit="sample", desc=f"bc: {p['teacher']} data") as bar:
@@ -467,7 +695,7 @@ def train_bc(run: Run, config: dict, resuming: bool) -> None:
     _finish(run, model, state)
 
 
-def train_dagger(run: Run, config: dict, resuming: bool) -> None:
+def train_dagger(run: Run, config: dict, state: dict | None) -> None:
     """DAgger: iteration 0 = BC on teacher data; then mixture rollouts, relabel, aggregate, retrain."""
     from tqdm import tqdm
 
@@ -487,9 +715,10 @@ def train_dagger(run: Run, config: dict, resuming: bool) -> None:
                               config=env_config,
                               encounter=encounter)
     logger = _logger(run)
-    state = {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
-    if resuming:
-        held["model"], dagger.trainer, dagger.dataset, state = _restore_imitation(run, p)
+    if state is not None:
+        held["model"], dagger.trainer, dagger.dataset = _restore_imitation(run, p, state)
+    else:
+        state = {"iteration": 0, "wall_time_s": 0.0, "data_parts": 0, "samples": 0, "finished": False}
     per_iter = p["samples_per_iter"]
     t0, wall0 = time.perf_counter(), state["wall_time_s"]
     with tqdm(total=per_iter * p["dagger_iters"], initial=per_iter * state["iteration"], unit="sample",
@@ -526,7 +755,7 @@ def _finish(run: Run, model, state: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 # PPO and BC-initialised PPO
 
-def train_ppo(run: Run, config: dict, resuming: bool) -> None:
+def train_ppo(run: Run, config: dict, state: dict | None) -> None:
     """PPO (or bc-ppo) to ``timesteps`` row-decisions, checkpointing every ``checkpoint_every`` rollouts."""
     from stable_baselines3.common.logger import configure
     from tqdm import tqdm
@@ -538,21 +767,19 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
     p = config["params"]
     algo = config["algo"]
     env_config, encounter = _env_configs(config["env_overrides"], config["encounter_overrides"])
-    state = run.read_json("state.json") if resuming else {"timesteps": 0, "rollouts": 0, "wall_time_s": 0.0,
-                                                          "sessions": 0, "finished": False}
+    resuming = state is not None
+    if not resuming:
+        state = {"timesteps": 0, "rollouts": 0, "wall_time_s": 0.0, "sessions": 0, "finished": False}
     # a resumed session flies new encounters: its envs (seed + b) and sampling are seeded per session
     seed = p["seed"] + 1_000_003 * (len(config["sessions"]) - 1)
     env = make_vec_env("random", n_envs=p["n_envs"], seed=seed, config=env_config, encounter=encounter)
     if resuming:
-        model = load_model(run.path("checkpoint.zip"), env=env)
+        model = load_model(run.snapshot(state) / "checkpoint.zip", env=env)
         model.set_random_seed(seed)
         model.set_logger(configure(str(run.path("tb")), ["tensorboard"]))
     elif algo == "bc-ppo":
-        source = load_model(p["init"])
+        source = load_model(p["init"])  # its observations were checked by _setup
         meta = getattr(source, META_ATTR)
-        if meta["obs"] != dataclasses.asdict(env_config.obs):
-            raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
-                             f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
         # the clone's network: its net_arch and observation normaliser
         kwargs = {k: v for k, v in source.policy_kwargs.items() if k != "log_std_init"}
         config["init_policy"] = {"algo": meta["algo"], "net_arch": kwargs.get("net_arch"),
@@ -572,12 +799,13 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
     new_best = []
 
     def checkpoint(m, rollouts, wall):
-        if new_best:  # the best found in this rollout, committed with its checkpoint
-            run.save_model(m, "best_model.zip")
-            new_best.clear()
-        run.save_model(m, "checkpoint.zip")
         state.update(timesteps=int(m.num_timesteps), rollouts=rollouts, wall_time_s=wall)
-        run.write_json("state.json", state)
+        best = bool(new_best)  # the best found in this rollout, committed with its checkpoint
+        run.commit(state, {"checkpoint.zip": m.save, **({"best_model.zip": m.save} if best else {})},
+                   keep=() if best else ("best_model.zip",))
+        if best:
+            run.publish(state, "best_model.zip")
+            new_best.clear()
 
     def score(m, rollouts):
         """Held-out success of ``m``; a new best (ties keep the earlier) is saved at the next checkpoint."""
@@ -608,12 +836,12 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
     if evaluating and state["rollouts"] % p["eval_every"] and "best_eval" in state:  # the last weights compete too
         state["final_eval"] = score(model, state["rollouts"])
         checkpoint(model, state["rollouts"], wall)
-    if p["keep_best"] and "best_eval" in state and run.path("best_model.zip").exists():
+    if p["keep_best"] and "best_eval" in state and (run.snapshot(state) / "best_model.zip").exists():
         run.save_model(model, "final_model.zip")
         print(f"model.zip: the best held-out success, {state['best_eval']:.3f} after {state['best_timesteps']:,} "
               f"steps (the last weights: final_model.zip)")
-        from .learned import load_model
-        model = load_model(run.path("best_model.zip"))
+        run.publish(state, "best_model.zip")  # again: a session may have died between its commit and its copy
+        model = load_model(run.snapshot(state) / "best_model.zip")
     _finish(run, model, state)
 
 
@@ -621,7 +849,9 @@ _RUNNERS = {"bc": train_bc, "dagger": train_dagger, "ppo": train_ppo, "bc-ppo": 
 
 
 def cmd_train(args) -> int:
-    """The ``train`` subcommand."""
+    """The ``train`` subcommand: every check first, then the session, holding the folder's lock."""
+    from .cli import check_out_dir
+
     if args.algo == "bc-ppo" and args.init is None and not args.resume:
         raise ValueError("train bc-ppo needs --init PATH: a model written by train bc or train dagger")
     if args.init is not None and args.algo != "bc-ppo":
@@ -630,33 +860,55 @@ def cmd_train(args) -> int:
         init = Path(args.init) / "model.zip" if Path(args.init).is_dir() else Path(args.init)
         if not init.is_file():
             raise ValueError(f"--init {args.init}: no model file at {init}")
+    run = Run(check_out_dir(args.out), args.algo)
+    created = not run.out.exists()
+    before = set() if created else {e.name for e in run.out.iterdir()}
     try:
-        run, config, resuming = _setup(args)
-        if resuming and run.read_json("state.json").get("finished") and not _extends(run, config):
+        if not created:
+            run.lock()  # before reading the run: another session may be writing it
+        plan = _setup(args, run)
+        if plan is None:
             print(f"{run.out} is already finished at its budget; raise --timesteps / --dagger-iters / "
                   f"--set epochs= to extend it")
             return 0
-        import torch
+        config, state = plan
+        if created:
+            run.out.mkdir(parents=True, exist_ok=True)
+            run.lock()
+            if run.holds_run():  # a session that started meanwhile
+                raise ValueError(f"--out {run.out} already holds a run; pass --resume to continue it or choose "
+                                 f"another --out")
+        try:
+            run.write_json("config.json", config)
+            if args.resume:
+                run.truncate_progress(state)
+            import torch
 
-        torch.set_num_threads(config["params"]["threads"])
-        _RUNNERS[args.algo](run, config, resuming)
+            torch.set_num_threads(config["params"]["threads"])
+            _RUNNERS[args.algo](run, config, state)
+        except Exception:
+            if not args.resume and not run.path("state.json").exists():  # a new run failed before its first commit
+                run.unlock()
+                run.remove_new(before, created)
+            raise
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from exc
     except KeyboardInterrupt:
         print(f"\ninterrupted: continue with the same command and --resume (checkpoint in {args.out})",
               file=sys.stderr)
         return 130
+    finally:
+        run.unlock()
     return 0
 
 
-def _extends(run: Run, config: dict) -> bool:
-    """A finished run's state is below the (raised) budget."""
-    s, p = run.read_json("state.json"), config["params"]
-    if config["algo"] == "bc":
-        return s["epoch"] < p["epochs"]
-    if config["algo"] == "dagger":
-        return s["iteration"] < p["dagger_iters"]
-    return s["timesteps"] < p["timesteps"]
+def _extends(algo: str, state: dict, p: dict) -> bool:
+    """A finished run's ``state`` is below the (raised) budget of the parameters ``p``."""
+    if algo == "bc":
+        return state["epoch"] < p["epochs"]
+    if algo == "dagger":
+        return state["iteration"] < p["dagger_iters"]
+    return state["timesteps"] < p["timesteps"]
 
 
 def register(subparsers) -> None:

@@ -185,8 +185,8 @@ def load_suite(name: str) -> list[tuple[ScenarioConfig, dict]]:
     try:
         data = json.loads(path.read_text())
         entries = [(ScenarioConfig.from_dict(e["scenario"]), dict(e["overrides"])) for e in data["entries"]]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"suite file {path} is missing or not a valid suite: {exc}") from exc
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:  # ValueError: not UTF-8 or JSON too
+        raise ValueError(f"suite file {path} is missing or not a valid suite: {type(exc).__name__}: {exc}") from exc
     return entries
 
 
