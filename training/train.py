@@ -9,14 +9,21 @@ A run folder ``--out runs/NAME`` holds:
   ``bc-ppo`` with ``keep_best`` (the default) it is the policy of the best held-out success
   (``eval_every`` / ``eval_episodes``, column ``eval_success_rate``; also ``best_model.zip``),
   the last weights are ``final_model.zip``;
-* ``checkpoint.zip`` + ``state.json``: the latest checkpoint (every BC epoch, every DAgger
-  iteration, every ``checkpoint_every`` PPO rollouts) and where the run stands, so ``--resume``
-  continues an interrupted run (``trainer.pt``: the BC optimizer and shuffling state;
-  ``data/part_NNN.npz``: the imitation data of each collection, aggregated on resume; large
-  and not needed to use the model);
+* ``state.json`` + ``checkpoints/NNNNNN/``: where the run stands and the latest checkpoint (every
+  BC epoch, every DAgger iteration, every ``checkpoint_every`` PPO rollouts), so ``--resume``
+  continues an interrupted run. The snapshot folder holds ``checkpoint.zip``, ``trainer.pt`` (the
+  BC optimizer and shuffling state) and ``best_model.zip``; ``state.json`` names it with the
+  files' SHA-256 and is replaced last, the one commit point (:class:`Run`). ``data/part_NNN.npz``:
+  the imitation data of each collection, aggregated on resume (large, not needed to use the model);
 * ``progress.csv``: one row per BC epoch / DAgger iteration / PPO rollout (columns
   :data:`COLUMNS`: ``iteration``, ``timesteps``, ``wall_time_s``, ``loss``, ``ep_rew_mean``,
-  ``success_rate``, ...); ``tb/``: TensorBoard logs.
+  ``success_rate``, ...); ``tb/``: TensorBoard logs; ``train.lock``: the lock a session holds.
+
+One session at a time: a second ``train`` on a folder in use exits with an error. A resume keeps
+the rows of its checkpoint (a torn last line or rows written after the checkpoint are dropped,
+and said); it refuses a folder with a checkpoint but no ``state.json``, or whose checkpoint files
+are not the ones committed. Every check runs before the folder is written; a new run that fails
+before its first checkpoint removes what it wrote.
 
 ``--timesteps`` is the sample budget: recorded teacher samples (UAV-decisions; every
 ``record_every``-th decision is recorded) for ``bc``, recorded samples over all iterations for
@@ -201,6 +208,7 @@ class Run:
         self.algo = algo
         self.columns = COLUMNS[algo]
         self._lock_fd = None
+        self.made_lock_file = False
 
     def path(self, name: str) -> Path:
         return self.out / name
@@ -215,6 +223,7 @@ class Run:
         Raises:
             ValueError: another session (of any process) holds it.
         """
+        self.made_lock_file = not self.path(LOCK_FILE).exists()
         fd = os.open(self.path(LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -227,6 +236,11 @@ class Run:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._lock_fd = fd
+
+    @property
+    def locked(self) -> bool:
+        """This session holds the folder's lock."""
+        return self._lock_fd is not None
 
     def unlock(self) -> None:
         if self._lock_fd is not None:
@@ -391,8 +405,13 @@ class Run:
         model.save(tmp)
         os.replace(tmp, self.path(name))
 
+    def entries(self) -> set[str]:
+        """The folder's entries, less the lock file if this session made it (see :meth:`remove_new`)."""
+        return {e.name for e in self.out.iterdir()} - ({LOCK_FILE} if self.made_lock_file else set())
+
     def remove_new(self, before: set[str], created: bool) -> None:
-        """Remove what this session added to the folder (all of it when it ``created`` the folder)."""
+        """Remove what this session added to the folder since ``before`` (its :meth:`entries` once locked),
+        and the folder when the session ``created`` it and it is empty then."""
         for entry in self.out.iterdir():
             if entry.name in before:
                 continue
@@ -400,7 +419,7 @@ class Run:
                 shutil.rmtree(entry)
             else:
                 entry.unlink()
-        if created:
+        if created and not any(self.out.iterdir()):
             self.out.rmdir()
 
 
@@ -861,38 +880,40 @@ def cmd_train(args) -> int:
         if not init.is_file():
             raise ValueError(f"--init {args.init}: no model file at {init}")
     run = Run(check_out_dir(args.out), args.algo)
-    created = not run.out.exists()
-    before = set() if created else {e.name for e in run.out.iterdir()}
+    before, created = None, False  # the folder's entries when this session locked it; whether it made the folder
     try:
-        if not created:
+        if run.out.is_dir():
             run.lock()  # before reading the run: another session may be writing it
+            before = run.entries()
         plan = _setup(args, run)
         if plan is None:
             print(f"{run.out} is already finished at its budget; raise --timesteps / --dagger-iters / "
                   f"--set epochs= to extend it")
             return 0
         config, state = plan
-        if created:
+        if before is None:
+            created = not run.out.exists()
             run.out.mkdir(parents=True, exist_ok=True)
             run.lock()
+            before = run.entries()
             if run.holds_run():  # a session that started meanwhile
                 raise ValueError(f"--out {run.out} already holds a run; pass --resume to continue it or choose "
                                  f"another --out")
-        try:
-            run.write_json("config.json", config)
-            if args.resume:
-                run.truncate_progress(state)
-            import torch
+        if args.resume:  # first: a damaged progress.csv fails before the session is recorded
+            run.truncate_progress(state)
+        run.write_json("config.json", config)
+        import torch
 
-            torch.set_num_threads(config["params"]["threads"])
-            _RUNNERS[args.algo](run, config, state)
-        except Exception:
-            if not args.resume and not run.path("state.json").exists():  # a new run failed before its first commit
-                run.unlock()
-                run.remove_new(before, created)
-            raise
-    except FileNotFoundError as exc:
-        raise ValueError(str(exc)) from exc
+        torch.set_num_threads(config["params"]["threads"])
+        _RUNNERS[args.algo](run, config, state)
+    except Exception as exc:
+        if run.locked and not args.resume and not run.path("state.json").exists():
+            # a new run that failed before its first checkpoint leaves the folder as it found it
+            run.unlock()
+            run.remove_new(before, created)
+        if isinstance(exc, FileNotFoundError):
+            raise ValueError(str(exc)) from exc
+        raise
     except KeyboardInterrupt:
         print(f"\ninterrupted: continue with the same command and --resume (checkpoint in {args.out})",
               file=sys.stderr)
