@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import fcntl
 import hashlib
 import json
 import math
@@ -223,6 +222,8 @@ class Run:
         Raises:
             ValueError: another session (of any process) holds it.
         """
+        import fcntl  # POSIX only: the other commands work without it
+
         self.made_lock_file = not self.path(LOCK_FILE).exists()
         fd = os.open(self.path(LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -353,22 +354,27 @@ class Run:
             lines = file.read_text().splitlines(keepends=True)
         except UnicodeDecodeError as exc:
             raise ValueError(f"{file} is damaged (not UTF-8 text: {exc})") from exc
+        if not lines:
+            return [], None
         if len(lines) == 1 and not lines[0].endswith("\n"):
             return [], lines[0]  # died while writing the header with the first row
-        if lines and next(csv.reader(lines[:1])) != self.columns:
-            raise ValueError(f"{file}, line 1: expected the {self.algo} header {','.join(self.columns)}")
+        # the file's own header: a run saved by an older version may have fewer columns
+        header = next(csv.reader(lines[:1]))
         ints = [c for c in ("iteration", "epoch", "timesteps") if c in self.columns]
+        if not set(ints) <= set(header):
+            raise ValueError(f"{file}, line 1: not a {self.algo} progress header (needs {', '.join(ints)}): "
+                             f"{lines[0].rstrip()!r}")
         rows = []
         for number, line in enumerate(lines[1:], start=2):
             values = next(csv.reader([line]), [])
-            row = dict(zip(self.columns, values))
-            if line.endswith("\n") and len(values) == len(self.columns) and all(_is_int(row[c]) for c in ints):
+            row = dict(zip(header, values))
+            if line.endswith("\n") and len(values) == len(header) and all(_is_int(row[c]) for c in ints):
                 rows.append(row)
             elif number == len(lines):
                 return rows, line
             else:
-                raise ValueError(f"{file}, line {number}: not a progress row ({len(values)} of "
-                                 f"{len(self.columns)} fields, integer {', '.join(ints)}): {line.rstrip()!r}")
+                raise ValueError(f"{file}, line {number}: not a progress row ({len(values)} of {len(header)} "
+                                 f"fields, integer {', '.join(ints)}): {line.rstrip()!r}")
         return rows, None
 
     def truncate_progress(self, state: dict | None) -> None:
@@ -394,7 +400,7 @@ class Run:
                   f"this session writes them again", file=sys.stderr)
         tmp = self.path("progress.csv.tmp")
         with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, self.columns)
+            w = csv.DictWriter(f, self.columns, extrasaction="ignore")
             w.writeheader()
             w.writerows(keep)
         os.replace(tmp, file)
