@@ -212,6 +212,19 @@ def test_a_failed_start_of_a_new_run_removes_what_it_wrote(tmp_path, monkeypatch
     assert ppo(tmp_path / "new", R) == 0
 
 
+def test_an_os_error_is_one_line_and_a_new_run_leaves_nothing(tmp_path, capsys, monkeypatch):
+    import errno
+
+    def full(self, name, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(self.path(name)))
+
+    monkeypatch.setattr(tr.Run, "write_json", full)
+    assert ppo(tmp_path / "new", R) == 1
+    assert capsys.readouterr().err == (f"uav-formation: error: [Errno 28] No space left on device: "
+                                       f"'{tmp_path / 'new' / 'config.json'}'\n")
+    assert not (tmp_path / "new").exists()
+
+
 # -- progress.csv, state.json, sessions --------------------------------------------------------------------
 @pytest.mark.parametrize("torn", ["11,42", "11,", "1,96,0.5,pp"])
 def test_a_torn_last_progress_line_is_dropped_on_resume(run, capsys, torn):

@@ -55,7 +55,7 @@ def check_out_dir(out, flag: str = "--out") -> Path:
     if path.exists() and not path.is_dir():
         raise ValueError(f"{flag} {out} is a file, not a folder")
     existing = path
-    while not existing.exists():  # the nearest ancestor that exists is where mkdir starts
+    while not existing.exists() and existing != existing.parent:  # mkdir starts at the nearest existing ancestor
         existing = existing.parent
     if not existing.is_dir():
         raise ValueError(f"{flag} {out} lies under {existing}, which is a file, not a folder")
