@@ -261,10 +261,15 @@ def test_resume_without_state_json_beside_a_checkpoint_is_refused(run, capsys):
 
 
 @pytest.mark.parametrize("name", ["state.json", "config.json"])
-@pytest.mark.parametrize("damage", ["truncate", "random"])
+@pytest.mark.parametrize("damage", ["truncate", "random", "shape"])
 def test_a_damaged_state_or_config_is_named(run, capsys, name, damage):
     file = run / name
-    file.write_bytes(file.read_bytes()[:20] if damage == "truncate" else os.urandom(200))
+    if damage == "shape" and name == "state.json":
+        file.write_text(json.dumps({**json.loads(file.read_text()), "timesteps": "96"}))
+    elif damage == "shape":
+        file.write_text("[1, 2]")
+    else:
+        file.write_bytes(file.read_bytes()[:20] if damage == "truncate" else os.urandom(200))
     assert ppo(run, 2 * R, "--resume") == 2
     assert f"uav-formation: error: {file} is damaged" in capsys.readouterr().err
 

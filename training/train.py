@@ -99,6 +99,9 @@ COLUMNS = {
 COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 #: Parameters added after runs were saved, with the value those runs used (filled in on --resume).
 _LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "eval_episodes": 0, "keep_best": False}
+#: The integers state.json holds for each algorithm (a resume refuses a state without them).
+_STATE_KEYS = {"bc": ("epoch", "data_parts"), "dagger": ("iteration", "data_parts"), "ppo": ("timesteps", "rollouts"),
+               "bc-ppo": ("timesteps", "rollouts")}
 #: Parameters a --resume may raise (the budget); every other one must match the saved run.
 _EXTENDABLE = ("timesteps", "dagger_iters", "epochs")
 
@@ -213,6 +216,7 @@ class Run:
         return self.out / name
 
     def holds_run(self) -> bool:
+        """The folder holds (part of) a run, so a new run must not start in it."""
         return any(self.path(name).exists() for name in _RUN_FILES)
 
     # -- lock ----------------------------------------------------------------------------------------
@@ -311,7 +315,11 @@ class Run:
             _fsync(folder / file)
         for file in keep:
             if old is not None and (old / file).is_file():
-                os.link(old / file, folder / file)  # unchanged: the same bytes, no copy
+                try:
+                    os.link(old / file, folder / file)  # unchanged: the same bytes, no copy
+                except OSError:  # a filesystem without hard links
+                    shutil.copyfile(old / file, folder / file)
+                    _fsync(folder / file)
         _fsync(folder)
         _fsync(self.path(SNAPSHOTS))
         if self.path("progress.csv").exists():  # the rows up to this checkpoint are on disk before it commits
@@ -526,6 +534,10 @@ def _setup(args, run: Run) -> tuple[dict, dict | None] | None:
         state = None
         if run.path("state.json").exists():
             state = run.read_json("state.json")
+            need = _STATE_KEYS[args.algo]
+            if not all(isinstance(state.get(k), int) for k in need) or not isinstance(state.get("sha256", {}), dict):
+                raise ValueError(f"{run.path('state.json')} is damaged (it needs the integers {', '.join(need)} "
+                                 f"and the checkpoint's sha256)")
             run.verify(state)
             if state.get("finished") and not _extends(args.algo, state, asked):
                 return None
