@@ -134,18 +134,26 @@ def test_a_crash_at_the_checkpoint_loses_and_repeats_no_progress(tmp_path, when,
     assert [p.name for p in (out / "checkpoints").iterdir()] == [state["checkpoint"].split("/")[-1]]
 
 
+IMITATION = {  # commits: bc after its data (epoch 0) and each epoch; dagger after each iteration (+ its data part)
+    "bc": (["--timesteps", "1000", "--n-envs", "4", "--set", "epochs=3", "--set", "eval_episodes=0",
+            "--set", "net_arch=[16,16]"], "epoch", 1, ["1", "2", "3"]),
+    "dagger": (["--timesteps", "1500", "--n-envs", "3", "--dagger-iters", "3", "--set", "epochs=1",
+                "--set", "eval_episodes=0", "--set", "net_arch=[16,16]"], "iteration", 2, ["0", "1", "2"]),
+}
+
+
 @pytest.mark.slow
-def test_a_bc_run_killed_before_an_epoch_commit_resumes_to_the_uninterrupted_weights(tmp_path):
-    args = ["--timesteps", "1000", "--n-envs", "4", "--set", "epochs=3", "--set", "eval_episodes=0",
-            "--set", "net_arch=[16,16]"]
-    assert main(["train", "bc", "--out", str(tmp_path / "full"), *args]) == 0
-    cut = tmp_path / "cut"  # commits: the collected data (epoch 0), epochs 1, 2, 3: killed before epoch 2's
-    p = subprocess.run([sys.executable, "-c", CRASH, "before", "state.json", "3", "train", "bc", "--out", str(cut),
+@pytest.mark.parametrize("algo", list(IMITATION))
+def test_an_imitation_run_killed_before_a_commit_resumes_to_the_uninterrupted_weights(tmp_path, algo):
+    args, key, committed, done_rows = IMITATION[algo]
+    assert main(["train", algo, "--out", str(tmp_path / "full"), *args]) == 0
+    cut = tmp_path / "cut"  # killed just before the third commit (dagger: its data part is on disk already)
+    p = subprocess.run([sys.executable, "-c", CRASH, "before", "state.json", "3", "train", algo, "--out", str(cut),
                         *args], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT)
     assert p.returncode == 17, p.stderr[-2000:]
-    assert json.loads((cut / "state.json").read_text())["epoch"] == 1
-    assert main(["train", "bc", "--out", str(cut), *args, "--resume"]) == 0
-    assert [r["epoch"] for r in rows(cut)] == ["1", "2", "3"]
+    assert json.loads((cut / "state.json").read_text())[key] == committed
+    assert main(["train", algo, "--out", str(cut), *args, "--resume"]) == 0
+    assert [r[key] for r in rows(cut)] == done_rows
     full, resumed = (load_model(f / "model.zip").policy.state_dict() for f in (tmp_path / "full", cut))
     assert all(torch.equal(full[k], resumed[k]) for k in full)
 
