@@ -269,7 +269,8 @@ def test_invalid_config_and_encounter():
     with pytest.raises(ValueError, match="at most"):  # 3-UAV env cannot hold a 6-UAV encounter
         env.reset(seed=0, options={"scenario": ufe.make_scenario("unit_vertical").scenario.__class__(
             name="big", uav_pos=np.zeros((6, 3)), uav_psi=np.zeros(6), uav_gamma=np.zeros(6),
-            obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.ones(3), slots=np.zeros((6, 3)))})
+            obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)), goal=np.ones(3),
+            slots=np.arange(6.0)[:, None] * [-1000.0, 0.0, 0.0])})
     assert isinstance(env.config, EnvConfig)
 
 

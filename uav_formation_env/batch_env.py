@@ -34,6 +34,23 @@ def random_config(**overrides) -> EnvConfig:
     return make_scenario("paper_iv_b", decision_interval=10, **overrides)
 
 
+def check_scenario_config(scenario, config: EnvConfig | None):
+    """Refuse a paper scenario name given with a config of another encounter.
+
+    ``BatchedEnv("paper_iv_b", config=make_scenario("unit_vertical"))`` would otherwise run
+    ``unit_vertical`` under the name ``paper_iv_b``. With ``"random"`` or a ScenarioConfig the config
+    supplies only the parameters, so any config goes.
+
+    Raises:
+        ValueError: ``config.scenario.name`` is not ``scenario``, naming both.
+    """
+    if isinstance(scenario, str) and scenario in SCENARIOS and config is not None \
+            and config.scenario.name != scenario:
+        raise ValueError(f"scenario={scenario!r} but config is the encounter {config.scenario.name!r}; pass "
+                         f"config=make_scenario({scenario!r}, ...) for {scenario!r}, or "
+                         f"scenario={config.scenario.name!r} for the config's own encounter")
+
+
 def _pad_state(sc: ScenarioConfig, speed: float, n_max: int, k_max: int, delay_steps: int) -> WorldState:
     """One env's initial state with N padded to n_max (not alive) and K to k_max (masked)."""
     n, k = sc.n_uavs, sc.n_obstacles
@@ -67,12 +84,17 @@ class BatchedEnv:
         n_envs: B.
         config: the EnvConfig whose parameters apply (its scenario is the default encounter for a
             paper name). Defaults: ``make_scenario(name)`` for a paper name, :func:`random_config`
-            otherwise.
+            otherwise. With a paper name the config must be that encounter's
+            (``config.scenario.name == scenario``).
         encounter: EncounterConfig of the random generator.
         labels: compute each encounter's margins at detection and avoidability label at reset.
         max_uavs, max_obstacles: padding (defaults: the scenario's or the generator's maxima).
         reference_policy: the policy of the ``expert_agreement`` reward term (e.g. a
             ``baselines.CollisionConeExpert``); needed when that weight is not 0.
+
+    Raises:
+        ValueError: an argument of the wrong type or value, or a paper name with a config of another
+            encounter (:func:`check_scenario_config`).
     """
 
     def __init__(self, scenario="random", n_envs: int = 1, config: EnvConfig | None = None,
@@ -88,6 +110,7 @@ class BatchedEnv:
             raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
         if encounter is not None and not isinstance(encounter, EncounterConfig):
             raise ValueError(f"encounter must be an EncounterConfig, got {type(encounter).__name__}")
+        check_scenario_config(scenario, config)
         if config is None:
             config = make_scenario(scenario) if isinstance(scenario, str) and scenario != "random" \
                 else random_config()
@@ -166,11 +189,16 @@ class BatchedEnv:
         Args:
             rows: env indices; seeds: one seed (or None) per row, re-seeding that env's generator
                 (None keeps its stream going, as Gymnasium does); options: {"scenario": name,
-                "random" or a ScenarioConfig} for these rows; other keys are ignored.
+                "random" or a ScenarioConfig} for these rows, or None; other keys are ignored.
 
         Returns:
             (B, N, obs_dim) observations of every env (None with ``observe=False``).
+
+        Raises:
+            ValueError: ``options`` not a dict or None, a bad seed or scenario choice.
         """
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict (e.g. {{'scenario': 'paper_iv_b'}}) or None, got {options!r}")
         rows = np.arange(self.n_envs) if rows is None else np.atleast_1d(np.asarray(rows, dtype=int))
         if seeds is not None and len(seeds) != len(rows):
             raise ValueError(f"seeds must have one entry per reset env ({len(rows)}), got {len(seeds)}")
@@ -257,6 +285,10 @@ class BatchedEnv:
             actions: (B, N, 2) in [-1, 1] (finite values outside are clipped); rows of UAVs not in
                 their episode are ignored.
 
+        Raises:
+            RuntimeError: before the first reset(). ValueError: actions not numbers, of the wrong
+                shape, or not finite for a UAV in its episode.
+
         Returns:
             (obs, rewards, terminated, truncated, info): (B, N, D) (None with ``observe=False``),
             (B, N), (B, N), (B, N) and a
@@ -265,7 +297,11 @@ class BatchedEnv:
             with a dict for each of those envs (else None).
         """
         self._require_reset()
-        a = np.asarray(actions, dtype=float)
+        try:
+            a = np.asarray(actions, dtype=float)
+        except (TypeError, ValueError):  # not numbers, or ragged
+            raise ValueError(f"actions must be a {(self.n_envs, self.n_max, 2)} array of numbers, "
+                             f"got {type(actions).__name__}") from None
         if a.shape != (self.n_envs, self.n_max, 2):
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
         st = self.state

@@ -2,6 +2,11 @@
 
 Units: metres, seconds, radians (``math.radians`` for the degree figures of the spec). Override
 with ``dataclasses.replace`` or :func:`uav_formation_env.scenarios.make_scenario`'s keywords.
+
+Every float field has a documented range, far beyond anything physical, inside which every
+observation and reward stays finite (float32 observations, float64 rewards): lengths and radii
+in [1e-3, 1e7] m, positions within +-1e7 m, speeds up to 1e3 m/s, times up to 1e6 s. A value
+outside its range raises ``ValueError`` naming ``Class.field`` and the range.
 """
 
 from __future__ import annotations
@@ -12,6 +17,13 @@ import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
+
+#: Bounds of the documented ranges (see the module docstring).
+LENGTH_RANGE = (1e-3, 1e7)   #: radii, distances, slot spacing [m]
+POSITION_LIMIT = 1e7         #: |coordinate| of positions, goals and slot offsets [m]
+SPEED_LIMIT = 1e3            #: UAV and obstacle speeds [m/s]
+ANGLE_LIMIT = 1e3            #: |initial heading| [rad] (larger values lose the angle to rounding)
+T_END_MAX = 1e6              #: episode length [s]
 
 
 def _check(cond, name, allowed, value):
@@ -46,6 +58,16 @@ def check_nonnegative(obj, *names):
         _as_python_float(obj, n, v)
 
 
+def check_range(obj, lo, hi, unit, *names, lo_open=False):
+    """ValueError naming ``Class.field`` unless every field ``names`` of ``obj`` is a finite number in
+    [lo, hi] ((lo, hi] with ``lo_open``)."""
+    allowed = f"a finite number in {'(' if lo_open else '['}{lo:g}, {hi:g}] {unit}".rstrip()
+    for n in names:
+        v = getattr(obj, n)
+        _check(is_real(v) and (v > lo if lo_open else v >= lo) and v <= hi, f"{type(obj).__name__}.{n}", allowed, v)
+        _as_python_float(obj, n, v)
+
+
 def _as_python_float(obj, name, v):
     """Store a NumPy float as a Python float: under NumPy 2's promotion rules a NumPy scalar would
     turn float32 observation arithmetic into float64, so 6000.0 and np.float64(6000.0) would give
@@ -56,7 +78,14 @@ def _as_python_float(obj, name, v):
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Point-mass UAV model, Eq. (3)-(6), and the Eq. (4) attitude loop with its limits."""
+    """Point-mass UAV model, Eq. (3)-(6), and the Eq. (4) attitude loop with its limits.
+
+    Ranges: speed [0.1, 1e3] m/s, r_lim and q_lim (0, 10] rad/s, gamma_max (0, pi/2) rad, tau_psi and
+    tau_gamma (0, 1e3] s, dt [1e-4, 10] s.
+
+    Raises:
+        ValueError: a field outside its range, naming it.
+    """
 
     speed: float = 56.0                    #: UAV ground speed v [m/s] (Sec. IV-A)
     r_lim: float = math.radians(10.0)      #: yaw-rate limit [rad/s]
@@ -67,32 +96,44 @@ class DynamicsConfig:
     dt: float = 0.05                       #: integration step [s]
 
     def __post_init__(self):
-        check_positive(self, "speed", "r_lim", "q_lim", "gamma_max", "tau_psi", "tau_gamma", "dt")
+        check_positive(self, "gamma_max")
+        check_range(self, 0.1, SPEED_LIMIT, "m/s", "speed")
+        check_range(self, 0.0, 10.0, "rad/s", "r_lim", "q_lim", lo_open=True)
+        check_range(self, 0.0, 1e3, "s", "tau_psi", "tau_gamma", lo_open=True)
+        check_range(self, 1e-4, 10.0, "s", "dt")  # at most T_END_MAX / 1e-4 = 1e10 steps (int64)
         _check(self.gamma_max < math.pi / 2, "DynamicsConfig.gamma_max", "in (0, pi/2) rad",
                self.gamma_max)
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Collision and detection radii (Def. 2.1, 2.2)."""
+    """Collision and detection radii (Def. 2.1, 2.2), each in [1e-3, 1e7] m, d_rg > d_c.
+
+    Raises:
+        ValueError: a radius outside its range, naming it.
+    """
 
     d_c: float = 2900.0   #: collision (safety) radius d_C [m]
     d_rg: float = 6000.0  #: detection radius d_RG [m]
 
     def __post_init__(self):
-        check_positive(self, "d_c", "d_rg")
+        check_range(self, *LENGTH_RANGE, "m", "d_c", "d_rg")
         _check(self.d_rg > self.d_c, "SensorConfig.d_rg", f"> d_c = {self.d_c} m", self.d_rg)
 
 
 @dataclass(frozen=True)
 class FormationConfig:
-    """Formation keeping (Remark 3.4, spec 5.12); the slot geometry is in the scenario."""
+    """Formation keeping (Remark 3.4, spec 5.12); the slot geometry is in the scenario.
+
+    Raises:
+        ValueError: d_fs or lookahead outside [1e-3, 1e7] m, naming it.
+    """
 
     d_fs: float = 1500.0       #: friendly separation distance d_FS [m] (Remark 3.4: < d_C)
     lookahead: float = 3000.0  #: slot-tracking lookahead L_ah [m]
 
     def __post_init__(self):
-        check_positive(self, "d_fs", "lookahead")
+        check_range(self, *LENGTH_RANGE, "m", "d_fs", "lookahead")
 
 
 @dataclass(frozen=True)
@@ -102,6 +143,14 @@ class ScenarioConfig:
     Arrays: ``uav_pos`` (N, 3), ``uav_psi`` and ``uav_gamma`` (N,), ``obs_pos`` and ``obs_vel``
     (K, 3), ``goal`` (3,). ``slots`` (N, 3) are the formation slot offsets (forward, left, up);
     row 0 is the leader.
+
+    Ranges: coordinates of ``uav_pos``, ``obs_pos``, ``goal`` and ``slots`` within +-1e7 m,
+    obstacle speeds ``|obs_vel|`` <= 1e3 m/s, ``|uav_psi|`` <= 1e3 rad, ``t_end`` in (0, 1e6] s;
+    the slots are distinct, every pair at least 1e-3 m apart (a formation error is measured in
+    units of the slot spacing). ``uav_gamma`` is checked against gamma_max by :class:`EnvConfig`.
+
+    Raises:
+        ValueError: a field of the wrong type or shape, not finite or outside its range, naming it.
     """
 
     name: str
@@ -116,28 +165,46 @@ class ScenarioConfig:
     info: dict = field(default_factory=dict, compare=False)  #: encounter metadata (labels, S)
 
     def __post_init__(self):
-        def arr(name, shape):
-            a = np.asarray(getattr(self, name), dtype=float)
-            if a.shape != shape:
-                raise ValueError(f"ScenarioConfig.{name} must have shape {shape}, got {a.shape}")
+        _check(isinstance(self.name, str) and self.name != "", "ScenarioConfig.name", "a non-empty str", self.name)
+        _check(isinstance(self.info, dict), "ScenarioConfig.info", "a dict", self.info)
+        arrays = {}
+        for name in ("uav_pos", "uav_psi", "uav_gamma", "obs_pos", "obs_vel", "goal", "slots"):
+            v = getattr(self, name)
+            try:
+                raw = np.asarray(v)
+            except (TypeError, ValueError):  # ragged nested lists
+                raw = None
+            _check(raw is not None and raw.dtype.kind in "fiu", f"ScenarioConfig.{name}", "an array of real numbers",
+                   v)
+            arrays[name] = raw
+        shape = arrays["uav_pos"].shape
+        n = shape[0] if len(shape) == 2 else -1
+        k = arrays["obs_pos"].shape[0] if arrays["obs_pos"].ndim == 2 else -1
+        _check(n >= 1, "ScenarioConfig.uav_pos", "an (N, 3) array with N >= 1", shape)
+        _check(k >= 0, "ScenarioConfig.obs_pos", "a (K, 3) array", arrays["obs_pos"].shape)
+        for name, want in (("uav_pos", (n, 3)), ("uav_psi", (n,)), ("uav_gamma", (n,)), ("obs_pos", (k, 3)),
+                           ("obs_vel", (k, 3)), ("goal", (3,)), ("slots", (n, 3))):
+            a = arrays[name].astype(float)  # a copy
+            if a.shape != want:
+                raise ValueError(f"ScenarioConfig.{name} must have shape {want}, got {a.shape}")
             if not np.isfinite(a).all():
                 raise ValueError(f"ScenarioConfig.{name} must be finite, got {a.tolist()}")
-            a = a.copy()
             a.setflags(write=False)
             object.__setattr__(self, name, a)
-
-        n = np.shape(self.uav_pos)[0] if np.ndim(self.uav_pos) == 2 else -1
-        k = np.shape(self.obs_pos)[0] if np.ndim(self.obs_pos) == 2 else -1
-        _check(n >= 1, "ScenarioConfig.uav_pos", "an (N, 3) array with N >= 1", np.shape(self.uav_pos))
-        _check(k >= 0, "ScenarioConfig.obs_pos", "a (K, 3) array", np.shape(self.obs_pos))
-        arr("uav_pos", (n, 3))
-        arr("uav_psi", (n,))
-        arr("uav_gamma", (n,))
-        arr("obs_pos", (k, 3))
-        arr("obs_vel", (k, 3))
-        arr("goal", (3,))
-        arr("slots", (n, 3))
-        check_positive(self, "t_end")
+        for name in ("uav_pos", "obs_pos", "goal", "slots"):
+            a = getattr(self, name)
+            _check(a.size == 0 or np.abs(a).max() <= POSITION_LIMIT, f"ScenarioConfig.{name}",
+                   f"within +-{POSITION_LIMIT:g} m in every coordinate", a.tolist())
+        _check(k == 0 or np.linalg.norm(self.obs_vel, axis=-1).max() <= SPEED_LIMIT, "ScenarioConfig.obs_vel",
+               f"obstacle velocities of at most {SPEED_LIMIT:g} m/s", self.obs_vel.tolist())
+        _check(np.abs(self.uav_psi).max() <= ANGLE_LIMIT, "ScenarioConfig.uav_psi", f"within +-{ANGLE_LIMIT:g} rad",
+               self.uav_psi.tolist())
+        gap = np.linalg.norm(self.slots[:, None] - self.slots[None], axis=-1) + np.diag(np.full(n, np.inf))
+        i, j = np.unravel_index(np.argmin(gap), gap.shape)
+        _check(n == 1 or gap[i, j] >= LENGTH_RANGE[0], "ScenarioConfig.slots",
+               f"distinct slots at least {LENGTH_RANGE[0]:g} m apart (a formation needs one slot per UAV; "
+               f"UAVs {min(i, j)} and {max(i, j)} are {gap[i, j]:g} m apart)", self.slots.tolist())
+        check_range(self, 0.0, T_END_MAX, "s", "t_end", lo_open=True)
 
     @property
     def n_uavs(self) -> int:
@@ -167,7 +234,13 @@ class ScenarioConfig:
 
 @dataclass(frozen=True)
 class ObsConfig:
-    """Ego-centric observation (see :class:`uav_formation_env.observations.ObsLayout`)."""
+    """Ego-centric observation (see :class:`uav_formation_env.observations.ObsLayout`).
+
+    Raises:
+        ValueError: ``position_scale`` or ``velocity_scale`` outside [1e-3, 1e3] (beyond that the
+            float32 observation loses the scaled entries to 0 or to the clip), a count outside
+            [0, 64] or not an integer, naming the field.
+    """
 
     k_obstacles: int = 4         #: nearest detected obstacles observed
     n_others: int = 5            #: other UAVs observed (nearest first)
@@ -177,10 +250,10 @@ class ObsConfig:
 
     def __post_init__(self):
         check_bool(self, "cone_features")
-        check_positive(self, "position_scale", "velocity_scale")
+        check_range(self, 1e-3, 1e3, "", "position_scale", "velocity_scale")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)
-            _check(isinstance(v, (int, np.integer)) and 0 <= v <= hi, f"ObsConfig.{name}",
+            _check(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v <= hi, f"ObsConfig.{name}",
                    f"an integer in [0, {hi}]", v)
 
 
@@ -202,6 +275,11 @@ class RewardConfig:
     at 2,900-3,050 m sits deep in the warning band for about 70 decisions (about -0.9 each with a
     separation weight of 1), so with weights 1 and 20 a policy gained return by ending the
     episode early in a loss (measured: return up, success 30 % -> 9 % after PPO).
+
+    Ranges: every weight within +-1e6 (so the summed reward stays finite), ``warn_factor`` in (1, 100].
+
+    Raises:
+        ValueError: a field outside its range or not a number, naming it.
     """
 
     progress: float = 1.0
@@ -215,10 +293,8 @@ class RewardConfig:
     warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            _check(is_real(v), f"RewardConfig.{f.name}", "a finite number", v)
-        _check(self.warn_factor > 1.0, "RewardConfig.warn_factor", "> 1", self.warn_factor)
+        check_range(self, -1e6, 1e6, "", *self.terms)
+        check_range(self, 1.0, 100.0, "(units of d_C)", "warn_factor", lo_open=True)
 
     @property
     def terms(self) -> tuple:
@@ -228,7 +304,11 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class EpisodeConfig:
-    """Episode rules: loss of separation, success, and who leaves the episode when."""
+    """Episode rules: loss of separation, success, and who leaves the episode when.
+
+    Raises:
+        ValueError: ``terminate_on_loss`` not a bool, a radius outside [1e-3, 1e7] m, naming it.
+    """
 
     terminate_on_loss: bool = True  #: a loss of separation ends the episode for every UAV
     friendly_radius: float = 500.0  #: UAV-UAV distance below which friendly separation is lost [m]
@@ -236,13 +316,20 @@ class EpisodeConfig:
 
     def __post_init__(self):
         check_bool(self, "terminate_on_loss")
-        check_positive(self, "friendly_radius", "goal_radius")
+        check_range(self, *LENGTH_RANGE, "m", "friendly_radius", "goal_radius")
 
 
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything an environment needs: models, sensors, formation, scenario, delay, and the
-    learning interface (decision interval, observation, reward, episode rules)."""
+    learning interface (decision interval, observation, reward, episode rules).
+
+    Ranges: ``delay_s`` a multiple of dt in [0, 60] s and at most 10,000 steps, ``decision_interval``
+    an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs.
+
+    Raises:
+        ValueError: a sub-config of the wrong type or a field outside its range, naming it.
+    """
 
     scenario: ScenarioConfig
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -261,16 +348,17 @@ class EnvConfig:
             _check(isinstance(getattr(self, name), cls), f"EnvConfig.{name}", f"a {cls.__name__}",
                    getattr(self, name))
         _check(isinstance(self.decision_interval, (int, np.integer)) and not isinstance(self.decision_interval, bool)
-               and self.decision_interval >= 1,
-               "EnvConfig.decision_interval", "an integer >= 1", self.decision_interval)
-        _check(is_real(self.delay_s) and self.delay_s >= 0, "EnvConfig.delay_s", "a finite number >= 0 s",
-               self.delay_s)
+               and 1 <= self.decision_interval <= 10_000,
+               "EnvConfig.decision_interval", "an integer in [1, 10000]", self.decision_interval)
+        check_range(self, 0.0, 60.0, "s", "delay_s")
         g_max = self.dynamics.gamma_max
         _check(bool((np.abs(self.scenario.uav_gamma) <= g_max).all()), "ScenarioConfig.uav_gamma",
                f"within +-gamma_max = {g_max:.4f} rad", self.scenario.uav_gamma.tolist())
         n = self.delay_s / self.dynamics.dt
         _check(abs(n - round(n)) < 1e-6, "EnvConfig.delay_s",
                f"a multiple of dt = {self.dynamics.dt} s", self.delay_s)
+        _check(round(n) <= 10_000, "EnvConfig.delay_s", f"at most 10000 steps of dt = {self.dynamics.dt} s "
+               "(one snapshot of the state is kept per step)", self.delay_s)
         _check(self.formation.d_fs < self.sensor.d_c, "FormationConfig.d_fs",
                f"< d_c = {self.sensor.d_c} m (Remark 3.4)", self.formation.d_fs)
         _check(self.episode.friendly_radius < self.formation.d_fs, "EpisodeConfig.friendly_radius",

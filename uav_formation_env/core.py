@@ -49,9 +49,14 @@ class FormationSim:
     Commands are the Eq. (4) setpoints ``u = (u_psi, u_gamma)`` (B, N, 2) in rad, tracked against
     the *current* attitude; the guidance that makes them sees :meth:`observed` (the state
     ``delay_s`` ago, Sec. IV-C).
+
+    Raises:
+        ValueError: ``config`` is not an EnvConfig (a scenario name goes through ``make_scenario(name)``).
     """
 
     def __init__(self, config: EnvConfig):
+        if not isinstance(config, EnvConfig):
+            raise ValueError(f"FormationSim takes an EnvConfig (e.g. make_scenario(name)), got {config!r}")
         self.config = config
         d = config.dynamics
         self._p = (d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim)

@@ -8,6 +8,8 @@ import functools
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
@@ -23,6 +25,10 @@ class UAVFormationParallelEnv(ParallelEnv):
     (``env.layout``). ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
     ``state()`` is the global state for centralised critics. The expert acts from
     ``env.world_state`` (Assumption 2).
+
+    Raises:
+        ValueError: (constructor) a bad argument, e.g. a paper scenario name with a config of another
+            encounter (``parallel_env("paper_iv_b", config=make_scenario("unit_vertical"))``).
     """
 
     metadata = {"name": "uav_formation_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
@@ -71,6 +77,12 @@ class UAVFormationParallelEnv(ParallelEnv):
         return self._act_space
 
     def reset(self, seed=None, options=None):
+        """Start an episode; ``options``: None or a dict, e.g. ``{"scenario": name}``.
+
+        Raises:
+            ValueError: ``seed`` not None or an integer >= 0, ``options`` not a dict or None, or a bad
+                ``options["scenario"]``.
+        """
         obs = self.core.reset(seeds=[seed], options=options)[0]
         alive = self.core.active[0]
         self.agents = [a for a, i in self.agent_name_mapping.items() if alive[i]]
@@ -173,8 +185,44 @@ def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode
     return UAVFormationParallelEnv(scenario=scenario, config=config, render_mode=render_mode, **kwargs)
 
 
-def env(scenario="random", config: EnvConfig | None = None, render_mode: str | None = None, **kwargs):
-    """The AEC form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``)."""
-    from pettingzoo.utils import parallel_to_aec
+def _check_action(agent, action) -> None:
+    """ValueError naming ``agent`` unless ``action`` is 2 finite numbers (the ParallelEnv's rule)."""
+    try:
+        a = np.asarray(action, dtype=float)
+    except (ValueError, TypeError):
+        raise ValueError(f"action of {agent} must be 2 numbers, got {action!r}") from None
+    if a.shape != (2,):
+        raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
 
-    return parallel_to_aec(parallel_env(scenario, config, render_mode, **kwargs))
+
+class _ParallelToAEC(parallel_to_aec_wrapper):
+    """PettingZoo's parallel-to-AEC conversion, checking each action when its agent gives it.
+
+    The stock wrapper stores an action before the ParallelEnv sees it, so a rejected action stayed
+    stored and every later step failed until ``reset()``. Here a rejected action raises before it is
+    stored: the env is as it was and the same agent acts again.
+    """
+
+    def step(self, action):
+        """Give the action of ``agent_selection`` (None for an agent that has left).
+
+        Raises:
+            ValueError: the action is not 2 finite numbers; nothing changes.
+        """
+        agent = self.agent_selection
+        if not (self.terminations[agent] or self.truncations[agent]):
+            _check_action(agent, action)
+        super().step(action)
+
+
+def env(scenario="random", config: EnvConfig | None = None, render_mode: str | None = None, **kwargs):
+    """The AEC form of :func:`parallel_env`, as ``pettingzoo.utils.parallel_to_aec`` makes it.
+
+    Raises:
+        ValueError: as :func:`parallel_env` (constructor), ``reset`` and, for a rejected action, ``step``,
+            after which the env is unchanged and the same agent acts again. PettingZoo's order
+            enforcement raises AssertionError for ``step`` before ``reset``.
+    """
+    return OrderEnforcingWrapper(_ParallelToAEC(parallel_env(scenario, config, render_mode, **kwargs)))

@@ -39,15 +39,28 @@ class SingleUAVEnv(gym.Env):
         self._done = True
 
     def reset(self, *, seed=None, options=None):
+        """Draw an encounter (``options``: None or a dict, as :meth:`BatchedEnv.reset`).
+
+        Raises:
+            ValueError: a bad seed, ``options`` not a dict or None, or a bad ``options["scenario"]``.
+        """
         super().reset(seed=seed)
         obs = self.core.reset(seeds=[seed], options=options)
         self._done = False
         return obs[0, 0], {"encounter": dict(self.core.scenarios[0].info)}
 
     def step(self, action):
+        """One decision under ``action`` (2,), normalised to [-1, 1] (finite values outside are clipped).
+
+        Raises:
+            RuntimeError: before reset() or after the episode ended. ValueError: not 2 finite numbers.
+        """
         if self._done:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        a = np.asarray(action, dtype=float)
+        try:
+            a = np.asarray(action, dtype=float)
+        except (TypeError, ValueError):  # not numbers, or ragged
+            raise ValueError(f"action must be 2 numbers, got {action!r}") from None
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
         if not np.isfinite(a).all():
