@@ -299,7 +299,7 @@ class BatchedEnv:
         self._require_reset()
         try:
             a = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError):  # not numbers, or ragged
+        except (TypeError, ValueError, OverflowError):  # not numbers, ragged, or an int beyond float
             raise ValueError(f"actions must be a {(self.n_envs, self.n_max, 2)} array of numbers, "
                              f"got {type(actions).__name__}") from None
         if a.shape != (self.n_envs, self.n_max, 2):

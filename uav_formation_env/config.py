@@ -32,8 +32,13 @@ def _check(cond, name, allowed, value):
 
 
 def is_real(v) -> bool:
-    """A finite real number (bools are not numbers here)."""
-    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) and math.isfinite(v)
+    """A finite real number (bools are not numbers here; nor is an int too large for a float)."""
+    if not isinstance(v, numbers.Real) or isinstance(v, (bool, np.bool_)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def check_bool(obj, *names):
@@ -195,7 +200,8 @@ class ScenarioConfig:
             a = getattr(self, name)
             _check(a.size == 0 or np.abs(a).max() <= POSITION_LIMIT, f"ScenarioConfig.{name}",
                    f"within +-{POSITION_LIMIT:g} m in every coordinate", a.tolist())
-        _check(k == 0 or np.linalg.norm(self.obs_vel, axis=-1).max() <= SPEED_LIMIT, "ScenarioConfig.obs_vel",
+        _check(k == 0 or (np.abs(self.obs_vel).max() <= SPEED_LIMIT  # first: the norm of 1e300 overflows
+                          and np.linalg.norm(self.obs_vel, axis=-1).max() <= SPEED_LIMIT), "ScenarioConfig.obs_vel",
                f"obstacle velocities of at most {SPEED_LIMIT:g} m/s", self.obs_vel.tolist())
         _check(np.abs(self.uav_psi).max() <= ANGLE_LIMIT, "ScenarioConfig.uav_psi", f"within +-{ANGLE_LIMIT:g} rad",
                self.uav_psi.tolist())
@@ -380,16 +386,21 @@ class EnvConfig:
         ``cfg.replace(d_rg=5000.0, delay_s=1.5)`` finds ``d_rg`` in :class:`SensorConfig`.
 
         Raises:
-            ValueError: a name that no sub-config has.
+            ValueError: a name that no sub-config has, a sub-config of the wrong type (``formation=0.2``
+                names the FormationConfig, not the reward weight), or a value outside its range.
         """
         remaining = dict(changes)
         out = {k: remaining.pop(k) for k in [f.name for f in dataclasses.fields(self)]
                if k in remaining}
         allowed = set(out)
-        for sub in ("dynamics", "sensor", "formation", "obs", "reward", "episode", "scenario"):
-            obj = out.get(sub, getattr(self, sub))
-            if not dataclasses.is_dataclass(obj):  # a bad value given for a whole sub-config
-                continue
+        subs = ("dynamics", "sensor", "formation", "obs", "reward", "episode", "scenario")
+        for sub in subs:
+            obj, cls = out.get(sub, getattr(self, sub)), type(getattr(self, sub))
+            if not isinstance(obj, cls):  # a bad value for a whole sub-config: say so, not "unknown field"
+                owner = [o for o in subs if sub in getattr(self, o).__dataclass_fields__]  # e.g. reward.formation
+                hint = (f"; for {type(getattr(self, owner[0])).__name__}.{sub} pass {owner[0]}="
+                        f"dataclasses.replace(config.{owner[0]}, {sub}=...)") if owner else ""
+                raise ValueError(f"EnvConfig.{sub} must be a {cls.__name__}, got {obj!r}{hint}")
             names = [f.name for f in dataclasses.fields(obj)]
             allowed |= set(names)
             own = {k: remaining.pop(k) for k in names if k in remaining}
@@ -416,6 +427,9 @@ class EncounterConfig:
     ``from_behind`` (a faster obstacle catches the formation, 10..50 deg either side), ``static``.
     ``fast_fraction`` of the moving head-on and crossing obstacles are faster than the UAV
     (1..``max_speed_ratio`` x): the stratum where the paper's method fails (spec section 9).
+
+    Raises:
+        ValueError: a field of the wrong type or outside its range, naming it.
     """
 
     n_uavs: tuple = (1, 6)               #: inclusive range of formation sizes
@@ -435,7 +449,7 @@ class EncounterConfig:
     def __post_init__(self):
         def rng(name, lo, hi, integer=False):
             v = getattr(self, name)
-            ok = (isinstance(v, tuple) and len(v) == 2 and all(np.isfinite(x) for x in v)
+            ok = (isinstance(v, tuple) and len(v) == 2 and all(is_real(x) for x in v)
                   and lo <= v[0] <= v[1] <= hi and (not integer or all(float(x).is_integer() for x in v)))
             _check(ok, f"EncounterConfig.{name}", f"a (low, high) tuple within [{lo}, {hi}]", v)
 
@@ -448,16 +462,17 @@ class EncounterConfig:
         _check(self.start_range[1] > 1.06, "EncounterConfig.start_range",
                "a range reaching above 1.06 (obstacles start beyond 1.05 d_RG of every UAV)", self.start_range)
         w = self.approach_weights
-        _check(len(w) == len(APPROACHES) and all(x >= 0 for x in w) and sum(w) > 0,
-               "EncounterConfig.approach_weights", f"{len(APPROACHES)} weights >= 0 for {APPROACHES}", w)
-        _check(isinstance(self.shapes, tuple) and len(self.shapes) > 0, "EncounterConfig.shapes",
-               "a non-empty tuple of formation shapes", self.shapes)
-        _check(w[APPROACHES.index("from_behind")] == 0 or self.max_speed_ratio >= 1.2,
-               "EncounterConfig.max_speed_ratio", ">= 1.2 when from_behind obstacles are drawn (they must be "
-               "faster than the UAV)", self.max_speed_ratio)
+        _check(isinstance(w, (tuple, list)) and len(w) == len(APPROACHES) and all(is_real(x) and x >= 0 for x in w)
+               and sum(w) > 0, "EncounterConfig.approach_weights", f"a tuple of {len(APPROACHES)} weights >= 0 for "
+               f"{APPROACHES}, not all 0", w)
+        _check(isinstance(self.shapes, tuple) and len(self.shapes) > 0 and all(isinstance(x, str) for x in self.shapes),
+               "EncounterConfig.shapes", "a non-empty tuple of formation shape names", self.shapes)
         for name, lo, hi in (("max_speed_ratio", 1.0, 5.0), ("fast_fraction", 0.0, 1.0),
                              ("p_3d", 0.0, 1.0), ("max_encounter_time", 10.0, 3600.0),
                              ("goal_margin", 0.0, 3600.0)):
             v = getattr(self, name)
             _check(is_real(v) and lo <= v <= hi, f"EncounterConfig.{name}",
                    f"in [{lo}, {hi}]", v)
+        _check(w[APPROACHES.index("from_behind")] == 0 or self.max_speed_ratio >= 1.2,
+               "EncounterConfig.max_speed_ratio", ">= 1.2 when from_behind obstacles are drawn (they must be "
+               "faster than the UAV)", self.max_speed_ratio)

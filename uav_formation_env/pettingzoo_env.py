@@ -103,13 +103,13 @@ class UAVFormationParallelEnv(ParallelEnv):
                              f"unknown {sorted(unknown)}, missing {sorted(missing)}")
         try:
             acts = np.array([actions[a] for a in agents], dtype=float)
-        except (ValueError, TypeError):  # ragged or not numbers: find the agent below
+        except (ValueError, TypeError, OverflowError):  # ragged or not numbers: find the agent below
             acts = None
         if acts is None or acts.shape != (len(agents), 2) or not np.isfinite(acts).all():
             for agent in agents:
                 try:
                     a = np.asarray(actions[agent], dtype=float)
-                except (ValueError, TypeError):
+                except (ValueError, TypeError, OverflowError):
                     raise ValueError(f"action of {agent} must be 2 numbers, got {actions[agent]!r}") from None
                 if a.shape != (2,):
                     raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
@@ -189,7 +189,7 @@ def _check_action(agent, action) -> None:
     """ValueError naming ``agent`` unless ``action`` is 2 finite numbers (the ParallelEnv's rule)."""
     try:
         a = np.asarray(action, dtype=float)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, OverflowError):  # not numbers, ragged, or an int beyond float
         raise ValueError(f"action of {agent} must be 2 numbers, got {action!r}") from None
     if a.shape != (2,):
         raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")

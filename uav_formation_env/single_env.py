@@ -42,9 +42,12 @@ class SingleUAVEnv(gym.Env):
         """Draw an encounter (``options``: None or a dict, as :meth:`BatchedEnv.reset`).
 
         Raises:
-            ValueError: a bad seed, ``options`` not a dict or None, or a bad ``options["scenario"]``.
+            ValueError: ``seed`` not None or an integer >= 0, ``options`` not a dict or None, or a bad
+                ``options["scenario"]``.
         """
-        super().reset(seed=seed)
+        if seed is not None and not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
+        super().reset(seed=None if seed is None else int(seed))  # Gymnasium takes only a Python int
         obs = self.core.reset(seeds=[seed], options=options)
         self._done = False
         return obs[0, 0], {"encounter": dict(self.core.scenarios[0].info)}
@@ -59,7 +62,7 @@ class SingleUAVEnv(gym.Env):
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         try:
             a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError):  # not numbers, or ragged
+        except (TypeError, ValueError, OverflowError):  # not numbers, ragged, or an int beyond float
             raise ValueError(f"action must be 2 numbers, got {action!r}") from None
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
