@@ -179,6 +179,17 @@ def test_reset_options_must_be_a_dict(make):
     env.reset(options={"unknown key": 1})  # other keys are ignored, as Gymnasium envs do
 
 
+def test_batched_reset_rows_and_seeds_are_checked():
+    env = BatchedEnv("paper_iv_b", 2, labels=False)
+    env.reset(seeds=[0, 1])
+    for rows, seeds in ((["a"], None), ([2], None), ([-1], None), ([[0]], None), ([0.5], None), ([], None),
+                        ([0], 5), ([0, 1], [0])):
+        with pytest.raises(ValueError, match="rows|seeds"):
+            env.reset(rows=rows, seeds=seeds)
+    env.reset(rows=np.array([1]), seeds=(3,))
+    env.reset(rows=1)
+
+
 # ------------------------------------------------------------------ property-based: constructors
 
 #: Values that are not a valid anything: not finite, huge, tiny, of the wrong type.

@@ -195,13 +195,20 @@ class BatchedEnv:
             (B, N, obs_dim) observations of every env (None with ``observe=False``).
 
         Raises:
-            ValueError: ``options`` not a dict or None, a bad seed or scenario choice.
+            ValueError: ``rows`` not env indices, ``seeds`` not one per row, ``options`` not a dict or
+                None, a bad seed or scenario choice.
         """
         if options is not None and not isinstance(options, dict):
             raise ValueError(f"options must be a dict (e.g. {{'scenario': 'paper_iv_b'}}) or None, got {options!r}")
-        rows = np.arange(self.n_envs) if rows is None else np.atleast_1d(np.asarray(rows, dtype=int))
-        if seeds is not None and len(seeds) != len(rows):
-            raise ValueError(f"seeds must have one entry per reset env ({len(rows)}), got {len(seeds)}")
+        if rows is None:
+            rows = np.arange(self.n_envs)
+        else:
+            r = np.atleast_1d(np.asarray(rows))
+            if not (r.ndim == 1 and r.size and r.dtype.kind in "iu" and ((r >= 0) & (r < self.n_envs)).all()):
+                raise ValueError(f"rows must be one or more env indices in [0, {self.n_envs}), got {rows!r}")
+            rows = r.astype(int)
+        if seeds is not None and not (isinstance(seeds, (list, tuple, np.ndarray)) and len(seeds) == len(rows)):
+            raise ValueError(f"seeds must be a list with one entry per reset env ({len(rows)}), got {seeds!r}")
         options = options or {}  # other keys are ignored, as Gymnasium envs do
         parts = []
         for j, b in enumerate(rows):  # reset time, not the per-step path
