@@ -158,6 +158,12 @@ def test_the_range_corners_give_finite_observations_and_rewards():
             _finite_outputs(obs, rew, info)
 
 
+def test_make_scenario_names_a_bad_name():
+    for name in (["paper_iv_b"], {"name": 1}, None, 3, "nope"):
+        with pytest.raises(ValueError, match="unknown scenario"):
+            ufe.make_scenario(name)
+
+
 def test_formation_sim_takes_an_env_config():
     with pytest.raises(ValueError, match="EnvConfig.*make_scenario"):
         FormationSim("paper_iv_b")

@@ -60,7 +60,7 @@ def make_scenario(name: str, **overrides) -> EnvConfig:
     Raises:
         ValueError: unknown name or override field, or an invalid parameter value.
     """
-    if name not in _TABLE:
+    if not isinstance(name, str) or name not in _TABLE:  # a list or dict is not hashable: no TypeError
         raise ValueError(f"unknown scenario {name!r}; expected one of {scenario_names()}")
     spacing, obs_pos, obs_vel, delay = _TABLE[name]
     if spacing is None:
