@@ -1,4 +1,5 @@
-"""Contracts of the learning interface: PettingZoo, SB3 VecEnv, Gymnasium, and the expert in the env."""
+"""Contracts of the learning interface: PettingZoo, Gymnasium, and the expert in the env (the SB3 VecEnv:
+test_vec_env.py)."""
 
 import gymnasium
 import numpy as np
@@ -99,62 +100,6 @@ def test_episode_end_infos_carry_metrics():
     assert m["envelope_label"] in ("feasible", "marginal", "infeasible")
 
 
-def test_vecenv_block_equals_parallel_env_with_seed_plus_b():
-    from training import make_vec_env
-
-    n_envs, seed = 3, 11
-    venv = make_vec_env("random", n_envs=n_envs, seed=seed)
-    n = venv.n_uavs
-    obs = venv.reset()
-    pes = [ufe.parallel_env("random") for _ in range(n_envs)]
-    pobs = [pe.reset(seed=seed + b)[0] for b, pe in enumerate(pes)]
-    rng = np.random.default_rng(0)
-    running = [True] * n_envs
-    steps = 0
-    while any(running):
-        for b, pe in enumerate(pes):
-            if running[b]:
-                for agent, o in pobs[b].items():
-                    np.testing.assert_array_equal(obs[b * n + pe.agent_name_mapping[agent]], o)
-        actions = rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32)
-        obs, rew, done, infos = venv.step(actions)
-        steps += 1
-        for b, pe in enumerate(pes):
-            if not running[b]:
-                continue
-            live = list(pe.agents)
-            pobs[b], prew, pterm, ptrunc, pinfo = pe.step(
-                {a: actions[b * n + pe.agent_name_mapping[a]] for a in live})
-            for a in live:
-                r = b * n + pe.agent_name_mapping[a]
-                assert rew[r] == pytest.approx(prew[a], rel=1e-6, abs=1e-6)
-                assert done[r] == (pterm[a] or ptrunc[a])
-                if pterm[a] or ptrunc[a]:
-                    np.testing.assert_array_equal(infos[r]["terminal_observation"], pobs[b][a])
-                    assert np.abs(pobs[b][a]).sum() > 0  # a real last observation, not padding zeros
-                    assert infos[r]["TimeLimit.truncated"] == (ptrunc[a] and not pterm[a])
-            if not pe.agents:
-                running[b] = False
-    assert steps > 10
-
-
-def test_vecenv_inactive_rows_and_autoreset():
-    from training import make_vec_env
-
-    venv = make_vec_env("random", n_envs=2, seed=0, encounter=EncounterConfig(n_uavs=(1, 3)))
-    obs = venv.reset()
-    inactive = ~venv.core.active.reshape(-1)
-    assert inactive.any()  # padding rows of formations smaller than 3
-    assert (obs[inactive] == 0).all()
-    resets = 0
-    for _ in range(400):
-        obs, rew, done, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
-        assert (rew[[i.get("inactive", False) for i in infos]] == 0).all()
-        assert all(d for d, i in zip(done, infos) if i.get("inactive"))
-        resets += sum("episode_metrics" in i for i in infos[::venv.n_uavs])
-    assert resets >= 1
-
-
 def test_single_agent_env_checker():
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
@@ -164,17 +109,6 @@ def test_single_agent_env_checker():
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs) and info["encounter"]["label"] in ("feasible", "marginal",
                                                                                    "infeasible")
-
-
-def test_ppo_runs_2048_steps_on_the_vecenv():
-    from stable_baselines3 import PPO
-
-    from training import make_vec_env
-
-    venv = make_vec_env("random", n_envs=4, seed=0)
-    model = PPO("MlpPolicy", venv, seed=0, n_steps=128, batch_size=256, n_epochs=1, verbose=0)
-    model.learn(2048)
-    assert model.num_timesteps >= 2048
 
 
 def test_expert_through_env_reproduces_direct_runs(paper_runs):
@@ -398,19 +332,6 @@ def test_an_env_that_ends_inside_a_decision_stops_there():
     env.step(np.zeros((2, 1, 2)))
     np.testing.assert_array_equal(env.state.uav_pos[0], pos0)
     assert env.state.t[0] == t_end and env.state.t[1] == t1 + 10
-
-
-def test_time_limit_is_a_truncation_with_a_real_terminal_observation():
-    from training import make_vec_env
-
-    venv = make_vec_env("paper_iv_b", n_envs=2, seed=0, config=ufe.make_scenario("paper_iv_b", t_end=20.0))
-    venv.reset()
-    while True:
-        obs, rew, done, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
-        if done.any():
-            break
-    assert done.all() and all(i["TimeLimit.truncated"] for i in infos)
-    assert all(np.abs(i["terminal_observation"]).sum() > 0 for i in infos)
 
 
 def test_fast_closing_speeds_stay_distinct_in_the_observation():

@@ -17,8 +17,8 @@ from training.imitation import BCTrainer, as_tensors, beta_schedule, collect  # 
 from training.learned import LearnedPolicy, load_model, load_policy  # noqa: E402
 from uav_formation_env.batch_env import BatchedEnv, random_config  # noqa: E402
 
-TINY_PPO = ["--n-envs", "2", "--set", "n_steps=32", "--set", "batch_size=128", "--set", "n_epochs=2"]
-ROLLOUT = 2 * 6 * 32  # rows x n_steps
+TINY_PPO = ["--n-envs", "2", "--set", "n_steps=32", "--set", "batch_size=96", "--set", "n_epochs=2"]
+ROLLOUT = (1 + 2) * 32  # rows (formations of 1 and 2 UAVs) x n_steps
 
 
 def rows(folder):
@@ -337,9 +337,11 @@ def test_load_policy_errors(tmp_path, bc_run):
 
     from training.vec_env import make_vec_env
 
-    PPO("MlpPolicy", make_vec_env("random", 1, seed=0), device="cpu").save(tmp_path / "plain.zip")
+    plain = PPO("MlpPolicy", make_vec_env("random", 1, seed=0), device="cpu")
+    plain.save(tmp_path / "plain.zip")  # no metadata: the default observation config (test_vec_env.py)
+    assert load_policy(tmp_path / "plain.zip").obs_size == 84
     with pytest.raises(ValueError, match="plain.zip: not a model saved by uav-formation train"):
-        load_policy(tmp_path / "plain.zip")
+        load_model(tmp_path / "plain.zip")  # training resumes and initialises only from its own models
     pol = load_policy(bc_run / "model.zip")
     cone = BatchedEnv("random", 2, random_config(cone_features=True), labels=False)
     cone.reset(seeds=[0, 1])

@@ -4,7 +4,9 @@ Every model ``uav-formation train`` writes (BC, DAgger, PPO, BC-initialised PPO)
 Stable-Baselines3 ``PPO.save`` zip whose policy is an SB3 ``ActorCriticPolicy``, so one loader
 reads them all and a cloned policy can initialise PPO. The zip carries a ``uav_formation``
 metadata dict (format version, algorithm, the observation config the model was trained on); the
-run's ``config.json`` sits beside it.
+run's ``config.json`` sits beside it. Evaluation also takes a plain SB3 actor-critic zip (e.g. the
+README's quick start: ``PPO("MlpPolicy", make_vec_env(...))`` then ``model.save``); without
+metadata it observes the default ObsConfig, and its spaces must match.
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from uav_formation_env.batch_env import random_config
 from uav_formation_env.config import EnvConfig, ObsConfig
+from uav_formation_env.observations import ObsLayout
 
 #: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
 MODEL_FORMAT = 1
@@ -151,15 +155,18 @@ def _model_file(path: Path) -> Path:
     return path
 
 
-def load_model(path, env=None, **kwargs):
-    """Load a model zip written by ``uav-formation train`` (a PPO object; its ``uav_formation`` metadata set).
+def load_model(path, env=None, require_metadata: bool = True, **kwargs):
+    """Load an SB3 actor-critic model zip (a PPO object), e.g. one written by ``uav-formation train``.
 
     Args:
         path: the zip, or a run folder holding ``model.zip``.
         env: passed to ``PPO.load`` (needed to continue training).
+        require_metadata: refuse a zip without the ``uav_formation`` metadata (training resumes and
+            initialises only from its own models); False accepts any SB3 ``PPO.save`` / ``A2C.save``
+            zip with an ActorCriticPolicy and 2 actions.
 
     Raises:
-        FileNotFoundError: no such file. ValueError: not a model saved by uav-formation train.
+        FileNotFoundError: no such file. ValueError: not such a model (the message names why).
     """
     from stable_baselines3 import PPO
 
@@ -167,34 +174,54 @@ def load_model(path, env=None, **kwargs):
     try:
         model = PPO.load(file, env=env, device="cpu", **kwargs)
     except Exception as exc:  # SB3 raises many kinds on a damaged zip; name the file instead
-        raise ValueError(f"{file}: not a model saved by uav-formation train ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(f"{file}: not an SB3 actor-critic model zip ({type(exc).__name__}: {exc})") from exc
     meta = getattr(model, META_ATTR, None)
-    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT or not isinstance(meta.get("obs"), dict):
-        raise ValueError(f"{file}: not a model saved by uav-formation train (no '{META_ATTR}' metadata of "
-                         f"format {MODEL_FORMAT})")
-    if not isinstance(model.policy, ActorCriticPolicy) or model.action_space.shape != (2,):
-        raise ValueError(f"{file}: not a model saved by uav-formation train (policy {type(model.policy).__name__}, "
-                         f"action space {model.action_space})")
+    if meta is not None or require_metadata:
+        if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT or not isinstance(meta.get("obs"), dict):
+            raise ValueError(f"{file}: not a model saved by uav-formation train (no '{META_ATTR}' metadata of "
+                             f"format {MODEL_FORMAT})")
+    if not isinstance(model.policy, ActorCriticPolicy):
+        raise ValueError(f"{file}: the model's policy is a {type(model.policy).__name__}, not an SB3 "
+                         f"ActorCriticPolicy (PPO, A2C)")
+    act = model.action_space
+    if not (isinstance(act, spaces.Box) and act.shape == (2,) and (act.low == -1).all() and (act.high == 1).all()):
+        raise ValueError(f"{file}: the model's action space {act} does not match the env's "
+                         f"Box(-1.0, 1.0, (2,), float32)")
     return model
 
 
 def load_policy(path, name: str | None = None) -> LearnedPolicy:
-    """A :class:`LearnedPolicy` from a model zip (or run folder) written by ``uav-formation train``.
+    """A :class:`LearnedPolicy` from a model zip (or run folder): one written by ``uav-formation train``,
+    or any SB3 actor-critic model whose spaces match the env, e.g. a plain ``PPO("MlpPolicy",
+    make_vec_env(...)).save(path)`` (without metadata it is taken to observe the default ObsConfig).
 
     Args:
-        path: ``runs/NAME/model.zip``, ``runs/NAME/checkpoint.zip`` or the folder ``runs/NAME``.
+        path: ``runs/NAME/model.zip``, ``runs/NAME/checkpoint.zip``, the folder ``runs/NAME`` or any zip.
         name: the policy's name (default: the run folder's name, or the file's stem).
 
     Raises:
-        FileNotFoundError: no such file. ValueError: not a model saved by uav-formation train.
+        FileNotFoundError: no such file. ValueError: not such a model, or its observation space
+            does not match its observation config (the message names both).
     """
     file = _model_file(Path(path))
-    model = load_model(file)
-    meta = getattr(model, META_ATTR)
-    try:
-        obs_config = ObsConfig(**meta["obs"])
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{file}: not a model saved by uav-formation train (bad observation config: {exc})") from exc
+    model = load_model(file, require_metadata=False)
+    meta = getattr(model, META_ATTR, None)
+    if meta is None:
+        obs_config, source = ObsConfig(), "the default ObsConfig (the model has no uav_formation metadata)"
+    else:
+        try:
+            obs_config = ObsConfig(**meta["obs"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{file}: not a model saved by uav-formation train (bad observation config: "
+                             f"{exc})") from exc
+        source = "the observation config of its metadata"
+    layout = ObsLayout.from_config(dataclasses.replace(random_config(), obs=obs_config))
+    expected = spaces.Box(-1.0, 1.0, (layout.size,), np.float32)
+    got = model.observation_space
+    if not (isinstance(got, spaces.Box) and got.shape == expected.shape):
+        raise ValueError(f"{file}: the model's observation space {got} does not match the env's {expected} "
+                         f"for {source}, {obs_config} (a model trained on other observations needs "
+                         f"model.{META_ATTR} = training.learned.model_metadata(algo, env_config) before saving)")
     default = file.parent.name if file.name in ("model.zip", "checkpoint.zip") else file.stem
     model.policy.set_training_mode(False)
     return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config)

@@ -2,8 +2,9 @@
 
 ``resolve_policy(spec)`` turns what a user types after ``--policy`` into an object of the policy
 protocol (``baselines.policy``): a baseline name (``baselines.make_policy``), ``bc_dagger`` or
-``ppo`` (the models shipped in ``training/models/<name>/model.zip``), or the path of a model zip
-written by ``uav-formation train`` (``training.learned.load_policy``). The baselines and the learned
+``ppo`` (the models shipped in ``training/models/<name>/model.zip``), or the path of a model zip:
+one written by ``uav-formation train``, or any SB3 actor-critic zip whose spaces match the env
+(``training.learned.load_policy``). The baselines and the learned
 models are imported on first use, so evaluation of the expert needs neither torch nor SB3.
 """
 
@@ -71,7 +72,8 @@ def resolve_policy(spec: str):
 
     Args:
         spec: a baseline name (expert, search, goal, apf, orca), ``bc_dagger`` or ``ppo`` (the
-            shipped models), or the path of an existing model zip (or run folder with model.zip).
+            shipped models), or the path of an existing model zip (or run folder with model.zip):
+            one of ``uav-formation train`` or a plain SB3 PPO / A2C zip whose spaces match the env.
 
     Returns:
         An object with ``name``, ``reset(env, rows)`` and ``act(env, obs)``.

@@ -1,9 +1,9 @@
 """Parameter-shared PPO (Stable-Baselines3) on the formation VecEnv, and PPO initialised from BC.
 
 Rows of :func:`training.make_vec_env` are (env, UAV) pairs, so one policy flies every UAV. A
-timestep is one row-decision: B envs x N UAV slots per env step (padding and inactive rows
-included; they return a zero observation, reward 0 and ``done=True``, so they bootstrap nothing
-and their advantages are 0 once the critic has learnt V(0) = 0).
+timestep is one row-decision: one per real UAV per env step (env b flies formations of a fixed
+size n_b, so there are no padding rows; a UAV that left before its env's episode ended holds its
+last observation with reward 0 until the env resets, and its episode is terminated there).
 
 Hyper-parameters (:data:`PPO_DEFAULTS`), for a decision every 0.5 s and episodes of a few hundred
 to ~2,000 decisions:
@@ -12,8 +12,9 @@ to ~2,000 decisions:
   (d_RG = 6 km at a closing speed of 40-150 m/s) to completing the avoidance, so the
   separation and collision terms reach back to the decision that causes them.
 * ``gae_lambda = 0.95``, ``n_steps = 256`` decisions per row (128 s of flight, a whole
-  avoidance) x 16 envs x 6 rows = 24,576 samples per rollout, ``batch_size = 4,096``
-  (6 minibatches), ``n_epochs = 5``, ``learning_rate = 3e-4``, ``clip_range = 0.2``,
+  avoidance) x 16 envs (52 UAV rows: sizes 1..6 spread over the envs) = 13,312 samples per
+  rollout, ``batch_size = 4,096`` (3 full minibatches and a part; 6 when every env had 6 rows),
+  ``n_epochs = 5``, ``learning_rate = 3e-4``, ``clip_range = 0.2``,
   ``max_grad_norm = 0.5``, ``ent_coef = 0`` (the Gaussian's own std explores).
 * ``net_arch = [64, 64]`` for the actor and the critic (separate networks; ~10k parameters
   each, a model zip of ~100 kB).
@@ -128,12 +129,14 @@ class RolloutLog(BaseCallback):
     """One progress row per PPO rollout and update, a checkpoint every ``checkpoint_every`` rollouts.
 
     Episode statistics are those of the episodes that ended in the rollout: ``ep_rew_mean`` is
-    the mean per-UAV return, ``success_rate`` the share of env episodes that succeeded. The row
+    the mean per-UAV return, ``ep_len_mean`` the mean row-episode length (the env episode's
+    decisions), ``success_rate`` the share of env episodes that succeeded. The row
     is written at the start of the next rollout (or at the end of training), when SB3's logger
     holds the losses of the update that followed the rollout.
 
     Args:
-        n_uavs: rows per env (N). write_row: called with the row dict.
+        first_rows: (R,) bool, the rows that report their env's episode (UAV 0 of each env:
+            ``FormationVecEnv.row_uav == 0``). write_row: called with the row dict.
         checkpoint: called with the model every ``checkpoint_every`` rollouts and at the end.
         wall_offset: wall time already spent by earlier sessions of this run [s].
         phase: label of the rows (``warmup`` or ``ppo``).
@@ -147,10 +150,10 @@ class RolloutLog(BaseCallback):
               "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance",
               "std": "train/std"}
 
-    def __init__(self, n_uavs: int, write_row, checkpoint, checkpoint_every: int = 1, wall_offset: float = 0.0,
+    def __init__(self, first_rows, write_row, checkpoint, checkpoint_every: int = 1, wall_offset: float = 0.0,
                  phase: str = "ppo", progress=None, rollouts_done: int = 0, validate=None):
         super().__init__()
-        self.n = n_uavs
+        self.first_rows = np.asarray(first_rows, dtype=bool)
         self.write_row = write_row
         self.checkpoint = checkpoint
         self.every = max(int(checkpoint_every), 1)
@@ -188,12 +191,12 @@ class RolloutLog(BaseCallback):
 
     def _on_step(self) -> bool:
         dones, infos = self.locals["dones"], self.locals["infos"]
-        for r in np.flatnonzero(dones):  # only rows whose agent ended now carry these keys
+        for r in np.flatnonzero(dones):  # only rows whose episode ended now carry these keys
             info = infos[r]
             if "episode" in info:
                 self._returns.append(info["episode"]["r"])
                 self._lengths.append(info["episode"]["l"])
-            if r % self.n == 0 and "episode_metrics" in info:
+            if self.first_rows[r] and "episode_metrics" in info:
                 self._success.append(bool(info["episode_metrics"]["success"]))
         if self.bar is not None:
             self.bar.update(self.training_env.num_envs)

@@ -598,7 +598,7 @@ def train_ppo(run: Run, config: dict, resuming: bool) -> None:
             if model.num_timesteps >= until:
                 continue
             freeze_actor(model, phase == "warmup")
-            log = RolloutLog(env.n_uavs, run.write_row, checkpoint, p["checkpoint_every"], wall_offset=wall,
+            log = RolloutLog(env.row_uav == 0, run.write_row, checkpoint, p["checkpoint_every"], wall_offset=wall,
                              phase=phase, progress=bar, rollouts_done=state["rollouts"],
                              validate=validate if phase == "ppo" else None)
             model.learn(until - model.num_timesteps, callback=log, reset_num_timesteps=False, tb_log_name=algo)

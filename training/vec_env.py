@@ -3,13 +3,23 @@
 Encounter labels (margins at detection, avoidability) cost about 25 ms per reset, so they are off
 by default here (``labels=True`` turns them on; suite entries carry theirs).
 
-Row ``b * N + i`` is UAV i of env b (N = the env's UAV slots). Env b is seeded ``seed + b``.
-An env resets in the same step its last agent leaves; the rows then carry
-``terminal_observation`` and ``TimeLimit.truncated`` in their infos (and SB3's ``episode``
-summary with ``is_success`` and ``episode_metrics``). A UAV that leaves before the others
-(arrival, or loss of separation with ``terminate_on_loss=False``) and padding rows of smaller
-formations are *inactive*: they return a zero observation, reward 0 and ``done=True`` on every
-step until their env resets, so no value is bootstrapped through them. No SuperSuit.
+Every row is a real UAV: there are no padding rows. With ``scenario="random"`` env b flies
+formations of one fixed size for its whole life, ``n_b = lo + b % (hi - lo + 1)`` over
+``EncounterConfig.n_uavs = (lo, hi)`` (so with fewer envs than sizes only the smallest sizes
+fly), and the VecEnv has ``sum_b n_b`` rows, env-major: rows ``offset_b .. offset_b + n_b - 1``
+are UAVs 0 .. n_b - 1 of env b (``row_env``, ``row_uav``). A paper scenario or ScenarioConfig
+gives every env its UAV count. Env b is seeded ``seed + b``.
+
+A row's episode is its env's episode: ``done[r]`` is True once, in the step where the env's
+episode ends, and the env resets in that same step. The rows then carry
+``terminal_observation`` (the UAV's real last observation), ``TimeLimit.truncated``, SB3's
+``episode`` summary (``r``: the UAV's return, ``l``: the row episode's length in decisions, the
+figure VecMonitor and ``evaluate_policy`` count; ``t``: seconds), ``uav_decisions`` (the decisions
+the UAV flew), ``is_success`` and ``episode_metrics``. A UAV that leaves before its env's episode
+ends (arrival, or loss of separation with ``terminate_on_loss=False``) takes its last reward in
+the step it leaves; until the env's episode ends its row returns reward 0, ``done=False`` and its
+last real observation (VecNormalize's statistics see real observations), and its actions are
+ignored. Its episode is terminated, never truncated. No SuperSuit.
 """
 
 from __future__ import annotations
@@ -25,106 +35,138 @@ from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
 
 
+def _check_seed(seed):
+    if seed is not None and not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0):
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+
+
+def formation_sizes(n_envs: int, encounter: EncounterConfig) -> list[int]:
+    """The fixed formation size of each of ``n_envs`` random envs: spread over ``encounter.n_uavs``."""
+    lo, hi = (int(x) for x in encounter.n_uavs)
+    return [lo + b % (hi - lo + 1) for b in range(n_envs)]
+
+
 class FormationVecEnv(VecEnv):
-    """SB3 VecEnv with ``n_envs * N`` rows over one :class:`BatchedEnv`."""
+    """SB3 VecEnv with one row per real UAV over one :class:`BatchedEnv` (see the module docstring)."""
 
     render_mode = None
 
     def __init__(self, scenario="random", n_envs: int = 8, seed: int | None = None,
                  config: EnvConfig | None = None, encounter: EncounterConfig | None = None,
                  labels: bool = False, reference_policy=None):
+        _check_seed(seed)
         keep_freed_memory()  # large per-step temporaries reuse heap memory (see _memory.py)
-        self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels,
-                               reference_policy=reference_policy)
-        self.n_uavs = self.core.n_max
+        if isinstance(scenario, str) and scenario == "random" and isinstance(n_envs, (int, np.integer)) \
+                and n_envs >= 1 and (encounter is None or isinstance(encounter, EncounterConfig)):
+            sizes = formation_sizes(int(n_envs), encounter or EncounterConfig())
+            self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels, max_uavs=max(sizes),
+                                   reference_policy=reference_policy, env_n_uavs=sizes)
+        else:  # BatchedEnv validates the arguments and names the bad one
+            self.core = BatchedEnv(scenario, n_envs, config, encounter, labels=labels,
+                                   reference_policy=reference_policy)
+            sizes = [self.core.n_max] * self.core.n_envs
+        self.sizes = np.asarray(sizes, dtype=np.int64)
+        #: (R,) env and UAV slot of every row; ``_flat``: the row's index in the core's (B * N_max) arrays
+        self.row_env = np.repeat(np.arange(len(sizes)), self.sizes)
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]])
+        self.row_uav = np.arange(len(self.row_env)) - self.offsets[self.row_env]
+        self._flat = self.row_env * self.core.n_max + self.row_uav
         obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        super().__init__(n_envs * self.n_uavs, obs_space, act_space)
+        super().__init__(len(self.row_env), obs_space, act_space)
         self._seed_base = seed
         self._actions = None
-        self._t0 = np.full(n_envs, time.time())
+        self._last_obs = None
+        self._t0 = np.full(self.core.n_envs, time.time())
 
     # -- seeding and reset ----------------------------------------------------------------------
     def seed(self, seed: int | None = None):
         """Seed env b with ``seed + b`` at the next reset; returns the per-row seeds."""
+        _check_seed(seed)
         self._seed_base = seed
-        return [None if seed is None else seed + r // self.n_uavs for r in range(self.num_envs)]
+        return [None if seed is None else seed + int(b) for b in self.row_env]
 
     def reset(self):
         b = self.core.n_envs
         seeds = None if self._seed_base is None else [self._seed_base + i for i in range(b)]
         self._seed_base = None  # seeds apply once, as in SB3
-        obs = self.core.reset(seeds=seeds)
+        obs = self._rows(self.core.reset(seeds=seeds))
+        self._last_obs = obs.copy()
         self._t0[:] = time.time()
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self._flat(obs)
+        return obs
 
-    def _flat(self, obs):
-        """(rows, obs_dim) view of the core's fresh float32 observations, zeroed in place where the
-        UAV is not active."""
-        obs[~self.core.active] = 0.0
-        return obs.reshape(self.num_envs, -1)
+    def _rows(self, a: np.ndarray) -> np.ndarray:
+        """(R, ...) rows of a core array (B, N_max, ...) (a copy)."""
+        return a.reshape((-1,) + a.shape[2:])[self._flat]
 
     # -- stepping -------------------------------------------------------------------------------
     def step_async(self, actions):
         a = np.asarray(actions, dtype=float)
         if a.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), one row per (env, UAV), got {a.shape}")
-        if not np.isfinite(a).all():  # rows not in an episode may hold anything
-            bad = ~np.isfinite(a).all(-1) & self.core.active.reshape(-1)
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step()")
+        if not np.isfinite(a).all():  # rows whose UAV has left may hold anything
+            bad = ~np.isfinite(a).all(-1) & self._rows(self.core.active)
             if bad.any():
                 r = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"action of row {r} (env {r // self.n_uavs}, UAV {r % self.n_uavs}) is not "
+                raise ValueError(f"action of row {r} (env {self.row_env[r]}, UAV {self.row_uav[r]}) is not "
                                  f"finite: {a[r].tolist()}")
         self._actions = a
 
     def step_wait(self):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async()")
-        a = self._actions.reshape(self.core.n_envs, self.n_uavs, 2)
+        core = self.core
+        a = np.zeros((core.n_envs * core.n_max, 2))
+        a[self._flat] = self._actions
         self._actions = None
-        active0 = self.core.active.copy()
-        _, rew, term, trunc, info = self.core.step(a, observe=False)  # rows not in an episode are ignored
-        n = self.n_uavs
-        done_agent = term | trunc
+        active0 = core.active.copy()
+        _, rew, term, trunc, info = core.step(a.reshape(core.n_envs, core.n_max, 2), observe=False)
         ended = info["ended"].tolist()
-        # last observations of the agents that ended (the ended envs' before the same-step reset)
-        final = self.core.observe(rows=ended, mask=active0[ended]) if ended else None
-        stats = {b: self.core.episode_stats(b) for b in ended}
+        # last observations of the agents in the ended envs (before the same-step reset)
+        final = core.observe(rows=ended, mask=active0[ended]) if ended else None
+        stats = {b: core.episode_stats(b) for b in ended}
         t_ep = time.time() - self._t0
         if ended:  # the env's generator stream continues
-            self.core.reset(rows=ended, observe=False)
+            core.reset(rows=ended, observe=False)
             self._t0[ended] = time.time()
         mask = active0.copy()               # agents that just left keep a real last observation
-        mask[ended] = self.core.active[ended]
-        obs = self.core.observe(mask=mask)
-        where_ended = {b: j for j, b in enumerate(ended)}
-        rewards = np.where(active0, rew, 0.0).reshape(-1).astype(np.float32)
-        dones = (~active0 | done_agent).reshape(-1)
-        zero = np.zeros(self.observation_space.shape, np.float32)
-        infos = [{"inactive": True, "terminal_observation": zero} if off else {}  # rows not in an episode
-                 for off in (~active0).reshape(-1).tolist()]
-        for b, i in np.argwhere(done_agent):  # rows whose agent ended now
-            r = b * n + i
-            ret, length = stats[b] if b in stats else self.core.episode_stats(b)
-            infos[r]["terminal_observation"] = final[where_ended[b], i] if b in where_ended else obs[b, i].copy()
-            infos[r]["TimeLimit.truncated"] = bool(trunc[b, i] and not term[b, i])
-            infos[r]["episode"] = {"r": float(ret[i]), "l": int(length[i]), "t": round(float(t_ep[b]), 6)}
-        for b in ended:
-            for i in range(n):
-                infos[b * n + i]["is_success"] = info["episode_metrics"][b]["success"]
-                infos[b * n + i]["episode_metrics"] = info["episode_metrics"][b]
-        return self._flat(obs), rewards, dones, infos
+        mask[ended] = core.active[ended]
+        obs = self._rows(core.observe(mask=mask))
+        env_ended = np.zeros(core.n_envs, bool)
+        env_ended[ended] = True
+        dones = env_ended[self.row_env]
+        waiting = ~self._rows(active0) & ~dones  # left earlier, their env still running: last real obs
+        np.copyto(obs, self._last_obs, where=waiting[:, None])
+        rewards = self._rows(rew).astype(np.float32)  # 0 where the UAV was not in its episode
+        infos = [{} for _ in range(self.num_envs)]
+        for j, b in enumerate(ended):  # the rows of the envs whose episode ended now
+            ret, length = stats[b]
+            metrics = info["episode_metrics"][b]
+            n_b, off = int(self.sizes[b]), int(self.offsets[b])
+            env_len = int(length[:n_b].max())  # the last UAV to leave flew the whole episode
+            for i in range(n_b):
+                flying = bool(active0[b, i])
+                infos[off + i] = {
+                    "terminal_observation": final[j, i] if flying else self._last_obs[off + i],
+                    "TimeLimit.truncated": flying and bool(trunc[b, i] and not term[b, i]),
+                    "episode": {"r": float(ret[i]), "l": env_len, "t": round(float(t_ep[b]), 6)},
+                    "uav_decisions": int(length[i]),
+                    "is_success": metrics["success"], "episode_metrics": metrics}
+        self._last_obs = obs.copy()  # the caller may change the array it gets
+        return obs, rewards, dones, infos
 
-    # -- VecEnv plumbing ------------------------------------------------------------------------
+    # -- VecEnv plumbing: every row's env is the one core ------------------------------------------
     def close(self):
         return None
 
     def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+        return [getattr(self.core, attr_name)] * len(self._get_indices(indices))
 
     def set_attr(self, attr_name, value, indices=None):
-        setattr(self, attr_name, value)
+        setattr(self.core, attr_name, value)
 
     def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
         result = getattr(self.core, method_name)(*method_args, **method_kwargs)
@@ -140,7 +182,12 @@ class FormationVecEnv(VecEnv):
 
 
 def make_vec_env(scenario="random", n_envs: int = 8, seed: int | None = None, **kwargs) -> FormationVecEnv:
-    """SB3 VecEnv with ``n_envs`` envs x N UAV rows; env b seeded ``seed + b``."""
+    """SB3 VecEnv with one row per UAV of ``n_envs`` envs; env b seeded ``seed + b`` (see the module docstring).
+
+    Raises:
+        ValueError: ``seed`` not None or an integer >= 0, or a bad env argument.
+    """
+    _check_seed(seed)
     env = FormationVecEnv(scenario, n_envs, seed=None, **kwargs)
     env.seed(seed)
     return env

@@ -73,11 +73,15 @@ class BatchedEnv:
         max_uavs, max_obstacles: padding (defaults: the scenario's or the generator's maxima).
         reference_policy: the policy of the ``expert_agreement`` reward term (e.g. a
             ``baselines.CollisionConeExpert``); needed when that weight is not 0.
+        env_n_uavs: (B,) a fixed formation size for each env's random encounters (each within
+            ``encounter.n_uavs``; env b draws with ``n_uavs = (n_b, n_b)``), or None: drawn per
+            episode. The SB3 VecEnv uses it so that every row is a real UAV.
     """
 
     def __init__(self, scenario="random", n_envs: int = 1, config: EnvConfig | None = None,
                  encounter: EncounterConfig | None = None, labels: bool = True,
-                 max_uavs: int | None = None, max_obstacles: int | None = None, reference_policy=None):
+                 max_uavs: int | None = None, max_obstacles: int | None = None, reference_policy=None,
+                 env_n_uavs=None):
         if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
         if isinstance(scenario, str) and scenario != "random" and scenario not in SCENARIOS:
@@ -106,6 +110,22 @@ class BatchedEnv:
         self.k_max = max_obstacles if max_obstacles is not None else (
             self.encounter.n_obstacles[1] if random else config.scenario.n_obstacles)
         self.n_envs = int(n_envs)
+        # per-env encounter generators (None: the shared one, formation size drawn per episode)
+        self._env_encounters = None
+        if env_n_uavs is not None:
+            if not random:
+                raise ValueError(f"env_n_uavs applies to scenario='random' only, got scenario {scenario!r}")
+            sizes = list(env_n_uavs) if isinstance(env_n_uavs, (list, tuple, np.ndarray)) else None
+            lo, hi = self.encounter.n_uavs
+            if sizes is None or len(sizes) != self.n_envs or not all(
+                    isinstance(n, (int, np.integer)) and not isinstance(n, bool) and lo <= n <= min(hi, self.n_max)
+                    for n in sizes):
+                raise ValueError(f"env_n_uavs must be {self.n_envs} integers (one per env) within "
+                                 f"EncounterConfig.n_uavs = {self.encounter.n_uavs} and max_uavs = {self.n_max}, "
+                                 f"got {env_n_uavs!r}")
+            by_size = {n: dataclasses.replace(self.encounter, n_uavs=(n, n)) for n in set(map(int, sizes))}
+            self._env_encounters = [by_size[int(n)] for n in sizes]
+        self.render_mode = None  # it does not render (the ParallelEnv does); SB3's VecEnv reads the attribute
         self.sim = FormationSim(config)
         self.layout = ObsLayout.from_config(config)
         self.scale = action_scale(config)
@@ -140,7 +160,8 @@ class BatchedEnv:
         if isinstance(choice, ScenarioConfig):
             sc = choice
         elif choice == "random":
-            sc = sample_encounter(self.rngs[b], self.encounter, self.config)
+            enc = self.encounter if self._env_encounters is None else self._env_encounters[b]
+            sc = sample_encounter(self.rngs[b], enc, self.config)
         elif isinstance(choice, str) and choice in SCENARIOS:
             if choice == self.source:
                 sc = self.config.scenario
@@ -156,6 +177,9 @@ class BatchedEnv:
             raise ValueError(f"options['scenario'] must be 'random', a paper scenario name {list(SCENARIOS)} "
                              f"or a ScenarioConfig, got {choice!r}")
         dataclasses.replace(self.config, scenario=sc)  # validates the encounter against this config
+        if self._env_encounters is not None and sc.n_uavs != self._env_encounters[b].n_uavs[0]:
+            raise ValueError(f"options['scenario'] has {sc.n_uavs} UAVs; env {b} flies formations of "
+                             f"{self._env_encounters[b].n_uavs[0]} (env_n_uavs)")
         if self.labels and "label" not in sc.info:
             sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, self.config)})
         return sc
