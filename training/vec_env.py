@@ -71,6 +71,7 @@ class FormationVecEnv(VecEnv):
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]])
         self.row_uav = np.arange(len(self.row_env)) - self.offsets[self.row_env]
         self._flat = self.row_env * self.core.n_max + self.row_uav
+        self._all_rows = bool((self.sizes == self.core.n_max).all())  # no padding inside the core: rows are views
         obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         super().__init__(len(self.row_env), obs_space, act_space)
@@ -91,14 +92,15 @@ class FormationVecEnv(VecEnv):
         seeds = None if self._seed_base is None else [self._seed_base + i for i in range(b)]
         self._seed_base = None  # seeds apply once, as in SB3
         obs = self._rows(self.core.reset(seeds=seeds))
-        self._last_obs = obs.copy()
+        self._last_obs = np.zeros_like(obs)  # row r's last real observation, written when its UAV leaves
         self._t0[:] = time.time()
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return obs
 
     def _rows(self, a: np.ndarray) -> np.ndarray:
-        """(R, ...) rows of a core array (B, N_max, ...) (a copy)."""
-        return a.reshape((-1,) + a.shape[2:])[self._flat]
+        """(R, ...) rows of a core array (B, N_max, ...) (a view when every env fills N_max, else a copy)."""
+        flat = a.reshape((-1,) + a.shape[2:])
+        return flat if self._all_rows else flat[self._flat]
 
     # -- stepping -------------------------------------------------------------------------------
     def step_async(self, actions):
@@ -119,8 +121,11 @@ class FormationVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async()")
         core = self.core
-        a = np.zeros((core.n_envs * core.n_max, 2))
-        a[self._flat] = self._actions
+        if self._all_rows:
+            a = self._actions
+        else:
+            a = np.zeros((core.n_envs * core.n_max, 2))
+            a[self._flat] = self._actions
         self._actions = None
         active0 = core.active.copy()
         _, rew, term, trunc, info = core.step(a.reshape(core.n_envs, core.n_max, 2), observe=False)
@@ -138,8 +143,13 @@ class FormationVecEnv(VecEnv):
         env_ended = np.zeros(core.n_envs, bool)
         env_ended[ended] = True
         dones = env_ended[self.row_env]
-        waiting = ~self._rows(active0) & ~dones  # left earlier, their env still running: last real obs
-        np.copyto(obs, self._last_obs, where=waiting[:, None])
+        live0 = self._rows(active0)
+        waiting = ~live0 & ~dones  # left earlier, their env still running: their last real observation
+        if waiting.any():
+            np.copyto(obs, self._last_obs, where=waiting[:, None])
+        left = live0 & ~self._rows(core.active) & ~dones  # left now: keep the real last observation
+        if left.any():
+            self._last_obs[left] = obs[left]
         rewards = self._rows(rew).astype(np.float32)  # 0 where the UAV was not in its episode
         infos = [{} for _ in range(self.num_envs)]
         for j, b in enumerate(ended):  # the rows of the envs whose episode ended now
@@ -150,12 +160,11 @@ class FormationVecEnv(VecEnv):
             for i in range(n_b):
                 flying = bool(active0[b, i])
                 infos[off + i] = {
-                    "terminal_observation": final[j, i] if flying else self._last_obs[off + i],
+                    "terminal_observation": final[j, i] if flying else self._last_obs[off + i].copy(),
                     "TimeLimit.truncated": flying and bool(trunc[b, i] and not term[b, i]),
                     "episode": {"r": float(ret[i]), "l": env_len, "t": round(float(t_ep[b]), 6)},
                     "uav_decisions": int(length[i]),
                     "is_success": metrics["success"], "episode_metrics": metrics}
-        self._last_obs = obs.copy()  # the caller may change the array it gets
         return obs, rewards, dones, infos
 
     # -- VecEnv plumbing: every row's env is the one core ------------------------------------------
