@@ -263,3 +263,10 @@ def test_plain_sb3_ppo_is_evaluated_and_a_mismatch_is_named(tmp_path, capsys):
     assert "default ObsConfig" in err
     with pytest.raises(ValueError, match="does not match"):
         load_policy(tmp_path / "two_obstacles.zip")
+    from stable_baselines3 import A2C, SAC
+
+    A2C("MlpPolicy", make_vec_env("random", n_envs=1), device="cpu").save(tmp_path / "a2c")
+    assert load_policy(tmp_path / "a2c.zip").obs_size == 84
+    SAC("MlpPolicy", make_vec_env("random", n_envs=1), device="cpu", buffer_size=10).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match="sac.zip: not a model saved by uav-formation train nor an SB3 PPO / A2C zip"):
+        load_policy(tmp_path / "sac.zip")

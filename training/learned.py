@@ -174,7 +174,8 @@ def load_model(path, env=None, require_metadata: bool = True, **kwargs):
     try:
         model = PPO.load(file, env=env, device="cpu", **kwargs)
     except Exception as exc:  # SB3 raises many kinds on a damaged zip; name the file instead
-        raise ValueError(f"{file}: not an SB3 actor-critic model zip ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(f"{file}: not a model saved by uav-formation train nor an SB3 PPO / A2C zip "
+                         f"({type(exc).__name__}: {exc})") from exc
     meta = getattr(model, META_ATTR, None)
     if meta is not None or require_metadata:
         if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT or not isinstance(meta.get("obs"), dict):
