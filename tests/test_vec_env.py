@@ -270,3 +270,21 @@ def test_plain_sb3_ppo_is_evaluated_and_a_mismatch_is_named(tmp_path, capsys):
     SAC("MlpPolicy", make_vec_env("random", n_envs=1), device="cpu", buffer_size=10).save(tmp_path / "sac")
     with pytest.raises(ValueError, match="sac.zip: not a model saved by uav-formation train nor an SB3 PPO / A2C zip"):
         load_policy(tmp_path / "sac.zip")
+
+
+def test_fixed_formation_sizes_are_validated():
+    from uav_formation_env.batch_env import BatchedEnv
+
+    for bad in ([1], [0, 2], [2, 7], [1.0, 2], "12", [True, 2]):
+        with pytest.raises(ValueError, match=r"env_n_uavs must be 2 integers \(one per env\) within "
+                                             r"EncounterConfig.n_uavs = \(1, 6\)"):
+            BatchedEnv("random", 2, labels=False, env_n_uavs=bad)
+    with pytest.raises(ValueError, match="max_uavs = 2"):
+        BatchedEnv("random", 2, labels=False, max_uavs=2, env_n_uavs=[1, 3])
+    with pytest.raises(ValueError, match="env_n_uavs applies to scenario='random' only"):
+        BatchedEnv("paper_iv_b", 2, labels=False, env_n_uavs=[3, 3])
+    env = BatchedEnv("random", 2, labels=False, env_n_uavs=[1, 3])
+    env.reset(seeds=[0, 1])
+    assert [s.n_uavs for s in env.scenarios] == [1, 3] and env.active.sum(-1).tolist() == [1, 3]
+    with pytest.raises(ValueError, match=r"options\['scenario'\] has 3 UAVs; env 0 flies formations of 1"):
+        env.reset(rows=[0], options={"scenario": "paper_iv_b"})
