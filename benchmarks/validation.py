@@ -1,8 +1,10 @@
-"""Success of policies on a validation set drawn like ``encounters_v0``, for choosing between models.
+"""Success of policies on a validation set drawn like ``encounters_v1``, for choosing between models.
 
-``encounters_v0`` is the test suite: models are chosen on this set instead. It uses the suite's two
+``encounters_v1`` is the test suite: models are chosen on this set instead. It uses the suite's two
 generator variants (60 % with 1-4 obstacles, 40 % with 4-8 obstacles starting at 1.0-1.1 d_RG, 70 %
-of them faster than the UAV) with another seed and without the suite's stratified selection.
+of them faster than the UAV) with another seed and without the suite's stratified selection, under
+the v1 rules (time limit 2 x straight + 60 s, formation arrival); ``--rules v0`` draws it as before
+(1.3 x + 60 s, own-goal arrival).
 Run: ``python benchmarks/validation.py expert bc_dagger runs/NAME/model.zip [--n 300] [--seed 777]``.
 """
 
@@ -16,22 +18,31 @@ import numpy as np
 
 from training.evaluate import run_suite_entries
 from uav_formation_env.config import EncounterConfig
+from uav_formation_env.reachability import LABELS, V0_LABELS
 from uav_formation_env.scenarios import encounter_labels, sample_encounter
-from uav_formation_env.suites import base_config
+from uav_formation_env.suites import V0_RULES, base_config
 
-#: The generator variants of encounters_v0 (uav_formation_env.suites._GENERATORS), as shares.
+#: The generator variants of encounters_v0 / v1 (uav_formation_env.suites._GENERATORS), as shares.
 VARIANTS = ((0.6, {"n_uavs": (1, 6), "n_obstacles": (1, 4)}),
             (0.4, {"n_uavs": (1, 6), "n_obstacles": (4, 8), "start_range": (1.0, 1.1), "fast_fraction": 0.7}))
 
 
-def validation_entries(n: int = 300, seed: int = 777) -> list:
-    """``n`` (ScenarioConfig, overrides) pairs, labelled like the suites' entries."""
-    config, rng, out = base_config({}), np.random.default_rng(seed), []
+#: Per rules version: (EncounterConfig extras, entry overrides, label names), as the suites of that version.
+RULES = {"v0": ({"time_limit": (1.3, 60.0)}, V0_RULES, V0_LABELS), "v1": ({}, {"arrival_rule": "formation"}, LABELS)}
+
+
+def validation_entries(n: int = 300, seed: int = 777, rules: str = "v1") -> list:
+    """``n`` (ScenarioConfig, overrides) pairs, labelled like the entries of the ``rules`` suites."""
+    if rules not in RULES:
+        raise ValueError(f"rules must be one of {list(RULES)}, got {rules!r}")
+    extra, overrides, names = RULES[rules]
+    config, rng, out = base_config(overrides), np.random.default_rng(seed), []
     for share, kwargs in VARIANTS:
-        enc = EncounterConfig(**kwargs)
+        enc = EncounterConfig(**kwargs, **extra)
         for _ in range(round(n * share)):
             sc = sample_encounter(rng, enc, config, name=f"validation_{len(out):05d}")
-            out.append((dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config)}), {}))
+            labels = encounter_labels(sc, config, label_names=names)
+            out.append((dataclasses.replace(sc, info={**sc.info, **labels}), dict(overrides)))
     return out
 
 
@@ -41,8 +52,9 @@ def main():
     parser.add_argument("--n", type=int, default=300)
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rules", choices=sorted(RULES), default="v1", help="episode rules (default v1)")
     args = parser.parse_args()
-    entries = validation_entries(args.n, args.seed)
+    entries = validation_entries(args.n, args.seed, args.rules)
     for spec in args.policies:
         t0 = time.perf_counter()
         rows = run_suite_entries(spec, entries, workers=args.workers)

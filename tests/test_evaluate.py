@@ -241,6 +241,8 @@ def test_compare_cli_writes_the_report(tmp_path):
     report = (out / "report.md").read_text()
     for image in ("metrics_overall.png", "encounter.gif", f"trajectories_{other or 'expert'}.png"):
         assert f"]({image})" in report and (out / image).stat().st_size > 1000
+    assert "## End reasons" in report and all(f"### {n}" in report for n in names)
+    assert "| all | 4 |" in report and "timeouts / failures" in report and "| label=" in report
     for ref in re.findall(r"\]\(([^)]+)\)", report):      # every file the report links exists
         assert (out / ref).is_file(), ref
     assert (out / "encounter.gif").stat().st_size < 2_000_000

@@ -8,33 +8,41 @@ import pytest
 from uav_formation_env import suites as S
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig
+from uav_formation_env.reachability import LABELS, V0_LABELS
 from uav_formation_env.scenarios import encounter_labels, make_scenario, sample_encounter
 
 
 @pytest.mark.parametrize("name,size", [("paper_v0", 10), ("encounters_v0", 1000), ("dense_v0", 200),
-                                       ("vertical_v0", 200)])
+                                       ("vertical_v0", 200), ("encounters_v1", 1000), ("dense_v1", 200),
+                                       ("vertical_v1", 200)])
 def test_suites_load_with_labels(name, size):
     entries = S.load_suite(name)
     assert len(entries) == size
+    v0 = name.endswith("_v0")
     for sc, over in entries:
-        assert sc.info["label"] in ("feasible", "marginal", "infeasible")
+        assert sc.info["label"] in (V0_LABELS if v0 else LABELS)
+        # v0 files run under the v0 episode rules, v1 entries carry theirs
+        assert over["arrival_rule"] == ("own_goal" if v0 else "formation")
+        assert S.base_config(over).episode.arrival_rule == over["arrival_rule"]
         assert {"S_paper_h", "S_paper_v", "S_dec", "counterfactual_loss", "best_min_distance"} <= set(sc.info)
         S.base_config(over)  # every entry's overrides form a valid config
 
 
-def test_encounters_v0_is_stratified():
-    entries = [sc for sc, _ in S.load_suite("encounters_v0")]
+@pytest.mark.parametrize("name,names", [("encounters_v0", V0_LABELS), ("encounters_v1", LABELS)])
+def test_encounters_suites_are_stratified(name, names):
+    entries = [sc for sc, _ in S.load_suite(name)]
     strata = [S.stratum(sc, 56.0) for sc in entries]
     bands = [b for _, b in strata]
     assert bands.count("faster") >= 0.3 * len(entries)          # where the paper's method fails
     assert sum(1 for s in strata if s == ("crossing", "faster")) >= 100
     labels = [sc.info["label"] for sc in entries]
-    assert labels.count("infeasible") >= 20 and labels.count("marginal") >= 20
+    assert labels.count(names[2]) >= 20 and labels.count("marginal") >= 20
     assert {a for a, _ in strata} == {"head_on", "crossing", "overtaking", "from_behind", "static"}
 
 
-def test_vertical_v0_needs_the_vertical_plane():
-    for sc, over in S.load_suite("vertical_v0")[:10]:
+@pytest.mark.parametrize("name", ["vertical_v0", "vertical_v1"])
+def test_vertical_suites_need_the_vertical_plane(name):
+    for sc, over in S.load_suite(name)[:10]:
         assert S._vertical_needed(sc, S.base_config(over))
 
 
@@ -46,7 +54,7 @@ def test_paper_v0_matches_the_scenarios():
         assert make_scenario(sc.name, **over).delay_s == make_scenario(sc.name).delay_s
 
 
-@pytest.mark.parametrize("name", ["encounters_v0", "dense_v0"])
+@pytest.mark.parametrize("name", ["encounters_v0", "dense_v0", "encounters_v1", "dense_v1"])
 def test_published_suite_equals_its_generator(name):
     """A suite never changes: regenerating the head of its pool gives the published entries."""
     gen = S._GENERATORS[name]
@@ -59,7 +67,7 @@ def test_published_suite_equals_its_generator(name):
     for i in range(30):
         sc = sample_encounter(rng, enc, config, name=f"{name}_{i:05d}")
         if sc.name in published:
-            sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config)})
+            sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config, label_names=gen["labels"])})
             assert_same_entry(sc.to_dict(), published[sc.name].to_dict(), sc.name)
             checked += 1
     assert checked >= 3

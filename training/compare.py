@@ -34,12 +34,14 @@ import copy
 import json
 from pathlib import Path
 
-from uav_formation_env.suites import SUITES, base_config
+from uav_formation_env.suites import DEFAULT_SUITE, SUITES, base_config
 
 from .evaluate import (
+    END_REASON_HEADER,
     METRIC_LABELS,
     RATE_METRICS,
     check_args,
+    end_reason_rows,
     evaluate,
     fmt_ci,
     fmt_stat,
@@ -242,6 +244,12 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
                   f"![faster]({figs['faster'].name})", ""]
     else:
         parts += ["No entry of this subset has a primary obstacle faster than the UAV.", ""]
+    parts += ["## End reasons", "",
+              "Why each episode ended, per policy and stratum: count (rate). A loss beats the arrival of other "
+              "UAVs; an obstacle loss beats a friendly one in the same step; timeout = no loss and not every "
+              "UAV arrived within the entry's time limit.", ""]
+    for name, r in results.items():
+        parts += [f"### {name}", "", md_table(END_REASON_HEADER, end_reason_rows(r)), ""]
     rows = []
     for name, r in results.items():
         norm = r["normalised"]
@@ -291,8 +299,8 @@ def cmd_compare(args) -> int:
 def register(subparsers) -> None:
     """Add ``uav-formation compare`` to the CLI's subparsers."""
     p = subparsers.add_parser("compare", help="evaluate every available policy on a suite; report.md with figures")
-    p.add_argument("--suite", default="encounters_v0",
-                   help=f"one of {', '.join(SUITES)} (default encounters_v0)")
+    p.add_argument("--suite", default=DEFAULT_SUITE,
+                   help=f"one of {', '.join(SUITES)} (default {DEFAULT_SUITE})")
     p.add_argument("--out", default="reports/compare", help="output folder (default reports/compare)")
     p.add_argument("--workers", type=int, default=2, help="processes per evaluation (default 2)")
     p.add_argument("--limit", type=int, default=None, help="only the first N entries")

@@ -31,9 +31,14 @@ Intervals: rates get the Wilson score interval (z = 1.96); means get a percentil
 A metric that is None for an entry (the time to goal of a failed run, the UAV separation of a
 single UAV) is averaged over the entries that have it; ``n`` says how many.
 
-Strata: per envelope label (``envelope_label``: feasible / marginal / infeasible), per approach of
-the primary obstacle and per speed band (``suites.stratum``; ``faster`` = the primary obstacle is
-faster than the UAV, where the paper's method fails).
+End reasons (``end_reasons`` of every aggregate): how many entries ended ``arrived`` (success),
+``obstacle_loss``, ``friendly_loss`` or ``timeout`` (``episode_metrics["end_reason"]``; a loss beats
+arrivals, an obstacle loss a friendly one in the same step), their rates with Wilson intervals, and
+``timeout_share_of_failures``: time-outs over all failed entries (None without a failure).
+
+Strata: per envelope label (``envelope_label``: feasible / marginal / no_simple_escape; v0 suites
+say infeasible), per approach of the primary obstacle and per speed band (``suites.stratum``;
+``faster`` = the primary obstacle is faster than the UAV, where the paper's method fails).
 
 Normalised scores: every aggregate divided by the expert's on the same entries (a plain ratio:
 > 1 means a larger value than the expert's), and ``success_given_expert_success``: the policy's
@@ -76,7 +81,7 @@ import numpy as np
 
 from baselines.expert import BOTH, IDLE, V
 from baselines.policy import ExpertPolicy
-from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.batch_env import END_REASONS, BatchedEnv, end_reason
 from uav_formation_env.cones import take_along
 from uav_formation_env.suites import SUITE_DIR, SUITES, base_config, load_suite, primary_obstacle, speed_band, stratum
 
@@ -159,8 +164,27 @@ def _stat(value, ci, n: int) -> dict:
     return {"value": _num(value), "ci95": None if ci is None else [_num(ci[0]), _num(ci[1])], "n": int(n)}
 
 
+def row_end_reason(m: dict) -> str:
+    """An entry's end reason (rows written before the field existed get it from their loss counts)."""
+    return m.get("end_reason") or end_reason(bool(m["success"]), m["separation_loss_obstacle"] > 0,
+                                             m["separation_loss_friendly"] > 0)
+
+
+def end_reasons(rows: list[dict]) -> dict:
+    """{counts: {reason: k}, rates: {reason: stat}, timeout_share_of_failures: stat} over ``rows``."""
+    got = [row_end_reason(m) for m in rows]
+    counts = {r: got.count(r) for r in END_REASONS}
+    failed = len(rows) - counts["arrived"]
+    return {"counts": counts,
+            "rates": {r: _stat(k / len(rows) if rows else None, wilson_interval(k, len(rows)), len(rows))
+                      for r, k in counts.items()},
+            "timeout_share_of_failures": _stat(counts["timeout"] / failed if failed else None,
+                                               wilson_interval(counts["timeout"], failed), failed)}
+
+
 def aggregate(rows: list[dict]) -> dict:
-    """Every metric of ``METRICS`` over per-entry episode metrics: {name: {value, ci95, n}}."""
+    """Every metric of ``METRICS`` over per-entry episode metrics: {name: {value, ci95, n}}, and
+    ``end_reasons`` (:func:`end_reasons`)."""
     out = {}
     for name, fn in RATE_METRICS.items():
         k = sum(fn(m) for m in rows)
@@ -168,6 +192,7 @@ def aggregate(rows: list[dict]) -> dict:
     for name, key in MEAN_METRICS.items():
         vals = [m[key] for m in rows if m.get(key) is not None]
         out[name] = _stat(float(np.mean(vals)) if vals else None, bootstrap_mean_ci(vals), len(vals))
+    out["end_reasons"] = end_reasons(rows)
     return out
 
 
@@ -609,6 +634,24 @@ def strata_rows(result: dict) -> list[list[str]]:
     return rows
 
 
+END_REASON_HEADER = ["stratum", "n", "arrived", "obstacle loss", "friendly loss", "timeout", "timeouts / failures"]
+
+
+def end_reason_rows(result: dict) -> list[list[str]]:
+    """[stratum, n, count (rate) per end reason, time-out share of the failures] rows, all entries first."""
+    cells = [("all", result["overall"])] + [(f"{title}={cell}", agg) for group, title in
+                                            (("by_label", "label"), ("by_approach", "approach"),
+                                             ("by_speed_band", "speed")) for cell, agg in result[group].items()]
+    rows = []
+    for name, agg in cells:
+        er = agg["end_reasons"]
+        n = er["rates"]["arrived"]["n"]
+        share = er["timeout_share_of_failures"]
+        rows.append([name, str(n)] + [f"{er['counts'][r]} ({fmt_stat(er['rates'][r], True)})" for r in END_REASONS]
+                    + [f"{fmt_stat(share, True)} of {share['n']}"])
+    return rows
+
+
 def agreement_rows(result: dict) -> list[list[str]]:
     ag = result.get("expert_agreement")
     if not ag:
@@ -638,7 +681,11 @@ def markdown_report(result: dict) -> str:
                   ""]
     parts += ["## Strata", "", "speed: band of the primary obstacle's speed over the UAV's (faster: > 1.05).", "",
               md_table(["stratum", "n", "success", "95 % CI", "separation loss", "95 % CI", "min separation [m]"],
-                        strata_rows(result)), ""]
+                        strata_rows(result)), "",
+              "## End reasons", "",
+              "Why each episode ended: count (rate). A loss beats the arrival of other UAVs; an obstacle loss "
+              "beats a friendly one in the same step; timeout = no loss and not every UAV arrived.", "",
+              md_table(END_REASON_HEADER, end_reason_rows(result)), ""]
     if result.get("expert_agreement"):
         ag = result["expert_agreement"]
         parts += ["## Expert agreement", "",

@@ -214,7 +214,7 @@ class BatchedEnv:
                          for k, (per_uav, dtype, _) in self._ACCUMULATORS.items()}
             self._acc.update(straight=np.ones((b, n)), d_goal=np.zeros((b, n)), limit=np.zeros(b, np.int64),
                              scale=np.ones((b, 1)), real=np.zeros((b, n), bool),
-                             formation=np.zeros((b, 1), bool), d0=np.zeros((b, n, n)))
+                             formation=np.zeros((b, 1), bool), d0=np.zeros((b, n, n)), slot_tol=np.zeros(b))
         acc, st = self._acc, self.state
         for key, (_, _, value) in self._ACCUMULATORS.items():
             acc[key][rows] = value
@@ -226,6 +226,8 @@ class BatchedEnv:
         pairs = real[:, :, None] & real[:, None, :] & ~np.eye(n, dtype=bool)
         spacing = np.where(pairs, d0, np.inf).min(axis=(1, 2))     # nearest-neighbour slot distance
         acc["scale"][rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
+        ep = self.config.episode
+        acc["slot_tol"][rows] = np.maximum(ep.goal_radius, ep.slot_tolerance * acc["scale"][rows, 0])
         to_goal = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
         acc["straight"][rows] = np.maximum(to_goal, 1.0)
         acc["d_goal"][rows] = to_goal
@@ -287,6 +289,7 @@ class BatchedEnv:
         d_obs_min, d_uav_min = np.full((b, n), np.inf), np.full((b, n), np.inf)
         arrived, lost = np.zeros((b, n), bool), np.zeros((b, n), bool)
         timeout, running = np.zeros(b, bool), running0.copy()
+        formation_rule = cfg.episode.arrival_rule == "formation"
         for _ in range(cfg.decision_interval):
             tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
             if running.all():
@@ -300,7 +303,8 @@ class BatchedEnv:
                 nxt.t, acc["limit"], d_c, fr, g_r, r_sat, q_sat, dt, cfg.episode.terminate_on_loss,
                 acc["min_obs"], acc["min_uav"], acc["lost_obs"], acc["lost_fr"], acc["path"], acc["sat"],
                 acc["sat_n"], acc["arrive_t"], acc["arrived"], acc["end_t"],
-                running, d_obs_min, d_uav_min, arrived, lost, timeout, still)
+                running, d_obs_min, d_uav_min, arrived, lost, timeout, still,
+                formation_rule, acc["real"], nxt.uav_pos, nxt.uav_psi, st.slots, acc["slot_tol"])
             st = nxt.evolve(alive=still)
             if not any_running:
                 break
@@ -362,6 +366,7 @@ class BatchedEnv:
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
             "scenario": sc.name, "n_uavs": int(real.sum()), "n_obstacles": int(sc.n_obstacles),
             "approach": info.get("approach"), "speed_ratio": info.get("speed_ratio"),
+            "end_reason": end_reason(success, bool(lost_o.any()), bool(lost_f.any())),
         }
 
     def episode_stats(self, b: int):
@@ -369,24 +374,45 @@ class BatchedEnv:
         return self._acc["ep_return"][b].copy(), self._acc["ep_len"][b].copy()
 
 
+#: Why an episode ended (``episode_metrics["end_reason"]``), see :func:`end_reason`.
+END_REASONS = ("arrived", "obstacle_loss", "friendly_loss", "timeout")
+
+
+def end_reason(success: bool, lost_obstacle: bool, lost_friendly: bool) -> str:
+    """Why an episode ended: a loss beats the arrival of other UAVs, and an obstacle loss beats a
+    friendly one (with ``terminate_on_loss``, the default, the first loss ends the episode, so both
+    kinds only meet when they happen in the same physics step); no loss and not every UAV arrived
+    is a time-out."""
+    if lost_obstacle:
+        return "obstacle_loss"
+    if lost_friendly:
+        return "friendly_loss"
+    return "arrived" if success else "timeout"
+
+
 @numba.njit(cache=True)
 def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate, t, limit, d_c, fr, g_r, r_sat,
                         q_sat, dt, terminate_on_loss, min_obs, min_uav, lost_obs, lost_fr, path, sat, sat_n, arrive_t,
-                        arrived_ep, end_t, running, d_obs_min, d_uav_min, arrived, lost, timeout, still):
+                        arrived_ep, end_t, running, d_obs_min, d_uav_min, arrived, lost, timeout, still,
+                        formation_rule, real, pos, psi, slots, slot_tol):
     """The episode rules after one physics step, for every env and UAV (compiled loops).
 
     Args:
         d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted);
         alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
         their goals after it; speed .. t: the new state's speeds, rates and step counts; limit:
-        (B,) the time limits in steps.
+        (B,) the time limits in steps; formation_rule: the ``formation`` arrival rule is on;
+        real: (B, N) the env's real UAVs; pos, psi: (B, N, 3), (B, N) the new state's positions
+        and headings; slots: (B, N, 3) slot offsets; slot_tol: (B,) the slot radius [m].
 
     Updates in place the per-UAV episode accumulators (``min_obs`` .. ``end_t``, see
     ``BatchedEnv._ACCUMULATORS``), the decision's running values (``running`` (B,), the nearest
     separations, ``arrived``, ``lost``, ``timeout``), and writes ``still``, the UAVs that stay in
     their episode. Loss of separation: an obstacle
     nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss`` it ends
-    the episode for the whole formation); arrival: within the goal radius; timeout at the limit.
+    the episode for the whole formation); arrival: within the goal radius, or (formation rule)
+    once the leader (the first real UAV still in the episode or arrived) has arrived, within
+    ``slot_tol`` of the slot ``p_L + R(psi_L) (o_i - o_L)``; timeout at the limit.
 
     Returns:
         whether any env is still running.
@@ -424,6 +450,8 @@ def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate
             loss[i] = lo or lf
             lost[b, i] |= loss[i]
             any_loss |= loss[i]
+        if formation_rule:
+            _slot_arrivals(b, alive, real, pos, psi, slots, slot_tol[b], t[b] * dt, here, arrive_t, arrived_ep, arrived)
         timeout[b] |= running[b] and t[b] >= limit[b]
         was_running, running[b] = running[b], False
         for i in range(n):
@@ -434,6 +462,34 @@ def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate
             end_t[b] = t[b]
         any_running |= running[b]
     return any_running
+
+
+@numba.njit(cache=True)
+def _slot_arrivals(b, alive, real, pos, psi, slots, tol, t_now, here, arrive_t, arrived_ep, arrived):
+    """The formation arrival rule for env b, after the own-goal arrivals of this step are in
+    ``here``: once the leader has arrived (now or before: it stays frozen where it arrived), every
+    UAV within ``tol`` of its slot around the leader arrives too (the slot geometry of
+    ``formation.slot_positions``)."""
+    n = alive.shape[1]
+    lead = -1
+    for i in range(n):
+        if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
+            lead = i
+            break
+    if lead < 0 or not arrived_ep[b, lead]:
+        return
+    c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
+    for i in range(n):
+        if alive[b, i] and not here[i]:
+            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
+            dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
+            dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
+            dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
+            if dx * dx + dy * dy + dz * dz < tol * tol:
+                here[i] = True
+                arrive_t[b, i] = t_now
+                arrived_ep[b, i] = True
+                arrived[b, i] = True
 
 
 @numba.njit(cache=True)

@@ -226,17 +226,34 @@ class RewardConfig:
                 "expert_agreement")
 
 
+#: Arrival rules of :class:`EpisodeConfig`.
+ARRIVAL_RULES = ("formation", "own_goal")
+
+
 @dataclass(frozen=True)
 class EpisodeConfig:
-    """Episode rules: loss of separation, success, and who leaves the episode when."""
+    """Episode rules: loss of separation, success, and who leaves the episode when.
+
+    Arrival (``arrival_rule``): ``own_goal`` (the v0 rule) a UAV arrives within ``goal_radius`` of its
+    own goal; ``formation`` (default) also when the formation's leader (its first real UAV that is
+    still in the episode or has arrived) has arrived and the UAV is within ``max(goal_radius,
+    slot_tolerance x spacing)`` of its slot ``p_L + R(psi_L) (o_i - o_L)`` (spacing: the
+    nearest-neighbour slot distance): followers track their slot, not their goal, so under
+    ``own_goal`` a formation whose leader arrives skewed can leave a follower 501-520 m from its
+    goal for ever.
+    """
 
     terminate_on_loss: bool = True  #: a loss of separation ends the episode for every UAV
     friendly_radius: float = 500.0  #: UAV-UAV distance below which friendly separation is lost [m]
     goal_radius: float = 500.0      #: a UAV within this of its own goal has arrived [m]
+    arrival_rule: str = "formation"  #: one of ARRIVAL_RULES
+    slot_tolerance: float = 0.25    #: slot radius of the formation rule, in units of the slot spacing
 
     def __post_init__(self):
         check_bool(self, "terminate_on_loss")
-        check_positive(self, "friendly_radius", "goal_radius")
+        check_positive(self, "friendly_radius", "goal_radius", "slot_tolerance")
+        _check(self.arrival_rule in ARRIVAL_RULES, "EpisodeConfig.arrival_rule", f"one of {ARRIVAL_RULES}",
+               self.arrival_rule)
 
 
 @dataclass(frozen=True)
@@ -343,6 +360,9 @@ class EncounterConfig:
     start_range: tuple = (1.2, 1.8)      #: initial obstacle distance in units of d_RG
     max_encounter_time: float = 240.0    #: latest time an obstacle reaches its point [s]
     goal_margin: float = 90.0            #: goal lies this many seconds of flight past the last point [s]
+    #: episode length (factor, pad): t_end = ceil(factor x straight time to the goal + pad) [-, s];
+    #: v0 suites were drawn with (1.3, 60.0), shorter than search's own successes (up to 1.6 x)
+    time_limit: tuple = (2.0, 60.0)
 
     def __post_init__(self):
         def rng(name, lo, hi, integer=False):
@@ -367,6 +387,10 @@ class EncounterConfig:
         _check(w[APPROACHES.index("from_behind")] == 0 or self.max_speed_ratio >= 1.2,
                "EncounterConfig.max_speed_ratio", ">= 1.2 when from_behind obstacles are drawn (they must be "
                "faster than the UAV)", self.max_speed_ratio)
+        tl = self.time_limit
+        _check(isinstance(tl, tuple) and len(tl) == 2 and is_real(tl[0]) and is_real(tl[1])
+               and 1.0 <= tl[0] <= 10.0 and 0.0 <= tl[1] <= 3600.0, "EncounterConfig.time_limit",
+               "a (factor in [1, 10], pad in [0, 3600] s) tuple", tl)
         for name, lo, hi in (("max_speed_ratio", 1.0, 5.0), ("fast_fraction", 0.0, 1.0),
                              ("p_3d", 0.0, 1.0), ("max_encounter_time", 10.0, 3600.0),
                              ("goal_margin", 0.0, 3600.0)):

@@ -3,10 +3,14 @@
 From a state, every UAV flies each of a small set of rate-limited manoeuvres against the
 constant-velocity obstacles: turn at the Eq. (4) rate limit to a fixed heading offset (10 deg
 steps all round), or climb / dive to a flight-path angle, then hold. The best manoeuvre's minimum
-distance decides the label: ``feasible`` when it clears d_C by a margin, ``infeasible`` when no
-manoeuvre reaches d_C, ``marginal`` in between. It is a batched forward simulation of the same
-dynamics as the core (no loop over envs, UAVs, manoeuvres or obstacles; the loop is over time),
-exact for the model, and independent of the margin S (which section 9 shows can be wrong).
+distance decides the label: ``feasible`` when it clears d_C by a margin, ``no_simple_escape`` when no
+single manoeuvre of the set reaches d_C, ``marginal`` in between. ``no_simple_escape`` is not
+"infeasible": a closed loop that chains turns, holds, climbs and dives can do better (29 of the 85
+entries encounters_v0 called ``infeasible`` were flown without a loss, 27 of them by ``search``), so
+the v1 suites name the level for what it measures; the v0 files keep ``infeasible`` (V0_LABELS).
+It is a batched forward simulation of the same dynamics as the core (no loop over envs, UAVs,
+manoeuvres or obstacles; the loop is over time), exact for the model, and independent of the
+margin S (which section 9 shows can be wrong).
 """
 
 from __future__ import annotations
@@ -15,7 +19,9 @@ import numpy as np
 
 from .dynamics import attitude_rates, euler_step
 
-LABELS = ("feasible", "marginal", "infeasible")
+LABELS = ("feasible", "marginal", "no_simple_escape")
+#: The names the v0 suites were written with (same levels; the third was called ``infeasible``).
+V0_LABELS = ("feasible", "marginal", "infeasible")
 
 
 def manoeuvres(gamma_max, heading_step_deg=10.0):
@@ -75,7 +81,7 @@ M_HOLD = 18
 
 
 def label(best_min_distance, d_c, margin_frac=0.05):
-    """Avoidability label index per row: 0 feasible, 1 marginal, 2 infeasible (see LABELS).
+    """Avoidability label index per row: 0 feasible, 1 marginal, 2 no_simple_escape (see LABELS).
 
     Args:
         best_min_distance: (...,) best minimum distance over the manoeuvres [m].

@@ -149,7 +149,7 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
         times.append(float(t_c))
     t_last = max(times, default=60.0)
     goal = np.array([v * (t_last + enc.goal_margin), 0.0, 0.0])
-    t_end = float(np.ceil((goal[0] / v) * 1.3 + 60.0))
+    t_end = float(np.ceil((goal[0] / v) * enc.time_limit[0] + enc.time_limit[1]))
     info = {"shape": shape, "spacing": round(spacing, 2), "three_d": three_d,
             "approach": approaches, "speed_ratio": ratios}
     return ScenarioConfig(name=name, uav_pos=slots.copy(), uav_psi=np.zeros(n), uav_gamma=np.zeros(n),
@@ -175,14 +175,16 @@ def _detection_time(scenario: ScenarioConfig, speed: float, d_rg: float) -> floa
     return float(t.min())
 
 
-def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margin: float = 1.05) -> dict:
+def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margin: float = 1.05,
+                     label_names: tuple = LABELS) -> dict:
     """The margins at detection and the avoidability label of an encounter (spec section 9).
 
     From the state at first detection in straight flight: ``S_paper_h`` / ``S_paper_v`` (Eq. 26,
     smallest over the threatened UAV-obstacle pairs), ``S_dec`` (spec 5.8, the best plane and side
     of the most constrained threatened UAV), the best minimum distance over the rate-limited
     manoeuvres of :mod:`reachability` per UAV, the label (``feasible`` / ``marginal`` /
-    ``infeasible``, worst UAV) and ``counterfactual_loss`` (straight flight loses separation).
+    ``no_simple_escape``, worst UAV; ``label_names`` renames them, the v0 suites use
+    ``reachability.V0_LABELS``) and ``counterfactual_loss`` (straight flight loses separation).
     S values are None where no pair is threatened or the margin is undefined.
     """
     dyn, sen = config.dynamics, config.sensor
@@ -210,7 +212,7 @@ def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margi
         scenario.obs_pos[None] - scenario.uav_pos[:, None], axis=-1).min(-1))
     out.update(t_detect=round(t_det, 3), threat=bool(threat.any()),
                best_min_distance=[round(float(x), 1) for x in best.max(-1)],
-               label=LABELS[int(labels.max())], counterfactual_loss=bool((hold <= sen.d_c).any()))
+               label=label_names[int(labels.max())], counterfactual_loss=bool((hold <= sen.d_c).any()))
     if threat.any():
         s_p = cone.s_paper[:, 0][:, threat[0]]                         # (P, pairs)
         if np.isfinite(s_p[0]).any():

@@ -15,6 +15,16 @@ Suites:
     ``dense_v0``: 200 encounters with 6 to 8 obstacles and 3 to 6 UAVs.
     ``vertical_v0``: 200 encounters of a sluggish-yaw UAV (r_lim = 0.5 deg/s, gamma_max = 40 deg, as
         the paper's vertical unit case) where no heading manoeuvre keeps d_C but a climb or dive does.
+    ``encounters_v1``, ``dense_v1``, ``vertical_v1``: the same generators and seeds under the v1
+        rules: episodes of 2 x the straight time + 60 s (v0: 1.3 x + 60 s, shorter than ``search``'s
+        own successes), the ``formation`` arrival rule (v0: ``own_goal``, see
+        ``config.EpisodeConfig``), and the label ``no_simple_escape`` for what v0 called
+        ``infeasible`` (no single manoeuvre of ``reachability`` keeps d_C, which a closed loop can
+        still beat). The v0 -> v1 differences are the rules' alone.
+
+Rules: a file records its ``version`` (and from v1 its ``rules``); every v1 entry carries
+``arrival_rule`` in its overrides, and :func:`load_suite` adds ``arrival_rule = "own_goal"`` to the
+entries of a version-0 file (written before the field existed), so v0 results reproduce.
 
 Write them with ``python -m uav_formation_env.suites`` (minutes; only for a new version).
 """
@@ -30,29 +40,45 @@ import numpy as np
 
 from .config import APPROACHES, EncounterConfig, EnvConfig, ScenarioConfig
 from .dynamics import velocity
-from .reachability import best_separation, manoeuvres
+from .reachability import LABELS, V0_LABELS, best_separation, manoeuvres
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
 
 SUITE_DIR = Path(__file__).parent / "suites"
-SUITES = ("paper_v0", "encounters_v0", "dense_v0", "vertical_v0")
+SUITES = ("paper_v0", "encounters_v0", "dense_v0", "vertical_v0", "encounters_v1", "dense_v1", "vertical_v1")
+#: The suite ``compare`` runs by default.
+DEFAULT_SUITE = "encounters_v1"
+#: Episode-rule overrides of a version-0 suite's entries (added by :func:`load_suite`).
+V0_RULES = {"arrival_rule": "own_goal"}
 SPEED_BANDS = ("slower", "equal", "faster")
 #: Episode length of the paper_v0 entries [s]: the formation reaches its goal region at about
 #: 527 s, after the 500 s the paper reproduction flies, so evaluation episodes can end in success.
 PAPER_T_END = 650.0
 
-#: The generator settings of each random suite (recorded in the file too).
-_GENERATORS = {
-    "encounters_v0": {"seed": 20261212, "size": 1000, "overrides": {},
-                      "variants": [(1800, {"n_uavs": (1, 6), "n_obstacles": (1, 4)}),
-                                   (1200, {"n_uavs": (1, 6), "n_obstacles": (4, 8), "start_range": (1.0, 1.1),
-                                           "fast_fraction": 0.7})]},
-    "dense_v0": {"seed": 20261213, "size": 200, "overrides": {},
-                 "variants": [(200, {"n_uavs": (3, 6), "n_obstacles": (6, 8)})]},
-    "vertical_v0": {"seed": 20261214, "size": 200,
-                    "overrides": {"r_lim": math.radians(0.5), "gamma_max": math.radians(40.0)},
-                    "variants": [(800, {"n_uavs": (1, 3), "n_obstacles": (1, 2), "p_3d": 0.0, "fast_fraction": 0.0,
-                                        "max_speed_ratio": 1.0, "approach_weights": (0.2, 0.1, 0.2, 0.0, 0.5)})]},
+#: The generator variants of each random suite family (EncounterConfig fields; v1 adds nothing).
+_VARIANTS = {
+    "encounters": [(1800, {"n_uavs": (1, 6), "n_obstacles": (1, 4)}),
+                   (1200, {"n_uavs": (1, 6), "n_obstacles": (4, 8), "start_range": (1.0, 1.1), "fast_fraction": 0.7})],
+    "dense": [(200, {"n_uavs": (3, 6), "n_obstacles": (6, 8)})],
+    "vertical": [(800, {"n_uavs": (1, 3), "n_obstacles": (1, 2), "p_3d": 0.0, "fast_fraction": 0.0,
+                        "max_speed_ratio": 1.0, "approach_weights": (0.2, 0.1, 0.2, 0.0, 0.5)})],
 }
+_FAMILIES = {"encounters": (20261212, 1000, {}), "dense": (20261213, 200, {}),
+             "vertical": (20261214, 200, {"r_lim": math.radians(0.5), "gamma_max": math.radians(40.0)})}
+#: v0's time limit: t_end = 1.3 x the straight time + 60 s (EncounterConfig.time_limit).
+_V0_TIME_LIMIT = (1.3, 60.0)
+
+
+def _generator(family: str, version: int) -> dict:
+    seed, size, overrides = _FAMILIES[family]
+    extra = {"time_limit": _V0_TIME_LIMIT} if version == 0 else {}
+    return {"family": family, "version": version, "seed": seed, "size": size,
+            "overrides": dict(overrides) if version == 0 else {**overrides, "arrival_rule": "formation"},
+            "labels": V0_LABELS if version == 0 else LABELS,
+            "variants": [(n, {**enc, **extra}) for n, enc in _VARIANTS[family]]}
+
+
+#: The generator settings of each random suite (recorded in the file too).
+_GENERATORS = {f"{family}_v{v}": _generator(family, v) for v in (0, 1) for family in _VARIANTS}
 #: Non-feasible encounters kept per label before the cells are filled (encounters_v0).
 _LABEL_QUOTA = 150
 
@@ -130,25 +156,30 @@ def build_suite(name: str, progress=None) -> dict:
         enc = EncounterConfig(**enc_kwargs)
         for _ in range(count):
             sc = sample_encounter(rng, enc, config, name=f"{name}_{len(pool):05d}")
-            sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config)})
-            if name != "vertical_v0" or _vertical_needed(sc, config):
+            sc = dataclasses.replace(sc, info={**sc.info, **encounter_labels(sc, config, label_names=gen["labels"])})
+            if gen["family"] != "vertical" or _vertical_needed(sc, config):
                 pool.append(sc)
             if progress:
                 progress(1)
-    chosen = _select(pool, gen["size"], config, rng) if name == "encounters_v0" else pool[:gen["size"]]
-    return {"name": name, "version": 0,
-            "generator": {"seed": gen["seed"], "overrides": gen["overrides"],
-                          "variants": [[n, {k: list(v) if isinstance(v, tuple) else v for k, v in e.items()}]
-                                       for n, e in gen["variants"]]},
-            "strata": _counts(chosen, config),
+    chosen = (_select(pool, gen["size"], config, rng, gen["labels"]) if gen["family"] == "encounters"
+              else pool[:gen["size"]])
+    listed = lambda e: {k: list(v) if isinstance(v, tuple) else v for k, v in e.items()}
+    out = {"name": name, "version": gen["version"],
+           "generator": {"seed": gen["seed"], "overrides": gen["overrides"],
+                         "variants": [[n, listed(e)] for n, e in gen["variants"]]}}
+    if gen["version"] >= 1:
+        out["rules"] = {"arrival_rule": gen["overrides"]["arrival_rule"],
+                        "time_limit": list(EncounterConfig().time_limit),
+                        "labels": list(gen["labels"])}
+    return {**out, "strata": _counts(chosen, config),
             "entries": [{"scenario": sc.to_dict(), "overrides": gen["overrides"]} for sc in chosen]}
 
 
-def _select(pool, size, config, rng):
+def _select(pool, size, config, rng, labels=LABELS):
     """Non-feasible encounters first (up to _LABEL_QUOTA per label), then an equal share per
     (approach, speed band) cell, the remainder drawn at random."""
     chosen = []
-    for lab in ("infeasible", "marginal"):
+    for lab in (labels[2], labels[1]):
         chosen += [s for s in pool if s.info["label"] == lab][:_LABEL_QUOTA]
     taken = {s.name for s in chosen}
     cells: dict[tuple, list] = {}
@@ -187,7 +218,12 @@ def load_suite(name: str) -> list[tuple[ScenarioConfig, dict]]:
         entries = [(ScenarioConfig.from_dict(e["scenario"]), dict(e["overrides"])) for e in data["entries"]]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f"suite file {path} is missing or not a valid suite: {exc}") from exc
-    return entries
+    return _with_rules(entries, data.get("version", 0))
+
+
+def _with_rules(entries: list, version: int) -> list:
+    """A version-0 suite's entries run under the v0 episode rules (V0_RULES, unless an entry sets them)."""
+    return [(sc, {**V0_RULES, **over}) for sc, over in entries] if version == 0 else entries
 
 
 def main():
@@ -210,4 +246,5 @@ if __name__ == "__main__":
     main()
 
 
-__all__ = ["APPROACHES", "SPEED_BANDS", "SUITES", "base_config", "build_suite", "load_suite", "stratum"]
+__all__ = ["APPROACHES", "DEFAULT_SUITE", "SPEED_BANDS", "SUITES", "V0_RULES", "base_config", "build_suite",
+           "load_suite", "stratum"]
