@@ -96,7 +96,7 @@ def test_episode_end_infos_carry_metrics():
                 "envelope_label", "counterfactual_loss"):
         assert key in m
     assert all("is_success" in i for i in infos.values())
-    assert m["envelope_label"] in ("feasible", "marginal", "infeasible")
+    assert m["envelope_label"] in ("feasible", "marginal", "no_simple_escape")
 
 
 def test_vecenv_block_equals_parallel_env_with_seed_plus_b():
@@ -163,7 +163,7 @@ def test_single_agent_env_checker():
     check_env(env.unwrapped)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs) and info["encounter"]["label"] in ("feasible", "marginal",
-                                                                                   "infeasible")
+                                                                                   "no_simple_escape")
 
 
 def test_ppo_runs_2048_steps_on_the_vecenv():

@@ -8,8 +8,9 @@ ppo) whose zips exist, or the list given with ``--policies``, each with
 * ``summary.json``: ``{policy: {metric: value, metric + "_ci95": [lo, hi]}}`` for the metrics of
   :data:`SUMMARY_METRICS` over all entries:
 
-  - ``success_rate``: fraction of entries where every UAV reached its goal region with no loss
-    of separation (Wilson interval);
+  - ``success_rate``: fraction of entries where every UAV arrived (its goal region; under the v1
+    ``formation`` rule also its slot once its leader has arrived) with no loss of separation
+    (Wilson interval);
   - ``separation_loss_rate``: fraction with any loss of separation, obstacle (< d_C) or friendly
     (UAV-UAV < friendly radius) (Wilson);
   - ``min_separation_m``: mean over entries of the episode's minimum distance from any UAV to any
@@ -229,7 +230,8 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
              f"{n} entries{'' if limit is None else f' (the first {limit})'}; every policy flies the same "
              "encounters. Value [95 % interval] (n = entries that have the metric). Rates: Wilson score "
              "interval; means: percentile bootstrap over entries (2,000 resamples, seed 0).", "",
-             "Metrics: success = every UAV reaches its goal region with no loss of separation; separation "
+             "Metrics: success = every UAV arrives (its goal region, or under the v1 formation rule its slot once "
+             "its leader has arrived) with no loss of separation; separation "
              "loss = a UAV within d_C of an obstacle or two UAVs within the friendly radius; min separation = "
              "mean over entries of the minimum UAV-obstacle distance; formation error = mean over entries "
              "(>= 2 UAVs) of the episode-mean formation shape error; time to goal = mean over successful "

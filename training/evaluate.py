@@ -14,7 +14,7 @@ Aggregate metrics (names shared with ``compare``'s ``summary.json``), from the e
 ``info["episode_metrics"]``:
 
 =============================  ==========================================================================
-``success_rate``               every UAV reached its goal region with no loss of separation
+``success_rate``               every UAV arrived (``EpisodeConfig.arrival_rule``) with no loss of separation
 ``separation_loss_rate``       any loss of separation (obstacle < d_C or UAV-UAV < friendly radius)
 ``separation_loss_obstacle_rate``  a UAV came within d_C of an obstacle
 ``separation_loss_friendly_rate``  two UAVs came within the friendly radius
