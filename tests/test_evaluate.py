@@ -217,7 +217,7 @@ def test_evaluate_cli_writes_its_files(eval_runs):
     assert len(lines) == 5 and lines[0].startswith("index,scenario,success")
     data = json.loads((out / "results.json").read_text())
     assert {"overall", "by_label", "by_approach", "by_speed_band", "normalised"} <= set(data)
-    assert set(data["overall"]) == set(ev.METRICS)
+    assert set(data["overall"]) == set(ev.METRICS) | {"end_reasons"}
     assert "| success rate |" in (out / "results.md").read_text()
 
 

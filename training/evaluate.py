@@ -247,7 +247,7 @@ def normalise(rows: list[dict], expert_rows: list[dict]) -> dict:
     if [r["index"] for r in rows] != [r["index"] for r in expert_rows]:
         raise ValueError("expert_rows must hold the expert's results on the same entries as rows")
     out = {"overall": _ratios(aggregate(rows), aggregate(expert_rows)),
-           "expert_overall": {m: s["value"] for m, s in aggregate(expert_rows).items()}}
+           "expert_overall": {m: s["value"] for m, s in aggregate(expert_rows).items() if m in METRICS}}
     for group, key in STRATA.items():
         cells = defaultdict(lambda: ([], []))
         for r, e in zip(rows, expert_rows):
