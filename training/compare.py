@@ -8,8 +8,9 @@ ppo) whose zips exist, or the list given with ``--policies``, each with
 * ``summary.json``: ``{policy: {metric: value, metric + "_ci95": [lo, hi]}}`` for the metrics of
   :data:`SUMMARY_METRICS` over all entries:
 
-  - ``success_rate``: fraction of entries where every UAV reached its goal region with no loss
-    of separation (Wilson interval);
+  - ``success_rate``: fraction of entries where every UAV arrived (its goal region; under the v1
+    ``formation`` rule also its slot once its leader has arrived) with no loss of separation
+    (Wilson interval);
   - ``separation_loss_rate``: fraction with any loss of separation, obstacle (< d_C) or friendly
     (UAV-UAV < friendly radius) (Wilson);
   - ``min_separation_m``: mean over entries of the episode's minimum distance from any UAV to any
@@ -34,12 +35,14 @@ import copy
 import json
 from pathlib import Path
 
-from uav_formation_env.suites import SUITES, base_config
+from uav_formation_env.suites import DEFAULT_SUITE, SUITES, base_config
 
 from .evaluate import (
+    END_REASON_HEADER,
     METRIC_LABELS,
     RATE_METRICS,
     check_args,
+    end_reason_rows,
     evaluate,
     fmt_ci,
     fmt_stat,
@@ -228,7 +231,8 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
              f"{n} entries{'' if limit is None else f' (the first {limit})'}; every policy flies the same "
              "encounters. Value [95 % interval] (n = entries that have the metric). Rates: Wilson score "
              "interval; means: percentile bootstrap over entries (2,000 resamples, seed 0).", "",
-             "Metrics: success = every UAV reaches its goal region with no loss of separation; separation "
+             "Metrics: success = every UAV arrives (its goal region, or under the v1 formation rule its slot once "
+             "its leader has arrived) with no loss of separation; separation "
              "loss = a UAV within d_C of an obstacle or two UAVs within the friendly radius; min separation = "
              "mean over entries of the minimum UAV-obstacle distance; formation error = mean over entries "
              "(>= 2 UAVs) of the episode-mean formation shape error; time to goal = mean over successful "
@@ -243,6 +247,12 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
                   f"![faster]({figs['faster'].name})", ""]
     else:
         parts += ["No entry of this subset has a primary obstacle faster than the UAV.", ""]
+    parts += ["## End reasons", "",
+              "Why each episode ended, per policy and stratum: count (rate). A loss beats the arrival of other "
+              "UAVs; an obstacle loss beats a friendly one in the same step; timeout = no loss and not every "
+              "UAV arrived within the entry's time limit.", ""]
+    for name, r in results.items():
+        parts += [f"### {name}", "", md_table(END_REASON_HEADER, end_reason_rows(r)), ""]
     rows = []
     for name, r in results.items():
         norm = r["normalised"]
@@ -292,8 +302,8 @@ def cmd_compare(args) -> int:
 def register(subparsers) -> None:
     """Add ``uav-formation compare`` to the CLI's subparsers."""
     p = subparsers.add_parser("compare", help="evaluate every available policy on a suite; report.md with figures")
-    p.add_argument("--suite", default="encounters_v0",
-                   help=f"one of {', '.join(SUITES)} (default encounters_v0)")
+    p.add_argument("--suite", default=DEFAULT_SUITE,
+                   help=f"one of {', '.join(SUITES)} (default {DEFAULT_SUITE})")
     p.add_argument("--out", default="reports/compare", help="output folder (default reports/compare)")
     p.add_argument("--workers", type=int, default=2, help="processes per evaluation (default 2)")
     p.add_argument("--limit", type=int, default=None, help="only the first N entries")
