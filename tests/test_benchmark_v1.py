@@ -51,7 +51,9 @@ def test_own_goal_rule_reproduces_the_v0_stream():
     for g, w in zip(got["metrics"], ref["metrics"]):
         assert set(g) - set(w) == {"end_reason"}                      # the only new key
         for k, v in w.items():
-            if isinstance(v, float):
+            if k in ("approach", "speed_ratio") and isinstance(v, list):   # now padded to the obstacle slots
+                assert g[k][:len(v)] == v and all(x is None for x in g[k][len(v):]), k
+            elif isinstance(v, float):
                 assert g[k] == pytest.approx(v, rel=1e-9), k
             else:
                 assert g[k] == v, k
