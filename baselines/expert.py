@@ -19,7 +19,7 @@ import numpy as np
 
 from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
 from uav_formation_env.config import EnvConfig, check_bool, is_real
-from uav_formation_env.dynamics import guidance_command
+from uav_formation_env.dynamics import guidance_command, velocity
 from uav_formation_env.formation import slot_positions
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
 from uav_formation_env.state import WorldState
@@ -30,11 +30,34 @@ IDLE, H, V, BOTH = -1, 0, 1, 2
 LEFT_UP, RIGHT_DOWN = 0, 1
 HEADING_SOLVERS = ("exact", "rotate_sigma")
 VERTICAL_PLANES = ("xz", "relvel")
+#: Values of the resolution flags (docs/expert.md); the last of each is the spec's section 5.
+COMPLETIONS = ("goal_clear", "paper")
+ESCAPES = ("joint", "most_demanding")
+LEADERS = ("kept", "every_step")
 
 
 @dataclass(frozen=True)
 class ExpertConfig:
-    """Parameters of the paper's controller (spec.md section 2 defaults)."""
+    """Parameters of the paper's controller (spec.md section 2 defaults).
+
+    Five fields resolve what the paper leaves open and spec 5 got wrong (spec 9.2, docs/expert.md);
+    :meth:`paper` sets all five back to spec section 5:
+
+    * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
+      heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
+      UAV holds its heading (no turn-back cycles). "paper": after t_m of opening (5.3).
+    * ``escape``: "joint", the heading nearest the current one on the side that clears the cones of
+      every detected obstacle at once (:func:`~uav_formation_env.cones.joint_heading_change`, exact
+      solver only); "most_demanding": the obstacle needing the largest change (5.6).
+    * ``side_latch``: the side is chosen at the event that starts a UAV's avoidance episode and
+      kept until it ends; a later event re-chooses it only when the kept side's S_dec is <= 0 and
+      the other side's is > 0. False: it is re-chosen at every decision event (5.9).
+    * ``leader``: "kept", a group leader stays until its avoidance ends or it leaves the group;
+      "every_step": S_min re-evaluated every step (5.10).
+    * ``empty_v_guard``: plane V is chosen only when some obstacle is on track in V (an escape
+      exists there); otherwise H is flown and the decision flagged unavoidable. False: S_V = +inf
+      with nothing on track picks V, whose sigma is 0 (5.9).
+    """
 
     k_psi: float = 1.0               #: heading gain of Eq. (23) [1/s]
     k_gamma: float = 1.0             #: flight-path gain of Eq. (23) [1/s]
@@ -47,6 +70,17 @@ class ExpertConfig:
     vertical_plane: str = "xz"       #: "xz" (paper) or "relvel" (general headings)
     freeze_radius: float = 500.0       #: commands freeze within this distance of the goal [m]
     friendly_requires_closing: bool = False  #: Eq. (44) only while the pair is closing
+    completion: str = "goal_clear"   #: "goal_clear" or "paper" (spec 5.3), see the class docstring
+    escape: str = "joint"            #: "joint" or "most_demanding" (spec 5.6)
+    side_latch: bool = True          #: side kept for the whole avoidance episode (False: spec 5.9)
+    leader: str = "kept"             #: "kept" or "every_step" (spec 5.10)
+    empty_v_guard: bool = True       #: no V decision without an obstacle on track in V (False: spec 5.9)
+
+    @classmethod
+    def paper(cls, **overrides) -> ExpertConfig:
+        """Every resolution flag at spec section 5's behaviour (the expert before issue 12)."""
+        return cls(**{"completion": "paper", "escape": "most_demanding", "side_latch": False,
+                      "leader": "every_step", "empty_v_guard": False, **overrides})
 
     def __post_init__(self):
         for name in ("k_psi", "k_gamma", "t_m", "freeze_radius"):
@@ -59,7 +93,10 @@ class ExpertConfig:
                 raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
         if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
             raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
-        check_bool(self, "shared_detection", "friendly_requires_closing")
+        check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard")
+        for name, allowed in (("completion", COMPLETIONS), ("escape", ESCAPES), ("leader", LEADERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ExpertConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.heading_solver not in HEADING_SOLVERS:
             raise ValueError(f"ExpertConfig.heading_solver must be one of {HEADING_SOLVERS}, "
                              f"got {self.heading_solver!r}")
@@ -100,10 +137,12 @@ class CollisionConeExpert:
             self._first = np.full(b, -1)
             self._d_first = np.full((b, n), np.inf)
             self._t_seen = state.t - 1                  # the first act advances the timers by dt
+            self._is_lead = np.zeros((b, n), bool)
+            self._main_lead = np.full(b, -1)
             return
         rows = np.asarray(rows)
         for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode", "_plane", "_side",
-                     "_turn", "_first", "_d_first", "_t_seen"):
+                     "_turn", "_first", "_d_first", "_t_seen", "_is_lead", "_main_lead"):
             setattr(self, name, getattr(self, name).copy())  # info keeps the arrays it was given
         for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode"):
             getattr(self, name)[rows] = 0
@@ -111,6 +150,8 @@ class CollisionConeExpert:
         self._side[:, rows] = 0
         self._turn[:, rows] = 0
         self._first[rows] = -1
+        self._main_lead[rows] = -1
+        self._is_lead[rows] = False
         self._d_first[rows] = np.inf
         self._t_seen[rows] = state.t[rows] - 1
 
@@ -146,20 +187,29 @@ class CollisionConeExpert:
         elapsed = (state.t - self._t_seen)[:, None, None] * dt         # decision interval, delay
         timer = np.where(avoiding & opening, self._timer + elapsed, 0.0)
         done = avoiding & opening & (timer >= c.t_m - 1e-9)
+        # 5.12 nominal guidance (needed by the goal_clear completion): goal / slot tracking
+        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        if c.completion == "goal_clear":  # no completion while the nominal heading would turn back in
+            done &= ~reenters(state, geo, psi_nom, gam_nom, d_g) | (dist >= d_rg)
         avoiding &= ~done
         timer = np.where(done, 0.0, timer)
         episode = avoiding.any(-1)                                     # (B,N)
         event = new.any(-1)
 
         # 5.4-5.8 planes, cones, escape rotations, steering changes and margins --------------
+        joint = c.escape == "joint" and c.heading_solver == "exact"
+        block = detected & valid if joint else None
         cone = analyze_cones(state, geo, avoiding, d_c, d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane)
+                             c.vertical_plane, block)
         use, aphi, phi_s, delta, s_dec = cone.use, cone.aphi, cone.phi_s, cone.delta, cone.s_dec
         s_paper, n_int = cone.s_paper, cone.n_int
 
         # 5.9 decisions at events: plane (Remark 3.1), side (Remark 3.2) ----------------------
         s_best = s_dec.max(1)                                          # (2P,B,N)
-        plane_new = np.where(s_best[H] > 0, H, np.where(s_best[V] > 0, V, BOTH))
+        v_ok = s_best[V] > 0
+        if c.empty_v_guard:  # S_V = +inf means nothing is on track in V: its escape is sigma = 0
+            v_ok &= np.isfinite(s_best[V])
+        plane_new = np.where(s_best[H] > 0, H, np.where(v_ok, V, BOTH))
         s_a, s_b = s_dec[:, LEFT_UP], s_dec[:, RIGHT_DOWN]
         with np.errstate(invalid="ignore"):
             tie = (np.abs(s_a - s_b) <= c.tie_tol_s) | (s_a == s_b)
@@ -171,8 +221,15 @@ class CollisionConeExpert:
         d_new = take_along(delta, side_new, 1)
         turn_new = np.where(d_new > 0, 1, np.where(d_new < 0, -1, np.where(side_new == LEFT_UP, 1, -1)))
         plane = np.where(episode, np.where(event, plane_new, self._plane), IDLE)
-        side = np.where(event[None], side_new, self._side)
-        turn = np.where(event[None], turn_new, self._turn)
+        if c.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
+            s_kept = take_along(s_dec, self._side, 1)                                  # (2P,B,N)
+            s_other = take_along(s_dec, 1 - self._side, 1)
+            failed = (s_kept <= 0) & (s_other > 0)
+            decide = event[None] & (~self._episode[None] | failed)                     # per plane
+        else:
+            decide = np.broadcast_to(event[None], side_new.shape)
+        side = np.where(decide, side_new, self._side)
+        turn = np.where(decide, turn_new, self._turn)
         unavoidable = event & (plane_new == BOTH)
 
         # 5.10 grouping, splitting (Remark 3.3, Eq. 38-43) ------------------------------------
@@ -197,12 +254,15 @@ class CollisionConeExpert:
         s_sel = np.where(plane == V, s_own[V], np.where(plane == BOTH, s_own.min(0), s_own[H]))
         s_sel = np.clip(s_sel, -1e300, 1e300)
         same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
-        lead = np.argmin(np.where(same & episode[:, None, :], s_sel[:, None, :], np.inf), axis=-1)
+        members = same & episode[:, None, :]                                      # (B,i,j)
+        lead = np.argmin(np.where(members, s_sel[:, None, :], np.inf), axis=-1)
         in_main = (group == main[:, None]) & episode & (main > 0)[:, None]
         main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
-
-        # 5.12 nominal guidance: goal tracking (leader) and slot tracking (followers) ----------
-        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        if c.leader == "kept":  # an incumbent leader still avoiding in the group stays leader
+            incumbent = members & self._is_lead[:, None, :]
+            lead = np.where(incumbent.any(-1), np.argmax(incumbent, axis=-1), lead)
+            keep_main = (self._main_lead >= 0) & in_main[np.arange(b), np.maximum(self._main_lead, 0)]
+            main_lead = np.where(keep_main, self._main_lead, main_lead)
 
         # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
         avoid_h = (plane == H) | (plane == BOTH)
@@ -243,6 +303,8 @@ class CollisionConeExpert:
         self._plane, self._side, self._turn = plane, side, turn
         self._group, self._main, self._split = group, main, split
         self._first, self._d_first, self._t_seen = first, d_first, state.t.copy()
+        self._is_lead = ((lead[:, :, None] == np.arange(n)) & in_group[:, :, None] & episode[:, :, None]).any(1)
+        self._main_lead = np.where((main > 0) & in_main.any(-1), main_lead, -1)
         plane_idx = np.where(plane == V, V, H)
         self.info = {
             "plane": plane, "side_h": side[H], "side_v": side[V],
@@ -256,6 +318,23 @@ class CollisionConeExpert:
             "friendly_active": friendly, "first_done": first,
         }
         return np.stack([u_psi, u_gam], axis=-1)
+
+
+def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray:
+    """Whether flying the nominal angles would put w inside each obstacle's cone on ``d_g``.
+
+    Args:
+        state: the world state; geo: its :func:`~uav_formation_env.cones.relative_geometry`.
+        psi_nom, gam_nom: (B,N) nominal heading and flight-path angle [rad].
+        d_g: guidance radius [m].
+
+    Returns:
+        (B,N,K) bool: closing and a miss distance below d_g with the nominal velocity.
+    """
+    w = velocity(state.uav_speed, psi_nom, gam_nom)[:, :, None, :] - state.obs_vel[:, None]
+    closing = np.sum(geo.r * w, axis=-1) > 0.0
+    miss = norm(np.cross(geo.r, w)) / np.maximum(norm(w), EPS)
+    return closing & (miss < d_g)
 
 
 def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: float):

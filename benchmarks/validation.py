@@ -35,6 +35,37 @@ def validation_entries(n: int = 300, seed: int = 777) -> list:
     return out
 
 
+def loss_summary(rows: list[dict]) -> dict:
+    """Success and separation-loss rates of evaluation rows, overall and on ``label=feasible``.
+
+    Returns:
+        dict: ``n``, ``success``, ``success_faster`` (primary obstacle faster than the UAV; NaN if
+        none), ``loss`` (any), ``loss_obstacle``, ``loss_friendly`` (fractions of entries), and the
+        same three losses on the feasible entries (``n_feasible``, ``feasible_loss``, ...).
+    """
+    success = np.array([r["success"] for r in rows], bool)
+    faster = np.array([r["speed_band"] == "faster" for r in rows], bool)
+    feasible = np.array([r["envelope_label"] == "feasible" for r in rows], bool)
+    lost_o = np.array([r["separation_loss_obstacle"] > 0 for r in rows], bool)
+    lost_f = np.array([r["separation_loss_friendly"] > 0 for r in rows], bool)
+    rate = lambda a, m: float(a[m].mean()) if m.any() else float("nan")
+    every = np.ones(len(rows), bool)
+    return {"n": len(rows), "success": rate(success, every), "success_faster": rate(success, faster),
+            "n_faster": int(faster.sum()), "loss": rate(lost_o | lost_f, every), "loss_obstacle": rate(lost_o, every),
+            "loss_friendly": rate(lost_f, every), "n_feasible": int(feasible.sum()),
+            "feasible_loss": rate(lost_o | lost_f, feasible), "feasible_loss_obstacle": rate(lost_o, feasible),
+            "feasible_loss_friendly": rate(lost_f, feasible)}
+
+
+def summary_line(rows: list[dict]) -> str:
+    """One line of :func:`loss_summary` (rates as fractions)."""
+    s = loss_summary(rows)
+    return (f"success {s['success']:.3f} (n = {s['n']}), primary obstacle faster {s['success_faster']:.3f} "
+            f"(n = {s['n_faster']}), separation loss {s['loss']:.3f} (obstacle {s['loss_obstacle']:.3f}, "
+            f"friendly {s['loss_friendly']:.3f}); on feasible (n = {s['n_feasible']}): loss {s['feasible_loss']:.3f} "
+            f"(obstacle {s['feasible_loss_obstacle']:.3f}, friendly {s['feasible_loss_friendly']:.3f})")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("policies", nargs="+", help="policy names or model paths (as for evaluate --policy)")
@@ -46,12 +77,7 @@ def main():
     for spec in args.policies:
         t0 = time.perf_counter()
         rows = run_suite_entries(spec, entries, workers=args.workers)
-        success = np.array([r["success"] for r in rows])
-        faster = np.array([r["speed_band"] == "faster" for r in rows])
-        loss = np.mean([bool(r["separation_loss"]) for r in rows])
-        print(f"{spec}: success {success.mean():.3f} (n = {len(rows)}), primary obstacle faster "
-              f"{success[faster].mean():.3f} (n = {faster.sum()}), separation loss {loss:.3f}, "
-              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        print(f"{spec}: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,19 @@
 """Behaviour of the CollisionConeExpert beyond the paper scenarios."""
 
 import dataclasses
+import hashlib
 
 import numpy as np
 import pytest
 
 from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V
+from baselines.policy import ExpertPolicy
+from training.evaluate import run_entries
 from training.simulate import run_scenario
 from uav_formation_env import FormationSim, ScenarioConfig, initial_state, make_scenario
+from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry
+from uav_formation_env.scenarios import scenario_names
+from uav_formation_env.suites import base_config, load_suite
 
 
 def _two_uav_config(obs_pos, obs_vel=(0.0, 0.0, 0.0), lateral=-1400.0, t_end=250.0):
@@ -156,3 +162,174 @@ def test_reset_rows_keeps_logged_info():
     logged = expert.info["avoiding"]
     expert.reset(state, rows=[0])
     assert logged[0].any() and not expert._avoiding[0].any() and expert._avoiding[1].any()
+
+
+# --- issue 12: the resolutions of spec 9.2 and the paper preset -------------------------------------
+#: SHA-256 of the setpoints u of the expert before issue 12 (commit b6b130b, ExpertConfig()), recorded
+#: on this venv: the first 2,000 steps (fast test) and the whole runs plus 20 encounters_v0 entries (slow).
+_REF_PREFIX = {"paper_iv_b": "1fd634c8c128aee8aa0347ce0a254b9aa2fdd8b826872c265a1e6a09f5c3bdae",
+               "paper_iv_d": "021cdb6b5aeaa1819361dc071df66ff2eeb910ed1fe9f469813e5aeb8b87e8eb"}
+_REF_FULL = {
+    "paper_iv_b": "d1663550b4f997bf6230f6ce005a0001937ee3dfbd669581c9c2d8800cca117b",
+    "paper_right_front": "48ccf386767020e45d442c7aae1ca3ca43c585117010ce7fb96363e2183f6ca3",
+    "paper_left_back": "202f3980714bfed3c928755ba4c6047b0ed28c0cf7d84d0d8e7b421fcaf32b08",
+    "paper_delay_1_5": "7a66f237a0244a2cb3c166cdcf6bd0bf204d2be9d649ca96e88baa98601d15ff",
+    "paper_delay_3_0": "d205229885100cc8ad4cdb89239cbce9165db705f0b63ec477f6533e9d48ca4d",
+    "paper_iv_d": "8ff843560e38d8ad1d203fc7da2b8ab7565d2539e6a9bae67b86e5891e5edd52",
+    "paper_iv_d_1800": "976b56b86b63535b8fa7713aa7b94450ae688cd243dd9dce950da9ee8a3bffc9",
+    "paper_keep_1800": "1350d365bd577c21d93a58d18650133e594dff8be2e58c747d18c47458c6c1a0",
+    "unit_vertical": "cd17a558a20687626b224a63adced18b7e18fa46400d2e71f7b8113ca296718f",
+    "unit_head_on_tie": "567c4ad7c56c1612d13aa4013c80561cf45a1002749e39a00c81710cf9a78f57",
+    "suite20": "0a65b1c6161e4601710d5862f83c91ea1fc9cdaf0af27bd26398299a051e6c2f"}
+
+
+def _digest(u):
+    return hashlib.sha256(np.ascontiguousarray(u).tobytes()).hexdigest()
+
+
+def _setpoints(name, expert_config, steps):
+    """u (steps, N, 2) of the expert flying paper scenario ``name`` (as run_scenario does)."""
+    cfg = make_scenario(name)
+    sim, expert = FormationSim(cfg), CollisionConeExpert(cfg, expert_config)
+    state = sim.reset(1)
+    expert.reset(state)
+    out = []
+    for _ in range(steps):
+        u = expert.act(sim.observed(state))
+        out.append(u[0])
+        state = sim.step(state, u).state
+    return np.array(out)
+
+
+def test_paper_preset_reproduces_the_expert_before_issue_12():
+    """ExpertConfig.paper() gives bit-identical setpoints to the spec-5 expert (first 100 s)."""
+    for name, ref in _REF_PREFIX.items():
+        assert _digest(_setpoints(name, ExpertConfig.paper(), 2000)) == ref, name
+    assert _digest(_setpoints("paper_iv_b", ExpertConfig(), 2000)) != _REF_PREFIX["paper_iv_b"]
+
+
+@pytest.mark.slow
+def test_paper_preset_reproduces_the_expert_before_issue_12_everywhere():
+    """The same over the ten whole paper runs and 20 encounters_v0 entries in one batch."""
+    for name in scenario_names():
+        assert _digest(run_scenario(name, ExpertConfig.paper())["u"]) == _REF_FULL[name], name
+
+    class Recorder(ExpertPolicy):
+        def setpoints(self, env, state):
+            u = super().setpoints(env, state)
+            self.log.append(u.copy())
+            return u
+
+    entries = [e for e in load_suite("encounters_v0") if not e[1]][:20]
+    rec = Recorder(ExpertConfig.paper())
+    rec.log = []
+    run_entries(rec, [sc for sc, _ in entries], base_config({}))
+    assert _digest(np.stack(rec.log)) == _REF_FULL["suite20"]
+
+
+def test_resolution_flags_are_checked():
+    for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
+                {"side_latch": 1}, {"empty_v_guard": "yes"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ExpertConfig(**bad)
+    paper = ExpertConfig.paper()
+    assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard) == \
+        ("paper", "most_demanding", False, "every_step", False)
+
+
+def _one_uav_state(psi, obs_pos, obs_vel, goal):
+    """One UAV at the origin flying ``psi`` at 56 m/s, static or moving obstacles (B = 1)."""
+    k = len(obs_pos)
+    return initial_state(np.zeros((1, 1, 3)), np.array([[psi]]), np.zeros((1, 1)), np.full((1, 1), 56.0),
+                         np.array([obs_pos], float), np.array([obs_vel], float), np.ones((1, k), bool),
+                         np.array([goal], float), np.zeros((1, 1, 3)))
+
+
+def test_empty_v_guard_refuses_a_phantom_vertical_plane():
+    """Spec 9.2 'phantom V': with S_H <= 0 and nothing closing in world XZ (a UAV flying along y),
+    spec 5.9 picks V, whose sigma is 0, and the heading returns to goal tracking into the obstacle.
+    The guard flies the horizontal escape instead and flags the decision unavoidable."""
+    cfg = make_scenario("unit_head_on_tie")
+    state = _one_uav_state(np.pi / 2, [[0.0, 3100.0, 0.0]], [[0.0, 0.0, 0.0]], [0.0, 30000.0, 0.0])
+    goal_heading = np.pi / 2
+    paper = CollisionConeExpert(cfg, ExpertConfig.paper())
+    paper.reset(state)
+    u_paper = paper.act(state)
+    assert paper.info["plane"][0, 0] == V and np.isposinf(paper.info["S_dec"][0, 0, V]).all()
+    assert np.isclose(u_paper[0, 0, 0], goal_heading)  # the heading keeps tracking the goal: the phantom
+    guarded = CollisionConeExpert(cfg, ExpertConfig())
+    guarded.reset(state)
+    u = guarded.act(state)
+    assert guarded.info["plane"][0, 0] == BOTH and guarded.info["unavoidable"][0, 0]
+    assert abs(u[0, 0, 0] - goal_heading) > np.radians(5.0)
+
+
+def _blocked(r, vo, v, heading, d_g):
+    """(..., K) whether heading puts w inside each cone on d_g (brute force, for checking)."""
+    w = v * np.stack([np.cos(heading), np.sin(heading)], -1)[..., None, :] - vo
+    dot = np.sum(r * w, -1)
+    ang = np.abs(np.arctan2(r[..., 0] * w[..., 1] - r[..., 1] * w[..., 0], dot))
+    return (dot > 0) & (ang < np.arcsin(np.clip(d_g / np.linalg.norm(r, axis=-1), 0, 1)))
+
+
+def test_joint_escape_clears_a_cone_the_most_demanding_escape_steers_into():
+    """Spec 9.2: the 5.5/5.6 escape of the avoided cone A lands inside cone B of a detected obstacle
+    (B is not yet a threat, so it is not merged): the next decision turns back. The joint heading
+    clears both cones at once and is the smallest such turn on each side."""
+    cfg = make_scenario("unit_head_on_tie")
+    d_c, d_g = cfg.sensor.d_c, 1.05 * cfg.sensor.d_c
+    los = np.radians([10.0, -50.0])
+    obs = np.stack([[6000.0 * np.cos(los[0]), 6000.0 * np.sin(los[0]), 0.0],
+                    [5800.0 * np.cos(los[1]), 5800.0 * np.sin(los[1]), 0.0]])
+    state = _one_uav_state(0.0, obs, np.zeros((2, 3)), [30000.0, 0.0, 0.0])
+    geo = relative_geometry(state)
+    avoiding = np.array([[[True, False]]])
+    paper = analyze_cones(state, geo, avoiding, d_c, d_g, cfg.dynamics)
+    joint = analyze_cones(state, geo, avoiding, d_c, d_g, cfg.dynamics, block=np.ones((1, 1, 2), bool))
+    r, vo = geo.r[0, 0, :, :2], np.zeros((2, 2))
+    right_paper = paper.delta[H, 1, 0, 0]
+    assert _blocked(r, vo, 56.0, right_paper - 1e-3, d_g)[1]            # the right escape of A enters B
+    for side in (0, 1):
+        d = joint.delta[H, side, 0, 0]
+        assert not _blocked(r, vo, 56.0, d, d_g).any()
+        between = np.linspace(0.0, d, 400)[:-1]
+        assert _blocked(r, vo, 56.0, between, d_g).any(-1).all()         # nothing nearer is clear
+    assert joint.delta[H, 1, 0, 0] < np.radians(-80.0) < right_paper
+    np.testing.assert_allclose(joint.delta[H, 0, 0, 0], paper.delta[H, 0, 0, 0], atol=2e-4)  # B is not left
+
+
+def test_joint_heading_is_the_nearest_clear_heading_for_moving_obstacles():
+    """Random moving obstacles (B = 300, K = 3): each side's result is clear of every cone and no
+    heading between it and the current one is (checked on a 0.1 deg grid)."""
+    rng = np.random.default_rng(3)
+    b, k, d_g = 300, 3, 3045.0
+    ang, dist = rng.uniform(-1.2, 1.2, (b, 1, k)), rng.uniform(3200.0, 9000.0, (b, 1, k))
+    r = np.stack([dist * np.cos(ang), dist * np.sin(ang)], -1)
+    vo = rng.uniform(-40.0, 40.0, (b, 1, k, 2))
+    psi = rng.uniform(-np.pi, np.pi, (b, 1))
+    delta, found = joint_heading_change(r, vo, np.full((b, 1), 56.0), psi, np.ones((b, 1, k), bool), d_g)
+    assert found.any(0).all()
+    grid = np.radians(np.arange(0.0, 180.0, 0.1))
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        for i in np.flatnonzero(found[side, :, 0]):
+            d = delta[side, i, 0]
+            assert sign * d >= 0 and not _blocked(r[i, 0], vo[i, 0], 56.0, psi[i, 0] + d, d_g).any()
+            nearer = psi[i, 0] + sign * grid[grid < abs(d) - 1e-3]
+            assert _blocked(r[i, 0], vo[i, 0], 56.0, nearer, d_g).any(-1).all()
+        nowhere = np.flatnonzero(~found[side, :, 0])
+        for i in nowhere:
+            assert _blocked(r[i, 0], vo[i, 0], 56.0, psi[i, 0] + sign * grid, d_g).any(-1).all()
+
+
+def test_goal_clear_completion_does_not_turn_back_into_a_slow_obstacle():
+    """Spec 9.2 turn-back: a UAV overtaking a slow obstacle (0.3 v) completes after t_m, goal tracking
+    turns it back, it re-decides, ...; with goal_clear completion it decides once."""
+    def decisions(expert_config):
+        cfg = make_scenario("unit_head_on_tie", obs_pos=np.array([[7000.0, 900.0, 0.0]]),
+                            obs_vel=np.array([[17.0, 0.0, 0.0]]), t_end=900.0)
+        tr = run_scenario(cfg, expert_config)
+        return int(tr["decide"].sum()), float(tr["d_obs"].min())
+
+    n_paper, _ = decisions(ExpertConfig.paper())
+    n_new, d_new = decisions(ExpertConfig())
+    assert n_paper >= 2 and n_new == 1 and d_new > 2900.0

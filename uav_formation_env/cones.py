@@ -91,6 +91,53 @@ def _most_demanding(delta, use):
     return np.where(use.any(-1), take_along(delta, k, -1), 0.0)
 
 
+def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=1e-4):
+    """Per side, the smallest heading change that keeps w outside every blocking cone at once.
+
+    The expert's resolution of spec 9.2 (the most-demanding obstacle of 5.6 can need the opposite
+    turn of another and the turns cancel): among all headings, the one nearest the current heading
+    on each side (left: delta >= 0, right: delta <= 0) for which the relative velocity to every
+    obstacle in ``block`` lies outside its cone on ``d_g`` (the union of all blocked sets, not only
+    the component around 0). Such a heading is 0 or an edge of a blocked set, i.e. a heading whose
+    w lies on a tangent of a cone: both roots of the exact solver (5.6) for both tangents of each
+    obstacle, pushed ``push`` outwards, are the candidates (1 + 4 K of them, a fixed count).
+
+    Args:
+        r_h: (B,N,K,2) horizontal line of sight [m]; vo_h: (B,N,K,2) obstacle velocity [m/s].
+        v_h: (B,N) UAV horizontal speed [m/s]; psi: (B,N) heading [rad].
+        block: (B,N,K) bool, the obstacles whose cones must be cleared.
+        d_g: guidance radius of the cones [m]; push: step past a cone edge [rad].
+
+    Returns:
+        (delta, found): (2,B,N) heading changes [rad] for the left and right side, and whether
+        that side has a clear heading (delta is 0 where it has none).
+    """
+    b, n, k = block.shape
+    dist = norm(r_h)
+    beta = cone_half_angle(dist, d_g)                                    # (B,N,K)
+    los = np.arctan2(r_h[..., 1], r_h[..., 0])
+    tangent = los[None] + np.array([-1.0, 1.0])[:, None, None, None] * beta[None]   # (2,B,N,K)
+    vo_t = np.broadcast_to(vo_h, (2,) + vo_h.shape)
+    cands = [np.zeros((1, b, n))]
+    for flip in (0.0, np.pi):  # the root nearest the heading and the other one
+        d, _ = heading_change(np.cos(tangent), np.sin(tangent), vo_t, v_h[None, ..., None],
+                              psi[None, ..., None] + flip)
+        d = np.arctan2(np.sin(d + flip), np.cos(d + flip))                # relative to psi again
+        cands.append(np.moveaxis(d, -1, 1).reshape(2 * k, b, n))
+    cand = np.concatenate(cands)                                        # (C,B,N)
+    cand = np.clip(cand + np.sign(cand) * push, -np.pi, np.pi)
+    head = psi[None] + cand
+    vel = v_h[None, ..., None, None] * np.stack([np.cos(head), np.sin(head)], -1)[..., None, :]
+    w = vel - vo_h[None]                                                # (C,B,N,K,2)
+    dot = np.sum(r_h[None] * w, axis=-1)
+    ang = np.abs(np.arctan2(cross2(r_h[None], w), dot))
+    blocked = (block[None] & (dot > 0.0) & (ang < beta[None])).any(-1)   # (C,B,N)
+    left = np.where(~blocked & (cand >= 0.0), cand, np.inf).min(0)
+    right = np.where(~blocked & (cand <= 0.0), cand, -np.inf).max(0)
+    found = np.stack([np.isfinite(left), np.isfinite(right)])
+    return np.where(found, np.stack([left, right]), 0.0), found
+
+
 def relative_geometry(state: WorldState) -> Geometry:
     """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2)."""
     vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
@@ -102,7 +149,7 @@ def relative_geometry(state: WorldState) -> Geometry:
 
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
-                  heading_solver="exact", vertical_plane="xz") -> ConeAnalysis:
+                  heading_solver="exact", vertical_plane="xz", block=None) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -112,6 +159,9 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
         dynamics: DynamicsConfig (rate limits, gamma_max).
         heading_solver: "exact" (5.6) or "rotate_sigma" (paper-literal: delta psi = sigma).
         vertical_plane: "xz" or "relvel" (see :func:`geometry.plane_axes`).
+        block: None (spec 5.6: the most demanding obstacle's heading change per side) or (B,N,K)
+            bool, the obstacles whose cones the heading must clear at once (exact solver only,
+            :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
     """
     psi, gam = state.uav_psi, state.uav_gamma
     b, n = psi.shape
@@ -148,6 +198,16 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     else:
         d_psi, reach_h = sigma[H].copy(), np.ones((2, b, n), bool)
     d_psi = np.where(sigma[H] == 0.0, 0.0, d_psi)
+    if block is not None:
+        if heading_solver != "exact":
+            raise ValueError(f"analyze_cones: block needs heading_solver='exact', got {heading_solver!r}")
+        block = block & valid
+        if block.any():
+            joint, found = joint_heading_change(r_p[H], vo_p[H], state.uav_speed * np.cos(gam), psi, block, d_g)
+        else:  # nothing to clear: the current heading is clear on both sides (the same result, cheaper)
+            joint, found = np.zeros((2, b, n)), np.ones((2, b, n), bool)
+        d_psi = np.where(found, joint, d_psi)
+        reach_h = reach_h | found
     g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
     safe_g = np.where(np.abs(g) > EPS, g, 1.0)
     d_gam_k = np.where(np.abs(g) > EPS, sigma[V][..., None] / safe_g, np.inf)
