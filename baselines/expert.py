@@ -41,7 +41,7 @@ class ExpertConfig:
     """Parameters of the paper's controller (spec.md section 2 defaults).
 
     Five fields resolve what the paper leaves open and spec 5 got wrong (spec 9.2, docs/expert.md);
-    :meth:`paper` sets all five back to spec section 5:
+    :meth:`paper` sets all five back to spec section 5 (four of them differ from the default):
 
     * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
       heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
@@ -52,8 +52,9 @@ class ExpertConfig:
     * ``side_latch``: the side is chosen at the event that starts a UAV's avoidance episode and
       kept until it ends; a later event re-chooses it only when the kept side's S_dec is <= 0 and
       the other side's is > 0. False: it is re-chosen at every decision event (5.9).
-    * ``leader``: "kept", a group leader stays until its avoidance ends or it leaves the group;
-      "every_step": S_min re-evaluated every step (5.10).
+    * ``leader``: "every_step", S_min re-evaluated every step (5.10, kept as the default: with the
+      other resolutions on it was far better on the validation set); "kept", a group leader stays
+      until its avoidance ends or it leaves the group.
     * ``empty_v_guard``: plane V is chosen only when some obstacle is on track in V (an escape
       exists there); otherwise H is flown and the decision flagged unavoidable. False: S_V = +inf
       with nothing on track picks V, whose sigma is 0 (5.9).
@@ -73,7 +74,7 @@ class ExpertConfig:
     completion: str = "goal_clear"   #: "goal_clear" or "paper" (spec 5.3), see the class docstring
     escape: str = "joint"            #: "joint" or "most_demanding" (spec 5.6)
     side_latch: bool = True          #: side kept for the whole avoidance episode (False: spec 5.9)
-    leader: str = "kept"             #: "kept" or "every_step" (spec 5.10)
+    leader: str = "every_step"       #: "every_step" (spec 5.10) or "kept" (worse on validation, docs/expert.md)
     empty_v_guard: bool = True       #: no V decision without an obstacle on track in V (False: spec 5.9)
 
     @classmethod

@@ -19,10 +19,12 @@ from benchmarks.validation import loss_summary, validation_entries
 from training.evaluate import run_suite_entries
 
 PAPER = ExpertConfig.paper()
-#: name: config; "no_X" is the default with resolution X at the spec's behaviour.
+#: name: config; "no_X" is the default with resolution X at the spec's behaviour; "leader_kept" the
+#: default with the kept leader (the default keeps spec 5.10's leader, see docs/expert.md).
 CONFIGS = {"default": ExpertConfig(), "paper": PAPER,
            **{f"no_{f}": dataclasses.replace(ExpertConfig(), **{f: getattr(PAPER, f)})
-              for f in ("completion", "escape", "side_latch", "leader", "empty_v_guard")}}
+              for f in ("completion", "escape", "side_latch", "empty_v_guard")},
+           "leader_kept": dataclasses.replace(ExpertConfig(), leader="kept")}
 
 
 def main():

@@ -235,6 +235,8 @@ def test_resolution_flags_are_checked():
     paper = ExpertConfig.paper()
     assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard) == \
         ("paper", "most_demanding", False, "every_step", False)
+    new = ExpertConfig()
+    assert (new.completion, new.escape, new.side_latch, new.empty_v_guard) == ("goal_clear", "joint", True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
