@@ -201,13 +201,17 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     if block is not None:
         if heading_solver != "exact":
             raise ValueError(f"analyze_cones: block needs heading_solver='exact', got {heading_solver!r}")
+        # with one cone to clear, the 5.6 change is already the nearest tangent, and its side is the
+        # side of w (the overtaking case turns the heading the other way, A12): keep it
         block = block & valid
+        block &= (block.sum(-1) >= 2)[..., None]
         if block.any():
             joint, found = joint_heading_change(r_p[H], vo_p[H], state.uav_speed * np.cos(gam), psi, block, d_g)
         else:  # nothing to clear: the current heading is clear on both sides (the same result, cheaper)
             joint, found = np.zeros((2, b, n)), np.ones((2, b, n), bool)
-        d_psi = np.where(found, joint, d_psi)
-        reach_h = reach_h | found
+        multi = block.any(-1)
+        d_psi = np.where(found & multi, joint, d_psi)
+        reach_h = reach_h | (found & multi)
     g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
     safe_g = np.where(np.abs(g) > EPS, g, 1.0)
     d_gam_k = np.where(np.abs(g) > EPS, sigma[V][..., None] / safe_g, np.inf)
