@@ -323,9 +323,10 @@ def test_joint_heading_is_the_nearest_clear_heading_for_moving_obstacles():
             assert _blocked(r[i, 0], vo[i, 0], 56.0, psi[i, 0] + sign * grid, d_g).any(-1).all()
 
 
+@pytest.mark.slow
 def test_goal_clear_completion_does_not_turn_back_into_a_slow_obstacle():
     """Spec 9.2 turn-back: a UAV overtaking a slow obstacle (0.3 v) completes after t_m, goal tracking
-    turns it back, it re-decides, ...; with goal_clear completion it decides once."""
+    turns it back, it re-decides, ...; with goal_clear completion it decides once (2 x 900 s: slow)."""
     def decisions(expert_config):
         cfg = make_scenario("unit_head_on_tie", obs_pos=np.array([[7000.0, 900.0, 0.0]]),
                             obs_vel=np.array([[17.0, 0.0, 0.0]]), t_end=900.0)
