@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from training.evaluate import bootstrap_mean_ci
+from training.evaluate import _single_thread_torch, bootstrap_mean_ci
 from training.policies import needs_obs, resolve_policy
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.rewards import TERMS
@@ -152,6 +152,18 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def paired(results: dict, ref: str = "expert") -> str:
+    """Lines: each policy's mean return minus ``ref``'s on the same episodes, with bootstrap 95 % intervals."""
+    lines = []
+    for key in ("return", "discounted"):
+        for name, res in results.items():
+            if name != ref:
+                diff = np.asarray(res[key]) - np.asarray(results[ref][key])
+                lo, hi = bootstrap_mean_ci(diff)
+                lines.append(f"{key:10s} {name:10s} - {ref}: {diff.mean():8.2f} [{lo:8.2f}, {hi:8.2f}]")
+    return "\n".join(lines)
+
+
 def main():
     from benchmarks.validation import validation_entries  # the validation set (its module is a script too)
 
@@ -160,21 +172,31 @@ def main():
     parser.add_argument("--n", type=int, default=300)
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--json", help="also write the rows (and per-episode arrays) to this file")
+    parser.add_argument("--load", nargs="+", help="instead of flying, tabulate the episodes of these --json files")
     args = parser.parse_args()
-    entries = validation_entries(args.n, args.seed, "v1")
-    rows, raw = [], {}
-    for spec in args.policies:
-        try:
-            policy = resolve_policy(spec)
-        except ValueError as exc:  # orca without its extra
-            print(f"{spec}: skipped ({exc})", flush=True)
-            continue
-        t0 = time.perf_counter()
-        result = fly_returns(policy, entries)
-        rows.append(summary(spec, result))
-        raw[spec] = {k: v.tolist() for k, v in result.items()}
-        print(f"{spec}: {time.perf_counter() - t0:.0f} s", flush=True)
+    results = {}
+    if args.load:
+        for path in args.load:
+            with open(path) as f:
+                episodes = json.load(f)["episodes"]
+            results.update({k: {a: np.asarray(v) for a, v in ep.items()} for k, ep in episodes.items()})
+    else:
+        entries = validation_entries(args.n, args.seed, "v1")
+        for spec in args.policies:
+            try:
+                policy = resolve_policy(spec)
+            except (ValueError, ImportError) as exc:  # orca without its extra
+                print(f"{spec}: skipped ({exc})", flush=True)
+                continue
+            _single_thread_torch()  # the cores are shared; a learned model's MLP is small
+            t0 = time.perf_counter()
+            results[spec] = fly_returns(policy, entries)
+            print(f"{spec}: {time.perf_counter() - t0:.0f} s", flush=True)
+    rows = [summary(name, res) for name, res in results.items()]
+    raw = {name: {k: v.tolist() for k, v in res.items()} for name, res in results.items()}
     print(format_table(rows))
+    if "expert" in results:
+        print("\npaired differences from the expert (same episodes):\n" + paired(results))
     for key in ("return", "discounted"):
         rank = ranking(rows, key)
         print(f"\nby {key}: {' > '.join(rank['by_return'])}\nby (loss, success): {' > '.join(rank['by_outcome'])}"
