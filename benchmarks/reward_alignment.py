@@ -11,12 +11,14 @@ compares the order by mean return with the order by (loss rate, then success rat
 The terms are linear in their weights, so :func:`reweighted` gives the returns of the same flights
 under other weights of the existing terms (the flights of a scripted policy do not depend on them).
 Run: ``python benchmarks/reward_alignment.py [expert search goal apf orca bc_dagger ppo] [--n 300]
-[--seed 777] [--json out.json]``.
+[--seed 777] [--json out.json]``; ``--load a.json b.json [--weights collision=1000]`` tabulates saved
+flights (under other weights of the same terms).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -25,6 +27,7 @@ import numpy as np
 from training.evaluate import _single_thread_torch, bootstrap_mean_ci
 from training.policies import needs_obs, resolve_policy
 from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.config import RewardConfig
 from uav_formation_env.rewards import TERMS
 from uav_formation_env.suites import base_config
 
@@ -100,15 +103,20 @@ def reweighted(result: dict, old, new, discounted: bool = False) -> np.ndarray:
     Only the weights of ``TERMS`` may change (a term whose old weight is 0 cannot be rescaled).
     """
     key = "terms_discounted" if discounted else "terms"
+    return (term_scales(old, new)[:, None] * result[key]).sum(0)
+
+
+def term_scales(old, new) -> np.ndarray:
+    """(len(TERMS),) factors that turn terms weighted by RewardConfig ``old`` into terms weighted by ``new``."""
     scale = []
     for t in TERMS:
         w0, w1 = getattr(old, t), getattr(new, t)
         if w0 == 0 and w1 != 0:
             raise ValueError(f"RewardConfig.{t}: its old weight is 0, the flights do not hold the raw term")
         scale.append(w1 / w0 if w0 else 0.0)
-    if any(getattr(old, f) != getattr(new, f) for f in ("warn_factor",)):
+    if old.warn_factor != new.warn_factor:
         raise ValueError("RewardConfig.warn_factor changes the separation term itself, not only its weight")
-    return (np.array(scale)[:, None] * result[key]).sum(0)
+    return np.array(scale)
 
 
 def summary(name: str, result: dict) -> dict:
@@ -173,7 +181,13 @@ def main():
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--json", help="also write the rows (and per-episode arrays) to this file")
     parser.add_argument("--load", nargs="+", help="instead of flying, tabulate the episodes of these --json files")
+    parser.add_argument("--weights", nargs="+", default=[], metavar="TERM=W",
+                        help="report the returns under these RewardConfig weights instead (e.g. collision=1000)")
     args = parser.parse_args()
+    try:
+        new = dataclasses.replace(RewardConfig(), **{k: float(v) for k, v in (w.split("=", 1) for w in args.weights)})
+    except (TypeError, ValueError) as exc:
+        parser.error(f"--weights: expected TERM=NUMBER with TERM a RewardConfig field ({exc})")
     results = {}
     if args.load:
         for path in args.load:
@@ -192,8 +206,15 @@ def main():
             t0 = time.perf_counter()
             results[spec] = fly_returns(policy, entries)
             print(f"{spec}: {time.perf_counter() - t0:.0f} s", flush=True)
-    rows = [summary(name, res) for name, res in results.items()]
     raw = {name: {k: v.tolist() for k, v in res.items()} for name, res in results.items()}
+    if args.weights:  # the same flights under other weights: terms rescaled, returns recomputed
+        print(f"weights: {new}")
+        scale = term_scales(RewardConfig(), new)[:, None]
+        results = {name: {**res, "terms": scale * res["terms"], "terms_discounted": scale * res["terms_discounted"],
+                          "return": reweighted(res, RewardConfig(), new),
+                          "discounted": reweighted(res, RewardConfig(), new, discounted=True)}
+                   for name, res in results.items()}
+    rows = [summary(name, res) for name, res in results.items()]
     print(format_table(rows))
     if "expert" in results:
         print("\npaired differences from the expert (same episodes):\n" + paired(results))
