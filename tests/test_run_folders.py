@@ -27,9 +27,9 @@ from training.cli import main  # noqa: E402
 from training.learned import load_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--n-envs", "2", "--set", "n_steps=8", "--set", "batch_size=96", "--set", "n_epochs=1",
+TINY = ["--n-envs", "2", "--set", "n_steps=32", "--set", "batch_size=96", "--set", "n_epochs=1",
         "--set", "checkpoint_every=1"]
-R = 2 * 6 * 8  # rows x n_steps: the timesteps of one rollout
+R = (1 + 2) * 32  # rows (formations of 1 and 2 UAVs) x n_steps: the timesteps of one rollout
 SHIPPED_BC = ROOT / "training" / "models" / "bc_dagger" / "model.zip"  # observes with cone_features=true
 
 
@@ -186,7 +186,7 @@ def test_a_damaged_or_missing_checkpoint_file_is_named(run, capsys):
 def test_a_train_that_fails_its_checks_writes_nothing_and_the_fixed_rerun_works(tmp_path, capsys):
     out = tmp_path / "v"
     assert ppo(out, R, "--set", "batch_size=100000") == 2
-    assert "batch_size = 100000 exceeds the rollout size n_steps x rows = 8 x 12 = 96" in capsys.readouterr().err
+    assert "batch_size = 100000 exceeds the rollout size n_steps x rows = 32 x 3 = 96" in capsys.readouterr().err
     assert main(["train", "ppo", "--out", str(out), "--set", "batch_size=1"]) == 2  # SB3 asserts batch_size > 1
     assert "batch_size must be an integer >= 2" in capsys.readouterr().err
     truncated, junk = tmp_path / "truncated.zip", tmp_path / "junk.zip"

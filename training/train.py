@@ -576,7 +576,9 @@ def _setup(args, run: Run) -> tuple[dict, dict | None] | None:
 def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
     """Raise ValueError for a minibatch larger than the rollout, or (``init``: the run starts from it) an
     --init model that does not load or observes otherwise than this run."""
-    rows = p["n_envs"] * encounter.n_uavs[1]  # make_vec_env's rows: B envs x the generator's most UAVs
+    from .vec_env import formation_sizes
+
+    rows = sum(formation_sizes(p["n_envs"], encounter))  # make_vec_env's rows: the real UAVs of the B envs
     if p["batch_size"] > p["n_steps"] * rows:
         raise ValueError(f"batch_size = {p['batch_size']} exceeds the rollout size n_steps x rows = "
                          f"{p['n_steps']} x {rows} = {p['n_steps'] * rows}")
