@@ -18,7 +18,7 @@ import numpy as np
 from baselines.expert import ExpertConfig
 from uav_formation_env.scenarios import SCENARIOS, make_scenario, scenario_names
 
-from . import compare, evaluate
+from . import compare, evaluate, montecarlo
 from .paper_checks import REFERENCES, scenario_checks
 from .simulate import run_scenario
 from .train import register as register_train
@@ -158,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_simulate)
     evaluate.register(sub)
     compare.register(sub)
+    montecarlo.register(sub)
     register_train(sub)
     return parser
 

@@ -1,0 +1,191 @@
+"""Monte Carlo: the estimators against hand-computed values and edge cases, a tiny run's report,
+resume after a crash (and a torn write) equal to an uninterrupted run, Ctrl-C, bad arguments."""
+
+import importlib.util
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+
+from training import montecarlo as mc
+from training.cli import main
+
+# a cheap encounter model: small formations, few obstacles (labels and flights stay quick)
+SETS = {"n_uavs": (1, 3), "n_obstacles": (1, 2)}
+RUN = {"encounters": 8, "batch": 3, "seed": 3, "preset": "encounters_v1", "sets": SETS, "progress": False}
+
+
+def binom_cdf(k: int, n: int, p: float) -> float:
+    return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1))
+
+
+# -- statistics ------------------------------------------------------------------------------------
+def test_betainc_closed_forms():
+    for x in (0.0, 0.1, 0.37, 0.9, 1.0):
+        assert mc.betainc(1, 1, x) == pytest.approx(x, abs=1e-12)
+        assert mc.betainc(3, 1, x) == pytest.approx(x**3, abs=1e-12)
+        assert mc.betainc(1, 4, x) == pytest.approx(1 - (1 - x) ** 4, abs=1e-12)
+    assert mc.betainc(7.5, 7.5, 0.5) == pytest.approx(0.5, abs=1e-12)
+
+
+def test_clopper_pearson_hand_values():
+    # k = 0, k = n and k = 1 have closed forms: 1 - (a/2)^(1/n), (a/2)^(1/n), 1 - (1 - a/2)^(1/n)
+    assert mc.clopper_pearson(0, 10) == pytest.approx((0.0, 0.30849710781876083), abs=1e-9)
+    assert mc.clopper_pearson(10, 10) == pytest.approx((0.6915028921812392, 1.0), abs=1e-9)
+    assert mc.clopper_pearson(1, 10)[0] == pytest.approx(0.002528578544461757, abs=1e-9)
+    # tabulated: 5 / 10 -> (0.1871, 0.8129), 1 / 10 -> upper 0.4450
+    assert mc.clopper_pearson(5, 10) == pytest.approx((0.187086, 0.812914), abs=1e-6)
+    assert mc.clopper_pearson(1, 10)[1] == pytest.approx(0.445016, abs=1e-6)
+    assert mc.clopper_pearson(0, 0) is None
+    with pytest.raises(ValueError, match="k must be in"):
+        mc.clopper_pearson(11, 10)
+
+
+@pytest.mark.parametrize("k,n", [(1, 7), (3, 20), (37, 1000), (999, 1000), (2, 100000)])
+def test_clopper_pearson_bounds_are_the_binomial_tails(k, n):
+    """By definition P(X >= k | lo) = P(X <= k | hi) = 2.5 %, checked with binomial sums (not the beta)."""
+    lo, hi = mc.clopper_pearson(k, n)
+    assert lo < k / n < hi
+    if n <= 1000:
+        assert 1 - binom_cdf(k - 1, n, lo) == pytest.approx(0.025, abs=1e-8)
+        assert binom_cdf(k, n, hi) == pytest.approx(0.025, abs=1e-8)
+    else:  # 2 / 100,000: the Poisson limit, chi-square quantiles / 2n: (0.2422, 7.2247) / n
+        assert (lo * n, hi * n) == pytest.approx((0.2422, 7.2247), abs=2e-3)
+
+
+def test_paired_risk_ratio_hand_value():
+    # a = 10 both lost, b = 5 only the policy, c = 20 only goal, 65 neither: RR = 15 / 30,
+    # se(log RR) = sqrt(25 / (15 x 30)) -> 0.5 x exp(-+1.96 se) = (0.31502, 0.79360)
+    pol = np.array([1] * 10 + [1] * 5 + [0] * 20 + [0] * 65, bool)
+    goal = np.array([1] * 10 + [0] * 5 + [1] * 20 + [0] * 65, bool)
+    rr = mc.paired_risk_ratio(pol, goal)
+    assert (rr["both"], rr["policy_only"], rr["goal_only"], rr["n"]) == (10, 5, 20, 100)
+    assert rr["estimate"] == 0.5
+    assert rr["ci"] == pytest.approx((0.31502126893421123, 0.7935972096290735), rel=1e-12)
+    assert rr["note"] is None
+
+
+def test_paired_risk_ratio_edge_cases():
+    n = 50
+    none, every = np.zeros(n, bool), np.ones(n, bool)
+    some = np.arange(n) < 10
+    undefined = mc.paired_risk_ratio(some, none)           # the counterfactual never lost
+    assert undefined["estimate"] is None and undefined["ci"] is None and "undefined" in undefined["note"]
+    zero = mc.paired_risk_ratio(none, some)                # the policy never lost
+    assert zero["estimate"] == 0.0 and zero["ci"][0] == 0.0 and 0.0 < zero["ci"][1] < 1.0
+    same = mc.paired_risk_ratio(every, every)              # all losses, identical outcomes
+    assert same["estimate"] == 1.0 and same["ci"][0] < 1.0 < same["ci"][1] and math.isfinite(same["ci"][1])
+    with pytest.raises(ValueError, match="one length"):
+        mc.paired_risk_ratio(some, some[:-1])
+
+
+# -- runs ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc_full")
+    return out, mc.run_montecarlo("goal", out=out, **RUN)
+
+
+def _rows(out):
+    return sorted((out / mc.ROWS_FILE).read_text().splitlines())
+
+
+def test_tiny_run_writes_the_report(full_run):
+    out, rep = full_run
+    for name in ("report.md", "report.json", "loss_by_stratum.png", "min_separation.png", "state.json",
+                 "timing.json"):
+        assert (out / name).stat().st_size > 0, name
+    rows = [json.loads(line) for line in _rows(out)]
+    assert len(rows) == 2 * RUN["encounters"]
+    assert sorted({r["index"] for r in rows}) == list(range(RUN["encounters"]))
+    o = rep["overall"]
+    assert o["n"] == RUN["encounters"] and o["loss"]["n"] == RUN["encounters"]
+    # goal against goal: the paired outcomes are identical, so the ratio is 1 (when goal loses at all)
+    assert o["loss"]["k"] == o["goal_loss"]["k"]
+    assert o["risk_ratio"]["policy_only"] == o["risk_ratio"]["goal_only"] == 0
+    assert sum(b["n"] for b in rep["strata"]["formation_size"].values()) == RUN["encounters"]
+    assert set(rep["strata"]["formation_size"]) <= {"1", "2", "3"}
+    assert sum(v["n"] for v in rep["labels"]["per_label"].values()) == RUN["encounters"]
+    for table in rep["labels"]["confusion"].values():
+        assert sum(c["loss"] + c["no_loss"] for c in table.values()) == RUN["encounters"]
+    md = (out / "report.md").read_text()
+    for heading in ("## Overall", "## By label", "## By formation size", "## Avoidability label",
+                    "## Friendly separation", "loss_by_stratum.png"):
+        assert heading in md
+    assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(rep))
+
+
+def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path):
+    full_out, _ = full_run
+    out = tmp_path / "mc"
+
+    def crash(i):
+        if i == 1:
+            raise RuntimeError("injected crash after batch 1")
+
+    with pytest.raises(RuntimeError, match="injected"):
+        mc.run_montecarlo("goal", out=out, on_batch=crash, **RUN)
+    assert len(_rows(out)) == 2 * 2 * RUN["batch"]         # two batches on disk (the third is short: 2)
+    with open(out / mc.ROWS_FILE, "a") as f:               # a third batch torn by the crash
+        part = next(line for line in _rows(full_out) if json.loads(line)["batch"] == 2)
+        f.write(part + "\n" + '{"index": 9, "batch": 2, "ro')
+    with pytest.raises(ValueError, match="already holds"):
+        mc.run_montecarlo("goal", out=out, **RUN)
+    with pytest.raises(ValueError, match="other settings.*seed"):
+        mc.run_montecarlo("goal", out=out, resume=True, **{**RUN, "seed": 4})
+    flown = []
+    mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, **RUN)
+    assert flown == [2]                                    # only the missing batch is flown again
+    assert _rows(out) == _rows(full_out)
+    assert (out / "report.md").read_text() == (full_out / "report.md").read_text()
+    assert (out / "report.json").read_text() == (full_out / "report.json").read_text()
+
+
+def test_ctrl_c_keeps_finished_batches(tmp_path, monkeypatch, capsys):
+    real, calls = mc.draw_batch, []
+
+    def draw(*args):
+        calls.append(args[1])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(mc, "draw_batch", draw)
+    out = tmp_path / "mc"
+    code = main(["montecarlo", "--policy", "goal", "--encounters", "4", "--batch", "2", "--out", str(out),
+                 "--set", "n_uavs=[1,2]", "--set", "n_obstacles=[1,1]"])
+    err = capsys.readouterr().err.strip().splitlines()   # the progress bar, then one line
+    assert code == 130
+    assert err[-1].startswith("interrupted: ") and "--resume" in err[-1]
+    assert sum("interrupted" in line for line in err) == 1
+    assert len(_rows(out)) == 2 * 2
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--encounters", "0"], "--encounters must be an integer in"),
+    (["--workers", "0"], "--workers must be an integer >= 1"),
+    (["--batch", "0"], "--batch must be an integer >= 1"),
+    (["--seed", "-1"], r"--seed must be an integer in \[0"),
+    (["--preset", "nope"], "--preset must be one of"),
+    (["--set", "speed=3"], "--set speed: not an EncounterConfig field"),
+    (["--set", "n_uavs=[0,9]"], "EncounterConfig.n_uavs"),
+    (["--set", "n_uavs"], "--set expects KEY=VALUE"),
+    (["--policy", "nope"], "unknown policy 'nope'"),
+    (["--backend", "ray"], "ray extra"),
+    (["--resume"], "nothing to resume"),
+])
+def test_bad_arguments_give_one_line_errors(tmp_path, capsys, args, match):
+    if args == ["--backend", "ray"] and importlib.util.find_spec("ray") is not None:
+        pytest.skip("ray is installed here")
+    base = {"--policy": "goal", "--encounters": "4", "--out": str(tmp_path / "mc")}
+    for flag, value in zip(args[::2], args[1::2] + ([None] if len(args) % 2 else [])):
+        base[flag] = value
+    argv = ["montecarlo"] + [x for k, v in base.items() for x in ((k,) if v is None else (k, v))]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("uav-formation: error: ")
+    assert re.search(match, err[0]), err[0]
+    assert not (tmp_path / "mc" / mc.ROWS_FILE).exists() or "--resume" in args
