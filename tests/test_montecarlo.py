@@ -12,8 +12,8 @@ import pytest
 from training import montecarlo as mc
 from training.cli import main
 
-# a cheap encounter model: small formations, few obstacles (labels and flights stay quick)
-SETS = {"n_uavs": (1, 3), "n_obstacles": (1, 2)}
+# a cheap encounter model: small formations, few head-on obstacles starting near d_RG (short episodes)
+SETS = {"n_uavs": (1, 3), "n_obstacles": (1, 2), "approach_weights": (1, 0, 0, 0, 0), "start_range": (1.0, 1.1)}
 RUN = {"encounters": 8, "batch": 3, "seed": 3, "preset": "encounters_v1", "sets": SETS, "progress": False}
 
 
@@ -126,7 +126,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path)
             raise RuntimeError("injected crash after batch 1")
 
     with pytest.raises(RuntimeError, match="injected"):
-        mc.run_montecarlo("goal", out=out, on_batch=crash, **RUN)
+        mc.run_montecarlo("goal", out=out, on_batch=crash, plots=False, **RUN)
     assert len(_rows(out)) == 2 * 2 * RUN["batch"]         # two batches on disk (the third is short: 2)
     with open(out / mc.ROWS_FILE, "a") as f:               # a third batch torn by the crash
         part = next(line for line in _rows(full_out) if json.loads(line)["batch"] == 2)
@@ -136,7 +136,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path)
     with pytest.raises(ValueError, match="other settings.*seed"):
         mc.run_montecarlo("goal", out=out, resume=True, **{**RUN, "seed": 4})
     flown = []
-    mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, **RUN)
+    mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, plots=False, **RUN)
     assert flown == [2]                                    # only the missing batch is flown again
     assert _rows(out) == _rows(full_out)
     assert (out / "report.md").read_text() == (full_out / "report.md").read_text()
@@ -155,7 +155,7 @@ def test_ctrl_c_keeps_finished_batches(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(mc, "draw_batch", draw)
     out = tmp_path / "mc"
     code = main(["montecarlo", "--policy", "goal", "--encounters", "4", "--batch", "2", "--out", str(out),
-                 "--set", "n_uavs=[1,2]", "--set", "n_obstacles=[1,1]"])
+                 "--set", "n_uavs=[1,2]", "--set", "n_obstacles=[1,1]", "--set", "approach_weights=[1,0,0,0,0]"])
     err = capsys.readouterr().err.strip().splitlines()   # the progress bar, then one line
     assert code == 130
     assert err[-1].startswith("interrupted: ") and "--resume" in err[-1]
@@ -189,3 +189,45 @@ def test_bad_arguments_give_one_line_errors(tmp_path, capsys, args, match):
     assert err[0].startswith("uav-formation: error: ")
     assert re.search(match, err[0]), err[0]
     assert not (tmp_path / "mc" / mc.ROWS_FILE).exists() or "--resume" in args
+
+
+def _pair(i, p_loss=False, g_loss=False, p_success=False, label="feasible", s_paper=100.0, s_dec=50.0, n_uavs=3,
+          friendly=0, g_friendly=0, end="timeout", length=300.0, t_detect=100.0, splits=0, min_uav=2000.0):
+    common = {"index": i, "batch": 0, "envelope_label": label, "S_paper_h": s_paper, "S_dec": s_dec,
+              "n_uavs": n_uavs, "n_obstacles": 2, "approach": "head_on", "speed_band": "faster",
+              "t_detect": t_detect, "min_separation_obstacle_m": 3000.0}
+    pol = {**common, "role": "policy", "separation_loss": p_loss, "success": p_success, "end_reason": end,
+           "separation_loss_obstacle": int(p_loss and not friendly), "separation_loss_friendly": friendly,
+           "episode_length_s": length, "splits": splits, "min_separation_uav_m": min_uav}
+    goal = {**common, "role": "goal", "separation_loss": g_loss, "success": False, "end_reason": "obstacle_loss",
+            "separation_loss_obstacle": int(g_loss), "separation_loss_friendly": g_friendly,
+            "episode_length_s": 200.0, "splits": 0, "min_separation_uav_m": 2000.0}
+    return [pol, goal]
+
+
+def test_label_and_friendly_tables_on_crafted_rows():
+    rows = (_pair(0, p_success=True, g_loss=True, end="arrived")
+            + _pair(1, p_loss=True, g_loss=True, s_paper=-5.0, s_dec=-1.0, label="marginal", end="obstacle_loss")
+            + _pair(2, p_loss=True, friendly=2, end="friendly_loss", length=130.0, splits=1, min_uav=400.0)
+            + _pair(3, p_loss=True, friendly=1, g_friendly=1, end="friendly_loss", length=50.0, min_uav=450.0)
+            + _pair(4, s_paper=None, s_dec=None, n_uavs=1, min_uav=None))
+    rep = mc.summarise(rows, {}, mc.base_config())
+    lab = rep["labels"]["per_label"]
+    assert lab["feasible"] == {"n": 4, "solved": 1, "solved_by_either": 1, "lost": 2, "goal_lost": 1}
+    assert lab["marginal"] == {"n": 1, "solved": 0, "solved_by_either": 0, "lost": 1, "goal_lost": 1}
+    conf = rep["labels"]["confusion"]
+    assert {k: (c["loss"], c["no_loss"]) for k, c in conf["S_paper_h"].items()} == {
+        "> 0": (2, 1), "<= 0": (1, 0), "undefined": (0, 1)}
+    assert conf["S_dec"]["<= 0"]["loss_rate"]["rate"] == 1.0
+    fr = rep["friendly"]
+    assert fr["formation_encounters"] == 4 and fr["lost"]["k"] == 2 and fr["goal_lost"]["k"] == 1
+    assert (fr["end_reason_friendly"], fr["with_split"], fr["goal_also_lost"]) == (2, 1, 1)
+    assert fr["loss_time_after_detection_s"] == {"n": 2, "before_detection": 1, "within_60_s": 1, "later": 0,
+                                                 "median_s": -10.0}
+    assert fr["policy_within_d_fs"]["k"] == 2 and fr["goal_within_d_fs"]["k"] == 0
+    assert fr["by_stratum"]["formation_size"] == {3: 2}
+    o = rep["overall"]
+    assert (o["loss"]["k"], o["goal_loss"]["k"], o["success"]["k"], o["timeout"]["k"]) == (3, 2, 1, 1)
+    assert o["risk_ratio"]["estimate"] == 1.5
+    assert "## Friendly separation" in mc.markdown_report({**rep, "settings": {
+        "policy": "p", "counterfactual": "goal", "encounters": 5, "preset": None, "set": {}, "seed": 0, "batch": 5}})

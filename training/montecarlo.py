@@ -247,12 +247,13 @@ def read_rows(out: Path, batch: int, n_batches: int, n_total: int) -> dict[int, 
 
 def _row(role: str, batch: int, r: dict, sc) -> dict:
     return {"index": int(r["index"]), "batch": batch, "role": role, "scenario": sc.name,
-            **{k: r.get(k) for k in ROW_KEYS}, "shape": sc.info.get("shape"), "three_d": sc.info.get("three_d")}
+            **{k: r.get(k) for k in ROW_KEYS}, "shape": sc.info.get("shape"), "three_d": sc.info.get("three_d"),
+            "t_detect": sc.info.get("t_detect")}
 
 
 def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: int = 1, batch: int = 1000,
                    preset: str | None = DEFAULT_PRESET, sets: dict | None = None, resume: bool = False,
-                   backend: str = "process", progress: bool = True, on_batch=None) -> dict:
+                   backend: str = "process", progress: bool = True, plots: bool = True, on_batch=None) -> dict:
     """Fly ``encounters`` encounters with ``policy`` and ``goal``, stream the rows, write the report.
 
     Args:
@@ -260,6 +261,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
         out: output folder: rows.jsonl, state.json, timing.json, report.json, report.md, plots.
         resume: keep the finished batches of a run with the same settings in ``out``; without it,
             a folder holding rows is refused.
+        plots: also draw the report's PNG figures.
         on_batch: called with the batch index after each batch is on disk (tests inject a crash).
 
     Returns:
@@ -332,7 +334,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     rows = read_rows(out, batch, n_batches, encounters)
     all_rows = [r for i in sorted(rows) for r in rows[i]]
     report = summarise(all_rows, settings, base_config(gen["overrides"]))
-    write_report(report, all_rows, out)
+    write_report(report, all_rows, out, plots)
     return report
 
 
@@ -408,9 +410,20 @@ def friendly_section(pairs: list[tuple[dict, dict]], d_fs: float, radius: float)
             "end_reason_friendly": sum(p["end_reason"] == "friendly_loss" for p, _ in lost),
             "with_split": sum(p["splits"] > 0 for p, _ in lost),
             "goal_also_lost": sum(g["separation_loss_friendly"] > 0 for _, g in lost),
+            "loss_time_after_detection_s": _after_detection(lost),
             "policy_within_d_fs": rate(within([p for p, _ in multi])),
             "goal_within_d_fs": rate(within([g for _, g in multi])),
             "by_stratum": strata}
+
+
+def _after_detection(lost) -> dict:
+    """When the friendly losses that ended an episode happened (with terminate_on_loss the episode
+    ends at the loss, so its length is the loss time): before the first detection, within 60 s
+    after it, later; and the median time after detection [s]."""
+    dt = [p["episode_length_s"] - p["t_detect"] for p, _ in lost
+          if p["end_reason"] == "friendly_loss" and p["t_detect"] is not None]
+    return {"n": len(dt), "before_detection": sum(d < 0 for d in dt), "within_60_s": sum(0 <= d <= 60 for d in dt),
+            "later": sum(d > 60 for d in dt), "median_s": round(float(np.median(dt)), 1) if dt else None}
 
 
 def _count(pairs, col) -> dict:
@@ -495,13 +508,17 @@ def markdown_report(rep: dict) -> str:
                            [[k, str(c["loss"]), str(c["no_loss"]), _pct(c["loss_rate"])] for k, c in cells.items()]),
                   ""]
     fr = rep["friendly"]
+    ad = fr["loss_time_after_detection_s"]
     lines += ["## Friendly separation", "",
               f"Of {fr['formation_encounters']} encounters with two or more UAVs, the policy lost friendly separation "
               f"(< {fr['friendly_radius_m']:.0f} m) in {_pct(fr['lost'])}, goal in {_pct(fr['goal_lost'])}. "
               f"Of the policy's {fr['lost']['k']}: {fr['end_reason_friendly']} ended the episode as a friendly loss, "
               f"{fr['with_split']} had a split (a member split off to avoid), {fr['goal_also_lost']} also lost it "
               f"under goal (the others come from the avoidance). Within d_FS = {fr['d_fs_m']:.0f} m: policy "
-              f"{_pct(fr['policy_within_d_fs'])}, goal {_pct(fr['goal_within_d_fs'])}.", ""]
+              f"{_pct(fr['policy_within_d_fs'])}, goal {_pct(fr['goal_within_d_fs'])}.", "",
+              "When (the losses that ended an episode, from the first detection in straight flight): "
+              f"{ad['before_detection']} before it, {ad['within_60_s']} within 60 s after it, {ad['later']} later "
+              f"(median {ad['median_s']} s after).", ""]
     for name, counts in fr["by_stratum"].items():
         if counts:
             lines.append(f"- by {name.replace('_', ' ')}: " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
@@ -549,10 +566,11 @@ def plot_report(rep: dict, rows: list[dict], out: Path) -> list[Path]:
     return files
 
 
-def write_report(rep: dict, rows: list[dict], out: Path) -> list[Path]:
+def write_report(rep: dict, rows: list[dict], out: Path, plots: bool = True) -> list[Path]:
+    """report.json, report.md and (with ``plots``) the figures in ``out``."""
     (out / "report.json").write_text(json.dumps(rep, indent=1))
     (out / "report.md").write_text(markdown_report(rep))
-    return [out / "report.json", out / "report.md", *plot_report(rep, rows, out)]
+    return [out / "report.json", out / "report.md", *(plot_report(rep, rows, out) if plots else [])]
 
 
 # ---------------------------------------------------------------------------------------------
