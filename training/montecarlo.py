@@ -526,7 +526,8 @@ def markdown_report(rep: dict) -> str:
 
 
 def plot_report(rep: dict, rows: list[dict], out: Path) -> list[Path]:
-    """loss_by_stratum.png (loss rate with CP intervals, policy and goal) and min_separation.png."""
+    """loss_by_stratum.png (loss rate with CP intervals, policy and goal) and min_separation.png
+    (histograms of the minimum UAV-obstacle and UAV-UAV distances, policy and goal)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -550,16 +551,25 @@ def plot_report(rep: dict, rows: list[dict], out: Path) -> list[Path]:
     files = [out / "loss_by_stratum.png", out / "min_separation.png"]
     fig.savefig(files[0], dpi=90)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    for role in ("policy", "goal"):
-        d = [r["min_separation_obstacle_m"] for r in rows if r["role"] == role and r["min_separation_obstacle_m"]
-             is not None]
-        if d:
-            ax.hist(np.minimum(d, 20000.0), bins=60, range=(0, 20000), histtype="step", label=f"{role} ({len(d)})")
-    ax.axvline(rep["d_c_m"], color="k", ls="--", label="d_C")
-    ax.set_xlabel("minimum UAV-obstacle distance [m] (clipped at 20 km)")
-    ax.set_ylabel("encounters")
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    fr = rep["friendly"]
+    for ax, key, what, lines in (
+            (axes[0], "min_separation_obstacle_m", "UAV-obstacle", {"d_C": rep["d_c_m"]}),
+            (axes[1], "min_separation_uav_m", "UAV-UAV", {"friendly radius": fr["friendly_radius_m"],
+                                                          "d_FS": fr["d_fs_m"]})):
+        data = {role: np.array([r[key] for r in rows if r["role"] == role and r[key] is not None])
+                for role in ("policy", "goal")}
+        pooled = np.concatenate(list(data.values()))
+        if pooled.size:
+            # most encounters sit near the thresholds: the range spans the data up to its 99th percentile
+            lo, hi = min(pooled.min(), *lines.values()), max(np.quantile(pooled, 0.99), *lines.values()) * 1.05
+            for role, d in data.items():
+                ax.hist(np.minimum(d, hi), bins=60, range=(lo, hi), histtype="step", label=f"{role} ({d.size})")
+        for (name, x), ls in zip(lines.items(), ("--", ":")):
+            ax.axvline(x, color="k", ls=ls, label=name)
+        ax.set_xlabel(f"minimum {what} distance [m] (above the 99th percentile: last bin)")
+        ax.set_ylabel("encounters")
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(files[1], dpi=90)
     plt.close(fig)
