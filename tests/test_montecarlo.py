@@ -229,5 +229,6 @@ def test_label_and_friendly_tables_on_crafted_rows():
     o = rep["overall"]
     assert (o["loss"]["k"], o["goal_loss"]["k"], o["success"]["k"], o["timeout"]["k"]) == (3, 2, 1, 1)
     assert o["risk_ratio"]["estimate"] == 1.5
-    assert "## Friendly separation" in mc.markdown_report({**rep, "settings": {
+    md = mc.markdown_report({**rep, "settings": {
         "policy": "p", "counterfactual": "goal", "encounters": 5, "preset": None, "set": {}, "seed": 0, "batch": 5}})
+    assert "## Friendly separation" in md and "Within d_FS = 1500 m" in md and "(so 1 come from the avoidance" in md

@@ -513,8 +513,9 @@ def markdown_report(rep: dict) -> str:
               f"Of {fr['formation_encounters']} encounters with two or more UAVs, the policy lost friendly separation "
               f"(< {fr['friendly_radius_m']:.0f} m) in {_pct(fr['lost'])}, goal in {_pct(fr['goal_lost'])}. "
               f"Of the policy's {fr['lost']['k']}: {fr['end_reason_friendly']} ended the episode as a friendly loss, "
-              f"{fr['with_split']} had a split (a member split off to avoid), {fr['goal_also_lost']} also lost it "
-              f"under goal (the others come from the avoidance). Within d_FS = {fr['d_fs_m']:.0f} m: policy "
+              f"{fr['with_split']} had a split (a member split off to avoid), {fr['goal_also_lost']} were lost "
+              f"under goal too (so {fr['lost']['k'] - fr['goal_also_lost']} come from the avoidance, not from "
+              f"straight formation flight). Within d_FS = {fr['d_fs_m']:.0f} m: policy "
               f"{_pct(fr['policy_within_d_fs'])}, goal {_pct(fr['goal_within_d_fs'])}.", "",
               "When (the losses that ended an episode, from the first detection in straight flight): "
               f"{ad['before_detection']} before it, {ad['within_60_s']} within 60 s after it, {ad['later']} later "
