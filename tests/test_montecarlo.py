@@ -133,6 +133,10 @@ def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path)
         f.write(part + "\n" + '{"index": 9, "batch": 2, "ro')
     with pytest.raises(ValueError, match="already holds"):
         mc.run_montecarlo("goal", out=out, **RUN)
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / mc.STATE_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match="broken/state.json is not a montecarlo state file"):
+        mc.run_montecarlo("goal", out=tmp_path / "broken", resume=True, **RUN)
     with pytest.raises(ValueError, match="other settings.*seed"):
         mc.run_montecarlo("goal", out=out, resume=True, **{**RUN, "seed": 4})
     flown = []

@@ -277,7 +277,10 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
-        old = json.loads(state_path.read_text())["settings"]
+        try:
+            old = json.loads(state_path.read_text())["settings"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--resume: {state_path} is not a montecarlo state file ({exc!r})") from exc
         diff = sorted(k for k in settings if old.get(k) != settings[k])
         if diff:
             raise ValueError(f"--resume: {state_path} was written with other settings ({', '.join(diff)}: "
