@@ -236,3 +236,12 @@ def test_label_and_friendly_tables_on_crafted_rows():
     md = mc.markdown_report({**rep, "settings": {
         "policy": "p", "counterfactual": "goal", "encounters": 5, "preset": None, "set": {}, "seed": 0, "batch": 5}})
     assert "## Friendly separation" in md and "Within d_FS = 1500 m" in md and "(so 1 come from the avoidance" in md
+
+
+@pytest.mark.parametrize("args", [["--encounters", "abc"], ["--backend", "dask"], ["--workers", "1.5"]])
+def test_argparse_errors_are_one_line(capsys, args):
+    with pytest.raises(SystemExit) as exc:
+        main(["montecarlo", "--policy", "goal", "--encounters", "4"] + args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("uav-formation montecarlo: error: argument "), err

@@ -626,3 +626,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None, help="output folder (default reports/montecarlo/<policy>_<preset>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.set_defaults(func=cmd_montecarlo)
+    p.error = _one_line_error  # argparse's own errors (not an int, a bad choice) print the usage first
+
+
+def _one_line_error(message: str):
+    print(f"uav-formation montecarlo: error: {message}", file=sys.stderr)
+    sys.exit(2)
