@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import baselines
-from baselines import POLICY_NAMES, available_policies, make_policy
+from baselines import POLICY_NAMES, ExpertConfig, available_policies, make_policy
 from baselines.policy import ExpertPolicy, Policy
 from baselines.potential_field import APFConfig, PotentialFieldPolicy
 from baselines.search import SearchConfig, SearchPolicy
@@ -210,15 +210,19 @@ def test_search_avoids_a_faster_crossing_obstacle_the_expert_loses():
 
 def test_search_commits_to_its_manoeuvres():
     """Over 150 s of 8 encounters with 2-4 obstacles each, the search's turn rate reverses far
-    less often than the expert's (measured: 3.1 against 12.4 reversals per UAV, at most 12)."""
+    less often than the spec-5 expert's, whose most-demanding-obstacle rule chatters (measured: 3.1
+    against 12.4 reversals per UAV, at most 12); the expert's side latch and joint escape (issue 12)
+    chatter less than spec 5 too (measured: 1.0)."""
     seeds = list(range(100, 108))
     counts = {}
-    for policy in (SearchPolicy(), ExpertPolicy()):
+    for name, policy in (("search", SearchPolicy()), ("spec", ExpertPolicy(ExpertConfig.paper())),
+                         ("expert", ExpertPolicy())):
         env = _random_env(seeds)
         real = [(b, i) for b in range(len(seeds)) for i in range(env.scenarios[b].n_uavs)]
         _, _, rate, _ = _fly(policy, env, decisions=300)
-        counts[policy.name] = np.array([_sign_changes(rate[:, b, i]) for b, i in real])
-    assert counts["search"].mean() < 0.5 * counts["expert"].mean()
+        counts[name] = np.array([_sign_changes(rate[:, b, i]) for b, i in real])
+    assert counts["search"].mean() < 0.5 * counts["spec"].mean()
+    assert counts["expert"].mean() < 0.5 * counts["spec"].mean()
     assert counts["search"].max() <= 25
 
 

@@ -84,7 +84,7 @@ def test_bc_loss_decreases_on_expert_data(loss, factor):
     trainer = BCTrainer(model.policy, learning_rate=1e-3, batch_size=256, seed=0, loss=loss)
     obs, lab = as_tensors(ro.obs, ro.labels)
     before = trainer.loss(obs, lab)
-    losses = [trainer.epoch(obs, lab) for _ in range(6)]
+    losses = [trainer.epoch(obs, lab) for _ in range(12)]  # the expert's labels are mostly ~0: L1 needs ~10 epochs
     after = trainer.loss(obs, lab)
     assert losses[-1] < losses[0] and after < factor * before, (before, losses, after)
     zero = np.mean(ro.labels ** 2) if loss == "mse" else np.mean(np.abs(ro.labels))
