@@ -242,6 +242,8 @@ def test_compare_cli_writes_the_report(tmp_path):
     for image in ("metrics_overall.png", "encounter.gif", f"trajectories_{other or 'expert'}.png"):
         assert f"]({image})" in report and (out / image).stat().st_size > 1000
     assert "## End reasons" in report and all(f"### {n}" in report for n in names)
+    assert "## Safety and success" in report and "| loss on label=feasible |" in report
+    assert all(f"| {n} | " in report.split("## Safety and success")[1].split("## All entries")[0] for n in names)
     assert "| all | 4 |" in report and "timeouts / failures" in report and "| label=" in report
     for ref in re.findall(r"\]\(([^)]+)\)", report):      # every file the report links exists
         assert (out / ref).is_file(), ref

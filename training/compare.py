@@ -225,6 +225,26 @@ def _policy_table(aggs: dict) -> str:
     return md_table(header, rows)
 
 
+SAFETY_HEADER = ["policy", "success", "loss: obstacle", "loss: friendly", "loss on label=feasible", "time-outs"]
+
+
+def safety_rows(results: dict) -> list[list[str]]:
+    """Per policy: success, the obstacle and friendly loss rates, the loss rate (any) on the feasible
+    stratum, each with its 95 % interval, and the time-outs (count): safety beside success, as the
+    README's table shows it."""
+    rows = []
+    for name, r in results.items():
+        o = r["overall"]
+        feasible = r["by_label"].get("feasible")
+        cell = lambda s: f"{fmt_stat(s, True)} {fmt_ci(s, True)}"
+        rows.append([name, cell(o["success_rate"]), cell(o["separation_loss_obstacle_rate"]),
+                     cell(o["separation_loss_friendly_rate"]),
+                     "-" if feasible is None else f"{cell(feasible['separation_loss_rate'])} "
+                                                  f"(n={feasible['separation_loss_rate']['n']})",
+                     str(o["end_reasons"]["counts"]["timeout"])])
+    return rows
+
+
 def _report(suite, results, figs, desc, outcomes, limit) -> str:
     n = results["expert"]["n_entries"]
     parts = [f"# Policy comparison on {suite}", "",
@@ -238,6 +258,10 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
              "(>= 2 UAVs) of the episode-mean formation shape error; time to goal = mean over successful "
              "entries; path efficiency = path length / (straight line - goal radius) over entries with an "
              "arrival; control effort = mean squared normalised action.", "",
+             "## Safety and success", "", "Share of entries with a loss of separation to an obstacle (< d_C) and "
+             "between UAVs (< the friendly radius), and on the entries some single manoeuvre keeps clear "
+             "(label=feasible), beside success; value [95 % Wilson interval].", "",
+             md_table(SAFETY_HEADER, safety_rows(results)), "",
              "## All entries", "", _policy_table({k: r["overall"] for k, r in results.items()}), "",
              f"![metrics]({figs['overall'].name})", ""]
     if "faster" in figs:
