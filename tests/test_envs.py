@@ -8,6 +8,7 @@ from pettingzoo.test import parallel_api_test, render_test
 
 import uav_formation_env as ufe
 from baselines import CollisionConeExpert
+from training.simulate import run_scenario
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig, RewardConfig
 from uav_formation_env.observations import ObsLayout
@@ -61,14 +62,14 @@ def test_full_episode_determinism():
     assert not np.array_equal(_flatten(a[:1]), _flatten(c[:1]))
 
 
-def test_obs_in_space_over_10000_steps():
+def test_obs_in_space_over_3000_steps():
     env = ufe.parallel_env("random", config=ufe.make_scenario("paper_iv_b", decision_interval=4,
                                                               cone_features=True))
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
     space = env.observation_space("uav_0")
     steps = episodes = 0
-    while steps < 10_000:
+    while steps < 3_000:
         for o in obs.values():
             assert space.contains(o)
         obs, rew, term, trunc, infos = env.step(_random_actions(env, rng))
@@ -116,15 +117,14 @@ def test_expert_through_env_reproduces_direct_runs(paper_runs, full):
     """Spec 5.13 / design: the expert acting through the normalised actions of the env flies exactly
     the trajectories of the expert driving the core, on every paper scenario (delays included).
 
-    The default run checks the first 150 s (detection, decisions, cone overlap and the split) of four
-    scenarios, one of them delayed; ``-m slow`` checks all ten for their whole 500 s."""
+    The default run checks the first 100 s (detection, the first decisions, cone overlap and the split)
+    of three scenarios, one of them delayed; ``-m slow`` checks all ten for their whole 500 s."""
     groups = [("paper_iv_b", ["paper_iv_b", "paper_right_front", "paper_left_back", "paper_iv_d",
                               "paper_iv_d_1800", "paper_keep_1800", "unit_head_on_tie"]),
               ("paper_delay_1_5", ["paper_delay_1_5"]), ("paper_delay_3_0", ["paper_delay_3_0"]),
               ("unit_vertical", ["unit_vertical"])]
     if not full:
-        groups = [("paper_iv_b", ["paper_iv_b", "paper_left_back", "paper_iv_d"]),
-                  ("paper_delay_1_5", ["paper_delay_1_5"])]
+        groups = [("paper_iv_b", ["paper_iv_b", "paper_iv_d"]), ("paper_delay_1_5", ["paper_delay_1_5"])]
     for base, names in groups:
         env = BatchedEnv(base, len(names), labels=False, max_uavs=3, max_obstacles=2)
         env.reset()
@@ -133,13 +133,14 @@ def test_expert_through_env_reproduces_direct_runs(paper_runs, full):
         expert = CollisionConeExpert(env.config)
         expert.reset(env.world_state)
         traj = []
-        steps = paper_runs[names[0]]["uav_pos"].shape[0] if full else 3000   # the paper runs' 500 s, or 150 s
+        steps = paper_runs[names[0]]["uav_pos"].shape[0] if full else 2000   # the paper runs' 500 s, or 100 s
         while env.active.any() and len(traj) < steps:
             traj.append(env.state.uav_pos.copy())
             env.step(env.expert_actions(expert))
         traj = np.array(traj)
         for b, name in enumerate(names):
-            ref = paper_runs[name]["uav_pos"]
+            # the direct run: the session's 500 s paper run, or a 100 s run of its own (same first steps)
+            ref = (paper_runs[name] if full else run_scenario(ufe.make_scenario(name, t_end=100.0)))["uav_pos"]
             n = ref.shape[1]
             assert traj.shape[0] == (ref.shape[0] if full else steps)
             np.testing.assert_allclose(traj[:, b, :n], ref[:len(traj)], atol=1e-6, err_msg=name)

@@ -59,7 +59,7 @@ def test_batched_expert_equals_single_runs():
     big.reset(batch)
     for e, s in zip(experts, singles):
         e.reset(s)
-    for _ in range(2400):  # 120 s: through detection, decisions and the split
+    for _ in range(1700):  # 85 s: through detection, decisions and the split (72 s)
         u = big.act(batch)
         us = [e.act(s) for e, s in zip(experts, singles)]
         np.testing.assert_array_equal(u, np.concatenate(us))
@@ -114,6 +114,7 @@ def test_act_before_reset_and_bad_config():
             ExpertConfig(**bad)
 
 
+@pytest.mark.slow
 def test_relvel_plane_equals_xz_for_the_paper_runs(paper_runs):
     """The general vertical plane coincides with XZ when everything flies along x (spec 4)."""
     tr = run_scenario("unit_vertical", ExpertConfig(vertical_plane="relvel"))

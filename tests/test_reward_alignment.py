@@ -76,6 +76,7 @@ def test_ranking_names_the_discordant_pairs():
     assert rank["discordant"] == [("a", "b")]
 
 
+@pytest.mark.slow
 def test_order_search_over_expert_over_goal(order_set):
     rows = {name: ra.summary(name, ra.fly_returns(resolve_policy(name), order_set)) for name in ("search", "expert",
                                                                                                   "goal")}

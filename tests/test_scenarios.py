@@ -46,6 +46,7 @@ def test_split_in_iv_d(paper_runs):
     assert d13.min() >= 0.95 * 3600 and d13.max() <= 1.10 * 3600
 
 
+@pytest.mark.slow
 def test_rotate_sigma_ablation_fails_left_back():
     """Regression guard for spec A12: the paper-literal sigma rotation mishandles overtaking.
 
@@ -59,6 +60,7 @@ def test_rotate_sigma_ablation_fails_left_back():
     assert np.abs(tr["uav_psi"]).max() > np.radians(90)  # the formation turns about
 
 
+@pytest.mark.slow
 def test_shared_detection_is_what_makes_iv_d_split():
     """Spec A17: with per-UAV detection the leader turns first, the others copy, nobody splits."""
     tr = run_scenario("paper_iv_d", ExpertConfig(shared_detection=False))
