@@ -16,7 +16,7 @@ run: $(BIN)/.installed
 	$(BIN)/uav-formation simulate --scenario all --out reports/paper
 
 test: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_core.py

@@ -86,14 +86,6 @@ def test_reset_rows_clears_only_those_envs():
     assert expert._avoiding[0].any() and not expert._avoiding[1].any()
 
 
-def test_vertical_tie_goes_up_and_planes_are_reported(paper_runs):
-    tr = paper_runs["unit_vertical"]
-    s, i, _ = np.argwhere(tr["decide"])[0]
-    assert tr["plane"][s, i] == V and tr["side_v"][s, i] == 0
-    assert tr["uav_pos"][:, 0, 2].max() > 500.0
-    assert set(np.unique(tr["plane"])) <= {-1, H, V, BOTH}
-
-
 def test_unreachable_vertical_head_on_is_flagged_both():
     """Spec 8: a head-on 56 m/s obstacle with r_lim = 0.5 deg/s cannot be avoided vertically
     within gamma_max: the decision is BOTH and the event is logged as unavoidable."""

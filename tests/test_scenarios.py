@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from baselines import expert
 from baselines.expert import ExpertConfig
 from training.paper_checks import REFERENCES, scenario_checks
 from training.simulate import run_scenario
@@ -68,3 +69,12 @@ def test_shared_detection_is_what_makes_iv_d_split():
     assert len(dec) >= 2 and (tr["turn_dir"][dec[:, 0], dec[:, 1]] == -1).all()  # all go right
     assert not tr["split"].any()
     assert tr["d_obs"].min() > 2900.0
+
+
+# in this file so that it shares the session's unit_vertical run with the checks above (one pytest-xdist worker)
+def test_vertical_tie_goes_up_and_planes_are_reported(paper_runs):
+    tr = paper_runs["unit_vertical"]
+    s, i, _ = np.argwhere(tr["decide"])[0]
+    assert tr["plane"][s, i] == expert.V and tr["side_v"][s, i] == 0
+    assert tr["uav_pos"][:, 0, 2].max() > 500.0
+    assert set(np.unique(tr["plane"])) <= {-1, expert.H, expert.V, expert.BOTH}
