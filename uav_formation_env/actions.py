@@ -42,3 +42,17 @@ def commands_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
 def actions_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
     """(B, N, 2) normalised actions that reproduce setpoints u (B, N, 2) from the observed state."""
     return clip(commands_from_setpoints(u, observed, scale), -1.0, 1.0)
+
+
+def check_action(action, name: str = "action") -> np.ndarray:
+    """``action`` as a (2,) float array, or a ValueError starting with ``name`` (e.g. "action of uav_0")
+    unless it is 2 finite numbers (not numbers, ragged, an int beyond float, another shape, NaN or inf)."""
+    try:
+        a = np.asarray(action, dtype=float)
+    except (ValueError, TypeError, OverflowError):
+        raise ValueError(f"{name} must be 2 numbers, got {action!r}") from None
+    if a.shape != (2,):
+        raise ValueError(f"{name} must have shape (2,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} is not finite: {a.tolist()}")
+    return a

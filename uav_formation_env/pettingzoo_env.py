@@ -12,6 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
+from .actions import check_action
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
 from .render import render_frame
@@ -199,14 +200,7 @@ def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode
 
 def _check_action(agent, action) -> None:
     """ValueError naming ``agent`` unless ``action`` is 2 finite numbers (the ParallelEnv's rule)."""
-    try:
-        a = np.asarray(action, dtype=float)
-    except (ValueError, TypeError, OverflowError):  # not numbers, ragged, or an int beyond float
-        raise ValueError(f"action of {agent} must be 2 numbers, got {action!r}") from None
-    if a.shape != (2,):
-        raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"action of {agent} is not finite: {a.tolist()}")
+    check_action(action, f"action of {agent}")
 
 
 class _ParallelToAEC(parallel_to_aec_wrapper):

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .actions import check_action
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
 from .render import render_frame
@@ -60,14 +61,7 @@ class SingleUAVEnv(gym.Env):
         """
         if self._done:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        try:
-            a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError, OverflowError):  # not numbers, ragged, or an int beyond float
-            raise ValueError(f"action must be 2 numbers, got {action!r}") from None
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action is not finite: {a.tolist()}")
+        a = check_action(action)
         obs, rew, term, trunc, info = self.core.step(a[None, None])
         self._done = bool(term[0, 0] or trunc[0, 0])
         out = {"reward_terms": {k: float(v[0, 0]) for k, v in info["reward_terms"].items()}}
