@@ -19,8 +19,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from uav_formation_env.actions import commands_from_setpoints
-
 from .expert import CollisionConeExpert, ExpertConfig
 
 
@@ -65,7 +63,7 @@ class SetpointPolicy(ABC):
         """(B, N, 2) normalised commands before the clip to [-1, 1] (|c| > 1: the rate saturates;
         imitation learns from these, see ``training.imitation.collect``)."""
         ws = env.world_state
-        return commands_from_setpoints(self.setpoints(env, ws), ws, env.scale)
+        return env.commands_from_setpoints(self.setpoints(env, ws), ws)
 
     def act(self, env, obs) -> np.ndarray:
         return np.clip(self.commands(env, obs), -1.0, 1.0)

@@ -17,7 +17,7 @@ import math
 import numba
 import numpy as np
 
-from .actions import action_scale, actions_from_setpoints, setpoints_from_actions
+from .actions import action_scale, commands_from_setpoints, setpoints_from_actions
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
@@ -306,10 +306,20 @@ class BatchedEnv:
                                  1.05 * c.sensor.d_c, c.dynamics)
         return observe(ws, self.config, self.layout, cone, mask=mask)
 
+    def setpoints_from_actions(self, actions, observed: WorldState | None = None) -> np.ndarray:
+        """(B, N, 2) Eq. (4) setpoints [rad] that normalised actions (B, N, 2) command from ``observed``
+        (default: the state the policy sees, ``world_state``). The one action mapping of the env."""
+        return setpoints_from_actions(actions, self.world_state if observed is None else observed, self.scale)
+
+    def commands_from_setpoints(self, u, observed: WorldState | None = None) -> np.ndarray:
+        """(B, N, 2) normalised commands, before the clip to [-1, 1], that reproduce setpoints u (B, N, 2)
+        from ``observed`` (default ``world_state``); |c| > 1: the rate saturates."""
+        return commands_from_setpoints(u, self.world_state if observed is None else observed, self.scale)
+
     def expert_actions(self, expert) -> np.ndarray:
         """(B, N, 2) normalised actions of a CollisionConeExpert acting on the observed state."""
         ws = self.world_state
-        return actions_from_setpoints(expert.act(ws), ws, self.scale)
+        return clip(self.commands_from_setpoints(expert.act(ws), ws), -1.0, 1.0)
 
     def step(self, actions, observe: bool = True):
         """One decision: ``decision_interval`` physics steps under the normalised actions.
@@ -358,7 +368,7 @@ class BatchedEnv:
         timeout, running = np.zeros(b, bool), running0.copy()
         formation_rule = cfg.episode.arrival_rule == "formation"
         for _ in range(cfg.decision_interval):
-            tr = self.sim.step(st, setpoints_from_actions(a, self.sim.observed(st), self.scale))
+            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)))
             if running.all():
                 nxt = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
