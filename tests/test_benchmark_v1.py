@@ -43,7 +43,7 @@ def test_own_goal_rule_reproduces_the_v0_stream():
     """Under the v0 rules (own-goal arrival, 1.3 x + 60 s) the env gives what it gave before v1 (bit-identical
     on the recording CPU; 1e-9 relative elsewhere, where NumPy's SIMD paths move the last bits)."""
     ref = json.loads(STREAM.read_text())
-    got = v0_stream(random_config(arrival_rule="own_goal"), time_limit=(1.3, 60.0))
+    got = v0_stream(random_config(arrival_rule="own_goal", collision=100.0), time_limit=(1.3, 60.0))  # v0 weights
     assert got["term"] == ref["term"] and got["trunc"] == ref["trunc"]
     for key in ("obs", "reward"):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-9, atol=1e-9)

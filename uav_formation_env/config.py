@@ -277,10 +277,13 @@ class RewardConfig:
     failure), ``expert_agreement`` (minus the mean squared difference from the expert's action;
     the expert runs only when this weight is not 0).
 
-    The weights make a loss of separation cost more than any avoidance: the expert's usual pass
-    at 2,900-3,050 m sits deep in the warning band for about 70 decisions (about -0.9 each with a
-    separation weight of 1), so with weights 1 and 20 a policy gained return by ending the
-    episode early in a loss (measured: return up, success 30 % -> 9 % after PPO).
+    ``collision`` is sized against the progress a loss keeps: the progress of one episode reaches 640
+    per UAV on the validation set, so with the former 100 a policy that flew at the goal and lost
+    separation late earned more than one that avoided (the shipped PPO earned more than the expert
+    at gamma 0.995 while losing separation in 62 % of the episodes against 43 %). With 1000 the
+    returns of search, apf, the expert, the shipped models and goal rank as their (loss, success)
+    do, undiscounted and at gamma 0.995 (docs/learning.md, section 1). Models trained before this
+    change used 100: pass ``collision=100`` to compare their returns.
 
     Ranges: every weight within +-1e6 (so the summed reward stays finite), ``warn_factor`` in (1, 100].
 
@@ -294,7 +297,7 @@ class RewardConfig:
     friendly: float = 0.5
     control: float = 0.05
     arrival: float = 10.0
-    collision: float = 100.0
+    collision: float = 1000.0
     expert_agreement: float = 0.0
     warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
 
