@@ -300,12 +300,12 @@ COMMANDS = {
 @pytest.fixture
 def no_work(monkeypatch):
     """Fail the test if a command starts its work before its --out check."""
-    import training.cli
+    import training.simulate
 
     def work(*a, **k):
         raise AssertionError("the command ran before checking --out")
 
-    monkeypatch.setattr(training.cli, "run_scenario", work)
+    monkeypatch.setattr(training.simulate, "run_scenario", work)
     monkeypatch.setattr(ev, "run_suite_entries", work)
     monkeypatch.setattr(tr, "_setup", work)
 
@@ -319,9 +319,9 @@ def test_a_bad_out_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, no
                       (under, f"--out {under} lies under {file}, which is a file, not a folder")):
         assert main(COMMANDS[command] + ["--out", str(out)]) == 2
         assert capsys.readouterr().err == f"uav-formation: error: {says}\n"
-    import training.cli
+    import training.cli_args
 
-    monkeypatch.setattr(training.cli.os, "access", lambda path, mode: Path(path) != tmp_path)
+    monkeypatch.setattr(training.cli_args.os, "access", lambda path, mode: Path(path) != tmp_path)
     assert main(COMMANDS[command] + ["--out", str(tmp_path / "new")]) == 2
     assert capsys.readouterr().err == (f"uav-formation: error: --out {tmp_path / 'new'}: cannot write in {tmp_path} "
                                        f"(permission denied)\n")
@@ -336,12 +336,12 @@ def test_evaluate_api_checks_out_first(tmp_path, no_work):
 # -- Ctrl-C --------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("command", ["simulate", "evaluate", "compare"])
 def test_ctrl_c_is_one_line_and_exit_130(tmp_path, capsys, monkeypatch, command):
-    import training.cli
+    import training.simulate
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(training.cli, "run_scenario", interrupted)
+    monkeypatch.setattr(training.simulate, "run_scenario", interrupted)
     monkeypatch.setattr(ev, "run_suite_entries", interrupted)
     assert main(COMMANDS[command] + ["--out", str(tmp_path / "o")]) == 130
     err = capsys.readouterr().err  # simulate's progress bar may come first

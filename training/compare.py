@@ -149,7 +149,7 @@ def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | No
         ValueError: unknown suite or policy, bad workers / limit.
     """
     from . import report_plots  # matplotlib: only when a report is drawn
-    from .cli import check_out_dir
+    from .cli_args import check_out_dir
 
     check_args(suite, workers, limit)
     out = check_out_dir(out)  # before any evaluation runs

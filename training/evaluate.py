@@ -545,7 +545,7 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
     """
     check_args(suite, workers, limit)
     if out is not None:  # before the run, not after it
-        from .cli import check_out_dir
+        from .cli_args import check_out_dir
 
         out = check_out_dir(out)
     policy = resolve_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec
@@ -740,7 +740,7 @@ def print_tables(result: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 # command line
 def cmd_evaluate(args) -> int:
-    from .cli import check_out_dir
+    from .cli_args import check_out_dir
 
     check_args(args.suite, args.workers, args.limit)
     out = check_out_dir(args.out if args.out else Path("reports/eval") / f"{policy_label(args.policy)}_{args.suite}")

@@ -590,7 +590,7 @@ def write_report(rep: dict, rows: list[dict], out: Path, plots: bool = True) -> 
 # ---------------------------------------------------------------------------------------------
 # CLI
 def cmd_montecarlo(args) -> int:
-    from .cli import parse_set
+    from .cli_args import parse_set
 
     sets = dict(parse_set(args.set or []))
     out = Path(args.out) if args.out else Path("reports/montecarlo") / f"{args.policy}_{args.preset or 'custom'}"

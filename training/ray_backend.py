@@ -63,6 +63,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli_args import parse_set
+
 INSTALL_HINT = 'pip install -e ".[ray]"'
 ENV_NAME = "uav_formation_rllib_v0"
 POLICY_ID = "shared"
@@ -522,19 +524,6 @@ def load_rllib_policy(run, name: str | None = None) -> RLlibPolicy:
 
 # ---------------------------------------------------------------------------------------------
 # command line
-def _parse_set(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.ray_backend", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -549,7 +538,7 @@ def main(argv=None) -> int:
                          "other keys are EnvConfig overrides")
     args = parser.parse_args(argv)
     try:
-        sets = _parse_set(args.set)
+        sets = dict(parse_set(args.set or []))
         params = {k: v for k, v in sets.items() if k in defaults()}
         params["env_overrides"] = {**params.get("env_overrides", {}),
                                    **{k: v for k, v in sets.items() if k not in defaults()}}

@@ -173,7 +173,7 @@ def _split_set(algo: str, pairs: list[str], params: dict):
     """``--set KEY=VALUE`` pairs into (training params, env overrides, encounter overrides)."""
     from uav_formation_env.config import EncounterConfig
 
-    from .cli import parse_set  # cli imports this module at start-up
+    from .cli_args import parse_set
 
     enc_fields = {f.name for f in dataclasses.fields(EncounterConfig)}
     env, enc = {}, {}
@@ -889,7 +889,7 @@ _RUNNERS = {"bc": train_bc, "dagger": train_dagger, "ppo": train_ppo, "bc-ppo": 
 
 def cmd_train(args) -> int:
     """The ``train`` subcommand: every check first, then the session, holding the folder's lock."""
-    from .cli import check_out_dir
+    from .cli_args import check_out_dir
 
     if args.algo == "bc-ppo" and args.init is None and not args.resume:
         raise ValueError("train bc-ppo needs --init PATH: a model written by train bc or train dagger")
