@@ -80,9 +80,7 @@ class ExpertPolicy(SetpointPolicy):
 
     def reset(self, env, rows) -> None:
         ws = env.world_state
-        fresh = self.expert is None or self.expert.env_config is not env.config \
-            or self.expert._shape != (ws.batch_size, ws.n_uavs, ws.n_obstacles)
-        if fresh:
+        if self.expert is None or self.expert.env_config is not env.config:
             self.expert = CollisionConeExpert(env.config, self.expert_config)
             self.expert.reset(ws)
         else:

@@ -67,14 +67,10 @@ SUMMARY_METRICS = ("success_rate", "separation_loss_rate", "min_separation_m", "
 def default_policies() -> tuple[list[str], list[str]]:
     """(every policy that can run here, notices about the ones that cannot)."""
     notices = []
-    import baselines
-
-    if not hasattr(baselines, "make_policy"):
-        notices.append("baselines.make_policy is not there yet: of the baselines only the expert runs")
     have = available_baselines()
     names = [n for n in baseline_names() if n in have]
     missing = [n for n in baseline_names() if n not in have]
-    if missing and hasattr(baselines, "make_policy"):
+    if missing:
         notices.append(f"not installed here: {', '.join(missing)} (orca needs its optional extra)")
     models = available_models()
     for name, path in SHIPPED_MODELS.items():

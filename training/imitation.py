@@ -21,33 +21,24 @@ import numpy as np
 import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-from baselines.policy import ExpertPolicy
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
 
 from .learned import LearnedPolicy, action_mean
 
-#: Teachers accepted by name without ``baselines.make_policy``.
-BUILTIN_TEACHERS = ("expert",)
-
 
 def make_teacher(teacher="expert"):
-    """A teacher policy: a policy object, ``"expert"``, or a name known to ``baselines.make_policy``.
+    """A teacher policy: a policy object, or a baseline name of ``baselines.make_policy`` (e.g. search).
 
     Raises:
-        ValueError: an unknown name.
+        ValueError: an unknown name or an object that is not a policy.
     """
     if not isinstance(teacher, str):
         if not (hasattr(teacher, "reset") and hasattr(teacher, "act")):
             raise ValueError(f"teacher must be a policy (reset, act) or a name, got {type(teacher).__name__}")
         return teacher
-    if teacher == "expert":
-        return ExpertPolicy()
-    try:  # scripted baselines beyond the expert are optional; import them only when asked for
-        from baselines import make_policy
-    except ImportError:
-        raise ValueError(f"unknown teacher {teacher!r}; this checkout has only {list(BUILTIN_TEACHERS)} "
-                         f"(no baselines.make_policy)") from None
+    from baselines import make_policy
+
     try:
         return make_policy(teacher)
     except (ValueError, ImportError) as exc:

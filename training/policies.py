@@ -17,25 +17,18 @@ from pathlib import Path
 #: ``config.json`` and ``progress.csv``).
 MODELS_DIR = Path(__file__).parent / "models"
 SHIPPED_MODELS = {"bc_dagger": MODELS_DIR / "bc_dagger" / "model.zip", "ppo": MODELS_DIR / "ppo" / "model.zip"}
-#: Baseline names, in report order (``baselines.POLICY_NAMES`` when the baselines define it).
-BASELINE_NAMES = ("expert", "search", "goal", "apf", "orca")
-
-
 def baseline_names() -> tuple[str, ...]:
-    """Every baseline name the ``baselines`` package knows (installed or not)."""
+    """Every baseline name the ``baselines`` package knows (installed or not), in report order."""
     import baselines
 
-    return tuple(getattr(baselines, "POLICY_NAMES", BASELINE_NAMES))
+    return baselines.POLICY_NAMES
 
 
 def available_baselines() -> list[str]:
-    """Baselines that can be built here: ``baselines.available_policies()`` (orca needs its extra);
-    only ``expert`` while ``baselines.make_policy`` does not exist."""
+    """Baselines that can be built here (``baselines.available_policies()``: orca needs its extra)."""
     import baselines
 
-    if hasattr(baselines, "available_policies"):
-        return list(baselines.available_policies())
-    return ["expert"]
+    return list(baselines.available_policies())
 
 
 def available_models() -> list[str]:
@@ -88,14 +81,7 @@ def resolve_policy(spec: str):
     if spec in names:
         import baselines
 
-        if hasattr(baselines, "make_policy"):
-            return baselines.make_policy(spec)
-        if spec == "expert":
-            from baselines.policy import ExpertPolicy
-
-            return ExpertPolicy()
-        raise ValueError(f"baseline {spec!r} is not available yet (baselines.make_policy is missing); "
-                         "available: expert")
+        return baselines.make_policy(spec)
     if spec in SHIPPED_MODELS:
         path = SHIPPED_MODELS[spec]
         if not path.is_file():

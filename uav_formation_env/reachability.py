@@ -28,13 +28,18 @@ def manoeuvres(gamma_max, heading_step_deg=10.0):
     """The manoeuvre set: (M, 2) targets (heading offset, flight-path angle) [rad].
 
     Heading offsets -180 .. +180 deg in ``heading_step_deg`` steps at level flight (the 0 offset
-    is "hold": the no-avoidance counterfactual), then climbs and dives to +-gamma_max and
+    is "hold": the no-avoidance counterfactual, at index :func:`hold_index`), then climbs and dives to +-gamma_max and
     +-gamma_max / 2 holding the heading.
     """
     offs = np.radians(np.arange(-180.0, 180.0 + 1e-9, heading_step_deg))
     turns = np.stack([offs, np.zeros_like(offs)], -1)
     g = np.array([gamma_max, -gamma_max, gamma_max / 2, -gamma_max / 2])
     return np.concatenate([turns, np.stack([np.zeros(4), g], -1)])
+
+
+def hold_index(heading_step_deg=10.0) -> int:
+    """Index of the hold (no-avoidance) manoeuvre in :func:`manoeuvres` of the same heading step."""
+    return int(round(180.0 / heading_step_deg))
 
 
 def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_mask, dynamics,
@@ -50,7 +55,7 @@ def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, ob
 
     Returns:
         (B, N, M) minimum distance to any real obstacle over the horizon [m]; manoeuvre order as
-        in :func:`manoeuvres` (index ``M_HOLD`` of that list is the hold manoeuvre).
+        in :func:`manoeuvres` (index :func:`hold_index` is the hold manoeuvre).
     """
     man = manoeuvres(dynamics.gamma_max)
     m = len(man)
@@ -74,10 +79,6 @@ def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, ob
     if uav_mask is not None:
         best = np.where(uav_mask[..., None], best, np.inf)
     return best
-
-
-#: Index of the hold (no-avoidance) manoeuvre in :func:`manoeuvres`.
-M_HOLD = 18
 
 
 def label(best_min_distance, d_c, margin_frac=0.05):

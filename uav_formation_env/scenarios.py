@@ -15,7 +15,7 @@ from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, Scen
 from .dynamics import velocity
 from .formation import FIXED_SIZE, slot_offsets
 from .geometry import is_threat
-from .reachability import LABELS, M_HOLD, best_separation, label
+from .reachability import LABELS, best_separation, hold_index, label
 from .state import initial_state
 
 GOAL = (30000.0, 0.0, 0.0)
@@ -208,7 +208,7 @@ def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margi
                            state.obs_pos, state.obs_vel, state.obs_mask, dyn, min(horizon, 600.0),
                            dt=1.0)[0]                                  # (N, M)
     labels = label(best.max(-1), sen.d_c)
-    hold = np.minimum(best[:, M_HOLD], np.linalg.norm(                 # straight flight up to now
+    hold = np.minimum(best[:, hold_index()], np.linalg.norm(                 # straight flight up to now
         scenario.obs_pos[None] - scenario.uav_pos[:, None], axis=-1).min(-1))
     out.update(t_detect=round(t_det, 3), threat=bool(threat.any()),
                best_min_distance=[round(float(x), 1) for x in best.max(-1)],
