@@ -93,9 +93,8 @@ def collect(teacher, n_samples: int, *, n_envs: int = 16, seed: int = 0, config:
             env clips what it executes to [-1, 1]). A scripted teacher's command saturates the
             rate for most of an avoidance turn (it is many action units from its target heading);
             clipped at 1, the turn and the small corrections near its end give similar labels, and
-            a regression that is unsure whether to turn averages them into a weak turn (measured:
-            the clone turned at 0.4-0.7 of the rate where the expert turned at 1, and lost
-            separation). With label_clip > 1 the label says how far the target is, and the
+            a regression that is unsure whether to turn averages them into a weak turn (a
+            measured failure, docs/experiments.md). With label_clip > 1 the label says how far the target is, and the
             clone's clipped mean saturates where the teacher's would. Teachers without
             ``commands`` (e.g. learned ones) give their actions.
         trace: also record the executed actions and mixture draws (for replays and tests).

@@ -28,27 +28,9 @@ advantages of a random critic are noise that degrades the clone before the criti
 A smaller learning rate (1e-4) and ``target_kl = 0.02`` (SB3 stops an update's epochs early past
 1.5 x target_kl) keep the updates close to the clone.
 
-Measured with the first RewardConfig (separation 1, collision 20; 64 random encounters, per-UAV
-return / success): the
-expert 125 / 30 %, a DAgger clone 128 / 27 %, that clone after 6 M steps of bc-ppo 135 / 9 %.
-The return rises while the success falls: the ``separation`` band term costs the expert about
--67 per UAV over a normal avoidance, more than the -20 of a ``collision``, and a loss of
-separation ended the other UAVs' episodes at no cost to them. Hence today's weights (collision 100
-for the whole formation, separation 0.1; with ``collision=100 separation=0.2``: 13.5 % instead of
-0.5 % on encounters_v0[:200]).
-
-With the current weights, PPO fine-tuning still lowers a clone's held-out success (the
-``eval_success_rate`` column: 64 random encounters not used for training) unless its updates are
-small and the critic is warm. From the 8-iteration DAgger clone (26.6 % there): with these
-defaults (16 envs, lr 1e-4, 3 warm-up rollouts) 4 M steps gave a policy with 1.9 % success on
-encounters_v0 (the clone: 14.4 %); with 64 envs, ``n_steps=128``, ``batch_size=8192``, lr 3e-5,
-``target_kl=0.01`` and 6 warm-up rollouts it fell from 28 % to 16 % in 4 M steps; adding 40 warm-up
-rollouts, ``log_std_init=-1.6`` and ``gamma=0.99``, from 27 % to 20 % in 7 M. From the 16-iteration
-expert clone the last settings stayed between 20 % and 28 % over 6 M steps, ending at 22 %; from the
-8-iteration clone of ``search`` (the shipped model's command) they rose from 31 % to 37.5 % in the
-first 1 M steps after the 2 M of critic warm-up, then fell to 19-23 %. ``keep_best`` (the default)
-keeps the best evaluated checkpoint as ``model.zip``; the best of many evaluations on the same 64
-encounters is biased upwards, so judge it on a suite (or ``benchmarks/validation.py``).
+``keep_best`` (the default) keeps the best evaluated checkpoint as ``model.zip``; the best of many
+evaluations on the same 64 encounters is biased upwards, so judge it on the validation set
+(``benchmarks/validation.py``). How these settings were reached: docs/experiments.md.
 """
 
 from __future__ import annotations

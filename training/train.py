@@ -72,8 +72,7 @@ def _ppo_defaults(bc_init: bool) -> dict:
 
 def defaults(algo: str) -> dict:
     """Every parameter of ``algo`` with its default (``--set KEY=VALUE`` overrides any of them)."""
-    # imitation defaults: the measured DAgger run (8.6 min on 2 busy cores, 19 % on encounters_v0[:200]
-    # with cone_features=true, the expert 30 %): 8 iterations x 220k samples, 4 epochs, [128, 128]
+    # imitation defaults: 8 DAgger iterations x 220k samples, 4 epochs, [128, 128] (docs/experiments.md)
     if algo == "bc":
         return {**_IMITATION, "net_arch": [128, 128], "epochs": 10, "timesteps": 300_000, "n_envs": 128, "seed": 0}
     if algo == "dagger":
