@@ -25,14 +25,15 @@ import time
 import numpy as np
 
 from training.evaluate import _single_thread_torch, bootstrap_mean_ci
+from training.params import PPOParams
 from training.policies import needs_obs, resolve_policy
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import RewardConfig
 from uav_formation_env.rewards import TERMS
 from uav_formation_env.suites import base_config
 
-#: The PPO discount (training/ppo.py PPO_DEFAULTS["gamma"]; not imported: that module needs torch).
-GAMMA = 0.995
+#: The PPO discount.
+GAMMA = PPOParams().gamma
 #: The policies of the table, in report order (orca only where its extra is installed).
 POLICIES = ("expert", "search", "goal", "apf", "orca", "bc_dagger", "ppo")
 

@@ -69,7 +69,7 @@ def test_a_second_session_on_a_locked_folder_is_refused_until_the_first_dies(run
         [sys.executable, "-c", textwrap.dedent(f"""
             import time
             from pathlib import Path
-            from training.train import Run
+            from training.run_folder import Run
             Run(Path({str(run)!r}), "ppo").lock()
             print("locked", flush=True)
             time.sleep(120)

@@ -5,7 +5,7 @@ timestep is one row-decision: one per real UAV per env step (env b flies formati
 size n_b, so there are no padding rows; a UAV that left before its env's episode ended holds its
 last observation with reward 0 until the env resets, and its episode is terminated there).
 
-Hyper-parameters (:data:`PPO_DEFAULTS`), for a decision every 0.5 s and episodes of a few hundred
+Hyper-parameters (:class:`training.params.PPOParams`), for a decision every 0.5 s and episodes of a few hundred
 to ~2,000 decisions:
 
 * ``gamma = 0.995``: a horizon of ~200 decisions (100 s), the time from detecting an obstacle
@@ -19,7 +19,7 @@ to ~2,000 decisions:
 * ``net_arch = [64, 64]`` for the actor and the critic (separate networks; ~10k parameters
   each, a model zip of ~100 kB).
 
-BC-initialised PPO (``bc-ppo``, :data:`BC_PPO_DEFAULTS`) loads the cloned actor and sets
+BC-initialised PPO (``bc-ppo``, :class:`training.params.BCPPOParams`) loads the cloned actor and sets
 ``log_std = -1.2`` (std 0.3 of the +-1 action range): std 1 (PPO's default) would replace the
 cloned mean by noise at the start, and the first returns would train the critic on behaviour
 that is not the policy's. It then trains only the critic for ``vf_warmup_rollouts`` rollouts
@@ -44,21 +44,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from .imitation import actor_parameters
 
-#: PPO hyper-parameters (see the module docstring for why).
-PPO_DEFAULTS = {
-    "learning_rate": 3e-4, "n_steps": 256, "batch_size": 4096, "n_epochs": 5, "gamma": 0.995,
-    "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5,
-    "target_kl": None, "log_std_init": 0.0, "net_arch": [64, 64],
-}
-#: Overrides of PPO_DEFAULTS for BC-initialised PPO, plus its own parameters.
-BC_PPO_DEFAULTS = {**{k: v for k, v in PPO_DEFAULTS.items() if k != "net_arch"}, "learning_rate": 1e-4,
-                   "target_kl": 0.02, "log_std_init": -1.2, "vf_warmup_rollouts": 3}
 _SB3_KEYS = ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
              "ent_coef", "vf_coef", "max_grad_norm", "target_kl")
 
 
 def make_ppo(env, params: dict, seed: int, tb_folder=None, policy_kwargs: dict | None = None) -> PPO:
-    """A fresh SB3 PPO on ``env`` with ``params`` (keys of PPO_DEFAULTS) and ``seed``.
+    """A fresh SB3 PPO on ``env`` with ``params`` (fields of training.params.PPOParams) and ``seed``.
 
     ``policy_kwargs`` (e.g. a BC model's: its net_arch and observation normaliser) replace the
     ones built from ``params``.
