@@ -5,98 +5,44 @@ import math
 
 import numpy as np
 import pytest
+from policy_helpers import env_of, fly, policies, random_env, sign_changes, single
 
 import baselines
-from baselines import POLICY_NAMES, ExpertConfig, available_policies, make_policy
+from baselines import POLICY_NAMES, available_policies, make_policy
 from baselines.policy import ExpertPolicy, Policy
 from baselines.potential_field import APFConfig, PotentialFieldPolicy
 from baselines.search import SearchConfig, SearchPolicy
 from baselines.simple import GoalPolicy
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
-from uav_formation_env.config import EncounterConfig
 from uav_formation_env.formation import slot_offsets
 from uav_formation_env.suites import base_config
-
-#: Encounters whose obstacles start at the detection range, so avoidance starts at once.
-NEAR = EncounterConfig(n_uavs=(2, 4), n_obstacles=(2, 4), start_range=(1.0, 1.1))
-
-
-def _policies():
-    return [make_policy(name) for name in available_policies()]
-
-
-def _env(scenarios, max_uavs=None, max_obstacles=None):
-    """A BatchedEnv holding one ScenarioConfig per env (suite decision interval, 0.5 s)."""
-    env = BatchedEnv(scenarios[0], len(scenarios), base_config({}), labels=False, max_uavs=max_uavs,
-                     max_obstacles=max_obstacles)
-    env.reset(observe=False)
-    for b, sc in enumerate(scenarios):
-        env.reset(rows=[b], options={"scenario": sc}, observe=False)
-    return env
-
-
-def _random_env(seeds, max_uavs=6, max_obstacles=8):
-    env = BatchedEnv("random", len(seeds), base_config({}), encounter=NEAR, labels=False, max_uavs=max_uavs,
-                     max_obstacles=max_obstacles)
-    env.reset(seeds=list(seeds), observe=False)
-    return env
-
-
-def _fly(policy, env, decisions=None):
-    """Run ``policy`` on ``env`` to the end, or for exactly ``decisions`` decisions (ended envs stay
-    frozen and keep being acted on).
-
-    Returns: (metrics per env, actions (T, B, N, 2), psi_rate (T, B, N), psi (T, B, N)).
-    """
-    policy.reset(env, np.arange(env.n_envs))
-    mets, acts, rates, psis = [None] * env.n_envs, [], [], []
-    while env.active.any() if decisions is None else len(acts) < decisions:
-        a = policy.act(env, None)
-        acts.append(a)
-        _, _, _, _, info = env.step(a, observe=False)
-        rates.append(env.state.psi_rate.copy())
-        psis.append(env.state.uav_psi.copy())
-        for b, m in enumerate(info["episode_metrics"]):
-            if m is not None:
-                mets[b] = m
-    return mets, np.array(acts), np.array(rates), np.array(psis)
-
-
-def _single(obs_pos, obs_vel=None, goal=(30000.0, 0.0, 0.0), t_end=900.0, name="crafted"):
-    """One UAV at the origin flying +x toward ``goal``, among the given obstacles."""
-    obs_pos = np.array(obs_pos, float).reshape(-1, 3)
-    obs_vel = np.zeros_like(obs_pos) if obs_vel is None else np.array(obs_vel, float).reshape(-1, 3)
-    return ScenarioConfig(name=name, uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
-                          obs_pos=obs_pos, obs_vel=obs_vel, goal=np.array(goal), slots=np.zeros((1, 3)),
-                          t_end=t_end)
-
 
 # ------------------------------------------------------------------------------------------------
 # protocol contract
 
 
-@pytest.mark.parametrize("policy", _policies(), ids=lambda p: p.name)
+@pytest.mark.parametrize("policy", policies(), ids=lambda p: p.name)
 def test_protocol_contract_with_padding_and_inactive_uavs(policy):
     """(B, N, 2) finite actions in [-1, 1] for B = 3 envs padded to 6 UAVs and 8 obstacles, through
     detections and ended episodes (their rows are inactive; acting on them stays valid)."""
     assert isinstance(policy, Policy) and policy.name in POLICY_NAMES
-    env = _random_env([3, 4, 5])
+    env = random_env([3, 4, 5])
     assert not env.active[:, 4:].any()                  # padding slots: at most 4 UAVs here
-    _, acts, _, _ = _fly(policy, env, decisions=120)
+    _, acts, _, _ = fly(policy, env, decisions=120)
     assert acts.shape == (120, 3, 6, 2)
     assert np.isfinite(acts).all() and (np.abs(acts) <= 1.0).all()
     assert (np.abs(acts) > 0.5).any()          # it steers (every encounter here is a threat)
 
 
-@pytest.mark.parametrize("policy", _policies(), ids=lambda p: p.name)
+@pytest.mark.parametrize("policy", policies(), ids=lambda p: p.name)
 def test_reset_of_a_subset_restarts_only_those_envs(policy):
     """After 60 decisions, env 1 is reset: its actions then equal a fresh run of its scenario,
     and env 0 goes on exactly as if nothing had happened."""
-    ref = _random_env([11, 12])
+    ref = random_env([11, 12])
     scs = list(ref.scenarios)
-    _, ref_acts, _, _ = _fly(policy, ref, decisions=100)
-    env = _env(scs, max_uavs=6, max_obstacles=8)
+    _, ref_acts, _, _ = fly(policy, ref, decisions=100)
+    env = env_of(scs, max_uavs=6, max_obstacles=8)
     policy.reset(env, np.arange(2))
     acts = []
     for t in range(100):
@@ -110,15 +56,15 @@ def test_reset_of_a_subset_restarts_only_those_envs(policy):
     np.testing.assert_array_equal(acts[60:, 1], ref_acts[:40, 1])
 
 
-@pytest.mark.parametrize("policy", _policies(), ids=lambda p: p.name)
+@pytest.mark.parametrize("policy", policies(), ids=lambda p: p.name)
 def test_deterministic_and_independent_of_the_batch(policy):
     """The same encounters give the same actions twice, and an env's actions do not depend on the
     other envs of its batch or on the padding (env 2 alone, unpadded, acts the same)."""
-    _, a1, _, _ = _fly(policy, _random_env([21, 22, 23]), decisions=80)
-    _, a2, _, _ = _fly(policy, _random_env([21, 22, 23]), decisions=80)
+    _, a1, _, _ = fly(policy, random_env([21, 22, 23]), decisions=80)
+    _, a2, _, _ = fly(policy, random_env([21, 22, 23]), decisions=80)
     np.testing.assert_array_equal(a1, a2)
-    sc = _random_env([21, 22, 23]).scenarios[2]
-    _, alone, _, _ = _fly(policy, _env([sc]), decisions=80)
+    sc = random_env([21, 22, 23]).scenarios[2]
+    _, alone, _, _ = fly(policy, env_of([sc]), decisions=80)
     n, t = sc.n_uavs, len(alone)
     np.testing.assert_allclose(alone[:, 0], a1[:t, 2, :n], atol=1e-9)
 
@@ -134,7 +80,7 @@ def test_goal_policy_equals_the_expert_without_obstacles():
     sc = ScenarioConfig(name="no_obstacles", uav_pos=slots + [0.0, 300.0, 0.0], uav_psi=np.full(4, 0.2),
                         uav_gamma=np.zeros(4), obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)),
                         goal=np.array([15000.0, 2000.0, 300.0]), slots=slots, t_end=500.0)
-    env = _env([sc])
+    env = env_of([sc])
     expert, goal = ExpertPolicy(), GoalPolicy()
     expert.reset(env, np.arange(1))
     goal.reset(env, np.arange(1))
@@ -150,7 +96,7 @@ def test_goal_policy_equals_the_expert_without_obstacles():
 def test_goal_policy_flies_straight_through_paper_iv_b():
     env = BatchedEnv("paper_iv_b", 1, labels=False)
     env.reset(observe=False)
-    mets, acts, _, _ = _fly(GoalPolicy(), env)
+    mets, acts, _, _ = fly(GoalPolicy(), env)
     m = mets[0]
     assert m["separation_loss_obstacle"] > 0 and m["min_separation_obstacle_m"] < env.config.sensor.d_c
     assert not m["success"] and m["episode_length_s"] < 150.0   # lost at the head-on obstacle
@@ -160,31 +106,26 @@ def test_goal_policy_flies_straight_through_paper_iv_b():
 # APF: what the classic field does on crafted encounters
 
 
-def _sign_changes(rate, floor=1e-3):
-    r = rate[np.abs(rate) > floor]
-    return int(np.sum(np.sign(r[1:]) != np.sign(r[:-1])))
-
-
 def test_apf_is_trapped_before_a_passable_gap_and_wobbles_through_a_wider_one():
     """Two static obstacles 3,300 m either side of the goal line (a gap the straight path clears,
     3,300 m > d_C): the field's symmetric minimum in front of the gap traps APF, which circles at
     the rate limit for the rest of the episode; at 4,000 m it passes but its turn rate keeps
     reversing. The expert flies straight through both. With one obstacle dead ahead, APF turns
     about (the attraction and repulsion cancel on the goal line) and detours far longer."""
-    scs = [_single([[12000.0, 3300.0, 0.0], [12000.0, -3300.0, 0.0]]),
-           _single([[12000.0, 4000.0, 0.0], [12000.0, -4000.0, 0.0]]),
-           _single([[12000.0, 0.0, 0.0]])]
-    apf, apf_acts, apf_rate, apf_psi = _fly(PotentialFieldPolicy(), _env(scs))
-    exp, _, exp_rate, exp_psi = _fly(ExpertPolicy(), _env(scs))
+    scs = [single([[12000.0, 3300.0, 0.0], [12000.0, -3300.0, 0.0]]),
+           single([[12000.0, 4000.0, 0.0], [12000.0, -4000.0, 0.0]]),
+           single([[12000.0, 0.0, 0.0]])]
+    apf, apf_acts, apf_rate, apf_psi = fly(PotentialFieldPolicy(), env_of(scs))
+    exp, _, exp_rate, exp_psi = fly(ExpertPolicy(), env_of(scs))
     # the narrow gap: a trap, about 20 full circles, no arrival
     assert not apf[0]["success"] and apf[0]["episode_length_s"] == 900.0
     assert apf[0]["separation_loss_obstacle"] == 0 and apf[0]["rate_saturation_fraction"] > 0.7
     assert np.abs(np.diff(np.unwrap(apf_psi[:, 0, 0]))).sum() > 10 * 2 * np.pi
     assert exp[0]["success"] and exp[0]["min_separation_obstacle_m"] > 3299.0
-    assert _sign_changes(exp_rate[:, 0, 0]) == 0
+    assert sign_changes(exp_rate[:, 0, 0]) == 0
     # the wider gap: through, but wobbling
-    assert apf[1]["success"] and _sign_changes(apf_rate[:, 1, 0]) >= 6
-    assert exp[1]["success"] and _sign_changes(exp_rate[:, 1, 0]) == 0
+    assert apf[1]["success"] and sign_changes(apf_rate[:, 1, 0]) >= 6
+    assert exp[1]["success"] and sign_changes(exp_rate[:, 1, 0]) == 0
     # dead ahead: APF turns about (heading beyond 90 deg off the goal direction), the expert does not
     assert np.abs(apf_psi[:, 2, 0]).max() > np.pi / 2 > np.abs(exp_psi[:, 2, 0]).max()
     assert apf[2]["time_to_goal_s"] > exp[2]["time_to_goal_s"] + 30.0
@@ -192,61 +133,6 @@ def test_apf_is_trapped_before_a_passable_gap_and_wobbles_through_a_wider_one():
 
 # ------------------------------------------------------------------------------------------------
 # search
-
-
-def test_search_avoids_a_faster_crossing_obstacle_the_expert_loses():
-    """Spec section 9's failure: an obstacle at 1.5 x the UAV's speed crossing from the left onto
-    the UAV's path. The expert's tangent law loses separation; the search keeps more than d_C
-    and reaches the goal."""
-    v, t_c = 56.0, 110.0
-    vel = np.array([0.0, -1.5 * v, 0.0])
-    sc = _single(np.array([v * t_c, 0.0, 0.0]) - vel * t_c, vel, goal=(20000.0, 0.0, 0.0), t_end=500.0)
-    d_c = base_config({}).sensor.d_c
-    exp, _, _, _ = _fly(ExpertPolicy(), _env([sc]))
-    srch, _, _, _ = _fly(SearchPolicy(), _env([sc]))
-    assert exp[0]["separation_loss_obstacle"] == 1 and exp[0]["min_separation_obstacle_m"] < d_c
-    assert srch[0]["success"] and srch[0]["min_separation_obstacle_m"] > d_c
-
-
-def test_search_commits_to_its_manoeuvres():
-    """Over 150 s of 8 encounters with 2-4 obstacles each, the search's turn rate reverses far
-    less often than the spec-5 expert's, whose most-demanding-obstacle rule chatters (measured: 3.1
-    against 12.4 reversals per UAV, at most 12); the expert's side latch and joint escape (issue 12)
-    chatter less than spec 5 too (measured: 1.0)."""
-    seeds = list(range(100, 108))
-    counts = {}
-    for name, policy in (("search", SearchPolicy()), ("spec", ExpertPolicy(ExpertConfig.paper())),
-                         ("expert", ExpertPolicy())):
-        env = _random_env(seeds)
-        real = [(b, i) for b in range(len(seeds)) for i in range(env.scenarios[b].n_uavs)]
-        _, _, rate, _ = _fly(policy, env, decisions=300)
-        counts[name] = np.array([_sign_changes(rate[:, b, i]) for b, i in real])
-    assert counts["search"].mean() < 0.5 * counts["spec"].mean()
-    assert counts["expert"].mean() < 0.5 * counts["spec"].mean()
-    assert counts["search"].max() <= 25
-
-
-def test_search_keeps_the_formation_apart_and_flies_nominal_when_calm():
-    """A 3-UAV triangle meeting a head-on obstacle: no loss of separation (obstacle or friendly)
-    and, before anything is detected, exactly the GoalPolicy's actions."""
-    slots = slot_offsets("triangle", 3, 1800.0)
-    sc = ScenarioConfig(name="triangle_head_on", uav_pos=slots, uav_psi=np.zeros(3), uav_gamma=np.zeros(3),
-                        obs_pos=np.array([[16000.0, 300.0, 0.0]]), obs_vel=np.array([[-56.0, 0.0, 0.0]]),
-                        goal=np.array([25000.0, 0.0, 0.0]), slots=slots, t_end=600.0)
-    env = _env([sc])
-    srch, goal = SearchPolicy(), GoalPolicy()
-    srch.reset(env, np.arange(1))
-    d_rg = env.config.sensor.d_rg
-    while env.active.any():
-        a = srch.act(env, None)
-        ws = env.world_state
-        if np.linalg.norm(ws.obs_pos[0, 0] - ws.uav_pos[0], axis=-1).min() >= d_rg:
-            np.testing.assert_array_equal(a, goal.act(env, None))
-        _, _, _, _, info = env.step(a, observe=False)
-    m = info["episode_metrics"][0]
-    assert m["success"] and m["separation_loss_obstacle"] == 0 and m["separation_loss_friendly"] == 0
-    assert m["min_separation_obstacle_m"] > env.config.sensor.d_c
-    assert srch.counts["searched"] > 0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -295,7 +181,7 @@ def test_config_errors_name_the_field_and_range(cls, field, value, message):
 
 
 def test_policies_need_a_reset_first():
-    env = _random_env([1])
+    env = random_env([1])
     with pytest.raises(RuntimeError, match="reset"):
         SearchPolicy().act(env, None)
     with pytest.raises(RuntimeError, match="reset"):
@@ -315,7 +201,7 @@ def test_orca_config_errors_and_avoidance():
     with pytest.raises(ValueError, match=r"ORCAConfig.time_horizon must be a finite number > 0"):
         ORCAConfig(time_horizon=-1.0)
     # a head-on obstacle at the UAV's speed, slightly off the line: ORCA turns away and keeps d_C
-    sc = _single([[16000.0, 200.0, 0.0]], [[-56.0, 0.0, 0.0]], goal=(25000.0, 0.0, 0.0), t_end=600.0)
-    orca, _, _, psi = _fly(ORCAPolicy(), _env([sc]))
+    sc = single([[16000.0, 200.0, 0.0]], [[-56.0, 0.0, 0.0]], goal=(25000.0, 0.0, 0.0), t_end=600.0)
+    orca, _, _, psi = fly(ORCAPolicy(), env_of([sc]))
     assert orca[0]["min_separation_obstacle_m"] > base_config({}).sensor.d_c and orca[0]["success"]
     assert np.abs(psi[:, 0, 0]).max() > np.radians(20.0)
