@@ -57,6 +57,9 @@ def _allowed(kind: str, bounds: tuple, v) -> str | None:
 class _Params:
     """Checks every field against its declared range, in field order, then the class's own rules."""
 
+    seed: int = param(0, "seed of the envs, the network initialisation and the minibatches", "int", 0)
+    threads: int = param(1, "torch threads", "int", 1)
+
     def __post_init__(self):
         for f in dataclasses.fields(self):
             kind, bounds = f.metadata["check"]
@@ -80,8 +83,6 @@ class BCParams(_Params):
 
     timesteps: int = param(300_000, "recorded teacher samples (UAV-decisions)", "int", 1)
     n_envs: int = param(128, "parallel envs the teacher flies", "int", 1)
-    seed: int = param(0, "seed of the envs, the network initialisation and the minibatches", "int", 0)
-    threads: int = param(1, "torch threads", "int", 1)
     net_arch: list = param([128, 128], "hidden layer widths of the actor and the critic", "layers")
     learning_rate: float = param(1e-3, "Adam step size", "num", 0.0, 1.0, True)
     batch_size: int = param(1024, "minibatch size", "int", 1)
@@ -118,8 +119,6 @@ class _PPOCommon(_Params):
 
     timesteps: int = param(2_000_000, "row-decisions (one per real UAV per env step)", "int", 1)
     n_envs: int = param(16, "parallel envs B (rows: the UAVs of fixed formation sizes 1..6)", "int", 1)
-    seed: int = param(0, "seed of the envs, the network initialisation and the minibatches", "int", 0)
-    threads: int = param(1, "torch threads", "int", 1)
     learning_rate: float = param(3e-4, "Adam step size", "num", 0.0, 1.0, True)
     n_steps: int = param(256, "decisions per row and rollout", "int", 2)
     batch_size: int = param(4096, "minibatch size (>= 2: SB3 normalises advantages per batch)", "int", 2)
