@@ -20,8 +20,8 @@ import numpy as np
 from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
 from uav_formation_env.config import EnvConfig, check_bool, is_real
 from uav_formation_env.dynamics import guidance_command, velocity
-from uav_formation_env.formation import slot_positions
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
+from uav_formation_env.guidance import FREEZE_RADIUS, K_GAMMA, K_PSI, nominal_guidance
 from uav_formation_env.state import WorldState
 
 #: Plane codes of the latched decision (-1: not avoiding).
@@ -60,8 +60,8 @@ class ExpertConfig:
       with nothing on track picks V, whose sigma is 0 (5.9).
     """
 
-    k_psi: float = 1.0               #: heading gain of Eq. (23) [1/s]
-    k_gamma: float = 1.0             #: flight-path gain of Eq. (23) [1/s]
+    k_psi: float = K_PSI             #: heading gain of Eq. (23) [1/s]
+    k_gamma: float = K_GAMMA         #: flight-path gain of Eq. (23) [1/s]
     guidance_margin: float = 1.05    #: d_g = m d_C, the radius the cones are built on (spec A15)
     t_m: float = 5.0                 #: completion time margin of Def. 3.3 [s]
     heading_solver: str = "exact"    #: "exact" (spec 5.6) or "rotate_sigma" (paper-literal ablation)
@@ -69,7 +69,7 @@ class ExpertConfig:
     tie_tol_s: float = 1.0           #: |S_L - S_R| below this is the symmetric case [m]
     tie_tol_phi: float = 1e-6        #: |phi_s| below this is the symmetric case [rad]
     vertical_plane: str = "xz"       #: "xz" (paper) or "relvel" (general headings)
-    freeze_radius: float = 500.0       #: commands freeze within this distance of the goal [m]
+    freeze_radius: float = FREEZE_RADIUS  #: commands freeze within this distance of the goal [m]
     friendly_requires_closing: bool = False  #: Eq. (44) only while the pair is closing
     completion: str = "goal_clear"   #: "goal_clear" or "paper" (spec 5.3), see the class docstring
     escape: str = "joint"            #: "joint" or "most_demanding" (spec 5.6)
@@ -336,41 +336,3 @@ def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray
     closing = np.sum(geo.r * w, axis=-1) > 0.0
     miss = norm(np.cross(geo.r, w)) / np.maximum(norm(w), EPS)
     return closing & (miss < d_g)
-
-
-def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: float):
-    """Desired angles of the nominal guidance (spec 5.12, 5.7): what the expert flies when idle.
-
-    The leader (first alive UAV) tracks its goal point, holding its angles within
-    ``freeze_radius`` (horizontal) of it; followers track their slot ``L_ah`` ahead of the
-    leader's heading frame.
-
-    Args:
-        state: the world state the guidance sees.
-        env_config: EnvConfig (gamma_max, formation lookahead).
-        freeze_radius: commands freeze within this horizontal distance of the own goal [m].
-
-    Returns:
-        (psi_hat, gamma_hat), each (B, N) [rad].
-    """
-    g_max = env_config.dynamics.gamma_max
-    b, n = state.uav_psi.shape
-    psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
-    lead0 = np.argmax(state.alive, axis=1)                          # formation leader: first alive
-    to_goal = state.uav_goal - pos
-    dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
-    near = dist_h < freeze_radius
-    psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
-    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
-    if n > 1:
-        lookahead = env_config.formation.lookahead
-        psi_l = psi[np.arange(b), lead0][:, None]
-        slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
-                              state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
-        aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
-        psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
-        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
-        follower = np.arange(n) != lead0[:, None]
-        psi_nom = np.where(follower, psi_f, psi_nom)
-        gam_nom = np.where(follower, gam_f, gam_nom)
-    return psi_nom, gam_nom

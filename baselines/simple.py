@@ -2,7 +2,7 @@
 
 :class:`GoalPolicy` flies goal tracking (leader) and slot keeping (followers) exactly as the
 collision-cone expert does when no obstacle is a threat (spec.md 5.12 and 5.7): the same
-:func:`~baselines.expert.nominal_guidance` and the same Eq. (23) guidance law, with no cones,
+:func:`~uav_formation_env.guidance.nominal_guidance` and the same Eq. (23) guidance law, with no cones,
 no sharing and no friendly-collision rule. Without obstacles it reproduces the expert; with
 obstacles it flies straight through them, the baseline every avoider is measured against.
 """
@@ -11,19 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from uav_formation_env.dynamics import guidance_command
+from uav_formation_env import guidance
 
-from .expert import ExpertConfig, nominal_guidance
+from .expert import ExpertConfig
 from .policy import SetpointPolicy, config_or_default
 
 
 def nominal_setpoints(state, env_config, expert_config: ExpertConfig) -> np.ndarray:
-    """Eq. (23) setpoints (B, N, 2) [rad] of the nominal guidance (spec 5.12) from ``state``."""
-    psi_hat, gam_hat = nominal_guidance(state, env_config, expert_config.freeze_radius)
-    d = env_config.dynamics
-    u_psi = guidance_command(state.uav_psi, psi_hat, expert_config.k_psi, d.tau_psi, wrap=True)
-    u_gam = guidance_command(state.uav_gamma, gam_hat, expert_config.k_gamma, d.tau_gamma)
-    return np.stack([u_psi, u_gam], axis=-1)
+    """Eq. (23) setpoints (B, N, 2) [rad] of the nominal guidance (spec 5.12) from ``state``, with the
+    gains and freeze radius of ``expert_config``."""
+    return guidance.nominal_setpoints(state, env_config, expert_config.k_psi, expert_config.k_gamma,
+                                      expert_config.freeze_radius)
 
 
 class GoalPolicy(SetpointPolicy):

@@ -336,7 +336,8 @@ class DAgger:
         if (i == 0) != (self.trainer is None):
             raise ValueError(f"DAgger iteration {i}: iteration 0 must come first and only once")
         beta = beta_schedule(i, self.beta0, self.decay)
-        learner = None if i == 0 else LearnedPolicy(self.trainer.policy, name="dagger")
+        mode = "rate" if self.config is None else self.config.action_mode   # BatchedEnv's default config: rate
+        learner = None if i == 0 else LearnedPolicy(self.trainer.policy, name="dagger", action_mode=mode)
         ro = collect(self.teacher, self.samples, n_envs=self.n_envs, seed=dagger_seed(self.seed, i),
                      config=self.config, encounter=self.encounter, learner=learner, beta=beta,
                      record_every=self.record_every, label_clip=self.label_clip, progress=progress)

@@ -3,10 +3,11 @@
 Every model ``uav-formation train`` writes (BC, DAgger, PPO, BC-initialised PPO) is a
 Stable-Baselines3 ``PPO.save`` zip whose policy is an SB3 ``ActorCriticPolicy``, so one loader
 reads them all and a cloned policy can initialise PPO. The zip carries a ``uav_formation``
-metadata dict (format version, algorithm, the observation config the model was trained on); the
-run's ``config.json`` sits beside it. Evaluation also takes a plain SB3 actor-critic zip (e.g. the
+metadata dict (format version, algorithm, the observation config and action mode the model was
+trained on; models written before the action mode existed act in ``"rate"``); the run's
+``config.json`` sits beside it. Evaluation also takes a plain SB3 actor-critic zip (e.g. the
 README's quick start: ``PPO("MlpPolicy", make_vec_env(...))`` then ``model.save``); without
-metadata it observes the default ObsConfig, and its spaces must match.
+metadata it observes the default ObsConfig and acts in rate mode, and its spaces must match.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from uav_formation_env.batch_env import random_config
-from uav_formation_env.config import EnvConfig, ObsConfig
+from uav_formation_env.config import ACTION_MODES, EnvConfig, ObsConfig
 from uav_formation_env.observations import ObsLayout
 
 #: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
@@ -31,9 +32,22 @@ META_ATTR = "uav_formation"
 
 
 def model_metadata(algo: str, config: EnvConfig) -> dict:
-    """The metadata dict stored in a model zip: format, algorithm and observation config."""
+    """The metadata dict stored in a model zip: format, algorithm, observation config, action mode."""
     return {"format": MODEL_FORMAT, "algo": algo, "obs": dataclasses.asdict(config.obs),
-            "decision_interval": int(config.decision_interval)}
+            "decision_interval": int(config.decision_interval), "action_mode": config.action_mode}
+
+
+def metadata_action_mode(meta: dict | None) -> str:
+    """The action mode of a model's metadata (``"rate"`` without metadata or for models saved before
+    the mode existed).
+
+    Raises:
+        ValueError: a mode that is not one of ``ACTION_MODES``.
+    """
+    mode = "rate" if meta is None else meta.get("action_mode", "rate")
+    if mode not in ACTION_MODES:
+        raise ValueError(f"model metadata action_mode must be one of {ACTION_MODES}, got {mode!r}")
+    return mode
 
 
 class ObsNormalizer(BaseFeaturesExtractor):
@@ -106,25 +120,31 @@ class LearnedPolicy:
         name: the policy's name in tables.
         obs_config: the observation config the policy was trained on (checked at ``reset``);
             None skips the layout check (the observation size is still checked).
+        action_mode: the ``EnvConfig.action_mode`` its actions mean (checked at ``reset``).
     """
 
-    def __init__(self, policy: ActorCriticPolicy, name: str = "learned", obs_config: ObsConfig | None = None):
+    def __init__(self, policy: ActorCriticPolicy, name: str = "learned", obs_config: ObsConfig | None = None,
+                 action_mode: str = "rate"):
         if not isinstance(policy, ActorCriticPolicy):
             raise ValueError(f"policy must be an SB3 ActorCriticPolicy, got {type(policy).__name__}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         self.policy = policy
         self.name = name
         self.obs_config = obs_config
+        self.action_mode = action_mode
         self.obs_size = int(policy.observation_space.shape[0])
 
     def env_config(self, config: EnvConfig) -> EnvConfig:
-        """``config`` with this model's observation config (build evaluation envs with it)."""
+        """``config`` with this model's observation config and action mode (build evaluation envs with it)."""
+        config = dataclasses.replace(config, action_mode=self.action_mode)
         return config if self.obs_config is None else dataclasses.replace(config, obs=self.obs_config)
 
     def reset(self, env, rows) -> None:
         """Check that ``env`` produces the observations this model was trained on (stateless otherwise).
 
         Raises:
-            ValueError: the observation size or the observation config differ.
+            ValueError: the observation size, the observation config or the action mode differ.
         """
         size = env.layout.size
         if size != self.obs_size:
@@ -134,6 +154,9 @@ class LearnedPolicy:
         if self.obs_config is not None and env.config.obs != self.obs_config:
             raise ValueError(f"model {self.name!r} was trained on {self.obs_config}, this env observes "
                              f"{env.config.obs} ({env.layout})")
+        if env.config.action_mode != self.action_mode:
+            raise ValueError(f"model {self.name!r} acts in action_mode={self.action_mode!r}, this env in "
+                             f"{env.config.action_mode!r}; build the env with policy.env_config(config)")
 
     def act(self, env, obs: np.ndarray) -> np.ndarray:
         """(B, N, 2) actions in [-1, 1] from observations (B, N, D)."""
@@ -225,4 +248,8 @@ def load_policy(path, name: str | None = None) -> LearnedPolicy:
                          f"model.{META_ATTR} = training.learned.model_metadata(algo, env_config) before saving)")
     default = file.parent.name if file.name in ("model.zip", "checkpoint.zip") else file.stem
     model.policy.set_training_mode(False)
-    return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config)
+    try:
+        mode = metadata_action_mode(meta)
+    except ValueError as exc:
+        raise ValueError(f"{file}: {exc}") from None
+    return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config, action_mode=mode)

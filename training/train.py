@@ -583,12 +583,16 @@ def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
         raise ValueError(f"batch_size = {p['batch_size']} exceeds the rollout size n_steps x rows = "
                          f"{p['n_steps']} x {rows} = {p['n_steps'] * rows}")
     if init and p.get("init") is not None:
-        from .learned import META_ATTR, load_model
+        from .learned import META_ATTR, load_model, metadata_action_mode
 
         meta = getattr(load_model(p["init"]), META_ATTR)
         if meta["obs"] != dataclasses.asdict(env_config.obs):
             raise ValueError(f"--init {p['init']} was trained on observations {meta['obs']}, this run observes "
                              f"{dataclasses.asdict(env_config.obs)}: pass the same --set obs options")
+        mode = metadata_action_mode(meta)
+        if mode != env_config.action_mode:
+            raise ValueError(f"--init {p['init']} acts in action_mode={mode!r}, this run in "
+                             f"{env_config.action_mode!r}: pass --set action_mode={mode}")
 
 
 def _tuples(d: dict) -> dict:
@@ -685,7 +689,8 @@ def _evaluate(model, params, env_config, encounter) -> float | None:
     if params["eval_episodes"] == 0:
         return None
     # fixed evaluation encounters, disjoint from the training seeds (seed + b, seed + 100_003 i + b)
-    return success_rate(LearnedPolicy(model.policy), params["eval_episodes"], seed=10_000_019 + params["seed"],
+    return success_rate(LearnedPolicy(model.policy, action_mode=env_config.action_mode), params["eval_episodes"],
+                        seed=10_000_019 + params["seed"],
                         config=env_config, encounter=encounter)
 
 

@@ -1,47 +1,80 @@
-"""Normalised actions <-> Eq. (4) setpoints.
+"""Normalised actions <-> Eq. (4) setpoints, in the two modes of ``EnvConfig.action_mode``.
 
-A learner acts per UAV in Box(-1, 1, (2,)): normalised heading-rate and flight-path-rate commands.
-They map to setpoints anchored at the attitude the policy observed,
-``u = observed_angle + a * scale`` with ``scale = rate_limit * (tau + delay_s)``. Without delay
-``scale = tau * rate_limit`` and the realised rate is ``a * rate_limit``. With a delay the extra
-``rate_limit * delay_s`` covers how far the attitude can have moved since the snapshot, so any
-setpoint outside the range saturates the rate in both forms: the mapping back,
-``a = clip(wrap(u - observed_angle) / scale, -1, 1)``, loses nothing and the expert flown
-through the environment reproduces the expert driving the core (a test).
+A learner acts per UAV in Box(-1, 1, (2,)), one entry per channel (heading, flight path). Either
+mode maps an action to setpoints ``u = anchor + a * scale`` per channel, recomputed from the state
+the policy sees at every physics step of a decision (so a held action holds its meaning):
+
+* ``"rate"`` (default, the mission's action): normalised heading-rate and flight-path-rate
+  commands, anchored at the observed attitude, ``scale = rate_limit * (tau + delay_s)``. Without
+  delay ``scale = tau * rate_limit`` and the realised rate is ``a * rate_limit``. With a delay the
+  extra ``rate_limit * delay_s`` covers how far the attitude can have moved since the snapshot,
+  so any setpoint outside the range saturates the rate in both forms: the mapping back,
+  ``a = clip(wrap(u - observed_angle) / scale, -1, 1)``, loses nothing and the expert flown
+  through the environment reproduces the expert driving the core (a test).
+* ``"setpoint"``: where to go relative to the mission. The anchor is the Eq. (23) setpoint
+  ``u_nominal`` of the nominal guidance (:func:`~uav_formation_env.guidance.nominal_setpoints`,
+  what the ``goal`` baseline flies): a = 0 flies the mission exactly. The action offsets the
+  guidance's target angles, ``x_hat + a * max_offset``, and Eq. (23) flies toward the offset
+  target, ``u = u_nominal + a * k * tau * max_offset``; held, the heading settles at ``a * 90``
+  deg from the nominal course (the goal for the leader, the slot for a follower) and Eq. (4)
+  flies the turn under the rate limits. ``max_offset`` is 90 deg of heading (every avoiding
+  heading of ``search``'s manoeuvre set that does not turn the formation back lies within it)
+  and ``gamma_max`` of flight path (its climb and dive targets are +-gamma_max and
+  +-gamma_max / 2, and no flight-path angle beyond gamma_max is flown). A teacher's setpoint maps
+  back with ``a = clip(wrap(u - u_nominal) / scale, -1, 1)``: a plan to hold a heading is a
+  label held through the manoeuvre, not a rate that falls to 0 once the turn is flown. Only
+  setpoints beyond the range are clipped (a target more than 90 deg off course).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from .config import EnvConfig
 from .geometry import clip, stack, wrap_angle
+from .guidance import K_GAMMA, K_PSI, nominal_setpoints
 from .state import WorldState
+
+#: Largest heading offset from the nominal course that a setpoint-mode action names [rad].
+SETPOINT_HEADING_OFFSET = math.pi / 2
 
 
 def action_scale(config: EnvConfig) -> np.ndarray:
-    """(2,) setpoint range per unit action [rad]: rate_limit * (tau + delay_s) per channel."""
+    """(2,) setpoint range per unit action [rad]: ``rate_limit * (tau + delay_s)`` per channel in rate
+    mode, ``k * tau * max_offset`` (90 deg of heading, gamma_max of flight path) in setpoint mode."""
     d = config.dynamics
+    if config.action_mode == "setpoint":
+        return np.array([K_PSI * d.tau_psi * SETPOINT_HEADING_OFFSET, K_GAMMA * d.tau_gamma * d.gamma_max])
     return np.array([d.r_lim * (d.tau_psi + config.delay_s), d.q_lim * (d.tau_gamma + config.delay_s)])
 
 
-def setpoints_from_actions(actions, observed: WorldState, scale) -> np.ndarray:
-    """(B, N, 2) setpoints (u_psi, u_gamma) from normalised actions in [-1, 1]."""
+def setpoints_from_actions(actions, observed: WorldState, scale, config: EnvConfig) -> np.ndarray:
+    """(B, N, 2) setpoints (u_psi, u_gamma) [rad] from normalised actions (B, N, 2) in [-1, 1] (clipped),
+    with ``scale = action_scale(config)``."""
     a = clip(actions, -1.0, 1.0)
+    if config.action_mode == "setpoint":
+        u_nom = nominal_setpoints(observed, config)
+        return stack([u_nom[..., 0] + a[..., 0] * scale[0], u_nom[..., 1] + a[..., 1] * scale[1]], -1)
     return stack([wrap_angle(observed.uav_psi + a[..., 0] * scale[0]),
                      observed.uav_gamma + a[..., 1] * scale[1]], -1)
 
 
-def commands_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
-    """(B, N, 2) normalised commands before the clip to [-1, 1]: how many action units the
-    setpoints u (B, N, 2) lie from the observed attitude (|c| > 1: the rate saturates)."""
+def commands_from_setpoints(u, observed: WorldState, scale, config: EnvConfig) -> np.ndarray:
+    """(B, N, 2) normalised commands before the clip to [-1, 1]: how many action units the setpoints
+    u (B, N, 2) lie from the anchor (rate mode: |c| > 1, the rate saturates; setpoint mode: |c| > 1,
+    a target beyond max_offset from the nominal guidance's)."""
+    if config.action_mode == "setpoint":
+        u_nom = nominal_setpoints(observed, config)
+        return stack([wrap_angle(u[..., 0] - u_nom[..., 0]) / scale[0], (u[..., 1] - u_nom[..., 1]) / scale[1]], -1)
     return stack([wrap_angle(u[..., 0] - observed.uav_psi) / scale[0],
                      (u[..., 1] - observed.uav_gamma) / scale[1]], -1)
 
 
-def actions_from_setpoints(u, observed: WorldState, scale) -> np.ndarray:
+def actions_from_setpoints(u, observed: WorldState, scale, config: EnvConfig) -> np.ndarray:
     """(B, N, 2) normalised actions that reproduce setpoints u (B, N, 2) from the observed state."""
-    return clip(commands_from_setpoints(u, observed, scale), -1.0, 1.0)
+    return clip(commands_from_setpoints(u, observed, scale, config), -1.0, 1.0)
 
 
 def check_action(action, name: str = "action") -> np.ndarray:

@@ -308,13 +308,17 @@ class BatchedEnv:
 
     def setpoints_from_actions(self, actions, observed: WorldState | None = None) -> np.ndarray:
         """(B, N, 2) Eq. (4) setpoints [rad] that normalised actions (B, N, 2) command from ``observed``
-        (default: the state the policy sees, ``world_state``). The one action mapping of the env."""
-        return setpoints_from_actions(actions, self.world_state if observed is None else observed, self.scale)
+        (default: the state the policy sees, ``world_state``) in ``config.action_mode``. The one action
+        mapping of the env."""
+        return setpoints_from_actions(actions, self.world_state if observed is None else observed, self.scale,
+                                      self.config)
 
     def commands_from_setpoints(self, u, observed: WorldState | None = None) -> np.ndarray:
         """(B, N, 2) normalised commands, before the clip to [-1, 1], that reproduce setpoints u (B, N, 2)
-        from ``observed`` (default ``world_state``); |c| > 1: the rate saturates."""
-        return commands_from_setpoints(u, self.world_state if observed is None else observed, self.scale)
+        from ``observed`` (default ``world_state``) in ``config.action_mode``; |c| > 1: the rate saturates
+        (rate mode), a target beyond the offset range (setpoint mode)."""
+        return commands_from_setpoints(u, self.world_state if observed is None else observed, self.scale,
+                                       self.config)
 
     def expert_actions(self, expert) -> np.ndarray:
         """(B, N, 2) normalised actions of a CollisionConeExpert acting on the observed state."""

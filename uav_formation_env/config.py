@@ -345,13 +345,18 @@ class EpisodeConfig:
                self.arrival_rule)
 
 
+#: The values of EnvConfig.action_mode.
+ACTION_MODES = ("rate", "setpoint")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything an environment needs: models, sensors, formation, scenario, delay, and the
     learning interface (decision interval, observation, reward, episode rules).
 
     Ranges: ``delay_s`` a multiple of dt in [0, 60] s and at most 10,000 steps, ``decision_interval``
-    an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs.
+    an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs; ``action_mode`` one of
+    ``ACTION_MODES`` (see ``uav_formation_env.actions``).
 
     Raises:
         ValueError: a sub-config of the wrong type or a field outside its range, naming it.
@@ -366,6 +371,9 @@ class EnvConfig:
     obs: ObsConfig = field(default_factory=ObsConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    #: what a normalised action names: "rate" (turn and climb rates, the mission's action) or "setpoint"
+    #: (an offset from the nominal guidance's heading and flight path); ``uav_formation_env.actions``
+    action_mode: str = "rate"
 
     def __post_init__(self):
         for name, cls in (("scenario", ScenarioConfig), ("dynamics", DynamicsConfig), ("sensor", SensorConfig),
@@ -377,6 +385,8 @@ class EnvConfig:
                and 1 <= self.decision_interval <= 10_000,
                "EnvConfig.decision_interval", "an integer in [1, 10000]", self.decision_interval)
         check_range(self, 0.0, 60.0, "s", "delay_s")
+        _check(isinstance(self.action_mode, str) and self.action_mode in ACTION_MODES, "EnvConfig.action_mode",
+               f"one of {ACTION_MODES}", self.action_mode)
         g_max = self.dynamics.gamma_max
         _check(bool((np.abs(self.scenario.uav_gamma) <= g_max).all()), "ScenarioConfig.uav_gamma",
                f"within +-gamma_max = {g_max:.4f} rad", self.scenario.uav_gamma.tolist())

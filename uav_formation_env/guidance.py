@@ -1,0 +1,67 @@
+"""The nominal guidance (spec 5.12, 5.7): goal tracking for the leader, slot keeping for the followers.
+
+One definition for everything that flies "the mission": the expert when idle, the ``goal``,
+``search``, ``apf`` and ``orca`` baselines, and the env's setpoint action mode, whose zero action
+is this guidance's Eq. (23) setpoint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import EnvConfig
+from .dynamics import guidance_command
+from .formation import slot_positions
+from .state import WorldState
+
+#: Gains of the nominal guidance's Eq. (23) [1/s] and its freeze radius [m]: ExpertConfig's defaults.
+K_PSI, K_GAMMA, FREEZE_RADIUS = 1.0, 1.0, 500.0
+
+
+def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: float):
+    """Desired angles of the nominal guidance (spec 5.12, 5.7): what the expert flies when idle.
+
+    The leader (first alive UAV) tracks its goal point, holding its angles within
+    ``freeze_radius`` (horizontal) of it; followers track their slot ``L_ah`` ahead of the
+    leader's heading frame.
+
+    Args:
+        state: the world state the guidance sees.
+        env_config: EnvConfig (gamma_max, formation lookahead).
+        freeze_radius: commands freeze within this horizontal distance of the own goal [m].
+
+    Returns:
+        (psi_hat, gamma_hat), each (B, N) [rad].
+    """
+    g_max = env_config.dynamics.gamma_max
+    b, n = state.uav_psi.shape
+    psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
+    lead0 = np.argmax(state.alive, axis=1)                          # formation leader: first alive
+    to_goal = state.uav_goal - pos
+    dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
+    near = dist_h < freeze_radius
+    psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
+    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
+    if n > 1:
+        lookahead = env_config.formation.lookahead
+        psi_l = psi[np.arange(b), lead0][:, None]
+        slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
+                              state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
+        aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
+        psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
+        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
+        follower = np.arange(n) != lead0[:, None]
+        psi_nom = np.where(follower, psi_f, psi_nom)
+        gam_nom = np.where(follower, gam_f, gam_nom)
+    return psi_nom, gam_nom
+
+
+def nominal_setpoints(state: WorldState, env_config: EnvConfig, k_psi: float = K_PSI, k_gamma: float = K_GAMMA,
+                      freeze_radius: float = FREEZE_RADIUS) -> np.ndarray:
+    """(B, N, 2) Eq. (23) setpoints (u_psi, u_gamma) [rad] of the nominal guidance from ``state``
+    (u_psi is not wrapped: Eq. 4 wraps the error)."""
+    psi_hat, gam_hat = nominal_guidance(state, env_config, freeze_radius)
+    d = env_config.dynamics
+    u_psi = guidance_command(state.uav_psi, psi_hat, k_psi, d.tau_psi, wrap=True)
+    u_gam = guidance_command(state.uav_gamma, gam_hat, k_gamma, d.tau_gamma)
+    return np.stack([u_psi, u_gam], axis=-1)
