@@ -53,18 +53,19 @@ def test_rate_mode_is_the_default_and_todays_mapping():
 
 def test_setpoint_scale_is_90_deg_of_heading_and_gamma_max_of_flight_path():
     cfg = random_config(action_mode="setpoint", delay_s=1.5)   # no delay term in setpoint mode
-    d, e = cfg.dynamics, ExpertConfig()
-    np.testing.assert_allclose(action_scale(cfg), [e.k_psi * d.tau_psi * math.pi / 2, e.k_gamma * d.tau_gamma
-                                                    * d.gamma_max])
+    np.testing.assert_array_equal(action_scale(cfg), [math.pi / 2, cfg.dynamics.gamma_max])
     assert SETPOINT_HEADING_OFFSET == math.pi / 2
 
 
 def _goal_on_the_core(config, state, n_steps):
-    """The goal policy driving the core at every physics step from the state it observes."""
-    sim, traj = FormationSim(config), []
-    for _ in range(n_steps):
+    """The goal policy driving the core: its setpoints from the state it observes at each decision, held
+    over the decision's physics steps."""
+    sim, traj, u = FormationSim(config), [], None
+    for i in range(n_steps):
         traj.append(state.uav_pos.copy())
-        state = sim.step(state, nominal_setpoints(sim.observed(state), config, ExpertConfig())).state
+        if i % config.decision_interval == 0:
+            u = nominal_setpoints(sim.observed(state), config, ExpertConfig())
+        state = sim.step(state, u).state
     return np.array(traj)
 
 
@@ -102,12 +103,12 @@ def test_a_held_action_settles_the_heading_at_its_offset_from_the_course():
     env = BatchedEnv("paper_iv_b", 1, ufe.make_scenario("paper_iv_b", action_mode="setpoint", decision_interval=10),
                      labels=False)
     env.reset()
-    for _ in range(60):   # 30 s at a = (0.5, 0)
-        env.step(np.full((1, env.n_max, 2), [0.5, 0.0]))
+    for _ in range(60):   # 30 s at a = (0.25, 0)
+        env.step(np.full((1, env.n_max, 2), [0.25, 0.0]))
     ws = env.world_state
     to_goal = ws.uav_goal[0, 0] - ws.uav_pos[0, 0]   # the leader's
     off = wrap_angle(ws.uav_psi[0, 0] - math.atan2(to_goal[1], to_goal[0]))
-    assert abs(math.degrees(off) - 45.0) < 1.0          # a * 90 deg from the direction to the goal
+    assert abs(math.degrees(off) - 45.0) < 1.0          # a * 180 deg from the direction to the goal
 
 
 def _flown_setpoints(policy, mode, n=6, decisions=120, seed=3):

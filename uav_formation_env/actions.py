@@ -1,29 +1,34 @@
 """Normalised actions <-> Eq. (4) setpoints, in the two modes of ``EnvConfig.action_mode``.
 
 A learner acts per UAV in Box(-1, 1, (2,)), one entry per channel (heading, flight path). Either
-mode maps an action to setpoints ``u = anchor + a * scale`` per channel, recomputed from the state
-the policy sees at every physics step of a decision (so a held action holds its meaning):
+mode maps an action to setpoints ``u = anchor + a * scale`` per channel, from the state the policy
+sees:
 
 * ``"rate"`` (default, the mission's action): normalised heading-rate and flight-path-rate
-  commands, anchored at the observed attitude, ``scale = rate_limit * (tau + delay_s)``. Without
-  delay ``scale = tau * rate_limit`` and the realised rate is ``a * rate_limit``. With a delay the
-  extra ``rate_limit * delay_s`` covers how far the attitude can have moved since the snapshot,
-  so any setpoint outside the range saturates the rate in both forms: the mapping back,
+  commands, anchored at the observed attitude and re-anchored at every physics step of a decision
+  (a held rate), ``scale = rate_limit * (tau + delay_s)``. Without delay
+  ``scale = tau * rate_limit`` and the realised rate is ``a * rate_limit``. With a delay the extra
+  ``rate_limit * delay_s`` covers how far the attitude can have moved since the snapshot, so any
+  setpoint outside the range saturates the rate in both forms: the mapping back,
   ``a = clip(wrap(u - observed_angle) / scale, -1, 1)``, loses nothing and the expert flown
   through the environment reproduces the expert driving the core (a test).
 * ``"setpoint"``: where to go relative to the mission. The anchor is the Eq. (23) setpoint
   ``u_nominal`` of the nominal guidance (:func:`~uav_formation_env.guidance.nominal_setpoints`,
-  what the ``goal`` baseline flies): a = 0 flies the mission exactly. The action offsets the
-  guidance's target angles, ``x_hat + a * max_offset``, and Eq. (23) flies toward the offset
-  target, ``u = u_nominal + a * k * tau * max_offset``; held, the heading settles at ``a * 90``
-  deg from the nominal course (the goal for the leader, the slot for a follower) and Eq. (4)
-  flies the turn under the rate limits. ``max_offset`` is 90 deg of heading (every avoiding
-  heading of ``search``'s manoeuvre set that does not turn the formation back lies within it)
-  and ``gamma_max`` of flight path (its climb and dive targets are +-gamma_max and
-  +-gamma_max / 2, and no flight-path angle beyond gamma_max is flown). A teacher's setpoint maps
-  back with ``a = clip(wrap(u - u_nominal) / scale, -1, 1)``: a plan to hold a heading is a
-  label held through the manoeuvre, not a rate that falls to 0 once the turn is flown. Only
-  setpoints beyond the range are clipped (a target more than 90 deg off course).
+  what the ``goal`` baseline flies) at the decision, ``u = u_nominal + a * max_offset``, held over
+  the decision's physics steps as Eq. (4) flies a scripted policy's setpoints: a = 0 flies the
+  ``goal`` policy exactly, and a scripted policy's setpoints within the range are flown exactly as
+  it computed them. ``max_offset`` is 90 deg of heading and gamma_max of flight path (``scale``).
+  Held, an action settles the attitude where Eq. (23)'s pull back to the nominal angles balances
+  it: the heading at ``a * max_offset / (k tau)`` = ``a * 180`` deg from the nominal course (the
+  goal for the leader, the slot for a follower), the flight path at ``2 a gamma_max`` from the
+  nominal one. So every heading all round and every flight-path angle within +-gamma_max is a held
+  action in [-1, 1] whatever the nominal angles: a teacher's plan to hold a heading is a label
+  held through the manoeuvre, not a rate that falls to 0 once the turn is flown. (A range of 90
+  deg of heading offset, half of it, clipped ``search``'s plans away from the course and cut its
+  own success through the env from 0.90 to 0.53 on 30 validation entries: ``docs/learning.md``.)
+  A teacher's setpoint maps back with ``a = clip(wrap(u - u_nominal) / scale, -1, 1)``; beyond
+  the range (during a turn of more than 90 deg from u_nominal) the clipped setpoint still
+  saturates the rate the same way.
 """
 
 from __future__ import annotations
@@ -34,19 +39,19 @@ import numpy as np
 
 from .config import EnvConfig
 from .geometry import clip, stack, wrap_angle
-from .guidance import K_GAMMA, K_PSI, nominal_setpoints
+from .guidance import nominal_setpoints
 from .state import WorldState
 
-#: Largest heading offset from the nominal course that a setpoint-mode action names [rad].
+#: Largest heading setpoint offset from the nominal guidance's that a setpoint-mode action names [rad].
 SETPOINT_HEADING_OFFSET = math.pi / 2
 
 
 def action_scale(config: EnvConfig) -> np.ndarray:
     """(2,) setpoint range per unit action [rad]: ``rate_limit * (tau + delay_s)`` per channel in rate
-    mode, ``k * tau * max_offset`` (90 deg of heading, gamma_max of flight path) in setpoint mode."""
+    mode, ``max_offset`` (90 deg of heading, gamma_max of flight path) in setpoint mode."""
     d = config.dynamics
     if config.action_mode == "setpoint":
-        return np.array([K_PSI * d.tau_psi * SETPOINT_HEADING_OFFSET, K_GAMMA * d.tau_gamma * d.gamma_max])
+        return np.array([SETPOINT_HEADING_OFFSET, d.gamma_max])
     return np.array([d.r_lim * (d.tau_psi + config.delay_s), d.q_lim * (d.tau_gamma + config.delay_s)])
 
 

@@ -371,8 +371,11 @@ class BatchedEnv:
         arrived, lost = np.zeros((b, n), bool), np.zeros((b, n), bool)
         timeout, running = np.zeros(b, bool), running0.copy()
         formation_rule = cfg.episode.arrival_rule == "formation"
+        # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
+        # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
+        held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
         for _ in range(cfg.decision_interval):
-            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)))
+            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)) if held is None else held)
             if running.all():
                 nxt = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended

@@ -1,0 +1,97 @@
+"""What a teacher's labels look like in each action mode: ``search`` flown in its own closed loop.
+
+Flies ``search`` through the env in rate and in setpoint mode (``EnvConfig.action_mode``) over every
+``--every``-th entry of the validation set (``benchmarks/validation.py``, v1 rules) and records, at every
+decision of every UAV in its episode while an obstacle is detected (shared detection, Eq. 2), the
+command the imitation pipeline would learn (``SetpointPolicy.commands``, clipped to [-1, 1]).
+Prints per mode: the flight's success and losses; the heading and flight-path channels' share of
+|a| >= 0.5 and mean |a|; the share beyond the range before the clip (|c| > 1); sign flips between
+consecutive decisions of a UAV (both |a| >= 0.05); and the mean length of a run of hard commands
+(|a| >= 0.5 with one sign) [decisions].
+Run: ``python benchmarks/label_stats.py [--every 10] [--modes rate setpoint]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from baselines.search import SearchPolicy
+from benchmarks.validation import loss_summary, validation_entries
+from training.evaluate import run_entries
+from uav_formation_env.suites import base_config
+
+
+class RecordingSearch(SearchPolicy):
+    """``search`` in a given action mode, recording its commands while an obstacle is detected."""
+
+    def __init__(self, mode: str):
+        super().__init__()
+        self.mode = mode
+        self.records = []   # per decision: (commands (B, N, 2) before the clip, (B, N) recorded)
+
+    def env_config(self, config):
+        return config.replace(action_mode=self.mode)
+
+    def act(self, env, obs):
+        c = self.commands(env, obs)
+        ws = env.world_state
+        d = np.linalg.norm(ws.obs_pos[:, None] - ws.uav_pos[:, :, None], axis=-1)               # (B, N, K)
+        seen = (ws.obs_mask[:, None] & ws.alive[..., None] & (d < env.config.sensor.d_rg)).any((1, 2))
+        self.records.append((c.copy(), env.active & seen[:, None]))
+        return np.clip(c, -1.0, 1.0)
+
+
+def label_stats(records) -> dict:
+    """Statistics of the recorded commands (see the module docstring), per channel (heading, flight path)."""
+    c = np.stack([r[0] for r in records])            # (T, B, N, 2)
+    on = np.stack([r[1] for r in records])           # (T, B, N)
+    a = np.clip(c, -1.0, 1.0)
+    out = {"decisions": int(on.sum())}
+    for ch, name in ((0, "heading"), (1, "flight_path")):
+        x, raw = a[..., ch][on], c[..., ch][on]
+        out[f"{name}_hard"] = float(np.mean(np.abs(x) >= 0.5))
+        out[f"{name}_mean_abs"] = float(np.mean(np.abs(x)))
+        out[f"{name}_beyond_range"] = float(np.mean(np.abs(raw) > 1.0))
+        prev, cur = a[:-1, ..., ch], a[1:, ..., ch]
+        both = on[:-1] & on[1:] & (np.abs(prev) >= 0.05) & (np.abs(cur) >= 0.05)
+        out[f"{name}_sign_flips"] = float(np.mean(np.sign(prev[both]) != np.sign(cur[both]))) if both.any() else None
+        # runs of hard commands of one sign, per UAV along time
+        hard = np.sign(a[..., ch]) * (np.abs(a[..., ch]) >= 0.5) * on                       # (T, B, N) in {-1, 0, 1}
+        flat = hard.reshape(hard.shape[0], -1).T                                             # (B * N, T)
+        padded = np.concatenate([np.zeros((flat.shape[0], 1)), flat, np.zeros((flat.shape[0], 1))], 1)
+        starts = (padded[:, 1:] != padded[:, :-1]) & (padded[:, 1:] != 0)
+        n_runs = int(starts.sum())
+        out[f"{name}_hard_run_mean"] = float(np.count_nonzero(flat) / n_runs) if n_runs else None
+    out["either_hard"] = float(np.mean((np.abs(a) >= 0.5).any(-1)[on]))
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--every", type=int, default=10, help="every k-th of the 300 validation entries")
+    parser.add_argument("--modes", nargs="+", default=["rate", "setpoint"], choices=["rate", "setpoint"])
+    args = parser.parse_args()
+    entries = validation_entries(300, 777)[::args.every]
+    scenarios, overrides = [sc for sc, _ in entries], entries[0][1]
+    for mode in args.modes:
+        t0 = time.perf_counter()
+        pol = RecordingSearch(mode)
+        rows = run_entries(pol, scenarios, base_config(overrides), shadow=False)
+        s, ls = loss_summary(rows), label_stats(pol.records)
+        print(f"{mode}: n {s['n']}, success {s['success']:.3f}, loss {s['loss']:.3f} (obstacle "
+              f"{s['loss_obstacle']:.3f}, friendly {s['loss_friendly']:.3f}); labels over {ls['decisions']} "
+              f"UAV-decisions with an obstacle detected:", flush=True)
+        for ch in ("heading", "flight_path"):
+            flips = ls[f"{ch}_sign_flips"]
+            run = ls[f"{ch}_hard_run_mean"]
+            print(f"  {ch}: |a| >= 0.5 {ls[f'{ch}_hard']:.3f}, mean |a| {ls[f'{ch}_mean_abs']:.3f}, beyond the range "
+                  f"{ls[f'{ch}_beyond_range']:.3f}, sign flips {'-' if flips is None else f'{flips:.3f}'}, "
+                  f"hard run {'-' if run is None else f'{run:.1f}'} decisions")
+        print(f"  either channel |a| >= 0.5: {ls['either_hard']:.3f}; {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
