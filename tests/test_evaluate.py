@@ -250,6 +250,25 @@ def test_compare_cli_writes_the_report(tmp_path):
     assert (out / "encounter.gif").stat().st_size < 2_000_000
 
 
+def test_evaluate_reuse_takes_the_stored_rows_of_the_same_entries(tmp_path, monkeypatch):
+    first = ev.evaluate("goal", "encounters_v1", limit=2, out=tmp_path / "goal")
+    assert not first["reused"] and (tmp_path / "goal" / "rows.json").is_file()
+
+    def no_flights(*a, **k):
+        raise AssertionError("reuse flew the entries again")
+
+    with monkeypatch.context() as m:
+        m.setattr(ev, "run_suite_entries", no_flights)
+        again = ev.evaluate("goal", "encounters_v1", limit=2, out=tmp_path / "goal", reuse=True)
+        with pytest.raises(AssertionError, match="flew the entries again"):    # other entries: flown
+            ev.evaluate("goal", "encounters_v1", limit=3, out=tmp_path / "goal", reuse=True)
+        with pytest.raises(AssertionError, match="flew the entries again"):    # another policy's folder
+            ev.evaluate("apf", "encounters_v1", limit=2, out=tmp_path / "goal", reuse=True)
+    assert again["reused"] and again["rows"] == first["rows"] and again["overall"] == first["overall"]
+    (tmp_path / "goal" / "rows.json").write_text("{torn")                      # a damaged file is re-flown
+    assert not ev.evaluate("goal", "encounters_v1", limit=2, out=tmp_path / "goal", reuse=True)["reused"]
+
+
 def test_compare_with_a_policy_object_draws_the_pair(tmp_path):
     class Straight:
         name = "straight"

@@ -129,7 +129,7 @@ def _summary(aggs: dict) -> dict:
 
 
 def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | None = None,
-            policies: list[str] | None = None, log=print) -> dict:
+            policies: list[str] | None = None, log=print, reuse: bool = False) -> dict:
     """Evaluate the policies on ``suite`` and write the comparison report into ``out``.
 
     Args:
@@ -137,6 +137,8 @@ def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | No
         policies: names, model paths or policy objects (default: every available policy); the
             expert is always evaluated first, as the reference.
         log: where notices and progress lines go.
+        reuse: take each policy's rows from ``out/<policy>/rows.json`` of an earlier run on the same
+            suite entries when there are any (``evaluate(reuse=True)``); the others are flown.
 
     Returns:
         The summary dict (as ``summary.json``) under ``"summary"``, and ``"files"``: what was written.
@@ -166,8 +168,11 @@ def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | No
     for name, (spec, _) in specs.items():
         log(f"evaluating {name} on {suite} ...")
         expert_rows = results["expert"]["rows"] if "expert" in results else None
-        res = evaluate(spec, suite, workers=workers, limit=limit, out=out / name, expert_rows=expert_rows)
-        log(f"  {name}: {res['n_entries']} entries in {res['seconds']:.1f} s")
+        res = evaluate(spec, suite, workers=workers, limit=limit, out=out / name, expert_rows=expert_rows,
+                       reuse=reuse)
+        flown = "" if res["seconds"] is None else f" (flown in {res['seconds']:.1f} s)"
+        how = f"reused from {out / name / 'rows.json'}{flown}" if res["reused"] else f"in {res['seconds']:.1f} s"
+        log(f"  {name}: {res['n_entries']} entries {how}")
         results[name] = res
         files += res["files"]
     summary = _summary({n: r["overall"] for n, r in results.items()})
@@ -304,7 +309,8 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
 
 def cmd_compare(args) -> int:
     policies = _parse_policies(args.policies)
-    res = compare(args.suite, out=args.out, workers=args.workers, limit=args.limit, policies=policies)
+    res = compare(args.suite, out=args.out, workers=args.workers, limit=args.limit, policies=policies,
+                  reuse=args.reuse)
     from rich.console import Console
     from rich.table import Table
 
@@ -330,4 +336,7 @@ def register(subparsers) -> None:
     p.add_argument("--policies", default=None,
                    help="comma-separated names or model paths (default: every available policy; the expert is "
                         "always included as the reference)")
+    p.add_argument("--reuse", action="store_true",
+                   help="take a policy's rows from OUT/<policy>/rows.json of an earlier run on the same entries "
+                        "instead of flying them again (add a policy to a comparison; re-run after a code change)")
     p.set_defaults(func=cmd_compare)

@@ -494,24 +494,45 @@ def _suite_hash(suite: str) -> str:
     return hashlib.sha256((SUITE_DIR / f"{suite}.json").read_bytes()).hexdigest()
 
 
+def _rows_key(suite: str, n_entries: int, policy: str | None = None) -> dict:
+    """What a stored rows file must match: the suite file's hash, the entries and (if given) the policy."""
+    key = {"suite": suite, "suite_sha256": _suite_hash(suite), "indices": list(range(n_entries))}
+    return key if policy is None else {**key, "policy": policy}
+
+
+def load_rows(path: Path, key: dict) -> dict | None:
+    """The stored ``{rows, seconds}`` of ``path`` if its key matches ``key`` (else None: recompute)."""
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+        if {k: data.get(k) for k in key} == key and isinstance(data["rows"], list):
+            return {"rows": data["rows"], "seconds": data.get("seconds")}
+    except (ValueError, KeyError, TypeError, AttributeError):
+        pass  # a damaged file (not UTF-8, not JSON, not the file's shape) is recomputed
+    return None
+
+
+def save_rows(path: Path, key: dict, rows: list[dict], seconds: float | None = None) -> Path:
+    """Write ``rows`` with their key; a crash mid-write leaves the old file, not a torn one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({**key, "seconds": seconds, "rows": rows}))
+    os.replace(tmp, path)
+    return path
+
+
 def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cache: Path | None = None,
                      backend: str = "process") -> list[dict]:
     """The expert's rows on the suite's first ``limit`` entries, read from / written to ``cache``."""
     entries = suite_entries(suite, limit)
-    key = {"suite": suite, "suite_sha256": _suite_hash(suite), "indices": list(range(len(entries)))}
-    if cache is not None and cache.is_file():
-        try:
-            data = json.loads(cache.read_text())
-            if {k: data.get(k) for k in key} == key and isinstance(data["rows"], list):
-                return data["rows"]
-        except (ValueError, KeyError, TypeError, AttributeError):
-            pass  # a damaged cache (not UTF-8, not JSON, not the cache's shape) is recomputed
+    key = _rows_key(suite, len(entries))
+    stored = None if cache is None else load_rows(cache, key)
+    if stored is not None:
+        return stored["rows"]
     rows = run_suite_entries("expert", entries, workers, backend)
     if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(cache.name + ".tmp")  # a crash mid-write leaves the old cache, not a torn one
-        tmp.write_text(json.dumps({**key, "rows": rows}))
-        os.replace(tmp, cache)
+        save_rows(cache, key, rows)
     return rows
 
 
@@ -522,7 +543,8 @@ def _is_reference_expert(policy) -> bool:
 
 
 def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None, out=None,
-             expert_rows: list[dict] | None = None, normalised: bool = True, backend: str = "process") -> dict:
+             expert_rows: list[dict] | None = None, normalised: bool = True, backend: str = "process",
+             reuse: bool = False) -> dict:
     """Run a policy on every entry of a suite and aggregate.
 
     Args:
@@ -534,11 +556,13 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
         expert_rows: the expert's rows on the same entries (skips computing them).
         normalised: compute the expert-normalised scores (runs the expert once if needed).
         backend: ``process`` or ``ray`` (:func:`run_suite_entries`).
+        reuse: take the rows of an earlier run of the same policy on the same suite entries from
+            ``out/rows.json`` (written by every run with ``out``) instead of flying them again.
 
     Returns:
         The content of results.json (policy, suite, n_entries, intervals, overall, by_label,
         by_approach, by_speed_band, normalised, expert_agreement) plus ``rows`` (per entry),
-        ``seconds`` (the policy's run) and ``files`` (what was written).
+        ``seconds`` (the policy's run), ``reused`` (rows taken from ``out/rows.json``) and ``files``.
 
     Raises:
         ValueError: unknown suite or policy, bad workers / limit.
@@ -551,12 +575,17 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
     policy = resolve_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec
     name = policy_label(policy_spec) if isinstance(policy_spec, str) else getattr(policy, "name", type(policy).__name__)
     entries = suite_entries(suite, limit)
-    t0 = time.perf_counter()
-    # workers resolve a name themselves (no pickled model); one process reuses the resolved policy
-    source = policy_spec if isinstance(policy_spec, str) and workers > 1 else policy
-    rows = run_suite_entries(source, entries, workers, backend)
-    seconds = time.perf_counter() - t0
     out = None if out is None else Path(out)
+    key = _rows_key(suite, len(entries), name)
+    stored = load_rows(out / "rows.json", key) if reuse and out is not None else None
+    if stored is not None:
+        rows, seconds = stored["rows"], stored["seconds"]
+    else:
+        t0 = time.perf_counter()
+        # workers resolve a name themselves (no pickled model); one process reuses the resolved policy
+        source = policy_spec if isinstance(policy_spec, str) and workers > 1 else policy
+        rows = run_suite_entries(source, entries, workers, backend)
+        seconds = time.perf_counter() - t0
     if normalised and expert_rows is None:
         if _is_reference_expert(policy):
             expert_rows = rows
@@ -569,7 +598,9 @@ def evaluate(policy_spec, suite: str, workers: int = 1, limit: int | None = None
                                      f"seed {BOOTSTRAP_SEED}"},
               **summarise(rows, expert_rows if normalised else None)}
     files = write_results(result, rows, out) if out is not None else []
-    return {**result, "rows": rows, "seconds": seconds, "files": files}
+    if out is not None and stored is None:
+        files.append(save_rows(out / "rows.json", key, rows, seconds))
+    return {**result, "rows": rows, "seconds": seconds, "reused": stored is not None, "files": files}
 
 
 # ---------------------------------------------------------------------------------------------
