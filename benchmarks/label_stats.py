@@ -8,7 +8,11 @@ Prints per mode: the flight's success and losses; the heading and flight-path ch
 |a| >= 0.5 and mean |a|; the share beyond the range before the clip (|c| > 1); sign flips between
 consecutive decisions of a UAV (both |a| >= 0.05); and the mean length of a run of hard commands
 (|a| >= 0.5 with one sign) [decisions].
-Run: ``python benchmarks/label_stats.py [--every 10] [--modes rate setpoint]``.
+With ``--learner PATH`` (a model zip, flown in its own action mode) the learner flies instead and
+``search`` shadows it (acts on every decision, never applied, as DAgger's relabelling): where the
+shadow commands |a| >= 0.5, the share and mean |a| of the learner's command, and how often its sign
+agrees.
+Run: ``python benchmarks/label_stats.py [--every 10] [--modes rate setpoint] [--learner runs/X/model.zip]``.
 """
 
 from __future__ import annotations
@@ -44,6 +48,38 @@ class RecordingSearch(SearchPolicy):
         return np.clip(c, -1.0, 1.0)
 
 
+class ShadowedLearner:
+    """A learned policy flown with ``search`` shadowing it; records (learner, shadow) commands."""
+
+    def __init__(self, learner):
+        self.learner, self.name, self.needs_obs = learner, learner.name, True
+        self.shadow = RecordingSearch(learner.action_mode)
+        self.flown = []
+
+    def env_config(self, config):
+        return self.learner.env_config(config)
+
+    def reset(self, env, rows):
+        self.learner.reset(env, rows)
+        self.shadow.reset(env, rows)
+
+    def act(self, env, obs):
+        self.shadow.act(env, None)
+        a = self.learner.act(env, obs)
+        self.flown.append(a)
+        return a
+
+
+def shadow_stats(flown, records) -> dict:
+    """The learner's heading command where the shadow's is hard (|a| >= 0.5), over detected decisions."""
+    a = np.stack(flown)[..., 0]
+    s = np.clip(np.stack([r[0] for r in records]), -1.0, 1.0)[..., 0]
+    on = np.stack([r[1] for r in records]) & (np.abs(s) >= 0.5)
+    return {"shadow_hard": int(on.sum()), "learner_below_0_2": float(np.mean(np.abs(a[on]) < 0.2)),
+            "learner_hard": float(np.mean(np.abs(a[on]) >= 0.5)), "learner_mean_abs": float(np.mean(np.abs(a[on]))),
+            "same_sign": float(np.mean(np.sign(a[on]) == np.sign(s[on])))}
+
+
 def label_stats(records) -> dict:
     """Statistics of the recorded commands (see the module docstring), per channel (heading, flight path)."""
     c = np.stack([r[0] for r in records])            # (T, B, N, 2)
@@ -73,9 +109,27 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--every", type=int, default=10, help="every k-th of the 300 validation entries")
     parser.add_argument("--modes", nargs="+", default=["rate", "setpoint"], choices=["rate", "setpoint"])
+    parser.add_argument("--learner", nargs="*", default=[], help="model zips to fly with search shadowing")
     args = parser.parse_args()
     entries = validation_entries(300, 777)[::args.every]
     scenarios, overrides = [sc for sc, _ in entries], entries[0][1]
+    if args.learner:
+        from training.learned import load_policy
+
+        for path in args.learner:
+            t0 = time.perf_counter()
+            pol = ShadowedLearner(load_policy(path))
+            rows = run_entries(pol, scenarios, base_config(overrides), shadow=False)
+            s, sh = loss_summary(rows), shadow_stats(pol.flown, pol.shadow.records)
+            ls = label_stats([(f, r[1]) for f, r in zip(pol.flown, pol.shadow.records)])
+            print(f"{path} ({pol.learner.action_mode}): n {s['n']}, success {s['success']:.3f}, loss {s['loss']:.3f}; "
+                  f"where search shadowing commands |a| >= 0.5 ({sh['shadow_hard']} UAV-decisions): learner < 0.2 "
+                  f"{sh['learner_below_0_2']:.3f}, >= 0.5 {sh['learner_hard']:.3f}, "
+                  f"mean |a| {sh['learner_mean_abs']:.3f}, "
+                  f"same sign {sh['same_sign']:.3f}; learner heading |a| >= 0.5 over all detected decisions "
+                  f"{ls['heading_hard']:.3f}, shadow's {label_stats(pol.shadow.records)['heading_hard']:.3f}; "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+        return
     for mode in args.modes:
         t0 = time.perf_counter()
         pol = RecordingSearch(mode)
