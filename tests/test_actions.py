@@ -209,3 +209,22 @@ def test_a_model_trained_in_setpoint_mode_acts_in_it(tmp_path, capsys):
     assert "acts in action_mode='setpoint', this run in 'rate': pass --set action_mode=setpoint" \
         in capsys.readouterr().err
     assert not (tmp_path / "ppo").exists()
+
+
+def test_label_statistics_count_hard_runs_and_sign_flips():
+    from benchmarks.label_stats import label_stats
+
+    # one env, one UAV, 8 decisions of heading commands; flight path 0; the 7th decision not recorded
+    heading = [0.0, 0.6, 0.7, 2.0, -0.6, 0.02, 0.9, 0.8]
+    on = [True] * 6 + [False, True]
+    records = [(np.array([[[h, 0.0]]]), np.array([[o]])) for h, o in zip(heading, on)]
+    s = label_stats(records)
+    assert s["decisions"] == 7
+    assert s["heading_hard"] == pytest.approx(5 / 7)                 # 0.6, 0.7, 2.0 (clipped), -0.6, 0.8
+    assert s["heading_beyond_range"] == pytest.approx(1 / 7)
+    assert s["heading_mean_abs"] == pytest.approx((0.6 + 0.7 + 1.0 + 0.6 + 0.02 + 0.8) / 7)
+    # consecutive recorded pairs with both |a| >= 0.05: (0.6, 0.7), (0.7, 1), (1, -0.6): one flip in three
+    assert s["heading_sign_flips"] == pytest.approx(1 / 3)
+    # hard runs of one sign: [0.6, 0.7, 1.0], [-0.6], [0.8]: 5 hard decisions in 3 runs
+    assert s["heading_hard_run_mean"] == pytest.approx(5 / 3)
+    assert s["flight_path_hard"] == 0 and s["flight_path_sign_flips"] is None
