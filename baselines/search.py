@@ -193,7 +193,10 @@ class SearchPolicy(SetpointPolicy):
         self._det[rows] = False
 
     # ------------------------------------------------------------------------------------------
-    def setpoints(self, env, state) -> np.ndarray:
+    def setpoints(self, env, state, only=None) -> np.ndarray:
+        """(B, N, 2) setpoints [rad]; ``only``: (B,) bool, the envs that may be checked or searched at
+        this call (default all); the others fly their current plans (a shield asks for the plans of
+        the envs it overrides only, and the skipped envs are checked at once when next allowed)."""
         if self._shape != (state.batch_size, state.n_uavs, state.n_obstacles):
             raise RuntimeError("SearchPolicy.act: call reset(env, rows) after the env's reset")
         c, e = self.config, env.config
@@ -208,6 +211,8 @@ class SearchPolicy(SetpointPolicy):
         new = (det & ~self._det).any(-1)
         period = max(int(round(c.replan_s / dyn.dt)), 1)
         due = threat & (new | (state.t - self._last >= period))
+        if only is not None:
+            due &= only
         calm = ~threat                                  # nothing detected: nominal, commitments dropped
         self._mode[calm] = NOMINAL
         self._own[calm] = True
@@ -236,24 +241,14 @@ class SearchPolicy(SetpointPolicy):
         whole candidate set and stores the plans.
         """
         c, e = self.config, self._env_config
-        s = state.take(rows)
         # each env's alive UAV slots, in order (searched envs have the same number alive)
-        n_alive = int(s.alive.sum(-1).max())
-        slot = np.argsort(~s.alive, axis=1, kind="stable")[:, :n_alive]                  # (P,n)
-        s = dataclasses.replace(s, **{f: _gather(getattr(s, f), slot) for f in _UAV_FIELDS}, history=(),
-                                validate=False)
+        model, slot = forward_model(state, rows, det, psi_nom, gam_nom, e, c)
+        s = model.s
         psi_nom, gam_nom = _gather(psi_nom, slot), _gather(gam_nom, slot)
-        kd = int(det.sum(-1).max())                      # the detected obstacles only, compacted
-        order = np.argsort(~det, axis=1, kind="stable")[:, :kd]
-        obs_pos = np.take_along_axis(s.obs_pos, order[..., None], 1)
-        obs_vel = np.take_along_axis(s.obs_vel, order[..., None], 1)
-        valid = np.take_along_axis(det, order, 1)
-        d_now = np.linalg.norm(obs_pos[:, None] - s.uav_pos[:, :, None], axis=-1)
-        d_now = np.where(valid[:, None, :], d_now, np.inf).min(-1, initial=np.inf)       # (P,N)
+        d_now = model.obstacle_distance()                                                # (P,N)
         d_req = np.minimum(e.sensor.d_c * (1.0 + c.sep_margin), d_now)
         d_keep = np.minimum(e.sensor.d_c * (1.0 + c.keep_margin), d_now)   # the current plan: hysteresis
         fr_safe = c.friendly_margin * e.episode.friendly_radius
-        model = _Model(s, e, obs_pos, obs_vel, valid, self._horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom), c)
         alive = s.alive
         tpsi, tgam, hold = self._candidates(psi_nom, gam_nom, alive, rows, slot, now, e.dynamics.gamma_max,
                                             full=not check)
@@ -354,18 +349,45 @@ class SearchPolicy(SetpointPolicy):
                                np.broadcast_to(np.repeat(holds, n_t + n_v), (p, n, k * (n_t + n_v)))], -1)
         return tpsi, tgam, hold
 
-    def _horizon(self, s, obs_pos, obs_vel, valid, psi_nom, gam_nom):
-        """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
-        nominal guidance in a straight line, plus the pad [s]. It rests on the nominal course, not
-        the current one, so a manoeuvre in progress does not move it."""
-        c = self.config
-        cg = np.cos(gam_nom)
-        vel = s.uav_speed[..., None] * np.stack([cg * np.cos(psi_nom), cg * np.sin(psi_nom), np.sin(gam_nom)], -1)
-        r = obs_pos[:, None] - s.uav_pos[:, :, None]                            # (P,N,K,3)
-        w = obs_vel[:, None] - vel[:, :, None]
-        t = np.sum(-r * w, -1) / np.maximum(np.sum(w * w, -1), 1e-9)
-        t = np.where(valid[:, None, :] & s.alive[..., None], np.clip(t, 0.0, None), 0.0)
-        return np.clip(t.max(axis=(1, 2), initial=0.0) + c.horizon_pad, c.horizon_min, c.horizon_max)
+def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
+    """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
+    nominal guidance in a straight line, plus the pad [s] (``c``: the SearchConfig). It rests on
+    the nominal course, not the current one, so a manoeuvre in progress does not move it."""
+    cg = np.cos(gam_nom)
+    vel = s.uav_speed[..., None] * np.stack([cg * np.cos(psi_nom), cg * np.sin(psi_nom), np.sin(gam_nom)], -1)
+    r = obs_pos[:, None] - s.uav_pos[:, :, None]                            # (P,N,K,3)
+    w = obs_vel[:, None] - vel[:, :, None]
+    t = np.sum(-r * w, -1) / np.maximum(np.sum(w * w, -1), 1e-9)
+    t = np.where(valid[:, None, :] & s.alive[..., None], np.clip(t, 0.0, None), 0.0)
+    return np.clip(t.max(axis=(1, 2), initial=0.0) + c.horizon_pad, c.horizon_min, c.horizon_max)
+
+
+def forward_model(state, rows, det, psi_nom, gam_nom, env_config, config):
+    """The forward model of envs ``rows`` (P,): their alive UAV slots and detected obstacles, compacted.
+
+    Args:
+        state: the WorldState of all B envs; det: (P, K) detected obstacles of the envs ``rows``;
+        psi_nom, gam_nom: (P, N) nominal angles [rad] of those envs; env_config: the EnvConfig;
+        config: the SearchConfig (plan step, horizon).
+
+    Returns:
+        (model, slot): a :class:`_Model` over the compacted state and ``slot`` (P, n), the UAV
+        slot of every compacted column (the alive ones first, in order; gather per-UAV arrays
+        with it, ``_gather``).
+    """
+    s = state.take(rows)
+    n_alive = int(s.alive.sum(-1).max())
+    slot = np.argsort(~s.alive, axis=1, kind="stable")[:, :n_alive]                  # (P,n)
+    s = dataclasses.replace(s, **{f: _gather(getattr(s, f), slot) for f in _UAV_FIELDS}, history=(),
+                            validate=False)
+    psi_nom, gam_nom = _gather(psi_nom, slot), _gather(gam_nom, slot)
+    kd = int(det.sum(-1).max())                      # the detected obstacles only, compacted
+    order = np.argsort(~det, axis=1, kind="stable")[:, :kd]
+    obs_pos = np.take_along_axis(s.obs_pos, order[..., None], 1)
+    obs_vel = np.take_along_axis(s.obs_vel, order[..., None], 1)
+    valid = np.take_along_axis(det, order, 1)
+    horizon = _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, config)
+    return _Model(s, env_config, obs_pos, obs_vel, valid, horizon, config), slot
 
 
 #: WorldState fields with a UAV axis (compacted to the alive slots for the search).
@@ -421,6 +443,11 @@ class _Model:
         self.obs_pos, self.obs_vel, self.valid, self.horizon = obs_pos, obs_vel, valid, horizon
         self.alive = s.alive
         self.dt = search_config.plan_dt
+
+    def obstacle_distance(self):
+        """(P, N) distance of every UAV to its nearest detected obstacle now [m] (inf: none)."""
+        d = np.linalg.norm(self.obs_pos[:, None] - self.s.uav_pos[:, :, None], axis=-1)
+        return np.where(self.valid[:, None, :], d, np.inf).min(-1, initial=np.inf)
 
     def take(self, sub):
         return _Model(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
