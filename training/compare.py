@@ -6,7 +6,8 @@ ppo) whose zips exist, or the list given with ``--policies``, each with
 :func:`training.evaluate.evaluate` (written to ``OUT/<policy>/results.*``). Then it writes:
 
 * ``summary.json``: ``{policy: {metric: value, metric + "_ci95": [lo, hi]}}`` for the metrics of
-  :data:`SUMMARY_METRICS` over all entries:
+  :data:`SUMMARY_METRICS` over all entries (and, for a ``shield:NAME`` policy,
+  ``shield_override_share`` and ``shield_intervened_rate``, ``training.evaluate.intervention``):
 
   - ``success_rate``: fraction of entries where every UAV arrived (its goal region; under the v1
     ``formation`` rule also its slot once its leader has arrived) with no loss of separation
@@ -45,6 +46,7 @@ from .evaluate import (
     end_reason_rows,
     evaluate,
     fmt_ci,
+    fmt_intervention,
     fmt_stat,
     md_table,
     run_entries,
@@ -128,8 +130,12 @@ def _outcome(row: dict) -> str:
 
 
 def _summary(aggs: dict) -> dict:
-    return {p: {k: v for m in SUMMARY_METRICS for k, v in ((m, agg[m]["value"]), (m + "_ci95", agg[m]["ci95"]))}
-            for p, agg in aggs.items()}
+    out = {p: {k: v for m in SUMMARY_METRICS for k, v in ((m, agg[m]["value"]), (m + "_ci95", agg[m]["ci95"]))}
+           for p, agg in aggs.items()}
+    for p, agg in aggs.items():   # a shielded policy: how often the shield intervened
+        for key, stat in (agg.get("intervention") or {}).items():
+            out[p][f"shield_{key}"], out[p][f"shield_{key}_ci95"] = stat["value"], stat["ci95"]
+    return out
 
 
 def compare(suite: str, out="reports/compare", workers: int = 1, limit: int | None = None,
@@ -225,13 +231,15 @@ def _policy_table(aggs: dict) -> str:
     return md_table(header, rows)
 
 
-SAFETY_HEADER = ["policy", "success", "loss: obstacle", "loss: friendly", "loss on label=feasible", "time-outs"]
+SAFETY_HEADER = ["policy", "success", "loss: obstacle", "loss: friendly", "loss on label=feasible", "time-outs",
+                 "shield overrides"]
 
 
 def safety_rows(results: dict) -> list[list[str]]:
     """Per policy: success, the obstacle and friendly loss rates, the loss rate (any) on the feasible
-    stratum, each with its 95 % interval, and the time-outs (count): safety beside success, as the
-    README's table shows it."""
+    stratum, each with its 95 % interval, the time-outs (count) and, for a shielded policy, how
+    often its shield overrode it (share of UAV-decisions, share of entries): safety beside
+    success, as the README's table shows it."""
     rows = []
     for name, r in results.items():
         o = r["overall"]
@@ -241,7 +249,7 @@ def safety_rows(results: dict) -> list[list[str]]:
                      cell(o["separation_loss_friendly_rate"]),
                      "-" if feasible is None else f"{cell(feasible['separation_loss_rate'])} "
                                                   f"(n={feasible['separation_loss_rate']['n']})",
-                     str(o["end_reasons"]["counts"]["timeout"])])
+                     str(o["end_reasons"]["counts"]["timeout"]), fmt_intervention(o)])
     return rows
 
 
@@ -260,7 +268,9 @@ def _report(suite, results, figs, desc, outcomes, limit) -> str:
              "arrival; control effort = mean squared normalised action.", "",
              "## Safety and success", "", "Share of entries with a loss of separation to an obstacle (< d_C) and "
              "between UAVs (< the friendly radius), and on the entries some single manoeuvre keeps clear "
-             "(label=feasible), beside success; value [95 % Wilson interval].", "",
+             "(label=feasible), beside success; value [95 % Wilson interval]. Shield overrides (shield:NAME "
+             "policies): the share of UAV-decisions the search flew instead of the wrapped policy, and the "
+             "share of entries with any override.", "",
              md_table(SAFETY_HEADER, safety_rows(results)), "",
              "## All entries", "", _policy_table({k: r["overall"] for k, r in results.items()}), "",
              f"![metrics]({figs['overall'].name})", ""]

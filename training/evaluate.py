@@ -36,6 +36,11 @@ End reasons (``end_reasons`` of every aggregate): how many entries ended ``arriv
 arrivals, an obstacle loss a friendly one in the same step), their rates with Wilson intervals, and
 ``timeout_share_of_failures``: time-outs over all failed entries (None without a failure).
 
+Shielded policies (``shield:NAME``, ``baselines.shield``) add ``intervention`` to every aggregate:
+``override_share``, the share of UAV-decisions the shield overrode (pooled; bootstrap interval),
+and ``intervened_rate``, the share of entries with any override (Wilson); per entry the columns
+``shield_decisions``, ``shield_overrides``, ``shield_override_share``, ``shield_intervened``.
+
 Strata: per envelope label (``envelope_label``: feasible / marginal / no_simple_escape; v0 suites
 say infeasible), per approach of the primary obstacle and per speed band (``suites.stratum``;
 ``faster`` = the primary obstacle is faster than the UAV, where the paper's method fails).
@@ -195,7 +200,32 @@ def aggregate(rows: list[dict]) -> dict:
         vals = [m[key] for m in rows if m.get(key) is not None]
         out[name] = _stat(float(np.mean(vals)) if vals else None, bootstrap_mean_ci(vals), len(vals))
     out["end_reasons"] = end_reasons(rows)
+    shield = intervention(rows)
+    if shield is not None:
+        out["intervention"] = shield
     return out
+
+
+def intervention(rows: list[dict]) -> dict | None:
+    """How often a shielded policy's shield intervened (None without the ``shield_*`` columns):
+    ``override_share``: overridden UAV-decisions over all UAV-decisions of active UAVs, pooled
+    (bootstrap interval over entries); ``intervened_rate``: entries with any override (Wilson)."""
+    if not rows or "shield_decisions" not in rows[0]:
+        return None
+    n = np.array([r["shield_decisions"] for r in rows], dtype=float)
+    k = np.array([r["shield_overrides"] for r in rows], dtype=float)
+    hit = int(sum(bool(r["shield_intervened"]) for r in rows))
+    return {"override_share": _stat(k.sum() / n.sum() if n.sum() else None, bootstrap_ratio_ci(k, n), n.sum()),
+            "intervened_rate": _stat(hit / len(rows), wilson_interval(hit, len(rows)), len(rows))}
+
+
+def fmt_intervention(agg: dict) -> str:
+    """'overridden x % of UAV-decisions, y % of entries' of an aggregate ('-' for an unshielded policy)."""
+    iv = agg.get("intervention")
+    if iv is None:
+        return "-"
+    return (f"{fmt_stat(iv['override_share'], True)} of UAV-decisions, {fmt_stat(iv['intervened_rate'], True)} "
+            f"{fmt_ci(iv['intervened_rate'], True)} of entries")
 
 
 def agreement_summary(rows: list[dict]) -> dict | None:
@@ -359,6 +389,8 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     policy.reset(env, np.arange(b_total))
     use_obs = needs_obs(policy)
     shade = ExpertShadow(env) if (is_learned(policy) if shadow is None else shadow) else None
+    columns = getattr(policy, "episode_columns", None)   # a policy's own per-episode columns (the shield's)
+    columns = columns if callable(columns) else None
     obs = env.observe() if use_obs else None
     metrics: list[dict | None] = [None] * b_total
     frames = [_frame(env)] if record else None
@@ -383,6 +415,8 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
                "obstacle_approaches": m["approach"], "obstacle_speed_ratios": m["speed_ratio"]}
         if shade is not None:
             row.update(shade.row(b))
+        if columns is not None:
+            row.update(columns(b))
         if record:
             row["trajectory"] = _trajectory(frames, b, sc, env.config.dynamics.dt)
         rows.append(row)
@@ -689,6 +723,9 @@ def markdown_report(result: dict) -> str:
              "A mean over entries that have the metric (n of them); '/ expert' is the value divided by the "
              "expert's on the same entries.", "",
              md_table(["metric", "value", "95 % CI", "n", "/ expert"], overall_rows(result)), ""]
+    if result["overall"].get("intervention"):
+        parts += [f"Shield: the search flew {fmt_intervention(result['overall'])} (the rest: the wrapped policy).",
+                  ""]
     norm = result.get("normalised")
     if norm:
         s = norm["success_given_expert_success"]
@@ -756,7 +793,8 @@ def register(subparsers) -> None:
     from .policies import policy_choices
 
     p = subparsers.add_parser("evaluate", help="run a policy on a frozen suite: metrics with 95 %% intervals")
-    p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path")
+    p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path; "
+                                                   "shield:NAME: any of them behind the safety shield")
     p.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     p.add_argument("--backend", choices=BACKENDS, default="process",

@@ -611,7 +611,8 @@ def cmd_montecarlo(args) -> int:
 def register(subparsers) -> None:
     """Add ``uav-formation montecarlo`` to the CLI's subparsers."""
     p = subparsers.add_parser("montecarlo", help="paired Monte Carlo of a policy against goal over the encounter model")
-    p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path")
+    p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path; "
+                                                   "shield:NAME: any of them behind the safety shield")
     p.add_argument("--encounters", type=int, required=True, help="number of encounters")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0); batch i draws from rng([seed, i])")
     p.add_argument("--workers", type=int, default=1, help="processes (default 1)")

@@ -4,7 +4,8 @@
 protocol (``baselines.policy``): a baseline name (``baselines.make_policy``), ``bc_dagger`` or
 ``ppo`` (the models shipped in ``training/models/<name>/model.zip``), or the path of a model zip:
 one written by ``uav-formation train``, or any SB3 actor-critic zip whose spaces match the env
-(``training.learned.load_policy``). The baselines and the learned
+(``training.learned.load_policy``); ``shield:NAME`` is any of these behind the safety shield
+(``baselines.shield``). The baselines and the learned
 models are imported on first use, so evaluation of the expert needs neither torch nor SB3.
 """
 
@@ -17,6 +18,8 @@ from pathlib import Path
 #: ``config.json`` and ``progress.csv``).
 MODELS_DIR = Path(__file__).parent / "models"
 SHIPPED_MODELS = {"bc_dagger": MODELS_DIR / "bc_dagger" / "model.zip", "ppo": MODELS_DIR / "ppo" / "model.zip"}
+#: Prefix of a shielded policy: ``shield:NAME`` is NAME behind ``baselines.shield.ShieldPolicy``.
+SHIELD_PREFIX = "shield:"
 #: Baseline names, in report order (``baselines.POLICY_NAMES`` when the baselines define it).
 BASELINE_NAMES = ("expert", "search", "goal", "apf", "orca")
 
@@ -73,17 +76,21 @@ def resolve_policy(spec: str):
     Args:
         spec: a baseline name (expert, search, goal, apf, orca), ``bc_dagger`` or ``ppo`` (the
             shipped models), or the path of an existing model zip (or run folder with model.zip):
-            one of ``uav-formation train`` or a plain SB3 PPO / A2C zip whose spaces match the env.
+            one of ``uav-formation train`` or a plain SB3 PPO / A2C zip whose spaces match the env;
+            or ``shield:`` before any of these (the policy behind the safety shield).
 
     Returns:
         An object with ``name``, ``reset(env, rows)`` and ``act(env, obs)``.
 
     Raises:
         ValueError: unknown name and no such path (the message lists the choices), a baseline that
-            is not installed, a shipped model that is missing, or a model file that does not load.
+            is not installed, a shipped model that is missing, a model file that does not load, or
+            ``shield:`` with nothing, an unknown policy or another ``shield:`` after it.
     """
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"policy must be a non-empty name or path, got {spec!r}")
+    if spec.startswith(SHIELD_PREFIX):
+        return _shield(spec)
     names = baseline_names()
     if spec in names:
         import baselines
@@ -109,8 +116,30 @@ def resolve_policy(spec: str):
                      f"model zip (no file or folder {str(path)!r})")
 
 
+def _shield(spec: str):
+    """``shield:NAME``: the policy NAME behind :class:`baselines.shield.ShieldPolicy`."""
+    inner = spec[len(SHIELD_PREFIX):]
+    if not inner:
+        raise ValueError(f"policy {spec!r}: name the policy to shield after {SHIELD_PREFIX!r}, e.g. shield:ppo "
+                         f"(one of {policy_choices()} or a model zip path)")
+    if inner.startswith(SHIELD_PREFIX):
+        raise ValueError(f"policy {spec!r}: a shield cannot wrap another shield; use {SHIELD_PREFIX}NAME once")
+    try:
+        policy = resolve_policy(inner)
+    except ValueError as exc:
+        raise ValueError(f"policy {spec!r}: cannot shield {inner!r}: {exc}") from exc
+    from baselines.shield import ShieldPolicy
+
+    shield = ShieldPolicy(policy)
+    shield.name = policy_label(spec)
+    return shield
+
+
 def policy_label(spec: str) -> str:
-    """A short name for tables and folders: the name itself, or a model path's run folder / stem."""
+    """A short name for tables and folders: the name itself, or a model path's run folder / stem
+    (``shield:`` kept in front of a shielded policy's label)."""
+    if spec.startswith(SHIELD_PREFIX):
+        return SHIELD_PREFIX + policy_label(spec[len(SHIELD_PREFIX):])
     if spec in policy_choices():
         return spec
     path = Path(spec)

@@ -1,0 +1,211 @@
+"""A safety shield (runtime assurance): any policy, with the ``search`` manoeuvre where it is unsafe.
+
+:class:`ShieldPolicy` wraps a policy of the protocol (``baselines.policy``). At every decision:
+
+1. the wrapped policy acts; its actions become Eq. (4) setpoints with the env's own mapping
+   (``env.setpoints_from_actions``), whatever the env's action mode;
+2. every UAV's setpoint is flown forward with the search's reachability model
+   (:func:`baselines.search.forward_model`: Eq. 3-4 under the rate and flight-path limits on a
+   3 s grid, constant-velocity obstacles, the search's horizon). **Extrapolation:** the setpoint is
+   held for ``hold_s`` (one model step by default: a rate command is taken to stop when its
+   decision ends), then the nominal guidance (goal, slot keeping) takes over. This is the
+   pessimistic reading of a rate command: a policy that is turning away must keep turning to be
+   let through, so a policy that under-turns is caught before it is too late, not after;
+3. a UAV whose predicted minimum distance to a detected obstacle falls below
+   ``d_C (1 + sep_margin)`` (or below its distance now, if it is nearer already), or to another UAV
+   below ``friendly_margin x friendly_radius``, is overridden: it flies the
+   :class:`~baselines.search.SearchPolicy` command (``scope="formation"``: every UAV of the env is);
+4. **hysteresis:** an override is held for at least ``min_override_s`` after the last unsafe
+   prediction, and released only when the policy's own command is predicted to keep
+   ``d_C (1 + release_margin)`` (release_margin >= sep_margin) and the friendly margin.
+
+The search is stepped at every decision (its detections and plans follow the episode), but it
+checks and searches only the envs the shield overrides (``SearchPolicy.setpoints(only=...)``).
+Where nothing is overridden, the wrapped policy's actions pass through unchanged.
+
+The friendly threshold is the search's (2 x the 500 m friendly radius), not d_FS (1,500 m): the
+formations of the suites are 1,200-3,600 m apart, so a d_FS test would override tight formations
+in open sky.
+
+Counters per env (for the evaluation): UAV-decisions of active UAVs and how many were overridden
+(:meth:`ShieldPolicy.episode_columns`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uav_formation_env.config import is_real
+
+from .expert import nominal_guidance
+from .policy import SetpointPolicy, config_or_default
+from .search import SearchConfig, SearchPolicy, _gather, forward_model
+
+#: What an override covers: the UAV that is predicted unsafe, or every UAV of its env.
+SCOPES = ("uav", "formation")
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Parameters of :class:`ShieldPolicy`.
+
+    Attributes:
+        sep_margin: override where the predicted obstacle distance < d_C (1 + sep_margin); at most
+            the search's own ``sep_margin`` (else the search could call the nominal guidance safe
+            where the shield does not, and fly into the band the shield guards).
+        release_margin: release only where the policy's command keeps d_C (1 + release_margin).
+        friendly_margin: override where another UAV comes within friendly_margin x friendly_radius.
+        hold_s: how long the policy's setpoint is held in the prediction before the nominal
+            guidance [s] (rounded up to whole model steps of ``search.plan_dt``; math.inf: held to
+            the horizon).
+        min_override_s: an override lasts at least this long after the last unsafe prediction [s].
+        scope: ``"uav"`` (override the unsafe UAVs) or ``"formation"`` (every UAV of their env).
+        search: the :class:`~baselines.search.SearchConfig` of the fallback and of the model.
+    """
+
+    sep_margin: float = 0.05
+    release_margin: float = 0.10
+    friendly_margin: float = 2.0
+    hold_s: float = 3.0
+    min_override_s: float = 10.0
+    scope: str = "uav"
+    search: SearchConfig = field(default_factory=SearchConfig)
+
+    def __post_init__(self):
+        if not isinstance(self.search, SearchConfig):
+            raise ValueError(f"ShieldConfig.search must be a SearchConfig, got {type(self.search).__name__}")
+        m = self.search.sep_margin
+        if not (is_real(self.sep_margin) and 0.0 <= self.sep_margin <= m):
+            raise ValueError(f"ShieldConfig.sep_margin must be in [0, search.sep_margin = {m}], "
+                             f"got {self.sep_margin!r}")
+        if not (is_real(self.release_margin) and self.sep_margin <= self.release_margin <= 10.0):
+            raise ValueError(f"ShieldConfig.release_margin must be in [sep_margin = {self.sep_margin}, 10], "
+                             f"got {self.release_margin!r}")
+        if not (is_real(self.friendly_margin) and 1.0 <= self.friendly_margin <= 100.0):
+            raise ValueError(f"ShieldConfig.friendly_margin must be in [1, 100], got {self.friendly_margin!r}")
+        if not (is_real(self.hold_s) and self.hold_s > 0):
+            raise ValueError(f"ShieldConfig.hold_s must be a number > 0 [s] (math.inf allowed), got {self.hold_s!r}")
+        if not (is_real(self.min_override_s) and 0.0 <= self.min_override_s <= 3600.0):
+            raise ValueError(f"ShieldConfig.min_override_s must be in [0, 3600] s, got {self.min_override_s!r}")
+        if self.scope not in SCOPES:
+            raise ValueError(f"ShieldConfig.scope must be one of {SCOPES}, got {self.scope!r}")
+
+
+class ShieldPolicy:
+    """``inner`` behind a safety shield (name ``"shield:<inner name>"``); see the module docstring.
+
+    Args:
+        inner: a policy of the protocol (``reset(env, rows)``, ``act(env, obs)``, ``name``).
+        config: a :class:`ShieldConfig`.
+    """
+
+    def __init__(self, inner, config: ShieldConfig | None = None):
+        if not (callable(getattr(inner, "act", None)) and callable(getattr(inner, "reset", None))):
+            raise ValueError(f"inner must be a policy with reset(env, rows) and act(env, obs), got "
+                             f"{type(inner).__name__}")
+        if isinstance(inner, ShieldPolicy):
+            raise ValueError(f"inner is already shielded ({inner.name}); a shield of a shield is not supported")
+        self.inner = inner
+        self.config = config_or_default(config, ShieldConfig, "config")
+        self.search = SearchPolicy(self.config.search)
+        self.name = f"shield:{getattr(inner, 'name', type(inner).__name__)}"
+        flag = getattr(inner, "needs_obs", None)
+        #: whether act reads obs: as the wrapped policy (scripted ones read the world state)
+        self.needs_obs = bool(flag) if flag is not None else not isinstance(inner, SetpointPolicy)
+        self._shape = None
+
+    def env_config(self, config):
+        """The wrapped policy's env config (a learned model's observation config), else ``config``."""
+        own = getattr(self.inner, "env_config", None)
+        return own(config) if callable(own) else config
+
+    def reset(self, env, rows) -> None:
+        """New episodes in the envs ``rows``: the wrapped policy, the search and the counters forget them."""
+        self.inner.reset(env, rows)
+        self.search.reset(env, rows)
+        ws = env.world_state
+        shape = (ws.batch_size, ws.n_uavs)
+        if self._shape != shape:
+            self._shape = shape
+            self._over = np.zeros(shape, bool)        # UAV flies the search's command
+            self._until = np.zeros(shape)             # earliest release [s]
+            self.decisions = np.zeros(shape[0], np.int64)   #: UAV-decisions of active UAVs per env
+            self.overrides = np.zeros(shape[0], np.int64)   #: ... of them overridden
+            return
+        rows = np.asarray(rows, dtype=int)
+        self._over[rows] = False
+        self._until[rows] = 0.0
+        self.decisions[rows] = 0
+        self.overrides[rows] = 0
+
+    def act(self, env, obs) -> np.ndarray:
+        """(B, N, 2) actions: the wrapped policy's, the search's for the overridden UAVs."""
+        if self._shape is None:
+            raise RuntimeError("ShieldPolicy.act: call reset(env, rows) after the env's reset")
+        a = np.asarray(self.inner.act(env, obs), dtype=float)
+        ws = env.world_state
+        on = env.active
+        c = self.config
+        now = ws.t * env.config.dynamics.dt
+        unsafe, clear = self.predict(env, env.setpoints_from_actions(a, ws))
+        unsafe &= on
+        if c.scope == "formation":
+            unsafe = unsafe.any(-1, keepdims=True) & on
+            clear = clear.all(-1, keepdims=True) | ~on
+        self._over |= unsafe
+        self._until = np.where(unsafe, now[:, None] + c.min_override_s, self._until)
+        self._over &= ~(clear & (now[:, None] >= self._until))
+        self._over &= on
+        u_fb = self.search.setpoints(env, ws, only=self._over.any(-1))   # stepped always, plans where needed
+        if self._over.any():
+            a_fb = np.clip(env.commands_from_setpoints(u_fb, ws), -1.0, 1.0)
+            a = np.where(self._over[..., None], a_fb, a)
+        self.decisions += on.sum(-1)
+        self.overrides += self._over.sum(-1)
+        return a
+
+    def predict(self, env, u) -> tuple[np.ndarray, np.ndarray]:
+        """Fly the setpoints u (B, N, 2) [rad] forward (held ``hold_s``, then the nominal guidance).
+
+        Returns:
+            (unsafe, clear): (B, N) bool; unsafe: within the override margins of a detected obstacle
+            (or nearer than now) or of another UAV; clear: beyond the release margins. UAVs of envs
+            with nothing to meet (no detected obstacle, one UAV) are clear.
+        """
+        ws, e, c = env.world_state, env.config, self.config
+        b, n = ws.alive.shape
+        unsafe, clear = np.zeros((b, n), bool), np.ones((b, n), bool)
+        alive = ws.alive
+        d = np.linalg.norm(ws.obs_pos[:, None] - ws.uav_pos[:, :, None], axis=-1)                # (B,N,K)
+        det = (ws.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)     # shared, Eq. 2
+        rows = np.flatnonzero(alive.any(-1) & (det.any(-1) | (alive.sum(-1) > 1)))
+        if not rows.size:
+            return unsafe, clear
+        psi_nom, gam_nom = nominal_guidance(ws, e, c.search.freeze_radius)
+        model, slot = forward_model(ws, rows, det[rows], psi_nom[rows], gam_nom[rows], e, c.search)
+        u_c = _gather(u[rows], slot)                                                          # (P,n,2)
+        hold = np.full(u_c.shape[:2] + (1,), c.hold_s)
+        sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)
+        sep, fr = sep[..., 0], fr[..., 0]
+        d_now, d_c = model.obstacle_distance(), e.sensor.d_c
+        fr_safe = c.friendly_margin * e.episode.friendly_radius
+        bad = (sep < np.minimum(d_c * (1.0 + c.sep_margin), d_now)) | (fr < fr_safe)
+        good = (sep >= np.minimum(d_c * (1.0 + c.release_margin), d_now)) & (fr >= fr_safe)
+        live = model.alive
+        r = rows[:, None]
+        unsafe[r, slot] = bad & live
+        clear[r, slot] = good | ~live
+        return unsafe, clear
+
+    def episode_columns(self, b: int) -> dict:
+        """Env b's intervention columns: ``shield_decisions`` (UAV-decisions of active UAVs),
+        ``shield_overrides`` (of them flown by the search), ``shield_override_share`` (their ratio,
+        None without a decision) and ``shield_intervened`` (any override)."""
+        n, k = int(self.decisions[b]), int(self.overrides[b])
+        return {"shield_decisions": n, "shield_overrides": k, "shield_override_share": k / n if n else None,
+                "shield_intervened": k > 0}
+
+
+__all__ = ["SCOPES", "ShieldConfig", "ShieldPolicy"]
