@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from training.evaluate import run_suite_entries
+from training.evaluate import intervention, run_suite_entries
 from uav_formation_env.config import EncounterConfig
 from uav_formation_env.reachability import LABELS, V0_LABELS
 from uav_formation_env.scenarios import encounter_labels, sample_encounter
@@ -69,12 +69,18 @@ def loss_summary(rows: list[dict]) -> dict:
 
 
 def summary_line(rows: list[dict]) -> str:
-    """One line of :func:`loss_summary` (rates as fractions)."""
+    """One line of :func:`loss_summary` (rates as fractions); for a shielded policy also how often
+    the shield overrode it (share of UAV-decisions, share of entries)."""
     s = loss_summary(rows)
-    return (f"success {s['success']:.3f} (n = {s['n']}), primary obstacle faster {s['success_faster']:.3f} "
+    line = (f"success {s['success']:.3f} (n = {s['n']}), primary obstacle faster {s['success_faster']:.3f} "
             f"(n = {s['n_faster']}), separation loss {s['loss']:.3f} (obstacle {s['loss_obstacle']:.3f}, "
             f"friendly {s['loss_friendly']:.3f}); on feasible (n = {s['n_feasible']}): loss {s['feasible_loss']:.3f} "
             f"(obstacle {s['feasible_loss_obstacle']:.3f}, friendly {s['feasible_loss_friendly']:.3f})")
+    shield = intervention(rows)
+    if shield is not None:
+        line += (f"; shield overrides {shield['override_share']['value']:.3f} of UAV-decisions, "
+                 f"{shield['intervened_rate']['value']:.3f} of entries")
+    return line
 
 
 def main():
