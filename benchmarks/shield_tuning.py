@@ -1,0 +1,55 @@
+"""Variants of the safety shield (``baselines/shield.py``) on the validation set, for choosing its settings.
+
+Each variant is a :class:`~baselines.shield.ShieldConfig` override; the wrapped policy is any
+``--policy`` name. Only the validation set (``benchmarks/validation.py``) is used, never a suite.
+Run: ``python benchmarks/shield_tuning.py ppo --variants default formation hold_inf [--n 300] [--step 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+from baselines.search import SearchConfig
+from baselines.shield import ShieldConfig, ShieldPolicy
+from benchmarks.validation import summary_line, validation_entries
+from training.evaluate import run_suite_entries
+from training.policies import resolve_policy
+
+#: name -> ShieldConfig overrides.
+VARIANTS = {
+    "default": {},
+    "formation": {"scope": "formation"},
+    "hold_inf": {"hold_s": math.inf},
+    "hold_9": {"hold_s": 9.0},
+    "no_dwell": {"min_override_s": 0.0, "release_margin": 0.05},
+    "margin_10": {"sep_margin": 0.10, "release_margin": 0.15, "search": SearchConfig(sep_margin=0.10)},
+}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("policy", help="the wrapped policy (a --policy name or model path)")
+    parser.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS))
+    parser.add_argument("--n", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=777)
+    parser.add_argument("--step", type=int, default=1, help="every step-th validation entry only")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rows", default=None, help="write every variant's per-entry rows to ROWS_<variant>.json")
+    args = parser.parse_args()
+    entries = validation_entries(args.n, args.seed)[::args.step]
+    for name in args.variants:
+        shield = ShieldPolicy(resolve_policy(args.policy), dataclasses.replace(ShieldConfig(), **VARIANTS[name]))
+        t0 = time.perf_counter()
+        rows = run_suite_entries(shield, entries, workers=args.workers)
+        print(f"shield:{args.policy} [{name}]: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
+        if args.rows:
+            Path(f"{args.rows}_{name}.json").write_text(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
