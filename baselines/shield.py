@@ -13,8 +13,9 @@
    let through, so a policy that under-turns is caught before it is too late, not after;
 3. a UAV whose predicted minimum distance to a detected obstacle falls below
    ``d_C (1 + sep_margin)`` (or below its distance now, if it is nearer already), or to another UAV
-   below ``friendly_margin x friendly_radius``, is overridden: it flies the
-   :class:`~baselines.search.SearchPolicy` command (``scope="formation"``: every UAV of the env is);
+   below ``friendly_margin x friendly_radius``, is overridden: every UAV of its env flies the
+   :class:`~baselines.search.SearchPolicy` command (``scope="uav"``: that UAV alone; the
+   formation scope keeps friendly separation better, measured in docs/shield.md);
 4. **hysteresis:** an override is held for at least ``min_override_s`` after the last unsafe
    prediction, and released only when the policy's own command is predicted to keep
    ``d_C (1 + release_margin)`` (release_margin >= sep_margin) and the friendly margin.
@@ -61,7 +62,9 @@ class ShieldConfig:
             guidance [s] (rounded up to whole model steps of ``search.plan_dt``; math.inf: held to
             the horizon).
         min_override_s: an override lasts at least this long after the last unsafe prediction [s].
-        scope: ``"uav"`` (override the unsafe UAVs) or ``"formation"`` (every UAV of their env).
+        scope: ``"formation"`` (every UAV of an env with an unsafe UAV is overridden) or ``"uav"``
+            (the unsafe UAVs only). Measured on the validation set with the shipped ppo (docs/shield.md):
+            formation halved the friendly losses (0.013 -> 0.007) and raised success (0.797 -> 0.853).
         search: the :class:`~baselines.search.SearchConfig` of the fallback and of the model.
     """
 
@@ -70,7 +73,7 @@ class ShieldConfig:
     friendly_margin: float = 2.0
     hold_s: float = 3.0
     min_override_s: float = 10.0
-    scope: str = "uav"
+    scope: str = "formation"
     search: SearchConfig = field(default_factory=SearchConfig)
 
     def __post_init__(self):

@@ -2,7 +2,7 @@
 
 Each variant is a :class:`~baselines.shield.ShieldConfig` override; the wrapped policy is any
 ``--policy`` name. Only the validation set (``benchmarks/validation.py``) is used, never a suite.
-Run: ``python benchmarks/shield_tuning.py ppo --variants default formation hold_inf [--n 300] [--step 1]``.
+Run: ``python benchmarks/shield_tuning.py ppo --variants default uav hold_inf [--n 300] [--step 1]``.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from training.policies import resolve_policy
 #: name -> ShieldConfig overrides.
 VARIANTS = {
     "default": {},
-    "formation": {"scope": "formation"},
+    "uav": {"scope": "uav"},
+    "uav_margin_10": {"scope": "uav", "sep_margin": 0.10, "release_margin": 0.15,
+                      "search": SearchConfig(sep_margin=0.10)},
     "hold_inf": {"hold_s": math.inf},
     "hold_9": {"hold_s": 9.0},
     "no_dwell": {"min_override_s": 0.0, "release_margin": 0.05},
-    "margin_10": {"sep_margin": 0.10, "release_margin": 0.15, "search": SearchConfig(sep_margin=0.10)},
 }
-
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
