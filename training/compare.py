@@ -53,6 +53,7 @@ from .evaluate import (
     suite_entries,
 )
 from .policies import (
+    SHIELD_PREFIX,
     SHIPPED_MODELS,
     available_baselines,
     available_models,
@@ -67,7 +68,8 @@ SUMMARY_METRICS = ("success_rate", "separation_loss_rate", "min_separation_m", "
 
 
 def default_policies() -> tuple[list[str], list[str]]:
-    """(every policy that can run here, notices about the ones that cannot)."""
+    """(every policy that can run here, notices about the ones that cannot): the installed baselines,
+    the shipped models and ``shield:ppo``."""
     notices = []
     have = available_baselines()
     names = [n for n in baseline_names() if n in have]
@@ -78,7 +80,8 @@ def default_policies() -> tuple[list[str], list[str]]:
     for name, path in SHIPPED_MODELS.items():
         if name not in models:
             notices.append(f"no learned model {name!r}: {path} is missing or training.learned does not import")
-    return names + models, notices
+    shielded = [SHIELD_PREFIX + m for m in models if m == "ppo"]  # the best learned model behind the shield
+    return names + models + shielded, notices
 
 
 def _parse_policies(text: str | None) -> list[str] | None:
