@@ -19,7 +19,7 @@ import numpy as np
 from baselines.expert import ExpertConfig
 from uav_formation_env.scenarios import SCENARIOS, make_scenario, scenario_names
 
-from . import compare, evaluate, montecarlo
+from . import compare, evaluate, montecarlo, sweep
 from .paper_checks import REFERENCES, scenario_checks
 from .simulate import run_scenario
 from .train import register as register_train
@@ -179,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.register(sub)
     compare.register(sub)
     montecarlo.register(sub)
+    sweep.register(sub)
     register_train(sub)
     return parser
 

@@ -353,9 +353,11 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     env = BatchedEnv(scenarios[0], b_total, config=config, labels=False,
                      max_uavs=max_uavs or max(sc.n_uavs for sc in scenarios),
                      max_obstacles=max(sc.n_obstacles for sc in scenarios) if max_obstacles is None else max_obstacles)
-    env.reset(options={"scenario": scenarios[0]}, observe=False)
+    # an entry's "seed" (set by the sweep) seeds its env's generator, which draws config.perturb's randomness
+    seeds = [sc.info.get("seed") for sc in scenarios]
+    env.reset(seeds=seeds[:1] + [None] * (b_total - 1), options={"scenario": scenarios[0]}, observe=False)
     for b in range(1, b_total):  # reset time, one row each
-        env.reset(rows=[b], options={"scenario": scenarios[b]}, observe=False)
+        env.reset(rows=[b], seeds=[seeds[b]], options={"scenario": scenarios[b]}, observe=False)
     policy.reset(env, np.arange(b_total))
     use_obs = needs_obs(policy)
     shade = ExpertShadow(env) if (is_learned(policy) if shadow is None else shadow) else None

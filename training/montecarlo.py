@@ -229,9 +229,9 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def read_rows(out: Path, batch: int, n_batches: int, n_total: int) -> dict[int, list[dict]]:
+def read_rows(out: Path, batch: int, n_batches: int, n_total: int, per_encounter: int = 2) -> dict[int, list[dict]]:
     """The complete batches of ``out/rows.jsonl``: batch index -> its rows (a torn last line and
-    batches without all their rows are dropped)."""
+    batches without all their ``per_encounter`` x size rows are dropped)."""
     path = out / ROWS_FILE
     by_batch: dict[int, list[dict]] = defaultdict(list)
     if path.exists():
@@ -242,7 +242,7 @@ def read_rows(out: Path, batch: int, n_batches: int, n_total: int) -> dict[int, 
                 continue  # a write torn by a crash: that batch is flown again
             by_batch[row["batch"]].append(row)
     size = lambda i: min(batch, n_total - i * batch)
-    return {i: rows for i, rows in by_batch.items() if i < n_batches and len(rows) == 2 * size(i)}
+    return {i: rows for i, rows in by_batch.items() if i < n_batches and len(rows) == per_encounter * size(i)}
 
 
 def _row(role: str, batch: int, r: dict, sc) -> dict:

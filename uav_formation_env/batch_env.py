@@ -21,9 +21,11 @@ from .actions import action_scale, commands_from_setpoints, setpoints_from_actio
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
+from .dynamics import velocity
 from .formation import shape_error
 from .geometry import clip, norm, reduce_last
 from .observations import ObsLayout, observe
+from .perturb import perceive, receive
 from .rewards import TERMS, reward_terms
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
 from .state import WorldState, initial_state
@@ -133,6 +135,17 @@ class BatchedEnv:
         self.k_max = max_obstacles if max_obstacles is not None else (
             self.encounter.n_obstacles[1] if random else config.scenario.n_obstacles)
         self.n_envs = int(n_envs)
+        perturb = config.perturb
+        self._perturb = perturb if perturb.active else None
+        if perturb.failure_t is not None:
+            self.k_max += 1  # the last obstacle slot holds the failed UAV (masked until it fails)
+        if self._perturb is not None:
+            b = self.n_envs
+            self._key = np.zeros(b, np.uint64)       # per-env key of the counter-based draws
+            self._turn = np.zeros((b, self.k_max))   # obstacle turn rates [rad/s]
+            self._fail_uav = np.full(b, -1)          # the UAV that fails (-1: none)
+            self._failed = np.zeros(b, bool)
+            self._rx_pos = np.zeros((b, self.n_max, 3))  # UAV positions last received
         # per-env encounter generators (None: the shared one, formation size drawn per episode)
         self._env_encounters = None
         if env_n_uavs is not None:
@@ -163,9 +176,66 @@ class BatchedEnv:
     # ------------------------------------------------------------------------------------------
     @property
     def world_state(self) -> WorldState:
-        """What a policy sees: the state ``delay_s`` ago (identity without delay)."""
+        """What a policy sees: the state ``delay_s`` ago (identity without delay), with the sensing
+        noise and stale peer positions of ``config.perturb`` (``perturb.perceive``)."""
         self._require_reset()
-        return self.sim.observed(self.state)
+        seen = self.sim.observed(self.state)
+        p = self._perturb
+        if p is None or not p.observer:
+            return seen
+        return perceive(seen, p, self._key, self.state.t, self._rx_pos if p.comm_loss > 0 else None)
+
+    def _draw_perturbation(self, b: int, sc: ScenarioConfig) -> None:
+        """Env b's perturbation draws at reset, from its generator (reset time, one env)."""
+        p, rng = self._perturb, self.rngs[b]
+        self._key[b] = np.uint64(rng.integers(2**63))
+        self._turn[b] = p.turn_rate * rng.choice((-1.0, 1.0), size=self.k_max)
+        if p.failure_t is not None:
+            self._turn[b, -1] = 0.0  # the failed UAV holds its course
+            self._fail_uav[b] = rng.integers(sc.n_uavs) if sc.n_uavs >= 2 else -1  # a single UAV has no peers
+        self._failed[b] = False
+
+    def _decision_perturbations(self, rows=None) -> None:
+        """At a decision boundary: fail the UAVs whose failure time has come, and receive the UAV
+        positions (each kept stale with probability comm_loss); ``rows``: the envs just reset."""
+        p, st = self._perturb, self.state
+        if p.failure_t is not None:
+            due = (~self._failed & (self._fail_uav >= 0) & (st.t * self.config.dynamics.dt >= p.failure_t - 1e-9))
+            due &= st.alive[np.arange(self.n_envs), np.maximum(self._fail_uav, 0)]
+            if due.any():
+                self._fail(np.flatnonzero(due))
+        if p.comm_loss > 0:
+            fresh = self.sim.observed(self.state).uav_pos
+            if rows is not None:
+                self._rx_pos[rows] = fresh[rows]
+            else:
+                self._rx_pos = receive(self._rx_pos, fresh, p.comm_loss, self._key, self.state.t)
+
+    def _fail(self, rows: np.ndarray) -> None:
+        """The UAVs ``_fail_uav[rows]`` fail: each leaves its formation (not alive, not counted for
+        success) and flies on as the last obstacle slot of its env, holding its course (a constant
+        velocity), an obstacle to the others; separation to it is judged at the friendly radius."""
+        st, f = self.state, self._fail_uav[rows]
+        obs_pos, obs_vel, mask, alive = st.obs_pos.copy(), st.obs_vel.copy(), st.obs_mask.copy(), st.alive.copy()
+        obs_pos[rows, -1] = st.uav_pos[rows, f]
+        obs_vel[rows, -1] = velocity(st.uav_speed[rows, f], st.uav_psi[rows, f], st.uav_gamma[rows, f])
+        mask[rows, -1] = True
+        alive[rows, f] = False
+        self.state = st.evolve(obs_pos=obs_pos, obs_vel=obs_vel, obs_mask=mask, alive=alive)
+        self._acc["real"][rows, f] = False
+        self._failed[rows] = True
+
+    def _fold_failed(self, d_obs: np.ndarray, d_uav: np.ndarray):
+        """(d_obs, d_uav) with the failed UAV's obstacle slot moved into the UAV-UAV distances (its
+        UAV's column), so that coming near it is a friendly loss, not an obstacle loss."""
+        d_fail = d_obs[:, :, -1]
+        col = np.zeros(self.state.alive.shape, bool)
+        rows = np.flatnonzero(self._failed)
+        col[rows, self._fail_uav[rows]] = True
+        d_uav = np.where(col[:, None, :], d_fail[:, :, None], d_uav)
+        d_obs = d_obs.copy()
+        d_obs[:, :, -1] = np.inf
+        return d_obs, d_uav
 
     @property
     def active(self) -> np.ndarray:
@@ -243,6 +313,8 @@ class BatchedEnv:
                 self.rngs[b] = np.random.default_rng(int(s))
             sc = self._draw(b, options.get("scenario"))
             self.scenarios[b] = sc
+            if self._perturb is not None:
+                self._draw_perturbation(b, sc)
             parts.append(_pad_state(sc, self.config.dynamics.speed, self.n_max, self.k_max,
                                     self.config.delay_steps))
         fresh = _concat(parts)
@@ -250,6 +322,8 @@ class BatchedEnv:
             raise ValueError("the first reset() must start every env (rows=None)")
         self.state = fresh if self.state is None else self.state.put(rows, fresh)
         self._reset_accumulators(rows)
+        if self._perturb is not None:
+            self._decision_perturbations(rows)
         if self._expert is not None:
             self._expert.reset(self.world_state, rows=rows)
         return self.observe() if observe else None
@@ -367,8 +441,11 @@ class BatchedEnv:
         arrived, lost = np.zeros((b, n), bool), np.zeros((b, n), bool)
         timeout, running = np.zeros(b, bool), running0.copy()
         formation_rule = cfg.episode.arrival_rule == "formation"
+        turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
+        fold = self._perturb is not None and self._perturb.failure_t is not None
         for _ in range(cfg.decision_interval):
-            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)))
+            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)), turn)
+            d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
             if running.all():
                 nxt = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
@@ -376,7 +453,7 @@ class BatchedEnv:
                 nxt = tr.state.put(idle, st.take(idle))
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
             any_running = _physics_step_rules(
-                tr.d_obs, tr.d_uav, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate,
+                d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate,
                 nxt.t, acc["limit"], d_c, fr, g_r, r_sat, q_sat, dt, cfg.episode.terminate_on_loss,
                 acc["min_obs"], acc["min_uav"], acc["lost_obs"], acc["lost_fr"], acc["path"], acc["sat"],
                 acc["sat_n"], acc["arrive_t"], acc["arrived"], acc["end_t"],
@@ -386,6 +463,9 @@ class BatchedEnv:
             if not any_running:
                 break
         self.state = st
+        if self._perturb is not None:
+            self._decision_perturbations()
+            st = self.state
         terminated, truncated, lost_all, effort = _decision_ends(active0, st.alive, arrived, lost, timeout, a,
                                                                  cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
@@ -450,7 +530,7 @@ class BatchedEnv:
             "episode_length_s": round(float(acc["end_t"][b] * self.config.dynamics.dt), 3),
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
-            "scenario": sc.name, "n_uavs": int(real.sum()), "n_obstacles": int(sc.n_obstacles),
+            "scenario": sc.name, "n_uavs": int(sc.n_uavs), "n_obstacles": int(sc.n_obstacles),
             "approach": pad(info.get("approach")), "speed_ratio": pad(info.get("speed_ratio")),
             "end_reason": end_reason(success, bool(lost_o.any()), bool(lost_f.any())),
         }

@@ -346,12 +346,54 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
+class PerturbationConfig:
+    """Departures from the paper's assumptions, for robustness sweeps (``uav-formation sweep``).
+
+    The defaults are the paper's assumptions (exact sensing, Assumption 2's lossless communication,
+    no failure, Assumption 1's constant-velocity obstacles) and change nothing. Noise and stale
+    peers act on what the policies see (``BatchedEnv.world_state`` and the observation), never on
+    the truth; a failure and manoeuvring obstacles act on the truth. Every random draw comes from
+    the env's generator seeded at reset.
+
+    Ranges: ``noise_pos`` [0, 1e4] m, ``noise_vel`` [0, 100] m/s, ``comm_loss`` [0, 1],
+    ``failure_t`` None or [0, 1e6] s, ``turn_rate`` [0, 30 deg/s] in rad/s.
+
+    Raises:
+        ValueError: a field outside its range, naming it.
+    """
+
+    noise_pos: float = 0.0   #: std of the Gaussian error on seen obstacle and UAV positions [m]
+    noise_vel: float = 0.0   #: std of the Gaussian error on seen obstacle velocities [m/s]
+    comm_loss: float = 0.0   #: probability per decision that a UAV's shared position goes stale
+    failure_t: float | None = None  #: time a UAV of a formation fails [s since reset]; None: never
+    turn_rate: float = 0.0   #: obstacles turn at this rate, left or right (drawn per obstacle) [rad/s]
+
+    def __post_init__(self):
+        check_range(self, 0.0, 1e4, "m", "noise_pos")
+        check_range(self, 0.0, 100.0, "m/s", "noise_vel")
+        check_range(self, 0.0, 1.0, "", "comm_loss")
+        if self.failure_t is not None:
+            check_range(self, 0.0, T_END_MAX, "s (or None: no failure)", "failure_t")
+        check_range(self, 0.0, math.radians(30.0), "rad/s (30 deg/s)", "turn_rate")
+
+    @property
+    def observer(self) -> bool:
+        """Whether what the policies see differs from the (delayed) truth."""
+        return self.noise_pos > 0 or self.noise_vel > 0 or self.comm_loss > 0
+
+    @property
+    def active(self) -> bool:
+        """Whether any perturbation is on (the env then draws its perturbation key at reset)."""
+        return self.observer or self.failure_t is not None or self.turn_rate > 0
+
+
+@dataclass(frozen=True)
 class EnvConfig:
     """Everything an environment needs: models, sensors, formation, scenario, delay, and the
     learning interface (decision interval, observation, reward, episode rules).
 
     Ranges: ``delay_s`` a multiple of dt in [0, 60] s and at most 10,000 steps, ``decision_interval``
-    an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs.
+    an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs; no ``perturb.failure_t`` with a delay.
 
     Raises:
         ValueError: a sub-config of the wrong type or a field outside its range, naming it.
@@ -366,11 +408,12 @@ class EnvConfig:
     obs: ObsConfig = field(default_factory=ObsConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    perturb: PerturbationConfig = field(default_factory=PerturbationConfig)
 
     def __post_init__(self):
         for name, cls in (("scenario", ScenarioConfig), ("dynamics", DynamicsConfig), ("sensor", SensorConfig),
                           ("formation", FormationConfig), ("obs", ObsConfig), ("reward", RewardConfig),
-                          ("episode", EpisodeConfig)):
+                          ("episode", EpisodeConfig), ("perturb", PerturbationConfig)):
             _check(isinstance(getattr(self, name), cls), f"EnvConfig.{name}", f"a {cls.__name__}",
                    getattr(self, name))
         _check(isinstance(self.decision_interval, (int, np.integer)) and not isinstance(self.decision_interval, bool)
@@ -389,6 +432,10 @@ class EnvConfig:
                f"< d_c = {self.sensor.d_c} m (Remark 3.4)", self.formation.d_fs)
         _check(self.episode.friendly_radius < self.formation.d_fs, "EpisodeConfig.friendly_radius",
                f"< d_fs = {self.formation.d_fs} m", self.episode.friendly_radius)
+        # the failed UAV moves into an obstacle slot, which the delay buffer has no past for
+        _check(self.perturb.failure_t is None or self.delay_s == 0, "PerturbationConfig.failure_t",
+               f"None when delay_s > 0 (a failure with a delay is not supported; delay_s = {self.delay_s})",
+               self.perturb.failure_t)
 
     @property
     def delay_steps(self) -> int:
@@ -413,7 +460,7 @@ class EnvConfig:
         out = {k: remaining.pop(k) for k in [f.name for f in dataclasses.fields(self)]
                if k in remaining}
         allowed = set(out)
-        subs = ("dynamics", "sensor", "formation", "obs", "reward", "episode", "scenario")
+        subs = ("dynamics", "sensor", "formation", "obs", "reward", "episode", "perturb", "scenario")
         for sub in subs:
             obj, cls = out.get(sub, getattr(self, sub)), type(getattr(self, sub))
             if not isinstance(obj, cls):  # a bad value for a whole sub-config: say so, not "unknown field"

@@ -1,8 +1,9 @@
 """FormationSim: the batched simulation core (B envs x N UAVs x K obstacles), no gym imports.
 
 ``step`` is a pure function of (state, command): it integrates Eq. (3)-(4) under the rate and
-flight-path limits, moves the constant-velocity obstacles (Assumption 1), advances the delay
-buffer and reports every separation distance. No Python loop over envs, UAVs or obstacles.
+flight-path limits, moves the constant-velocity obstacles (Assumption 1; or turning ones, a
+robustness perturbation), advances the delay buffer and reports every separation distance. No
+Python loop over envs, UAVs or obstacles.
 """
 
 from __future__ import annotations
@@ -15,6 +16,9 @@ from . import dynamics
 from .config import EnvConfig
 from .dynamics import wrap_angle
 from .state import WorldState, initial_state
+
+#: obs_turn of constant-velocity obstacles, broadcast to (B, K) (a read-only zero view, no allocation)
+_ZERO_TURN = np.zeros((1, 1))
 
 
 @dataclass(frozen=True)
@@ -81,11 +85,14 @@ class FormationSim:
         """What the guidance sees: the snapshot ``delay_s`` old (identity without delay)."""
         return state.delayed()
 
-    def step(self, state: WorldState, command) -> Transition:
+    def step(self, state: WorldState, command, obs_turn=None) -> Transition:
         """Advance every env by dt under the setpoints ``command`` (B, N, 2) [rad]. Pure.
 
+        ``obs_turn``: None (constant-velocity obstacles, Assumption 1) or (B, K) turn rates [rad/s]
+        of manoeuvring obstacles (``PerturbationConfig.turn_rate``); their velocities then change.
+
         Raises:
-            ValueError: command of the wrong shape or not finite.
+            ValueError: command or obs_turn of the wrong shape or not finite.
         """
         state.check_shapes()
         u = np.asarray(command, dtype=float)
@@ -98,12 +105,20 @@ class FormationSim:
         k = state.n_obstacles
         pos, psi, gamma, psi_dot, gamma_dot = (np.empty((b, n, 3)), np.empty((b, n)), np.empty((b, n)),
                                                np.empty((b, n)), np.empty((b, n)))
-        obs_pos, d_obs, d_uav = np.empty((b, k, 3)), np.empty((b, n, k)), np.empty((b, n, n))
+        turn = _ZERO_TURN if obs_turn is None else np.asarray(obs_turn, dtype=float)
+        if obs_turn is not None and (turn.shape != (b, k) or not np.isfinite(turn).all()):
+            raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
+                             f"got shape {turn.shape}")
+        obs_pos, obs_vel = np.empty((b, k, 3)), np.empty((b, k, 3))
+        d_obs, d_uav = np.empty((b, n, k)), np.empty((b, n, n))
         dynamics.physics_step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
-                              state.obs_pos, state.obs_vel, state.obs_mask, *self._p, self._dt, self._gamma_max,
-                              pos, psi, gamma, psi_dot, gamma_dot, obs_pos, d_obs, d_uav)
+                              state.obs_pos, state.obs_vel, state.obs_mask, np.broadcast_to(turn, (b, k)), *self._p,
+                              self._dt, self._gamma_max, pos, psi, gamma, psi_dot, gamma_dot, obs_pos, obs_vel, d_obs,
+                              d_uav)
         new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
                    gamma_rate=gamma_dot, obs_pos=obs_pos)
+        if obs_turn is not None:
+            new["obs_vel"] = obs_vel
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
             new["history"] = state.history[1:] + (state.snapshot(),)
         nxt = state.evolve(**new)

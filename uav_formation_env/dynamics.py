@@ -138,12 +138,17 @@ def separation_distances(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
 
 
 @numba.njit(cache=True)
-def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, tau_psi, tau_gamma, r_lim, q_lim, dt,
-                 gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, d_obs, d_uav):
+def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, obs_turn, tau_psi, tau_gamma, r_lim,
+                 q_lim, dt, gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, obs_vel_o, d_obs,
+                 d_uav):
     """One physics step of every env into the ``_o`` arrays and the separations of the new state:
     Eq. (4) rates (:func:`heading_rate`, :func:`flight_path_rate`) and the Euler step of
     Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
-    constant-velocity obstacles (Assumption 1): the scalar functions of the array API above."""
+    constant-velocity obstacles (Assumption 1): the scalar functions of the array API above.
+
+    ``obs_turn`` (B, K) [rad/s]: an obstacle with a rate != 0 manoeuvres instead: its horizontal
+    velocity turns by ``rate * dt`` (speed and climb rate kept), then it moves with the new
+    velocity. With rate 0 the step is Assumption 1's, bit for bit."""
     n_env, n = alive.shape
     for b in range(n_env):
         for i in range(n):
@@ -158,8 +163,17 @@ def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, t
                 pos_o[b, i] = pos[b, i]
                 psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
         for k in range(obs_pos.shape[1]):
+            w = obs_turn[b, k] * dt
+            if w != 0.0:
+                c, s = np.cos(w), np.sin(w)
+                vx, vy = obs_vel[b, k, 0], obs_vel[b, k, 1]
+                obs_vel_o[b, k, 0], obs_vel_o[b, k, 1] = c * vx - s * vy, s * vx + c * vy
+                obs_vel_o[b, k, 2] = obs_vel[b, k, 2]
+            else:
+                for x in range(3):
+                    obs_vel_o[b, k, x] = obs_vel[b, k, x]
             for x in range(3):
-                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel[b, k, x] * dt
+                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel_o[b, k, x] * dt
     separation_distances(pos_o, obs_pos_o, alive, obs_mask, d_obs, d_uav)
 
 
