@@ -1,19 +1,19 @@
 """The ``uav-formation`` command line: one subcommand per module (simulate, evaluate, compare,
-montecarlo, train), each adding itself with ``register(subparsers)``."""
+montecarlo, sweep, train), each adding itself with ``register(subparsers)``."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from . import compare, evaluate, montecarlo, simulate, train
+from . import compare, evaluate, montecarlo, simulate, sweep, train
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uav-formation", description="UAV formation collision avoidance: "
                                      "paper scenarios, evaluation, comparison, Monte Carlo and training")
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in (simulate, evaluate, compare, montecarlo, train):
+    for module in (simulate, evaluate, compare, montecarlo, sweep, train):
         module.register(sub)
     return parser
 
