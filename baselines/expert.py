@@ -40,8 +40,8 @@ LEADERS = ("kept", "every_step")
 class ExpertConfig:
     """Parameters of the paper's controller (spec.md section 2 defaults).
 
-    Five fields resolve what the paper leaves open and spec 5 got wrong (spec 9.2, docs/expert.md);
-    :meth:`paper` sets all five back to spec section 5 (four of them differ from the default):
+    Six fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
+    :meth:`paper` sets all six back to spec section 5 (five of them differ from the default):
 
     * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
       heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
@@ -58,6 +58,10 @@ class ExpertConfig:
     * ``empty_v_guard``: plane V is chosen only when some obstacle is on track in V (an escape
       exists there); otherwise H is flown and the decision flagged unavoidable. False: S_V = +inf
       with nothing on track picks V, whose sigma is 0 (5.9).
+    * ``friendly_guard``: at any time, of two UAVs closing to a miss distance below ``guard_radius``
+      within ``guard_horizon`` s, the one with the larger obstacle margin copies the other's command
+      (:func:`friendly_conflicts`), unless that command would put it into a detected obstacle's cone.
+      False: only Eq. 44, which acts after a completion (5.11; spec 9.1 asks for a guard during it).
     """
 
     k_psi: float = 1.0               #: heading gain of Eq. (23) [1/s]
@@ -76,15 +80,19 @@ class ExpertConfig:
     side_latch: bool = True          #: side kept for the whole avoidance episode (False: spec 5.9)
     leader: str = "every_step"       #: "every_step" (spec 5.10) or "kept" (worse on validation, docs/expert.md)
     empty_v_guard: bool = True       #: no V decision without an obstacle on track in V (False: spec 5.9)
+    friendly_guard: bool = True      #: UAV-UAV conflicts are resolved at any time, not only by Eq. 44 (spec 9.1)
+    guard_radius: float = 1500.0     #: friendly guard: a pair whose miss distance falls below this is in conflict [m]
+    guard_horizon: float = 45.0      #: friendly guard: ... within this time to closest approach [s]
 
     @classmethod
     def paper(cls, **overrides) -> ExpertConfig:
         """Every resolution flag at spec section 5's behaviour (the expert before issue 12)."""
         return cls(**{"completion": "paper", "escape": "most_demanding", "side_latch": False,
-                      "leader": "every_step", "empty_v_guard": False, **overrides})
+                      "leader": "every_step", "empty_v_guard": False, "friendly_guard": False,
+                      **overrides})
 
     def __post_init__(self):
-        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius"):
+        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius", "guard_radius", "guard_horizon"):
             v = getattr(self, name)
             if not (is_real(v) and v > 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
@@ -94,7 +102,8 @@ class ExpertConfig:
                 raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
         if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
             raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
-        check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard")
+        check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard",
+                   "friendly_guard")
         for name, allowed in (("completion", COMPLETIONS), ("escape", ESCAPES), ("leader", LEADERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ExpertConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -298,6 +307,16 @@ class CollisionConeExpert:
             friendly &= (d_first < self._d_first) & (first == self._first)[:, None]
         u_psi = np.where(friendly, u_psi[np.arange(b), f_idx][:, None], u_psi)
         u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
+        guard = np.full((b, n), -1)
+        if c.friendly_guard and n > 1:  # the pair's more constrained UAV keeps its command, the other copies it
+            guard = friendly_conflicts(pos, geo.vel, alive, np.where(episode, s_sel, 1e300), c.guard_radius,
+                                       c.guard_horizon)
+            src = np.maximum(guard, 0)
+            # ... unless the copied command would put w into the cone of one of its own detected obstacles
+            blocked = (reenters(state, geo, u_psi[rows, src], u_gam[rows, src], d_g) & detected & valid).any(-1)
+            guard = np.where(blocked, -1, guard)
+            u_psi = np.where(guard >= 0, u_psi[rows, np.maximum(guard, 0)], u_psi)
+            u_gam = np.where(guard >= 0, u_gam[rows, np.maximum(guard, 0)], u_gam)
 
         # memory and log ---------------------------------------------------------------------
         self._avoiding, self._timer, self._episode = avoiding, timer, episode
@@ -316,9 +335,41 @@ class CollisionConeExpert:
             "S_dec": np.moveaxis(s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(delta, (0, 1), (2, 3)),
             "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),
             "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
-            "friendly_active": friendly, "first_done": first,
+            "friendly_active": friendly, "first_done": first, "friendly_guard": guard,
         }
         return np.stack([u_psi, u_gam], axis=-1)
+
+
+def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float) -> np.ndarray:
+    """The UAV each UAV copies to resolve a friendly conflict (spec 9.1), or -1.
+
+    A pair (i, j) is in conflict when it is closing and, at the current velocities, its closest
+    approach is nearer than ``radius`` within ``horizon`` s. Copying the other's command (as Eq. 44
+    does) makes the two velocities equal, so the distance stops shrinking. Of each pair, the UAV
+    with the larger obstacle margin (S_dec of its decision, 1e300 when not avoiding; ties: the higher
+    index) copies; with several conflicts it copies the one with the smallest margin.
+
+    Args:
+        pos, vel: (B,N,3) positions [m] and velocities [m/s]; alive: (B,N) bool.
+        margin: (B,N) each UAV's obstacle margin [m], finite (1e300 when it is not avoiding).
+        radius: conflict miss distance [m]; horizon: conflict look-ahead [s].
+
+    Returns:
+        (B,N) int: the index of the UAV to copy, -1 for none.
+    """
+    n = pos.shape[1]
+    r = pos[:, None] - pos[:, :, None]                                  # (B,i,j,3): p_j - p_i
+    w = vel[:, :, None] - vel[:, None]                                  # v_i - v_j
+    rw = np.sum(r * w, axis=-1)
+    t_cpa = rw / np.maximum(np.sum(w * w, axis=-1), EPS)
+    miss = norm(r - w * t_cpa[..., None])
+    pair = alive[:, :, None] & alive[:, None] & ~np.eye(n, dtype=bool)
+    conflict = pair & (rw > 0.0) & (t_cpa < horizon) & (miss < radius)
+    m_i, m_j = margin[:, :, None], margin[:, None, :]
+    idx = np.arange(n)
+    copies = conflict & ((m_i > m_j) | ((m_i == m_j) & (idx[:, None] > idx[None])))
+    target = np.argmin(np.where(copies, m_j, np.inf), axis=-1)
+    return np.where(copies.any(-1), target, -1)
 
 
 def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray:

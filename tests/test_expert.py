@@ -222,14 +222,16 @@ def test_paper_preset_reproduces_the_expert_before_issue_12_everywhere():
 
 def test_resolution_flags_are_checked():
     for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
-                {"side_latch": 1}, {"empty_v_guard": "yes"}):
+                {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"guard_radius": 0.0},
+                {"guard_horizon": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
     paper = ExpertConfig.paper()
-    assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard) == \
-        ("paper", "most_demanding", False, "every_step", False)
+    assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard,
+            paper.friendly_guard) == ("paper", "most_demanding", False, "every_step", False, False)
     new = ExpertConfig()
-    assert (new.completion, new.escape, new.side_latch, new.empty_v_guard) == ("goal_clear", "joint", True, True)
+    assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard) == \
+        ("goal_clear", "joint", True, True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
@@ -329,3 +331,19 @@ def test_goal_clear_completion_does_not_turn_back_into_a_slow_obstacle():
     n_paper, _ = decisions(ExpertConfig.paper())
     n_new, d_new = decisions(ExpertConfig())
     assert n_paper >= 2 and n_new == 1 and d_new > 2900.0
+
+
+def test_friendly_guard_keeps_two_converging_uavs_apart():
+    """Spec 9.1: Eq. 44 acts only after a completion, so two UAVs on converging courses (here a
+    follower flying head-on past its leader towards its slot behind it, no obstacle) are not
+    protected and pass within the 500 m friendly radius. With the friendly guard the follower
+    copies the leader's command once the pair is in conflict and the two stay beyond 1,000 m."""
+    slots = np.array([[0.0, 0.0, 0.0], [-1800.0, 0.0, 0.0]])
+    sc = ScenarioConfig(name="converging", uav_pos=np.array([[0.0, 0.0, 0.0], [6000.0, 150.0, 0.0]]),
+                        uav_psi=np.array([0.0, np.pi]), uav_gamma=np.zeros(2), obs_pos=np.zeros((0, 3)),
+                        obs_vel=np.zeros((0, 3)), goal=np.array([30000.0, 0.0, 0.0]), slots=slots, t_end=90.0)
+    cfg = dataclasses.replace(make_scenario("paper_keep_1800"), scenario=sc)
+    paper = run_scenario(cfg, ExpertConfig(friendly_guard=False))
+    guarded = run_scenario(cfg, ExpertConfig())
+    assert paper["d_uav"][:, 0, 1].min() < 500.0
+    assert guarded["d_uav"][:, 0, 1].min() > 1000.0
