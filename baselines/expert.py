@@ -40,8 +40,8 @@ LEADERS = ("kept", "every_step")
 class ExpertConfig:
     """Parameters of the paper's controller (spec.md section 2 defaults).
 
-    Six fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
-    :meth:`paper` sets all six back to spec section 5 (five of them differ from the default):
+    Seven fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
+    :meth:`paper` sets all seven back to spec section 5 (six of them differ from the default):
 
     * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
       heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
@@ -62,6 +62,9 @@ class ExpertConfig:
       within ``guard_horizon`` s, the one with the larger obstacle margin copies the other's command
       (:func:`friendly_conflicts`), unless that command would put it into a detected obstacle's cone.
       False: only Eq. 44, which acts after a completion (5.11; spec 9.1 asks for a guard during it).
+    * ``eq44_leader_free``: Eq. 44 never makes the formation leader copy a follower. Under 5.11 a
+      leader within d_FS of a follower that completed first copies it while the follower tracks its
+      slot on the leader: both fly straight on, the leader never returns to its goal (time-outs).
     """
 
     k_psi: float = 1.0               #: heading gain of Eq. (23) [1/s]
@@ -81,6 +84,7 @@ class ExpertConfig:
     leader: str = "every_step"       #: "every_step" (spec 5.10) or "kept" (worse on validation, docs/expert.md)
     empty_v_guard: bool = True       #: no V decision without an obstacle on track in V (False: spec 5.9)
     friendly_guard: bool = True      #: UAV-UAV conflicts are resolved at any time, not only by Eq. 44 (spec 9.1)
+    eq44_leader_free: bool = True    #: Eq. (44) never makes the formation leader copy (False: spec 5.11)
     guard_radius: float = 1500.0     #: friendly guard: a pair whose miss distance falls below this is in conflict [m]
     guard_horizon: float = 45.0      #: friendly guard: ... within this time to closest approach [s]
 
@@ -89,6 +93,7 @@ class ExpertConfig:
         """Every resolution flag at spec section 5's behaviour (the expert before issue 12)."""
         return cls(**{"completion": "paper", "escape": "most_demanding", "side_latch": False,
                       "leader": "every_step", "empty_v_guard": False, "friendly_guard": False,
+                      "eq44_leader_free": False,
                       **overrides})
 
     def __post_init__(self):
@@ -103,7 +108,7 @@ class ExpertConfig:
         if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
             raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
         check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard",
-                   "friendly_guard")
+                   "friendly_guard", "eq44_leader_free")
         for name, allowed in (("completion", COMPLETIONS), ("escape", ESCAPES), ("leader", LEADERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ExpertConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -305,6 +310,8 @@ class CollisionConeExpert:
                     & (d_first <= e.formation.d_fs))
         if c.friendly_requires_closing:
             friendly &= (d_first < self._d_first) & (first == self._first)[:, None]
+        if c.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
+            friendly &= np.arange(n) != lead0[:, None]
         u_psi = np.where(friendly, u_psi[np.arange(b), f_idx][:, None], u_psi)
         u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
         guard = np.full((b, n), -1)

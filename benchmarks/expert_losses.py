@@ -12,7 +12,8 @@ recorded at every step, and classifies each failure by what happened at its firs
 * friendly: whether either UAV of the pair was in an avoidance episode (``during``) or not
   (``after``: Eq. 44's domain), whether the two were in different groups / split, and whether
   one was copying the other (the leader's command);
-* time-out: the leader arrived (followers never reached their slot) or not.
+* time-out: the leader came within the goal radius of the goal (followers never reached their
+  slot) or not.
 
 Run: ``python benchmarks/expert_losses.py [--n 300] [--seed 777] [--workers 2] [--config JSON]``.
 """
@@ -64,7 +65,7 @@ def _first_below(d, limit):
     return tuple(hit[0]) if len(hit) else np.unravel_index(np.argmin(d), d.shape)
 
 
-def classify(log, b, sc, row, d_c, d_fs, dt):
+def classify(log, b, sc, row, d_c, friendly_radius, dt, goal_radius):
     """One cause label (str) for env b of a recorded run."""
     t = np.array([f["t"][b] for f in log])
     keep = np.concatenate([[True], np.diff(t) > 0])
@@ -73,8 +74,8 @@ def classify(log, b, sc, row, d_c, d_fs, dt):
     pos, obs, alive = get("pos")[:, :n], get("obs")[:, :k], get("alive")[:, :n]
     t = t[keep] * dt
     if row["end_reason"] == "timeout":
-        lead_gone = ~alive[-1, 0]
-        return "timeout/leader_arrived" if lead_gone else "timeout/leader_not_arrived"
+        lead_in = np.linalg.norm(pos[:, 0] - sc.goal, axis=-1).min() < goal_radius
+        return "timeout/leader_arrived" if lead_in else "timeout/leader_not_arrived"
     d_obs = np.linalg.norm(pos[:, :, None] - obs[:, None], axis=-1)
     d_obs = np.where(alive[..., None], d_obs, np.inf)
     d_uav = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
@@ -106,7 +107,7 @@ def classify(log, b, sc, row, d_c, d_fs, dt):
         else:
             cause = "avoiding"
         return f"obstacle/{cause}/{role}"
-    s, i, j = _first_below(d_uav, d_fs)
+    s, i, j = _first_below(d_uav, friendly_radius)
     during = episode[s, i] or episode[s, j]
     apart = (group[s, i] != group[s, j]) or split[s, i] or split[s, j]
     copy = (lead[s, i] == j) or (lead[s, j] == i) or (group[s, i] > 0 and group[s, i] == group[s, j])
@@ -127,7 +128,8 @@ def _replay(task):
             pol = RecordingExpert(expert_config)
             run_entries(pol, [sc for _, sc, _ in group], cfg)
             for b, (idx, sc, row) in enumerate(group):
-                out.append((idx, classify(pol.log, b, sc, row, cfg.sensor.d_c, cfg.formation.d_fs, cfg.dynamics.dt)))
+                out.append((idx, classify(pol.log, b, sc, row, cfg.sensor.d_c, cfg.episode.friendly_radius,
+                                              cfg.dynamics.dt, cfg.episode.goal_radius)))
     return out
 
 

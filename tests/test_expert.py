@@ -222,16 +222,17 @@ def test_paper_preset_reproduces_the_expert_before_issue_12_everywhere():
 
 def test_resolution_flags_are_checked():
     for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
-                {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"guard_radius": 0.0},
-                {"guard_horizon": float("nan")}):
+                {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"eq44_leader_free": 0},
+                {"guard_radius": 0.0}, {"guard_horizon": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
     paper = ExpertConfig.paper()
     assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard,
-            paper.friendly_guard) == ("paper", "most_demanding", False, "every_step", False, False)
+            paper.friendly_guard, paper.eq44_leader_free) == ("paper", "most_demanding", False, "every_step",
+                                                              False, False, False)
     new = ExpertConfig()
-    assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard) == \
-        ("goal_clear", "joint", True, True, True)
+    assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard,
+            new.eq44_leader_free) == ("goal_clear", "joint", True, True, True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
@@ -347,3 +348,24 @@ def test_friendly_guard_keeps_two_converging_uavs_apart():
     guarded = run_scenario(cfg, ExpertConfig())
     assert paper["d_uav"][:, 0, 1].min() < 500.0
     assert guarded["d_uav"][:, 0, 1].min() > 1000.0
+
+
+@pytest.mark.slow
+def test_eq44_does_not_lock_the_leader_onto_a_follower():
+    """Spec 5.11 side effect behind time-outs: only the follower avoids (obstacle on its side) and
+    completes first; the idle leader, 1,400 m away, copies it under Eq. 44 while the follower tracks
+    its slot on the leader, so both fly straight on and the leader never returns to its goal line.
+    With eq44_leader_free the leader keeps its goal tracking and the pair keeps > 1,000 m (2 x 400 s: slow)."""
+    slots = np.array([[0.0, 0.0, 0.0], [0.0, -1400.0, 0.0]])
+    sc = ScenarioConfig(name="two_uav", uav_pos=slots, uav_psi=np.zeros(2), uav_gamma=np.zeros(2),
+                        obs_pos=np.array([[9000.0, -3400.0, 0.0]]), obs_vel=np.zeros((1, 3)),
+                        goal=np.array([30000.0, 0.0, 0.0]), slots=slots, t_end=400.0)
+    cfg = dataclasses.replace(make_scenario("paper_keep_1800"), scenario=sc)
+    locked = run_scenario(cfg, ExpertConfig(eq44_leader_free=False))
+    free = run_scenario(cfg, ExpertConfig())
+    for tr in (locked, free):
+        assert np.argwhere(tr["done"])[0, 1] == 1  # the follower completes first
+    assert locked["friendly_active"][-1, 0] and locked["friendly_active"][:, 0].mean() > 0.5
+    assert abs(locked["uav_pos"][-1, 0, 1]) > 1500.0                     # the leader stays off its goal line
+    assert not free["friendly_active"][:, 0].any() and abs(free["uav_pos"][-1, 0, 1]) < 500.0
+    assert free["d_uav"][:, 0, 1].min() > 1000.0
