@@ -3,7 +3,7 @@
 Runs the default expert, the spec-section-5 preset (``ExpertConfig.paper()``) and the default with
 each resolution flag set back to the spec's behaviour in turn, and prints success and the
 separation-loss rates (all entries and ``label=feasible``; obstacle and friendly losses).
-Settings are chosen on this set only, never on ``encounters_v0``.
+Settings are chosen on this set only, never on the test suites (``encounters_v0`` / ``v1``).
 Run: ``python benchmarks/expert_ablation.py [--n 300] [--seed 777] [--workers 2] [--only NAME ...]``.
 """
 
@@ -23,7 +23,7 @@ PAPER = ExpertConfig.paper()
 #: default with the kept leader (the default keeps spec 5.10's leader, see docs/expert.md).
 CONFIGS = {"default": ExpertConfig(), "paper": PAPER,
            **{f"no_{f}": dataclasses.replace(ExpertConfig(), **{f: getattr(PAPER, f)})
-              for f in ("completion", "escape", "side_latch", "empty_v_guard")},
+              for f in ("completion", "escape", "side_latch", "empty_v_guard", "friendly_guard", "eq44_leader_free")},
            "leader_kept": dataclasses.replace(ExpertConfig(), leader="kept")}
 
 
