@@ -213,10 +213,11 @@ def test_paper_preset_reproduces_the_expert_before_issue_12_everywhere():
             self.log.append(u.copy())
             return u
 
-    entries = [e for e in load_suite("encounters_v0") if not e[1]][:20]
+    entries = load_suite("encounters_v0")[:20]  # every v0 entry carries the v0 rules (own-goal arrival)
+    assert all(over == entries[0][1] for _, over in entries)
     rec = Recorder(ExpertConfig.paper())
     rec.log = []
-    run_entries(rec, [sc for sc, _ in entries], base_config({}))
+    run_entries(rec, [sc for sc, _ in entries], base_config(entries[0][1]))
     assert _digest(np.stack(rec.log)) == _REF_FULL["suite20"]
 
 
