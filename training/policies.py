@@ -17,7 +17,7 @@ from pathlib import Path
 #: The learned models shipped with the package: name -> model zip (its run folder holds
 #: ``config.json`` and ``progress.csv``).
 MODELS_DIR = Path(__file__).parent / "models"
-SHIPPED_MODELS = {"bc_dagger": MODELS_DIR / "bc_dagger" / "model.zip", "ppo": MODELS_DIR / "ppo" / "model.zip"}
+SHIPPED_MODELS = {name: MODELS_DIR / name / "model.zip" for name in ("bc_dagger", "ppo", "ppo_scratch")}
 #: Prefix of a shielded policy: ``shield:NAME`` is NAME behind ``baselines.shield.ShieldPolicy``.
 SHIELD_PREFIX = "shield:"
 
@@ -69,7 +69,7 @@ def resolve_policy(spec: str):
     """The policy named by ``spec``.
 
     Args:
-        spec: a baseline name (expert, search, goal, apf, orca), ``bc_dagger`` or ``ppo`` (the
+        spec: a baseline name (expert, search, goal, apf, orca), ``bc_dagger``, ``ppo`` or ``ppo_scratch`` (the
             shipped models), or the path of an existing model zip (or run folder with model.zip):
             one of ``uav-formation train`` or a plain SB3 PPO / A2C zip whose spaces match the env;
             or ``shield:`` before any of these (the policy behind the safety shield).
