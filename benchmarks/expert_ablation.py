@@ -16,7 +16,7 @@ import time
 from baselines.expert import ExpertConfig
 from baselines.policy import ExpertPolicy
 from benchmarks.validation import loss_summary, validation_entries
-from training.evaluate import run_suite_entries
+from training.runner import run_suite_entries
 
 PAPER = ExpertConfig.paper()
 #: name: config; "no_X" is the default with resolution X at the spec's behaviour; "leader_kept" the

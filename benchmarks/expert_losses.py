@@ -30,7 +30,7 @@ import numpy as np
 from baselines.expert import BOTH, IDLE, ExpertConfig, H, V
 from baselines.policy import ExpertPolicy
 from benchmarks.validation import validation_entries
-from training.evaluate import run_entries, run_suite_entries
+from training.runner import run_entries, run_suite_entries
 from uav_formation_env.suites import base_config
 
 #: Turn-direction changes of the heading command within the window that count as chatter.

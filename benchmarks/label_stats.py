@@ -24,7 +24,7 @@ import numpy as np
 
 from baselines.search import SearchPolicy
 from benchmarks.validation import loss_summary, validation_entries
-from training.evaluate import run_entries
+from training.runner import run_entries
 from uav_formation_env.suites import base_config
 
 

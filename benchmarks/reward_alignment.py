@@ -24,9 +24,10 @@ import time
 
 import numpy as np
 
-from training.evaluate import _single_thread_torch, bootstrap_mean_ci
+from training.metrics import bootstrap_mean_ci
 from training.params import PPOParams
 from training.policies import needs_obs, resolve_policy
+from training.runner import _single_thread_torch
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import RewardConfig
 from uav_formation_env.rewards import TERMS

@@ -17,8 +17,8 @@ from pathlib import Path
 from baselines.search import SearchConfig
 from baselines.shield import ShieldConfig, ShieldPolicy
 from benchmarks.validation import summary_line, validation_entries
-from training.evaluate import run_suite_entries
 from training.policies import resolve_policy
+from training.runner import run_suite_entries
 
 #: name -> ShieldConfig overrides.
 VARIANTS = {

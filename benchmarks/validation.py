@@ -16,7 +16,8 @@ import time
 
 import numpy as np
 
-from training.evaluate import intervention, run_suite_entries
+from training.metrics import intervention
+from training.runner import run_suite_entries
 from uav_formation_env.config import EncounterConfig
 from uav_formation_env.reachability import LABELS, V0_LABELS
 from uav_formation_env.scenarios import encounter_labels, sample_encounter

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from training import evaluate as ev
+from training import metrics
 from uav_formation_env import suites as S
 from uav_formation_env.batch_env import BatchedEnv, end_reason, random_config
 from uav_formation_env.config import EncounterConfig, EpisodeConfig, ScenarioConfig
@@ -222,11 +222,11 @@ def test_end_reason_counts_in_aggregates_and_reports():
             {"success": False, "separation_loss_obstacle": 1, "separation_loss_friendly": 1},   # no key: derived
             {"success": False, "separation_loss_obstacle": 0, "separation_loss_friendly": 2},
             {"success": False, "separation_loss_obstacle": 0, "separation_loss_friendly": 0, "end_reason": "timeout"}]
-    er = ev.end_reasons(rows)
+    er = metrics.end_reasons(rows)
     assert er["counts"] == {"arrived": 1, "obstacle_loss": 1, "friendly_loss": 1, "timeout": 1}
     assert er["rates"]["timeout"]["value"] == 0.25
     assert er["timeout_share_of_failures"]["value"] == pytest.approx(1 / 3, abs=1e-4)
-    assert ev.end_reasons(rows[:1])["timeout_share_of_failures"]["value"] is None
+    assert metrics.end_reasons(rows[:1])["timeout_share_of_failures"]["value"] is None
 
 
 def test_compare_defaults_to_v1():

@@ -10,6 +10,7 @@ import pytest
 
 from baselines.policy import ExpertPolicy
 from training import evaluate as ev
+from training import metrics, runner
 from training.cli import main
 from training.compare import SUMMARY_METRICS, compare
 from training.policies import available_baselines, needs_obs, resolve_policy
@@ -38,17 +39,17 @@ CRAFTED = [
 
 # -- statistics ------------------------------------------------------------------------------------
 def test_wilson_interval_hand_values():
-    assert ev.wilson_interval(3, 10) == pytest.approx((0.10779, 0.60322), abs=1e-5)
-    assert ev.wilson_interval(0, 5) == pytest.approx((0.0, 0.434482), abs=1e-5)
-    lo, hi = ev.wilson_interval(5, 5)
+    assert metrics.wilson_interval(3, 10) == pytest.approx((0.10779, 0.60322), abs=1e-5)
+    assert metrics.wilson_interval(0, 5) == pytest.approx((0.0, 0.434482), abs=1e-5)
+    lo, hi = metrics.wilson_interval(5, 5)
     assert hi == 1.0 and lo == pytest.approx(1 - 0.434482, abs=1e-5)   # symmetric to 0 of 5
-    assert ev.wilson_interval(0, 0) is None
+    assert metrics.wilson_interval(0, 0) is None
 
 
 def test_aggregate_rates_and_means_ignore_none():
-    agg = ev.aggregate(CRAFTED)
+    agg = metrics.aggregate(CRAFTED)
     assert agg["success_rate"]["value"] == 0.5 and agg["success_rate"]["n"] == 4
-    assert agg["success_rate"]["ci95"] == pytest.approx(ev.wilson_interval(2, 4), abs=1e-4)
+    assert agg["success_rate"]["ci95"] == pytest.approx(metrics.wilson_interval(2, 4), abs=1e-4)
     assert agg["separation_loss_rate"]["value"] == 0.5
     assert agg["separation_loss_obstacle_rate"]["value"] == 0.25
     assert agg["separation_loss_friendly_rate"]["value"] == 0.25
@@ -59,18 +60,18 @@ def test_aggregate_rates_and_means_ignore_none():
     assert agg["path_efficiency"]["value"] == pytest.approx(1.2)
     assert agg["formation_error_m"]["value"] == pytest.approx(300.0)
     assert agg["control_effort"]["value"] == pytest.approx(0.25)
-    for name in ev.MEAN_METRICS:
+    for name in metrics.MEAN_METRICS:
         lo, hi = agg[name]["ci95"]
         assert lo <= agg[name]["value"] <= hi
     # bootstrap interval of two values lies within their range
     assert 100.0 <= agg["time_to_goal_s"]["ci95"][0] <= agg["time_to_goal_s"]["ci95"][1] <= 200.0
-    assert ev.aggregate(CRAFTED[:1])["time_to_goal_s"]["ci95"] == [100.0, 100.0]
-    assert ev.aggregate(CRAFTED[1:2])["time_to_goal_s"] == {"value": None, "ci95": None, "n": 0}
+    assert metrics.aggregate(CRAFTED[:1])["time_to_goal_s"]["ci95"] == [100.0, 100.0]
+    assert metrics.aggregate(CRAFTED[1:2])["time_to_goal_s"] == {"value": None, "ci95": None, "n": 0}
 
 
 def test_bootstrap_is_seeded_and_matches_the_normal_interval():
     x = np.random.default_rng(7).normal(10.0, 2.0, 400)
-    a, b = ev.bootstrap_mean_ci(x), ev.bootstrap_mean_ci(x)
+    a, b = metrics.bootstrap_mean_ci(x), metrics.bootstrap_mean_ci(x)
     assert a == b
     half = 1.96 * x.std(ddof=1) / math.sqrt(x.size)
     assert a[0] == pytest.approx(x.mean() - half, abs=0.15 * half)
@@ -81,7 +82,7 @@ def test_strata_normalisation_and_success_given_expert():
     expert = [dict(r, success=True, time_to_goal_s=100.0, separation_loss=False, separation_loss_obstacle=0,
                    separation_loss_friendly=0) for r in CRAFTED]
     expert[3]["success"] = False
-    s = ev.summarise(CRAFTED, expert)
+    s = metrics.summarise(CRAFTED, expert)
     assert set(s["by_speed_band"]) == {"faster", "slower"}
     assert s["by_speed_band"]["faster"]["success_rate"]["n"] == 3
     assert s["by_speed_band"]["faster"]["success_rate"]["value"] == pytest.approx(2 / 3, abs=1e-4)
@@ -95,7 +96,7 @@ def test_strata_normalisation_and_success_given_expert():
     assert norm["success_given_expert_success"]["value"] == pytest.approx(2 / 3, abs=1e-4)
     assert norm["success_given_expert_success"]["n"] == 3
     with pytest.raises(ValueError, match="same entries"):
-        ev.normalise(CRAFTED, expert[::-1])
+        metrics.normalise(CRAFTED, expert[::-1])
 
 
 def test_agreement_pooled_over_decisions():
@@ -103,12 +104,12 @@ def test_agreement_pooled_over_decisions():
                  agree_rms_flight_path=0.0, agree_avoid_decisions=k, agree_same_side=f,
                  agree_plane_decisions=k, agree_same_plane=f)
             for r, n, m, k, f in zip(CRAFTED[:2], (10, 30), (0.2, 0.6), (4, 0), (0.5, None))]
-    ag = ev.agreement_summary(rows)
+    ag = metrics.agreement_summary(rows)
     assert ag["decisions"] == 40 and ag["avoid_decisions"] == 4
     assert ag["mae_heading"]["value"] == pytest.approx((10 * 0.2 + 30 * 0.6) / 40)
     assert ag["rms_heading"]["value"] == pytest.approx(math.sqrt((10 * 0.04 + 30 * 0.36) / 40), abs=1e-4)
     assert ag["same_side"]["value"] == 0.5 and ag["same_side"]["n"] == 4
-    assert ev.agreement_summary(CRAFTED) is None
+    assert metrics.agreement_summary(CRAFTED) is None
 
 
 # -- metrics of a crafted encounter ----------------------------------------------------------------
@@ -120,7 +121,7 @@ def straight_ahead(distance=6000.0):
 
 def test_crafted_encounter_metrics():
     config = base_config()
-    row = ev.run_entries(ExpertPolicy(), [straight_ahead()], config)[0]
+    row = runner.run_entries(ExpertPolicy(), [straight_ahead()], config)[0]
     v, r_goal = config.dynamics.speed, config.episode.goal_radius
     decision = config.decision_interval * config.dynamics.dt
     assert row["success"] is True and row["separation_loss"] is False
@@ -134,7 +135,7 @@ def test_crafted_encounter_metrics():
 def test_stratum_of_entries_without_generator_labels():
     sc = make_scenario("paper_iv_b").scenario                   # obstacles at 1 x and 1.2 x the UAV speed
     assert "approach" not in sc.info
-    approach, band = ev.entry_stratum(sc, 56.0)
+    approach, band = runner.entry_stratum(sc, 56.0)
     assert approach == "unlabelled" and band in ("equal", "faster")
 
 
@@ -181,17 +182,17 @@ def test_expert_agreement_of_a_clone_and_a_scaled_expert():
     # the three shortest encounters (fewest decisions) with an obstacle
     scenarios = sorted((sc for sc, _ in load_suite("encounters_v0")), key=lambda sc: sc.t_end)[:3]
     config = base_config()
-    clone = ev.agreement_summary(ev.run_entries(ScaledExpert(1.0), scenarios, config))
+    clone = metrics.agreement_summary(runner.run_entries(ScaledExpert(1.0), scenarios, config))
     assert clone["mae_heading"]["value"] == 0.0 and clone["rms_flight_path"]["value"] == 0.0
     assert clone["avoid_decisions"] > 0 and clone["same_side"]["value"] == 1.0
     assert 0 <= clone["plane_decisions"] <= clone["avoid_decisions"]
     half = ScaledExpert(0.5)
-    ag = ev.agreement_summary(ev.run_entries(half, scenarios, config))
+    ag = metrics.agreement_summary(runner.run_entries(half, scenarios, config))
     assert ag["decisions"] == half.count
     assert ag["mae_heading"]["value"] == pytest.approx(0.5 * half.abs_sum[0] / half.count, abs=1e-4)
     assert ag["mae_flight_path"]["value"] == pytest.approx(0.5 * half.abs_sum[1] / half.count, abs=1e-4)
     assert ag["same_side"]["value"] == 1.0                     # halving keeps every sign
-    assert ev.agreement_summary(ev.run_entries(ExpertPolicy(), [straight_ahead(3000.0)], config)) is None
+    assert metrics.agreement_summary(runner.run_entries(ExpertPolicy(), [straight_ahead(3000.0)], config)) is None
 
 
 def test_scripted_policies_skip_observations():
@@ -206,7 +207,7 @@ def test_scripted_policies_skip_observations():
             return np.zeros((env.n_envs, env.n_max, 2))
 
     assert needs_obs(Reader()) and not needs_obs(ExpertPolicy())
-    row = ev.run_entries(Reader(), [straight_ahead(3000.0)], base_config())[0]
+    row = runner.run_entries(Reader(), [straight_ahead(3000.0)], base_config())[0]
     assert row["success"] is True
 
 
@@ -217,7 +218,7 @@ def test_evaluate_cli_writes_its_files(eval_runs):
     assert len(lines) == 5 and lines[0].startswith("index,scenario,success")
     data = json.loads((out / "results.json").read_text())
     assert {"overall", "by_label", "by_approach", "by_speed_band", "normalised"} <= set(data)
-    assert set(data["overall"]) == set(ev.METRICS) | {"end_reasons"}
+    assert set(data["overall"]) == set(metrics.METRICS) | {"end_reasons"}
     assert "| success rate |" in (out / "results.md").read_text()
 
 

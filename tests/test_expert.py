@@ -8,7 +8,7 @@ import pytest
 
 from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V
 from baselines.policy import ExpertPolicy
-from training.evaluate import run_entries
+from training.runner import run_entries
 from training.simulate import run_scenario
 from uav_formation_env import FormationSim, ScenarioConfig, initial_state, make_scenario
 from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry

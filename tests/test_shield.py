@@ -5,10 +5,10 @@ forgets at reset; ``shield:NAME`` names; the intervention metric in evaluate and
 import numpy as np
 import pytest
 
-import training.evaluate as ev
 from baselines.search import SearchConfig
 from baselines.shield import ShieldConfig, ShieldPolicy
 from baselines.simple import GoalPolicy
+from training import metrics, report_md, runner
 from training.compare import SAFETY_HEADER, safety_rows
 from training.policies import policy_label, resolve_policy
 from uav_formation_env import ScenarioConfig
@@ -231,22 +231,22 @@ def _row(i, decisions, overrides, label="feasible"):
 
 def test_intervention_metric_aggregates_and_shows_in_compare():
     rows = [_row(0, 100, 10), _row(1, 300, 0), _row(2, 100, 50, "marginal"), _row(3, 500, 0)]
-    agg = ev.aggregate(rows)
+    agg = metrics.aggregate(rows)
     iv = agg["intervention"]
     assert iv["override_share"]["value"] == pytest.approx(60 / 1000) and iv["override_share"]["n"] == 1000
     lo, hi = iv["override_share"]["ci95"]
     assert lo <= 0.06 <= hi
     assert iv["intervened_rate"]["value"] == 0.5 and iv["intervened_rate"]["n"] == 4
-    summary = ev.summarise(rows)
+    summary = metrics.summarise(rows)
     feasible = summary["by_label"]["feasible"]["intervention"]
     assert feasible["override_share"]["value"] == pytest.approx(10 / 900, abs=1e-4)
     plain = [{k: v for k, v in r.items() if not k.startswith("shield_")} for r in rows]
-    assert "intervention" not in ev.aggregate(plain) and ev.intervention(plain) is None
-    results = {"shield:goal": summary, "goal": ev.summarise(plain)}
+    assert "intervention" not in metrics.aggregate(plain) and metrics.intervention(plain) is None
+    results = {"shield:goal": summary, "goal": metrics.summarise(plain)}
     table = safety_rows(results)
     assert SAFETY_HEADER[-1] == "shield overrides"
     assert table[0][-1] == "6.0 % of UAV-decisions, 50.0 % [15.0, 85.0] of entries" and table[1][-1] == "-"
-    report = ev.markdown_report({"policy": "shield:goal", "suite": "s", "n_entries": 4, "normalised": None,
+    report = report_md.markdown_report({"policy": "shield:goal", "suite": "s", "n_entries": 4, "normalised": None,
                                  "intervals": {"rates": "r", "means": "m"}, **summary})
     assert "Shield: the search flew 6.0 % of UAV-decisions" in report
 
@@ -254,7 +254,7 @@ def test_intervention_metric_aggregates_and_shows_in_compare():
 def test_run_entries_records_the_shield_columns():
     """evaluate's rows carry the shield's columns, counted over the UAV-decisions of the episode."""
     config = base_config({})
-    rows = ev.run_entries(ShieldPolicy(GoalPolicy()), [_single([15000.0, 0.0, 0.0]), _single(np.zeros((0, 3)),
+    rows = runner.run_entries(ShieldPolicy(GoalPolicy()), [_single([15000.0, 0.0, 0.0]), _single(np.zeros((0, 3)),
                                                         goal=(6000.0, 0.0, 0.0))], config)
     hit, calm = rows
     assert hit["shield_intervened"] and hit["shield_overrides"] > 0 and hit["separation_loss_obstacle"] == 0

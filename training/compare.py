@@ -7,7 +7,7 @@ ppo) whose zips exist, or the list given with ``--policies``, each with
 
 * ``summary.json``: ``{policy: {metric: value, metric + "_ci95": [lo, hi]}}`` for the metrics of
   :data:`SUMMARY_METRICS` over all entries (and, for a ``shield:NAME`` policy,
-  ``shield_override_share`` and ``shield_intervened_rate``, ``training.evaluate.intervention``):
+  ``shield_override_share`` and ``shield_intervened_rate``, ``training.metrics.intervention``):
 
   - ``success_rate``: fraction of entries where every UAV arrived (its goal region; under the v1
     ``formation`` rule also its slot once its leader has arrived) with no loss of separation
@@ -38,20 +38,8 @@ from pathlib import Path
 
 from uav_formation_env.suites import DEFAULT_SUITE, SUITES, base_config
 
-from .evaluate import (
-    END_REASON_HEADER,
-    METRIC_LABELS,
-    RATE_METRICS,
-    check_args,
-    end_reason_rows,
-    evaluate,
-    fmt_ci,
-    fmt_intervention,
-    fmt_stat,
-    md_table,
-    run_entries,
-    suite_entries,
-)
+from .evaluate import check_args, evaluate, suite_entries
+from .metrics import RATE_METRICS
 from .policies import (
     SHIELD_PREFIX,
     SHIPPED_MODELS,
@@ -62,6 +50,8 @@ from .policies import (
     policy_label,
     resolve_policy,
 )
+from .report_md import END_REASON_HEADER, METRIC_LABELS, end_reason_rows, fmt_ci, fmt_intervention, fmt_stat, md_table
+from .runner import run_entries
 
 SUMMARY_METRICS = ("success_rate", "separation_loss_rate", "min_separation_m", "formation_error_m",
                    "time_to_goal_s", "path_efficiency", "control_effort")

@@ -32,8 +32,9 @@ from uav_formation_env.config import EncounterConfig
 from uav_formation_env.scenarios import encounter_labels, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
-from .evaluate import BACKENDS, md_table, run_suite_entries
 from .policies import policy_choices, resolve_policy
+from .report_md import md_table
+from .runner import BACKENDS, run_suite_entries
 
 COUNTERFACTUAL = "goal"
 #: ``--preset`` names: the suites' generators (variants with their shares); ``dense`` / ``vertical``

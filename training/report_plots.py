@@ -131,7 +131,7 @@ def trajectory_overlay(trajs: dict[str, dict], goal: np.ndarray, d_c: float, pat
     """Top view (x-y) and side view (x-z) of every policy's flight of the same encounter.
 
     Args:
-        trajs: {policy: trajectory} from ``evaluate.run_entries(..., record=True)``: t (T,),
+        trajs: {policy: trajectory} from ``runner.run_entries(..., record=True)``: t (T,),
             uav_pos (T, N, 3), obs_pos (T, K, 3) [m]; the first policy is drawn solid, the others dashed.
         goal: (3,) goal point [m]; d_c: separation distance drawn around the obstacles' closest approach.
     """

@@ -28,7 +28,6 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
-from .evaluate import md_table, run_suite_entries
 from .montecarlo import (
     DEFAULT_PRESET,
     MAX_ENCOUNTERS,
@@ -45,6 +44,8 @@ from .montecarlo import (
     read_rows,
 )
 from .policies import policy_choices, policy_label, resolve_policy
+from .report_md import md_table
+from .runner import run_suite_entries
 
 #: Sweep parameters: name -> (unit, (low, high), whether "none" is a value, the EnvConfig overrides of
 #: a value). The first value of each range is the paper's assumption (none: no failure).

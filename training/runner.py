@@ -1,0 +1,244 @@
+"""Fly a policy over suite entries: one batched env per chunk, in this process, a process pool or Ray.
+
+How entries run: the entries are grouped by their config overrides (``suites.base_config``;
+``vertical_v0`` has an ``r_lim`` override, ``paper_v0`` a decision interval and delays). Each group
+is split into ``workers`` strided chunks; a chunk is ONE :class:`BatchedEnv` with one row per
+entry (UAVs and obstacles padded to the group's maxima, over the whole group so that the padding
+does not depend on ``workers``), every row reset to its entry, stepped until no row is active.
+Rows are independent, so the results are identical whatever ``workers`` (a test).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import signal
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from baselines.expert import BOTH, IDLE, V
+from baselines.policy import ExpertPolicy
+from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.cones import take_along
+from uav_formation_env.suites import base_config, primary_obstacle, speed_band, stratum
+
+from .policies import is_learned, needs_obs, resolve_policy
+
+
+def entry_stratum(sc, speed: float) -> tuple[str, str]:
+    """(primary approach, speed band) of a suite entry; entries without generator labels (paper_v0)
+    get approach ``unlabelled`` and the band of the primary obstacle's speed ratio."""
+    if "approach" in sc.info and "speed_ratio" in sc.info:
+        return stratum(sc, speed)
+    k = primary_obstacle(sc, speed)
+    if k < 0:
+        return ("none", "none")
+    ratio = float(np.linalg.norm(sc.obs_vel[k])) / speed
+    return ("unlabelled", "static" if ratio == 0 else speed_band(ratio))
+
+
+class ExpertShadow:
+    """An ExpertPolicy acting on the same env as a learner, never applied: agreement statistics.
+
+    Call :meth:`update` with the learner's actions before every ``env.step``; :meth:`row` gives one
+    env's statistics at its episode end (definitions in the module docstring).
+    """
+
+    def __init__(self, env):
+        b = env.n_envs
+        self.policy = ExpertPolicy()
+        self.policy.reset(env, np.arange(b))
+        self.n = np.zeros(b)
+        self.abs = np.zeros((b, 2))
+        self.sq = np.zeros((b, 2))
+        self.n_avoid, self.n_side = np.zeros(b), np.zeros(b)
+        self.n_planar, self.n_plane = np.zeros(b), np.zeros(b)
+
+    def update(self, env, actions: np.ndarray) -> None:
+        """Score the learner's (B, N, 2) actions against the shadow's at this decision."""
+        e = self.policy.act(env, None)
+        info = self.policy.expert.info
+        on = env.active
+        a = np.clip(actions, -1.0, 1.0)
+        err = np.where(on[..., None], a - e, 0.0)
+        self.n += on.sum(-1)
+        self.abs += np.abs(err).sum(1)
+        self.sq += (err * err).sum(1)
+        plane = info["plane"]
+        avoid = on & (plane != IDLE)
+        channel = np.where(plane == V, 1, 0)
+        side = np.sign(take_along(a, channel, -1)) == np.sign(take_along(e, channel, -1))
+        planar = avoid & (plane != BOTH)
+        dominant = np.where(np.abs(a[..., 1]) > np.abs(a[..., 0]), 1, 0)
+        self.n_avoid += avoid.sum(-1)
+        self.n_side += (avoid & side).sum(-1)
+        self.n_planar += planar.sum(-1)
+        self.n_plane += (planar & (dominant == plane)).sum(-1)
+
+    def row(self, b: int) -> dict:
+        """Env b's agreement columns (``agree_*``; fractions None without a decision to count)."""
+        n = self.n[b]
+        frac = lambda k, d: float(k / d) if d else None
+        return {"agree_decisions": int(n), "agree_mae_heading": frac(self.abs[b, 0], n),
+                "agree_mae_flight_path": frac(self.abs[b, 1], n),
+                "agree_rms_heading": math.sqrt(self.sq[b, 0] / n) if n else None,
+                "agree_rms_flight_path": math.sqrt(self.sq[b, 1] / n) if n else None,
+                "agree_avoid_decisions": int(self.n_avoid[b]), "agree_same_side": frac(self.n_side[b], self.n_avoid[b]),
+                "agree_plane_decisions": int(self.n_planar[b]),
+                "agree_same_plane": frac(self.n_plane[b], self.n_planar[b])}
+
+
+def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, max_obstacles: int | None = None,
+                record: bool = False, shadow: bool | None = None) -> list[dict]:
+    """Run one episode per scenario in ONE BatchedEnv (all with the same config).
+
+    Args:
+        policy: an object of the policy protocol (a fresh or reusable one; it is reset here).
+        scenarios: ScenarioConfigs with their labels in ``info`` (B of them).
+        config: the EnvConfig (``suites.base_config(overrides)``); a learned policy's own
+            observation config replaces its ``obs`` (``policy.env_config``).
+        max_uavs, max_obstacles: padding (default: the maxima of ``scenarios``).
+        record: also return each env's trajectory (positions at every decision) under ``"trajectory"``.
+        shadow: run the expert shadow for agreement statistics (default: for learned policies).
+
+    Returns:
+        One dict per scenario: the env's episode metrics, ``approach`` / ``speed_band`` (primary
+        obstacle), the agreement columns with a shadow, and the trajectory when recorded.
+    """
+    if not scenarios:
+        raise ValueError("scenarios must not be empty")
+    b_total = len(scenarios)
+    if hasattr(policy, "env_config"):
+        config = policy.env_config(config)
+    env = BatchedEnv(scenarios[0], b_total, config=config, labels=False,
+                     max_uavs=max_uavs or max(sc.n_uavs for sc in scenarios),
+                     max_obstacles=max(sc.n_obstacles for sc in scenarios) if max_obstacles is None else max_obstacles)
+    # an entry's "seed" (set by the sweep) seeds its env's generator, which draws config.perturb's randomness
+    seeds = [sc.info.get("seed") for sc in scenarios]
+    env.reset(seeds=seeds[:1] + [None] * (b_total - 1), options={"scenario": scenarios[0]}, observe=False)
+    for b in range(1, b_total):  # reset time, one row each
+        env.reset(rows=[b], seeds=[seeds[b]], options={"scenario": scenarios[b]}, observe=False)
+    policy.reset(env, np.arange(b_total))
+    use_obs = needs_obs(policy)
+    shade = ExpertShadow(env) if (is_learned(policy) if shadow is None else shadow) else None
+    columns = getattr(policy, "episode_columns", None)   # a policy's own per-episode columns (the shield's)
+    columns = columns if callable(columns) else None
+    obs = env.observe() if use_obs else None
+    metrics: list[dict | None] = [None] * b_total
+    frames = [_frame(env)] if record else None
+    while env.active.any():
+        actions = np.asarray(policy.act(env, obs), dtype=float)
+        if shade is not None:
+            shade.update(env, actions)
+        obs, _, _, _, info = env.step(actions, observe=use_obs)
+        for b in info["ended"]:
+            metrics[b] = info["episode_metrics"][b]
+        if record:
+            frames.append(_frame(env))
+    missing = [sc.name for sc, m in zip(scenarios, metrics) if m is None]
+    if missing:
+        raise RuntimeError(f"episodes that never ran (no active UAV after reset): {missing}")
+    speed = config.dynamics.speed
+    rows = []
+    for b, (sc, m) in enumerate(zip(scenarios, metrics)):
+        approach, band = entry_stratum(sc, speed)
+        row = {"scenario": sc.name, **{k: v for k, v in m.items() if k not in ("approach", "speed_ratio", "scenario")},
+               "approach": approach, "speed_band": band,
+               "obstacle_approaches": m["approach"], "obstacle_speed_ratios": m["speed_ratio"]}
+        if shade is not None:
+            row.update(shade.row(b))
+        if columns is not None:
+            row.update(columns(b))
+        if record:
+            row["trajectory"] = _trajectory(frames, b, sc, env.config.dynamics.dt)
+        rows.append(row)
+    return rows
+
+
+def _frame(env) -> tuple:
+    st = env.state
+    return st.t.copy(), st.uav_pos.copy(), st.alive.copy(), st.obs_pos.copy()
+
+
+def _trajectory(frames, b: int, sc, dt: float) -> dict:
+    """Env b's recorded decisions: t (T,) [s], uav_pos (T, N, 3), alive (T, N), obs_pos (T, K, 3) [m]."""
+    t = np.array([f[0][b] for f in frames]) * dt
+    keep = np.concatenate([[True], np.diff(t) > 0])  # an ended env stays frozen: drop its repeats
+    return {"t": t[keep], "uav_pos": np.array([f[1][b, :sc.n_uavs] for f in frames])[keep],
+            "alive": np.array([f[2][b, :sc.n_uavs] for f in frames])[keep],
+            "obs_pos": np.array([f[3][b, :sc.n_obstacles] for f in frames])[keep]}
+
+
+def _single_thread_torch() -> None:
+    """One torch thread per worker: the cores are shared and the MLP is small."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+def _run_task(task) -> list[dict]:
+    """Worker: one chunk of one override group -> its rows (with their suite indices)."""
+    policy, indices, scenarios, overrides, n_max, k_max = task
+    policy = resolve_policy(policy) if isinstance(policy, str) else policy
+    _single_thread_torch()
+    rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max)
+    return [{"index": i, **r} for i, r in zip(indices, rows)]
+
+
+def _tasks(policy, entries: list, workers: int) -> list[tuple]:
+    """Chunks: per override group (in first-appearance order), ``workers`` strided slices."""
+    groups: dict[str, list] = {}
+    for i, (sc, over) in enumerate(entries):
+        groups.setdefault(json.dumps(over, sort_keys=True), []).append((i, sc, over))
+    tasks = []
+    for members in groups.values():
+        n_max = max(sc.n_uavs for _, sc, _ in members)
+        k_max = max(sc.n_obstacles for _, sc, _ in members)
+        for w in range(min(workers, len(members))):
+            part = members[w::workers]
+            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max))
+    return tasks
+
+
+def _quiet_worker() -> None:
+    """Pool initializer: Ctrl-C, sent to the whole process group, ends a worker at once and without a
+    traceback; the parent alone reports the interrupt."""
+    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(128 + signum))
+
+
+#: How chunks run: ``process`` (this process or a ProcessPoolExecutor), ``ray`` (Ray tasks, the ray extra).
+BACKENDS = ("process", "ray")
+
+
+def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process") -> list[dict]:
+    """Rows of every entry (``load_suite`` pairs), in entry order, with ``workers`` processes.
+
+    Args:
+        policy: a policy name / path (resolved in every worker) or a policy object (each chunk gets
+            its own copy, so no state leaks between chunks whatever ``workers``).
+        backend: ``process``, or ``ray``: the same chunks as Ray tasks on a local Ray instance of
+            ``workers`` CPUs (``training.ray_backend.ray_map``; same rows).
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    tasks = _tasks(policy, entries, workers)
+    if backend == "ray":
+        from .ray_backend import ray_map
+
+        results = ray_map(_run_task, tasks, num_cpus=workers)
+    elif workers == 1 or len(tasks) == 1:
+        own = resolve_policy(policy) if isinstance(policy, str) else policy
+        results = [_run_task((copy.deepcopy(own),) + t[1:]) for t in tasks]
+    else:
+        # fork is quick and safe for NumPy; torch's thread pools are not fork-safe: spawn then
+        ctx = get_context("fork" if "torch" not in sys.modules else "spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                                 initializer=_quiet_worker) as pool:
+            results = list(pool.map(_run_task, tasks))
+    rows = [r for chunk in results for r in chunk]
+    return sorted(rows, key=lambda r: r["index"])
