@@ -5,7 +5,7 @@
   ``ParallelPettingZooEnv``, ONE policy module (``"shared"``) for every UAV. ``python -m
   training.ray_backend train --out DIR --timesteps N`` runs it from the shell.
 * :func:`ray_map`: ``fn`` over ``items`` as Ray tasks on a local Ray instance, results in input
-  order; ``training.evaluate`` uses it for ``backend="ray"`` (``--backend ray``).
+  order; ``training.runner`` uses it for ``backend="ray"`` (``--backend ray``).
 * :func:`load_rllib_policy`: a trained run as an object of the policy protocol
   (``baselines.policy``), the deterministic action (the Gaussian mean, clipped).
 
