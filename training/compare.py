@@ -70,7 +70,7 @@ def default_policies() -> tuple[list[str], list[str]]:
     for name, path in SHIPPED_MODELS.items():
         if name not in models:
             notices.append(f"no learned model {name!r}: {path} is missing or training.learned does not import")
-    shielded = [SHIELD_PREFIX + m for m in models if m == "ppo"]  # the best learned model behind the shield
+    shielded = [SHIELD_PREFIX + "ppo"] if "ppo" in models else []  # the best learned model behind the shield
     return names + models + shielded, notices
 
 

@@ -202,6 +202,17 @@ def check_args(policy, encounters, seed, workers, batch, backend) -> None:
     """Raise ValueError naming the first bad argument and its allowed range."""
     if not (isinstance(policy, str) and policy.strip()):
         raise ValueError(f"--policy must be one of {policy_choices()} or a model zip path, got {policy!r}")
+    check_batch_args(encounters, seed, workers, batch)
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend == "ray":
+        from .ray_backend import _import_ray
+
+        _import_ray()  # RayUnavailableError (a ValueError) with the install hint
+
+
+def check_batch_args(encounters, seed, workers, batch) -> None:
+    """The checks a batched run shares (montecarlo, sweep): a ValueError naming the argument and its range."""
     if not (_is_int(encounters, 1) and encounters <= MAX_ENCOUNTERS):
         raise ValueError(f"--encounters must be an integer in [1, {MAX_ENCOUNTERS}], got {encounters!r}")
     if not (_is_int(seed, 0) and seed < 2**63):
@@ -210,12 +221,49 @@ def check_args(policy, encounters, seed, workers, batch, backend) -> None:
         raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
     if not _is_int(batch, 1):
         raise ValueError(f"--batch must be an integer >= 1, got {batch!r}")
-    if backend not in BACKENDS:
-        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
-    if backend == "ray":
-        from .ray_backend import _import_ray
 
-        _import_ray()  # RayUnavailableError (a ValueError) with the install hint
+
+def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: int, per_encounter: int = 2,
+              kind: str = "montecarlo", extendable: bool = False) -> dict:
+    """Start or resume the row stream of a batched run in ``out``; returns the finished batches.
+
+    A new run refuses a folder that holds rows. ``resume`` checks that ``state.json`` holds the same
+    ``settings`` (with ``extendable``, more encounters may extend a run whose batches were all full:
+    batch i is drawn alike either way), keeps only the complete batches of ``rows.jsonl`` (so it never
+    holds a batch twice) and returns them as {batch index: rows}. Either way ``state.json`` is written.
+    """
+    state_path, rows_path = out / STATE_FILE, out / ROWS_FILE
+    if resume:
+        if not state_path.exists():
+            raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
+        try:
+            old = json.loads(state_path.read_text())["settings"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--resume: {state_path} is not a {kind} state file ({exc!r})") from exc
+        extend = extendable and _is_int(old.get("encounters"), 1) and old["encounters"] % batch == 0 \
+            and encounters >= old["encounters"]
+        diff = sorted(k for k in settings if old.get(k) != settings[k] and not (k == "encounters" and extend))
+        if diff:
+            raise ValueError(f"--resume: {state_path} was written with other settings ({', '.join(diff)}: "
+                             f"{[old.get(k) for k in diff]}); use the same arguments or another --out")
+        done = read_rows(out, batch, math.ceil(encounters / batch), encounters, per_encounter)
+        _write_atomic(rows_path, "".join(json.dumps(r) + "\n" for i in sorted(done) for r in done[i]))
+    else:
+        if rows_path.exists() and rows_path.stat().st_size > 0:
+            raise ValueError(f"--out {out} already holds {ROWS_FILE}; pass --resume or choose another folder")
+        out.mkdir(parents=True, exist_ok=True)
+        rows_path.write_text("")
+        done = {}
+    _write_atomic(state_path, json.dumps({"settings": settings}, indent=1))
+    return done
+
+
+def append_rows(out: Path, lines: list[dict]) -> None:
+    """Append one batch's rows to ``rows.jsonl`` in one write, on disk before the next batch starts."""
+    with open(out / ROWS_FILE, "a") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in lines))
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _settings(policy, encounters, seed, batch, preset, sets) -> dict:
@@ -273,29 +321,8 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     resolve_policy(policy)  # an unknown name or a bad model file fails here, before any drawing
     out = Path(out)
     settings = _settings(policy, encounters, seed, batch, preset, sets)
-    state_path, rows_path = out / STATE_FILE, out / ROWS_FILE
     n_batches = math.ceil(encounters / batch)
-    if resume:
-        if not state_path.exists():
-            raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
-        try:
-            old = json.loads(state_path.read_text())["settings"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"--resume: {state_path} is not a montecarlo state file ({exc!r})") from exc
-        diff = sorted(k for k in settings if old.get(k) != settings[k])
-        if diff:
-            raise ValueError(f"--resume: {state_path} was written with other settings ({', '.join(diff)}: "
-                             f"{[old.get(k) for k in diff]}); use the same arguments or another --out")
-        done = read_rows(out, batch, n_batches, encounters)
-        # keep only complete batches, so the file never holds a batch twice
-        _write_atomic(rows_path, "".join(json.dumps(r) + "\n" for i in sorted(done) for r in done[i]))
-    else:
-        if rows_path.exists() and rows_path.stat().st_size > 0:
-            raise ValueError(f"--out {out} already holds {ROWS_FILE}; pass --resume or choose another folder")
-        out.mkdir(parents=True, exist_ok=True)
-        rows_path.write_text("")
-        done = {}
-    _write_atomic(state_path, json.dumps({"settings": settings}, indent=1))
+    done = open_rows(out, settings, resume, batch, encounters)
     timing = {"draw_s": 0.0, "labels_s": 0.0, "policy_s": 0.0, "goal_s": 0.0, "encounters_flown": 0}
     todo = [i for i in range(n_batches) if i not in done]
     bar = None
@@ -317,10 +344,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             lines = []
             for role, rows in (("policy", rows_p), ("goal", rows_g)):
                 lines += [_row(role, i, {**r, "index": i * batch + r["index"]}, entries[r["index"]][0]) for r in rows]
-            with open(rows_path, "a") as f:  # one write per batch, on disk before the next one starts
-                f.write("".join(json.dumps(r) + "\n" for r in lines))
-                f.flush()
-                os.fsync(f.fileno())
+            append_rows(out, lines)
             timing["draw_s"] += t1 - t0 - t_lab
             timing["labels_s"] += t_lab
             timing["policy_s"] += t2 - t1

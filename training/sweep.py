@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -30,16 +29,16 @@ from uav_formation_env.suites import base_config
 
 from .montecarlo import (
     DEFAULT_PRESET,
-    MAX_ENCOUNTERS,
     PRESETS,
     ROW_KEYS,
     ROWS_FILE,
-    STATE_FILE,
-    _is_int,
     _pct,
     _write_atomic,
+    append_rows,
+    check_batch_args,
     draw_batch,
     generator,
+    open_rows,
     rate,
     read_rows,
 )
@@ -105,14 +104,7 @@ def check_args(policies, encounters, seed, workers, batch) -> None:
         raise ValueError(f"--policy: give at least one of {policy_choices()} or a model zip path")
     if len(set(policies)) != len(policies):
         raise ValueError(f"--policy: a policy is given twice ({policies})")
-    if not (_is_int(encounters, 1) and encounters <= MAX_ENCOUNTERS):
-        raise ValueError(f"--encounters must be an integer in [1, {MAX_ENCOUNTERS}], got {encounters!r}")
-    if not (_is_int(seed, 0) and seed < 2**63):
-        raise ValueError(f"--seed must be an integer in [0, 2**63), got {seed!r}")
-    if not _is_int(workers, 1):
-        raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
-    if not _is_int(batch, 1):
-        raise ValueError(f"--batch must be an integer >= 1, got {batch!r}")
+    check_batch_args(encounters, seed, workers, batch)
 
 
 def encounter_seed(seed: int, index: int) -> int:
@@ -144,32 +136,9 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
     out = Path(out)
     settings = {"policies": list(policies), "param": param, "values": values, "encounters": encounters,
                 "seed": seed, "batch": batch, "preset": preset}
-    state_path, rows_path = out / STATE_FILE, out / ROWS_FILE
     n_batches = math.ceil(encounters / batch)
     per_encounter = len(values) * len(policies)
-    if resume:
-        if not state_path.exists():
-            raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
-        try:
-            old = json.loads(state_path.read_text())["settings"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"--resume: {state_path} is not a sweep state file ({exc!r})") from exc
-        # more encounters extend a run whose batches were all full: batch i is drawn alike either way
-        extend = _is_int(old.get("encounters"), 1) and old["encounters"] % batch == 0 \
-            and encounters >= old["encounters"]
-        diff = sorted(k for k in settings if old.get(k) != settings[k] and not (k == "encounters" and extend))
-        if diff:
-            raise ValueError(f"--resume: {state_path} was written with other settings ({', '.join(diff)}: "
-                             f"{[old.get(k) for k in diff]}); use the same arguments or another --out")
-        done = read_rows(out, batch, n_batches, encounters, per_encounter)
-        _write_atomic(rows_path, "".join(json.dumps(r) + "\n" for i in sorted(done) for r in done[i]))
-    else:
-        if rows_path.exists() and rows_path.stat().st_size > 0:
-            raise ValueError(f"--out {out} already holds {ROWS_FILE}; pass --resume or choose another folder")
-        out.mkdir(parents=True, exist_ok=True)
-        rows_path.write_text("")
-        done = {}
-    _write_atomic(state_path, json.dumps({"settings": settings}, indent=1))
+    done = open_rows(out, settings, resume, batch, encounters, per_encounter, kind="sweep", extendable=True)
     todo = [i for i in range(n_batches) if i not in done]
     size = lambda i: min(batch, encounters - i * batch)
     seconds = {policy_label(p): 0.0 for p in policies}
@@ -198,10 +167,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                                **{k: r.get(k) for k in ROW_KEYS}} for r in rows]
                     if bar is not None:
                         bar.update(len(rows))
-            with open(rows_path, "a") as f:  # one write per batch, on disk before the next one starts
-                f.write("".join(json.dumps(r) + "\n" for r in lines))
-                f.flush()
-                os.fsync(f.fileno())
+            append_rows(out, lines)
             flown += size(i)
             if on_batch is not None:
                 on_batch(i)
