@@ -1,9 +1,10 @@
-"""What every command shares: ``--set KEY=VALUE`` parsing and the ``--out`` folder check."""
+"""What every command shares: ``--set KEY=VALUE`` parsing, the ``--out`` folder check, the batched-run flags."""
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 
@@ -42,3 +43,22 @@ def check_out_dir(out, flag: str = "--out") -> Path:
     if not os.access(existing, os.W_OK | os.X_OK):
         raise ValueError(f"{flag} {out}: cannot write in {existing} (permission denied)")
     return path
+
+
+def add_batch_args(parser, batch_default: int, preset_default: str, presets) -> None:
+    """``--seed``, ``--workers``, ``--batch``, ``--preset`` of the batched-run commands (montecarlo, sweep).
+
+    Argparse's own errors (not an int, a bad choice) then print one line naming the command, not the usage.
+    """
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0); batch i draws from rng([seed, i])")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--batch", type=int, default=batch_default,
+                        help=f"encounters per batch, one fsync'd write each (default {batch_default})")
+    parser.add_argument("--preset", default=preset_default,
+                        help=f"generator preset, one of {', '.join(sorted(presets))} (default {preset_default})")
+
+    def one_line_error(message: str):
+        print(f"{parser.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+    parser.error = one_line_error

@@ -32,6 +32,7 @@ from uav_formation_env.config import EncounterConfig
 from uav_formation_env.scenarios import encounter_labels, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
+from .cli_args import add_batch_args, parse_set
 from .policies import policy_choices, resolve_policy
 from .report_md import md_table
 from .runner import BACKENDS, run_suite_entries
@@ -615,7 +616,6 @@ def write_report(rep: dict, rows: list[dict], out: Path, plots: bool = True) -> 
 # ---------------------------------------------------------------------------------------------
 # CLI
 def cmd_montecarlo(args) -> int:
-    from .cli_args import parse_set
 
     sets = dict(parse_set(args.set or []))
     out = Path(args.out) if args.out else Path("reports/montecarlo") / f"{args.policy}_{args.preset or 'custom'}"
@@ -639,12 +639,7 @@ def register(subparsers) -> None:
     p.add_argument("--policy", required=True, help=f"one of {', '.join(policy_choices())}, or a model zip path; "
                                                    "shield:NAME: any of them behind the safety shield")
     p.add_argument("--encounters", type=int, required=True, help="number of encounters")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0); batch i draws from rng([seed, i])")
-    p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
-    p.add_argument("--batch", type=int, default=1000,
-                   help="encounters per batch, one fsync'd write each (default 1000)")
-    p.add_argument("--preset", default=DEFAULT_PRESET,
-                   help=f"generator preset, one of {', '.join(sorted(PRESETS))} (default {DEFAULT_PRESET})")
+    add_batch_args(p, 1000, DEFAULT_PRESET, PRESETS)
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                    help="override an EncounterConfig field in every variant, e.g. --set n_obstacles=[2,4] "
                         "(JSON; repeatable)")
@@ -652,9 +647,3 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None, help="output folder (default reports/montecarlo/<policy>_<preset>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.set_defaults(func=cmd_montecarlo)
-    p.error = _one_line_error  # argparse's own errors (not an int, a bad choice) print the usage first
-
-
-def _one_line_error(message: str):
-    print(f"uav-formation montecarlo: error: {message}", file=sys.stderr)
-    sys.exit(2)

@@ -27,6 +27,7 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
+from .cli_args import add_batch_args
 from .montecarlo import (
     DEFAULT_PRESET,
     PRESETS,
@@ -296,18 +297,8 @@ def register(subparsers) -> None:
                    help="; ".join(f"{k}: {v[0]}, in [{v[1][0]:g}, {v[1][1]:g}]" for k, v in PARAMS.items()))
     p.add_argument("--values", nargs="+", required=True, help="the parameter's values, e.g. 0 1 2 5")
     p.add_argument("--encounters", type=int, required=True, help="encounters per value")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0); batch i draws from rng([seed, i])")
-    p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
-    p.add_argument("--batch", type=int, default=100, help="encounters per batch, one fsync'd write each (default 100)")
-    p.add_argument("--preset", default=DEFAULT_PRESET,
-                   help=f"generator preset, one of {', '.join(sorted(PRESETS))} (default {DEFAULT_PRESET})")
+    add_batch_args(p, 100, DEFAULT_PRESET, PRESETS)
     p.add_argument("--out", default=None, help="output folder (default reports/sweep/<param>)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in --out (or extend it with more --encounters)")
     p.set_defaults(func=cmd_sweep)
-    p.error = _one_line_error
-
-
-def _one_line_error(message: str):
-    print(f"uav-formation sweep: error: {message}", file=sys.stderr)
-    sys.exit(2)
