@@ -205,11 +205,15 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
         # side of w (the overtaking case turns the heading the other way, A12): keep it
         block = block & valid
         block &= (block.sum(-1) >= 2)[..., None]
-        if block.any():
-            joint, found = joint_heading_change(r_p[H], vo_p[H], state.uav_speed * np.cos(gam), psi, block, d_g)
-        else:  # nothing to clear: the current heading is clear on both sides (the same result, cheaper)
-            joint, found = np.zeros((2, b, n)), np.ones((2, b, n), bool)
         multi = block.any(-1)
+        # solved only where there are cones to clear (cells are independent); elsewhere the current
+        # heading is clear on both sides, which is what the solver gives there
+        joint, found = np.zeros((2, b, n)), np.ones((2, b, n), bool)
+        cell = np.nonzero(multi)
+        if cell[0].size:
+            joint[:, *cell], found[:, *cell] = (x[:, :, 0] for x in joint_heading_change(
+                r_p[H][cell][:, None], vo_p[H][cell][:, None], (state.uav_speed * np.cos(gam))[cell][:, None],
+                psi[cell][:, None], block[cell][:, None], d_g))
         d_psi = np.where(found & multi, joint, d_psi)
         reach_h = reach_h | (found & multi)
     g = np.sum(w_p[V] * vu_p[V], axis=-1) / np.maximum(w_pn[V] ** 2, EPS)   # d(theta_w)/d(gamma)
