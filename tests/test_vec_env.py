@@ -288,3 +288,25 @@ def test_fixed_formation_sizes_are_validated():
     assert [s.n_uavs for s in env.scenarios] == [1, 3] and env.active.sum(-1).tolist() == [1, 3]
     with pytest.raises(ValueError, match=r"options\['scenario'\] has 3 UAVs; env 0 flies formations of 1"):
         env.reset(rows=[0], options={"scenario": "paper_iv_b"})
+
+
+def test_set_options_reach_each_env_once_and_rows_of_one_env_must_agree():
+    """SB3's set_options (per row) apply at the next reset only, per env: env 1 flies paper_iv_d once;
+    two UAVs of one env with different options are an error that names the env."""
+    venv = make_vec_env("paper_iv_b", n_envs=2, seed=0)
+    venv.reset()
+    venv.set_options([{}] * 3 + [{"scenario": "paper_iv_d"}] * 3)
+    venv.reset()
+    assert [sc.name for sc in venv.core.scenarios] == ["paper_iv_b", "paper_iv_d"]
+    venv.reset()
+    assert [sc.name for sc in venv.core.scenarios] == ["paper_iv_b", "paper_iv_b"]
+    venv.set_options({"scenario": "paper_iv_d"})
+    venv.reset()
+    assert [sc.name for sc in venv.core.scenarios] == ["paper_iv_d", "paper_iv_d"]
+    venv.set_options([{}] * 4 + [{"scenario": "paper_iv_d"}] * 2)
+    with pytest.raises(ValueError, match=r"rows 3-5 are the UAVs of env 1"):
+        venv.reset()
+    with pytest.raises(ValueError, match=r"options must have one entry per reset env \(1\), got 2"):
+        venv.core.reset(rows=[0], options=[{}, {}])
+    with pytest.raises(ValueError, match="a list of one dict"):
+        venv.core.reset(options=["paper_iv_d", {}])

@@ -91,11 +91,30 @@ class FormationVecEnv(VecEnv):
         b = self.core.n_envs
         seeds = None if self._seed_base is None else [self._seed_base + i for i in range(b)]
         self._seed_base = None  # seeds apply once, as in SB3
-        obs = self._rows(self.core.reset(seeds=seeds))
+        obs = self._rows(self.core.reset(seeds=seeds, options=self._env_options()))
+        self._reset_options()  # options apply once, as in SB3
         self._last_obs = np.zeros_like(obs)  # row r's last real observation, written when its UAV leaves
         self._t0[:] = time.time()
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return obs
+
+    def _env_options(self) -> list[dict]:
+        """The reset options of each env from :meth:`set_options`' per-row list (SB3 keeps it in
+        ``_options``); the rows of one env share its episode, so they must carry the same options.
+
+        Raises:
+            ValueError: two rows of one env with different options, naming the env and its rows.
+        """
+        opts = self._options
+        if len(opts) != self.num_envs:
+            raise ValueError(f"set_options: expected one dict per row ({self.num_envs}), got {len(opts)}")
+        out = [opts[r] for r in self.offsets]
+        for b, first in enumerate(self.offsets):
+            rows = range(first, first + int(self.sizes[b]))
+            if any(opts[r] != out[b] for r in rows):
+                raise ValueError(f"set_options: rows {rows.start}-{rows.stop - 1} are the UAVs of env {b} and share "
+                                 f"one episode, so they need the same options; got {[opts[r] for r in rows]}")
+        return out
 
     def _rows(self, a: np.ndarray) -> np.ndarray:
         """(R, ...) rows of a core array (B, N_max, ...) (a view when every env fills N_max, else a copy)."""

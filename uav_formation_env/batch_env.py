@@ -283,17 +283,21 @@ class BatchedEnv:
         Args:
             rows: env indices; seeds: one seed (or None) per row, re-seeding that env's generator
                 (None keeps its stream going, as Gymnasium does); options: {"scenario": name,
-                "random" or a ScenarioConfig} for these rows, or None; other keys are ignored.
+                "random" or a ScenarioConfig} for these rows, or one such dict (or None) per row, or
+                None; other keys are ignored.
 
         Returns:
             (B, N, obs_dim) observations of every env (None with ``observe=False``).
 
         Raises:
-            ValueError: ``rows`` not env indices, ``seeds`` not one per row, ``options`` not a dict or
-                None, a bad seed or scenario choice.
+            ValueError: ``rows`` not env indices, ``seeds`` not one per row, ``options`` not a dict,
+                a list of one dict or None per row, or None; a bad seed or scenario choice.
         """
-        if options is not None and not isinstance(options, dict):
-            raise ValueError(f"options must be a dict (e.g. {{'scenario': 'paper_iv_b'}}) or None, got {options!r}")
+        per_row = isinstance(options, (list, tuple))
+        if not (options is None or isinstance(options, dict)
+                or per_row and all(o is None or isinstance(o, dict) for o in options)):
+            raise ValueError("options must be a dict (e.g. {'scenario': 'paper_iv_b'}), a list of one dict "
+                             f"(or None) per reset env, or None, got {options!r}")
         if rows is None:
             rows = np.arange(self.n_envs)
         else:
@@ -303,7 +307,9 @@ class BatchedEnv:
             rows = r.astype(int)
         if seeds is not None and not (isinstance(seeds, (list, tuple, np.ndarray)) and len(seeds) == len(rows)):
             raise ValueError(f"seeds must be a list with one entry per reset env ({len(rows)}), got {seeds!r}")
-        options = options or {}  # other keys are ignored, as Gymnasium envs do
+        if per_row and len(options) != len(rows):
+            raise ValueError(f"options must have one entry per reset env ({len(rows)}), got {len(options)}")
+        options = [o or {} for o in options] if per_row else [options or {}] * len(rows)  # other keys: ignored
         parts = []
         for j, b in enumerate(rows):  # reset time, not the per-step path
             if seeds is not None and seeds[j] is not None:
@@ -311,7 +317,7 @@ class BatchedEnv:
                 if not (isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0):
                     raise ValueError(f"seed must be an integer >= 0 or None, got {s!r}")
                 self.rngs[b] = np.random.default_rng(int(s))
-            sc = self._draw(b, options.get("scenario"))
+            sc = self._draw(b, options[j].get("scenario"))
             self.scenarios[b] = sc
             if self._perturb is not None:
                 self._draw_perturbation(b, sc)
