@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uav_formation_env.config import check_nonnegative, check_positive, is_real
-from uav_formation_env.dynamics import guidance_command
+from uav_formation_env.guidance import NominalGains, eq23_setpoints
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
@@ -43,7 +43,7 @@ def orca_available() -> bool:
 
 
 @dataclass(frozen=True)
-class ORCAConfig:
+class ORCAConfig(NominalGains):
     """Parameters of :class:`ORCAPolicy`.
 
     Attributes:
@@ -51,19 +51,17 @@ class ORCAConfig:
         sep_margin: the obstacle radius sum is d_C (1 + sep_margin).
         friendly_margin: the UAV radius sum is friendly_margin x friendly_radius.
         max_neighbors: agents each agent considers.
-        k_psi, k_gamma, freeze_radius: the nominal guidance's gains [1/s] and freeze radius [m].
+        (and NominalGains' k_psi, k_gamma, freeze_radius: the nominal guidance's gains and freeze radius)
     """
 
     time_horizon: float = 60.0
     sep_margin: float = 0.1
     friendly_margin: float = 2.0
     max_neighbors: int = 16
-    k_psi: float = 1.0
-    k_gamma: float = 1.0
-    freeze_radius: float = 500.0
 
     def __post_init__(self):
-        check_positive(self, "time_horizon", "k_psi", "k_gamma", "freeze_radius")
+        super().__post_init__()
+        check_positive(self, "time_horizon")
         check_nonnegative(self, "sep_margin")
         if not (is_real(self.friendly_margin) and self.friendly_margin >= 1):
             raise ValueError(f"ORCAConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
@@ -107,9 +105,7 @@ class ORCAPolicy(SetpointPolicy):
             psi_hat[rows] = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), psi_nom[rows])
             gam_hat[rows] = np.where(moving, np.clip(np.arctan2(v[..., 2], vh), -dyn.gamma_max, dyn.gamma_max),
                                      gam_nom[rows])
-        u_psi = guidance_command(state.uav_psi, psi_hat, c.k_psi, dyn.tau_psi, wrap=True)
-        u_gam = guidance_command(state.uav_gamma, gam_hat, c.k_gamma, dyn.tau_gamma)
-        return np.stack([u_psi, u_gam], -1)
+        return eq23_setpoints(state, psi_hat, gam_hat, c, e)
 
     def _orca(self, state, rows, det, psi_nom, gam_nom, e):
         """New ORCA velocities (R, N, 3) [m/s] of the UAVs of envs ``rows`` (zeros for dead slots)."""

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uav_formation_env.config import check_nonnegative, check_positive, is_real
-from uav_formation_env.dynamics import guidance_command
+from uav_formation_env.config import check_nonnegative, is_real
+from uav_formation_env.guidance import NominalGains, eq23_setpoints
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
@@ -34,7 +34,7 @@ _X_MIN = 1e-2
 
 
 @dataclass(frozen=True)
-class APFConfig:
+class APFConfig(NominalGains):
     """Parameters of :class:`PotentialFieldPolicy`.
 
     Attributes:
@@ -44,26 +44,22 @@ class APFConfig:
             field starts at the sensor range).
         eta_uav: repulsion gain between UAVs (dimensionless, as ``eta``).
         uav_influence_frac: UAV influence clearance as a fraction of d_FS - friendly_radius.
-        k_psi, k_gamma: Eq. (23) gains [1/s].
-        freeze_radius: the attraction holds the current angles within this horizontal distance of
-            the own goal, as the expert's nominal guidance does [m].
+        (and NominalGains' k_psi, k_gamma, freeze_radius: the attraction holds the current angles
+        within freeze_radius of the own goal, as the expert's nominal guidance does)
     """
 
     eta: float = 0.25
     influence_frac: float = 1.0
     eta_uav: float = 0.25
     uav_influence_frac: float = 1.0
-    k_psi: float = 1.0
-    k_gamma: float = 1.0
-    freeze_radius: float = 500.0
 
     def __post_init__(self):
+        super().__post_init__()
         check_nonnegative(self, "eta", "eta_uav")
         for name in ("influence_frac", "uav_influence_frac"):
             v = getattr(self, name)
             if not (is_real(v) and 0 < v <= 1):
                 raise ValueError(f"APFConfig.{name} must be a number in (0, 1], got {v!r}")
-        check_positive(self, "k_psi", "k_gamma", "freeze_radius")
 
 
 def khatib_repulsion(dist, radius, influence, eta):
@@ -123,6 +119,4 @@ class PotentialFieldPolicy(SetpointPolicy):
         psi_hat = np.where(still, state.uav_psi, np.arctan2(f[..., 1], f[..., 0]))
         gam_hat = np.where(still, state.uav_gamma,
                            np.clip(np.arctan2(f[..., 2], fh), -dyn.gamma_max, dyn.gamma_max))
-        u_psi = guidance_command(state.uav_psi, psi_hat, c.k_psi, dyn.tau_psi, wrap=True)
-        u_gam = guidance_command(state.uav_gamma, gam_hat, c.k_gamma, dyn.tau_gamma)
-        return np.stack([u_psi, u_gam], axis=-1)
+        return eq23_setpoints(state, psi_hat, gam_hat, c, env.config)

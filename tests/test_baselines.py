@@ -9,6 +9,7 @@ from policy_helpers import env_of, fly, policies, random_env, sign_changes, sing
 
 import baselines
 from baselines import POLICY_NAMES, available_policies, make_policy
+from baselines.orca import ORCAConfig
 from baselines.policy import ExpertPolicy, Policy
 from baselines.potential_field import APFConfig, PotentialFieldPolicy
 from baselines.search import SearchConfig, SearchPolicy
@@ -205,3 +206,16 @@ def test_orca_config_errors_and_avoidance():
     orca, _, _, psi = fly(ORCAPolicy(), env_of([sc]))
     assert orca[0]["min_separation_obstacle_m"] > base_config({}).sensor.d_c and orca[0]["success"]
     assert np.abs(psi[:, 0, 0]).max() > np.radians(20.0)
+
+
+@pytest.mark.parametrize("cls", [APFConfig, ORCAConfig])
+def test_scripted_configs_share_the_nominal_gains_and_their_checks(cls):
+    """The Eq. (23) gains and freeze radius are one base class: same defaults, errors name the class."""
+    from uav_formation_env.guidance import FREEZE_RADIUS, K_GAMMA, K_PSI, NominalGains
+
+    c = cls()
+    assert isinstance(c, NominalGains) and (c.k_psi, c.k_gamma, c.freeze_radius) == (K_PSI, K_GAMMA, FREEZE_RADIUS)
+    with pytest.raises(ValueError, match=rf"{cls.__name__}\.k_gamma must be a finite number > 0"):
+        cls(k_gamma=0.0)
+    with pytest.raises(ValueError, match=rf"{cls.__name__}\.freeze_radius"):
+        cls(freeze_radius=float("nan"))

@@ -7,15 +7,47 @@ is this guidance's Eq. (23) setpoint.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .config import EnvConfig
+from .config import EnvConfig, check_positive
 from .dynamics import guidance_command
 from .formation import slot_positions
 from .state import WorldState
 
 #: Gains of the nominal guidance's Eq. (23) [1/s] and its freeze radius [m]: ExpertConfig's defaults.
 K_PSI, K_GAMMA, FREEZE_RADIUS = 1.0, 1.0, 500.0
+
+
+@dataclass(frozen=True)
+class NominalGains:
+    """The Eq. (23) gains and the freeze radius every scripted policy's config carries (its base class).
+
+    Attributes:
+        k_psi, k_gamma: Eq. (23) heading and flight-path gains [1/s].
+        freeze_radius: the nominal guidance holds the current angles within this horizontal
+            distance of the own goal [m].
+
+    Raises:
+        ValueError: a gain or the radius not a finite number > 0, naming ``Class.field``.
+    """
+
+    k_psi: float = K_PSI
+    k_gamma: float = K_GAMMA
+    freeze_radius: float = FREEZE_RADIUS
+
+    def __post_init__(self):
+        check_positive(self, "k_psi", "k_gamma", "freeze_radius")
+
+
+def eq23_setpoints(state: WorldState, psi_hat, gam_hat, gains: NominalGains, env_config: EnvConfig) -> np.ndarray:
+    """(B, N, 2) Eq. (23) setpoints (u_psi, u_gamma) [rad] that fly the desired angles ``psi_hat``,
+    ``gam_hat`` (B, N) [rad] from ``state`` (u_psi is not wrapped: Eq. 4 wraps the error)."""
+    d = env_config.dynamics
+    u_psi = guidance_command(state.uav_psi, psi_hat, gains.k_psi, d.tau_psi, wrap=True)
+    u_gam = guidance_command(state.uav_gamma, gam_hat, gains.k_gamma, d.tau_gamma)
+    return np.stack([u_psi, u_gam], axis=-1)
 
 
 def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: float):
@@ -61,7 +93,4 @@ def nominal_setpoints(state: WorldState, env_config: EnvConfig, k_psi: float = K
     """(B, N, 2) Eq. (23) setpoints (u_psi, u_gamma) [rad] of the nominal guidance from ``state``
     (u_psi is not wrapped: Eq. 4 wraps the error)."""
     psi_hat, gam_hat = nominal_guidance(state, env_config, freeze_radius)
-    d = env_config.dynamics
-    u_psi = guidance_command(state.uav_psi, psi_hat, k_psi, d.tau_psi, wrap=True)
-    u_gam = guidance_command(state.uav_gamma, gam_hat, k_gamma, d.tau_gamma)
-    return np.stack([u_psi, u_gam], axis=-1)
+    return eq23_setpoints(state, psi_hat, gam_hat, NominalGains(k_psi, k_gamma, freeze_radius), env_config)
