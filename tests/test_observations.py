@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import uav_formation_env as ufe
-from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.batch_env import BatchedEnv, random_config
 from uav_formation_env.config import EncounterConfig
 from uav_formation_env.observations import ObsLayout
 
@@ -113,3 +113,65 @@ def test_obs_in_space_over_3000_steps():
             episodes += 1
             obs, _ = env.reset()
     assert episodes > 5
+
+
+def _margin_scenario():
+    """One UAV flying +x at 56 m/s; obstacles: closing from the side, in the band but receding, undetected."""
+    return ufe.ScenarioConfig(
+        name="margins", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
+        obs_pos=np.array([[3000.0, 3050, 0], [-100.0, 3100, 0], [9000.0, 0, 0]]),
+        obs_vel=np.array([[-44.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0]]), goal=np.array([50000.0, 0, 0]),
+        slots=np.zeros((1, 3)))
+
+
+def test_margin_block_by_hand():
+    """(d - d_C) / (0.1 d_C), (CPA - d_C) / (0.1 d_C), t_CPA / 60 s, clipped, nearest obstacle first.
+
+    d_C = 2,900 m, so 0.1 d_C = 290 m. Obstacle 1 (at (-100, 3100), behind and receding): not closing,
+    its CPA is now, t = 0. Obstacle 0 (closing at 100 m/s along x, 3,050 m abeam): CPA 3,050 m in 30 s.
+    Obstacle 2 is beyond d_RG: zeros.
+    """
+    env = BatchedEnv(_margin_scenario(), 1, config=random_config(margin_features=True), labels=False)
+    o, lay = env.reset()[0, 0], env.layout
+    assert [b[0] for b in lay.blocks] == ["own", "goal", "slot", "obstacle", "margin", "other"]
+    d1 = np.hypot(100.0, 3100.0)
+    np.testing.assert_allclose(o[lay["margin", 0]], [(d1 - 2900) / 290, (d1 - 2900) / 290, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(o[lay["margin", 1]], [1.0, (3050 - 2900) / 290, 30 / 60], rtol=1e-6)
+    np.testing.assert_array_equal(o[lay["margin", 2]], 0.0)
+    np.testing.assert_array_equal(o[lay["margin", 3]], 0.0)   # no fourth obstacle
+
+
+def test_margin_block_goes_negative_inside_d_c_and_clips():
+    """An obstacle 2,755 m ahead, head-on: d and CPA are 0.5 band below d_C; the CPA is the collision (clipped -1)."""
+    sc = ufe.ScenarioConfig(name="inside", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
+                            obs_pos=np.array([[2755.0, 0, 0]]), obs_vel=np.array([[-56.0, 0, 0]]),
+                            goal=np.array([50000.0, 0, 0]), slots=np.zeros((1, 3)))
+    env = BatchedEnv(sc, 1, config=random_config(margin_features=True), labels=False)
+    o = env.reset()[0, 0]
+    np.testing.assert_allclose(o[env.layout["margin", 0]], [-0.5, -1.0, 2755 / 112 / 60], rtol=1e-6)
+
+
+def test_margin_flag_off_is_bit_identical_and_on_only_adds_its_block():
+    """With margin_features off the observation is the one of before (no margin block); with it on, every
+    other entry is bit for bit the same, over random flights with cone features."""
+    enc = EncounterConfig(n_uavs=(1, 6), n_obstacles=(1, 8))
+    base = random_config(cone_features=True)
+    envs = [BatchedEnv("random", 6, base.replace(margin_features=m), enc, labels=False) for m in (False, True)]
+    assert ObsLayout.from_config(base) == ObsLayout(4, 5, True)   # the default layout keeps its size
+    rng = np.random.default_rng(3)
+    obs = [e.reset(seeds=list(range(6))) for e in envs]
+    lay = envs[1].layout
+    keep = np.ones(lay.size, bool)
+    keep[lay["margin"]] = False
+    seen = 0
+    for _ in range(60):
+        np.testing.assert_array_equal(obs[1][..., keep], obs[0])
+        seen += int(np.abs(obs[1][..., lay["margin"]]).sum() > 0)
+        a = rng.uniform(-1, 1, (6, envs[0].n_max, 2))
+        obs = [e.step(a)[0] for e in envs]
+    assert seen > 0
+
+
+def test_margin_features_must_be_a_bool():
+    with pytest.raises(ValueError, match=r"ObsConfig\.margin_features.*True or False"):
+        random_config(margin_features="yes")

@@ -251,11 +251,13 @@ class ObsConfig:
     k_obstacles: int = 4         #: nearest detected obstacles observed
     n_others: int = 5            #: other UAVs observed (nearest first)
     cone_features: bool = False  #: add phi_s, beta, CPA, S_H, S_V per observed obstacle
+    #: add (d - d_C), (CPA - d_C) in units of 0.1 d_C and time to CPA / 60 s per observed obstacle
+    margin_features: bool = False
     position_scale: float = 4.0  #: relative positions are divided by this x d_RG
     velocity_scale: float = 2.5  #: relative velocities are divided by this x the UAV speed
 
     def __post_init__(self):
-        check_bool(self, "cone_features")
+        check_bool(self, "cone_features", "margin_features")
         check_range(self, 1e-3, 1e3, "", "position_scale", "velocity_scale")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)

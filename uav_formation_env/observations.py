@@ -30,6 +30,7 @@ _BLOCKS = {
     "slot": ("offset to the own formation slot (forward, left, up) / P, is_leader", 4),
     "obstacle": ("relative position / P (3), relative velocity / W (3), distance / P, valid", 8),
     "cone": ("phi_s_H / pi, beta_H / (pi/2), CPA / d_RG, S_H / d_RG, S_V / d_RG (0 where undefined)", 5),
+    "margin": ("(d - d_C) / (0.1 d_C), (CPA - d_C) / (0.1 d_C), time to CPA / 60 s (3-D, 0 when not closing)", 3),
     "other": ("relative position / P (3), relative velocity / W (3), distance / P, valid", 8),
 }
 
@@ -45,11 +46,12 @@ class ObsLayout:
     k_obstacles: int
     n_others: int
     cone_features: bool
+    margin_features: bool = False
 
     @classmethod
     def from_config(cls, config: EnvConfig) -> ObsLayout:
         o = config.obs
-        return cls(o.k_obstacles, o.n_others, o.cone_features)
+        return cls(o.k_obstacles, o.n_others, o.cone_features, o.margin_features)
 
     @cached_property
     def blocks(self) -> tuple[tuple[str, int, int], ...]:
@@ -57,6 +59,8 @@ class ObsLayout:
         out = [("own", 1, 4), ("goal", 1, 4), ("slot", 1, 4), ("obstacle", self.k_obstacles, 8)]
         if self.cone_features:
             out.append(("cone", self.k_obstacles, 5))
+        if self.margin_features:
+            out.append(("margin", self.k_obstacles, 3))
         out.append(("other", self.n_others, 8))
         return tuple(out)
 
@@ -71,8 +75,10 @@ class ObsLayout:
 
     @cached_property
     def offsets(self) -> np.ndarray:
-        """Starts of own, goal, slot, obstacle, cone (0 without it) and other, as the kernel takes them."""
-        return np.array([self.starts.get(name, 0) for name in ("own", "goal", "slot", "obstacle", "cone", "other")])
+        """Starts of own, goal, slot, obstacle, cone, other and margin (cone, margin: 0 without them), as the
+        kernel takes them."""
+        return np.array([self.starts.get(name, 0)
+                         for name in ("own", "goal", "slot", "obstacle", "cone", "other", "margin")])
 
     def __getitem__(self, key) -> slice:
         name, item = (key, None) if isinstance(key, str) else key
@@ -97,7 +103,10 @@ class ObsLayout:
 
 
 _F32 = np.float32
-_NO_CONE = np.zeros((0, 1, 1, 1))  # the cone argument without cone features
+_NO_CONE = np.zeros((0, 1, 1, 1))  # the cone (and margin) argument without those features
+#: Scales of the margin block: the band d_C .. 1.1 d_C maps to 0 .. 1, time to CPA in minutes.
+MARGIN_BAND = 0.1
+MARGIN_TIME_S = 60.0
 
 
 @numba.njit(cache=True, inline="always")
@@ -132,11 +141,12 @@ def _put_item(out, b, i, o, dx, dy, dz, wx, wy, wz, dist, ok, c, s, p_sc, v_sc):
 @numba.njit(cache=True)
 def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate, uav_vel, obs_pos, obs_vel,
                     obs_mask, uav_goal, slots, mask, own_scale, d_rg, p_scale, v_scale, starts, k_obs, n_oth, cone,
-                    out):
+                    margin, out):
     """Fill ``out`` (B, N, D) float32; see :func:`observe` for the arguments and the entries.
 
     ``uav_vel`` (B, N, 3) float64 are the velocities (``dynamics.velocity``), cast here; ``cone``
-    (5, B, N, K) float64 holds the cone features of every obstacle (empty without them). Float32
+    (5, B, N, K) float64 holds the cone features of every obstacle (empty without them), ``margin``
+    (3, B, N, K) float64 the margin block's entries (empty without them). Float32
     where the observation is float32 (relative vectors, rotations, distances), float64 for the
     slot positions before their cast. Compiled loops over envs, UAVs and items.
     """
@@ -146,6 +156,7 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
     p_sc, v_sc, d_rg32, goal_sc = _F32(p_scale), _F32(v_scale), _F32(d_rg), _F32(10 * d_rg)
     m_obs, m_oth = min(k_obs, k), min(n_oth, n - 1)  # a UAV is never its own other
     i_own, i_goal, i_slot, i_obs, i_cone, i_oth = starts[0], starts[1], starts[2], starts[3], starts[4], starts[5]
+    i_mar = starts[6]
     c, s = np.empty(n, np.float32), np.empty(n, np.float32)
     p, v = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
     op, ov = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
@@ -212,6 +223,10 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
                         okd = 1.0 if ok else 0.0
                         for f in range(5):
                             out[b, i, i_cone + 5 * r + f] = _F32(cone[f, b, i, j] * okd)
+                    if margin.shape[0]:
+                        okd = 1.0 if ok else 0.0
+                        for f in range(3):
+                            out[b, i, i_mar + 3 * r + f] = _F32(margin[f, b, i, j] * okd)
             if m_oth:  # the nearest other observed UAVs
                 for j in range(n):
                     dx, dy, dz = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
@@ -261,9 +276,38 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         r0 = sen.d_rg
         cone_f = stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
                         np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)])
+    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
+    margin_f = _NO_CONE
+    if layout.margin_features and min(layout.k_obstacles, k):
+        margin_f = margin_entries(state.uav_pos, vel, state.obs_pos, state.obs_vel, sen.d_c)
     return _observe_kernel(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate,
-                           state.gamma_rate, velocity(state.uav_speed, state.uav_psi, state.uav_gamma),
+                           state.gamma_rate, vel,
                            state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal, state.slots, mask,
                            np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg,
                            sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, layout.offsets,
-                           layout.k_obstacles, layout.n_others, cone_f, np.empty((b, n, layout.size), np.float32))
+                           layout.k_obstacles, layout.n_others, cone_f, margin_f,
+                           np.empty((b, n, layout.size), np.float32))
+
+
+def margin_entries(uav_pos, uav_vel, obs_pos, obs_vel, d_c: float) -> np.ndarray:
+    """The margin block of every (UAV, obstacle) pair: (3, B, N, K) float64 in [-1, 1].
+
+    Entries (ObsConfig.margin_features), in units that resolve the band where the decision is made:
+    ``(d - d_C) / (0.1 d_C)`` (the band d_C .. 1.1 d_C is 0 .. 1, inside d_C negative),
+    ``(CPA - d_C) / (0.1 d_C)`` with the 3-D closest approach under constant velocities, and the time
+    to that approach / 60 s; an obstacle that is not closing (r . w <= 0) is at its CPA now (CPA = d,
+    time 0). Each entry is clipped to [-1, 1].
+
+    Args:
+        uav_pos, uav_vel: (B, N, 3) UAV positions [m] and velocities [m/s].
+        obs_pos, obs_vel: (B, K, 3) obstacle positions [m] and velocities [m/s].
+        d_c: the collision radius d_C [m].
+    """
+    r = obs_pos[:, None] - uav_pos[:, :, None]                       # (B, N, K, 3) line of sight
+    w = uav_vel[:, :, None] - obs_vel[:, None]                       # relative velocity of the UAV
+    ww = np.sum(w * w, -1)
+    t = np.maximum(np.sum(r * w, -1), 0.0) / np.maximum(ww, 1e-12)  # time to CPA [s], 0 when not closing
+    cpa = np.linalg.norm(r - w * t[..., None], axis=-1)
+    band = MARGIN_BAND * d_c
+    return np.clip(np.stack([(np.linalg.norm(r, axis=-1) - d_c) / band, (cpa - d_c) / band, t / MARGIN_TIME_S]),
+                   -1.0, 1.0)
