@@ -218,7 +218,7 @@ SUB_CONFIGS = {cls: [f.name for f in dataclasses.fields(cls)]
                for cls in (DynamicsConfig, SensorConfig, FormationConfig, ObsConfig, RewardConfig, EpisodeConfig,
                            EncounterConfig)}
 FLOAT_FIELDS = sorted({n for cls, names in SUB_CONFIGS.items() if cls is not EncounterConfig for n in names
-                       if n not in ("k_obstacles", "n_others", "cone_features", "terminate_on_loss")}
+                       if n not in ("k_obstacles", "n_others", "cone_features", "margin_features", "terminate_on_loss")}
                       | {"t_end", "delay_s"})
 
 
@@ -310,8 +310,8 @@ def paper_env():
 @fast(200)
 @given(name=st.sampled_from(ufe.scenario_names()), seed=st.integers(0, 2 ** 32),
        overrides=st.dictionaries(st.sampled_from(FLOAT_FIELDS), EDGE, min_size=1, max_size=4),
-       extra=st.dictionaries(st.sampled_from(["decision_interval", "cone_features", "k_obstacles", "n_others",
-                                              "terminate_on_loss", "delay_s"]),
+       extra=st.dictionaries(st.sampled_from(["decision_interval", "cone_features", "margin_features", "k_obstacles",
+                                              "n_others", "terminate_on_loss", "delay_s"]),
                              st.sampled_from([0, 1, 2, 10, 65, True, False, 0.05, 0.5, -0.05]), max_size=2),
        actions=st.sampled_from([0.0, 1.0, -1.0, 1e300, -1e300, 0.37]))
 def test_make_scenario_overrides_raise_only_value_error_and_accepted_ones_step_finite(name, seed, overrides, extra,
