@@ -364,7 +364,68 @@ def test_compiled_functions_call_only_their_own_module():
                 g = _compiled(ref) if ref is not None else None
                 assert g is None or g.__module__ == mod.__name__, \
                     f"{mod.__name__}.{f.__name__} calls {g.__module__}.{g.__name__}"
+                # a NamedTuple a kernel rebuilds is compiled into it: its fields could go stale the same way
+                assert not (isinstance(ref, type) and issubclass(ref, tuple) and ref.__module__.startswith(pkg)
+                            and ref.__module__ != mod.__name__), \
+                    f"{mod.__name__}.{f.__name__} builds {ref.__module__}.{ref.__name__}"
     assert checked >= 10
+
+
+def _kernels():
+    """Every compiled function of the package, by module and name."""
+    import sys
+
+    import uav_formation_env
+
+    pkg = uav_formation_env.__name__
+    for name, mod in sorted(sys.modules.items()):
+        if name.startswith(pkg + "."):
+            for obj in list(vars(mod).values()):
+                f = _compiled(obj)
+                if f is not None and f.__module__ == name:
+                    yield f"{name}.{f.__name__}", f
+
+
+def test_kernels_take_data_not_argument_lists():
+    """Issue 15: the batched kernels of the step and the episode engine take at most 8 arguments (the
+    step took 25 and the episode rules 39): their arrays come as NamedTuples. (The scalar functions,
+    such as ``_euler``'s ten scalars, stay as they are.)"""
+    import uav_formation_env.batch_env  # noqa: F401  (its kernels, imported)
+
+    counts = {name: f.__code__.co_argcount for name, f in _kernels()
+              if name.startswith("uav_formation_env.batch_env.") or name in (
+                  "uav_formation_env.dynamics._physics_step", "uav_formation_env.dynamics.separation_distances")}
+    assert {"uav_formation_env.dynamics._physics_step", "uav_formation_env.batch_env._physics_step_rules",
+            "uav_formation_env.batch_env._decision_accumulate"} <= counts.keys()
+    assert {name: c for name, c in counts.items() if c > 8} == {}
+
+
+def test_physics_step_takes_named_tuples_or_plain_tuples():
+    """The NamedTuple entry point and the plain-tuple kernel behind it write the same step."""
+    rng = np.random.default_rng(1)
+    b, n, k = 3, 2, 2
+    d = SIM.config.dynamics
+    uav = dyn.UavArrays(rng.normal(0, 1000, (b, n, 3)), rng.uniform(-3, 3, (b, n)), rng.uniform(-0.1, 0.1, (b, n)),
+                        np.full((b, n), 56.0), np.array([[True, False]] * b))
+    obs = dyn.ObstacleArrays(rng.normal(0, 1000, (b, k, 3)), rng.normal(0, 30, (b, k, 3)), np.ones((b, k), bool),
+                             np.broadcast_to(np.array([[0.0, 0.05]]), (b, k)))  # as the core passes it
+    params = dyn.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
+    u = rng.uniform(-1, 1, (b, n, 2))
+
+    def fresh():
+        return dyn.StepOutput(*(np.empty(shape) for shape in ((b, n, 3), (b, n), (b, n), (b, n), (b, n), (b, k, 3),
+                                                              (b, k, 3), (b, n, k), (b, n, n))))
+
+    named, plain = fresh(), fresh()
+    dyn.physics_step(u, uav, obs, params, named)
+    dyn._physics_step(u, tuple(uav), tuple(obs), tuple(params), tuple(plain))
+    for field, x, y in zip(dyn.StepOutput._fields, named, plain):
+        np.testing.assert_array_equal(x, y, err_msg=field)
+    np.testing.assert_array_equal(named.pos[:, 1], uav.pos[:, 1])      # not alive: stays, rates 0
+    assert (named.psi_rate[:, 1] == 0).all() and (named.gamma_rate[:, 1] == 0).all()
+    np.testing.assert_array_equal(named.obs_vel[:, 0], obs.vel[:, 0])  # turn rate 0: constant velocity
+    speed = np.linalg.norm(named.obs_vel[:, 1, :2], axis=-1)           # turning: horizontal speed kept
+    np.testing.assert_allclose(speed, np.linalg.norm(obs.vel[:, 1, :2], axis=-1), rtol=1e-14)
 
 
 def test_compiled_passes_refuse_inconsistent_shapes():

@@ -9,7 +9,7 @@ from pettingzoo.test import parallel_api_test, render_test
 import uav_formation_env as ufe
 from baselines import CollisionConeExpert
 from training.simulate import run_scenario
-from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.batch_env import EPISODE_FIELDS, BatchedEnv, EpisodeArrays
 from uav_formation_env.config import EncounterConfig, EnvConfig, RewardConfig
 
 
@@ -282,3 +282,41 @@ def test_loss_of_separation_costs_the_whole_formation():
     assert term[0][active0[0]].all()
     np.testing.assert_array_equal(info["reward_terms"]["collision"][0][active0[0]], -weight)
     assert weight >= 100 and env.config.reward.separation <= 0.1
+
+
+def test_episode_accumulators_are_allocated_once_and_reset_per_env():
+    """The accumulators are named arrays allocated with the env (no dict filled at the first reset):
+    a step updates them in place and resetting env 1 resets its rows only."""
+    env = BatchedEnv("paper_iv_b", 2, labels=False)
+    acc = env._acc
+    assert isinstance(acc, EpisodeArrays) and acc._fields == tuple(EPISODE_FIELDS)
+    env.reset(seeds=[0, 1], observe=False)
+    for _ in range(40):
+        env.step(np.ones((2, 3, 2)), observe=False)
+    assert env._acc is acc and (acc.path > 0).all() and (acc.sat_n == 40).all() and np.isfinite(acc.min_obs).all()
+    before = {name: getattr(acc, name).copy() for name in acc._fields}
+    env.reset(rows=[1], observe=False)
+    assert env._acc is acc
+    for name, (_, _, value) in EPISODE_FIELDS.items():
+        np.testing.assert_array_equal(getattr(acc, name)[0], before[name][0], err_msg=name)  # env 0 untouched
+        if value is not None:
+            assert (getattr(acc, name)[1] == value).all(), name
+    np.testing.assert_array_equal(acc.d_goal[1], np.linalg.norm(env.state.uav_goal[1] - env.state.uav_pos[1], axis=-1))
+    assert env.episode_stats(1)[1].tolist() == [0, 0, 0] and env.episode_stats(0)[1].tolist() == [40, 40, 40]
+
+
+def test_initial_goals_are_the_formation_slots_around_the_goal():
+    """WorldState's default UAV goals are formation.slot_positions (the one slot rotation) around the
+    goal in the leader's initial heading, bit for bit."""
+    from uav_formation_env.formation import slot_positions
+
+    rng = np.random.default_rng(3)
+    b, n = 4, 3
+    psi, goal, slots = rng.uniform(-np.pi, np.pi, (b, n)), rng.normal(0, 5000, (b, 3)), rng.normal(0, 800, (b, n, 3))
+    st = ufe.initial_state(np.zeros((b, n, 3)), psi, np.zeros((b, n)), np.full((b, n), 56.0), np.zeros((b, 0, 3)),
+                           np.zeros((b, 0, 3)), np.ones((b, 0), bool), goal, slots)
+    np.testing.assert_array_equal(st.uav_goal, slot_positions(goal, psi[:, 0], slots))
+    c, s = np.cos(psi[:, 0]), np.sin(psi[:, 0])  # by hand: forward, left, up turned by the leader's heading
+    want = goal[:, None] + np.stack([c[:, None] * slots[..., 0] - s[:, None] * slots[..., 1],
+                                     s[:, None] * slots[..., 0] + c[:, None] * slots[..., 1], slots[..., 2]], -1)
+    np.testing.assert_allclose(st.uav_goal, want, rtol=1e-12, atol=1e-9)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -169,6 +170,11 @@ class BatchedEnv:
         self.scenarios: list[ScenarioConfig | None] = [None] * self.n_envs
         self.state: WorldState | None = None
         self._expert = reference_policy
+        self._acc = EpisodeArrays.allocate(self.n_envs, self.n_max)
+        d, ep = config.dynamics, config.episode
+        # a rate counts as saturated within 1e-6 of its limit (the clip leaves it exactly there)
+        self._rules = RuleParams(config.sensor.d_c, ep.friendly_radius, ep.goal_radius, d.r_lim * (1 - 1e-6),
+                                 d.q_lim * (1 - 1e-6), d.dt, ep.terminate_on_loss, ep.arrival_rule == "formation")
         if config.reward.expert_agreement != 0.0 and reference_policy is None:
             raise ValueError("RewardConfig.expert_agreement is not 0: pass reference_policy= (e.g. "
                              "baselines.CollisionConeExpert(config)) to score agreement with it")
@@ -222,7 +228,7 @@ class BatchedEnv:
         mask[rows, -1] = True
         alive[rows, f] = False
         self.state = st.evolve(obs_pos=obs_pos, obs_vel=obs_vel, obs_mask=mask, alive=alive)
-        self._acc["real"][rows, f] = False
+        self._acc.real[rows, f] = False
         self._failed[rows] = True
 
     def _fold_failed(self, d_obs: np.ndarray, d_uav: np.ndarray):
@@ -328,44 +334,27 @@ class BatchedEnv:
             self._expert.reset(self.world_state, rows=rows)
         return self.observe() if observe else None
 
-    #: Per-episode accumulators: name -> (per-UAV?, dtype, value at reset).
-    _ACCUMULATORS = {
-        "min_obs": (True, float, np.inf), "min_uav": (True, float, np.inf), "lost_obs": (True, bool, False),
-        "lost_fr": (True, bool, False), "arrived": (True, bool, False), "arrive_t": (True, float, np.inf),
-        "ferr_sum": (True, float, 0), "ferr_max": (True, float, 0), "ferr_n": (True, float, 0),
-        "path": (True, float, 0), "effort_sum": (True, float, 0), "effort_n": (True, float, 0),
-        "sat": (True, float, 0), "sat_n": (True, float, 0), "split_now": (True, bool, False),
-        "split_ever": (True, bool, False), "split_t0": (True, float, 0), "rejoin_sum": (True, float, 0),
-        "rejoin_n": (True, float, 0), "ep_return": (True, float, 0), "ep_len": (True, np.int64, 0),
-        "end_t": (False, np.int64, 0),
-    }
-
     def _reset_accumulators(self, rows):
-        b, n = self.n_envs, self.n_max
-        if not hasattr(self, "_acc"):
-            self._acc = {k: np.zeros((b, n) if per_uav else b, dtype)
-                         for k, (per_uav, dtype, _) in self._ACCUMULATORS.items()}
-            self._acc.update(straight=np.ones((b, n)), d_goal=np.zeros((b, n)), limit=np.zeros(b, np.int64),
-                             scale=np.ones((b, 1)), real=np.zeros((b, n), bool),
-                             formation=np.zeros((b, 1), bool), d0=np.zeros((b, n, n)), slot_tol=np.zeros(b))
-        acc, st = self._acc, self.state
-        for key, (_, _, value) in self._ACCUMULATORS.items():
-            acc[key][rows] = value
+        """Reset the accumulators of the envs ``rows`` and set the episode constants of their encounters."""
+        acc, st, n = self._acc, self.state, self.n_max
+        for name, (_, _, value) in EPISODE_FIELDS.items():
+            if value is not None:
+                getattr(acc, name)[rows] = value
         real = st.alive[rows]
-        acc["real"][rows] = real
-        acc["formation"][rows, 0] = real.sum(-1) > 1
+        acc.real[rows] = real
+        acc.formation[rows, 0] = real.sum(-1) > 1
         d0 = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
-        acc["d0"][rows] = d0
+        acc.d0[rows] = d0
         pairs = real[:, :, None] & real[:, None, :] & ~np.eye(n, dtype=bool)
         spacing = np.where(pairs, d0, np.inf).min(axis=(1, 2))     # nearest-neighbour slot distance
-        acc["scale"][rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
+        acc.scale[rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
         ep = self.config.episode
-        acc["slot_tol"][rows] = np.maximum(ep.goal_radius, ep.slot_tolerance * acc["scale"][rows, 0])
+        acc.slot_tol[rows] = np.maximum(ep.goal_radius, ep.slot_tolerance * acc.scale[rows, 0])
         to_goal = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
-        acc["straight"][rows] = np.maximum(to_goal, 1.0)
-        acc["d_goal"][rows] = to_goal
+        acc.straight[rows] = np.maximum(to_goal, 1.0)
+        acc.d_goal[rows] = to_goal
         dt = self.config.dynamics.dt
-        acc["limit"][rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
+        acc.limit[rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
 
     # ------------------------------------------------------------------------------------------
     def observe(self, rows=None, mask=None) -> np.ndarray:
@@ -434,17 +423,15 @@ class BatchedEnv:
                 raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
         a = clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
         cfg, acc = self.config, self._acc
-        d_c, fr, g_r = cfg.sensor.d_c, cfg.episode.friendly_radius, cfg.episode.goal_radius
-        r_sat, q_sat, dt = cfg.dynamics.r_lim * (1 - 1e-6), cfg.dynamics.q_lim * (1 - 1e-6), cfg.dynamics.dt
         agreement = None
         if self._expert is not None:
             agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)
         b, n = active0.shape
-        d_obs_min, d_uav_min = np.full((b, n), np.inf), np.full((b, n), np.inf)
-        arrived, lost = np.zeros((b, n), bool), np.zeros((b, n), bool)
-        timeout, running = np.zeros(b, bool), running0.copy()
-        formation_rule = cfg.episode.arrival_rule == "formation"
+        # fresh every decision: info returns them
+        dec = DecisionArrays(running=running0.copy(), d_obs_min=np.full((b, n), np.inf),
+                             d_uav_min=np.full((b, n), np.inf), arrived=np.zeros((b, n), bool),
+                             lost=np.zeros((b, n), bool), timeout=np.zeros(b, bool))
         # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
@@ -454,19 +441,15 @@ class BatchedEnv:
             tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)) if held is None else held,
                                turn)
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
-            if running.all():
+            if dec.running.all():
                 nxt = tr.state
             else:  # an env whose episode ended earlier in this decision stays exactly as it ended
-                idle = np.flatnonzero(~running)
+                idle = np.flatnonzero(~dec.running)
                 nxt = tr.state.put(idle, st.take(idle))
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
-            any_running = _physics_step_rules(
-                d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate,
-                nxt.t, acc["limit"], d_c, fr, g_r, r_sat, q_sat, dt, cfg.episode.terminate_on_loss,
-                acc["min_obs"], acc["min_uav"], acc["lost_obs"], acc["lost_fr"], acc["path"], acc["sat"],
-                acc["sat_n"], acc["arrive_t"], acc["arrived"], acc["end_t"],
-                running, d_obs_min, d_uav_min, arrived, lost, timeout, still,
-                formation_rule, acc["real"], nxt.uav_pos, nxt.uav_psi, st.slots, acc["slot_tol"])
+            step = StepArrays(d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate, nxt.t,
+                              nxt.uav_pos, nxt.uav_psi, st.slots)
+            any_running = physics_step_rules(step, acc, dec, self._rules, still)
             st = nxt.evolve(alive=still)
             if not any_running:
                 break
@@ -474,26 +457,23 @@ class BatchedEnv:
         if self._perturb is not None:
             self._decision_perturbations()
             st = self.state
-        terminated, truncated, lost_all, effort = _decision_ends(active0, st.alive, arrived, lost, timeout, a,
-                                                                 cfg.episode.terminate_on_loss)
+        terminated, truncated, lost_all, effort = _decision_ends(active0, st.alive, dec.arrived, dec.lost,
+                                                                 dec.timeout, a, cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
-        ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc["d0"], distances=tr.d_uav)
-        terms = reward_terms(cfg, progress_m=acc["d_goal"] - d_goal, formation_err=ferr,
-                             formation_scale=acc["scale"], d_obs_min=d_obs_min, d_uav_min=d_uav_min,
-                             effort=effort, arrived=arrived, lost=lost_all, agreement=agreement)
+        ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
+        terms = reward_terms(cfg, progress_m=acc.d_goal - d_goal, formation_err=ferr,
+                             formation_scale=acc.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
+                             effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement)
         terms = np.where(active0, terms, 0.0)
         reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
-        acc["d_goal"] = d_goal
-        _decision_accumulate(active0, ferr, effort, reward, st.t, dt, acc["formation"], acc["scale"],
-                             acc["ep_return"], acc["ep_len"], acc["ferr_sum"], acc["ferr_n"], acc["ferr_max"],
-                             acc["effort_sum"], acc["effort_n"], acc["split_now"], acc["split_ever"],
-                             acc["split_t0"], acc["rejoin_sum"], acc["rejoin_n"])
-        ended = (running0 & ~running).nonzero()[0]
+        acc.d_goal[...] = d_goal
+        decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc)
+        ended = (running0 & ~dec.running).nonzero()[0]
         metrics = [None] * self.n_envs
         for b in ended:  # the envs whose episode ended now
             metrics[b] = self._metrics(b)
-        info = {"reward_terms": dict(zip(TERMS, terms)), "d_obs_min": d_obs_min, "d_uav_min": d_uav_min,
-                "arrived": arrived, "lost_separation": lost, "ended": ended, "episode_metrics": metrics}
+        info = {"reward_terms": dict(zip(TERMS, terms)), "d_obs_min": dec.d_obs_min, "d_uav_min": dec.d_uav_min,
+                "arrived": dec.arrived, "lost_separation": dec.lost, "ended": ended, "episode_metrics": metrics}
         # the last observation of a UAV that left in this decision is a real one, not zeros
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
 
@@ -505,9 +485,9 @@ class BatchedEnv:
         label of each real obstacle, None for padding slots and for encounters without labels.
         """
         acc, sc = self._acc, self.scenarios[b]
-        real = acc["real"][b]
-        arrived = acc["arrived"][b] & real
-        lost_o, lost_f = acc["lost_obs"][b] & real, acc["lost_fr"][b] & real
+        real = acc.real[b]
+        arrived = acc.arrived[b] & real
+        lost_o, lost_f = acc.lost_obs[b] & real, acc.lost_fr[b] & real
         success = bool(arrived[real].all() and not lost_o.any() and not lost_f.any())
 
         def num(x):
@@ -518,24 +498,24 @@ class BatchedEnv:
             return per_obstacle + [None] * (self.k_max - len(per_obstacle))
 
         info = sc.info
-        tot = {k: acc[k][b].sum() for k in ("ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n",
-                                            "rejoin_sum", "rejoin_n")}  # the per-UAV sums, over the UAVs
+        tot = {k: getattr(acc, k)[b].sum() for k in ("ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n",
+                                                     "rejoin_sum", "rejoin_n")}  # the per-UAV sums, over the UAVs
         return {
             "success": success,
             "separation_loss": bool(lost_o.any() or lost_f.any()),
             "separation_loss_obstacle": int(lost_o.sum()), "separation_loss_friendly": int(lost_f.sum()),
-            "min_separation_obstacle_m": num(acc["min_obs"][b].min()),
-            "min_separation_uav_m": num(acc["min_uav"][b].min()),
+            "min_separation_obstacle_m": num(acc.min_obs[b].min()),
+            "min_separation_uav_m": num(acc.min_uav[b].min()),
             "formation_error_mean_m": num(tot["ferr_sum"] / tot["ferr_n"]) if tot["ferr_n"] else None,
-            "formation_error_max_m": num(acc["ferr_max"][b].max()) if tot["ferr_n"] else None,
-            "time_to_goal_s": num(acc["arrive_t"][b][real].max()) if success else None,
-            "path_efficiency": (num(np.mean(acc["path"][b][arrived] / np.maximum(
-                acc["straight"][b][arrived] - self.config.episode.goal_radius, 1.0))) if arrived.any() else None),
+            "formation_error_max_m": num(acc.ferr_max[b].max()) if tot["ferr_n"] else None,
+            "time_to_goal_s": num(acc.arrive_t[b][real].max()) if success else None,
+            "path_efficiency": (num(np.mean(acc.path[b][arrived] / np.maximum(
+                acc.straight[b][arrived] - self.config.episode.goal_radius, 1.0))) if arrived.any() else None),
             "control_effort": num(tot["effort_sum"] / max(tot["effort_n"], 1)),
             "rate_saturation_fraction": num(tot["sat"] / max(tot["sat_n"], 1)),
-            "splits": int(acc["split_ever"][b].sum()),
+            "splits": int(acc.split_ever[b].sum()),
             "rejoin_time_s": num(tot["rejoin_sum"] / tot["rejoin_n"]) if tot["rejoin_n"] else None,
-            "episode_length_s": round(float(acc["end_t"][b] * self.config.dynamics.dt), 3),
+            "episode_length_s": round(float(acc.end_t[b] * self.config.dynamics.dt), 3),
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
             "scenario": sc.name, "n_uavs": int(sc.n_uavs), "n_obstacles": int(sc.n_obstacles),
@@ -545,7 +525,7 @@ class BatchedEnv:
 
     def episode_stats(self, b: int):
         """(return per UAV, length per UAV in decisions) of env b's current episode."""
-        return self._acc["ep_return"][b].copy(), self._acc["ep_len"][b].copy()
+        return self._acc.ep_return[b].copy(), self._acc.ep_len[b].copy()
 
 
 #: Why an episode ended (``episode_metrics["end_reason"]``), see :func:`end_reason`.
@@ -564,106 +544,237 @@ def end_reason(success: bool, lost_obstacle: bool, lost_friendly: bool) -> str:
     return "arrived" if success else "timeout"
 
 
-@numba.njit(cache=True)
-def _physics_step_rules(d_obs, d_uav, alive, d_goal, speed, psi_rate, gamma_rate, t, limit, d_c, fr, g_r, r_sat,
-                        q_sat, dt, terminate_on_loss, min_obs, min_uav, lost_obs, lost_fr, path, sat, sat_n, arrive_t,
-                        arrived_ep, end_t, running, d_obs_min, d_uav_min, arrived, lost, timeout, still,
-                        formation_rule, real, pos, psi, slots, slot_tol):
+#: The EpisodeArrays fields: name -> (shape, dtype, value at reset; None: the encounter's, set at reset).
+#: Shapes: "BN" (B, N), "B" (B,), "B1" (B, 1) (broadcast against (B, N)), "BNN" (B, N, N).
+EPISODE_FIELDS = {
+    "min_obs": ("BN", float, np.inf), "min_uav": ("BN", float, np.inf), "lost_obs": ("BN", bool, False),
+    "lost_fr": ("BN", bool, False), "arrived": ("BN", bool, False), "arrive_t": ("BN", float, np.inf),
+    "path": ("BN", float, 0), "sat": ("BN", float, 0), "sat_n": ("BN", float, 0), "end_t": ("B", np.int64, 0),
+    "ferr_sum": ("BN", float, 0), "ferr_max": ("BN", float, 0), "ferr_n": ("BN", float, 0),
+    "effort_sum": ("BN", float, 0), "effort_n": ("BN", float, 0), "split_now": ("BN", bool, False),
+    "split_ever": ("BN", bool, False), "split_t0": ("BN", float, 0), "rejoin_sum": ("BN", float, 0),
+    "rejoin_n": ("BN", float, 0), "ep_return": ("BN", float, 0), "ep_len": ("BN", np.int64, 0),
+    "real": ("BN", bool, None), "formation": ("B1", bool, None), "scale": ("B1", float, None),
+    "d0": ("BNN", float, None), "slot_tol": ("B", float, None), "straight": ("BN", float, None),
+    "d_goal": ("BN", float, None), "limit": ("B", np.int64, None),
+}
+
+
+class EpisodeArrays(NamedTuple):
+    """Every env's episode accumulators and encounter constants, per UAV (B, N) unless said.
+
+    Allocated once per BatchedEnv (:meth:`allocate`) and reset in place, env by env, at its
+    reset (shapes, dtypes and reset values in ``EPISODE_FIELDS``); the compiled rules update them.
+
+    Attributes:
+        min_obs, min_uav: nearest obstacle, UAV so far [m]; lost_obs, lost_fr: lost separation to
+            an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m];
+            sat, sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step
+            the episode ended.
+        ferr_sum, ferr_max, ferr_n: shape error sum, max [m] and count (followers of a formation);
+            effort_sum, effort_n: control effort sum and decisions flown; split_now, split_ever,
+            split_t0: split now, ever, and since when [s]; rejoin_sum, rejoin_n: rejoin time sum
+            [s] and count; ep_return, ep_len: return and length in decisions.
+        real: the env's real UAVs; formation: (B, 1) more than one real UAV; scale: (B, 1) the
+            nearest slot spacing [m] (1000 for one UAV); d0: (B, N, N) slot distances [m];
+            slot_tol: (B,) slot radius of the formation rule [m]; straight: distance to the goal
+            at reset, at least 1 m; d_goal: distance to the goal after the last decision [m];
+            limit: (B,) time limit [steps].
+    """
+
+    min_obs: np.ndarray
+    min_uav: np.ndarray
+    lost_obs: np.ndarray
+    lost_fr: np.ndarray
+    arrived: np.ndarray
+    arrive_t: np.ndarray
+    path: np.ndarray
+    sat: np.ndarray
+    sat_n: np.ndarray
+    end_t: np.ndarray
+    ferr_sum: np.ndarray
+    ferr_max: np.ndarray
+    ferr_n: np.ndarray
+    effort_sum: np.ndarray
+    effort_n: np.ndarray
+    split_now: np.ndarray
+    split_ever: np.ndarray
+    split_t0: np.ndarray
+    rejoin_sum: np.ndarray
+    rejoin_n: np.ndarray
+    ep_return: np.ndarray
+    ep_len: np.ndarray
+    real: np.ndarray
+    formation: np.ndarray
+    scale: np.ndarray
+    d0: np.ndarray
+    slot_tol: np.ndarray
+    straight: np.ndarray
+    d_goal: np.ndarray
+    limit: np.ndarray
+
+    @classmethod
+    def allocate(cls, b: int, n: int) -> EpisodeArrays:
+        """Zeroed arrays for B envs of N UAVs (every env's reset fills its rows)."""
+        shapes = {"BN": (b, n), "B": (b,), "B1": (b, 1), "BNN": (b, n, n)}
+        return cls(**{name: np.zeros(shapes[shape], dtype) for name, (shape, dtype, _) in EPISODE_FIELDS.items()})
+
+
+class StepArrays(NamedTuple):
+    """What the episode rules read after one physics step (the arrays themselves, no copies).
+
+    Attributes:
+        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted) [m];
+        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
+        their goals after it [m]; speed, psi_rate, gamma_rate: (B, N), t: (B,), pos: (B, N, 3),
+        psi: (B, N): the new state's; slots: (B, N, 3) slot offsets [m].
+    """
+
+    d_obs: np.ndarray
+    d_uav: np.ndarray
+    alive: np.ndarray
+    d_goal: np.ndarray
+    speed: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
+    t: np.ndarray
+    pos: np.ndarray
+    psi: np.ndarray
+    slots: np.ndarray
+
+
+class DecisionArrays(NamedTuple):
+    """One decision's running values, new every decision (``step`` returns them in info).
+
+    Attributes:
+        running: (B,) envs still in their episode; d_obs_min, d_uav_min: (B, N) nearest separations
+        in the decision [m]; arrived, lost: (B, N) UAVs that arrived, lost separation in it;
+        timeout: (B,) envs that reached their time limit.
+    """
+
+    running: np.ndarray
+    d_obs_min: np.ndarray
+    d_uav_min: np.ndarray
+    arrived: np.ndarray
+    lost: np.ndarray
+    timeout: np.ndarray
+
+
+class RuleParams(NamedTuple):
+    """The episode rules' constants, built once per BatchedEnv from its config.
+
+    Attributes:
+        d_c: obstacle separation [m]; friendly_radius, goal_radius [m]; r_sat, q_sat: rates counted
+        as saturated [rad/s]; dt [s]; terminate_on_loss; formation_rule: the ``formation`` arrival
+        rule is on.
+    """
+
+    d_c: float
+    friendly_radius: float
+    goal_radius: float
+    r_sat: float
+    q_sat: float
+    dt: float
+    terminate_on_loss: bool
+    formation_rule: bool
+
+
+def physics_step_rules(step: StepArrays, acc: EpisodeArrays, dec: DecisionArrays, params: RuleParams,
+                       still: np.ndarray) -> bool:
     """The episode rules after one physics step, for every env and UAV (compiled loops).
 
-    Args:
-        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted);
-        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
-        their goals after it; speed .. t: the new state's speeds, rates and step counts; limit:
-        (B,) the time limits in steps; formation_rule: the ``formation`` arrival rule is on;
-        real: (B, N) the env's real UAVs; pos, psi: (B, N, 3), (B, N) the new state's positions
-        and headings; slots: (B, N, 3) slot offsets; slot_tol: (B,) the slot radius [m].
-
-    Updates in place the per-UAV episode accumulators (``min_obs`` .. ``end_t``, see
-    ``BatchedEnv._ACCUMULATORS``), the decision's running values (``running`` (B,), the nearest
-    separations, ``arrived``, ``lost``, ``timeout``), and writes ``still``, the UAVs that stay in
-    their episode. Loss of separation: an obstacle
-    nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss`` it ends
-    the episode for the whole formation); arrival: within the goal radius, or (formation rule)
-    once the leader (the first real UAV still in the episode or arrived) has arrived, within
+    Updates in place the per-UAV episode accumulators ``acc`` and the decision's running values
+    ``dec``, and writes ``still`` (B, N), the UAVs that stay in their episode. Loss of separation:
+    an obstacle nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss``
+    it ends the episode for the whole formation); arrival: within the goal radius, or (formation
+    rule) once the leader (the first real UAV still in the episode or arrived) has arrived, within
     ``slot_tol`` of the slot ``p_L + R(psi_L) (o_i - o_L)``; timeout at the limit.
 
     Returns:
         whether any env is still running.
     """
-    n_env, n = alive.shape
+    # numba types a NamedTuple argument in Python (about 0.3 us an array) and a plain tuple in C
+    return _physics_step_rules(tuple(step), tuple(acc), tuple(dec), tuple(params), still)
+
+
+@numba.njit(cache=True)
+def _physics_step_rules(step_t, acc_t, dec_t, params_t, still):
+    st, acc, dec, p = StepArrays(*step_t), EpisodeArrays(*acc_t), DecisionArrays(*dec_t), RuleParams(*params_t)
+    n_env, n = st.alive.shape
     loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
     any_running = False
     for b in range(n_env):
         any_loss = False
         for i in range(n):
             near_obs = np.inf
-            for k in range(d_obs.shape[2]):
-                near_obs = min(near_obs, d_obs[b, i, k])
+            for k in range(st.d_obs.shape[2]):
+                near_obs = min(near_obs, st.d_obs[b, i, k])
             near_uav = np.inf
             for j in range(n):
-                near_uav = min(near_uav, d_uav[b, i, j])
-            d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
-            d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
-            a = alive[b, i]
-            lo, lf = a and near_obs < d_c, a and near_uav < fr
-            lost_obs[b, i] |= lo
-            lost_fr[b, i] |= lf
-            min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
-            min_uav[b, i] = min(min_uav[b, i], near_uav)
-            path[b, i] += speed[b, i] * (dt if a else 0.0)
-            if a and (abs(psi_rate[b, i]) >= r_sat or abs(gamma_rate[b, i]) >= q_sat):
-                sat[b, i] += 1.0
+                near_uav = min(near_uav, st.d_uav[b, i, j])
+            dec.d_obs_min[b, i] = min(dec.d_obs_min[b, i], near_obs)
+            dec.d_uav_min[b, i] = min(dec.d_uav_min[b, i], near_uav)
+            a = st.alive[b, i]
+            lo, lf = a and near_obs < p.d_c, a and near_uav < p.friendly_radius
+            acc.lost_obs[b, i] |= lo
+            acc.lost_fr[b, i] |= lf
+            acc.min_obs[b, i] = min(acc.min_obs[b, i], near_obs)  # inf when not alive
+            acc.min_uav[b, i] = min(acc.min_uav[b, i], near_uav)
+            acc.path[b, i] += st.speed[b, i] * (p.dt if a else 0.0)
+            if a and (abs(st.psi_rate[b, i]) >= p.r_sat or abs(st.gamma_rate[b, i]) >= p.q_sat):
+                acc.sat[b, i] += 1.0
             if a:
-                sat_n[b, i] += 1.0
-            here[i] = a and d_goal[b, i] < g_r
+                acc.sat_n[b, i] += 1.0
+            here[i] = a and st.d_goal[b, i] < p.goal_radius
             if here[i]:
-                arrive_t[b, i] = t[b] * dt
-                arrived_ep[b, i] = True
-                arrived[b, i] = True
+                acc.arrive_t[b, i] = st.t[b] * p.dt
+                acc.arrived[b, i] = True
+                dec.arrived[b, i] = True
             loss[i] = lo or lf
-            lost[b, i] |= loss[i]
+            dec.lost[b, i] |= loss[i]
             any_loss |= loss[i]
-        if formation_rule:
-            _slot_arrivals(b, alive, real, pos, psi, slots, slot_tol[b], t[b] * dt, here, arrive_t, arrived_ep, arrived)
-        timeout[b] |= running[b] and t[b] >= limit[b]
-        was_running, running[b] = running[b], False
+        if p.formation_rule:
+            _slot_arrivals(b, st, acc, dec, here, st.t[b] * p.dt)
+        dec.timeout[b] |= dec.running[b] and st.t[b] >= acc.limit[b]
+        was_running, dec.running[b] = dec.running[b], False
         for i in range(n):
-            leave = here[i] or loss[i] or (terminate_on_loss and any_loss and alive[b, i])
-            still[b, i] = alive[b, i] and not (leave or timeout[b])
-            running[b] |= still[b, i]
-        if was_running and not running[b]:
-            end_t[b] = t[b]
-        any_running |= running[b]
+            leave = here[i] or loss[i] or (p.terminate_on_loss and any_loss and st.alive[b, i])
+            still[b, i] = st.alive[b, i] and not (leave or dec.timeout[b])
+            dec.running[b] |= still[b, i]
+        if was_running and not dec.running[b]:
+            acc.end_t[b] = st.t[b]
+        any_running |= dec.running[b]
     return any_running
 
 
 @numba.njit(cache=True)
-def _slot_arrivals(b, alive, real, pos, psi, slots, tol, t_now, here, arrive_t, arrived_ep, arrived):
-    """The formation arrival rule for env b, after the own-goal arrivals of this step are in
-    ``here``: once the leader has arrived (now or before: it stays frozen where it arrived), every
-    UAV within ``tol`` of its slot around the leader arrives too (the slot geometry of
+def _slot_arrivals(b, st, acc, dec, here, t_now):
+    """The formation arrival rule for env b (StepArrays ``st``, EpisodeArrays ``acc``,
+    DecisionArrays ``dec``), after the own-goal arrivals of this step are in ``here``: once the
+    leader has arrived (now or before: it stays frozen where it arrived), every UAV within
+    ``acc.slot_tol`` of its slot around the leader arrives too (the slot geometry of
     ``formation.slot_positions``)."""
-    n = alive.shape[1]
+    n = st.alive.shape[1]
     lead = -1
     for i in range(n):
-        if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
+        if acc.real[b, i] and (st.alive[b, i] or acc.arrived[b, i]):
             lead = i
             break
-    if lead < 0 or not arrived_ep[b, lead]:
+    if lead < 0 or not acc.arrived[b, lead]:
         return
-    c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
+    tol = acc.slot_tol[b]
+    c, s = math.cos(st.psi[b, lead]), math.sin(st.psi[b, lead])
     for i in range(n):
-        if alive[b, i] and not here[i]:
-            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
-            dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
-            dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
-            dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
+        if st.alive[b, i] and not here[i]:
+            fwd, left = st.slots[b, i, 0] - st.slots[b, lead, 0], st.slots[b, i, 1] - st.slots[b, lead, 1]
+            dx = st.pos[b, lead, 0] + c * fwd - s * left - st.pos[b, i, 0]
+            dy = st.pos[b, lead, 1] + s * fwd + c * left - st.pos[b, i, 1]
+            dz = st.pos[b, lead, 2] + st.slots[b, i, 2] - st.slots[b, lead, 2] - st.pos[b, i, 2]
             if dx * dx + dy * dy + dz * dz < tol * tol:
                 here[i] = True
-                arrive_t[b, i] = t_now
-                arrived_ep[b, i] = True
-                arrived[b, i] = True
+                acc.arrive_t[b, i] = t_now
+                acc.arrived[b, i] = True
+                dec.arrived[b, i] = True
 
 
 @numba.njit(cache=True)
@@ -692,36 +803,45 @@ def _decision_ends(active0, alive, arrived, lost, timeout, actions, terminate_on
     return terminated, truncated, lost_all, effort
 
 
+def decision_accumulate(active0, ferr, effort, reward, t, dt, acc: EpisodeArrays) -> None:
+    """Per-decision accumulators, per UAV, in place in ``acc``: return and length, formation error
+    and effort (followers of a formation only for the error), and splits: a follower splits when its
+    shape error exceeds half the slot spacing and rejoins below a fifth of it.
+
+    Args:
+        active0: (B, N) the UAVs in their episode at the decision's start; ferr, effort, reward:
+            (B, N) its shape errors [m], efforts and rewards; t: (B,) the step count after it; dt [s].
+    """
+    _decision_accumulate(active0, ferr, effort, reward, t, dt, tuple(acc))  # a plain tuple: see physics_step_rules
+
+
 @numba.njit(cache=True)
-def _decision_accumulate(active0, ferr, effort, reward, t, dt, formation, scale, ep_return, ep_len, ferr_sum, ferr_n,
-                         ferr_max, effort_sum, effort_n, split_now, split_ever, split_t0, rejoin_sum, rejoin_n):
-    """Per-decision accumulators, per UAV, in place: return and length, formation error and
-    effort (followers of a formation only for the error), and splits: a follower splits when its
-    shape error exceeds half the slot spacing and rejoins below a fifth of it."""
+def _decision_accumulate(active0, ferr, effort, reward, t, dt, acc_t):
+    acc = EpisodeArrays(*acc_t)
     n_env, n = active0.shape
     for b in range(n_env):
         t_now = t[b] * dt
         for i in range(n):
             act = active0[b, i]
-            ep_return[b, i] += reward[b, i]
-            ep_len[b, i] += act
-            follower = act and formation[b, 0]
+            acc.ep_return[b, i] += reward[b, i]
+            acc.ep_len[b, i] += act
+            follower = act and acc.formation[b, 0]
             e = ferr[b, i] if follower else 0.0
-            ferr_sum[b, i] += e
-            ferr_n[b, i] += follower
-            ferr_max[b, i] = max(ferr_max[b, i], e)
-            effort_sum[b, i] += effort[b, i]
-            effort_n[b, i] += act
-            split = split_now[b, i]
-            start = follower and not split and ferr[b, i] > 0.5 * scale[b, 0]
-            back = split and act and ferr[b, i] < 0.2 * scale[b, 0]
+            acc.ferr_sum[b, i] += e
+            acc.ferr_n[b, i] += follower
+            acc.ferr_max[b, i] = max(acc.ferr_max[b, i], e)
+            acc.effort_sum[b, i] += effort[b, i]
+            acc.effort_n[b, i] += act
+            split = acc.split_now[b, i]
+            start = follower and not split and ferr[b, i] > 0.5 * acc.scale[b, 0]
+            back = split and act and ferr[b, i] < 0.2 * acc.scale[b, 0]
             if start:
-                split_t0[b, i] = t_now
+                acc.split_t0[b, i] = t_now
             if back:
-                rejoin_sum[b, i] += t_now - split_t0[b, i]
-                rejoin_n[b, i] += 1.0
-            split_now[b, i] = (split or start) and not back
-            split_ever[b, i] |= start
+                acc.rejoin_sum[b, i] += t_now - acc.split_t0[b, i]
+                acc.rejoin_n[b, i] += 1.0
+            acc.split_now[b, i] = (split or start) and not back
+            acc.split_ever[b, i] |= start
 
 
 def _concat(states: list[WorldState]) -> WorldState:

@@ -63,9 +63,7 @@ class FormationSim:
             raise ValueError(f"FormationSim takes an EnvConfig (e.g. make_scenario(name)), got {config!r}")
         self.config = config
         d = config.dynamics
-        self._p = (d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim)
-        self._dt = d.dt
-        self._gamma_max = d.gamma_max
+        self._params = dynamics.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
 
     def reset(self, batch_size: int = 1) -> WorldState:
         """B copies of the configured scenario at t = 0."""
@@ -103,23 +101,23 @@ class FormationSim:
             raise ValueError("command must be finite (no NaN or inf)")
         b, n = state.alive.shape
         k = state.n_obstacles
-        pos, psi, gamma, psi_dot, gamma_dot = (np.empty((b, n, 3)), np.empty((b, n)), np.empty((b, n)),
-                                               np.empty((b, n)), np.empty((b, n)))
         turn = _ZERO_TURN if obs_turn is None else np.asarray(obs_turn, dtype=float)
         if obs_turn is not None and (turn.shape != (b, k) or not np.isfinite(turn).all()):
             raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
                              f"got shape {turn.shape}")
-        obs_pos, obs_vel = np.empty((b, k, 3)), np.empty((b, k, 3))
-        d_obs, d_uav = np.empty((b, n, k)), np.empty((b, n, n))
-        dynamics.physics_step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
-                              state.obs_pos, state.obs_vel, state.obs_mask, np.broadcast_to(turn, (b, k)), *self._p,
-                              self._dt, self._gamma_max, pos, psi, gamma, psi_dot, gamma_dot, obs_pos, obs_vel, d_obs,
-                              d_uav)
-        new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
-                   gamma_rate=gamma_dot, obs_pos=obs_pos)
+        out = dynamics.StepOutput(pos=np.empty((b, n, 3)), psi=np.empty((b, n)), gamma=np.empty((b, n)),
+                                  psi_rate=np.empty((b, n)), gamma_rate=np.empty((b, n)),
+                                  obs_pos=np.empty((b, k, 3)), obs_vel=np.empty((b, k, 3)),
+                                  d_obs=np.empty((b, n, k)), d_uav=np.empty((b, n, n)))
+        dynamics.physics_step(
+            u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive),
+            dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, np.broadcast_to(turn, (b, k))),
+            self._params, out)
+        new = dict(t=state.t + 1, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
+                   gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:
-            new["obs_vel"] = obs_vel
+            new["obs_vel"] = out.obs_vel
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
             new["history"] = state.history[1:] + (state.snapshot(),)
         nxt = state.evolve(**new)
-        return Transition(nxt, d_obs, d_uav)
+        return Transition(nxt, out.d_obs, out.d_uav)

@@ -4,12 +4,16 @@ Pure, batched over any leading axes. Angles in rad, rates in rad/s, distances in
 
 The physics is compiled (numba) and written once: scalar functions, with the array API
 (``wrap_angle``, ``heading_rate``, ``flight_path_rate``, ``velocity``, ``euler_step``) built on
-them and the core's one-pass :func:`physics_step` calling them. Every compiled function that
-another one calls lives in this file: numba's on-disk cache only notices edits to the file that
-defines a function, so a callee in another file could run stale.
+them and the core's one-pass :func:`physics_step` calling them. The step takes its data as
+NamedTuples of arrays (:class:`UavArrays`, :class:`ObstacleArrays`, :class:`StepParams`,
+:class:`StepOutput`), not as a list of arguments. Every compiled function that another one calls
+lives in this file: numba's on-disk cache only notices edits to the file that defines a function,
+so a callee in another file could run stale.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -137,44 +141,120 @@ def separation_distances(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
                     else np.inf
 
 
-@numba.njit(cache=True)
-def physics_step(u, pos, psi, gamma, speed, alive, obs_pos, obs_vel, obs_mask, obs_turn, tau_psi, tau_gamma, r_lim,
-                 q_lim, dt, gamma_max, pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o, obs_pos_o, obs_vel_o, d_obs,
-                 d_uav):
-    """One physics step of every env into the ``_o`` arrays and the separations of the new state:
+class UavArrays(NamedTuple):
+    """The UAV arrays a physics step reads (views of a WorldState's, no copies).
+
+    Attributes:
+        pos: (B, N, 3) [m]; psi, gamma: (B, N) heading, flight-path angle [rad]; speed: (B, N) [m/s];
+        alive: (B, N) bool, the UAVs that fly (the others stay where they are).
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    alive: np.ndarray
+
+
+class ObstacleArrays(NamedTuple):
+    """The obstacle arrays a physics step reads.
+
+    Attributes:
+        pos, vel: (B, K, 3) [m], [m/s]; mask: (B, K) bool, the real obstacle slots;
+        turn: (B, K) turn rates [rad/s], 0 for Assumption 1's constant velocity.
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    mask: np.ndarray
+    turn: np.ndarray
+
+
+class StepParams(NamedTuple):
+    """The constants of a physics step (DynamicsConfig's), built once per simulator.
+
+    Attributes:
+        tau_psi, tau_gamma: Eq. (4) time constants [s]; r_lim, q_lim: rate limits [rad/s];
+        dt: step [s]; gamma_max: flight-path-angle limit [rad].
+    """
+
+    tau_psi: float
+    tau_gamma: float
+    r_lim: float
+    q_lim: float
+    dt: float
+    gamma_max: float
+
+
+class StepOutput(NamedTuple):
+    """The arrays a physics step writes: the new state's moving fields and its separations.
+
+    Attributes:
+        pos: (B, N, 3) [m]; psi, gamma, psi_rate, gamma_rate: (B, N) [rad], [rad/s] (rates 0 for
+        UAVs not alive); obs_pos, obs_vel: (B, K, 3); d_obs: (B, N, K), d_uav: (B, N, N) [m], see
+        :func:`separation_distances`.
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
+    obs_pos: np.ndarray
+    obs_vel: np.ndarray
+    d_obs: np.ndarray
+    d_uav: np.ndarray
+
+
+def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, out: StepOutput) -> None:
+    """One physics step of every env into ``out``, and the separations of the new state:
     Eq. (4) rates (:func:`heading_rate`, :func:`flight_path_rate`) and the Euler step of
     Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
     constant-velocity obstacles (Assumption 1): the scalar functions of the array API above.
 
-    ``obs_turn`` (B, K) [rad/s]: an obstacle with a rate != 0 manoeuvres instead: its horizontal
-    velocity turns by ``rate * dt`` (speed and climb rate kept), then it moves with the new
-    velocity. With rate 0 the step is Assumption 1's, bit for bit."""
-    n_env, n = alive.shape
+    An obstacle with ``obs.turn != 0`` manoeuvres instead: its horizontal velocity turns by
+    ``turn * dt`` (speed and climb rate kept), then it moves with the new velocity. With rate 0
+    the step is Assumption 1's, bit for bit.
+
+    Args:
+        u: (B, N, 2) Eq. (4) setpoints (u_psi, u_gamma) [rad].
+    """
+    # numba types a NamedTuple argument in Python (about 0.3 us an array, a tenth of a B = 1 step)
+    # and a plain tuple in C: the kernel takes plain tuples and names them again
+    _physics_step(u, tuple(uav), tuple(obs), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _physics_step(u, uav_t, obs_t, params_t, out_t):
+    uav, obs, p, out = UavArrays(*uav_t), ObstacleArrays(*obs_t), StepParams(*params_t), StepOutput(*out_t)
+    n_env, n = uav.alive.shape
     for b in range(n_env):
         for i in range(n):
-            if alive[b, i]:
-                psi_dot = heading_rate(u[b, i, 0], psi[b, i], tau_psi, r_lim)
-                gamma_dot = flight_path_rate(u[b, i, 1], gamma[b, i], tau_gamma, q_lim)
-                (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
-                 gamma_rate_o[b, i]) = _euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
-                                              speed[b, i], psi_dot, gamma_dot, dt, gamma_max)
-                psi_rate_o[b, i] = psi_dot
+            if uav.alive[b, i]:
+                psi_dot = heading_rate(u[b, i, 0], uav.psi[b, i], p.tau_psi, p.r_lim)
+                gamma_dot = flight_path_rate(u[b, i, 1], uav.gamma[b, i], p.tau_gamma, p.q_lim)
+                (out.pos[b, i, 0], out.pos[b, i, 1], out.pos[b, i, 2], out.psi[b, i], out.gamma[b, i],
+                 out.gamma_rate[b, i]) = _euler(uav.pos[b, i, 0], uav.pos[b, i, 1], uav.pos[b, i, 2], uav.psi[b, i],
+                                                uav.gamma[b, i], uav.speed[b, i], psi_dot, gamma_dot, p.dt,
+                                                p.gamma_max)
+                out.psi_rate[b, i] = psi_dot
             else:
-                pos_o[b, i] = pos[b, i]
-                psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
-        for k in range(obs_pos.shape[1]):
-            w = obs_turn[b, k] * dt
+                out.pos[b, i] = uav.pos[b, i]
+                out.psi[b, i], out.gamma[b, i] = uav.psi[b, i], uav.gamma[b, i]
+                out.psi_rate[b, i], out.gamma_rate[b, i] = 0.0, 0.0
+        for k in range(obs.pos.shape[1]):
+            w = obs.turn[b, k] * p.dt
             if w != 0.0:
                 c, s = np.cos(w), np.sin(w)
-                vx, vy = obs_vel[b, k, 0], obs_vel[b, k, 1]
-                obs_vel_o[b, k, 0], obs_vel_o[b, k, 1] = c * vx - s * vy, s * vx + c * vy
-                obs_vel_o[b, k, 2] = obs_vel[b, k, 2]
+                vx, vy = obs.vel[b, k, 0], obs.vel[b, k, 1]
+                out.obs_vel[b, k, 0], out.obs_vel[b, k, 1] = c * vx - s * vy, s * vx + c * vy
+                out.obs_vel[b, k, 2] = obs.vel[b, k, 2]
             else:
                 for x in range(3):
-                    obs_vel_o[b, k, x] = obs_vel[b, k, x]
+                    out.obs_vel[b, k, x] = obs.vel[b, k, x]
             for x in range(3):
-                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel_o[b, k, x] * dt
-    separation_distances(pos_o, obs_pos_o, alive, obs_mask, d_obs, d_uav)
+                out.obs_pos[b, k, x] = obs.pos[b, k, x] + out.obs_vel[b, k, x] * p.dt
+    separation_distances(out.pos, out.obs_pos, uav.alive, obs.mask, out.d_obs, out.d_uav)
 
 
 def guidance_command(angle, angle_hat, k, tau, wrap=False):

@@ -15,6 +15,8 @@ from dataclasses import InitVar, dataclass
 
 import numpy as np
 
+from .formation import slot_positions
+
 #: The moving fields a delay snapshot holds.
 HISTORY_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "psi_rate", "gamma_rate", "obs_pos")
 
@@ -219,9 +221,7 @@ def initial_state(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_
         if a.shape != shape:
             raise ValueError(f"WorldState.{name} must have shape {shape}, got {a.shape}")
     if uav_goal is None:
-        c, s = np.cos(uav_psi[:, :1]), np.sin(uav_psi[:, :1])
-        uav_goal = goal[:, None, :] + np.stack([c * slots[..., 0] - s * slots[..., 1],
-                                                s * slots[..., 0] + c * slots[..., 1], slots[..., 2]], -1)
+        uav_goal = slot_positions(goal, uav_psi[:, 0], slots)
     zeros = np.zeros((b, n))
     state = WorldState(
         t=np.zeros(b, dtype=np.int64), uav_pos=f(uav_pos), uav_psi=uav_psi, uav_gamma=f(uav_gamma),
