@@ -34,13 +34,13 @@ def slot_errors(suite: str, n: int) -> tuple[np.ndarray, np.ndarray, int]:
         st, acc = env.state, env._acc
         for b in np.flatnonzero(info["arrived"][:, 0] & ~seen):  # the leader (row 0) arrived in this decision
             seen[b] = True
-            if acc.lost_obs[b].any() or acc.lost_fr[b].any():
+            if acc.rules.lost_obs[b].any() or acc.rules.lost_fr[b].any():
                 continue
             k = scs[b].n_uavs
             slots = slot_positions(st.uav_pos[b, 0], st.uav_psi[b, 0], st.slots[b, :k] - st.slots[b, 0])
             e = np.linalg.norm(st.uav_pos[b, 1:k] - slots[1:], axis=-1)
             errs += e.tolist()
-            rel += (e / acc.scale[b, 0]).tolist()
+            rel += (e / acc.decision.scale[b, 0]).tolist()
             leaders += 1
     return np.array(errs), np.array(rel), leaders
 

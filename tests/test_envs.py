@@ -289,18 +289,20 @@ def test_episode_accumulators_are_allocated_once_and_reset_per_env():
     a step updates them in place and resetting env 1 resets its rows only."""
     env = BatchedEnv("paper_iv_b", 2, labels=False)
     acc = env._acc
-    assert isinstance(acc, EpisodeArrays) and acc._fields == tuple(EPISODE_FIELDS)
+    arrays = acc.named()
+    assert isinstance(acc, EpisodeArrays) and arrays.keys() == EPISODE_FIELDS.keys()
     env.reset(seeds=[0, 1], observe=False)
     for _ in range(40):
         env.step(np.ones((2, 3, 2)), observe=False)
-    assert env._acc is acc and (acc.path > 0).all() and (acc.sat_n == 40).all() and np.isfinite(acc.min_obs).all()
-    before = {name: getattr(acc, name).copy() for name in acc._fields}
+    assert env._acc is acc and all(a is arrays[name] for name, a in acc.named().items())  # updated in place
+    assert (acc.rules.path > 0).all() and (acc.rules.sat_n == 40).all() and np.isfinite(acc.rules.min_obs).all()
+    before = {name: a.copy() for name, a in arrays.items()}
     env.reset(rows=[1], observe=False)
     assert env._acc is acc
     for name, (_, _, value) in EPISODE_FIELDS.items():
-        np.testing.assert_array_equal(getattr(acc, name)[0], before[name][0], err_msg=name)  # env 0 untouched
+        np.testing.assert_array_equal(arrays[name][0], before[name][0], err_msg=name)  # env 0 untouched
         if value is not None:
-            assert (getattr(acc, name)[1] == value).all(), name
+            assert (arrays[name][1] == value).all(), name
     np.testing.assert_array_equal(acc.d_goal[1], np.linalg.norm(env.state.uav_goal[1] - env.state.uav_pos[1], axis=-1))
     assert env.episode_stats(1)[1].tolist() == [0, 0, 0] and env.episode_stats(0)[1].tolist() == [40, 40, 40]
 

@@ -97,7 +97,7 @@ def test_a_failed_uav_holds_its_course_and_is_seen_as_an_obstacle():
     _fly(env, 4)  # 2 s later: straight on, at its velocity at the failure, while the others turn
     assert np.allclose(env.state.obs_pos[0, 2], p0 + 2.0 * v)
     assert np.array_equal(env.state.obs_vel[0, 2], v)
-    assert not env._acc.real[0, f]  # no longer needed for the formation's success
+    assert not env._acc.rules.real[0, f]  # no longer needed for the formation's success
 
 
 def test_coming_near_the_failed_uav_is_a_friendly_loss():

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numba
@@ -228,7 +229,7 @@ class BatchedEnv:
         mask[rows, -1] = True
         alive[rows, f] = False
         self.state = st.evolve(obs_pos=obs_pos, obs_vel=obs_vel, obs_mask=mask, alive=alive)
-        self._acc.real[rows, f] = False
+        self._acc.rules.real[rows, f] = False
         self._failed[rows] = True
 
     def _fold_failed(self, d_obs: np.ndarray, d_uav: np.ndarray):
@@ -337,24 +338,25 @@ class BatchedEnv:
     def _reset_accumulators(self, rows):
         """Reset the accumulators of the envs ``rows`` and set the episode constants of their encounters."""
         acc, st, n = self._acc, self.state, self.n_max
-        for name, (_, _, value) in EPISODE_FIELDS.items():
-            if value is not None:
-                getattr(acc, name)[rows] = value
+        for name, a in acc.named().items():
+            if EPISODE_FIELDS[name][2] is not None:
+                a[rows] = EPISODE_FIELDS[name][2]
+        rules, dec = acc.rules, acc.decision
         real = st.alive[rows]
-        acc.real[rows] = real
-        acc.formation[rows, 0] = real.sum(-1) > 1
+        rules.real[rows] = real
+        dec.formation[rows, 0] = real.sum(-1) > 1
         d0 = np.linalg.norm(st.slots[rows][:, :, None] - st.slots[rows][:, None], axis=-1)
         acc.d0[rows] = d0
         pairs = real[:, :, None] & real[:, None, :] & ~np.eye(n, dtype=bool)
         spacing = np.where(pairs, d0, np.inf).min(axis=(1, 2))     # nearest-neighbour slot distance
-        acc.scale[rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
+        dec.scale[rows, 0] = np.where(np.isfinite(spacing), spacing, 1000.0)
         ep = self.config.episode
-        acc.slot_tol[rows] = np.maximum(ep.goal_radius, ep.slot_tolerance * acc.scale[rows, 0])
+        rules.slot_tol[rows] = np.maximum(ep.goal_radius, ep.slot_tolerance * dec.scale[rows, 0])
         to_goal = np.linalg.norm(st.uav_goal[rows] - st.uav_pos[rows], axis=-1)
         acc.straight[rows] = np.maximum(to_goal, 1.0)
         acc.d_goal[rows] = to_goal
         dt = self.config.dynamics.dt
-        acc.limit[rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
+        rules.limit[rows] = [math.ceil(self.scenarios[r].t_end / dt - 1e-9) for r in rows]
 
     # ------------------------------------------------------------------------------------------
     def observe(self, rows=None, mask=None) -> np.ndarray:
@@ -449,7 +451,7 @@ class BatchedEnv:
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
             step = StepArrays(d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate, nxt.t,
                               nxt.uav_pos, nxt.uav_psi, st.slots)
-            any_running = physics_step_rules(step, acc, dec, self._rules, still)
+            any_running = physics_step_rules(step, acc.rules, dec, self._rules, still)
             st = nxt.evolve(alive=still)
             if not any_running:
                 break
@@ -462,12 +464,12 @@ class BatchedEnv:
         # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
         terms = reward_terms(cfg, progress_m=acc.d_goal - d_goal, formation_err=ferr,
-                             formation_scale=acc.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
+                             formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
                              effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement)
         terms = np.where(active0, terms, 0.0)
         reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc.d_goal[...] = d_goal
-        decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc)
+        decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc.decision)
         ended = (running0 & ~dec.running).nonzero()[0]
         metrics = [None] * self.n_envs
         for b in ended:  # the envs whose episode ended now
@@ -485,9 +487,10 @@ class BatchedEnv:
         label of each real obstacle, None for padding slots and for encounters without labels.
         """
         acc, sc = self._acc, self.scenarios[b]
-        real = acc.real[b]
-        arrived = acc.arrived[b] & real
-        lost_o, lost_f = acc.lost_obs[b] & real, acc.lost_fr[b] & real
+        rules, dec = acc.rules, acc.decision
+        real = rules.real[b]
+        arrived = rules.arrived[b] & real
+        lost_o, lost_f = rules.lost_obs[b] & real, rules.lost_fr[b] & real
         success = bool(arrived[real].all() and not lost_o.any() and not lost_f.any())
 
         def num(x):
@@ -498,24 +501,24 @@ class BatchedEnv:
             return per_obstacle + [None] * (self.k_max - len(per_obstacle))
 
         info = sc.info
-        tot = {k: getattr(acc, k)[b].sum() for k in ("ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n",
-                                                     "rejoin_sum", "rejoin_n")}  # the per-UAV sums, over the UAVs
+        tot = {k: a[b].sum() for k, a in acc.named().items() if k in (
+            "ferr_sum", "ferr_n", "effort_sum", "effort_n", "sat", "sat_n", "rejoin_sum", "rejoin_n")}  # over the UAVs
         return {
             "success": success,
             "separation_loss": bool(lost_o.any() or lost_f.any()),
             "separation_loss_obstacle": int(lost_o.sum()), "separation_loss_friendly": int(lost_f.sum()),
-            "min_separation_obstacle_m": num(acc.min_obs[b].min()),
-            "min_separation_uav_m": num(acc.min_uav[b].min()),
+            "min_separation_obstacle_m": num(rules.min_obs[b].min()),
+            "min_separation_uav_m": num(rules.min_uav[b].min()),
             "formation_error_mean_m": num(tot["ferr_sum"] / tot["ferr_n"]) if tot["ferr_n"] else None,
-            "formation_error_max_m": num(acc.ferr_max[b].max()) if tot["ferr_n"] else None,
-            "time_to_goal_s": num(acc.arrive_t[b][real].max()) if success else None,
-            "path_efficiency": (num(np.mean(acc.path[b][arrived] / np.maximum(
+            "formation_error_max_m": num(dec.ferr_max[b].max()) if tot["ferr_n"] else None,
+            "time_to_goal_s": num(rules.arrive_t[b][real].max()) if success else None,
+            "path_efficiency": (num(np.mean(rules.path[b][arrived] / np.maximum(
                 acc.straight[b][arrived] - self.config.episode.goal_radius, 1.0))) if arrived.any() else None),
             "control_effort": num(tot["effort_sum"] / max(tot["effort_n"], 1)),
             "rate_saturation_fraction": num(tot["sat"] / max(tot["sat_n"], 1)),
-            "splits": int(acc.split_ever[b].sum()),
+            "splits": int(dec.split_ever[b].sum()),
             "rejoin_time_s": num(tot["rejoin_sum"] / tot["rejoin_n"]) if tot["rejoin_n"] else None,
-            "episode_length_s": round(float(acc.end_t[b] * self.config.dynamics.dt), 3),
+            "episode_length_s": round(float(rules.end_t[b] * self.config.dynamics.dt), 3),
             "envelope_label": info.get("label"), "counterfactual_loss": info.get("counterfactual_loss"),
             "S_paper_h": info.get("S_paper_h"), "S_paper_v": info.get("S_paper_v"), "S_dec": info.get("S_dec"),
             "scenario": sc.name, "n_uavs": int(sc.n_uavs), "n_obstacles": int(sc.n_obstacles),
@@ -525,7 +528,8 @@ class BatchedEnv:
 
     def episode_stats(self, b: int):
         """(return per UAV, length per UAV in decisions) of env b's current episode."""
-        return self._acc.ep_return[b].copy(), self._acc.ep_len[b].copy()
+        dec = self._acc.decision
+        return dec.ep_return[b].copy(), dec.ep_len[b].copy()
 
 
 #: Why an episode ended (``episode_metrics["end_reason"]``), see :func:`end_reason`.
@@ -544,42 +548,31 @@ def end_reason(success: bool, lost_obstacle: bool, lost_friendly: bool) -> str:
     return "arrived" if success else "timeout"
 
 
-#: The EpisodeArrays fields: name -> (shape, dtype, value at reset; None: the encounter's, set at reset).
-#: Shapes: "BN" (B, N), "B" (B,), "B1" (B, 1) (broadcast against (B, N)), "BNN" (B, N, N).
+#: The episode arrays: name -> (shape, dtype, value at reset; None: the encounter's, set at reset). Shapes:
+#: "BN" (B, N), "B" (B,), "B1" (B, 1) (broadcast against (B, N)), "BNN" (B, N, N).
 EPISODE_FIELDS = {
     "min_obs": ("BN", float, np.inf), "min_uav": ("BN", float, np.inf), "lost_obs": ("BN", bool, False),
     "lost_fr": ("BN", bool, False), "arrived": ("BN", bool, False), "arrive_t": ("BN", float, np.inf),
     "path": ("BN", float, 0), "sat": ("BN", float, 0), "sat_n": ("BN", float, 0), "end_t": ("B", np.int64, 0),
+    "real": ("BN", bool, None), "slot_tol": ("B", float, None), "limit": ("B", np.int64, None),
     "ferr_sum": ("BN", float, 0), "ferr_max": ("BN", float, 0), "ferr_n": ("BN", float, 0),
     "effort_sum": ("BN", float, 0), "effort_n": ("BN", float, 0), "split_now": ("BN", bool, False),
     "split_ever": ("BN", bool, False), "split_t0": ("BN", float, 0), "rejoin_sum": ("BN", float, 0),
     "rejoin_n": ("BN", float, 0), "ep_return": ("BN", float, 0), "ep_len": ("BN", np.int64, 0),
-    "real": ("BN", bool, None), "formation": ("B1", bool, None), "scale": ("B1", float, None),
-    "d0": ("BNN", float, None), "slot_tol": ("B", float, None), "straight": ("BN", float, None),
-    "d_goal": ("BN", float, None), "limit": ("B", np.int64, None),
+    "formation": ("B1", bool, None), "scale": ("B1", float, None),
+    "d0": ("BNN", float, None), "straight": ("BN", float, None), "d_goal": ("BN", float, None),
 }
 
 
-class EpisodeArrays(NamedTuple):
-    """Every env's episode accumulators and encounter constants, per UAV (B, N) unless said.
-
-    Allocated once per BatchedEnv (:meth:`allocate`) and reset in place, env by env, at its
-    reset (shapes, dtypes and reset values in ``EPISODE_FIELDS``); the compiled rules update them.
+class RuleTotals(NamedTuple):
+    """The episode arrays the rules after every physics step read and update, per UAV (B, N) unless said.
 
     Attributes:
         min_obs, min_uav: nearest obstacle, UAV so far [m]; lost_obs, lost_fr: lost separation to
-            an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m];
-            sat, sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step
-            the episode ended.
-        ferr_sum, ferr_max, ferr_n: shape error sum, max [m] and count (followers of a formation);
-            effort_sum, effort_n: control effort sum and decisions flown; split_now, split_ever,
-            split_t0: split now, ever, and since when [s]; rejoin_sum, rejoin_n: rejoin time sum
-            [s] and count; ep_return, ep_len: return and length in decisions.
-        real: the env's real UAVs; formation: (B, 1) more than one real UAV; scale: (B, 1) the
-            nearest slot spacing [m] (1000 for one UAV); d0: (B, N, N) slot distances [m];
-            slot_tol: (B,) slot radius of the formation rule [m]; straight: distance to the goal
-            at reset, at least 1 m; d_goal: distance to the goal after the last decision [m];
-            limit: (B,) time limit [steps].
+        an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m]; sat,
+        sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step the
+        episode ended; real: the env's real UAVs; slot_tol: (B,) slot radius of the formation
+        rule [m]; limit: (B,) time limit [steps].
     """
 
     min_obs: np.ndarray
@@ -592,6 +585,22 @@ class EpisodeArrays(NamedTuple):
     sat: np.ndarray
     sat_n: np.ndarray
     end_t: np.ndarray
+    real: np.ndarray
+    slot_tol: np.ndarray
+    limit: np.ndarray
+
+
+class DecisionTotals(NamedTuple):
+    """The episode arrays the end of every decision updates, per UAV (B, N) unless said.
+
+    Attributes:
+        ferr_sum, ferr_max, ferr_n: shape error sum, max [m] and count (followers of a formation);
+        effort_sum, effort_n: control effort sum and decisions flown; split_now, split_ever,
+        split_t0: split now, ever, and since when [s]; rejoin_sum, rejoin_n: rejoin time sum [s]
+        and count; ep_return, ep_len: return and length in decisions; formation: (B, 1) more than
+        one real UAV; scale: (B, 1) the nearest slot spacing [m] (1000 for one UAV).
+    """
+
     ferr_sum: np.ndarray
     ferr_max: np.ndarray
     ferr_n: np.ndarray
@@ -604,20 +613,44 @@ class EpisodeArrays(NamedTuple):
     rejoin_n: np.ndarray
     ep_return: np.ndarray
     ep_len: np.ndarray
-    real: np.ndarray
     formation: np.ndarray
     scale: np.ndarray
+
+
+def _zeros(names, b: int, n: int) -> dict:
+    shapes = {"BN": (b, n), "B": (b,), "B1": (b, 1), "BNN": (b, n, n)}
+    return {name: np.zeros(shapes[EPISODE_FIELDS[name][0]], EPISODE_FIELDS[name][1]) for name in names}
+
+
+@dataclass(frozen=True)
+class EpisodeArrays:
+    """Every env's episode accumulators and encounter constants: allocated once per BatchedEnv and
+    reset in place, env by env, at its reset (shapes, dtypes and reset values in ``EPISODE_FIELDS``).
+
+    Attributes:
+        rules: what the compiled rules after every physics step update; decision: what the end of
+            every decision updates (each kernel unboxes only its own arrays).
+        d0: (B, N, N) slot distances [m]; straight: (B, N) distance to the goal at reset, at least
+            1 m; d_goal: (B, N) distance to the goal after the last decision [m].
+    """
+
+    rules: RuleTotals
+    decision: DecisionTotals
     d0: np.ndarray
-    slot_tol: np.ndarray
     straight: np.ndarray
     d_goal: np.ndarray
-    limit: np.ndarray
 
     @classmethod
     def allocate(cls, b: int, n: int) -> EpisodeArrays:
         """Zeroed arrays for B envs of N UAVs (every env's reset fills its rows)."""
-        shapes = {"BN": (b, n), "B": (b,), "B1": (b, 1), "BNN": (b, n, n)}
-        return cls(**{name: np.zeros(shapes[shape], dtype) for name, (shape, dtype, _) in EPISODE_FIELDS.items()})
+        return cls(rules=RuleTotals(**_zeros(RuleTotals._fields, b, n)),
+                   decision=DecisionTotals(**_zeros(DecisionTotals._fields, b, n)),
+                   **_zeros(("d0", "straight", "d_goal"), b, n))
+
+    def named(self) -> dict[str, np.ndarray]:
+        """Every array by its name in ``EPISODE_FIELDS`` (for resets and tests, not the per-step path)."""
+        return {**self.rules._asdict(), **self.decision._asdict(), "d0": self.d0, "straight": self.straight,
+                "d_goal": self.d_goal}
 
 
 class StepArrays(NamedTuple):
@@ -679,11 +712,11 @@ class RuleParams(NamedTuple):
     formation_rule: bool
 
 
-def physics_step_rules(step: StepArrays, acc: EpisodeArrays, dec: DecisionArrays, params: RuleParams,
+def physics_step_rules(step: StepArrays, totals: RuleTotals, dec: DecisionArrays, params: RuleParams,
                        still: np.ndarray) -> bool:
     """The episode rules after one physics step, for every env and UAV (compiled loops).
 
-    Updates in place the per-UAV episode accumulators ``acc`` and the decision's running values
+    Updates in place the per-UAV episode accumulators ``totals`` and the decision's running values
     ``dec``, and writes ``still`` (B, N), the UAVs that stay in their episode. Loss of separation:
     an obstacle nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss``
     it ends the episode for the whole formation); arrival: within the goal radius, or (formation
@@ -694,87 +727,96 @@ def physics_step_rules(step: StepArrays, acc: EpisodeArrays, dec: DecisionArrays
         whether any env is still running.
     """
     # numba types a NamedTuple argument in Python (about 0.3 us an array) and a plain tuple in C
-    return _physics_step_rules(tuple(step), tuple(acc), tuple(dec), tuple(params), still)
+    return _physics_step_rules(tuple(step), tuple(totals), tuple(dec), tuple(params), still)
 
 
 @numba.njit(cache=True)
-def _physics_step_rules(step_t, acc_t, dec_t, params_t, still):
-    st, acc, dec, p = StepArrays(*step_t), EpisodeArrays(*acc_t), DecisionArrays(*dec_t), RuleParams(*params_t)
-    n_env, n = st.alive.shape
+def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
+    st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
+    speed, psi_rate, gamma_rate = st.speed, st.psi_rate, st.gamma_rate
+    min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
+    sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
+    running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
+                                                             dec.lost, dec.timeout)
+    n_env, n = alive.shape
     loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
     any_running = False
     for b in range(n_env):
         any_loss = False
         for i in range(n):
             near_obs = np.inf
-            for k in range(st.d_obs.shape[2]):
-                near_obs = min(near_obs, st.d_obs[b, i, k])
+            for k in range(d_obs.shape[2]):
+                near_obs = min(near_obs, d_obs[b, i, k])
             near_uav = np.inf
             for j in range(n):
-                near_uav = min(near_uav, st.d_uav[b, i, j])
-            dec.d_obs_min[b, i] = min(dec.d_obs_min[b, i], near_obs)
-            dec.d_uav_min[b, i] = min(dec.d_uav_min[b, i], near_uav)
-            a = st.alive[b, i]
+                near_uav = min(near_uav, d_uav[b, i, j])
+            d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
+            d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
+            a = alive[b, i]
             lo, lf = a and near_obs < p.d_c, a and near_uav < p.friendly_radius
-            acc.lost_obs[b, i] |= lo
-            acc.lost_fr[b, i] |= lf
-            acc.min_obs[b, i] = min(acc.min_obs[b, i], near_obs)  # inf when not alive
-            acc.min_uav[b, i] = min(acc.min_uav[b, i], near_uav)
-            acc.path[b, i] += st.speed[b, i] * (p.dt if a else 0.0)
-            if a and (abs(st.psi_rate[b, i]) >= p.r_sat or abs(st.gamma_rate[b, i]) >= p.q_sat):
-                acc.sat[b, i] += 1.0
+            lost_obs[b, i] |= lo
+            lost_fr[b, i] |= lf
+            min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
+            min_uav[b, i] = min(min_uav[b, i], near_uav)
+            path[b, i] += speed[b, i] * (p.dt if a else 0.0)
+            if a and (abs(psi_rate[b, i]) >= p.r_sat or abs(gamma_rate[b, i]) >= p.q_sat):
+                sat[b, i] += 1.0
             if a:
-                acc.sat_n[b, i] += 1.0
-            here[i] = a and st.d_goal[b, i] < p.goal_radius
+                sat_n[b, i] += 1.0
+            here[i] = a and d_goal[b, i] < p.goal_radius
             if here[i]:
-                acc.arrive_t[b, i] = st.t[b] * p.dt
-                acc.arrived[b, i] = True
-                dec.arrived[b, i] = True
+                arrive_t[b, i] = t[b] * p.dt
+                arrived_ep[b, i] = True
+                arrived[b, i] = True
             loss[i] = lo or lf
-            dec.lost[b, i] |= loss[i]
+            lost[b, i] |= loss[i]
             any_loss |= loss[i]
         if p.formation_rule:
-            _slot_arrivals(b, st, acc, dec, here, st.t[b] * p.dt)
-        dec.timeout[b] |= dec.running[b] and st.t[b] >= acc.limit[b]
-        was_running, dec.running[b] = dec.running[b], False
+            _slot_arrivals(b, st, acc, arrived, here, t[b] * p.dt)
+        timeout[b] |= running[b] and t[b] >= limit[b]
+        was_running, running[b] = running[b], False
         for i in range(n):
-            leave = here[i] or loss[i] or (p.terminate_on_loss and any_loss and st.alive[b, i])
-            still[b, i] = st.alive[b, i] and not (leave or dec.timeout[b])
-            dec.running[b] |= still[b, i]
-        if was_running and not dec.running[b]:
-            acc.end_t[b] = st.t[b]
-        any_running |= dec.running[b]
+            leave = here[i] or loss[i] or (p.terminate_on_loss and any_loss and alive[b, i])
+            still[b, i] = alive[b, i] and not (leave or timeout[b])
+            running[b] |= still[b, i]
+        if was_running and not running[b]:
+            end_t[b] = t[b]
+        any_running |= running[b]
     return any_running
 
 
 @numba.njit(cache=True)
-def _slot_arrivals(b, st, acc, dec, here, t_now):
-    """The formation arrival rule for env b (StepArrays ``st``, EpisodeArrays ``acc``,
-    DecisionArrays ``dec``), after the own-goal arrivals of this step are in ``here``: once the
+def _slot_arrivals(b, st, acc, arrived, here, t_now):
+    """The formation arrival rule for env b (StepArrays ``st``, RuleTotals ``acc``, the
+    decision's ``arrived``), after the own-goal arrivals of this step are in ``here``: once the
     leader has arrived (now or before: it stays frozen where it arrived), every UAV within
     ``acc.slot_tol`` of its slot around the leader arrives too (the slot geometry of
     ``formation.slot_positions``)."""
-    n = st.alive.shape[1]
+    alive, pos, psi, slots = st.alive, st.pos, st.psi, st.slots  # locals, as in _physics_step_rules
+    real, arrived_ep, arrive_t = acc.real, acc.arrived, acc.arrive_t
+    n = alive.shape[1]
     lead = -1
     for i in range(n):
-        if acc.real[b, i] and (st.alive[b, i] or acc.arrived[b, i]):
+        if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
             lead = i
             break
-    if lead < 0 or not acc.arrived[b, lead]:
+    if lead < 0 or not arrived_ep[b, lead]:
         return
     tol = acc.slot_tol[b]
-    c, s = math.cos(st.psi[b, lead]), math.sin(st.psi[b, lead])
+    c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
     for i in range(n):
-        if st.alive[b, i] and not here[i]:
-            fwd, left = st.slots[b, i, 0] - st.slots[b, lead, 0], st.slots[b, i, 1] - st.slots[b, lead, 1]
-            dx = st.pos[b, lead, 0] + c * fwd - s * left - st.pos[b, i, 0]
-            dy = st.pos[b, lead, 1] + s * fwd + c * left - st.pos[b, i, 1]
-            dz = st.pos[b, lead, 2] + st.slots[b, i, 2] - st.slots[b, lead, 2] - st.pos[b, i, 2]
+        if alive[b, i] and not here[i]:
+            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
+            dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
+            dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
+            dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
             if dx * dx + dy * dy + dz * dz < tol * tol:
                 here[i] = True
-                acc.arrive_t[b, i] = t_now
-                acc.arrived[b, i] = True
-                dec.arrived[b, i] = True
+                arrive_t[b, i] = t_now
+                arrived_ep[b, i] = True
+                arrived[b, i] = True
 
 
 @numba.njit(cache=True)
@@ -803,8 +845,8 @@ def _decision_ends(active0, alive, arrived, lost, timeout, actions, terminate_on
     return terminated, truncated, lost_all, effort
 
 
-def decision_accumulate(active0, ferr, effort, reward, t, dt, acc: EpisodeArrays) -> None:
-    """Per-decision accumulators, per UAV, in place in ``acc``: return and length, formation error
+def decision_accumulate(active0, ferr, effort, reward, t, dt, totals: DecisionTotals) -> None:
+    """Per-decision accumulators, per UAV, in place in ``totals``: return and length, formation error
     and effort (followers of a formation only for the error), and splits: a follower splits when its
     shape error exceeds half the slot spacing and rejoins below a fifth of it.
 
@@ -812,36 +854,41 @@ def decision_accumulate(active0, ferr, effort, reward, t, dt, acc: EpisodeArrays
         active0: (B, N) the UAVs in their episode at the decision's start; ferr, effort, reward:
             (B, N) its shape errors [m], efforts and rewards; t: (B,) the step count after it; dt [s].
     """
-    _decision_accumulate(active0, ferr, effort, reward, t, dt, tuple(acc))  # a plain tuple: see physics_step_rules
+    _decision_accumulate(active0, ferr, effort, reward, t, dt, tuple(totals))  # a plain tuple: see physics_step_rules
 
 
 @numba.njit(cache=True)
-def _decision_accumulate(active0, ferr, effort, reward, t, dt, acc_t):
-    acc = EpisodeArrays(*acc_t)
+def _decision_accumulate(active0, ferr, effort, reward, t, dt, totals_t):
+    acc = DecisionTotals(*totals_t)
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    formation, scale, ep_return, ep_len = acc.formation, acc.scale, acc.ep_return, acc.ep_len
+    ferr_sum, ferr_n, ferr_max = acc.ferr_sum, acc.ferr_n, acc.ferr_max
+    effort_sum, effort_n, split_now, split_ever = acc.effort_sum, acc.effort_n, acc.split_now, acc.split_ever
+    split_t0, rejoin_sum, rejoin_n = acc.split_t0, acc.rejoin_sum, acc.rejoin_n
     n_env, n = active0.shape
     for b in range(n_env):
         t_now = t[b] * dt
         for i in range(n):
             act = active0[b, i]
-            acc.ep_return[b, i] += reward[b, i]
-            acc.ep_len[b, i] += act
-            follower = act and acc.formation[b, 0]
+            ep_return[b, i] += reward[b, i]
+            ep_len[b, i] += act
+            follower = act and formation[b, 0]
             e = ferr[b, i] if follower else 0.0
-            acc.ferr_sum[b, i] += e
-            acc.ferr_n[b, i] += follower
-            acc.ferr_max[b, i] = max(acc.ferr_max[b, i], e)
-            acc.effort_sum[b, i] += effort[b, i]
-            acc.effort_n[b, i] += act
-            split = acc.split_now[b, i]
-            start = follower and not split and ferr[b, i] > 0.5 * acc.scale[b, 0]
-            back = split and act and ferr[b, i] < 0.2 * acc.scale[b, 0]
+            ferr_sum[b, i] += e
+            ferr_n[b, i] += follower
+            ferr_max[b, i] = max(ferr_max[b, i], e)
+            effort_sum[b, i] += effort[b, i]
+            effort_n[b, i] += act
+            split = split_now[b, i]
+            start = follower and not split and ferr[b, i] > 0.5 * scale[b, 0]
+            back = split and act and ferr[b, i] < 0.2 * scale[b, 0]
             if start:
-                acc.split_t0[b, i] = t_now
+                split_t0[b, i] = t_now
             if back:
-                acc.rejoin_sum[b, i] += t_now - acc.split_t0[b, i]
-                acc.rejoin_n[b, i] += 1.0
-            acc.split_now[b, i] = (split or start) and not back
-            acc.split_ever[b, i] |= start
+                rejoin_sum[b, i] += t_now - split_t0[b, i]
+                rejoin_n[b, i] += 1.0
+            split_now[b, i] = (split or start) and not back
+            split_ever[b, i] |= start
 
 
 def _concat(states: list[WorldState]) -> WorldState:

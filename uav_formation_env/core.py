@@ -8,6 +8,7 @@ Python loop over envs, UAVs or obstacles.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,8 +18,14 @@ from .config import EnvConfig
 from .dynamics import wrap_angle
 from .state import WorldState, initial_state
 
-#: obs_turn of constant-velocity obstacles, broadcast to (B, K) (a read-only zero view, no allocation)
+#: obs_turn of constant-velocity obstacles (a read-only zero view once broadcast to (B, K), no allocation)
 _ZERO_TURN = np.zeros((1, 1))
+
+
+@functools.cache
+def _zero_turn(b: int, k: int) -> np.ndarray:
+    """``_ZERO_TURN`` as (B, K), one view per shape (np.broadcast_to takes about 4 us, a tenth of a B = 1 step)."""
+    return np.broadcast_to(_ZERO_TURN, (b, k))
 
 
 @dataclass(frozen=True)
@@ -101,17 +108,21 @@ class FormationSim:
             raise ValueError("command must be finite (no NaN or inf)")
         b, n = state.alive.shape
         k = state.n_obstacles
-        turn = _ZERO_TURN if obs_turn is None else np.asarray(obs_turn, dtype=float)
-        if obs_turn is not None and (turn.shape != (b, k) or not np.isfinite(turn).all()):
-            raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
-                             f"got shape {turn.shape}")
+        if obs_turn is None:
+            turn = _zero_turn(b, k)
+        else:
+            turn = np.asarray(obs_turn, dtype=float)
+            if turn.shape != (b, k) or not np.isfinite(turn).all():
+                raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
+                                 f"got shape {turn.shape}")
+            turn = np.broadcast_to(turn, (b, k))  # read-only, as the zero view: the same compiled step
         out = dynamics.StepOutput(pos=np.empty((b, n, 3)), psi=np.empty((b, n)), gamma=np.empty((b, n)),
                                   psi_rate=np.empty((b, n)), gamma_rate=np.empty((b, n)),
                                   obs_pos=np.empty((b, k, 3)), obs_vel=np.empty((b, k, 3)),
                                   d_obs=np.empty((b, n, k)), d_uav=np.empty((b, n, n)))
         dynamics.physics_step(
             u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive),
-            dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, np.broadcast_to(turn, (b, k))),
+            dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, turn),
             self._params, out)
         new = dict(t=state.t + 1, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
                    gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)

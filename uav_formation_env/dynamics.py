@@ -227,34 +227,37 @@ def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, out
 @numba.njit(cache=True)
 def _physics_step(u, uav_t, obs_t, params_t, out_t):
     uav, obs, p, out = UavArrays(*uav_t), ObstacleArrays(*obs_t), StepParams(*params_t), StepOutput(*out_t)
-    n_env, n = uav.alive.shape
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    pos, psi, gamma, speed, alive = uav.pos, uav.psi, uav.gamma, uav.speed, uav.alive
+    obs_pos, obs_vel, obs_turn = obs.pos, obs.vel, obs.turn
+    pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o = out.pos, out.psi, out.gamma, out.psi_rate, out.gamma_rate
+    obs_pos_o, obs_vel_o = out.obs_pos, out.obs_vel
+    n_env, n = alive.shape
     for b in range(n_env):
         for i in range(n):
-            if uav.alive[b, i]:
-                psi_dot = heading_rate(u[b, i, 0], uav.psi[b, i], p.tau_psi, p.r_lim)
-                gamma_dot = flight_path_rate(u[b, i, 1], uav.gamma[b, i], p.tau_gamma, p.q_lim)
-                (out.pos[b, i, 0], out.pos[b, i, 1], out.pos[b, i, 2], out.psi[b, i], out.gamma[b, i],
-                 out.gamma_rate[b, i]) = _euler(uav.pos[b, i, 0], uav.pos[b, i, 1], uav.pos[b, i, 2], uav.psi[b, i],
-                                                uav.gamma[b, i], uav.speed[b, i], psi_dot, gamma_dot, p.dt,
-                                                p.gamma_max)
-                out.psi_rate[b, i] = psi_dot
+            if alive[b, i]:
+                psi_dot = heading_rate(u[b, i, 0], psi[b, i], p.tau_psi, p.r_lim)
+                gamma_dot = flight_path_rate(u[b, i, 1], gamma[b, i], p.tau_gamma, p.q_lim)
+                (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
+                 gamma_rate_o[b, i]) = _euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
+                                              speed[b, i], psi_dot, gamma_dot, p.dt, p.gamma_max)
+                psi_rate_o[b, i] = psi_dot
             else:
-                out.pos[b, i] = uav.pos[b, i]
-                out.psi[b, i], out.gamma[b, i] = uav.psi[b, i], uav.gamma[b, i]
-                out.psi_rate[b, i], out.gamma_rate[b, i] = 0.0, 0.0
-        for k in range(obs.pos.shape[1]):
-            w = obs.turn[b, k] * p.dt
+                pos_o[b, i] = pos[b, i]
+                psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
+        for k in range(obs_pos.shape[1]):
+            w = obs_turn[b, k] * p.dt
             if w != 0.0:
                 c, s = np.cos(w), np.sin(w)
-                vx, vy = obs.vel[b, k, 0], obs.vel[b, k, 1]
-                out.obs_vel[b, k, 0], out.obs_vel[b, k, 1] = c * vx - s * vy, s * vx + c * vy
-                out.obs_vel[b, k, 2] = obs.vel[b, k, 2]
+                vx, vy = obs_vel[b, k, 0], obs_vel[b, k, 1]
+                obs_vel_o[b, k, 0], obs_vel_o[b, k, 1] = c * vx - s * vy, s * vx + c * vy
+                obs_vel_o[b, k, 2] = obs_vel[b, k, 2]
             else:
                 for x in range(3):
-                    out.obs_vel[b, k, x] = obs.vel[b, k, x]
+                    obs_vel_o[b, k, x] = obs_vel[b, k, x]
             for x in range(3):
-                out.obs_pos[b, k, x] = obs.pos[b, k, x] + out.obs_vel[b, k, x] * p.dt
-    separation_distances(out.pos, out.obs_pos, uav.alive, obs.mask, out.d_obs, out.d_uav)
+                obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel_o[b, k, x] * p.dt
+    separation_distances(pos_o, obs_pos_o, alive, obs.mask, out.d_obs, out.d_uav)
 
 
 def guidance_command(angle, angle_hat, k, tau, wrap=False):
