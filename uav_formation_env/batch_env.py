@@ -726,7 +726,7 @@ def physics_step_rules(step: StepArrays, totals: RuleTotals, dec: DecisionArrays
     Returns:
         whether any env is still running.
     """
-    # numba types a NamedTuple argument in Python (about 0.3 us an array) and a plain tuple in C
+    # numba types a NamedTuple argument in Python (about 0.3 us a value) and a plain tuple in C
     return _physics_step_rules(tuple(step), tuple(totals), tuple(dec), tuple(params), still)
 
 

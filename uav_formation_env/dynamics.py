@@ -219,8 +219,8 @@ def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, out
     Args:
         u: (B, N, 2) Eq. (4) setpoints (u_psi, u_gamma) [rad].
     """
-    # numba types a NamedTuple argument in Python (about 0.3 us an array, a tenth of a B = 1 step)
-    # and a plain tuple in C: the kernel takes plain tuples and names them again
+    # numba types a NamedTuple argument in Python (about 0.3 us a value: 8 us here, a fifth of a B = 1
+    # step) and a plain tuple in C: the kernel takes plain tuples and names them again
     _physics_step(u, tuple(uav), tuple(obs), tuple(params), tuple(out))
 
 
