@@ -735,9 +735,10 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
     st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
     d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
-    speed, psi_rate, gamma_rate = st.speed, st.psi_rate, st.gamma_rate
+    speed, psi_rate, gamma_rate, pos, psi, slots = st.speed, st.psi_rate, st.gamma_rate, st.pos, st.psi, st.slots
     min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
     sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
+    real, slot_tol = acc.real, acc.slot_tol
     running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
                                                              dec.lost, dec.timeout)
     n_env, n = alive.shape
@@ -774,7 +775,8 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
             lost[b, i] |= loss[i]
             any_loss |= loss[i]
         if p.formation_rule:
-            _slot_arrivals(b, st, acc, arrived, here, t[b] * p.dt)
+            _slot_arrivals(b, alive, real, pos, psi, slots, slot_tol[b], t[b] * p.dt, here, arrive_t, arrived_ep,
+                           arrived)
         timeout[b] |= running[b] and t[b] >= limit[b]
         was_running, running[b] = running[b], False
         for i in range(n):
@@ -788,14 +790,14 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
 
 
 @numba.njit(cache=True)
-def _slot_arrivals(b, st, acc, arrived, here, t_now):
-    """The formation arrival rule for env b (StepArrays ``st``, RuleTotals ``acc``, the
-    decision's ``arrived``), after the own-goal arrivals of this step are in ``here``: once the
-    leader has arrived (now or before: it stays frozen where it arrived), every UAV within
-    ``acc.slot_tol`` of its slot around the leader arrives too (the slot geometry of
-    ``formation.slot_positions``)."""
-    alive, pos, psi, slots = st.alive, st.pos, st.psi, st.slots  # locals, as in _physics_step_rules
-    real, arrived_ep, arrive_t = acc.real, acc.arrived, acc.arrive_t
+def _slot_arrivals(b, alive, real, pos, psi, slots, tol, t_now, here, arrive_t, arrived_ep, arrived):
+    """The formation arrival rule for env b, after the own-goal arrivals of this step are in
+    ``here``: once the leader has arrived (now or before: it stays frozen where it arrived), every
+    UAV within ``tol`` of its slot around the leader arrives too (the slot geometry of
+    ``formation.slot_positions``).
+
+    Called once per env and physics step, it takes the rules' arrays themselves: arrays it read
+    from tuples would each count a reference per call (about 1 ms a step at B = 4096)."""
     n = alive.shape[1]
     lead = -1
     for i in range(n):
@@ -804,7 +806,6 @@ def _slot_arrivals(b, st, acc, arrived, here, t_now):
             break
     if lead < 0 or not arrived_ep[b, lead]:
         return
-    tol = acc.slot_tol[b]
     c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
     for i in range(n):
         if alive[b, i] and not here[i]:
