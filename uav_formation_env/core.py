@@ -8,6 +8,7 @@ Python loop over envs, UAVs or obstacles.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,8 +18,14 @@ from .config import EnvConfig
 from .dynamics import wrap_angle
 from .state import WorldState, initial_state
 
-#: obs_turn of constant-velocity obstacles, broadcast to (B, K) (a read-only zero view, no allocation)
+#: obs_turn of constant-velocity obstacles (a read-only zero view once broadcast to (B, K), no allocation)
 _ZERO_TURN = np.zeros((1, 1))
+
+
+@functools.cache
+def _zero_turn(b: int, k: int) -> np.ndarray:
+    """``_ZERO_TURN`` as (B, K), one view per shape (np.broadcast_to takes about 4 us, a tenth of a B = 1 step)."""
+    return np.broadcast_to(_ZERO_TURN, (b, k))
 
 
 @dataclass(frozen=True)
@@ -63,9 +70,7 @@ class FormationSim:
             raise ValueError(f"FormationSim takes an EnvConfig (e.g. make_scenario(name)), got {config!r}")
         self.config = config
         d = config.dynamics
-        self._p = (d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim)
-        self._dt = d.dt
-        self._gamma_max = d.gamma_max
+        self._params = dynamics.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
 
     def reset(self, batch_size: int = 1) -> WorldState:
         """B copies of the configured scenario at t = 0."""
@@ -103,23 +108,27 @@ class FormationSim:
             raise ValueError("command must be finite (no NaN or inf)")
         b, n = state.alive.shape
         k = state.n_obstacles
-        pos, psi, gamma, psi_dot, gamma_dot = (np.empty((b, n, 3)), np.empty((b, n)), np.empty((b, n)),
-                                               np.empty((b, n)), np.empty((b, n)))
-        turn = _ZERO_TURN if obs_turn is None else np.asarray(obs_turn, dtype=float)
-        if obs_turn is not None and (turn.shape != (b, k) or not np.isfinite(turn).all()):
-            raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
-                             f"got shape {turn.shape}")
-        obs_pos, obs_vel = np.empty((b, k, 3)), np.empty((b, k, 3))
-        d_obs, d_uav = np.empty((b, n, k)), np.empty((b, n, n))
-        dynamics.physics_step(u, state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
-                              state.obs_pos, state.obs_vel, state.obs_mask, np.broadcast_to(turn, (b, k)), *self._p,
-                              self._dt, self._gamma_max, pos, psi, gamma, psi_dot, gamma_dot, obs_pos, obs_vel, d_obs,
-                              d_uav)
-        new = dict(t=state.t + 1, uav_pos=pos, uav_psi=psi, uav_gamma=gamma, psi_rate=psi_dot,
-                   gamma_rate=gamma_dot, obs_pos=obs_pos)
+        if obs_turn is None:
+            turn = _zero_turn(b, k)
+        else:
+            turn = np.asarray(obs_turn, dtype=float)
+            if turn.shape != (b, k) or not np.isfinite(turn).all():
+                raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
+                                 f"got shape {turn.shape}")
+            turn = np.broadcast_to(turn, (b, k))  # read-only, as the zero view: the same compiled step
+        out = dynamics.StepOutput(pos=np.empty((b, n, 3)), psi=np.empty((b, n)), gamma=np.empty((b, n)),
+                                  psi_rate=np.empty((b, n)), gamma_rate=np.empty((b, n)),
+                                  obs_pos=np.empty((b, k, 3)), obs_vel=np.empty((b, k, 3)),
+                                  d_obs=np.empty((b, n, k)), d_uav=np.empty((b, n, n)))
+        dynamics.physics_step(
+            u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive),
+            dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, turn),
+            self._params, out)
+        new = dict(t=state.t + 1, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
+                   gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:
-            new["obs_vel"] = obs_vel
+            new["obs_vel"] = out.obs_vel
         if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
             new["history"] = state.history[1:] + (state.snapshot(),)
         nxt = state.evolve(**new)
-        return Transition(nxt, d_obs, d_uav)
+        return Transition(nxt, out.d_obs, out.d_uav)
