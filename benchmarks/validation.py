@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import re
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -91,12 +94,15 @@ def main():
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rules", choices=sorted(RULES), default="v1", help="episode rules (default v1)")
+    parser.add_argument("--rows", default=None, help="write each policy's per-entry rows to ROWS_<policy>.json")
     args = parser.parse_args()
     entries = validation_entries(args.n, args.seed, args.rules)
     for spec in args.policies:
         t0 = time.perf_counter()
         rows = run_suite_entries(spec, entries, workers=args.workers)
         print(f"{spec}: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
+        if args.rows:
+            Path(f"{args.rows}_{re.sub(r'[^A-Za-z0-9_.-]', '_', spec)}.json").write_text(json.dumps(rows))
 
 
 if __name__ == "__main__":

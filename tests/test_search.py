@@ -8,6 +8,7 @@ from baselines.policy import ExpertPolicy
 from baselines.search import SearchPolicy
 from baselines.simple import GoalPolicy
 from uav_formation_env import ScenarioConfig
+from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.formation import slot_offsets
 from uav_formation_env.suites import base_config
 
@@ -65,3 +66,29 @@ def test_search_keeps_the_formation_apart_and_flies_nominal_when_calm():
     assert m["success"] and m["separation_loss_obstacle"] == 0 and m["separation_loss_friendly"] == 0
     assert m["min_separation_obstacle_m"] > env.config.sensor.d_c
     assert srch.counts["searched"] > 0
+
+
+def test_search_takes_a_safe_formation_manoeuvre_over_a_split_that_gives_up_the_obstacle_margin():
+    """Validation entry 272 (6 UAVs in echelon, 5 obstacles, one 1.5 x faster) at t = 170 s of the
+    search's own flight, flown from there. The split was cheaper than the formation manoeuvres, its
+    friendly resolution left UAV 3 no candidate safe from both the obstacles and the others' paths,
+    and the best-effort re-choice (predicted minimum 2,617-2,804 m) was flown although 8-21 safe
+    formation manoeuvres existed: the distance fell to d_C in 28 s (measured before the fix:
+    2,898.8 m, a loss). Now the formation manoeuvre is flown and no separation is lost."""
+    step = np.array([-1671.3405895814667, 1671.3405895814667, 0.0])
+    sc = ScenarioConfig(
+        name="validation_272_at_170s", t_end=40.0, goal=np.array([17106.61533224, 0.0, 0.0]),
+        slots=np.arange(6)[:, None] * step,
+        uav_pos=np.array([[6277.78, 6095.49, 0.0], [3325.5, 5947.19, -2879.49], [4856.35, 7055.5, -97.71],
+                          [2859.16, 7620.2, -61.29], [2479.44, 8660.94, 0.0], [1016.19, 7877.81, 0.0]]),
+        uav_psi=np.array([0.73, 0.68, 0.89, 0.16, 0.16, -0.01]),
+        uav_gamma=np.array([0.0, -0.44, 0.03, -0.02, 0.0, 0.0]),
+        obs_pos=np.array([[8134.16, 2275.48, 0.0], [-5116.55, -581.85, 0.0], [-1231.54, -7485.71, 0.0],
+                          [6338.08, 1764.96, 0.0], [2730.55, 4319.3, 0.0]]),
+        obs_vel=np.array([[51.14, 51.55, 0.0], [-67.75, -4.62, 0.0], [-37.47, -66.37, 0.0], [0.0, 0.0, 0.0],
+                          [80.36, 14.22, 0.0]]))
+    env = BatchedEnv(sc, 1, base_config({"arrival_rule": "formation"}), labels=False)
+    env.reset(observe=False)
+    m, _, _, _ = fly(SearchPolicy(), env)
+    assert m[0]["separation_loss_obstacle"] == 0 and m[0]["separation_loss_friendly"] == 0
+    assert m[0]["min_separation_obstacle_m"] > env.config.sensor.d_c + 100.0
