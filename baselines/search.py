@@ -299,7 +299,7 @@ class SearchPolicy(SetpointPolicy):
         multi = np.flatnonzero(split & (alive.sum(-1) > 1))
         if multi.size:
             choice[multi], resolved = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
-                                               sep[multi], ok[multi], cost[multi], req[multi], fr_safe)
+                                               sep[multi], ok[multi], cost[multi], fr_safe)
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
             # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
             resolved &= (_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
@@ -406,7 +406,7 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
     return side.astype(np.int64)
 
 
-def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
+def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
     """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
     priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
     Returns (choice (P, N), resolved (P,) bool: every re-choosing UAV found a candidate that is safe
@@ -419,11 +419,11 @@ def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
         return choice, resolved
     out = choice.copy()
     out[conf], resolved[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf],
-                                      ok[conf], cost[conf], req[conf], fr_safe)
+                                      ok[conf], cost[conf], fr_safe)
     return out, resolved
 
 
-def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
+def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
     """The re-choice of :func:`_resolve` for envs with a conflict: (choice (P, N), resolved (P,))."""
     n = choice.shape[1]
     alive = model.alive
@@ -431,7 +431,12 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, req, fr_safe):
     conflict = (pair < fr_safe) & alive[:, :, None] & alive[:, None, :]
     redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
     good = ok & (fr_other >= fr_safe)
-    score = np.minimum(sep / req, fr_other / fr_safe)                  # best effort: the worst margin
+    # best effort: the worst margin above its loss line (d_C, friendly_radius), each in units of its
+    # safety margin; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above
+    # 900 m from a UAV (none) (validation entries 245, 250, docs/shield.md)
+    d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
+    score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
+                       (fr_other - r_f) / max(fr_safe - r_f, 1.0))
     best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
     return np.where(redo, best, choice), ~(redo & ~good.any(-1)).any(-1)
 
