@@ -92,3 +92,31 @@ def test_search_takes_a_safe_formation_manoeuvre_over_a_split_that_gives_up_the_
     m, _, _, _ = fly(SearchPolicy(), env)
     assert m[0]["separation_loss_obstacle"] == 0 and m[0]["separation_loss_friendly"] == 0
     assert m[0]["min_separation_obstacle_m"] > env.config.sensor.d_c + 100.0
+
+
+def test_search_split_re_choice_weighs_obstacle_and_friendly_margins_above_their_loss_lines():
+    """Validation entry 250 (6 UAVs in echelon, 8 obstacles) at t = 50 s of the search's flight,
+    flown for 30 s. No formation manoeuvre was safe; in the split, UAV 5's friendly re-choice had no
+    candidate safe from both the obstacles and the others' paths and took the best ratio to the
+    thresholds, min(sep / d_req, friendly / 1,000 m): a path predicted 2,740-2,857 m from an
+    obstacle (a loss) ranked above one a few hundred metres nearer a UAV but beyond its 500 m loss
+    line (measured before the fix: 2,899.5 m, a loss). Scored in margins above the loss lines, no
+    separation is lost."""
+    step = np.array([-1838.161004732372, -1838.161004732372, 0.0])
+    sc = ScenarioConfig(
+        name="validation_250_at_50s", t_end=30.0, goal=np.array([15605.872242376237, 0.0, 0.0]),
+        slots=np.arange(6)[:, None] * step,
+        uav_pos=np.array([[881.98, 2194.4, 0.0], [-1908.53, 416.55, 0.0], [-3281.47, -1840.37, 0.0],
+                          [-4373.02, -3658.91, 64.12], [-8511.1, -7724.49, 0.0], [-9149.06, -8660.24, 0.0]]),
+        uav_psi=np.array([0.73, 1.9, 1.8, 1.32, -2.61, 3.09]),
+        uav_gamma=np.array([0.0, 0.0, 0.0, -0.04, 0.0, 0.0]),
+        obs_pos=np.array([[4326.74, -3235.81, 0.0], [3433.55, -337.8, 0.0], [999.68, -3190.9, 0.0],
+                          [-10597.53, -11903.05, 0.0], [-3978.98, -9541.48, 0.0], [4703.9, -1271.42, 0.0],
+                          [6593.44, 1630.94, 0.0], [4492.91, 545.25, 0.0]]),
+        obs_vel=np.array([[24.07, 59.28, 0.0], [-58.8, -17.87, 0.0], [-18.05, 77.24, 0.0], [74.61, 27.49, 0.0],
+                          [0.41, 65.07, 0.0], [-33.13, -68.44, 0.0], [0.0, 0.0, 0.0], [-38.5, -0.72, 0.0]]))
+    env = BatchedEnv(sc, 1, base_config({"arrival_rule": "formation"}), labels=False)
+    env.reset(observe=False)
+    m, _, _, _ = fly(SearchPolicy(), env)
+    assert m[0]["separation_loss_obstacle"] == 0 and m[0]["separation_loss_friendly"] == 0
+    assert m[0]["min_separation_obstacle_m"] > env.config.sensor.d_c + 50.0
