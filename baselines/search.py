@@ -298,12 +298,12 @@ class SearchPolicy(SetpointPolicy):
         choice = np.where(split[:, None], own, m_form[:, None])
         multi = np.flatnonzero(split & (alive.sum(-1) > 1))
         if multi.size:
-            choice[multi], resolved = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
-                                               sep[multi], ok[multi], cost[multi], fr_safe)
+            choice[multi] = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
+                                     sep[multi], ok[multi], cost[multi], fr_safe)
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
             # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
-            resolved &= (_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
-            back = np.isfinite(best_form[multi]) & (~resolved | (
+            lost = ~(_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
+            back = np.isfinite(best_form[multi]) & (lost | (
                 _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi]))
             choice[multi[back]] = m_form[multi[back], None]      # unsafe, or the resolved split no longer pays
             split[multi[back]] = False
@@ -409,22 +409,20 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
 def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
     """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
     priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
-    Returns (choice (P, N), resolved (P,) bool: every re-choosing UAV found a candidate that is safe
-    from the obstacles and from the others' chosen paths)."""
+    Returns the new choice (P, N)."""
     pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
     _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
     conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
-    resolved = np.ones(len(choice), bool)
     if not conf.size:
-        return choice, resolved
+        return choice
     out = choice.copy()
-    out[conf], resolved[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf],
-                                      ok[conf], cost[conf], fr_safe)
-    return out, resolved
+    out[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf], ok[conf],
+                      cost[conf], fr_safe)
+    return out
 
 
 def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
-    """The re-choice of :func:`_resolve` for envs with a conflict: (choice (P, N), resolved (P,))."""
+    """The re-choice of :func:`_resolve` for envs with a conflict."""
     n = choice.shape[1]
     alive = model.alive
     fr_other, pair = model.fly_against(tpsi, tgam, hold, choice)
@@ -438,7 +436,7 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
     best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
-    return np.where(redo, best, choice), ~(redo & ~good.any(-1)).any(-1)
+    return np.where(redo, best, choice)
 
 
 class _Model:
