@@ -15,8 +15,10 @@ alone; or the current plan. The choice, per env:
 2. **Split**: each UAV its own cheapest safe candidate (its largest separation if none is safe);
    a second forward pass checks the chosen paths against each other, and in every pair that
    would come within the friendly margin, the UAV of lower priority (higher index) re-chooses
-   with the other UAVs' chosen paths as moving obstacles. Taken when no formation manoeuvre is
-   safe, or when it is cheaper than the best one by more than ``split_cost``.
+   with the other UAVs' chosen paths as moving obstacles (where no candidate is safe from both,
+   the one with the largest worst margin above the loss lines, d_C and friendly_radius, each in
+   units of its safety margin). Taken when no formation manoeuvre is safe, or when it is cheaper
+   than the best one by more than ``split_cost`` and no re-choice gave up a UAV's obstacle margin.
 
 Cost: the mean distance of the UAVs to their goals at the end of the horizon [m] (0 once
 arrived: a detour costs what it delays the arrival), plus ``switch_cost`` per UAV that changes
