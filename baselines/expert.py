@@ -22,6 +22,7 @@ from uav_formation_env.config import EnvConfig, check_bool, is_real
 from uav_formation_env.dynamics import guidance_command, velocity
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
 from uav_formation_env.guidance import FREEZE_RADIUS, K_GAMMA, K_PSI, nominal_guidance
+from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
 #: Plane codes of the latched decision (-1: not avoiding).
@@ -40,8 +41,8 @@ LEADERS = ("kept", "every_step")
 class ExpertConfig:
     """Parameters of the paper's controller (spec.md section 2 defaults).
 
-    Seven fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
-    :meth:`paper` sets all seven back to spec section 5 (six of them differ from the default):
+    Eleven fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
+    :meth:`paper` sets all eleven back to spec section 5 (ten of them differ from the default):
 
     * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
       heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
@@ -55,6 +56,9 @@ class ExpertConfig:
     * ``leader``: "every_step", S_min re-evaluated every step (5.10, kept as the default: with the
       other resolutions on it was far better on the validation set); "kept", a group leader stays
       until its avoidance ends or it leaves the group.
+    * ``leader_hysteresis`` (with "every_step"): the incumbent group (and main-group) leader stays
+      unless another member's margin S is lower by more than this [m]; two members with nearly equal
+      S no longer trade the leadership, and the command their group copies, every step. 0: spec 5.10.
     * ``empty_v_guard``: plane V is chosen only when some obstacle is on track in V (an escape
       exists there); otherwise H is flown and the decision flagged unavoidable. False: S_V = +inf
       with nothing on track picks V, whose sigma is 0 (5.9).
@@ -62,9 +66,23 @@ class ExpertConfig:
       within ``guard_horizon`` s, the one with the larger obstacle margin copies the other's command
       (:func:`friendly_conflicts`), unless that command would put it into a detected obstacle's cone.
       False: only Eq. 44, which acts after a completion (5.11; spec 9.1 asks for a guard during it).
+      ``guard_commanded``: the look-ahead also uses the velocities of the UAVs' own commands, not only
+      the current ones: a copier whose own command still turns into the other keeps copying (with the
+      current velocities alone, the copy ends the predicted conflict, the UAV turns back the next
+      decision and the guard toggles every decision while the pair closes).
     * ``eq44_leader_free``: Eq. 44 never makes the formation leader copy a follower. Under 5.11 a
       leader within d_FS of a follower that completed first copies it while the follower tracks its
       slot on the leader: both fly straight on, the leader never returns to its goal (time-outs).
+    * ``side_relatch``: during an episode, a latched side whose S_dec became -inf (no clear heading on
+      it: its spec 5.6 fallback change can turn the other way, and the heading alternates between the
+      two every decision) is re-chosen at once when the other side's S_dec is > 0. False: only at events.
+    * ``reachable_escape``: once, during an avoidance episode, no plane's best S_dec exceeds
+      ``escape_margin`` (the cone law's escape is running out: a faster obstacle sweeps its cone over
+      the UAV, spec 9), the UAV flies the manoeuvre of the avoidability label's family
+      (:func:`~uav_formation_env.reachability.manoeuvres`: turn or climb at the rate limit to a fixed
+      target, then hold) with the largest predicted minimum distance to its detected obstacles over
+      ``escape_horizon`` s (:func:`best_manoeuvre`), and keeps it until the episode ends; a decision
+      event with the margin still short re-plans it. False: the cone law only (5.6-5.9).
     """
 
     k_psi: float = K_PSI             #: heading gain of Eq. (23) [1/s]
@@ -87,28 +105,35 @@ class ExpertConfig:
     eq44_leader_free: bool = True    #: Eq. (44) never makes the formation leader copy (False: spec 5.11)
     guard_radius: float = 1500.0     #: friendly guard: a pair whose miss distance falls below this is in conflict [m]
     guard_horizon: float = 45.0      #: friendly guard: ... within this time to closest approach [s]
+    guard_commanded: bool = True     #: friendly guard: also look ahead with the commanded velocities (False: current)
+    leader_hysteresis: float = 500.0 #: S_min leader kept unless another member's S is lower by this [m] (0: spec 5.10)
+    side_relatch: bool = True        #: a latched side whose escape became empty is re-chosen at once (False: at events)
+    reachable_escape: bool = True    #: no cone escape: fly the label family's best manoeuvre (False: spec 5.6-5.9)
+    escape_horizon: float = 300.0    #: reachable escape: look-ahead of the predicted minimum distance [s]
+    escape_margin: float = 1000.0    #: reachable escape: flown once no plane's best S_dec exceeds this [m]
 
     @classmethod
     def paper(cls, **overrides) -> ExpertConfig:
         """Every resolution flag at spec section 5's behaviour (the expert before issue 12)."""
         return cls(**{"completion": "paper", "escape": "most_demanding", "side_latch": False,
                       "leader": "every_step", "empty_v_guard": False, "friendly_guard": False,
-                      "eq44_leader_free": False,
+                      "eq44_leader_free": False, "reachable_escape": False, "side_relatch": False,
+                      "guard_commanded": False, "leader_hysteresis": 0.0,
                       **overrides})
 
     def __post_init__(self):
-        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius", "guard_radius", "guard_horizon"):
+        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius", "guard_radius", "guard_horizon", "escape_horizon"):
             v = getattr(self, name)
             if not (is_real(v) and v > 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("tie_tol_s", "tie_tol_phi"):
+        for name in ("tie_tol_s", "tie_tol_phi", "escape_margin", "leader_hysteresis"):
             v = getattr(self, name)
             if not (is_real(v) and v >= 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
         if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
             raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
         check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard",
-                   "friendly_guard", "eq44_leader_free")
+                   "friendly_guard", "eq44_leader_free", "reachable_escape", "side_relatch", "guard_commanded")
         for name, allowed in (("completion", COMPLETIONS), ("escape", ESCAPES), ("leader", LEADERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ExpertConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -154,10 +179,12 @@ class CollisionConeExpert:
             self._t_seen = state.t - 1                  # the first act advances the timers by dt
             self._is_lead = np.zeros((b, n), bool)
             self._main_lead = np.full(b, -1)
+            self._esc = np.zeros((b, n), bool)
+            self._esc_u = np.zeros((b, n, 2))
             return
         rows = np.asarray(rows)
         for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode", "_plane", "_side",
-                     "_turn", "_first", "_d_first", "_t_seen", "_is_lead", "_main_lead"):
+                     "_turn", "_first", "_d_first", "_t_seen", "_is_lead", "_main_lead", "_esc", "_esc_u"):
             setattr(self, name, getattr(self, name).copy())  # info keeps the arrays it was given
         for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode"):
             getattr(self, name)[rows] = 0
@@ -167,6 +194,8 @@ class CollisionConeExpert:
         self._first[rows] = -1
         self._main_lead[rows] = -1
         self._is_lead[rows] = False
+        self._esc[rows] = False
+        self._esc_u[rows] = 0.0
         self._d_first[rows] = np.inf
         self._t_seen[rows] = state.t[rows] - 1
 
@@ -243,9 +272,20 @@ class CollisionConeExpert:
             decide = event[None] & (~self._episode[None] | failed)                     # per plane
         else:
             decide = np.broadcast_to(event[None], side_new.shape)
+        if c.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
+            emptied = np.isneginf(take_along(s_dec, self._side, 1)) & (take_along(s_dec, 1 - self._side, 1) > 0)
+            decide = decide | ((episode & self._episode)[None] & emptied)
         side = np.where(decide, side_new, self._side)
         turn = np.where(decide, turn_new, self._turn)
         unavoidable = event & (plane_new == BOTH)
+        esc, esc_u = self._esc & episode, self._esc_u
+        if c.reachable_escape:  # no positive margin left: the label family's best manoeuvre, kept for the episode
+            short = ~((s_best[H] > c.escape_margin) | (v_ok & (s_best[V] > c.escape_margin)))
+            plan = episode & short & (~esc | event)
+            if plan.any():
+                esc_u = esc_u.copy()
+                esc_u[plan] = best_manoeuvre(state, plan, detected & valid, e.dynamics, c.escape_horizon)
+            esc |= plan
 
         # 5.10 grouping, splitting (Remark 3.3, Eq. 38-43) ------------------------------------
         key = np.where(plane == H, 1 + (turn[H] > 0),
@@ -278,6 +318,15 @@ class CollisionConeExpert:
             lead = np.where(incumbent.any(-1), np.argmax(incumbent, axis=-1), lead)
             keep_main = (self._main_lead >= 0) & in_main[np.arange(b), np.maximum(self._main_lead, 0)]
             main_lead = np.where(keep_main, self._main_lead, main_lead)
+        elif c.leader_hysteresis > 0:  # the incumbent stays unless another member's margin is lower by the hysteresis
+            incumbent = members & self._is_lead[:, None, :]
+            inc = np.argmax(incumbent, axis=-1)
+            lead = np.where(incumbent.any(-1) & (s_sel[rows, inc] <= s_sel[rows, lead] + c.leader_hysteresis),
+                            inc, lead)
+            old = np.maximum(self._main_lead, 0)
+            keep_main = ((self._main_lead >= 0) & in_main[np.arange(b), old]
+                         & (s_sel[np.arange(b), old] <= s_sel[np.arange(b), main_lead] + c.leader_hysteresis))
+            main_lead = np.where(keep_main, self._main_lead, main_lead)
 
         # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
         avoid_h = (plane == H) | (plane == BOTH)
@@ -287,6 +336,8 @@ class CollisionConeExpert:
                            gam_nom)
         u_psi = guidance_command(psi, psi_hat, c.k_psi, e.dynamics.tau_psi, wrap=True)
         u_gam = guidance_command(gam, gam_hat, c.k_gamma, e.dynamics.tau_gamma)
+        u_psi = np.where(esc, esc_u[..., 0], u_psi)                    # the manoeuvre's Eq. (4) setpoints
+        u_gam = np.where(esc, esc_u[..., 1], u_gam)
 
         # 5.10 sharing: members copy their group leader, idle members the main group's leader
         in_group = group > 0
@@ -296,6 +347,8 @@ class CollisionConeExpert:
         src = np.where(idle, main_lead[:, None], lead)
         copy_h = (in_group & (g_plane != V)) | (idle & (m_plane != V))
         copy_v = (in_group & (g_plane != H)) | (idle & (m_plane != H))
+        copy_h &= ~esc                                                 # a UAV on its reachable escape flies it
+        copy_v &= ~esc
         u_psi = np.where(copy_h, u_psi[rows, src], u_psi)
         u_gam = np.where(copy_v, u_gam[rows, src], u_gam)
 
@@ -316,8 +369,9 @@ class CollisionConeExpert:
         u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
         guard = np.full((b, n), -1)
         if c.friendly_guard and n > 1:  # the pair's more constrained UAV keeps its command, the other copies it
+            vel_cmd = velocity(state.uav_speed, u_psi, u_gam) if c.guard_commanded else None
             guard = friendly_conflicts(pos, geo.vel, alive, np.where(episode, s_sel, 1e300), c.guard_radius,
-                                       c.guard_horizon)
+                                       c.guard_horizon, vel_cmd)
             src = np.maximum(guard, 0)
             # ... unless the copied command would put w into the cone of one of its own detected obstacles
             blocked = (reenters(state, geo, u_psi[rows, src], u_gam[rows, src], d_g) & detected & valid).any(-1)
@@ -330,6 +384,7 @@ class CollisionConeExpert:
         self._plane, self._side, self._turn = plane, side, turn
         self._group, self._main, self._split = group, main, split
         self._first, self._d_first, self._t_seen = first, d_first, state.t.copy()
+        self._esc, self._esc_u = esc, esc_u
         self._is_lead = ((lead[:, :, None] == np.arange(n)) & in_group[:, :, None] & episode[:, :, None]).any(1)
         self._main_lead = np.where((main > 0) & in_main.any(-1), main_lead, -1)
         plane_idx = np.where(plane == V, V, H)
@@ -343,15 +398,43 @@ class CollisionConeExpert:
             "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),
             "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
             "friendly_active": friendly, "first_done": first, "friendly_guard": guard,
+            "reachable_escape": esc,
         }
         return np.stack([u_psi, u_gam], axis=-1)
 
 
-def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float) -> np.ndarray:
+def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float) -> np.ndarray:
+    """Setpoints of the avoidability label's best manoeuvre for the UAVs of ``rows`` (spec 9).
+
+    Each selected UAV flies every manoeuvre of :func:`~uav_formation_env.reachability.manoeuvres`
+    (:func:`~uav_formation_env.reachability.best_separation`, forward simulation at 0.5 s) against
+    its own obstacles; the one with the largest minimum distance wins.
+
+    Args:
+        state: the world state; rows: (B,N) bool, the UAVs to plan for.
+        obstacles: (B,N,K) or (B,1,K) bool, the obstacles each UAV must keep clear of (its detected ones).
+        dynamics: DynamicsConfig; horizon: look-ahead [s].
+
+    Returns:
+        (R,2) Eq. (4) setpoints (heading, flight-path angle) [rad] of the R selected UAVs, in
+        ``np.nonzero(rows)`` order.
+    """
+    bi, ni = np.nonzero(rows)
+    mask = np.broadcast_to(obstacles, rows.shape + obstacles.shape[-1:])[bi, ni]          # (R,K)
+    one = lambda a: a[bi, ni][:, None]                                                    # (R,1,...)
+    best = best_separation(one(state.uav_pos), one(state.uav_psi), one(state.uav_gamma), one(state.uav_speed),
+                           state.obs_pos[bi], state.obs_vel[bi], mask, dynamics, horizon)[:, 0]   # (R,M)
+    man = manoeuvres(dynamics.gamma_max)[np.argmax(best, axis=-1)]
+    psi = state.uav_psi[bi, ni] + man[:, 0]
+    return np.stack([np.arctan2(np.sin(psi), np.cos(psi)), man[:, 1]], axis=-1)
+
+
+def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, vel_cmd=None) -> np.ndarray:
     """The UAV each UAV copies to resolve a friendly conflict (spec 9.1), or -1.
 
-    A pair (i, j) is in conflict when it is closing and, at the current velocities, its closest
-    approach is nearer than ``radius`` within ``horizon`` s. Copying the other's command (as Eq. 44
+    A pair (i, j) is in conflict when it is closing and, at the current velocities (or, with
+    ``vel_cmd``, also at the commanded ones), its closest approach is nearer than ``radius`` within
+    ``horizon`` s. Copying the other's command (as Eq. 44
     does) makes the two velocities equal, so the distance stops shrinking. Of each pair, the UAV
     with the larger obstacle margin (S_dec of its decision, 1e300 when not avoiding; ties: the higher
     index) copies; with several conflicts it copies the one with the smallest margin.
@@ -360,18 +443,20 @@ def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float) -
         pos, vel: (B,N,3) positions [m] and velocities [m/s]; alive: (B,N) bool.
         margin: (B,N) each UAV's obstacle margin [m], finite (1e300 when it is not avoiding).
         radius: conflict miss distance [m]; horizon: conflict look-ahead [s].
+        vel_cmd: optional (B,N,3) velocities of the UAVs' own commands [m/s] (before any copy).
 
     Returns:
         (B,N) int: the index of the UAV to copy, -1 for none.
     """
     n = pos.shape[1]
     r = pos[:, None] - pos[:, :, None]                                  # (B,i,j,3): p_j - p_i
-    w = vel[:, :, None] - vel[:, None]                                  # v_i - v_j
-    rw = np.sum(r * w, axis=-1)
-    t_cpa = rw / np.maximum(np.sum(w * w, axis=-1), EPS)
-    miss = norm(r - w * t_cpa[..., None])
-    pair = alive[:, :, None] & alive[:, None] & ~np.eye(n, dtype=bool)
-    conflict = pair & (rw > 0.0) & (t_cpa < horizon) & (miss < radius)
+    conflict = np.zeros(r.shape[:3], bool)
+    for v in (vel,) if vel_cmd is None else (vel, vel_cmd):
+        w = v[:, :, None] - v[:, None]                                  # v_i - v_j
+        rw = np.sum(r * w, axis=-1)
+        t_cpa = rw / np.maximum(np.sum(w * w, axis=-1), EPS)
+        conflict |= (rw > 0.0) & (t_cpa < horizon) & (norm(r - w * t_cpa[..., None]) < radius)
+    conflict &= alive[:, :, None] & alive[:, None] & ~np.eye(n, dtype=bool)
     m_i, m_j = margin[:, :, None], margin[:, None, :]
     idx = np.arange(n)
     copies = conflict & ((m_i > m_j) | ((m_i == m_j) & (idx[:, None] > idx[None])))

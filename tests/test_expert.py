@@ -224,16 +224,17 @@ def test_paper_preset_reproduces_the_expert_before_issue_12_everywhere():
 def test_resolution_flags_are_checked():
     for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
                 {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"eq44_leader_free": 0},
-                {"guard_radius": 0.0}, {"guard_horizon": float("nan")}):
+                {"guard_radius": 0.0}, {"guard_horizon": float("nan")}, {"reachable_escape": 1},
+                {"escape_horizon": -1.0}, {"escape_margin": float("inf")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
     paper = ExpertConfig.paper()
     assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard,
-            paper.friendly_guard, paper.eq44_leader_free) == ("paper", "most_demanding", False, "every_step",
-                                                              False, False, False)
+            paper.friendly_guard, paper.eq44_leader_free, paper.reachable_escape) == (
+        "paper", "most_demanding", False, "every_step", False, False, False, False)
     new = ExpertConfig()
     assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard,
-            new.eq44_leader_free) == ("goal_clear", "joint", True, True, True, True)
+            new.eq44_leader_free, new.reachable_escape) == ("goal_clear", "joint", True, True, True, True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
@@ -370,3 +371,24 @@ def test_eq44_does_not_lock_the_leader_onto_a_follower():
     assert abs(locked["uav_pos"][-1, 0, 1]) > 1500.0                     # the leader stays off its goal line
     assert not free["friendly_active"][:, 0].any() and abs(free["uav_pos"][-1, 0, 1]) < 500.0
     assert free["d_uav"][:, 0, 1].min() > 1000.0
+
+
+def test_reachable_escape_keeps_d_c_from_a_faster_crossing_obstacle():
+    """Spec 9: a 70 m/s obstacle (1.25 x the UAV's speed) crossing from 90 deg on a collision course.
+    The tangent law keeps steering for a cone edge the obstacle sweeps over the UAV, its margin S_dec
+    runs out and separation is lost. The reachable escape flies the avoidability label's best
+    turn-and-hold manoeuvre once no plane's margin exceeds escape_margin, and keeps d_C."""
+    bearing, v_o, v_u = np.radians(90.0), 70.0, np.array([56.0, 0.0, 0.0])
+    p0 = 6500.0 * np.array([np.cos(bearing), np.sin(bearing), 0.0])
+    a, b, c = v_u @ v_u - v_o ** 2, -2.0 * p0 @ v_u, p0 @ p0                # |v_u t - p0| = v_o t
+    t_hit = (-b - np.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+    v = (v_u * t_hit - p0) / np.linalg.norm(v_u * t_hit - p0) * v_o
+    sc = ScenarioConfig(name="fast_crossing", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
+                        obs_pos=p0[None], obs_vel=v[None], goal=np.array([30000.0, 0.0, 0.0]), slots=np.zeros((1, 3)),
+                        t_end=200.0)
+    cfg = dataclasses.replace(make_scenario("unit_head_on_tie"), scenario=sc)
+    d_c = cfg.sensor.d_c
+    cone_law = run_scenario(cfg, ExpertConfig(reachable_escape=False))
+    escaped = run_scenario(cfg, ExpertConfig())
+    assert cone_law["d_obs"].min() < d_c
+    assert escaped["d_obs"].min() > d_c
