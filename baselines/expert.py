@@ -104,7 +104,7 @@ class ExpertConfig:
     friendly_guard: bool = True      #: UAV-UAV conflicts are resolved at any time, not only by Eq. 44 (spec 9.1)
     eq44_leader_free: bool = True    #: Eq. (44) never makes the formation leader copy (False: spec 5.11)
     guard_radius: float = 1500.0     #: friendly guard: a pair whose miss distance falls below this is in conflict [m]
-    guard_horizon: float = 45.0      #: friendly guard: ... within this time to closest approach [s]
+    guard_horizon: float = 90.0      #: friendly guard: ... within this time to closest approach [s]
     guard_commanded: bool = True     #: friendly guard: also look ahead with the commanded velocities (False: current)
     leader_hysteresis: float = 500.0 #: S_min leader kept unless another member's S is lower by this [m] (0: spec 5.10)
     side_relatch: bool = True        #: a latched side whose escape became empty is re-chosen at once (False: at events)

@@ -23,7 +23,8 @@ PAPER = ExpertConfig.paper()
 #: default with the kept leader (the default keeps spec 5.10's leader, see docs/expert.md).
 CONFIGS = {"default": ExpertConfig(), "paper": PAPER,
            **{f"no_{f}": dataclasses.replace(ExpertConfig(), **{f: getattr(PAPER, f)})
-              for f in ("completion", "escape", "side_latch", "empty_v_guard", "friendly_guard", "eq44_leader_free")},
+              for f in ("completion", "escape", "side_latch", "empty_v_guard", "friendly_guard", "eq44_leader_free",
+                        "reachable_escape", "side_relatch", "guard_commanded", "leader_hysteresis")},
            "leader_kept": dataclasses.replace(ExpertConfig(), leader="kept")}
 
 

@@ -373,22 +373,82 @@ def test_eq44_does_not_lock_the_leader_onto_a_follower():
     assert free["d_uav"][:, 0, 1].min() > 1000.0
 
 
-def test_reachable_escape_keeps_d_c_from_a_faster_crossing_obstacle():
-    """Spec 9: a 70 m/s obstacle (1.25 x the UAV's speed) crossing from 90 deg on a collision course.
-    The tangent law keeps steering for a cone edge the obstacle sweeps over the UAV, its margin S_dec
-    runs out and separation is lost. The reachable escape flies the avoidability label's best
-    turn-and-hold manoeuvre once no plane's margin exceeds escape_margin, and keeps d_C."""
-    bearing, v_o, v_u = np.radians(90.0), 70.0, np.array([56.0, 0.0, 0.0])
+
+def _fast_crossing(bearing_deg, v_o, t_end):
+    """One UAV flying +x at 56 m/s; an obstacle 6,500 m away at ``bearing_deg``, ``v_o`` m/s, aimed at
+    the point where the UAV will be when the obstacle reaches it (a collision course), ``t_end`` s."""
+    bearing, v_u = np.radians(bearing_deg), np.array([56.0, 0.0, 0.0])
     p0 = 6500.0 * np.array([np.cos(bearing), np.sin(bearing), 0.0])
     a, b, c = v_u @ v_u - v_o ** 2, -2.0 * p0 @ v_u, p0 @ p0                # |v_u t - p0| = v_o t
     t_hit = (-b - np.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
     v = (v_u * t_hit - p0) / np.linalg.norm(v_u * t_hit - p0) * v_o
     sc = ScenarioConfig(name="fast_crossing", uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
                         obs_pos=p0[None], obs_vel=v[None], goal=np.array([30000.0, 0.0, 0.0]), slots=np.zeros((1, 3)),
-                        t_end=200.0)
-    cfg = dataclasses.replace(make_scenario("unit_head_on_tie"), scenario=sc)
-    d_c = cfg.sensor.d_c
+                        t_end=t_end)
+    return dataclasses.replace(make_scenario("unit_head_on_tie"), scenario=sc)
+
+
+def test_reachable_escape_keeps_d_c_from_a_faster_crossing_obstacle():
+    """Spec 9: a 70 m/s obstacle (1.25 x the UAV's speed) crossing from 90 deg on a collision course.
+    The tangent law keeps steering for a cone edge the obstacle sweeps over the UAV, its margin S_dec
+    runs out and separation is lost. The reachable escape flies the avoidability label's best
+    turn-and-hold manoeuvre once no plane's margin exceeds escape_margin, and keeps d_C."""
+    cfg = _fast_crossing(90.0, 70.0, 200.0)                               # collision course at t = 155 s
     cone_law = run_scenario(cfg, ExpertConfig(reachable_escape=False))
     escaped = run_scenario(cfg, ExpertConfig())
-    assert cone_law["d_obs"].min() < d_c
-    assert escaped["d_obs"].min() > d_c
+    assert cone_law["d_obs"].min() < cfg.sensor.d_c
+    assert escaped["d_obs"].min() > cfg.sensor.d_c
+
+
+def test_side_relatch_leaves_an_emptied_side():
+    """An 84 m/s obstacle crossing from 85 deg: the latched side's clear heading disappears (S_dec =
+    -inf), its spec 5.6 fallback turns the other way, and the heading alternates between the two sides
+    every decision until separation is lost. Re-choosing the side at once keeps d_C (the reachable
+    escape is off here, so the cone law alone is measured)."""
+    cfg = _fast_crossing(85.0, 84.0, 130.0)                               # collision course at t = 96 s
+    latched = run_scenario(cfg, ExpertConfig(reachable_escape=False, side_relatch=False))
+    relatched = run_scenario(cfg, ExpertConfig(reachable_escape=False))
+    assert latched["d_obs"].min() < cfg.sensor.d_c
+    assert relatched["d_obs"].min() > cfg.sensor.d_c
+
+
+def test_friendly_guard_with_commanded_velocities_does_not_toggle():
+    """A follower 1,400 m left of its leader whose slot is 1,400 m right of it turns across the
+    leader's track. Judged on the current velocities, each copy ends the predicted conflict, the
+    follower turns back the next decision, and the pair closes to 195 m (worse than no guard);
+    looking ahead with its own command as well, it keeps copying and stays beyond the 500 m radius."""
+    slots = np.array([[0.0, 0.0, 0.0], [0.0, -1400.0, 0.0]])
+    sc = ScenarioConfig(name="crossing_slot", uav_pos=np.array([[0.0, 0.0, 0.0], [0.0, 1400.0, 0.0]]),
+                        uav_psi=np.zeros(2), uav_gamma=np.zeros(2), obs_pos=np.zeros((0, 3)), obs_vel=np.zeros((0, 3)),
+                        goal=np.array([30000.0, 0.0, 0.0]), slots=slots, t_end=150.0)
+    cfg = dataclasses.replace(make_scenario("paper_keep_1800"), scenario=sc)
+    current = run_scenario(cfg, ExpertConfig(guard_commanded=False))
+    commanded = run_scenario(cfg, ExpertConfig())
+    radius = cfg.episode.friendly_radius
+    assert current["d_uav"][:, 0, 1].min() < radius
+    assert commanded["d_uav"][:, 0, 1].min() > radius
+
+
+def test_leader_hysteresis_keeps_the_incumbent_for_a_small_margin_difference():
+    """Two UAVs avoiding one static obstacle in the same group: the leader (S_min, Eq. 38) has S 8 m
+    below the other's; one decision later the other's S is 196 m lower. Spec 5.10 hands it the
+    leadership; with the 500 m hysteresis the incumbent stays."""
+    cfg = make_scenario("paper_keep_1800")
+
+    def state(x_b, t):
+        pos = np.array([[[0.0, 300.0, 0.0], [x_b, 1700.0, 0.0]]])
+        st = initial_state(pos, np.zeros((1, 2)), np.zeros((1, 2)), np.full((1, 2), 56.0),
+                           np.array([[[5800.0, 0.0, 0.0]]]), np.zeros((1, 1, 3)), np.ones((1, 1), bool),
+                           np.array([[30000.0, 0.0, 0.0]]), np.array([[[0.0, 0.0, 0.0], [0.0, 1400.0, 0.0]]]))
+        return dataclasses.replace(st, t=np.full(1, t, np.int64))
+
+    leads = {}
+    for h in (0.0, 500.0):
+        expert = CollisionConeExpert(cfg, ExpertConfig(leader_hysteresis=h))
+        first = state(600.0, 0)
+        expert.reset(first)
+        expert.act(first)
+        assert expert.info["group"][0, 0] == expert.info["group"][0, 1] > 0 and (expert.info["lead"][0] == 0).all()
+        expert.act(state(800.0, 1))
+        leads[h] = expert.info["lead"][0].tolist()
+    assert leads == {0.0: [1, 1], 500.0: [0, 0]}
