@@ -4,8 +4,9 @@ Replays the failed entries of ``benchmarks/validation.py`` (v1 rules) with the e
 recorded at every step, and classifies each failure by what happened at its first loss
 (docs/expert.md, "Causes of the remaining losses"):
 
-* obstacle: ``no_escape`` (the lost UAV's last decision had no reachable escape: S_dec = -inf on
-  both sides of the chosen plane, or it was flagged unavoidable), ``idle`` (it was not avoiding
+* obstacle: ``reachable_escape`` (the lost UAV was flying the label family's manoeuvre of
+  ``ExpertConfig.reachable_escape``), ``no_escape`` (the lost UAV's last decision had no reachable escape:
+  S_dec = -inf on both sides of the chosen plane, or it was flagged unavoidable), ``idle`` (it was not avoiding
   that obstacle when it was lost), ``chatter`` (its heading command changed turn direction at
   least 4 times in the last 60 s), else ``avoiding`` (flying a decided escape that fell short);
   and whether the lost UAV was its group's leader, a member copying a leader, or on its own;
@@ -53,7 +54,7 @@ class RecordingExpert(ExpertPolicy):
                          "psi": st.uav_psi.copy(), "u": u[..., 0].copy(),
                          **{k: np.array(info[k]) for k in ("episode", "plane", "group", "lead", "split", "avoiding",
                                                            "unavoidable", "friendly_active", "turn_dir",
-                                                           "friendly_guard")},
+                                                           "friendly_guard", "reachable_escape")},
                          "s_dec": np.array(info["S_dec"])})
         return u
 
@@ -98,7 +99,9 @@ def classify(log, b, sc, row, d_c, friendly_radius, dt, goal_radius):
         du = np.sign(np.arctan2(np.sin(du), np.cos(du)))
         du = du[np.maximum(0, s - int(CHATTER_WINDOW_S / (t[1] - t[0]))): s]
         flips = int(np.sum(np.abs(np.diff(du[du != 0])) > 0))
-        if no_esc:
+        if get("reachable_escape")[s, i]:
+            cause = "reachable_escape"
+        elif no_esc:
             cause = "no_escape"
         elif not avoiding[s, i, j]:
             cause = "idle"
