@@ -415,7 +415,7 @@ def test_side_relatch_leaves_an_emptied_side():
 def test_friendly_guard_with_commanded_velocities_does_not_toggle():
     """A follower 1,400 m left of its leader whose slot is 1,400 m right of it turns across the
     leader's track. Judged on the current velocities, each copy ends the predicted conflict, the
-    follower turns back the next decision, and the pair closes to 195 m (worse than no guard);
+    follower turns back the next decision, and the pair closes to 286 m (worse than no guard, 399 m);
     looking ahead with its own command as well, it keeps copying and stays beyond the 500 m radius."""
     slots = np.array([[0.0, 0.0, 0.0], [0.0, -1400.0, 0.0]])
     sc = ScenarioConfig(name="crossing_slot", uav_pos=np.array([[0.0, 0.0, 0.0], [0.0, 1400.0, 0.0]]),
