@@ -279,7 +279,7 @@ class CollisionConeExpert:
         turn = np.where(decide, turn_new, self._turn)
         unavoidable = event & (plane_new == BOTH)
         esc, esc_u = self._esc & episode, self._esc_u
-        if c.reachable_escape:  # no positive margin left: the label family's best manoeuvre, kept for the episode
+        if c.reachable_escape:  # the cone law's margin runs short: the label family's best manoeuvre, kept
             short = ~((s_best[H] > c.escape_margin) | (v_ok & (s_best[V] > c.escape_margin)))
             plan = episode & short & (~esc | event)
             if plan.any():
@@ -434,10 +434,10 @@ def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, v
 
     A pair (i, j) is in conflict when it is closing and, at the current velocities (or, with
     ``vel_cmd``, also at the commanded ones), its closest approach is nearer than ``radius`` within
-    ``horizon`` s. Copying the other's command (as Eq. 44
-    does) makes the two velocities equal, so the distance stops shrinking. Of each pair, the UAV
-    with the larger obstacle margin (S_dec of its decision, 1e300 when not avoiding; ties: the higher
-    index) copies; with several conflicts it copies the one with the smallest margin.
+    ``horizon`` s. Copying the other's command (as Eq. 44 does) makes the two velocities equal, so
+    the distance stops shrinking. Of each pair, the UAV with the larger obstacle margin (S_dec of its
+    decision, 1e300 when not avoiding; ties: the higher index) copies; with several conflicts it
+    copies the one with the smallest margin.
 
     Args:
         pos, vel: (B,N,3) positions [m] and velocities [m/s]; alive: (B,N) bool.
