@@ -13,17 +13,19 @@ from uav_formation_env.formation import slot_offsets
 from uav_formation_env.suites import base_config
 
 
-def test_search_avoids_a_faster_crossing_obstacle_the_expert_loses():
+def test_search_avoids_a_faster_crossing_obstacle_the_spec_expert_loses():
     """Spec section 9's failure: an obstacle at 1.5 x the UAV's speed crossing from the left onto
-    the UAV's path. The expert's tangent law loses separation; the search keeps more than d_C
-    and reaches the goal."""
+    the UAV's path. The spec-5 expert's tangent law loses separation; the search keeps more than
+    d_C and reaches the goal, and so does the default expert since its reachable escape (issue 12)."""
     v, t_c = 56.0, 110.0
     vel = np.array([0.0, -1.5 * v, 0.0])
     sc = single(np.array([v * t_c, 0.0, 0.0]) - vel * t_c, vel, goal=(20000.0, 0.0, 0.0), t_end=500.0)
     d_c = base_config({}).sensor.d_c
+    spec, _, _, _ = fly(ExpertPolicy(ExpertConfig.paper()), env_of([sc]))
     exp, _, _, _ = fly(ExpertPolicy(), env_of([sc]))
     srch, _, _, _ = fly(SearchPolicy(), env_of([sc]))
-    assert exp[0]["separation_loss_obstacle"] == 1 and exp[0]["min_separation_obstacle_m"] < d_c
+    assert spec[0]["separation_loss_obstacle"] == 1 and spec[0]["min_separation_obstacle_m"] < d_c
+    assert exp[0]["separation_loss_obstacle"] == 0 and exp[0]["min_separation_obstacle_m"] > d_c
     assert srch[0]["success"] and srch[0]["min_separation_obstacle_m"] > d_c
 
 
