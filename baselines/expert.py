@@ -19,9 +19,9 @@ import numpy as np
 
 from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
 from uav_formation_env.config import EnvConfig, check_bool, is_real
-from uav_formation_env.dynamics import guidance_command, velocity
+from uav_formation_env.dynamics import velocity
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
-from uav_formation_env.guidance import FREEZE_RADIUS, K_GAMMA, K_PSI, nominal_guidance
+from uav_formation_env.guidance import NominalGains, eq23_setpoints, nominal_guidance
 from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
@@ -38,8 +38,9 @@ LEADERS = ("kept", "every_step")
 
 
 @dataclass(frozen=True)
-class ExpertConfig:
-    """Parameters of the paper's controller (spec.md section 2 defaults).
+class ExpertConfig(NominalGains):
+    """Parameters of the paper's controller (spec.md section 2 defaults; the Eq. 23 gains k_psi, k_gamma and
+    the freeze radius are :class:`~uav_formation_env.guidance.NominalGains`').
 
     Eleven fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
     :meth:`paper` sets all eleven back to spec section 5 (ten of them differ from the default):
@@ -85,8 +86,6 @@ class ExpertConfig:
       event with the margin still short re-plans it. False: the cone law only (5.6-5.9).
     """
 
-    k_psi: float = K_PSI             #: heading gain of Eq. (23) [1/s]
-    k_gamma: float = K_GAMMA         #: flight-path gain of Eq. (23) [1/s]
     guidance_margin: float = 1.05    #: d_g = m d_C, the radius the cones are built on (spec A15)
     t_m: float = 5.0                 #: completion time margin of Def. 3.3 [s]
     heading_solver: str = "exact"    #: "exact" (spec 5.6) or "rotate_sigma" (paper-literal ablation)
@@ -94,7 +93,6 @@ class ExpertConfig:
     tie_tol_s: float = 1.0           #: |S_L - S_R| below this is the symmetric case [m]
     tie_tol_phi: float = 1e-6        #: |phi_s| below this is the symmetric case [rad]
     vertical_plane: str = "xz"       #: "xz" (paper) or "relvel" (general headings)
-    freeze_radius: float = FREEZE_RADIUS  #: commands freeze within this distance of the goal [m]
     friendly_requires_closing: bool = False  #: Eq. (44) only while the pair is closing
     completion: str = "goal_clear"   #: "goal_clear" or "paper" (spec 5.3), see the class docstring
     escape: str = "joint"            #: "joint" or "most_demanding" (spec 5.6)
@@ -122,7 +120,8 @@ class ExpertConfig:
                       **overrides})
 
     def __post_init__(self):
-        for name in ("k_psi", "k_gamma", "t_m", "freeze_radius", "guard_radius", "guard_horizon", "escape_horizon"):
+        super().__post_init__()  # k_psi, k_gamma, freeze_radius (NominalGains: the Eq. 23 gains and freeze radius)
+        for name in ("t_m", "guard_radius", "guard_horizon", "escape_horizon"):
             v = getattr(self, name)
             if not (is_real(v) and v > 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
@@ -334,8 +333,7 @@ class CollisionConeExpert:
         psi_hat = np.where(avoid_h, psi + take_along(delta[H], side[H], 0), psi_nom)
         gam_hat = np.where(avoid_v, np.clip(gam + take_along(delta[V], side[V], 0), -g_max, g_max),
                            gam_nom)
-        u_psi = guidance_command(psi, psi_hat, c.k_psi, e.dynamics.tau_psi, wrap=True)
-        u_gam = guidance_command(gam, gam_hat, c.k_gamma, e.dynamics.tau_gamma)
+        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, c, e), -1, 0)
         u_psi = np.where(esc, esc_u[..., 0], u_psi)                    # the manoeuvre's Eq. (4) setpoints
         u_gam = np.where(esc, esc_u[..., 1], u_gam)
 

@@ -52,8 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from uav_formation_env.config import check_nonnegative, check_positive, is_real
-from uav_formation_env.dynamics import guidance_command
 from uav_formation_env.geometry import wrap_angle
+from uav_formation_env.guidance import NominalGains, eq23_setpoints
 from uav_formation_env.reachability import manoeuvres
 
 from .expert import nominal_guidance
@@ -70,7 +70,7 @@ _FAR = 1e12
 
 
 @dataclass(frozen=True)
-class SearchConfig:
+class SearchConfig(NominalGains):
     """Parameters of :class:`SearchPolicy`.
 
     The defaults of the margins, holds, refresh and split cost were chosen by comparing a few
@@ -97,7 +97,7 @@ class SearchConfig:
         keep_bonus: cost advantage of the current plan over a new one [m].
         split_cost: a split must be cheaper than the best formation manoeuvre by this much [m].
         heading_step_deg: heading step of the manoeuvre set [deg].
-        k_psi, k_gamma, freeze_radius: the nominal guidance's gains [1/s] and freeze radius [m]
+        (and NominalGains' k_psi, k_gamma, freeze_radius: the nominal guidance's gains and freeze radius)
             (as the expert's).
     """
 
@@ -115,16 +115,14 @@ class SearchConfig:
     keep_bonus: float = 500.0
     split_cost: float = 500.0
     heading_step_deg: float = 10.0
-    k_psi: float = 1.0
-    k_gamma: float = 1.0
-    freeze_radius: float = 500.0
 
     def __post_init__(self):
+        super().__post_init__()
         check_nonnegative(self, "sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad")
         if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
             raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
                              f"got {self.keep_margin!r}")
-        check_positive(self, "plan_dt", "horizon_min", "replan_s", "refresh_s", "k_psi", "k_gamma", "freeze_radius")
+        check_positive(self, "plan_dt", "horizon_min", "replan_s", "refresh_s")
         if not (is_real(self.friendly_margin) and self.friendly_margin >= 1.0):
             raise ValueError(f"SearchConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
         if not (is_real(self.horizon_max) and self.horizon_min <= self.horizon_max <= 3600.0):
@@ -204,8 +202,7 @@ class SearchPolicy(SetpointPolicy):
         c, e = self.config, env.config
         dyn = e.dynamics
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
-        u_nom = np.stack([guidance_command(state.uav_psi, psi_nom, c.k_psi, dyn.tau_psi, wrap=True),
-                          guidance_command(state.uav_gamma, gam_nom, c.k_gamma, dyn.tau_gamma)], -1)
+        u_nom = eq23_setpoints(state, psi_nom, gam_nom, c, e)
         alive = state.alive
         d = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)      # (B,N,K)
         det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)  # shared, Eq. 2

@@ -9,6 +9,7 @@ from policy_helpers import env_of, fly, policies, random_env, sign_changes, sing
 
 import baselines
 from baselines import POLICY_NAMES, available_policies, make_policy
+from baselines.expert import ExpertConfig
 from baselines.orca import ORCAConfig
 from baselines.policy import ExpertPolicy, Policy
 from baselines.potential_field import APFConfig, PotentialFieldPolicy
@@ -208,7 +209,7 @@ def test_orca_config_errors_and_avoidance():
     assert np.abs(psi[:, 0, 0]).max() > np.radians(20.0)
 
 
-@pytest.mark.parametrize("cls", [APFConfig, ORCAConfig])
+@pytest.mark.parametrize("cls", [APFConfig, ORCAConfig, SearchConfig, ExpertConfig])
 def test_scripted_configs_share_the_nominal_gains_and_their_checks(cls):
     """The Eq. (23) gains and freeze radius are one base class: same defaults, errors name the class."""
     from uav_formation_env.guidance import FREEZE_RADIUS, K_GAMMA, K_PSI, NominalGains
