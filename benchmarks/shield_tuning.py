@@ -9,16 +9,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import time
-from pathlib import Path
 
 from baselines.search import SearchConfig
 from baselines.shield import ShieldConfig, ShieldPolicy
-from benchmarks.validation import summary_line, validation_entries
+from benchmarks.validation import fly_and_report, validation_entries
 from training.policies import resolve_policy
-from training.runner import run_suite_entries
 
 #: name -> ShieldConfig overrides.
 VARIANTS = {
@@ -44,11 +40,8 @@ def main():
     entries = validation_entries(args.n, args.seed)[::args.step]
     for name in args.variants:
         shield = ShieldPolicy(resolve_policy(args.policy), dataclasses.replace(ShieldConfig(), **VARIANTS[name]))
-        t0 = time.perf_counter()
-        rows = run_suite_entries(shield, entries, workers=args.workers)
-        print(f"shield:{args.policy} [{name}]: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
-        if args.rows:
-            Path(f"{args.rows}_{name}.json").write_text(json.dumps(rows))
+        fly_and_report(f"shield:{args.policy} [{name}]", shield, entries, args.workers,
+                       args.rows and f"{args.rows}_{name}.json")
 
 
 if __name__ == "__main__":

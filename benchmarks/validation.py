@@ -87,6 +87,17 @@ def summary_line(rows: list[dict]) -> str:
     return line
 
 
+def fly_and_report(label: str, policy, entries: list, workers: int, rows_file: str | None = None) -> list[dict]:
+    """Fly ``policy`` (a name, path or policy object) over ``entries``, print ``label: summary_line, seconds``
+    and, with ``rows_file``, write the per-entry rows there (JSON); returns the rows."""
+    t0 = time.perf_counter()
+    rows = run_suite_entries(policy, entries, workers=workers)
+    print(f"{label}: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
+    if rows_file:
+        Path(rows_file).write_text(json.dumps(rows))
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("policies", nargs="+", help="policy names or model paths (as for evaluate --policy)")
@@ -98,11 +109,8 @@ def main():
     args = parser.parse_args()
     entries = validation_entries(args.n, args.seed, args.rules)
     for spec in args.policies:
-        t0 = time.perf_counter()
-        rows = run_suite_entries(spec, entries, workers=args.workers)
-        print(f"{spec}: {summary_line(rows)}, {time.perf_counter() - t0:.0f} s", flush=True)
-        if args.rows:
-            Path(f"{args.rows}_{re.sub(r'[^A-Za-z0-9_.-]', '_', spec)}.json").write_text(json.dumps(rows))
+        fly_and_report(spec, spec, entries, args.workers,
+                       args.rows and f"{args.rows}_{re.sub(r'[^A-Za-z0-9_.-]', '_', spec)}.json")
 
 
 if __name__ == "__main__":

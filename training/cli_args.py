@@ -62,3 +62,13 @@ def add_batch_args(parser, batch_default: int, preset_default: str, presets) -> 
         sys.exit(2)
 
     parser.error = one_line_error
+
+
+def run_resumable(run, out: Path, rows_file: str):
+    """``run()`` of a batched command that streams its rows to ``out / rows_file``; on Ctrl-C, says where
+    the finished batches are kept and returns None (the command then exits 130)."""
+    try:
+        return run()
+    except KeyboardInterrupt:
+        print(f"interrupted: finished batches are kept in {out / rows_file}; rerun with --resume", file=sys.stderr)
+        return None

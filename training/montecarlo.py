@@ -21,7 +21,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -32,7 +31,7 @@ from uav_formation_env.config import EncounterConfig
 from uav_formation_env.scenarios import encounter_labels, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
-from .cli_args import add_batch_args, parse_set
+from .cli_args import add_batch_args, parse_set, run_resumable
 from .policies import policy_choices, resolve_policy
 from .report_md import md_table
 from .runner import BACKENDS, run_suite_entries
@@ -619,12 +618,10 @@ def cmd_montecarlo(args) -> int:
 
     sets = dict(parse_set(args.set or []))
     out = Path(args.out) if args.out else Path("reports/montecarlo") / f"{args.policy}_{args.preset or 'custom'}"
-    try:
-        rep = run_montecarlo(args.policy, args.encounters, out, seed=args.seed, workers=args.workers,
-                             batch=args.batch, preset=args.preset, sets=sets, resume=args.resume,
-                             backend=args.backend)
-    except KeyboardInterrupt:
-        print(f"interrupted: finished batches are kept in {out / ROWS_FILE}; rerun with --resume", file=sys.stderr)
+    rep = run_resumable(lambda: run_montecarlo(args.policy, args.encounters, out, seed=args.seed,
+                                               workers=args.workers, batch=args.batch, preset=args.preset,
+                                               sets=sets, resume=args.resume, backend=args.backend), out, ROWS_FILE)
+    if rep is None:
         return 130
     o = rep["overall"]
     print(f"P(loss) {_pct(o['loss'])}, goal {_pct(o['goal_loss'])}, risk ratio {_rr(o['risk_ratio'])}, "

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
-from .cli_args import add_batch_args
+from .cli_args import add_batch_args, run_resumable
 from .montecarlo import (
     DEFAULT_PRESET,
     PRESETS,
@@ -275,11 +274,10 @@ def write_report(rep: dict, out: Path, plots: bool = True) -> list[Path]:
 # CLI
 def cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else Path("reports/sweep") / args.param
-    try:
-        rep = run_sweep(args.policy or [], args.param, args.values, args.encounters, out, seed=args.seed,
-                        workers=args.workers, batch=args.batch, preset=args.preset, resume=args.resume)
-    except KeyboardInterrupt:
-        print(f"interrupted: finished batches are kept in {out / ROWS_FILE}; rerun with --resume", file=sys.stderr)
+    rep = run_resumable(lambda: run_sweep(args.policy or [], args.param, args.values, args.encounters, out,
+                                          seed=args.seed, workers=args.workers, batch=args.batch,
+                                          preset=args.preset, resume=args.resume), out, ROWS_FILE)
+    if rep is None:
         return 130
     for e in rep["rows"]:
         print(f"{args.param} = {_value(e['value'])}, {e['policy']}: P(loss) {_pct(e['loss'])}, "

@@ -20,7 +20,7 @@ import numpy as np
 
 from .config import EnvConfig
 from .dynamics import velocity
-from .geometry import stack
+from .geometry import line_of_sight, relative_velocity, stack
 from .state import WorldState
 
 #: Rows of the README observation table: (block, entries per item, description).
@@ -303,8 +303,8 @@ def margin_entries(uav_pos, uav_vel, obs_pos, obs_vel, d_c: float) -> np.ndarray
         obs_pos, obs_vel: (B, K, 3) obstacle positions [m] and velocities [m/s].
         d_c: the collision radius d_C [m].
     """
-    r = obs_pos[:, None] - uav_pos[:, :, None]                       # (B, N, K, 3) line of sight
-    w = uav_vel[:, :, None] - obs_vel[:, None]                       # relative velocity of the UAV
+    r = line_of_sight(uav_pos, obs_pos)                              # (B, N, K, 3)
+    w = relative_velocity(uav_vel, obs_vel)                          # of the UAV to the obstacle
     ww = np.sum(w * w, -1)
     t = np.maximum(np.sum(r * w, -1), 0.0) / np.maximum(ww, 1e-12)  # time to CPA [s], 0 when not closing
     cpa = np.linalg.norm(r - w * t[..., None], axis=-1)
