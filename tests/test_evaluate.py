@@ -348,3 +348,21 @@ def test_learned_model_path_is_evaluated_with_the_expert_shadow(tmp_path, capsys
     assert (out / "expert_reference.json").is_file()                      # the expert run, cached
     assert "agree_mae_heading" in (out / "results.csv").read_text().splitlines()[0]
     assert "expert agreement" in capsys.readouterr().out
+
+
+def test_refilled_rows_equal_one_row_per_entry():
+    """run_entries with fewer rows than entries resets each ended row to the next entry (policy state and
+    the expert shadow too): every row, agreement columns included, equals the one-row-per-entry run."""
+    suite = load_suite("encounters_v1")
+    entries = [suite[i] for i in (18, 30, 56, 80)]   # one UAV, one obstacle each: short to fly
+    scenarios, config = [sc for sc, _ in entries], base_config(entries[0][1])
+    pad = (2, 2)
+    whole = runner.run_entries(ScaledExpert(0.8), scenarios, config, *pad)
+    assert len({r["episode_length_s"] for r in whole}) > 1   # rows end at different times: refills mid-run
+    assert "agree_decisions" in whole[0]
+    refilled = runner.run_entries(ScaledExpert(0.8), scenarios, config, *pad, batch=2)
+    assert json.dumps(refilled, sort_keys=True) == json.dumps(whole, sort_keys=True)
+    with pytest.raises(ValueError, match="batch must be an integer >= 1"):
+        runner.run_entries(ExpertPolicy(), scenarios, config, batch=0)
+    with pytest.raises(ValueError, match="record=True needs one row per scenario"):
+        runner.run_entries(ExpertPolicy(), scenarios, config, record=True, batch=2)

@@ -4,8 +4,10 @@ How entries run: the entries are grouped by their config overrides (``suites.bas
 ``vertical_v0`` has an ``r_lim`` override, ``paper_v0`` a decision interval and delays). Each group
 is split into ``workers`` strided chunks; a chunk is ONE :class:`BatchedEnv` with one row per
 entry (UAVs and obstacles padded to the group's maxima, over the whole group so that the padding
-does not depend on ``workers``), every row reset to its entry, stepped until no row is active.
-Rows are independent, so the results are identical whatever ``workers`` (a test).
+does not depend on ``workers``), every row reset to its entry, stepped until no row is active; or,
+with ``rows``, fewer rows than entries, each row reset to the next entry when its episode ends.
+Rows are independent, so the results are identical whatever ``workers`` or ``rows`` (tests; a
+learned policy's torch kernels may differ in the last bits with the batch's shape).
 """
 
 from __future__ import annotations
@@ -52,12 +54,18 @@ class ExpertShadow:
     def __init__(self, env):
         b = env.n_envs
         self.policy = ExpertPolicy()
-        self.policy.reset(env, np.arange(b))
         self.n = np.zeros(b)
         self.abs = np.zeros((b, 2))
         self.sq = np.zeros((b, 2))
         self.n_avoid, self.n_side = np.zeros(b), np.zeros(b)
         self.n_planar, self.n_plane = np.zeros(b), np.zeros(b)
+        self.reset(env, np.arange(b))
+
+    def reset(self, env, rows) -> None:
+        """Start the rows' statistics (and the shadow expert's state) for new episodes."""
+        self.policy.reset(env, rows)
+        for acc in (self.n, self.abs, self.sq, self.n_avoid, self.n_side, self.n_planar, self.n_plane):
+            acc[rows] = 0.0
 
     def update(self, env, actions: np.ndarray) -> None:
         """Score the learner's (B, N, 2) actions against the shadow's at this decision."""
@@ -94,7 +102,7 @@ class ExpertShadow:
 
 
 def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, max_obstacles: int | None = None,
-                record: bool = False, shadow: bool | None = None) -> list[dict]:
+                record: bool = False, shadow: bool | None = None, batch: int | None = None) -> list[dict]:
     """Run one episode per scenario in ONE BatchedEnv (all with the same config).
 
     Args:
@@ -105,6 +113,11 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
         max_uavs, max_obstacles: padding (default: the maxima of ``scenarios``).
         record: also return each env's trajectory (positions at every decision) under ``"trajectory"``.
         shadow: run the expert shadow for agreement statistics (default: for learned policies).
+        batch: rows in flight (default: one row per scenario). With fewer rows than scenarios, a row
+            whose episode ends is reset at once to the next scenario (its policy state and shadow
+            too), so the batch stays full until the last episodes; a row depends only on its
+            scenario and the padding, so the rows are the same whatever ``batch`` (a test).
+            Not with ``record``.
 
     Returns:
         One dict per scenario: the env's episode metrics, ``approach`` / ``speed_band`` (primary
@@ -112,7 +125,12 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     """
     if not scenarios:
         raise ValueError("scenarios must not be empty")
-    b_total = len(scenarios)
+    n_total = len(scenarios)
+    if batch is not None and not (isinstance(batch, (int, np.integer)) and not isinstance(batch, bool) and batch >= 1):
+        raise ValueError(f"batch must be an integer >= 1 or None, got {batch!r}")
+    b_total = n_total if batch is None else min(int(batch), n_total)
+    if record and b_total < n_total:
+        raise ValueError("record=True needs one row per scenario (batch=None)")
     if hasattr(policy, "env_config"):
         config = policy.env_config(config)
     env = BatchedEnv(scenarios[0], b_total, config=config, labels=False,
@@ -129,33 +147,48 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     columns = getattr(policy, "episode_columns", None)   # a policy's own per-episode columns (the shield's)
     columns = columns if callable(columns) else None
     obs = env.observe() if use_obs else None
-    metrics: list[dict | None] = [None] * b_total
+    metrics: list[dict | None] = [None] * n_total
+    extra: list[dict] = [{} for _ in range(n_total)]
+    entry_of = np.arange(b_total)          # the scenario each row flies
+    queued = b_total                       # the next scenario to start
     frames = [_frame(env)] if record else None
     while env.active.any():
         actions = np.asarray(policy.act(env, obs), dtype=float)
         if shade is not None:
             shade.update(env, actions)
         obs, _, _, _, info = env.step(actions, observe=use_obs)
-        for b in info["ended"]:
-            metrics[b] = info["episode_metrics"][b]
+        ended = info["ended"]
+        for b in ended:
+            i = entry_of[b]
+            metrics[i] = info["episode_metrics"][b]
+            if shade is not None:
+                extra[i].update(shade.row(b))
+            if columns is not None:
+                extra[i].update(columns(b))
         if record:
             frames.append(_frame(env))
+        refill = [int(b) for b in ended][:max(0, n_total - queued)]
+        if refill:   # reset time, one row each (as above)
+            for b in refill:
+                entry_of[b] = queued
+                env.reset(rows=[b], seeds=[seeds[queued]], options={"scenario": scenarios[queued]}, observe=False)
+                queued += 1
+            policy.reset(env, np.asarray(refill))
+            if shade is not None:
+                shade.reset(env, np.asarray(refill))
+            obs = env.observe() if use_obs else None
     missing = [sc.name for sc, m in zip(scenarios, metrics) if m is None]
     if missing:
         raise RuntimeError(f"episodes that never ran (no active UAV after reset): {missing}")
     speed = config.dynamics.speed
     rows = []
-    for b, (sc, m) in enumerate(zip(scenarios, metrics)):
+    for i, (sc, m) in enumerate(zip(scenarios, metrics)):
         approach, band = entry_stratum(sc, speed)
         row = {"scenario": sc.name, **{k: v for k, v in m.items() if k not in ("approach", "speed_ratio", "scenario")},
                "approach": approach, "speed_band": band,
-               "obstacle_approaches": m["approach"], "obstacle_speed_ratios": m["speed_ratio"]}
-        if shade is not None:
-            row.update(shade.row(b))
-        if columns is not None:
-            row.update(columns(b))
+               "obstacle_approaches": m["approach"], "obstacle_speed_ratios": m["speed_ratio"], **extra[i]}
         if record:
-            row["trajectory"] = _trajectory(frames, b, sc, env.config.dynamics.dt)
+            row["trajectory"] = _trajectory(frames, i, sc, env.config.dynamics.dt)
         rows.append(row)
     return rows
 
@@ -183,14 +216,14 @@ def _single_thread_torch() -> None:
 
 def _run_task(task) -> list[dict]:
     """Worker: one chunk of one override group -> its rows (with their suite indices)."""
-    policy, indices, scenarios, overrides, n_max, k_max = task
+    policy, indices, scenarios, overrides, n_max, k_max, rows_in_flight = task
     policy = resolve_policy(policy) if isinstance(policy, str) else policy
     _single_thread_torch()
-    rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max)
+    rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max, batch=rows_in_flight)
     return [{"index": i, **r} for i, r in zip(indices, rows)]
 
 
-def _tasks(policy, entries: list, workers: int) -> list[tuple]:
+def _tasks(policy, entries: list, workers: int, rows: int | None = None) -> list[tuple]:
     """Chunks: per override group (in first-appearance order), ``workers`` strided slices."""
     groups: dict[str, list] = {}
     for i, (sc, over) in enumerate(entries):
@@ -201,7 +234,7 @@ def _tasks(policy, entries: list, workers: int) -> list[tuple]:
         k_max = max(sc.n_obstacles for _, sc, _ in members)
         for w in range(min(workers, len(members))):
             part = members[w::workers]
-            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max))
+            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max, rows))
     return tasks
 
 
@@ -215,7 +248,8 @@ def _quiet_worker() -> None:
 BACKENDS = ("process", "ray")
 
 
-def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process") -> list[dict]:
+def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process",
+                      rows: int | None = None) -> list[dict]:
     """Rows of every entry (``load_suite`` pairs), in entry order, with ``workers`` processes.
 
     Args:
@@ -223,10 +257,13 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
             its own copy, so no state leaks between chunks whatever ``workers``).
         backend: ``process``, or ``ray``: the same chunks as Ray tasks on a local Ray instance of
             ``workers`` CPUs (``training.ray_backend.ray_map``; same rows).
+        rows: env rows in flight per chunk (``run_entries``' ``batch``; default: one per entry). Fewer
+            rows than a chunk's entries refill each ended row with the next entry: 300 expert entries
+            at 100 rows took 85 s against 124-134 s as three batches of 100 (docs/performance.md).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
-    tasks = _tasks(policy, entries, workers)
+    tasks = _tasks(policy, entries, workers, rows)
     if backend == "ray":
         from .ray_backend import ray_map
 
