@@ -110,6 +110,44 @@ def test_slot_positions_batched():
     np.testing.assert_allclose(s[1, 1], [10.0 - 900.0, -1558.85, 0.0], atol=0.01)
 
 
+def test_slot_positions_are_the_rotation_written_out_bit_for_bit():
+    """The compiled slot_positions (slot_point per slot) is p_L + R(psi_L) o in NumPy's operation order,
+    bit for bit, and broadcasts like it (one leader for several formations, one heading for several)."""
+    rng = np.random.default_rng(3)
+    lead, psi, off = rng.normal(0, 5000, (40, 3)), rng.uniform(-7, 7, 40), rng.normal(0, 900, (40, 5, 3))
+    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    want = lead[:, None] + np.stack([c * off[..., 0] - s * off[..., 1], s * off[..., 0] + c * off[..., 1],
+                                     off[..., 2]], -1)
+    np.testing.assert_array_equal(fm.slot_positions(lead, psi, off), want)
+    one_leader = fm.slot_positions(lead[0], psi[:3], off[0])                     # three headings
+    assert one_leader.shape == (3, 5, 3)
+    np.testing.assert_array_equal(one_leader, fm.slot_positions(np.repeat(lead[:1], 3, 0), psi[:3],
+                                                                np.repeat(off[:1], 3, 0)))
+    assert fm.slot_positions(lead[0], psi[0], off[0].astype(np.float32)).dtype == np.float64
+
+
+def test_slot_positions_refuse_a_position_without_three_components():
+    with pytest.raises(ValueError, match=r"slot_positions: leader_pos must have shape \(\.\.\., 3\)"):
+        fm.slot_positions(np.zeros(2), 0.0, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="offsets"):
+        fm.slot_positions(np.zeros(3), 0.0, np.zeros(3))
+
+
+def test_formation_slots_are_slot_positions_around_the_first_uav_present():
+    """What the observation reads: the leader is the first UAV of the mask (0 if none), the slots are
+    slot_positions around it with the offsets from its own, bit for bit."""
+    rng = np.random.default_rng(4)
+    pos, psi, slots = rng.normal(0, 5000, (30, 4, 3)), rng.uniform(-3, 3, (30, 4)), rng.normal(0, 900, (30, 4, 3))
+    mask = rng.random((30, 4)) < 0.5
+    mask[0] = False                                                  # nobody present: leader 0
+    slot, lead = fm.formation_slots(pos, psi, slots, mask)
+    want_lead = np.argmax(mask, axis=1)
+    np.testing.assert_array_equal(lead, want_lead)
+    rows = np.arange(30)
+    np.testing.assert_array_equal(slot, fm.slot_positions(pos[rows, want_lead], psi[rows, want_lead],
+                                                          slots - slots[rows, want_lead][:, None]))
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.floats(-10.0, 10.0), st.floats(-1e4, 1e4), st.floats(-1e4, 1e4))
 def test_slot_positions_preserve_distances(psi, x, y):

@@ -780,9 +780,27 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
             loss[i] = lo or lf
             lost[b, i] |= loss[i]
             any_loss |= loss[i]
-        if p.formation_rule:
-            _slot_arrivals(b, alive, real, pos, psi, slots, slot_tol[b], t[b] * p.dt, here, arrive_t, arrived_ep,
-                           arrived)
+        lead = -1  # the formation rule's leader: the first real UAV still flying or arrived
+        for i in range(n if p.formation_rule else 0):
+            if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
+                lead = i
+                break
+        if lead >= 0 and arrived_ep[b, lead]:
+            # the leader has arrived (now or before: it stays frozen where it arrived): every UAV within
+            # slot_tol of its slot p_L + R(psi_L) (o_i - o_L) arrives too
+            c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
+            tol2 = slot_tol[b] * slot_tol[b]
+            for i in range(n):
+                if alive[b, i] and not here[i]:
+                    fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
+                    dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
+                    dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
+                    dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
+                    if dx * dx + dy * dy + dz * dz < tol2:
+                        here[i] = True
+                        arrive_t[b, i] = t[b] * p.dt
+                        arrived_ep[b, i] = True
+                        arrived[b, i] = True
         timeout[b] |= running[b] and t[b] >= limit[b]
         was_running, running[b] = running[b], False
         for i in range(n):
@@ -793,37 +811,6 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
             end_t[b] = t[b]
         any_running |= running[b]
     return any_running
-
-
-@numba.njit(cache=True)
-def _slot_arrivals(b, alive, real, pos, psi, slots, tol, t_now, here, arrive_t, arrived_ep, arrived):
-    """The formation arrival rule for env b, after the own-goal arrivals of this step are in
-    ``here``: once the leader has arrived (now or before: it stays frozen where it arrived), every
-    UAV within ``tol`` of its slot around the leader arrives too (the slot geometry of
-    ``formation.slot_positions``).
-
-    Called once per env and physics step, it takes the rules' arrays themselves: arrays it read
-    from tuples would each count a reference per call (about 1 ms a step at B = 4096)."""
-    n = alive.shape[1]
-    lead = -1
-    for i in range(n):
-        if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
-            lead = i
-            break
-    if lead < 0 or not arrived_ep[b, lead]:
-        return
-    c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
-    for i in range(n):
-        if alive[b, i] and not here[i]:
-            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
-            dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
-            dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
-            dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
-            if dx * dx + dy * dy + dz * dz < tol * tol:
-                here[i] = True
-                arrive_t[b, i] = t_now
-                arrived_ep[b, i] = True
-                arrived[b, i] = True
 
 
 @numba.njit(cache=True)

@@ -89,19 +89,22 @@ def attitude_rates(u_psi, u_gamma, psi, gamma, tau_psi, tau_gamma, r_lim, q_lim)
 
 
 @numba.njit(cache=True)
-def _euler(x, y, z, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
-    """One UAV's explicit Euler step of Eq. (3)-(4); see :func:`euler_step`."""
+def _euler(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
+    """One UAV's explicit Euler step of Eq. (3)-(4) from ``pos`` = (x, y, z); see :func:`euler_step`."""
     vx, vy, vz = _velocity(speed, psi, gamma)
     new_gamma = np.minimum(np.maximum(gamma + gamma_dot * dt, -gamma_max), gamma_max)
-    return (x + vx * dt, y + vy * dt, z + vz * dt, wrap_angle(psi + psi_dot * dt), new_gamma,
+    return (pos[0] + vx * dt, pos[1] + vy * dt, pos[2] + vz * dt, wrap_angle(psi + psi_dot * dt), new_gamma,
             (new_gamma - gamma) / dt)
 
 
-@numba.guvectorize(["void(f8[:], f8, f8, f8, f8, f8, f8, f8, f8[:], f8[:], f8[:], f8[:])"],
-                   "(c),(),(),(),(),(),(),()->(c),(),(),()", cache=True)
-def _euler_gufunc(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max, pos_o, psi_o, gamma_o, rate_o):
-    pos_o[0], pos_o[1], pos_o[2], psi_o[0], gamma_o[0], rate_o[0] = _euler(
-        pos[0], pos[1], pos[2], psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max)
+@numba.njit(cache=True)
+def _euler_steps(pos, motion, out):
+    """``out[j]`` (x, y, z, psi, gamma, gamma rate) after :func:`_euler` of UAV j: pos (M, 3), motion (M, 7) =
+    (psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max)."""
+    for j in range(pos.shape[0]):
+        m = motion[j]
+        out[j, 0], out[j, 1], out[j, 2], out[j, 3], out[j, 4], out[j, 5] = _euler(
+            (pos[j, 0], pos[j, 1], pos[j, 2]), m[0], m[1], m[2], m[3], m[4], m[5], m[6])
 
 
 def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
@@ -116,9 +119,15 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
         gamma clipped to [-gamma_max, gamma_max], and the realised gamma rate after that clip.
     """
     pos = np.asarray(pos, dtype=float)
-    if pos.ndim == 0 or pos.shape[-1] != 3:  # the gufunc's core dimension is not checked against 3
+    if pos.ndim == 0 or pos.shape[-1] != 3:
         raise ValueError(f"euler_step: pos must have shape (..., 3), got {pos.shape}")
-    return _euler_gufunc(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max)
+    scalars = [np.asarray(x, dtype=float) for x in (psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max)]
+    shape = np.broadcast_shapes(pos.shape[:-1], *(x.shape for x in scalars))
+    motion = np.stack([np.broadcast_to(x, shape).ravel() for x in scalars], -1)
+    out = np.empty((motion.shape[0], 6))
+    _euler_steps(np.broadcast_to(pos, shape + (3,)).reshape(-1, 3), motion, out)
+    out = out.reshape(shape + (6,))
+    return out[..., :3], out[..., 3], out[..., 4], out[..., 5]
 
 
 @numba.njit(cache=True)
@@ -239,7 +248,7 @@ def _physics_step(u, uav_t, obs_t, params_t, out_t):
                 psi_dot = heading_rate(u[b, i, 0], psi[b, i], p.tau_psi, p.r_lim)
                 gamma_dot = flight_path_rate(u[b, i, 1], gamma[b, i], p.tau_gamma, p.q_lim)
                 (pos_o[b, i, 0], pos_o[b, i, 1], pos_o[b, i, 2], psi_o[b, i], gamma_o[b, i],
-                 gamma_rate_o[b, i]) = _euler(pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i],
+                 gamma_rate_o[b, i]) = _euler((pos[b, i, 0], pos[b, i, 1], pos[b, i, 2]), psi[b, i], gamma[b, i],
                                               speed[b, i], psi_dot, gamma_dot, p.dt, p.gamma_max)
                 psi_rate_o[b, i] = psi_dot
             else:

@@ -6,9 +6,10 @@ leader at the origin. Every shape is built so that the nearest neighbours are ``
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from .geometry import norm, off_diagonal, reduce_last, stack
+from .geometry import norm, off_diagonal, reduce_last
 
 #: Shapes that exist for one formation size only.
 FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
@@ -68,8 +69,30 @@ def slot_offsets(shape, n, spacing):
     return np.zeros((1, 3))
 
 
+@numba.njit(cache=True)
+def slot_point(lead, c, s, off):
+    """One slot's world position ``p_L + R(psi_L) o`` (spec 5.12), the one writing of the rotation.
+
+    Args:
+        lead: (x, y, z) leader position [m]; c, s: cos and sin of the leader heading psi_L;
+        off: (forward, left, up) slot offset from the leader [m].
+
+    Returns:
+        (x, y, z) slot position [m].
+    """
+    return lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
+
+
+@numba.guvectorize(["void(f8[:], f8, f8[:, :], f8[:, :])"], "(c),(),(n,c)->(n,c)", cache=True)
+def _slot_gufunc(lead, psi, off, out):
+    c, s = np.cos(psi), np.sin(psi)
+    for i in range(off.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = slot_point((lead[0], lead[1], lead[2]), c, s,
+                                                     (off[i, 0], off[i, 1], off[i, 2]))
+
+
 def slot_positions(leader_pos, leader_psi, offsets):
-    """World positions of the slots, ``p_L + R(psi_L) o`` (spec 5.12).
+    """World positions of the slots, ``p_L + R(psi_L) o`` (spec 5.12; :func:`slot_point` per slot).
 
     Args:
         leader_pos: (..., 3) leader position [m].
@@ -77,12 +100,45 @@ def slot_positions(leader_pos, leader_psi, offsets):
         offsets: (..., N, 3) slot offsets (forward, left, up) [m].
 
     Returns:
-        (..., N, 3) slot positions [m].
+        (..., N, 3) slot positions [m] (float64).
+
+    Raises:
+        ValueError: leader_pos or offsets without a last axis of 3.
     """
-    c = np.cos(leader_psi)[..., None]
-    s = np.sin(leader_psi)[..., None]
-    fwd, left, up = offsets[..., 0], offsets[..., 1], offsets[..., 2]
-    return leader_pos[..., None, :] + stack([c * fwd - s * left, s * fwd + c * left, up], axis=-1)
+    leader_pos, offsets = np.asarray(leader_pos, dtype=float), np.asarray(offsets, dtype=float)
+    if leader_pos.shape[-1:] != (3,) or offsets.ndim < 2 or offsets.shape[-1] != 3:
+        # the gufunc only checks that the two last axes agree
+        raise ValueError(f"slot_positions: leader_pos must have shape (..., 3) and offsets (..., N, 3), got "
+                         f"{leader_pos.shape} and {offsets.shape}")
+    return _slot_gufunc(leader_pos, leader_psi, offsets)
+
+
+@numba.njit(cache=True)
+def formation_slots(pos, psi, slots, mask):
+    """Every env's leader and slot positions around it, as the observation reads them.
+
+    Args:
+        pos: (B, N, 3) UAV positions [m]; psi: (B, N) headings [rad]; slots: (B, N, 3) slot offsets
+            [m]; mask: (B, N) bool, the UAVs present.
+
+    Returns:
+        (slot_pos, lead): (B, N, 3) slot positions around the leader [m] (:func:`slot_point`) and
+        (B,) the leader, the first UAV present (0 if none).
+    """
+    n_env, n = mask.shape
+    out, lead = np.empty((n_env, n, 3)), np.zeros(n_env, np.int64)
+    for b in range(n_env):
+        for i in range(n):
+            if mask[b, i]:
+                lead[b] = i
+                break
+        ld = lead[b]
+        c, s = np.cos(psi[b, ld]), np.sin(psi[b, ld])
+        for i in range(n):
+            out[b, i, 0], out[b, i, 1], out[b, i, 2] = slot_point(
+                (pos[b, ld, 0], pos[b, ld, 1], pos[b, ld, 2]), c, s,
+                (slots[b, i, 0] - slots[b, ld, 0], slots[b, i, 1] - slots[b, ld, 1], slots[b, i, 2] - slots[b, ld, 2]))
+    return out, lead
 
 
 def formation_error(uav_pos, leader_psi, offsets):

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
 from .config import EnvConfig
 from .dynamics import velocity
+from .formation import formation_slots
 from .geometry import line_of_sight, relative_velocity, stack
 from .state import WorldState
 
@@ -122,10 +124,69 @@ def _stable_order(key, order, n):
         order[t + 1] = cur
 
 
+class ObsUavs(NamedTuple):
+    """The UAV arrays an observation reads, (B, N, ...) each.
+
+    Attributes:
+        pos: (B, N, 3) [m]; psi, gamma: (B, N) [rad]; speed: (B, N) [m/s]; psi_rate, gamma_rate: (B, N)
+        [rad/s]; vel: (B, N, 3) velocities [m/s] (``dynamics.velocity``); goal: (B, N, 3) [m];
+        slot: (B, N, 3) slot positions around the leader and lead: (B,) the leader
+        (``formation.formation_slots``); mask: (B, N) bool, the UAVs observed.
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
+    vel: np.ndarray
+    goal: np.ndarray
+    slot: np.ndarray
+    lead: np.ndarray
+    mask: np.ndarray
+
+
+class ObsObstacles(NamedTuple):
+    """The obstacle arrays an observation reads.
+
+    Attributes:
+        pos, vel: (B, K, 3) [m], [m/s]; mask: (B, K) bool, the real obstacle slots; cone: (5, B, N, K)
+        cone features of every (UAV, obstacle) pair and margin: (3, B, N, K) margin entries, float64
+        (each empty, ``_NO_CONE``, without its block).
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    mask: np.ndarray
+    cone: np.ndarray
+    margin: np.ndarray
+
+
+class ObsParams(NamedTuple):
+    """The observation's scales and layout.
+
+    Attributes:
+        own_scale: (4,) gamma_max, v_ref, r_lim, q_lim; d_rg: detection range [m]; p_scale, v_scale:
+        P [m] and W [m/s]; starts: (7,) ``ObsLayout.offsets``; k_obs, n_oth: items observed.
+    """
+
+    own_scale: np.ndarray
+    d_rg: float
+    p_scale: float
+    v_scale: float
+    starts: np.ndarray
+    k_obs: int
+    n_oth: int
+
+
 @numba.njit(cache=True, inline="always")
-def _put_item(out, b, i, o, dx, dy, dz, wx, wy, wz, dist, ok, c, s, p_sc, v_sc):
-    """One item's 8 entries at ``out[b, i, o:o + 8]``: relative position / P and velocity / W in
-    the heading frame (rotated by -psi), distance / P and the valid flag; zeros when not ok."""
+def _put_item(out, at, d, w, dist, ok, frame, scale):
+    """One item's 8 entries at ``out[b, i, o:o + 8]`` (``at`` = (b, i, o)): relative position ``d`` / P and
+    velocity ``w`` / W in the heading frame (``frame`` = (cos psi, sin psi): rotated by -psi), distance / P
+    and the valid flag; zeros when not ok (``scale`` = (P, W))."""
+    b, i, o = at
+    (dx, dy, dz), (wx, wy, wz), (c, s), (p_sc, v_sc) = d, w, frame, scale
     okf = _F32(1.0) if ok else _F32(0.0)
     cc, ss = c * okf, s * okf
     out[b, i, o] = (cc * dx + ss * dy) / p_sc
@@ -139,22 +200,26 @@ def _put_item(out, b, i, o, dx, dy, dz, wx, wy, wz, dist, ok, c, s, p_sc, v_sc):
 
 
 @numba.njit(cache=True)
-def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate, uav_vel, obs_pos, obs_vel,
-                    obs_mask, uav_goal, slots, mask, own_scale, d_rg, p_scale, v_scale, starts, k_obs, n_oth, cone,
-                    margin, out):
-    """Fill ``out`` (B, N, D) float32; see :func:`observe` for the arguments and the entries.
+def _observe_kernel(uav_t, obs_t, params_t, out):
+    """Fill ``out`` (B, N, D) float32 from the plain tuples of :class:`ObsUavs`, :class:`ObsObstacles` and
+    :class:`ObsParams`; see :func:`observe` for the entries.
 
-    ``uav_vel`` (B, N, 3) float64 are the velocities (``dynamics.velocity``), cast here; ``cone``
-    (5, B, N, K) float64 holds the cone features of every obstacle (empty without them), ``margin``
-    (3, B, N, K) float64 the margin block's entries (empty without them). Float32
-    where the observation is float32 (relative vectors, rotations, distances), float64 for the
+    Float32 where the observation is float32 (relative vectors, rotations, distances), float64 for the
     slot positions before their cast. Compiled loops over envs, UAVs and items.
     """
+    uav, obs, prm = ObsUavs(*uav_t), ObsObstacles(*obs_t), ObsParams(*params_t)
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    uav_pos, uav_psi, uav_gamma, uav_speed, uav_vel = uav.pos, uav.psi, uav.gamma, uav.speed, uav.vel
+    psi_rate, gamma_rate, uav_goal, slot_pos, leads, mask = (uav.psi_rate, uav.gamma_rate, uav.goal, uav.slot,
+                                                             uav.lead, uav.mask)
+    obs_pos, obs_vel, obs_mask, cone, margin = obs.pos, obs.vel, obs.mask, obs.cone, obs.margin
+    own_scale, starts = prm.own_scale, prm.starts
     n_env, n = uav_psi.shape
     k = obs_mask.shape[1]
     one, zero, inf = _F32(1.0), _F32(0.0), _F32(np.inf)
-    p_sc, v_sc, d_rg32, goal_sc = _F32(p_scale), _F32(v_scale), _F32(d_rg), _F32(10 * d_rg)
-    m_obs, m_oth = min(k_obs, k), min(n_oth, n - 1)  # a UAV is never its own other
+    p_sc, v_sc, d_rg32, goal_sc = _F32(prm.p_scale), _F32(prm.v_scale), _F32(prm.d_rg), _F32(10 * prm.d_rg)
+    scale = (p_sc, v_sc)
+    m_obs, m_oth = min(prm.k_obs, k), min(prm.n_oth, n - 1)  # a UAV is never its own other
     i_own, i_goal, i_slot, i_obs, i_cone, i_oth = starts[0], starts[1], starts[2], starts[3], starts[4], starts[5]
     i_mar = starts[6]
     c, s = np.empty(n, np.float32), np.empty(n, np.float32)
@@ -166,12 +231,7 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
     order = np.empty(max(k, n), np.int64)
     for b in range(n_env):
         out[b] = zero
-        lead = 0  # the formation's leader: its first observed UAV (0 if none)
-        for i in range(n):
-            if mask[b, i]:
-                lead = i
-                break
-        cl, sl = np.cos(uav_psi[b, lead]), np.sin(uav_psi[b, lead])
+        lead = leads[b]  # the formation's leader: its first observed UAV (0 if none)
         for i in range(n):
             c[i], s[i] = _F32(np.cos(uav_psi[b, i])), _F32(np.sin(uav_psi[b, i]))
             for x in range(3):
@@ -199,12 +259,9 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
             inv = one / max(dist, _F32(1e-9))
             out[b, i, i_goal], out[b, i, i_goal + 1], out[b, i, i_goal + 2] = gx * inv, gy * inv, gz * inv
             out[b, i, i_goal + 3] = dist / goal_sc
-            # the slot, formation.slot_positions p_L + R(psi_L) o (spec 5.12), in its operation order
-            # (calling it from Python would cost 13 us a step at B = 1; a test compares the two)
-            fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
-            q0 = _F32(uav_pos[b, lead, 0] + (cl * fwd - sl * left) - uav_pos[b, i, 0])
-            q1 = _F32(uav_pos[b, lead, 1] + (sl * fwd + cl * left) - uav_pos[b, i, 1])
-            q2 = _F32(uav_pos[b, lead, 2] + (slots[b, i, 2] - slots[b, lead, 2]) - uav_pos[b, i, 2])
+            q0 = _F32(slot_pos[b, i, 0] - uav_pos[b, i, 0])
+            q1 = _F32(slot_pos[b, i, 1] - uav_pos[b, i, 1])
+            q2 = _F32(slot_pos[b, i, 2] - uav_pos[b, i, 2])
             out[b, i, i_slot] = (ci * q0 + si * q1) / p_sc
             out[b, i, i_slot + 1] = (ci * q1 - si * q0) / p_sc
             out[b, i, i_slot + 2] = q2 / p_sc
@@ -216,9 +273,9 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
                 for r in range(m_obs):
                     j = order[r]
                     ok = key[j] < inf
-                    _put_item(out, b, i, i_obs + 8 * r, op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2],
-                              ov[j, 0] - v[i, 0], ov[j, 1] - v[i, 1], ov[j, 2] - v[i, 2], d_obs[i, j], ok, ci, si,
-                              p_sc, v_sc)
+                    _put_item(out, (b, i, i_obs + 8 * r), (op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2]),
+                              (ov[j, 0] - v[i, 0], ov[j, 1] - v[i, 1], ov[j, 2] - v[i, 2]), d_obs[i, j], ok, (ci, si),
+                              scale)
                     if cone.shape[0]:
                         okd = 1.0 if ok else 0.0
                         for f in range(5):
@@ -235,9 +292,8 @@ def _observe_kernel(uav_pos, uav_psi, uav_gamma, uav_speed, psi_rate, gamma_rate
                 for r in range(m_oth):
                     j = order[r]
                     dx, dy, dz = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
-                    _put_item(out, b, i, i_oth + 8 * r, dx, dy, dz, v[j, 0] - v[i, 0], v[j, 1] - v[i, 1],
-                              v[j, 2] - v[i, 2], np.sqrt(dx * dx + dy * dy + dz * dz), key[j] < inf, ci, si,
-                              p_sc, v_sc)
+                    _put_item(out, (b, i, i_oth + 8 * r), (dx, dy, dz), (v[j, 0] - v[i, 0], v[j, 1] - v[i, 1],
+                              v[j, 2] - v[i, 2]), np.sqrt(dx * dx + dy * dy + dz * dz), key[j] < inf, (ci, si), scale)
             a = one if mask[b, i] else zero  # UAVs not observed are zeros; every entry to the Box
             for x in range(out.shape[2]):
                 out[b, i, x] = min(max(out[b, i, x] * a, -one), one)
@@ -257,7 +313,8 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             the env passes the UAVs that were in the episode at the start of the decision, so the
             last observation of a UAV that just left is a real one).
 
-    The entries are computed by one compiled pass (:func:`_observe_kernel`).
+    The entries are computed by one compiled pass (:func:`_observe_kernel`); the slots are
+    ``formation.formation_slots`` around the first UAV of ``mask``.
     """
     d, sen = config.dynamics, config.sensor
     state.check_shapes()
@@ -280,12 +337,13 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
     margin_f = _NO_CONE
     if layout.margin_features and min(layout.k_obstacles, k):
         margin_f = margin_entries(state.uav_pos, vel, state.obs_pos, state.obs_vel, sen.d_c)
-    return _observe_kernel(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate,
-                           state.gamma_rate, vel,
-                           state.obs_pos, state.obs_vel, state.obs_mask, state.uav_goal, state.slots, mask,
-                           np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg,
-                           sen.d_rg * config.obs.position_scale, d.speed * config.obs.velocity_scale, layout.offsets,
-                           layout.k_obstacles, layout.n_others, cone_f, margin_f,
+    slot, lead = formation_slots(state.uav_pos, state.uav_psi, state.slots, mask)
+    uav = (state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.psi_rate, state.gamma_rate, vel,
+           state.uav_goal, slot, lead, mask)
+    params = (np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg, sen.d_rg * config.obs.position_scale,
+              d.speed * config.obs.velocity_scale, layout.offsets, layout.k_obstacles, layout.n_others)
+    # plain tuples: numba types a NamedTuple argument in Python, a plain tuple in C (dynamics.physics_step)
+    return _observe_kernel(uav, (state.obs_pos, state.obs_vel, state.obs_mask, cone_f, margin_f), params,
                            np.empty((b, n, layout.size), np.float32))
 
 
