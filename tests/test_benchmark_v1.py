@@ -93,6 +93,28 @@ def test_follower_in_its_slot_arrives_with_its_leader():
     assert own[2] == -1 and m_own["end_reason"] == "timeout"
 
 
+def test_follower_reaching_its_slot_after_its_leader_arrives_then():
+    """The slots around the arrived leader are computed once, where it arrived (it stays there):
+    formation.slot_positions; a follower drifting into its slot later arrives in that step."""
+    from uav_formation_env.formation import slot_positions
+
+    sc = formation([[0, 0, 0], [-700, 0, 0]])          # 700 m behind its slot: in it 4 s after the leader stops
+    when, m = fly(sc)
+    assert 0 <= when[0] < when[1] and m["success"] and m["end_reason"] == "arrived"
+    env = BatchedEnv(sc, 1, random_config(), labels=False)
+    env.reset()
+    rules = env._acc.rules
+    while not rules.arrived[0, 0]:
+        assert rules.slot_lead[0] == -1
+        env.step(np.zeros((1, env.n_max, 2)))
+    st = env.state
+    assert rules.slot_lead[0] == 0 and not rules.slot_new[0]
+    np.testing.assert_array_equal(rules.slot_goal[0, :2], slot_positions(st.uav_pos[0, 0], st.uav_psi[0, 0],
+                                                                         sc.slots - sc.slots[0]))
+    env.reset()
+    assert rules.slot_lead[0] == -1 and not rules.slot_new[0]           # reset with the episode
+
+
 def test_formation_success_is_every_uav_arrived_without_loss():
     when, m = fly(formation([[0, 0, 0], [0, 300, 0], [0, -300, 0]]))
     assert (when == when[0]).all() and m["success"] and m["end_reason"] == "arrived"

@@ -24,7 +24,7 @@ from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
 from .dynamics import velocity
-from .formation import shape_error
+from .formation import shape_error, slot_positions
 from .geometry import clip, norm, reduce_last
 from .observations import ObsLayout, observe
 from .perturb import perceive, receive
@@ -555,7 +555,7 @@ def end_reason(success: bool, lost_obstacle: bool, lost_friendly: bool) -> str:
 
 
 #: The episode arrays: name -> (shape, dtype, value at reset; None: the encounter's, set at reset). Shapes:
-#: "BN" (B, N), "B" (B,), "B1" (B, 1) (broadcast against (B, N)), "BNN" (B, N, N).
+#: "BN" (B, N), "B" (B,), "B1" (B, 1) (broadcast against (B, N)), "BNN" (B, N, N), "BN3" (B, N, 3).
 EPISODE_FIELDS = {
     "min_obs": ("BN", float, np.inf), "min_uav": ("BN", float, np.inf), "lost_obs": ("BN", bool, False),
     "lost_fr": ("BN", bool, False), "arrived": ("BN", bool, False), "arrive_t": ("BN", float, np.inf),
@@ -566,6 +566,7 @@ EPISODE_FIELDS = {
     "split_ever": ("BN", bool, False), "split_t0": ("BN", float, 0), "rejoin_sum": ("BN", float, 0),
     "rejoin_n": ("BN", float, 0), "ep_return": ("BN", float, 0), "ep_len": ("BN", np.int64, 0),
     "formation": ("B1", bool, None), "scale": ("B1", float, None),
+    "slot_goal": ("BN3", float, 0), "slot_lead": ("B", np.int64, -1), "slot_new": ("B", bool, False),
     "d0": ("BNN", float, None), "straight": ("BN", float, None), "d_goal": ("BN", float, None),
 }
 
@@ -578,7 +579,9 @@ class RuleTotals(NamedTuple):
         an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m]; sat,
         sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step the
         episode ended; real: the env's real UAVs; slot_tol: (B,) slot radius of the formation
-        rule [m]; limit: (B,) time limit [steps].
+        rule [m]; limit: (B,) time limit [steps]; slot_goal: (B, N, 3) the slots around the arrived
+        leader [m], slot_lead: (B,) that leader (-1: none arrived yet), slot_new: (B,) it arrived in
+        this physics step (its slots due).
     """
 
     min_obs: np.ndarray
@@ -594,6 +597,9 @@ class RuleTotals(NamedTuple):
     real: np.ndarray
     slot_tol: np.ndarray
     limit: np.ndarray
+    slot_goal: np.ndarray
+    slot_lead: np.ndarray
+    slot_new: np.ndarray
 
 
 class DecisionTotals(NamedTuple):
@@ -624,7 +630,7 @@ class DecisionTotals(NamedTuple):
 
 
 def _zeros(names, b: int, n: int) -> dict:
-    shapes = {"BN": (b, n), "B": (b,), "B1": (b, 1), "BNN": (b, n, n)}
+    shapes = {"BN": (b, n), "B": (b,), "B1": (b, 1), "BNN": (b, n, n), "BN3": (b, n, 3)}
     return {name: np.zeros(shapes[EPISODE_FIELDS[name][0]], EPISODE_FIELDS[name][1]) for name in names}
 
 
@@ -727,30 +733,48 @@ def physics_step_rules(step: StepArrays, totals: RuleTotals, dec: DecisionArrays
     an obstacle nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss``
     it ends the episode for the whole formation); arrival: within the goal radius, or (formation
     rule) once the leader (the first real UAV still in the episode or arrived) has arrived, within
-    ``slot_tol`` of the slot ``p_L + R(psi_L) (o_i - o_L)``; timeout at the limit.
+    ``slot_tol`` of its slot ``formation.slot_positions`` around the leader; timeout at the limit.
+
+    The leader stays frozen where it arrived, so its followers' slots are computed once, in the
+    physics step it arrives: the kernel leaves those envs' ends undecided (``totals.slot_new``), the
+    slots go into ``totals.slot_goal`` and a second pass over those envs only decides them.
 
     Returns:
         whether any env is still running.
     """
     # numba types a NamedTuple argument in Python (about 0.3 us a value) and a plain tuple in C
-    return _physics_step_rules(tuple(step), tuple(totals), tuple(dec), tuple(params), still)
+    step_t, totals_t, dec_t, params_t = tuple(step), tuple(totals), tuple(dec), tuple(params)
+    any_running, slots_due = _physics_step_rules(step_t, totals_t, dec_t, params_t, still, False)
+    if slots_due:  # a formation leader arrived in this step (once an episode)
+        rows = np.flatnonzero(totals.slot_new)
+        lead = totals.slot_lead[rows]
+        totals.slot_goal[rows] = slot_positions(step.pos[rows, lead], step.psi[rows, lead],
+                                                step.slots[rows] - step.slots[rows, lead][:, None])
+        any_running, _ = _physics_step_rules(step_t, totals_t, dec_t, params_t, still, True)
+    return any_running
 
 
 @numba.njit(cache=True)
-def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
+def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
+    """The rules of :func:`physics_step_rules`; with ``finish``, only the envs ``slot_new`` are decided,
+    their slots in ``slot_goal`` (what is counted per step is not counted again). Returns (any env still
+    running, any env ``slot_new``)."""
     st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
     d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
-    speed, psi_rate, gamma_rate, pos, psi, slots = st.speed, st.psi_rate, st.gamma_rate, st.pos, st.psi, st.slots
+    speed, psi_rate, gamma_rate, pos = st.speed, st.psi_rate, st.gamma_rate, st.pos
     min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
     sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
-    real, slot_tol = acc.real, acc.slot_tol
+    real, slot_tol, slot_goal, slot_lead, slot_new = acc.real, acc.slot_tol, acc.slot_goal, acc.slot_lead, acc.slot_new
     running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
                                                              dec.lost, dec.timeout)
     n_env, n = alive.shape
     loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
-    any_running = False
+    any_running, any_new = False, False
     for b in range(n_env):
+        if finish and not slot_new[b]:
+            any_running |= running[b]
+            continue
         any_loss = False
         for i in range(n):
             near_obs = np.inf
@@ -767,11 +791,12 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
             lost_fr[b, i] |= lf
             min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
             min_uav[b, i] = min(min_uav[b, i], near_uav)
-            path[b, i] += speed[b, i] * (p.dt if a else 0.0)
-            if a and (abs(psi_rate[b, i]) >= p.r_sat or abs(gamma_rate[b, i]) >= p.q_sat):
-                sat[b, i] += 1.0
-            if a:
-                sat_n[b, i] += 1.0
+            if not finish:  # the sums (the rest is the same when the finishing pass does it again)
+                path[b, i] += speed[b, i] * (p.dt if a else 0.0)
+                if a and (abs(psi_rate[b, i]) >= p.r_sat or abs(gamma_rate[b, i]) >= p.q_sat):
+                    sat[b, i] += 1.0
+                if a:
+                    sat_n[b, i] += 1.0
             here[i] = a and d_goal[b, i] < p.goal_radius
             if here[i]:
                 arrive_t[b, i] = t[b] * p.dt
@@ -786,16 +811,16 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
                 lead = i
                 break
         if lead >= 0 and arrived_ep[b, lead]:
-            # the leader has arrived (now or before: it stays frozen where it arrived): every UAV within
-            # slot_tol of its slot p_L + R(psi_L) (o_i - o_L) arrives too
-            c, s = math.cos(psi[b, lead]), math.sin(psi[b, lead])
+            if slot_lead[b] < 0:  # it arrived now: its followers' slots first (physics_step_rules)
+                slot_lead[b], slot_new[b], any_new = lead, True, True
+                continue
+            slot_new[b] = False
+            # every UAV within slot_tol of its slot around the leader arrives too
             tol2 = slot_tol[b] * slot_tol[b]
             for i in range(n):
                 if alive[b, i] and not here[i]:
-                    fwd, left = slots[b, i, 0] - slots[b, lead, 0], slots[b, i, 1] - slots[b, lead, 1]
-                    dx = pos[b, lead, 0] + c * fwd - s * left - pos[b, i, 0]
-                    dy = pos[b, lead, 1] + s * fwd + c * left - pos[b, i, 1]
-                    dz = pos[b, lead, 2] + slots[b, i, 2] - slots[b, lead, 2] - pos[b, i, 2]
+                    dx, dy, dz = slot_goal[b, i, 0] - pos[b, i, 0], slot_goal[b, i, 1] - pos[b, i, 1], \
+                        slot_goal[b, i, 2] - pos[b, i, 2]
                     if dx * dx + dy * dy + dz * dz < tol2:
                         here[i] = True
                         arrive_t[b, i] = t[b] * p.dt
@@ -810,7 +835,7 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still):
         if was_running and not running[b]:
             end_t[b] = t[b]
         any_running |= running[b]
-    return any_running
+    return any_running, any_new
 
 
 @numba.njit(cache=True)
