@@ -31,21 +31,14 @@ Work is spent only where it is needed. Without a detected obstacle the nominal g
 and the current plan: the nominal guidance is flown if it is safe, the current plan is kept if
 it is safe and younger than ``refresh_s``, and only otherwise is the full set searched.
 
-The forward model is the core's (Eq. 3-4 under the rate and flight-path limits) on a coarse
-step: each step turns toward the target by at most ``r_lim dt`` (the rate-saturated first-order
-loop without its 0.5 s tail, so a coarse step cannot overshoot) and moves along the mid-step
-direction; a UAV within goal_radius of its goal has arrived and leaves. A held target is the
-Eq. (4) setpoint itself, so at the suites' 0.5 s decision interval (= tau) the env realises
-exactly the modelled turn.
-
-Batched over (envs, UAVs, candidates, obstacles); the only Python loops are over the forward
-simulation's time steps. The search covers only the envs being re-planned, their detected
-obstacles and the UAV slots alive in them.
+The candidates are flown by the coarse forward model of :mod:`baselines.search_model`. Batched
+over (envs, UAVs, candidates, obstacles); the only Python loops are over the forward simulation's
+time steps. The search covers only the envs being re-planned, their detected obstacles and the
+UAV slots alive in them.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -58,6 +51,7 @@ from uav_formation_env.reachability import manoeuvres
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
+from .search_model import forward_model, gather
 
 #: Plan modes per env.
 NOMINAL, FORMATION, SPLIT = 0, 1, 2
@@ -65,8 +59,6 @@ NOMINAL, FORMATION, SPLIT = 0, 1, 2
 C_NOM, C_PREV = 0, 1
 #: |heading deviation| below which a candidate counts as on course (no side) [rad].
 _ON_COURSE = np.radians(5.0)
-#: Far-away coordinate for slots that take no part in a distance [m].
-_FAR = 1e12
 
 
 @dataclass(frozen=True)
@@ -135,11 +127,6 @@ class SearchConfig(NominalGains):
                 isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 and not math.isnan(x) for x in h)):
             raise ValueError(f"SearchConfig.hold_s must be a non-empty tuple of numbers > 0 (math.inf allowed), "
                              f"got {h!r}")
-
-
-def _gather(a, slot):
-    """``a[p, slot[p, j]]`` for a (P, N, ...) array and (P, n) slot indices: (P, n, ...)."""
-    return np.take_along_axis(a, slot.reshape(slot.shape + (1,) * (a.ndim - 2)), axis=1)
 
 
 def _take(a, idx):
@@ -243,7 +230,7 @@ class SearchPolicy(SetpointPolicy):
         # each env's alive UAV slots, in order (searched envs have the same number alive)
         model, slot = forward_model(state, rows, det, psi_nom, gam_nom, e, c)
         s = model.s
-        psi_nom, gam_nom = _gather(psi_nom, slot), _gather(gam_nom, slot)
+        psi_nom, gam_nom = gather(psi_nom, slot), gather(gam_nom, slot)
         d_now = model.obstacle_distance()                                                # (P,N)
         d_req = np.minimum(e.sensor.d_c * (1.0 + c.sep_margin), d_now)
         d_keep = np.minimum(e.sensor.d_c * (1.0 + c.keep_margin), d_now)   # the current plan: hysteresis
@@ -279,9 +266,9 @@ class SearchPolicy(SetpointPolicy):
         req[..., C_PREV] = d_keep
         sep, fr, d_goal = model.fly(tpsi, tgam, hold)
         side = _side_code(tpsi, tgam, psi_nom, gam_nom)
-        prev_side = _gather(self._side[rows], slot)[..., None]
+        prev_side = gather(self._side[rows], slot)[..., None]
         cost = d_goal + c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))   # (P,N,M) [m]
-        cost[..., C_PREV] -= np.where(_gather(self._own[rows], slot), 0.0, c.keep_bonus)      # commitment
+        cost[..., C_PREV] -= np.where(gather(self._own[rows], slot), 0.0, c.keep_bonus)      # commitment
         cost = np.where(alive[..., None], cost, 0.0)
         ok = (sep >= req) | ~alive[..., None]
         n_alive = np.maximum(alive.sum(-1), 1)
@@ -331,11 +318,11 @@ class SearchPolicy(SetpointPolicy):
         turns = man[:, 1] == 0.0
         n_t, n_v = int(turns.sum()), int((~turns).sum())
         ref = psi_nom[np.arange(p), np.argmax(alive, 1)]
-        own = _gather(self._own[rows], slot)
-        target = _gather(self._target[rows], slot)
+        own = gather(self._own[rows], slot)
+        target = gather(self._target[rows], slot)
         prev_psi = np.where(own, psi_nom, target[..., 0])
         prev_gam = np.where(own, gam_nom, target[..., 1])
-        prev_hold = np.where(own, 0.0, np.maximum(_gather(self._hold_end[rows], slot) - now[:, None], 0.0))
+        prev_hold = np.where(own, 0.0, np.maximum(gather(self._hold_end[rows], slot) - now[:, None], 0.0))
         if not full:
             return np.stack([psi_nom, prev_psi], -1), np.stack([gam_nom, prev_gam], -1), \
                 np.stack([np.zeros_like(prev_hold), prev_hold], -1)
@@ -350,52 +337,6 @@ class SearchPolicy(SetpointPolicy):
         hold = np.concatenate([np.zeros((p, n, 1)), prev_hold[..., None],
                                np.broadcast_to(np.repeat(holds, n_t + n_v), (p, n, k * (n_t + n_v)))], -1)
         return tpsi, tgam, hold
-
-def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
-    """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
-    nominal guidance in a straight line, plus the pad [s] (``c``: the SearchConfig). It rests on
-    the nominal course, not the current one, so a manoeuvre in progress does not move it."""
-    cg = np.cos(gam_nom)
-    vel = s.uav_speed[..., None] * np.stack([cg * np.cos(psi_nom), cg * np.sin(psi_nom), np.sin(gam_nom)], -1)
-    r = obs_pos[:, None] - s.uav_pos[:, :, None]                            # (P,N,K,3)
-    w = obs_vel[:, None] - vel[:, :, None]
-    t = np.sum(-r * w, -1) / np.maximum(np.sum(w * w, -1), 1e-9)
-    t = np.where(valid[:, None, :] & s.alive[..., None], np.clip(t, 0.0, None), 0.0)
-    return np.clip(t.max(axis=(1, 2), initial=0.0) + c.horizon_pad, c.horizon_min, c.horizon_max)
-
-
-def forward_model(state, rows, det, psi_nom, gam_nom, env_config, config):
-    """The forward model of envs ``rows`` (P,): their alive UAV slots and detected obstacles, compacted.
-
-    Args:
-        state: the WorldState of all B envs; det: (P, K) detected obstacles of the envs ``rows``;
-        psi_nom, gam_nom: (P, N) nominal angles [rad] of those envs; env_config: the EnvConfig;
-        config: the SearchConfig (plan step, horizon).
-
-    Returns:
-        (model, slot): a :class:`_Model` over the compacted state and ``slot`` (P, n), the UAV
-        slot of every compacted column (the alive ones first, in order; gather per-UAV arrays
-        with it, ``_gather``).
-    """
-    s = state.take(rows)
-    n_alive = int(s.alive.sum(-1).max())
-    slot = np.argsort(~s.alive, axis=1, kind="stable")[:, :n_alive]                  # (P,n)
-    s = dataclasses.replace(s, **{f: _gather(getattr(s, f), slot) for f in _UAV_FIELDS}, history=(),
-                            validate=False)
-    psi_nom, gam_nom = _gather(psi_nom, slot), _gather(gam_nom, slot)
-    kd = int(det.sum(-1).max())                      # the detected obstacles only, compacted
-    order = np.argsort(~det, axis=1, kind="stable")[:, :kd]
-    obs_pos = np.take_along_axis(s.obs_pos, order[..., None], 1)
-    obs_vel = np.take_along_axis(s.obs_vel, order[..., None], 1)
-    valid = np.take_along_axis(det, order, 1)
-    horizon = _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, config)
-    return _Model(s, env_config, obs_pos, obs_vel, valid, horizon, config), slot
-
-
-#: WorldState fields with a UAV axis (compacted to the alive slots for the search).
-_UAV_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "uav_speed", "psi_rate", "gamma_rate", "slots", "uav_goal",
-               "alive")
-
 
 def _side_code(tpsi, tgam, psi_nom, gam_nom):
     """Side of every candidate: +-1 left / right of the nominal heading, +-2 up / down, 0 on course."""
@@ -436,142 +377,3 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
     best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
     return np.where(redo, best, choice)
-
-
-class _Model:
-    """The coarse forward model of P envs: compacted state, detected obstacles, horizons (P,).
-
-    Positions are kept per component, and the minima over obstacles and over other UAVs run
-    over a leading axis (elementwise minima of whole blocks, not reductions of a tiny axis).
-    """
-
-    def __init__(self, s, config, obs_pos, obs_vel, valid, horizon, search_config):
-        self.s, self.config, self.search = s, config, search_config
-        self.obs_pos, self.obs_vel, self.valid, self.horizon = obs_pos, obs_vel, valid, horizon
-        self.alive = s.alive
-        self.dt = search_config.plan_dt
-
-    def obstacle_distance(self):
-        """(P, N) distance of every UAV to its nearest detected obstacle now [m] (inf: none)."""
-        d = np.linalg.norm(self.obs_pos[:, None] - self.s.uav_pos[:, :, None], axis=-1)
-        return np.where(self.valid[:, None, :], d, np.inf).min(-1, initial=np.inf)
-
-    def take(self, sub):
-        return _Model(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
-                      self.horizon[sub], self.search)
-
-    def _steps(self, tpsi, tgam, hold):
-        """Yield (k, within (P,1,1), (x, y, z) (P,N,M) each, here (P,N,M)) per forward step.
-
-        A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance:
-        the leader (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of
-        the leader on the same candidate (spec 5.12). Single precision: positions to a few mm.
-        Written with plain ufuncs: at these array sizes numpy's Python-level wrappers would cost
-        as much as the arithmetic.
-        """
-        dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
-        f32 = lambda a: np.asarray(a, np.float32)
-        mini, maxi = np.minimum, np.maximum
-        g_r2 = np.float32(e.episode.goal_radius ** 2)
-        p, n, m = tpsi.shape
-        rep = lambda a: np.repeat(f32(a)[:, :, None], m, axis=2)
-        x, y, z = (rep(s.uav_pos[..., i]) for i in range(3))
-        psi, gam = rep(s.uav_psi), rep(s.uav_gamma)
-        tpsi, tgam, hold = f32(tpsi), f32(tgam), f32(hold)
-        step = f32(s.uav_speed * dt)[..., None]
-        gx, gy, gz = (f32(s.uav_goal[..., i])[..., None] for i in range(3))
-        lead = np.argmax(s.alive, axis=1)
-        rows = np.arange(p)
-        off = f32(s.slots - s.slots[rows, lead][:, None])                       # slots from the leader
-        look = np.float32(e.formation.lookahead)
-        fwd, left, up = off[..., 0][..., None] + look, off[..., 1][..., None], off[..., 2][..., None]
-        follower = (np.arange(n)[None] != lead[:, None])[..., None]
-        here = np.broadcast_to(self.alive[..., None], tpsi.shape).copy()       # alive and not arrived
-        r_max, q_max, g_max = (np.float32(v) for v in (dyn.r_lim * dt, dyn.q_lim * dt, dyn.gamma_max))
-        two_pi, half = np.float32(2 * np.pi), np.float32(0.5)
-        horizon = self.horizon[:, None, None] + 1e-9
-        for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
-            # where the nominal guidance aims: the goal (leader), the slot's lookahead point (followers)
-            ex, ey, ez = gx - x, gy - y, gz - z
-            dh = np.hypot(ex, ey)
-            if n > 1:
-                xl, yl, zl, pl = x[rows, lead][:, None], y[rows, lead][:, None], z[rows, lead][:, None], \
-                    psi[rows, lead][:, None]                                          # (P,1,M)
-                cl, sl = np.cos(pl), np.sin(pl)
-                ex = np.where(follower, xl + cl * fwd - sl * left - x, ex)
-                ey = np.where(follower, yl + sl * fwd + cl * left - y, ey)
-                ez = np.where(follower, zl + up - z, ez)
-                dh = np.where(follower, look, dh)
-            held = (k - 1) * dt < hold
-            t_psi = np.where(held, tpsi, np.arctan2(ey, ex))
-            t_gam = np.where(held, tgam, mini(maxi(np.arctan2(ez, dh), -g_max), g_max))
-            err = t_psi - psi
-            err -= two_pi * np.rint(err / two_pi)                           # wrapped heading error
-            dpsi = mini(maxi(err, -r_max), r_max)
-            new_gam = mini(maxi(gam + mini(maxi(t_gam - gam, -q_max), q_max), -g_max), g_max)
-            mp, mg = psi + half * dpsi, half * (gam + new_gam)
-            sh = step * here
-            h = sh * np.cos(mg)
-            x, y, z = x + h * np.cos(mp), y + h * np.sin(mp), z + sh * np.sin(mg)
-            psi, gam = psi + dpsi, new_gam
-            here &= (gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2 >= g_r2
-            yield k, k * dt <= horizon, (x, y, z), here
-
-    def fly(self, tpsi, tgam, hold):
-        """Fly every (UAV, candidate) (P, N, M) forward.
-
-        Returns:
-            sep: (P, N, M) minimum distance to the detected obstacles over (0, horizon] [m];
-            fr: (P, N, M) minimum distance to any other UAV flying the same candidate [m];
-            d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
-        """
-        p, n, m = tpsi.shape
-        sep2 = np.full((p, n, m), np.inf, np.float32)
-        fr2 = np.full((p, n, m), np.inf, np.float32)
-        d_goal = np.zeros((p, n, m), np.float32)
-        last = np.ceil(self.horizon / self.dt - 1e-9).astype(int)[:, None, None]
-        diag = np.eye(n, dtype=bool)[:, None, :, None]                                  # (Nj,1,Ni,1)
-        o = np.where(self.valid[..., None], self.obs_pos, _FAR).astype(np.float32).transpose(1, 0, 2)  # (K,P,3)
-        ov = self.obs_vel.astype(np.float32).transpose(1, 0, 2)
-        o0 = [o[..., i][:, :, None, None] for i in range(3)]                             # (K,P,1,1)
-        v0 = [ov[..., i][:, :, None, None] for i in range(3)]
-        g = [self.s.uav_goal[..., i][..., None].astype(np.float32) for i in range(3)]
-        for k, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
-            live = within & here
-            if self.obs_pos.shape[1]:
-                t = np.float32(k * self.dt)
-                d2 = ((o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2
-                      + (o0[2] + v0[2] * t - z) ** 2).min(0)
-                sep2 = np.where(live, np.minimum(sep2, d2), sep2)
-            if n > 1:   # UAV j on the same candidate; j = i, or j gone, is far
-                xj, yj, zj = (np.where(here, a, _FAR).transpose(1, 0, 2)[:, :, None, :] for a in (x, y, z))
-                du2 = np.where(diag, np.inf, (xj - x) ** 2 + (yj - y) ** 2 + (zj - z) ** 2).min(0)
-                fr2 = np.where(live, np.minimum(fr2, du2), fr2)
-            if (k == last).any():
-                dist = np.sqrt((g[0] - x) ** 2 + (g[1] - y) ** 2 + (g[2] - z) ** 2)
-                d_goal = np.where(k == last, np.where(here, dist, 0), d_goal)
-        return np.sqrt(sep2).astype(float), np.sqrt(fr2).astype(float), d_goal.astype(float)
-
-    def fly_against(self, tpsi, tgam, hold, choice):
-        """Every (UAV, candidate) against the other UAVs on their chosen candidates (P, N).
-
-        Returns:
-            fr_other: (P, N, M) minimum distance to any other UAV on its chosen path [m];
-            pair: (P, N, N) minimum distance between the chosen paths of each pair [m].
-        """
-        p, n, m = tpsi.shape
-        fr2 = np.full((p, n, m), np.inf, np.float32)
-        pair2 = np.full((p, n, n), np.inf, np.float32)
-        diag = np.eye(n, dtype=bool)
-        pi, ni = np.arange(p)[:, None], np.arange(n)[None]
-        for _, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
-            h_c = here[pi, ni, choice]                                                   # (P,N)
-            c = [np.where(h_c, a[pi, ni, choice], _FAR) for a in (x, y, z)]             # chosen paths (P,N)
-            cj = [a.T[:, :, None, None] for a in c]                                      # (Nj,P,1,1)
-            d2 = (cj[0] - x) ** 2 + (cj[1] - y) ** 2 + (cj[2] - z) ** 2                   # (Nj,P,Ni,M)
-            d2 = np.where(diag[:, None, :, None], np.inf, d2).min(0)
-            fr2 = np.where(within & here, np.minimum(fr2, d2), fr2)
-            dc2 = (c[0][:, :, None] - c[0][:, None]) ** 2 + (c[1][:, :, None] - c[1][:, None]) ** 2 \
-                + (c[2][:, :, None] - c[2][:, None]) ** 2
-            pair2 = np.where(within & ~diag, np.minimum(pair2, dc2), pair2)
-        return np.sqrt(fr2).astype(float), np.sqrt(pair2).astype(float)

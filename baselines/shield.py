@@ -5,7 +5,7 @@
 1. the wrapped policy acts; its actions become Eq. (4) setpoints with the env's own mapping
    (``env.setpoints_from_actions``), whatever the env's action mode;
 2. every UAV's setpoint is flown forward with the search's reachability model
-   (:func:`baselines.search.forward_model`: Eq. 3-4 under the rate and flight-path limits on a
+   (:func:`baselines.search_model.forward_model`: Eq. 3-4 under the rate and flight-path limits on a
    3 s grid, constant-velocity obstacles, the search's horizon). **Extrapolation:** the setpoint is
    held for ``hold_s`` (one model step by default: a rate command is taken to stop when its
    decision ends), then the nominal guidance (goal, slot keeping) takes over. This is the
@@ -42,7 +42,8 @@ from uav_formation_env.config import is_real
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
-from .search import SearchConfig, SearchPolicy, _gather, forward_model
+from .search import SearchConfig, SearchPolicy
+from .search_model import forward_model, gather
 
 #: What an override covers: the UAV that is predicted unsafe, or every UAV of its env.
 SCOPES = ("uav", "formation")
@@ -188,7 +189,7 @@ class ShieldPolicy:
             return unsafe, clear
         psi_nom, gam_nom = nominal_guidance(ws, e, c.search.freeze_radius)
         model, slot = forward_model(ws, rows, det[rows], psi_nom[rows], gam_nom[rows], e, c.search)
-        u_c = _gather(u[rows], slot)                                                          # (P,n,2)
+        u_c = gather(u[rows], slot)                                                          # (P,n,2)
         hold = np.full(u_c.shape[:2] + (1,), c.hold_s)
         sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)
         sep, fr = sep[..., 0], fr[..., 0]
