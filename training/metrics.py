@@ -68,7 +68,8 @@ import numpy as np
 
 from uav_formation_env.batch_env import END_REASONS, end_reason
 
-Z95 = 1.959963984540054
+from .intervals import Z95
+
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 

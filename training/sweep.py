@@ -1,10 +1,10 @@
 """Robustness sweeps: ``uav-formation sweep``.
 
 For each value of one perturbation parameter (``PARAMS``: delay, sensing noise, communication loss,
-a UAV failure, manoeuvring obstacles), the same encounters (``montecarlo.draw_batch``: one seed
+a UAV failure, manoeuvring obstacles), the same encounters (``batch_runs.draw_batch``: one seed
 for every value and policy, so the comparison is paired) are flown by each policy. The report
 gives per value and policy the loss-of-separation probability (any, obstacle, friendly) with
-Clopper-Pearson 95 % intervals (``montecarlo.rate``), success and time-out rates, as a markdown
+Clopper-Pearson 95 % intervals (``intervals.rate``), success and time-out rates, as a markdown
 table, a JSON of the rows and one plot (loss rate against the value, one curve per policy).
 
 Each encounter also carries a perturbation seed (``info["seed"]``, from (seed, encounter index)),
@@ -26,22 +26,22 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
-from .cli_args import add_batch_args, run_resumable
-from .montecarlo import (
+from .batch_runs import (
     DEFAULT_PRESET,
     PRESETS,
     ROW_KEYS,
     ROWS_FILE,
-    _pct,
-    _write_atomic,
     append_rows,
     check_batch_args,
     draw_batch,
     generator,
     open_rows,
-    rate,
     read_rows,
+    write_atomic,
 )
+from .cli_args import add_batch_args, run_resumable
+from .intervals import rate
+from .mc_report import pct
 from .policies import policy_choices, policy_label, resolve_policy
 from .report_md import md_table
 from .runner import run_suite_entries
@@ -175,7 +175,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
         if bar is not None:
             bar.close()
         if flown:
-            _write_atomic(out / "timing.json", json.dumps(
+            write_atomic(out / "timing.json", json.dumps(
                 {"encounters_flown": flown, "values": len(values), "workers": workers,
                  "policy_s": {k: round(s, 2) for k, s in seconds.items()},
                  "encounters_per_s": {k: round(flown * len(values) / s, 3) if s else None
@@ -217,8 +217,8 @@ def markdown_report(rep: dict) -> str:
              "Loss of separation: a UAV within d_C of an obstacle or two UAVs within the friendly radius. "
              "Intervals: Clopper-Pearson 95 %.", "",
              md_table([s["param"], "policy", "n", "P(loss) [95 % CP]", "obstacle", "friendly", "success", "timeout"],
-                      [[_value(e["value"]), e["policy"], str(e["n"]), _pct(e["loss"]), _pct(e["obstacle_loss"]),
-                        _pct(e["friendly_loss"]), _pct(e["success"]), _pct(e["timeout"])] for e in rep["rows"]]),
+                      [[_value(e["value"]), e["policy"], str(e["n"]), pct(e["loss"]), pct(e["obstacle_loss"]),
+                        pct(e["friendly_loss"]), pct(e["success"]), pct(e["timeout"])] for e in rep["rows"]]),
              "", f"![loss against {s['param']}](sweep_{s['param']}.png)", ""]
     return "\n".join(lines) + "\n"
 
@@ -280,8 +280,8 @@ def cmd_sweep(args) -> int:
     if rep is None:
         return 130
     for e in rep["rows"]:
-        print(f"{args.param} = {_value(e['value'])}, {e['policy']}: P(loss) {_pct(e['loss'])}, "
-              f"success {_pct(e['success'])}")
+        print(f"{args.param} = {_value(e['value'])}, {e['policy']}: P(loss) {pct(e['loss'])}, "
+              f"success {pct(e['success'])}")
     print(f"wrote {out}/report.md, report.json, rows.jsonl, sweep_{args.param}.png")
     return 0
 
