@@ -59,9 +59,9 @@ def check_args(policy, encounters, seed, workers, batch, backend) -> None:
     if backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
     if backend == "ray":
-        from .ray_backend import _import_ray
+        from .ray_tasks import import_ray
 
-        _import_ray()  # RayUnavailableError (a ValueError) with the install hint
+        import_ray()  # RayUnavailableError (a ValueError) with the install hint
 
 
 def _settings(policy, encounters, seed, batch, preset, sets) -> dict:

@@ -4,8 +4,8 @@
   on the PettingZoo ParallelEnv (``uav_formation_env.parallel_env``) behind RLlib's
   ``ParallelPettingZooEnv``, ONE policy module (``"shared"``) for every UAV. ``python -m
   training.ray_backend train --out DIR --timesteps N`` runs it from the shell.
-* :func:`ray_map`: ``fn`` over ``items`` as Ray tasks on a local Ray instance, results in input
-  order; ``training.runner`` uses it for ``backend="ray"`` (``--backend ray``).
+* :func:`ray_map` (:mod:`training.ray_tasks`, re-exported): ``fn`` over ``items`` as Ray tasks on a
+  local Ray instance, results in input order; ``training.runner`` uses it for ``backend="ray"``.
 * :func:`load_rllib_policy`: a trained run as an object of the policy protocol
   (``baselines.policy``), the deterministic action (the Gaussian mean, clipped).
 
@@ -55,7 +55,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import shlex
 import sys
 import time
@@ -64,94 +63,24 @@ from pathlib import Path
 import numpy as np
 
 from .cli_args import parse_set
+from .ray_tasks import DEFAULT_NUM_CPUS, INSTALL_HINT, RayUnavailableError, check_int, import_ray, init_ray, ray_map
 
-INSTALL_HINT = 'pip install -e ".[ray]"'
 ENV_NAME = "uav_formation_rllib_v0"
 POLICY_ID = "shared"
 COLUMNS = ["iteration", "timesteps", "env_steps", "wall_time_s", "ep_rew_mean", "episode_return_mean", "ep_len_mean",
            "success_rate", "episodes", "policy_loss", "vf_loss", "entropy", "mean_kl"]
-#: The most CPUs this module asks Ray for by default (the machine is shared).
-DEFAULT_NUM_CPUS = 2
 #: At most this many episodes per iteration enter the episode metrics (RLlib's smoothing window).
 SMOOTHING = 100
 
 
-class RayUnavailableError(ImportError, ValueError):
-    """ray (or RLlib's torch) is not installed. Also a ValueError, so the CLIs report it as bad input."""
-
-
-def _import_ray():
-    try:
-        import ray
-    except ImportError as exc:
-        raise RayUnavailableError(f"the Ray backend needs the ray extra: {INSTALL_HINT} (in its own venv: "
-                                  f"ray[rllib] pins gymnasium 1.2.2); import failed: {exc}") from exc
-    return ray
-
-
 def _import_rllib():
-    _import_ray()
+    import_ray()
     try:
         import torch  # noqa: F401  (RLlib's default RLModules are torch)
         from ray.rllib.algorithms.ppo import PPOConfig  # noqa: F401
     except ImportError as exc:
         raise RayUnavailableError(f"RLlib PPO needs ray[rllib] and torch: {INSTALL_HINT} and "
                                   f"pip install torch==2.13.0; import failed: {exc}") from exc
-
-
-def _check_int(name: str, value, low: int, high: int | None = None) -> int:
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
-    if not ok or (high is not None and value > high):
-        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
-    return int(value)
-
-
-def _init_ray(num_cpus: int | None):
-    """A local Ray instance with ``num_cpus`` logical CPUs (default min(2, cores)); an instance that is
-    already running is reused as it is."""
-    ray = _import_ray()
-    if num_cpus is None:
-        num_cpus = min(DEFAULT_NUM_CPUS, os.cpu_count() or 1)
-    num_cpus = _check_int("num_cpus", num_cpus, 1)
-    if not ray.is_initialized():
-        ray.init(num_cpus=num_cpus, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
-                 configure_logging=True, logging_level="ERROR")
-    return ray
-
-
-# ---------------------------------------------------------------------------------------------
-# Ray tasks
-def ray_map(fn, items, num_cpus: int | None = None) -> list:
-    """``[fn(x) for x in items]`` as Ray tasks (one CPU each) on a local Ray instance.
-
-    Args:
-        fn: a picklable callable of one argument (a module-level function is pickled by reference:
-            the workers import its module).
-        items: the arguments; each is serialised to its task, so a task gets its own copy.
-        num_cpus: logical CPUs of the Ray instance started here (default min(2, cores)); ignored
-            when Ray is already initialised in this process.
-
-    Returns:
-        The results in the order of ``items``. A task's exception is raised here (Ray's
-        ``RayTaskError`` is also an instance of the original exception class).
-
-    Raises:
-        RayUnavailableError: ray is not installed (an ImportError and a ValueError; the message
-            names the extra).
-        ValueError: ``fn`` is not callable or ``num_cpus`` is not an integer >= 1.
-    """
-    if not callable(fn):
-        raise ValueError(f"fn must be callable, got {type(fn).__name__}")
-    ray = _init_ray(num_cpus)
-    remote = ray.remote(num_cpus=1)(_apply)
-    fn_ref = ray.put(fn)  # one copy in the object store, not one per task
-    return ray.get([remote.remote(fn_ref, x) for x in list(items)])
-
-
-def _apply(fn, item):
-    """The Ray task: ``ray.remote`` takes Python functions only, ``fn`` may be any picklable callable."""
-    return fn(item)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,14 +212,14 @@ def defaults() -> dict:
 
 
 def _check_params(timesteps, seed, p: dict) -> None:
-    _check_int("timesteps", timesteps, 1)
-    _check_int("seed", seed, 0)
-    cpus = _check_int("num_cpus", p["num_cpus"], 1)
-    _check_int("num_env_runners", p["num_env_runners"], 0, cpus)
-    _check_int("num_envs_per_env_runner", p["num_envs_per_env_runner"], 1)
-    batch = _check_int("train_batch_size", p["train_batch_size"], 1)
-    _check_int("minibatch_size", p["minibatch_size"], 1, batch)
-    _check_int("num_epochs", p["num_epochs"], 1)
+    check_int("timesteps", timesteps, 1)
+    check_int("seed", seed, 0)
+    cpus = check_int("num_cpus", p["num_cpus"], 1)
+    check_int("num_env_runners", p["num_env_runners"], 0, cpus)
+    check_int("num_envs_per_env_runner", p["num_envs_per_env_runner"], 1)
+    batch = check_int("train_batch_size", p["train_batch_size"], 1)
+    check_int("minibatch_size", p["minibatch_size"], 1, batch)
+    check_int("num_epochs", p["num_epochs"], 1)
     for name, low, high in (("lr", 0.0, math.inf), ("gamma", 0.0, 1.0), ("lambda_", 0.0, 1.0),
                             ("clip_param", 0.0, math.inf), ("entropy_coeff", 0.0, math.inf)):
         v = p[name]
@@ -409,7 +338,7 @@ def train_rllib_ppo(out, timesteps: int, seed: int = 0, scenario="random", num_e
     if (out / "config.json").exists():
         raise ValueError(f"out {str(out)!r} already holds a run (config.json); choose another folder")
     _import_rllib()
-    _init_ray(p["num_cpus"])
+    init_ray(p["num_cpus"])
     import torch
 
     torch.set_num_threads(1)  # the cores are shared and the MLP is small
@@ -552,6 +481,10 @@ def main(argv=None) -> int:
           f"ep_rew_mean {last['ep_rew_mean']}, success_rate {last['success_rate']}; wrote {res['out']}/config.json, "
           f"progress.csv, checkpoint/")
     return 0
+
+
+#: ray_map and RayUnavailableError are training.ray_tasks', kept importable from here.
+__all__ = ["RayUnavailableError", "load_rllib_policy", "main", "ray_map", "train_rllib_ppo", "wrap_parallel_env"]
 
 
 if __name__ == "__main__":
