@@ -26,19 +26,7 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
-from .batch_runs import (
-    DEFAULT_PRESET,
-    PRESETS,
-    ROW_KEYS,
-    ROWS_FILE,
-    append_rows,
-    check_batch_args,
-    draw_batch,
-    generator,
-    open_rows,
-    read_rows,
-    write_atomic,
-)
+from . import batch_runs
 from .cli_args import add_batch_args, run_resumable
 from .intervals import rate
 from .mc_report import pct
@@ -104,7 +92,7 @@ def check_args(policies, encounters, seed, workers, batch) -> None:
         raise ValueError(f"--policy: give at least one of {policy_choices()} or a model zip path")
     if len(set(policies)) != len(policies):
         raise ValueError(f"--policy: a policy is given twice ({policies})")
-    check_batch_args(encounters, seed, workers, batch)
+    batch_runs.check_batch_args(encounters, seed, workers, batch)
 
 
 def encounter_seed(seed: int, index: int) -> int:
@@ -113,8 +101,8 @@ def encounter_seed(seed: int, index: int) -> int:
 
 
 def run_sweep(policies: list[str], param: str, values, encounters: int, out, seed: int = 0, workers: int = 1,
-              batch: int = 100, preset: str | None = DEFAULT_PRESET, resume: bool = False, progress: bool = True,
-              plots: bool = True, on_batch=None) -> dict:
+              batch: int = 100, preset: str | None = batch_runs.DEFAULT_PRESET, resume: bool = False,
+              progress: bool = True, plots: bool = True, on_batch=None) -> dict:
     """Fly ``encounters`` encounters per value of ``param`` with every policy; stream rows; report.
 
     Args:
@@ -130,7 +118,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
     """
     check_args(policies, encounters, seed, workers, batch)
     values = parse_values(param, values)
-    gen = generator(preset)
+    gen = batch_runs.generator(preset)
     for p in policies:
         resolve_policy(p)  # an unknown name or a bad model file fails here, before any flight
     out = Path(out)
@@ -138,7 +126,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                 "seed": seed, "batch": batch, "preset": preset}
     n_batches = math.ceil(encounters / batch)
     per_encounter = len(values) * len(policies)
-    done = open_rows(out, settings, resume, batch, encounters, per_encounter, kind="sweep", extendable=True)
+    done = batch_runs.open_rows(out, settings, resume, batch, encounters, per_encounter, kind="sweep", extendable=True)
     todo = [i for i in range(n_batches) if i not in done]
     size = lambda i: min(batch, encounters - i * batch)
     seconds = {policy_label(p): 0.0 for p in policies}
@@ -152,7 +140,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                    desc=f"sweep {param}")
     try:
         for i in todo:
-            entries, _ = draw_batch(seed, i, size(i), gen, i * batch)
+            entries, _ = batch_runs.draw_batch(seed, i, size(i), gen, i * batch)
             entries = [(dataclasses.replace(sc, info={**sc.info, "seed": encounter_seed(seed, i * batch + j)}), over)
                        for j, (sc, over) in enumerate(entries)]
             lines = []
@@ -164,10 +152,10 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                     seconds[policy_label(p)] += time.perf_counter() - t0
                     lines += [{"index": i * batch + r["index"], "batch": i, "value_index": vi, "value": v,
                                "policy": policy_label(p), "scenario": entries[r["index"]][0].name,
-                               **{k: r.get(k) for k in ROW_KEYS}} for r in rows]
+                               **{k: r.get(k) for k in batch_runs.ROW_KEYS}} for r in rows]
                     if bar is not None:
                         bar.update(len(rows))
-            append_rows(out, lines)
+            batch_runs.append_rows(out, lines)
             flown += size(i)
             if on_batch is not None:
                 on_batch(i)
@@ -175,12 +163,12 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
         if bar is not None:
             bar.close()
         if flown:
-            write_atomic(out / "timing.json", json.dumps(
+            batch_runs.write_atomic(out / "timing.json", json.dumps(
                 {"encounters_flown": flown, "values": len(values), "workers": workers,
                  "policy_s": {k: round(s, 2) for k, s in seconds.items()},
                  "encounters_per_s": {k: round(flown * len(values) / s, 3) if s else None
                                       for k, s in seconds.items()}}, indent=1))
-    got = read_rows(out, batch, n_batches, encounters, per_encounter)
+    got = batch_runs.read_rows(out, batch, n_batches, encounters, per_encounter)
     all_rows = [r for i in sorted(got) for r in got[i]]
     report = summarise(all_rows, settings)
     write_report(report, out, plots)
@@ -276,7 +264,7 @@ def cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else Path("reports/sweep") / args.param
     rep = run_resumable(lambda: run_sweep(args.policy or [], args.param, args.values, args.encounters, out,
                                           seed=args.seed, workers=args.workers, batch=args.batch,
-                                          preset=args.preset, resume=args.resume), out, ROWS_FILE)
+                                          preset=args.preset, resume=args.resume), out, batch_runs.ROWS_FILE)
     if rep is None:
         return 130
     for e in rep["rows"]:
@@ -295,7 +283,7 @@ def register(subparsers) -> None:
                    help="; ".join(f"{k}: {v[0]}, in [{v[1][0]:g}, {v[1][1]:g}]" for k, v in PARAMS.items()))
     p.add_argument("--values", nargs="+", required=True, help="the parameter's values, e.g. 0 1 2 5")
     p.add_argument("--encounters", type=int, required=True, help="encounters per value")
-    add_batch_args(p, 100, DEFAULT_PRESET, PRESETS)
+    add_batch_args(p, 100, batch_runs.DEFAULT_PRESET, batch_runs.PRESETS)
     p.add_argument("--out", default=None, help="output folder (default reports/sweep/<param>)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in --out (or extend it with more --encounters)")
