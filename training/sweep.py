@@ -1,10 +1,10 @@
 """Robustness sweeps: ``uav-formation sweep``.
 
 For each value of one perturbation parameter (``PARAMS``: delay, sensing noise, communication loss,
-a UAV failure, manoeuvring obstacles), the same encounters (``montecarlo.draw_batch``: one seed
+a UAV failure, manoeuvring obstacles), the same encounters (``batch_runs.draw_batch``: one seed
 for every value and policy, so the comparison is paired) are flown by each policy. The report
 gives per value and policy the loss-of-separation probability (any, obstacle, friendly) with
-Clopper-Pearson 95 % intervals (``montecarlo.rate``), success and time-out rates, as a markdown
+Clopper-Pearson 95 % intervals (``intervals.rate``), success and time-out rates, as a markdown
 table, a JSON of the rows and one plot (loss rate against the value, one curve per policy).
 
 Each encounter also carries a perturbation seed (``info["seed"]``, from (seed, encounter index)),
@@ -26,22 +26,10 @@ import numpy as np
 
 from uav_formation_env.suites import base_config
 
+from . import batch_runs
 from .cli_args import add_batch_args, run_resumable
-from .montecarlo import (
-    DEFAULT_PRESET,
-    PRESETS,
-    ROW_KEYS,
-    ROWS_FILE,
-    _pct,
-    _write_atomic,
-    append_rows,
-    check_batch_args,
-    draw_batch,
-    generator,
-    open_rows,
-    rate,
-    read_rows,
-)
+from .intervals import rate
+from .mc_report import pct
 from .policies import policy_choices, policy_label, resolve_policy
 from .report_md import md_table
 from .runner import run_suite_entries
@@ -104,7 +92,7 @@ def check_args(policies, encounters, seed, workers, batch) -> None:
         raise ValueError(f"--policy: give at least one of {policy_choices()} or a model zip path")
     if len(set(policies)) != len(policies):
         raise ValueError(f"--policy: a policy is given twice ({policies})")
-    check_batch_args(encounters, seed, workers, batch)
+    batch_runs.check_batch_args(encounters, seed, workers, batch)
 
 
 def encounter_seed(seed: int, index: int) -> int:
@@ -113,8 +101,8 @@ def encounter_seed(seed: int, index: int) -> int:
 
 
 def run_sweep(policies: list[str], param: str, values, encounters: int, out, seed: int = 0, workers: int = 1,
-              batch: int = 100, preset: str | None = DEFAULT_PRESET, resume: bool = False, progress: bool = True,
-              plots: bool = True, on_batch=None) -> dict:
+              batch: int = 100, preset: str | None = batch_runs.DEFAULT_PRESET, resume: bool = False,
+              progress: bool = True, plots: bool = True, on_batch=None) -> dict:
     """Fly ``encounters`` encounters per value of ``param`` with every policy; stream rows; report.
 
     Args:
@@ -130,7 +118,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
     """
     check_args(policies, encounters, seed, workers, batch)
     values = parse_values(param, values)
-    gen = generator(preset)
+    gen = batch_runs.generator(preset)
     for p in policies:
         resolve_policy(p)  # an unknown name or a bad model file fails here, before any flight
     out = Path(out)
@@ -138,7 +126,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                 "seed": seed, "batch": batch, "preset": preset}
     n_batches = math.ceil(encounters / batch)
     per_encounter = len(values) * len(policies)
-    done = open_rows(out, settings, resume, batch, encounters, per_encounter, kind="sweep", extendable=True)
+    done = batch_runs.open_rows(out, settings, resume, batch, encounters, per_encounter, kind="sweep", extendable=True)
     todo = [i for i in range(n_batches) if i not in done]
     size = lambda i: min(batch, encounters - i * batch)
     seconds = {policy_label(p): 0.0 for p in policies}
@@ -152,7 +140,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                    desc=f"sweep {param}")
     try:
         for i in todo:
-            entries, _ = draw_batch(seed, i, size(i), gen, i * batch)
+            entries, _ = batch_runs.draw_batch(seed, i, size(i), gen, i * batch)
             entries = [(dataclasses.replace(sc, info={**sc.info, "seed": encounter_seed(seed, i * batch + j)}), over)
                        for j, (sc, over) in enumerate(entries)]
             lines = []
@@ -164,10 +152,10 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                     seconds[policy_label(p)] += time.perf_counter() - t0
                     lines += [{"index": i * batch + r["index"], "batch": i, "value_index": vi, "value": v,
                                "policy": policy_label(p), "scenario": entries[r["index"]][0].name,
-                               **{k: r.get(k) for k in ROW_KEYS}} for r in rows]
+                               **{k: r.get(k) for k in batch_runs.ROW_KEYS}} for r in rows]
                     if bar is not None:
                         bar.update(len(rows))
-            append_rows(out, lines)
+            batch_runs.append_rows(out, lines)
             flown += size(i)
             if on_batch is not None:
                 on_batch(i)
@@ -175,12 +163,12 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
         if bar is not None:
             bar.close()
         if flown:
-            _write_atomic(out / "timing.json", json.dumps(
+            batch_runs.write_atomic(out / "timing.json", json.dumps(
                 {"encounters_flown": flown, "values": len(values), "workers": workers,
                  "policy_s": {k: round(s, 2) for k, s in seconds.items()},
                  "encounters_per_s": {k: round(flown * len(values) / s, 3) if s else None
                                       for k, s in seconds.items()}}, indent=1))
-    got = read_rows(out, batch, n_batches, encounters, per_encounter)
+    got = batch_runs.read_rows(out, batch, n_batches, encounters, per_encounter)
     all_rows = [r for i in sorted(got) for r in got[i]]
     report = summarise(all_rows, settings)
     write_report(report, out, plots)
@@ -217,8 +205,8 @@ def markdown_report(rep: dict) -> str:
              "Loss of separation: a UAV within d_C of an obstacle or two UAVs within the friendly radius. "
              "Intervals: Clopper-Pearson 95 %.", "",
              md_table([s["param"], "policy", "n", "P(loss) [95 % CP]", "obstacle", "friendly", "success", "timeout"],
-                      [[_value(e["value"]), e["policy"], str(e["n"]), _pct(e["loss"]), _pct(e["obstacle_loss"]),
-                        _pct(e["friendly_loss"]), _pct(e["success"]), _pct(e["timeout"])] for e in rep["rows"]]),
+                      [[_value(e["value"]), e["policy"], str(e["n"]), pct(e["loss"]), pct(e["obstacle_loss"]),
+                        pct(e["friendly_loss"]), pct(e["success"]), pct(e["timeout"])] for e in rep["rows"]]),
              "", f"![loss against {s['param']}](sweep_{s['param']}.png)", ""]
     return "\n".join(lines) + "\n"
 
@@ -276,12 +264,12 @@ def cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else Path("reports/sweep") / args.param
     rep = run_resumable(lambda: run_sweep(args.policy or [], args.param, args.values, args.encounters, out,
                                           seed=args.seed, workers=args.workers, batch=args.batch,
-                                          preset=args.preset, resume=args.resume), out, ROWS_FILE)
+                                          preset=args.preset, resume=args.resume), out, batch_runs.ROWS_FILE)
     if rep is None:
         return 130
     for e in rep["rows"]:
-        print(f"{args.param} = {_value(e['value'])}, {e['policy']}: P(loss) {_pct(e['loss'])}, "
-              f"success {_pct(e['success'])}")
+        print(f"{args.param} = {_value(e['value'])}, {e['policy']}: P(loss) {pct(e['loss'])}, "
+              f"success {pct(e['success'])}")
     print(f"wrote {out}/report.md, report.json, rows.jsonl, sweep_{args.param}.png")
     return 0
 
@@ -295,7 +283,7 @@ def register(subparsers) -> None:
                    help="; ".join(f"{k}: {v[0]}, in [{v[1][0]:g}, {v[1][1]:g}]" for k, v in PARAMS.items()))
     p.add_argument("--values", nargs="+", required=True, help="the parameter's values, e.g. 0 1 2 5")
     p.add_argument("--encounters", type=int, required=True, help="encounters per value")
-    add_batch_args(p, 100, DEFAULT_PRESET, PRESETS)
+    add_batch_args(p, 100, batch_runs.DEFAULT_PRESET, batch_runs.PRESETS)
     p.add_argument("--out", default=None, help="output folder (default reports/sweep/<param>)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in --out (or extend it with more --encounters)")
