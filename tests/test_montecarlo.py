@@ -117,6 +117,13 @@ def test_tiny_run_writes_the_report(full_run):
     assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(rep))
 
 
+def test_refilled_rows_give_the_same_rows(full_run, tmp_path):
+    """--rows 1: each worker flies its share of a batch through one refilled env row; same rows file."""
+    full_out, _ = full_run
+    mc.run_montecarlo("goal", out=tmp_path / "mc", rows_in_flight=1, **{**RUN, "plots": False})
+    assert _rows(tmp_path / "mc") == _rows(full_out)
+
+
 def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path):
     full_out, _ = full_run
     out = tmp_path / "mc"
@@ -171,6 +178,7 @@ def test_ctrl_c_keeps_finished_batches(tmp_path, monkeypatch, capsys):
     (["--encounters", "0"], "--encounters must be an integer in"),
     (["--workers", "0"], "--workers must be an integer >= 1"),
     (["--batch", "0"], "--batch must be an integer >= 1"),
+    (["--rows", "0"], "--rows must be an integer >= 1"),
     (["--seed", "-1"], r"--seed must be an integer in \[0"),
     (["--preset", "nope"], "--preset must be one of"),
     (["--set", "speed=3"], "--set speed: not an EncounterConfig field"),

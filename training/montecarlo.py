@@ -78,11 +78,15 @@ def _row(role: str, batch: int, r: dict, sc) -> dict:
 
 def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: int = 1, batch: int = 1000,
                    preset: str | None = DEFAULT_PRESET, sets: dict | None = None, resume: bool = False,
-                   backend: str = "process", progress: bool = True, plots: bool = True, on_batch=None) -> dict:
+                   backend: str = "process", progress: bool = True, plots: bool = True, on_batch=None,
+                   rows_in_flight: int | None = None) -> dict:
     """Fly ``encounters`` encounters with ``policy`` and ``goal``, stream the rows, write the report.
 
     Args:
         policy: a policy name or model path (``training.policies.resolve_policy``).
+        rows_in_flight: env rows in flight per worker (default: one per encounter of the worker's share of a
+            batch); fewer rows refill each ended row with the next encounter (``runner.run_entries``),
+            the same rows whatever ``rows_in_flight`` (a learned policy's torch kernels: to the last bits).
         out: output folder: rows.jsonl, state.json, timing.json, report.json, report.md, plots.
         resume: keep the finished batches of a run with the same settings in ``out``; without it,
             a folder holding rows is refused.
@@ -93,6 +97,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
         The report (also in ``report.json``).
     """
     check_args(policy, encounters, seed, workers, batch, backend)
+    if not (rows_in_flight is None or (isinstance(rows_in_flight, int) and not isinstance(rows_in_flight, bool)
+                                       and rows_in_flight >= 1)):
+        raise ValueError(f"--rows must be an integer >= 1, got {rows_in_flight!r}")
     gen = generator(preset, sets)
     resolve_policy(policy)  # an unknown name or a bad model file fails here, before any drawing
     out = Path(out)
@@ -113,9 +120,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             t0 = time.perf_counter()
             entries, t_lab = draw_batch(seed, i, size, gen, i * batch)
             t1 = time.perf_counter()
-            rows_p = run_suite_entries(policy, entries, workers, backend)
+            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight)
             t2 = time.perf_counter()
-            rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend)
+            rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight)
             t3 = time.perf_counter()
             lines = []
             for role, rows in (("policy", rows_p), ("goal", rows_g)):
@@ -158,7 +165,8 @@ def cmd_montecarlo(args) -> int:
     out = Path(args.out) if args.out else Path("reports/montecarlo") / f"{args.policy}_{args.preset or 'custom'}"
     rep = run_resumable(lambda: run_montecarlo(args.policy, args.encounters, out, seed=args.seed,
                                                workers=args.workers, batch=args.batch, preset=args.preset,
-                                               sets=sets, resume=args.resume, backend=args.backend), out, ROWS_FILE)
+                                               sets=sets, resume=args.resume, backend=args.backend,
+                                               rows_in_flight=args.rows), out, ROWS_FILE)
     if rep is None:
         return 130
     o = rep["overall"]
@@ -175,6 +183,9 @@ def register(subparsers) -> None:
                                                    "shield:NAME: any of them behind the safety shield")
     p.add_argument("--encounters", type=int, required=True, help="number of encounters")
     add_batch_args(p, 1000, DEFAULT_PRESET, PRESETS)
+    p.add_argument("--rows", type=int, default=None,
+                   help="env rows in flight per worker (default: the worker's share of a batch); fewer rows "
+                        "refill each ended row with the next encounter: the same rows, fewer idle ones")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                    help="override an EncounterConfig field in every variant, e.g. --set n_obstacles=[2,4] "
                         "(JSON; repeatable)")
