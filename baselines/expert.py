@@ -109,6 +109,8 @@ class ExpertConfig(NominalGains):
     reachable_escape: bool = True    #: no cone escape: fly the label family's best manoeuvre (False: spec 5.6-5.9)
     escape_horizon: float = 300.0    #: reachable escape: look-ahead of the predicted minimum distance [s]
     escape_margin: float = 1000.0    #: reachable escape: flown once no plane's best S_dec exceeds this [m]
+    ordered_split: bool = True       #: a split's turns are ordered like the UAVs' lateral positions (False: 5.10)
+    split_margin: float = 1000.0     #: ordered split: a UAV takes its other turn only if its S_dec exceeds this [m]
 
     @classmethod
     def paper(cls, **overrides) -> ExpertConfig:
@@ -116,7 +118,7 @@ class ExpertConfig(NominalGains):
         return cls(**{"completion": "paper", "escape": "most_demanding", "side_latch": False,
                       "leader": "every_step", "empty_v_guard": False, "friendly_guard": False,
                       "eq44_leader_free": False, "reachable_escape": False, "side_relatch": False,
-                      "guard_commanded": False, "leader_hysteresis": 0.0,
+                      "guard_commanded": False, "leader_hysteresis": 0.0, "ordered_split": False,
                       **overrides})
 
     def __post_init__(self):
@@ -125,14 +127,15 @@ class ExpertConfig(NominalGains):
             v = getattr(self, name)
             if not (is_real(v) and v > 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("tie_tol_s", "tie_tol_phi", "escape_margin", "leader_hysteresis"):
+        for name in ("tie_tol_s", "tie_tol_phi", "escape_margin", "leader_hysteresis", "split_margin"):
             v = getattr(self, name)
             if not (is_real(v) and v >= 0):
                 raise ValueError(f"ExpertConfig.{name} must be a finite number >= 0, got {v!r}")
         if not (is_real(self.guidance_margin) and self.guidance_margin >= 1.0):
             raise ValueError(f"ExpertConfig.guidance_margin must be a number >= 1, got {self.guidance_margin!r}")
         check_bool(self, "shared_detection", "friendly_requires_closing", "side_latch", "empty_v_guard",
-                   "friendly_guard", "eq44_leader_free", "reachable_escape", "side_relatch", "guard_commanded")
+                   "friendly_guard", "eq44_leader_free", "reachable_escape", "side_relatch", "guard_commanded",
+                   "ordered_split")
         for name, allowed in (("completion", COMPLETIONS), ("escape", ESCAPES), ("leader", LEADERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ExpertConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -276,6 +279,17 @@ class CollisionConeExpert:
             decide = decide | ((episode & self._episode)[None] & emptied)
         side = np.where(decide, side_new, self._side)
         turn = np.where(decide, turn_new, self._turn)
+        flip = np.zeros((b, n), bool)
+        if c.ordered_split and n > 1:  # no split whose groups turn into each other (Remark 3.3 leaves it open)
+            part = episode & (plane == H)
+            alt = 1 - side[H]
+            d_alt = take_along(delta[H], alt, 0)
+            turn_alt = np.where(d_alt > 0, 1, np.where(d_alt < 0, -1, np.where(alt == LEFT_UP, 1, -1)))
+            s_alt = take_along(s_dec[H], alt, 0)
+            can = part & decide[H] & (turn_alt != turn[H]) & (s_alt > c.split_margin)
+            flip = ordered_turns(pos, psi, part, turn[H], can, take_along(s_dec[H], side[H], 0), s_alt)
+            side[H] = np.where(flip, alt, side[H])
+            turn[H] = np.where(flip, turn_alt, turn[H])
         unavoidable = event & (plane_new == BOTH)
         esc, esc_u = self._esc & episode, self._esc_u
         if c.reachable_escape:  # the cone law's margin runs short: the label family's best manoeuvre, kept
@@ -396,7 +410,7 @@ class CollisionConeExpert:
             "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),
             "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
             "friendly_active": friendly, "first_done": first, "friendly_guard": guard,
-            "reachable_escape": esc,
+            "reachable_escape": esc, "split_flip": flip,
         }
         return np.stack([u_psi, u_gam], axis=-1)
 
@@ -425,6 +439,41 @@ def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float)
     man = manoeuvres(dynamics.gamma_max)[np.argmax(best, axis=-1)]
     psi = state.uav_psi[bi, ni] + man[:, 0]
     return np.stack([np.arctan2(np.sin(psi), np.cos(psi)), man[:, 1]], axis=-1)
+
+
+def ordered_turns(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
+    """Which UAVs take their other turn so that no split turns two members into each other.
+
+    In the frame of the participants' mean heading, a split crosses when a UAV turns right while a
+    UAV on its right turns left: the two groups' turns close them. Where the chosen turns cross, the
+    ordered assignments (every UAV left of a lateral threshold turns left, the others right) are the
+    candidates; those that change only UAVs allowed to (``can``) are valid, and the one changing the
+    fewest wins (ties: the larger smallest margin S). No valid candidate: nothing changes.
+
+    Args:
+        pos: (B,N,3) positions [m]; psi: (B,N) headings [rad].
+        part: (B,N) bool, the UAVs whose turn counts (avoiding in the horizontal plane).
+        turn: (B,N) int, the chosen turn directions (+1 left, -1 right).
+        can: (B,N) bool, the UAVs that may take their other turn (deciding now, with margin on it).
+        s_own, s_alt: (B,N) margins S_dec of the chosen and the other turn [m].
+
+    Returns:
+        (B,N) bool: the UAVs to flip.
+    """
+    b, n = turn.shape
+    ref = np.arctan2(np.where(part, np.sin(psi), 0.0).sum(1), np.where(part, np.cos(psi), 0.0).sum(1))[:, None]
+    y = np.where(part, np.cos(ref) * pos[..., 1] - np.sin(ref) * pos[..., 0], -np.inf)     # left of the mean track
+    pair = part[:, :, None] & part[:, None, :] & (y[:, :, None] > y[:, None, :])            # i left of j
+    cross = (pair & (turn[:, :, None] < 0) & (turn[:, None, :] > 0)).any((1, 2))
+    rank = np.argsort(np.argsort(-y, axis=1, kind="stable"), axis=1)                        # 0: leftmost
+    cand = np.where(rank[:, None, :] < np.arange(n + 1)[None, :, None], 1, -1)              # (B,C,N)
+    changed = part[:, None] & (cand != turn[:, None])
+    valid = cross[:, None] & ~(changed & ~can[:, None]).any(-1)
+    n_changed = np.where(valid, changed.sum(-1), n + 1)
+    s_min = np.where(part[:, None], np.where(changed, s_alt[:, None], s_own[:, None]), np.inf).min(-1)
+    score = np.where(n_changed == n_changed.min(-1, keepdims=True), np.clip(s_min, -1e300, 1e300), -np.inf)
+    best = np.argmax(score, axis=-1)
+    return valid[np.arange(b), best][:, None] & changed[np.arange(b), best]
 
 
 def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, vel_cmd=None) -> np.ndarray:
