@@ -286,7 +286,7 @@ class CollisionConeExpert:
             d_alt = take_along(delta[H], alt, 0)
             turn_alt = np.where(d_alt > 0, 1, np.where(d_alt < 0, -1, np.where(alt == LEFT_UP, 1, -1)))
             s_alt = take_along(s_dec[H], alt, 0)
-            can = part & decide[H] & (turn_alt != turn[H]) & (s_alt > c.split_margin)
+            can = part & decide[H].any(1, keepdims=True) & (turn_alt != turn[H]) & (s_alt > c.split_margin)
             flip = ordered_turns(pos, psi, part, turn[H], can, take_along(s_dec[H], side[H], 0), s_alt)
             side[H] = np.where(flip, alt, side[H])
             turn[H] = np.where(flip, turn_alt, turn[H])
