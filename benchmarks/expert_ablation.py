@@ -24,7 +24,7 @@ PAPER = ExpertConfig.paper()
 CONFIGS = {"default": ExpertConfig(), "paper": PAPER,
            **{f"no_{f}": dataclasses.replace(ExpertConfig(), **{f: getattr(PAPER, f)})
               for f in ("completion", "escape", "side_latch", "empty_v_guard", "friendly_guard", "eq44_leader_free",
-                        "reachable_escape", "side_relatch", "guard_commanded", "leader_hysteresis")},
+                        "reachable_escape", "side_relatch", "guard_commanded", "leader_hysteresis", "ordered_split")},
            "leader_kept": dataclasses.replace(ExpertConfig(), leader="kept")}
 
 
