@@ -452,3 +452,36 @@ def test_leader_hysteresis_keeps_the_incumbent_for_a_small_margin_difference():
         expert.act(state(800.0, 1))
         leads[h] = expert.info["lead"][0].tolist()
     assert leads == {0.0: [1, 1], 500.0: [0, 0]}
+
+
+def _crossing_turns(pos, turn, episode):
+    """(T,) bool: some UAV in an episode turns right (-1) while one on its right turns left (+1); pos (T,N,3)
+    with the formation flying +x, so "left" is +y."""
+    y = pos[..., 1]
+    left_of = y[:, :, None] > y[:, None, :]                                       # (T,i,j): i left of j
+    both = episode[:, :, None] & episode[:, None, :]
+    return (left_of & both & (turn[:, :, None] < 0) & (turn[:, None, :] > 0)).any((1, 2))
+
+
+def test_ordered_split_keeps_the_groups_of_a_split_from_turning_into_each_other():
+    """Remark 3.3 chooses each group's command independently. Three UAVs abreast, 1,455 m apart (validation
+    entry 195 reduced to two of its obstacles, rounded): a slow obstacle ahead-left, a fast one head-on from
+    ahead-right. The leader and the left follower turn right, the right follower left (its own larger
+    margin): the two groups turn into each other and the leader and the right follower close to 222 m at
+    21.6 s. With the ordered split all three turn right (every flipped side keeps S_dec > split_margin):
+    no crossing, the 1,455 m spacing is kept and the obstacles stay beyond d_C."""
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 1455.0, 0.0], [0.0, -1455.0, 0.0]])
+    sc = ScenarioConfig(name="crossing_split", uav_pos=pos, uav_psi=np.zeros(3), uav_gamma=np.zeros(3),
+                        obs_pos=np.array([[6400.0, 2400.0, 0.0], [6100.0, -3900.0, 0.0]]),
+                        obs_vel=np.array([[-25.0, -6.0, 0.0], [-64.0, 0.0, 0.0]]), goal=np.array([12700.0, 0.0, 0.0]),
+                        slots=pos, t_end=25.0)
+    cfg = dataclasses.replace(make_scenario("paper_keep_1800"), scenario=sc)
+    independent = run_scenario(cfg, ExpertConfig(ordered_split=False))
+    ordered = run_scenario(cfg, ExpertConfig())
+    crossing = _crossing_turns(independent["uav_pos"], independent["turn_dir"], independent["episode"])
+    assert crossing.any() and independent["split"].any()
+    assert (independent["d_uav"] + np.eye(3) * 1e9).min() < cfg.episode.friendly_radius
+    assert not _crossing_turns(ordered["uav_pos"], ordered["turn_dir"], ordered["episode"]).any()
+    assert ordered["episode"].all(-1).any()                                       # all three avoid, one way
+    d = ordered["d_uav"] + np.eye(3) * 1e9
+    assert d.min() > 1400.0 and ordered["d_obs"].min() > cfg.sensor.d_c
