@@ -42,8 +42,8 @@ class ExpertConfig(NominalGains):
     """Parameters of the paper's controller (spec.md section 2 defaults; the Eq. 23 gains k_psi, k_gamma and
     the freeze radius are :class:`~uav_formation_env.guidance.NominalGains`').
 
-    Eleven fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
-    :meth:`paper` sets all eleven back to spec section 5 (ten of them differ from the default):
+    Twelve fields resolve what the paper leaves open and spec 5 got wrong (spec 9.1-9.2, docs/expert.md);
+    :meth:`paper` sets all twelve back to spec section 5 (eleven of them differ from the default):
 
     * ``completion``: "goal_clear", an obstacle completes (Def. 3.3 plus t_m) only once the nominal
       heading would not put w back into its cone on d_g, or once it is beyond d_RG; until then the
@@ -84,6 +84,11 @@ class ExpertConfig(NominalGains):
       target, then hold) with the largest predicted minimum distance to its detected obstacles over
       ``escape_horizon`` s (:func:`best_manoeuvre`), and keeps it until the episode ends; a decision
       event with the margin still short re-plans it. False: the cone law only (5.6-5.9).
+    * ``ordered_split``: the groups of a split (Remark 3.3) choose their turns independently, and a UAV
+      on the left turning right while one on its right turns left closes the two. At any decision event
+      of the env, where the turns of the UAVs avoiding in H cross, the fewest of them take their other
+      side (only a side with S_dec > ``split_margin`` and the other turn direction) so that the turns
+      are ordered like the UAVs' lateral positions (:func:`ordered_turns`). False: spec 5.9-5.10.
     """
 
     guidance_margin: float = 1.05    #: d_g = m d_C, the radius the cones are built on (spec A15)

@@ -225,16 +225,18 @@ def test_resolution_flags_are_checked():
     for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
                 {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"eq44_leader_free": 0},
                 {"guard_radius": 0.0}, {"guard_horizon": float("nan")}, {"reachable_escape": 1},
-                {"escape_horizon": -1.0}, {"escape_margin": float("inf")}):
+                {"escape_horizon": -1.0}, {"escape_margin": float("inf")}, {"ordered_split": 1},
+                {"split_margin": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
     paper = ExpertConfig.paper()
     assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard,
-            paper.friendly_guard, paper.eq44_leader_free, paper.reachable_escape) == (
-        "paper", "most_demanding", False, "every_step", False, False, False, False)
+            paper.friendly_guard, paper.eq44_leader_free, paper.reachable_escape, paper.ordered_split) == (
+        "paper", "most_demanding", False, "every_step", False, False, False, False, False)
     new = ExpertConfig()
     assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard,
-            new.eq44_leader_free, new.reachable_escape) == ("goal_clear", "joint", True, True, True, True, True)
+            new.eq44_leader_free, new.reachable_escape, new.ordered_split) == (
+        "goal_clear", "joint", True, True, True, True, True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
