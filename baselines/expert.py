@@ -85,10 +85,11 @@ class ExpertConfig(NominalGains):
       ``escape_horizon`` s (:func:`best_manoeuvre`), and keeps it until the episode ends; a decision
       event with the margin still short re-plans it. False: the cone law only (5.6-5.9).
     * ``ordered_split``: the groups of a split (Remark 3.3) choose their turns independently, and a UAV
-      on the left turning right while one on its right turns left closes the two. At any decision event
-      of the env, where the turns of the UAVs avoiding in H cross, the fewest of them take their other
-      side (only a side with S_dec > ``split_margin`` and the other turn direction) so that the turns
-      are ordered like the UAVs' lateral positions (:func:`ordered_turns`). False: spec 5.9-5.10.
+      on the left turning right while one on its right turns left closes the two. At any step where a
+      UAV of the env (re)chooses its side, if the turns of the UAVs avoiding in H cross, the fewest of
+      them (latched or not) take their other side (only a side with S_dec > ``split_margin`` and the
+      other turn direction) so that the turns are ordered like the UAVs' lateral positions
+      (:func:`ordered_turns`). False: spec 5.9-5.10.
     """
 
     guidance_margin: float = 1.05    #: d_g = m d_C, the radius the cones are built on (spec A15)
@@ -459,7 +460,8 @@ def ordered_turns(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
         pos: (B,N,3) positions [m]; psi: (B,N) headings [rad].
         part: (B,N) bool, the UAVs whose turn counts (avoiding in the horizontal plane).
         turn: (B,N) int, the chosen turn directions (+1 left, -1 right).
-        can: (B,N) bool, the UAVs that may take their other turn (deciding now, with margin on it).
+        can: (B,N) bool, the UAVs that may take their other turn (a side of theirs turns the other way
+            with enough margin, and some UAV of their env chooses its side now).
         s_own, s_alt: (B,N) margins S_dec of the chosen and the other turn [m].
 
     Returns:
