@@ -6,7 +6,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V
+from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns
 from baselines.policy import ExpertPolicy
 from training.runner import run_entries
 from training.simulate import run_scenario
@@ -487,3 +487,31 @@ def test_ordered_split_keeps_the_groups_of_a_split_from_turning_into_each_other(
     assert ordered["episode"].all(-1).any()                                       # all three avoid, one way
     d = ordered["d_uav"] + np.eye(3) * 1e9
     assert d.min() > 1400.0 and ordered["d_obs"].min() > cfg.sensor.d_c
+
+
+
+def _abreast_flips(rot, turn, can=(True, True, True), part=(True, True, True), s_alt=(3000.0, 3000.0, 3000.0)):
+    """ordered_turns for three UAVs abreast 1,000 m apart (UAV 0 on the left), all flying heading ``rot``."""
+    c, s = np.cos(rot), np.sin(rot)
+    xy = np.array([[0.0, 1000.0], [0.0, 0.0], [0.0, -1000.0]]) @ np.array([[c, s], [-s, c]])
+    pos = np.concatenate([xy, np.zeros((3, 1))], -1)[None]
+    row = lambda a, dtype=float: np.array([a], dtype)
+    return ordered_turns(pos, np.full((1, 3), rot), row(part, bool), row(turn, int), row(can, bool),
+                         np.full((1, 3), 2000.0), row(s_alt))[0].tolist()
+
+
+def test_ordered_turns_changes_the_fewest_allowed_uavs():
+    """The contract of ordered_turns: where the turns cross, the ordering that changes the fewest UAVs
+    allowed to change (ties: the larger smallest margin); nothing where they do not cross or no ordering is
+    allowed; only participants count. The same along +x and along +y."""
+    for rot in (0.0, np.pi / 2):
+        assert _abreast_flips(rot, [-1, 1, 1]) == [True, False, False]       # the left UAV turns right
+        assert _abreast_flips(rot, [-1, 1, 1], can=[False, True, True]) == [False, True, True]
+        assert _abreast_flips(rot, [-1, 1, 1], can=[False, True, False]) == [False, False, False]
+        assert _abreast_flips(rot, [1, 1, -1]) == [False, False, False]      # ordered already
+        assert _abreast_flips(rot, [1, -1, 1], part=[True, True, False]) == [False, False, False]
+        assert _abreast_flips(rot, [-1, 1, 1], part=[True, False, True], s_alt=[3000.0, 3000.0, 500.0]) == [
+            True, False, False]
+        # [-1, 1, -1]: flipping UAV 0 or UAV 1 orders them; UAV 1's other side has only 500 m
+        assert _abreast_flips(rot, [-1, 1, -1], s_alt=[3000.0, 500.0, 3000.0]) == [True, False, False]
+        assert _abreast_flips(rot, [-1, 1, -1], s_alt=[500.0, 3000.0, 3000.0]) == [False, True, False]
