@@ -6,7 +6,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V
+from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns
 from baselines.policy import ExpertPolicy
 from training.runner import run_entries
 from training.simulate import run_scenario
@@ -225,16 +225,18 @@ def test_resolution_flags_are_checked():
     for bad in ({"completion": "never"}, {"escape": "union"}, {"leader": "first"},
                 {"side_latch": 1}, {"empty_v_guard": "yes"}, {"friendly_guard": 1}, {"eq44_leader_free": 0},
                 {"guard_radius": 0.0}, {"guard_horizon": float("nan")}, {"reachable_escape": 1},
-                {"escape_horizon": -1.0}, {"escape_margin": float("inf")}):
+                {"escape_horizon": -1.0}, {"escape_margin": float("inf")}, {"ordered_split": 1},
+                {"split_margin": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ExpertConfig(**bad)
     paper = ExpertConfig.paper()
     assert (paper.completion, paper.escape, paper.side_latch, paper.leader, paper.empty_v_guard,
-            paper.friendly_guard, paper.eq44_leader_free, paper.reachable_escape) == (
-        "paper", "most_demanding", False, "every_step", False, False, False, False)
+            paper.friendly_guard, paper.eq44_leader_free, paper.reachable_escape, paper.ordered_split) == (
+        "paper", "most_demanding", False, "every_step", False, False, False, False, False)
     new = ExpertConfig()
     assert (new.completion, new.escape, new.side_latch, new.empty_v_guard, new.friendly_guard,
-            new.eq44_leader_free, new.reachable_escape) == ("goal_clear", "joint", True, True, True, True, True)
+            new.eq44_leader_free, new.reachable_escape, new.ordered_split) == (
+        "goal_clear", "joint", True, True, True, True, True, True)
 
 
 def _one_uav_state(psi, obs_pos, obs_vel, goal):
@@ -452,3 +454,64 @@ def test_leader_hysteresis_keeps_the_incumbent_for_a_small_margin_difference():
         expert.act(state(800.0, 1))
         leads[h] = expert.info["lead"][0].tolist()
     assert leads == {0.0: [1, 1], 500.0: [0, 0]}
+
+
+def _crossing_turns(pos, turn, episode):
+    """(T,) bool: some UAV in an episode turns right (-1) while one on its right turns left (+1); pos (T,N,3)
+    with the formation flying +x, so "left" is +y."""
+    y = pos[..., 1]
+    left_of = y[:, :, None] > y[:, None, :]                                       # (T,i,j): i left of j
+    both = episode[:, :, None] & episode[:, None, :]
+    return (left_of & both & (turn[:, :, None] < 0) & (turn[:, None, :] > 0)).any((1, 2))
+
+
+def test_ordered_split_keeps_the_groups_of_a_split_from_turning_into_each_other():
+    """Remark 3.3 chooses each group's command independently. Three UAVs abreast, 1,455 m apart (validation
+    entry 195 reduced to two of its obstacles, rounded): a slow obstacle ahead-left, a fast one head-on from
+    ahead-right. The leader and the left follower turn right, the right follower left (its own larger
+    margin): the two groups turn into each other and the leader and the right follower close to 222 m at
+    21.6 s. With the ordered split all three turn right (every flipped side keeps S_dec > split_margin):
+    no crossing, the 1,455 m spacing is kept and the obstacles stay beyond d_C."""
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 1455.0, 0.0], [0.0, -1455.0, 0.0]])
+    sc = ScenarioConfig(name="crossing_split", uav_pos=pos, uav_psi=np.zeros(3), uav_gamma=np.zeros(3),
+                        obs_pos=np.array([[6400.0, 2400.0, 0.0], [6100.0, -3900.0, 0.0]]),
+                        obs_vel=np.array([[-25.0, -6.0, 0.0], [-64.0, 0.0, 0.0]]), goal=np.array([12700.0, 0.0, 0.0]),
+                        slots=pos, t_end=25.0)
+    cfg = dataclasses.replace(make_scenario("paper_keep_1800"), scenario=sc)
+    independent = run_scenario(cfg, ExpertConfig(ordered_split=False))
+    ordered = run_scenario(cfg, ExpertConfig())
+    crossing = _crossing_turns(independent["uav_pos"], independent["turn_dir"], independent["episode"])
+    assert crossing.any() and independent["split"].any()
+    assert (independent["d_uav"] + np.eye(3) * 1e9).min() < cfg.episode.friendly_radius
+    assert not _crossing_turns(ordered["uav_pos"], ordered["turn_dir"], ordered["episode"]).any()
+    assert ordered["episode"].all(-1).any()                                       # all three avoid, one way
+    d = ordered["d_uav"] + np.eye(3) * 1e9
+    assert d.min() > 1400.0 and ordered["d_obs"].min() > cfg.sensor.d_c
+
+
+
+def _abreast_flips(rot, turn, can=(True, True, True), part=(True, True, True), s_alt=(3000.0, 3000.0, 3000.0)):
+    """ordered_turns for three UAVs abreast 1,000 m apart (UAV 0 on the left), all flying heading ``rot``."""
+    c, s = np.cos(rot), np.sin(rot)
+    xy = np.array([[0.0, 1000.0], [0.0, 0.0], [0.0, -1000.0]]) @ np.array([[c, s], [-s, c]])
+    pos = np.concatenate([xy, np.zeros((3, 1))], -1)[None]
+    row = lambda a, dtype=float: np.array([a], dtype)
+    return ordered_turns(pos, np.full((1, 3), rot), row(part, bool), row(turn, int), row(can, bool),
+                         np.full((1, 3), 2000.0), row(s_alt))[0].tolist()
+
+
+def test_ordered_turns_changes_the_fewest_allowed_uavs():
+    """The contract of ordered_turns: where the turns cross, the ordering that changes the fewest UAVs
+    allowed to change (ties: the larger smallest margin); nothing where they do not cross or no ordering is
+    allowed; only participants count. The same along +x and along +y."""
+    for rot in (0.0, np.pi / 2):
+        assert _abreast_flips(rot, [-1, 1, 1]) == [True, False, False]       # the left UAV turns right
+        assert _abreast_flips(rot, [-1, 1, 1], can=[False, True, True]) == [False, True, True]
+        assert _abreast_flips(rot, [-1, 1, 1], can=[False, True, False]) == [False, False, False]
+        assert _abreast_flips(rot, [1, 1, -1]) == [False, False, False]      # ordered already
+        assert _abreast_flips(rot, [1, -1, 1], part=[True, True, False]) == [False, False, False]
+        assert _abreast_flips(rot, [-1, 1, 1], part=[True, False, True], s_alt=[3000.0, 3000.0, 500.0]) == [
+            True, False, False]
+        # [-1, 1, -1]: flipping UAV 0 or UAV 1 orders them; UAV 1's other side has only 500 m
+        assert _abreast_flips(rot, [-1, 1, -1], s_alt=[3000.0, 500.0, 3000.0]) == [True, False, False]
+        assert _abreast_flips(rot, [-1, 1, -1], s_alt=[500.0, 3000.0, 3000.0]) == [False, True, False]
