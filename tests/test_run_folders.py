@@ -386,3 +386,14 @@ def test_a_damaged_suite_file_is_named(tmp_path, monkeypatch, damage):
     monkeypatch.setattr(suites, "SUITE_DIR", tmp_path)
     with pytest.raises(ValueError, match=f"suite file {tmp_path / 'paper_v0.json'} is missing or not a valid"):
         suites.load_suite("paper_v0")
+
+
+def test_an_expert_cache_of_other_expert_code_is_recomputed(tmp_path, monkeypatch):
+    """The reference rows are keyed by the expert's sources too: a cache written by another expert is stale."""
+    runs = []
+    monkeypatch.setattr(ev, "run_suite_entries", lambda *a: runs.append(a) or [{"index": 0, "success": len(runs) > 1}])
+    cache = tmp_path / "expert_reference.json"
+    first = ev.expert_reference("paper_v0", limit=1, cache=cache)
+    assert ev.expert_reference("paper_v0", limit=1, cache=cache) == first and len(runs) == 1
+    monkeypatch.setattr(ev, "_expert_code_hash", lambda: "another expert")
+    assert ev.expert_reference("paper_v0", limit=1, cache=cache) == [{"index": 0, "success": True}] and len(runs) == 2

@@ -72,11 +72,24 @@ def save_rows(path: Path, key: dict, rows: list[dict], seconds: float | None = N
     return path
 
 
+def _expert_code_hash() -> str:
+    """sha256 of the sources the reference expert's rows depend on (``baselines`` and ``uav_formation_env``)."""
+    import baselines
+    import uav_formation_env
+
+    h = hashlib.sha256()
+    for pkg in (baselines, uav_formation_env):
+        for path in sorted(Path(pkg.__file__).parent.glob("*.py")):
+            h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()
+
+
 def expert_reference(suite: str, limit: int | None = None, workers: int = 1, cache: Path | None = None,
                      backend: str = "process") -> list[dict]:
-    """The expert's rows on the suite's first ``limit`` entries, read from / written to ``cache``."""
+    """The expert's rows on the suite's first ``limit`` entries, read from / written to ``cache`` (keyed by
+    the suite and the expert's code, so a changed expert is flown again, not read stale)."""
     entries = suite_entries(suite, limit)
-    key = _rows_key(suite, len(entries))
+    key = {**_rows_key(suite, len(entries)), "expert_code_sha256": _expert_code_hash()}
     stored = None if cache is None else load_rows(cache, key)
     if stored is not None:
         return stored["rows"]
