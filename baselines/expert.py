@@ -13,11 +13,12 @@ the only Python loops are over the K cone-merge passes of :func:`escape_union`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 
 import numpy as np
 
-from uav_formation_env.cones import analyze_cones, relative_geometry, take_along
+from uav_formation_env.cones import ConeAnalysis, Geometry, analyze_cones, relative_geometry, take_along
 from uav_formation_env.config import EnvConfig, check_bool, is_real
 from uav_formation_env.dynamics import velocity
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
@@ -153,110 +154,216 @@ class ExpertConfig(NominalGains):
                              f"got {self.vertical_plane!r}")
 
 
+@dataclass
+class ExpertMemory:
+    """What the controller keeps between steps, batched over B envs, N UAVs, K obstacles (2P: planes H, V).
+
+    ``act`` replaces the arrays every step and :meth:`reset` copies them, so :attr:`CollisionConeExpert.info`
+    keeps the arrays it was given. A field's ``env_axis`` metadata is the axis of its env index (default 0).
+    """
+
+    avoiding: np.ndarray                               #: (B,N,K) bool, obstacle latched (spec 5.3)
+    timer: np.ndarray                                  #: (B,N,K) time the obstacle has been opening (Def. 3.3) [s]
+    episode: np.ndarray                                #: (B,N) bool, the UAV avoids some obstacle
+    plane: np.ndarray                                  #: (B,N) latched plane code, IDLE / H / V / BOTH (spec 5.9)
+    side: np.ndarray = field(metadata={"env_axis": 1})  #: (2P,B,N) latched side per plane, LEFT_UP / RIGHT_DOWN
+    turn: np.ndarray = field(metadata={"env_axis": 1})  #: (2P,B,N) its turn direction, +1 left / up, -1
+    group: np.ndarray                                  #: (B,N) group key, 0: none (spec 5.10)
+    main: np.ndarray                                   #: (B,) the main group's key
+    split: np.ndarray                                  #: (B,N) bool, split flag (Remark 3.3)
+    is_lead: np.ndarray                                #: (B,N) bool, the UAV led its group
+    main_lead: np.ndarray                              #: (B,) the main group's leader, -1: none
+    first: np.ndarray                                  #: (B,) the first UAV to complete (Eq. 44), -1: none
+    d_first: np.ndarray                                #: (B,N) distance to it at the last step [m]
+    t_seen: np.ndarray                                 #: (B,) step of the last act
+    esc: np.ndarray                                    #: (B,N) bool, flying the reachable escape
+    esc_u: np.ndarray                                  #: (B,N,2) its Eq. (4) setpoints [rad]
+
+    @classmethod
+    def new(cls, b: int, n: int, k: int, t: np.ndarray) -> ExpertMemory:
+        """Empty memory for (B, N, K) at steps ``t`` (B,): the first act advances the timers by dt."""
+        return cls(avoiding=np.zeros((b, n, k), bool), timer=np.zeros((b, n, k)), episode=np.zeros((b, n), bool),
+                   plane=np.full((b, n), IDLE), side=np.zeros((2, b, n), np.int64), turn=np.zeros((2, b, n), np.int64),
+                   group=np.zeros((b, n), np.int64), main=np.zeros(b, np.int64), split=np.zeros((b, n), bool),
+                   is_lead=np.zeros((b, n), bool), main_lead=np.full(b, -1), first=np.full(b, -1),
+                   d_first=np.full((b, n), np.inf), t_seen=t - 1, esc=np.zeros((b, n), bool),
+                   esc_u=np.zeros((b, n, 2)))
+
+    def reset(self, rows, t: np.ndarray) -> ExpertMemory:
+        """A copy with the envs ``rows`` (indices or (B,) bool) empty, as :meth:`new` at steps ``t`` (B,)."""
+        fresh, rows, arrays = ExpertMemory.new(*self.avoiding.shape, t), np.asarray(rows), {}
+        for f in fields(self):
+            at = (slice(None),) * f.metadata.get("env_axis", 0) + (rows,)
+            arrays[f.name] = getattr(self, f.name).copy()
+            arrays[f.name][at] = getattr(fresh, f.name)[at]
+        return ExpertMemory(**arrays)
+
+
+class Command(NamedTuple):
+    """Eq. (4) setpoints being built up by the steps of :meth:`CollisionConeExpert.act`."""
+
+    psi: np.ndarray  #: (B,N) heading setpoint u_psi [rad]
+    gam: np.ndarray  #: (B,N) flight-path angle setpoint u_gamma [rad]
+
+
+class Detection(NamedTuple):
+    """Spec 5.2-5.3 and the 5.12 nominal angles (:meth:`CollisionConeExpert._detect`)."""
+
+    geo: Geometry  #: Eq. (8, 9) relative geometry
+    alive: np.ndarray      #: (B,N) bool
+    valid: np.ndarray      #: (B,N,K) bool, obstacle slot in use and UAV alive
+    lead0: np.ndarray      #: (B,) formation leader, the first alive UAV
+    detected: np.ndarray   #: (B,N,K) or (B,1,K) bool, Eq. (2) (shared: any UAV's detection)
+    new: np.ndarray        #: (B,N,K) bool, threat newly latched (Eq. 19-21)
+    avoiding: np.ndarray   #: (B,N,K) bool, latched after this step's completions
+    timer: np.ndarray      #: (B,N,K) opening timers [s]
+    done: np.ndarray       #: (B,N,K) bool, completed this step (Def. 3.3 plus t_m)
+    episode: np.ndarray    #: (B,N) bool, avoiding some obstacle
+    event: np.ndarray      #: (B,N) bool, some obstacle newly latched
+    psi_nom: np.ndarray    #: (B,N) nominal heading (spec 5.12) [rad]
+    gam_nom: np.ndarray    #: (B,N) nominal flight-path angle [rad]
+
+
+class Decision(NamedTuple):
+    """Spec 5.9 plane and side decisions with the latch and the ordered split (:meth:`_decide`)."""
+
+    plane: np.ndarray        #: (B,N) plane code, IDLE when not avoiding
+    side: np.ndarray         #: (2P,B,N) side per plane
+    turn: np.ndarray         #: (2P,B,N) turn direction per plane, +1 / -1
+    flip: np.ndarray         #: (B,N) bool, turn reversed by the ordered split
+    unavoidable: np.ndarray  #: (B,N) bool, event whose plane is BOTH
+    s_best: np.ndarray       #: (2P,B,N) best S_dec per plane [m]
+    v_ok: np.ndarray         #: (B,N) bool, plane V has an escape
+
+
+class Escape(NamedTuple):
+    """The reachable escape (spec 9, :meth:`_escape`)."""
+
+    on: np.ndarray  #: (B,N) bool, the UAV flies its manoeuvre
+    u: np.ndarray   #: (B,N,2) the manoeuvre's Eq. (4) setpoints [rad]
+
+
+class Groups(NamedTuple):
+    """Spec 5.10 groups (Remark 3.3, Eq. 37-43) (:meth:`_group`)."""
+
+    group: np.ndarray      #: (B,N) group key, 0: none
+    main: np.ndarray       #: (B,) the main group's key, 0: none
+    split: np.ndarray      #: (B,N) bool, split flag
+
+
+class Leaders(NamedTuple):
+    """Spec 5.10 leaders (Eq. 38) (:meth:`_leaders`)."""
+
+    s_sel: np.ndarray      #: (B,N) S_dec of each UAV's decision, clipped finite [m]
+    lead: np.ndarray       #: (B,N) each UAV's group leader
+    main_lead: np.ndarray  #: (B,) the main group's leader
+    in_main: np.ndarray    #: (B,N) bool, avoiding in the main group
+
+
+class Friendly(NamedTuple):
+    """Spec 5.11 friendly-collision prevention, Eq. (44) (:meth:`_eq44`)."""
+
+    u: Command             #: setpoints after the copies
+    active: np.ndarray     #: (B,N) bool, the UAV copies the first to complete
+    first: np.ndarray      #: (B,) the first UAV to complete, -1: none
+    d_first: np.ndarray    #: (B,N) distance to it [m]
+
+
 class CollisionConeExpert:
     """Batched collision-cone expert. Call :meth:`reset` with the initial state, then :meth:`act`.
 
     ``act`` returns the Eq. (4) setpoints (B, N, 2) and leaves its decisions in :attr:`info`:
     plane and sides, S_paper (Eq. 26) and S_dec per plane, groups and leaders, split flags,
-    friendly-collision activations and the per-(UAV, obstacle) events.
+    friendly-collision activations and the per-(UAV, obstacle) events. Its memory between steps is
+    :attr:`memory` (:class:`ExpertMemory`).
     """
 
     def __init__(self, config: EnvConfig, expert_config: ExpertConfig | None = None):
         self.env_config = config
         self.config = expert_config or ExpertConfig()
         self.info: dict[str, np.ndarray] = {}
-        self._shape = None
+        self.memory: ExpertMemory | None = None
+
+    @property
+    def _avoiding(self) -> np.ndarray:
+        """(B,N,K) bool: the latched obstacles, ``memory.avoiding``."""
+        return self.memory.avoiding
+
+    @property
+    def _d_g(self) -> float:
+        """d_g = m d_C, the radius the cones are built on (spec A15) [m]."""
+        return self.config.guidance_margin * self.env_config.sensor.d_c
 
     # ----------------------------------------------------------------------------------------
     def reset(self, state: WorldState, rows=None) -> None:
         """Clear the controller's memory, for every env or only for the env indices ``rows``."""
-        b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
-        if rows is None or self._shape != (b, n, k):
-            self._shape = (b, n, k)
-            self._avoiding = np.zeros((b, n, k), bool)
-            self._timer = np.zeros((b, n, k))
-            self._plane = np.full((b, n), IDLE)
-            self._side = np.zeros((2, b, n), np.int64)
-            self._turn = np.zeros((2, b, n), np.int64)
-            self._group = np.zeros((b, n), np.int64)
-            self._main = np.zeros(b, np.int64)
-            self._split = np.zeros((b, n), bool)
-            self._episode = np.zeros((b, n), bool)
-            self._first = np.full(b, -1)
-            self._d_first = np.full((b, n), np.inf)
-            self._t_seen = state.t - 1                  # the first act advances the timers by dt
-            self._is_lead = np.zeros((b, n), bool)
-            self._main_lead = np.full(b, -1)
-            self._esc = np.zeros((b, n), bool)
-            self._esc_u = np.zeros((b, n, 2))
-            return
-        rows = np.asarray(rows)
-        for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode", "_plane", "_side",
-                     "_turn", "_first", "_d_first", "_t_seen", "_is_lead", "_main_lead", "_esc", "_esc_u"):
-            setattr(self, name, getattr(self, name).copy())  # info keeps the arrays it was given
-        for name in ("_avoiding", "_timer", "_group", "_main", "_split", "_episode"):
-            getattr(self, name)[rows] = 0
-        self._plane[rows] = IDLE
-        self._side[:, rows] = 0
-        self._turn[:, rows] = 0
-        self._first[rows] = -1
-        self._main_lead[rows] = -1
-        self._is_lead[rows] = False
-        self._esc[rows] = False
-        self._esc_u[rows] = 0.0
-        self._d_first[rows] = np.inf
-        self._t_seen[rows] = state.t[rows] - 1
+        shape = (state.batch_size, state.n_uavs, state.n_obstacles)
+        if rows is None or self.memory is None or self.memory.avoiding.shape != shape:
+            self.memory = ExpertMemory.new(*shape, state.t)
+        else:
+            self.memory = self.memory.reset(rows, state.t)
 
     # ----------------------------------------------------------------------------------------
     def act(self, state: WorldState) -> np.ndarray:
-        """Setpoints ``u = (u_psi, u_gamma)`` (B, N, 2) [rad] from the (possibly delayed) state."""
-        if self._shape != (state.batch_size, state.n_uavs, state.n_obstacles):
+        """Setpoints ``u = (u_psi, u_gamma)`` (B, N, 2) [rad] from the (possibly delayed) state, in spec 5.14's
+        order of steps."""
+        shape = (state.batch_size, state.n_uavs, state.n_obstacles)
+        if self.memory is None or self.memory.avoiding.shape != shape:
             raise RuntimeError("CollisionConeExpert.act: call reset(state) first with a state of "
-                               f"this shape; got (B, N, K) = {(state.batch_size, state.n_uavs, state.n_obstacles)}")
-        c, e = self.config, self.env_config
-        d_c, d_rg, dt = e.sensor.d_c, e.sensor.d_rg, e.dynamics.dt
-        g_max = e.dynamics.gamma_max
-        d_g = c.guidance_margin * d_c
-        b, n, _ = self._shape
-        rows = np.arange(b)[:, None]
-        psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
+                               f"this shape; got (B, N, K) = {shape}")
+        det = self._detect(state)
+        cone = self._cones(state, det)
+        dec = self._decide(state, det, cone)
+        esc = self._escape(state, det, dec)
+        grp = self._group(det, dec)
+        lead = self._leaders(det, cone, dec, grp)
+        u = self._share(det, grp, lead, esc, self._steer(state, det, cone, dec, esc))
+        eq44 = self._eq44(state, det, u)
+        u, guard = self._guard(state, det, lead, eq44.u)
+        self.info = self._log(det, cone, dec, esc, grp, lead, eq44, guard)
+        self._remember(state, det, dec, esc, grp, lead, eq44)
+        return np.stack([u.psi, u.gam], axis=-1)
 
-        # 5.2 relative geometry (Eq. 8, 9) ---------------------------------------------------
+    # ----------------------------------------------------------------------------------------
+    def _detect(self, state: WorldState) -> Detection:
+        """Spec 5.2-5.3: relative geometry (Eq. 8, 9), detection (Eq. 2, shared per spec A17), threats
+        (Eq. 19-21), the latch and the completion (Def. 3.3 plus t_m; "goal_clear" also asks the 5.12
+        nominal heading not to turn back in)."""
+        c, e, m = self.config, self.env_config, self.memory
+        d_c, d_rg = e.sensor.d_c, e.sensor.d_rg
         geo = relative_geometry(state)
-        dist, wn, cphi, phi = geo.dist, geo.wn, geo.cphi, geo.phi
         alive = state.alive
         valid = state.obs_mask[:, None, :] & alive[:, :, None]
-        lead0 = np.argmax(alive, axis=1)                               # formation leader: first alive
-
-        # 5.3 threat, latch and completion (Eq. 19-21, Def. 3.3) ------------------------------
-        detected = (dist < d_rg) & valid                               # Eq. (2)
+        detected = (geo.dist < d_rg) & valid                           # Eq. (2)
         if c.shared_detection:
             detected = detected.any(1, keepdims=True)
-        threat = detected & valid & (wn > EPS) & is_threat(cphi, dist, phi, d_c)
-        new = threat & ~self._avoiding
-        avoiding = (self._avoiding & valid) | new                     # a masked slot drops out
-        opening = is_opening(cphi)
-        elapsed = (state.t - self._t_seen)[:, None, None] * dt         # decision interval, delay
-        timer = np.where(avoiding & opening, self._timer + elapsed, 0.0)
+        threat = detected & valid & (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, d_c)
+        new = threat & ~m.avoiding
+        avoiding = (m.avoiding & valid) | new                          # a masked slot drops out
+        opening = is_opening(geo.cphi)
+        elapsed = (state.t - m.t_seen)[:, None, None] * e.dynamics.dt  # decision interval, delay
+        timer = np.where(avoiding & opening, m.timer + elapsed, 0.0)
         done = avoiding & opening & (timer >= c.t_m - 1e-9)
-        # 5.12 nominal guidance (needed by the goal_clear completion): goal / slot tracking
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
         if c.completion == "goal_clear":  # no completion while the nominal heading would turn back in
-            done &= ~reenters(state, geo, psi_nom, gam_nom, d_g) | (dist >= d_rg)
+            done &= ~reenters(state, geo, psi_nom, gam_nom, self._d_g) | (geo.dist >= d_rg)
         avoiding &= ~done
         timer = np.where(done, 0.0, timer)
-        episode = avoiding.any(-1)                                     # (B,N)
-        event = new.any(-1)
+        return Detection(geo, alive, valid, np.argmax(alive, axis=1), detected, new, avoiding, timer, done,
+                         avoiding.any(-1), new.any(-1), psi_nom, gam_nom)
 
-        # 5.4-5.8 planes, cones, escape rotations, steering changes and margins --------------
+    def _cones(self, state: WorldState, det: Detection) -> ConeAnalysis:
+        """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_paper, S_dec."""
+        c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
-        block = detected & valid if joint else None
-        cone = analyze_cones(state, geo, avoiding, d_c, d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane, block)
-        use, aphi, phi_s, delta, s_dec = cone.use, cone.aphi, cone.phi_s, cone.delta, cone.s_dec
-        s_paper, n_int = cone.s_paper, cone.n_int
+        return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
+                             c.vertical_plane, det.detected & det.valid if joint else None)
 
-        # 5.9 decisions at events: plane (Remark 3.1), side (Remark 3.2) ----------------------
+    def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> Decision:
+        """Spec 5.9 decisions at events: plane (Remark 3.1) and side (Remark 3.2), with the side latch,
+        the re-latch of an emptied side and the ordered split (:func:`ordered_turns`)."""
+        c, m = self.config, self.memory
+        s_dec, delta, episode, event = cone.s_dec, cone.delta, det.episode, det.event
         s_best = s_dec.max(1)                                          # (2P,B,N)
         v_ok = s_best[V] > 0
         if c.empty_v_guard:  # S_V = +inf means nothing is on track in V: its escape is sigma = 0
@@ -265,67 +372,83 @@ class CollisionConeExpert:
         s_a, s_b = s_dec[:, LEFT_UP], s_dec[:, RIGHT_DOWN]
         with np.errstate(invalid="ignore"):
             tie = (np.abs(s_a - s_b) <= c.tie_tol_s) | (s_a == s_b)
-        tie |= use.any(-1) & (np.where(use, aphi, -np.inf).max(-1, initial=-np.inf) <= c.tie_tol_phi)
+        tie |= cone.use.any(-1) & (np.where(cone.use, cone.aphi, -np.inf).max(-1, initial=-np.inf) <= c.tie_tol_phi)
         d_a, d_b = delta[:, LEFT_UP], delta[:, RIGHT_DOWN]
         tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
                              np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
         side_new = np.where(tie, tie_side, np.where(s_a >= s_b, LEFT_UP, RIGHT_DOWN))
-        d_new = take_along(delta, side_new, 1)
-        turn_new = np.where(d_new > 0, 1, np.where(d_new < 0, -1, np.where(side_new == LEFT_UP, 1, -1)))
-        plane = np.where(episode, np.where(event, plane_new, self._plane), IDLE)
+        turn_new = turn_direction(take_along(delta, side_new, 1), side_new)
+        plane = np.where(episode, np.where(event, plane_new, m.plane), IDLE)
         if c.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
-            s_kept = take_along(s_dec, self._side, 1)                                  # (2P,B,N)
-            s_other = take_along(s_dec, 1 - self._side, 1)
+            s_kept = take_along(s_dec, m.side, 1)                                      # (2P,B,N)
+            s_other = take_along(s_dec, 1 - m.side, 1)
             failed = (s_kept <= 0) & (s_other > 0)
-            decide = event[None] & (~self._episode[None] | failed)                     # per plane
+            decide = event[None] & (~m.episode[None] | failed)                         # per plane
         else:
             decide = np.broadcast_to(event[None], side_new.shape)
         if c.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
-            emptied = np.isneginf(take_along(s_dec, self._side, 1)) & (take_along(s_dec, 1 - self._side, 1) > 0)
-            decide = decide | ((episode & self._episode)[None] & emptied)
-        side = np.where(decide, side_new, self._side)
-        turn = np.where(decide, turn_new, self._turn)
-        flip = np.zeros((b, n), bool)
-        if c.ordered_split and n > 1:  # no split whose groups turn into each other (Remark 3.3 leaves it open)
+            emptied = np.isneginf(take_along(s_dec, m.side, 1)) & (take_along(s_dec, 1 - m.side, 1) > 0)
+            decide = decide | ((episode & m.episode)[None] & emptied)
+        side = np.where(decide, side_new, m.side)
+        turn = np.where(decide, turn_new, m.turn)
+        flip = np.zeros(episode.shape, bool)
+        if c.ordered_split and episode.shape[1] > 1:  # no split whose groups turn into each other (Remark 3.3)
             part = episode & (plane == H)
             alt = 1 - side[H]
-            d_alt = take_along(delta[H], alt, 0)
-            turn_alt = np.where(d_alt > 0, 1, np.where(d_alt < 0, -1, np.where(alt == LEFT_UP, 1, -1)))
+            turn_alt = turn_direction(take_along(delta[H], alt, 0), alt)
             s_alt = take_along(s_dec[H], alt, 0)
             can = part & decide[H].any(1, keepdims=True) & (turn_alt != turn[H]) & (s_alt > c.split_margin)
-            flip = ordered_turns(pos, psi, part, turn[H], can, take_along(s_dec[H], side[H], 0), s_alt)
+            flip = ordered_turns(state.uav_pos, state.uav_psi, part, turn[H], can,
+                                 take_along(s_dec[H], side[H], 0), s_alt)
             side[H] = np.where(flip, alt, side[H])
             turn[H] = np.where(flip, turn_alt, turn[H])
-        unavoidable = event & (plane_new == BOTH)
-        esc, esc_u = self._esc & episode, self._esc_u
-        if c.reachable_escape:  # the cone law's margin runs short: the label family's best manoeuvre, kept
-            short = ~((s_best[H] > c.escape_margin) | (v_ok & (s_best[V] > c.escape_margin)))
-            plan = episode & short & (~esc | event)
+        return Decision(plane, side, turn, flip, event & (plane_new == BOTH), s_best, v_ok)
+
+    def _escape(self, state: WorldState, det: Detection, dec: Decision) -> Escape:
+        """The reachable escape (spec 9): once the cone law's margin runs short, the label family's best
+        manoeuvre (:func:`best_manoeuvre`), kept for the episode and re-planned at events still short."""
+        c, m = self.config, self.memory
+        esc, esc_u = m.esc & det.episode, m.esc_u
+        if c.reachable_escape:
+            short = ~((dec.s_best[H] > c.escape_margin) | (dec.v_ok & (dec.s_best[V] > c.escape_margin)))
+            plan = det.episode & short & (~esc | det.event)
             if plan.any():
                 esc_u = esc_u.copy()
-                esc_u[plan] = best_manoeuvre(state, plan, detected & valid, e.dynamics, c.escape_horizon)
+                esc_u[plan] = best_manoeuvre(state, plan, det.detected & det.valid, self.env_config.dynamics,
+                                             c.escape_horizon)
             esc |= plan
+        return Escape(esc, esc_u)
 
-        # 5.10 grouping, splitting (Remark 3.3, Eq. 38-43) ------------------------------------
+    def _group(self, det: Detection, dec: Decision) -> Groups:
+        """Spec 5.10 grouping at events by (plane, turn) key, splitting (Remark 3.3, Eq. 39-43) and the
+        dissolution of groups without avoiding members; leaders are left to :meth:`_leaders`."""
+        m, episode, plane, turn = self.memory, det.episode, dec.plane, dec.turn
+        env = np.arange(episode.shape[0])
         key = np.where(plane == H, 1 + (turn[H] > 0),
                        np.where(plane == V, 3 + (turn[V] > 0), 5 + 2 * (turn[H] > 0) + (turn[V] > 0)))
         key = np.where(episode, key, 0)
-        env_event = event.any(1)
+        env_event = det.event.any(1)
         same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
         counts = np.where(episode, same_new.sum(-1), -1)
-        main_idx = np.where(episode[np.arange(b), lead0], lead0, np.argmax(counts, axis=1))
-        main_new = key[np.arange(b), main_idx]
-        group = np.where(env_event[:, None] & episode, key, self._group)
-        main = np.where(env_event, main_new, self._main)
-        split = self._split | (env_event[:, None] & episode & (key != main_new[:, None]))
+        main_idx = np.where(episode[env, det.lead0], det.lead0, np.argmax(counts, axis=1))
+        main_new = key[env, main_idx]
+        group = np.where(env_event[:, None] & episode, key, m.group)
+        main = np.where(env_event, main_new, m.main)
+        split = m.split | (env_event[:, None] & episode & (key != main_new[:, None]))
         same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
         group = np.where((same & episode[:, None, :]).any(-1), group, 0)
         main = np.where(((group == main[:, None]) & episode).any(-1), main, 0)
         split &= episode.any(1, keepdims=True)
+        return Groups(group, main, split)
 
-        # group leader: S_min of the members still avoiding (Eq. 38), every step
-        s_own = np.stack([take_along(s_dec[P], side[P], 0) for P in (H, V)])  # (2P,B,N)
-        s_sel = np.where(plane == V, s_own[V], np.where(plane == BOTH, s_own.min(0), s_own[H]))
+    def _leaders(self, det: Detection, cone: ConeAnalysis, dec: Decision, grp: Groups) -> Leaders:
+        """Spec 5.10 leaders: S_min of the members still avoiding (Eq. 38), every step, with the leader
+        hysteresis, or kept (``leader="kept"``)."""
+        c, m, episode, group, main = self.config, self.memory, det.episode, grp.group, grp.main
+        env = np.arange(episode.shape[0])
+        rows = env[:, None]
+        s_own = np.stack([take_along(cone.s_dec[P], dec.side[P], 0) for P in (H, V)])  # (2P,B,N)
+        s_sel = np.where(dec.plane == V, s_own[V], np.where(dec.plane == BOTH, s_own.min(0), s_own[H]))
         s_sel = np.clip(s_sel, -1e300, 1e300)
         same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
         members = same & episode[:, None, :]                                      # (B,i,j)
@@ -333,92 +456,124 @@ class CollisionConeExpert:
         in_main = (group == main[:, None]) & episode & (main > 0)[:, None]
         main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
         if c.leader == "kept":  # an incumbent leader still avoiding in the group stays leader
-            incumbent = members & self._is_lead[:, None, :]
+            incumbent = members & m.is_lead[:, None, :]
             lead = np.where(incumbent.any(-1), np.argmax(incumbent, axis=-1), lead)
-            keep_main = (self._main_lead >= 0) & in_main[np.arange(b), np.maximum(self._main_lead, 0)]
-            main_lead = np.where(keep_main, self._main_lead, main_lead)
+            keep_main = (m.main_lead >= 0) & in_main[env, np.maximum(m.main_lead, 0)]
+            main_lead = np.where(keep_main, m.main_lead, main_lead)
         elif c.leader_hysteresis > 0:  # the incumbent stays unless another member's margin is lower by the hysteresis
-            incumbent = members & self._is_lead[:, None, :]
+            incumbent = members & m.is_lead[:, None, :]
             inc = np.argmax(incumbent, axis=-1)
             lead = np.where(incumbent.any(-1) & (s_sel[rows, inc] <= s_sel[rows, lead] + c.leader_hysteresis),
                             inc, lead)
-            old = np.maximum(self._main_lead, 0)
-            keep_main = ((self._main_lead >= 0) & in_main[np.arange(b), old]
-                         & (s_sel[np.arange(b), old] <= s_sel[np.arange(b), main_lead] + c.leader_hysteresis))
-            main_lead = np.where(keep_main, self._main_lead, main_lead)
+            old = np.maximum(m.main_lead, 0)
+            keep_main = ((m.main_lead >= 0) & in_main[env, old]
+                         & (s_sel[env, old] <= s_sel[env, main_lead] + c.leader_hysteresis))
+            main_lead = np.where(keep_main, m.main_lead, main_lead)
+        return Leaders(s_sel, lead, main_lead, in_main)
 
-        # 5.6 / 5.7 avoidance override in the latched plane, then Eq. (23) --------------------
-        avoid_h = (plane == H) | (plane == BOTH)
-        avoid_v = (plane == V) | (plane == BOTH)
-        psi_hat = np.where(avoid_h, psi + take_along(delta[H], side[H], 0), psi_nom)
-        gam_hat = np.where(avoid_v, np.clip(gam + take_along(delta[V], side[V], 0), -g_max, g_max),
-                           gam_nom)
-        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, c, e), -1, 0)
-        u_psi = np.where(esc, esc_u[..., 0], u_psi)                    # the manoeuvre's Eq. (4) setpoints
-        u_gam = np.where(esc, esc_u[..., 1], u_gam)
+    def _steer(self, state: WorldState, det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape) -> Command:
+        """Spec 5.6 / 5.7: the avoidance override of the nominal angles in the latched plane, then Eq. (23);
+        a UAV on its reachable escape flies the manoeuvre's setpoints."""
+        g_max = self.env_config.dynamics.gamma_max
+        avoid_h = (dec.plane == H) | (dec.plane == BOTH)
+        avoid_v = (dec.plane == V) | (dec.plane == BOTH)
+        psi_hat = np.where(avoid_h, state.uav_psi + take_along(cone.delta[H], dec.side[H], 0), det.psi_nom)
+        gam_hat = np.where(avoid_v, np.clip(state.uav_gamma + take_along(cone.delta[V], dec.side[V], 0), -g_max, g_max),
+                           det.gam_nom)
+        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, self.config, self.env_config), -1, 0)
+        return Command(np.where(esc.on, esc.u[..., 0], u_psi), np.where(esc.on, esc.u[..., 1], u_gam))
 
-        # 5.10 sharing: members copy their group leader, idle members the main group's leader
-        in_group = group > 0
-        g_plane = (group - 1) // 2
-        idle = alive & ~episode & ~in_group & ~split & (main > 0)[:, None]
-        m_plane = ((main - 1) // 2)[:, None]
-        src = np.where(idle, main_lead[:, None], lead)
+    def _share(self, det: Detection, grp: Groups, lead: Leaders, esc: Escape, u: Command) -> Command:
+        """Spec 5.10 sharing: members copy their group leader, idle members the main group's leader (not
+        a UAV on its reachable escape)."""
+        in_group = grp.group > 0
+        g_plane = (grp.group - 1) // 2
+        idle = det.alive & ~det.episode & ~in_group & ~grp.split & (grp.main > 0)[:, None]
+        m_plane = ((grp.main - 1) // 2)[:, None]
+        src = np.where(idle, lead.main_lead[:, None], lead.lead)
         copy_h = (in_group & (g_plane != V)) | (idle & (m_plane != V))
         copy_v = (in_group & (g_plane != H)) | (idle & (m_plane != H))
-        copy_h &= ~esc                                                 # a UAV on its reachable escape flies it
-        copy_v &= ~esc
-        u_psi = np.where(copy_h, u_psi[rows, src], u_psi)
-        u_gam = np.where(copy_v, u_gam[rows, src], u_gam)
+        copy_h &= ~esc.on
+        copy_v &= ~esc.on
+        rows = np.arange(src.shape[0])[:, None]
+        return Command(np.where(copy_h, u.psi[rows, src], u.psi), np.where(copy_v, u.gam[rows, src], u.gam))
 
-        # 5.11 friendly-collision prevention (Remark 3.4, Eq. 44) -----------------------------
-        fleet = episode.any(1)
-        first = np.where(fleet & ~self._episode.any(1), -1, self._first)
-        ended = self._episode & ~episode & alive
+    def _eq44(self, state: WorldState, det: Detection, u: Command) -> Friendly:
+        """Spec 5.11 friendly-collision prevention (Remark 3.4, Eq. 44): after the first completion, UAVs
+        within d_FS of the first to complete copy its command."""
+        c, m, episode, alive = self.config, self.memory, det.episode, det.alive
+        b, n = episode.shape
+        env = np.arange(b)
+        first = np.where(episode.any(1) & ~m.episode.any(1), -1, m.first)
+        ended = m.episode & ~episode & alive
         first = np.where((first < 0) & ended.any(1), np.argmax(ended, axis=1), first)
         f_idx = np.maximum(first, 0)
-        d_first = norm(pos - pos[np.arange(b), f_idx][:, None])
+        d_first = norm(state.uav_pos - state.uav_pos[env, f_idx][:, None])
         friendly = (alive & (first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
-                    & (d_first <= e.formation.d_fs))
+                    & (d_first <= self.env_config.formation.d_fs))
         if c.friendly_requires_closing:
-            friendly &= (d_first < self._d_first) & (first == self._first)[:, None]
+            friendly &= (d_first < m.d_first) & (first == m.first)[:, None]
         if c.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
-            friendly &= np.arange(n) != lead0[:, None]
-        u_psi = np.where(friendly, u_psi[np.arange(b), f_idx][:, None], u_psi)
-        u_gam = np.where(friendly, u_gam[np.arange(b), f_idx][:, None], u_gam)
-        guard = np.full((b, n), -1)
-        if c.friendly_guard and n > 1:  # the pair's more constrained UAV keeps its command, the other copies it
-            vel_cmd = velocity(state.uav_speed, u_psi, u_gam) if c.guard_commanded else None
-            guard = friendly_conflicts(pos, geo.vel, alive, np.where(episode, s_sel, 1e300), c.guard_radius,
-                                       c.guard_horizon, vel_cmd)
-            src = np.maximum(guard, 0)
-            # ... unless the copied command would put w into the cone of one of its own detected obstacles
-            blocked = (reenters(state, geo, u_psi[rows, src], u_gam[rows, src], d_g) & detected & valid).any(-1)
-            guard = np.where(blocked, -1, guard)
-            u_psi = np.where(guard >= 0, u_psi[rows, np.maximum(guard, 0)], u_psi)
-            u_gam = np.where(guard >= 0, u_gam[rows, np.maximum(guard, 0)], u_gam)
+            friendly &= np.arange(n) != det.lead0[:, None]
+        u = Command(np.where(friendly, u.psi[env, f_idx][:, None], u.psi),
+                    np.where(friendly, u.gam[env, f_idx][:, None], u.gam))
+        return Friendly(u, friendly, first, d_first)
 
-        # memory and log ---------------------------------------------------------------------
-        self._avoiding, self._timer, self._episode = avoiding, timer, episode
-        self._plane, self._side, self._turn = plane, side, turn
-        self._group, self._main, self._split = group, main, split
-        self._first, self._d_first, self._t_seen = first, d_first, state.t.copy()
-        self._esc, self._esc_u = esc, esc_u
-        self._is_lead = ((lead[:, :, None] == np.arange(n)) & in_group[:, :, None] & episode[:, :, None]).any(1)
-        self._main_lead = np.where((main > 0) & in_main.any(-1), main_lead, -1)
-        plane_idx = np.where(plane == V, V, H)
-        self.info = {
-            "plane": plane, "side_h": side[H], "side_v": side[V],
-            "turn_dir": np.where(episode, take_along(turn, plane_idx, 0), 0),
-            "episode": episode, "detected": np.broadcast_to(detected, avoiding.shape),
-            "avoiding": avoiding, "decide": new, "done": done,
-            "unavoidable": unavoidable, "S_paper_h": s_paper[H], "S_paper_v": s_paper[V],
-            "S_dec": np.moveaxis(s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(delta, (0, 1), (2, 3)),
-            "phi_s_h": phi_s[H], "n_intervals": take_along(n_int, plane_idx, 0),
-            "group": group, "lead": np.where(in_group, lead, -1), "main": main, "split": split,
-            "friendly_active": friendly, "first_done": first, "friendly_guard": guard,
-            "reachable_escape": esc, "split_flip": flip,
+    def _guard(self, state: WorldState, det: Detection, lead: Leaders, u: Command) -> tuple[Command, np.ndarray]:
+        """The friendly guard (spec 9.1, :func:`friendly_conflicts`): the more constrained UAV of a
+        conflicting pair keeps its command, the other copies it unless that enters a detected obstacle's
+        cone. Returns the setpoints and (B,N) the UAV each copies, -1 for none."""
+        c, (b, n) = self.config, det.episode.shape
+        guard = np.full((b, n), -1)
+        if not (c.friendly_guard and n > 1):
+            return u, guard
+        rows = np.arange(b)[:, None]
+        vel_cmd = velocity(state.uav_speed, u.psi, u.gam) if c.guard_commanded else None
+        guard = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, np.where(det.episode, lead.s_sel, 1e300),
+                                   c.guard_radius, c.guard_horizon, vel_cmd)
+        src = np.maximum(guard, 0)
+        blocked = (reenters(state, det.geo, u.psi[rows, src], u.gam[rows, src], self._d_g)
+                   & det.detected & det.valid).any(-1)
+        guard = np.where(blocked, -1, guard)
+        src = np.maximum(guard, 0)
+        copy = guard >= 0
+        return Command(np.where(copy, u.psi[rows, src], u.psi), np.where(copy, u.gam[rows, src], u.gam)), guard
+
+    def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, grp: Groups, lead: Leaders,
+                  eq44: Friendly) -> None:
+        """The memory for the next step (replaced, never written into: :attr:`info` shares its arrays)."""
+        n = det.episode.shape[1]
+        in_group = grp.group > 0
+        is_lead = ((lead.lead[:, :, None] == np.arange(n)) & in_group[:, :, None] & det.episode[:, :, None]).any(1)
+        self.memory = ExpertMemory(
+            avoiding=det.avoiding, timer=det.timer, episode=det.episode, plane=dec.plane, side=dec.side,
+            turn=dec.turn, group=grp.group, main=grp.main, split=grp.split, is_lead=is_lead,
+            main_lead=np.where((grp.main > 0) & lead.in_main.any(-1), lead.main_lead, -1), first=eq44.first,
+            d_first=eq44.d_first, t_seen=state.t.copy(), esc=esc.on, esc_u=esc.u)
+
+    @staticmethod
+    def _log(det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape, grp: Groups, lead: Leaders,
+             eq44: Friendly, guard: np.ndarray) -> dict[str, np.ndarray]:
+        """:attr:`info`: the step's decisions and events (spec 5.14's log)."""
+        plane_idx = np.where(dec.plane == V, V, H)
+        return {
+            "plane": dec.plane, "side_h": dec.side[H], "side_v": dec.side[V],
+            "turn_dir": np.where(det.episode, take_along(dec.turn, plane_idx, 0), 0),
+            "episode": det.episode, "detected": np.broadcast_to(det.detected, det.avoiding.shape),
+            "avoiding": det.avoiding, "decide": det.new, "done": det.done,
+            "unavoidable": dec.unavoidable, "S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V],
+            "S_dec": np.moveaxis(cone.s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(cone.delta, (0, 1), (2, 3)),
+            "phi_s_h": cone.phi_s[H], "n_intervals": take_along(cone.n_int, plane_idx, 0),
+            "group": grp.group, "lead": np.where(grp.group > 0, lead.lead, -1), "main": grp.main,
+            "split": grp.split, "friendly_active": eq44.active, "first_done": eq44.first,
+            "friendly_guard": guard, "reachable_escape": esc.on, "split_flip": dec.flip,
         }
-        return np.stack([u_psi, u_gam], axis=-1)
+
+
+def turn_direction(delta, side) -> np.ndarray:
+    """Turn direction (+1 left / up, -1 right / down) of steering changes ``delta`` [rad] on ``side``
+    (the side's own direction when the change is 0)."""
+    return np.where(delta > 0, 1, np.where(delta < 0, -1, np.where(side == LEFT_UP, 1, -1)))
 
 
 def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float) -> np.ndarray:
