@@ -285,11 +285,6 @@ class CollisionConeExpert:
         self.memory: ExpertMemory | None = None
 
     @property
-    def _avoiding(self) -> np.ndarray:
-        """(B,N,K) bool: the latched obstacles, ``memory.avoiding``."""
-        return self.memory.avoiding
-
-    @property
     def _d_g(self) -> float:
         """d_g = m d_C, the radius the cones are built on (spec A15) [m]."""
         return self.config.guidance_margin * self.env_config.sensor.d_c

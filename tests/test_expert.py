@@ -83,7 +83,7 @@ def test_reset_rows_clears_only_those_envs():
     _, _, expert, state = _fly("paper_iv_d", 2, 1600)
     assert expert.info["episode"].all()
     expert.reset(state, rows=[1])
-    assert expert._avoiding[0].any() and not expert._avoiding[1].any()
+    assert expert.memory.avoiding[0].any() and not expert.memory.avoiding[1].any()
 
 
 def test_unreachable_vertical_head_on_is_flagged_both():
@@ -154,7 +154,7 @@ def test_reset_rows_keeps_logged_info():
     _, _, expert, state = _fly("paper_iv_d", 2, 1600)
     logged = expert.info["avoiding"]
     expert.reset(state, rows=[0])
-    assert logged[0].any() and not expert._avoiding[0].any() and expert._avoiding[1].any()
+    assert logged[0].any() and not expert.memory.avoiding[0].any() and expert.memory.avoiding[1].any()
 
 
 # --- issue 12: the resolutions of spec 9.2 and the paper preset -------------------------------------
