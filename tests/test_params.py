@@ -30,7 +30,7 @@ def test_bc_ppo_needs_its_init_model():
     ("ppo", "keep_best", 1, "keep_best must be true or false, got 1"),
     ("ppo", "net_arch", [64, 0], "net_arch must be a list of layer widths >= 1"),
     ("ppo", "eval_every", 6, "eval_every must be 0 or a multiple of checkpoint_every = 4, got 6"),
-    ("bc", "loss", "huber", "loss must be one of 'mse', 'l1', got 'huber'"),
+    ("bc", "loss", "huber", "loss must be one of 'mse', 'l1', 'ce', got 'huber'"),
     ("bc", "teacher", 3, "teacher must be a policy name, e.g. expert, got 3"),
     ("bc", "drop_own_rates", True, "drop_own_rates must be false when normalize is false"),
     ("dagger", "beta0", float("nan"), "beta0 must be a number in [0.0, 1.0], got nan"),

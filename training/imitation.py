@@ -7,7 +7,9 @@ of every episode it watches, also when another policy's action is executed: its 
 state actually visited is the label.
 
 BC fits an SB3 ``ActorCriticPolicy`` (the class PPO trains, so the weights initialise PPO) by
-regressing its Gaussian mean on the teacher action. DAgger (Ross et al., 2011) then rolls out a
+regressing its Gaussian mean on the teacher action, or, for a discrete policy
+(``EnvConfig.action_bins``), by the cross-entropy of its categorical heads on the teacher action's
+nearest level. DAgger (Ross et al., 2011) then rolls out a
 per-env, per-decision mixture of teacher and learner, has the teacher relabel every visited
 state, aggregates the data and retrains.
 """
@@ -21,10 +23,11 @@ import numpy as np
 import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 
+from uav_formation_env.actions import nearest_levels
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
 
-from .learned import LearnedPolicy, action_mean
+from .learned import LearnedPolicy, action_mean, policy_action_bins
 
 
 def make_teacher(teacher="expert"):
@@ -184,12 +187,14 @@ def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
     return out
 
 
-#: Behaviour-cloning losses on the action mean m against the teacher action y.
-BC_LOSSES = ("mse", "l1")
+#: Behaviour-cloning losses: on the action mean m against the teacher action y (a Box policy), or the
+#: cross-entropy of a discrete policy's levels.
+BC_LOSSES = ("mse", "l1", "ce")
 
 
 class BCTrainer:
-    """Behaviour cloning of an SB3 actor-critic: its Gaussian mean regressed on the teacher action.
+    """Behaviour cloning of an SB3 actor-critic: its Gaussian mean regressed on the teacher action, or
+    its categorical heads fitted to the teacher action's level.
 
     Not the Gaussian NLL: the teacher is deterministic, so the NLL would drive log_std towards
     -inf and couple the fit of the mean to it; a loss on the mean alone leaves log_std for PPO to
@@ -202,6 +207,10 @@ class BCTrainer:
       at full rate. Its gradient has the same size for small and large errors, so it fits the
       small corrections of formation keeping and goal tracking worse; in a 4-iteration DAgger
       (1.2 M samples, [128, 128]) L1 flew 0-5 % of 64 random encounters to success, MSE 12.5 %.
+    * ``"ce"``, the loss of a discrete policy (``MultiDiscrete([n, n])``, ``EnvConfig.action_bins``)
+      and only of one: the cross-entropy of each channel's categorical distribution on the label's
+      nearest level (``actions.nearest_levels``; the labels stay continuous in the data and are binned
+      here). A classifier acting by its mode cannot average a left and a right turn into none.
 
     Only the actor's parameters are trained.
 
@@ -219,6 +228,10 @@ class BCTrainer:
             raise ValueError(f"learning_rate must be a finite number > 0, got {learning_rate!r}")
         if loss not in BC_LOSSES:
             raise ValueError(f"loss must be one of {BC_LOSSES}, got {loss!r}")
+        self.bins = policy_action_bins(policy.action_space)
+        if (loss == "ce") != bool(self.bins):
+            raise ValueError(f"loss={loss!r} does not fit a policy acting in {policy.action_space}: a discrete "
+                             f"policy (action_bins > 0) is trained with loss='ce', a Box policy with 'mse' or 'l1'")
         self.policy = policy
         self.batch_size = int(batch_size)
         self.loss_name = loss
@@ -226,7 +239,10 @@ class BCTrainer:
         self.generator = torch.Generator().manual_seed(int(seed))
 
     def _loss(self, mean: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        """Sum over the batch and both action channels."""
+        """Sum over the batch and both action channels (``mean``: the head's output, logits for "ce")."""
+        if self.bins:
+            target = torch.from_numpy(nearest_levels(labels.numpy(), self.bins)).reshape(-1)
+            return torch.nn.functional.cross_entropy(mean.reshape(-1, self.bins), target, reduction="sum")
         err = mean - labels
         return torch.sum(err * err) if self.loss_name == "mse" else torch.sum(torch.abs(err))
 

@@ -3,8 +3,11 @@
 Every model ``uav-formation train`` writes (BC, DAgger, PPO, BC-initialised PPO) is a
 Stable-Baselines3 ``PPO.save`` zip whose policy is an SB3 ``ActorCriticPolicy``, so one loader
 reads them all and a cloned policy can initialise PPO. The zip carries a ``uav_formation``
-metadata dict (format version, algorithm, the observation config and action mode the model was
-trained on; models written before the action mode existed act in ``"rate"``); the run's
+metadata dict (format version, algorithm, the observation config, action mode and action bins the
+model was trained on; models written before the action mode existed act in ``"rate"``, before the
+bins existed in continuous actions). A discrete model (``EnvConfig.action_bins = n``:
+``MultiDiscrete([n, n])``, a categorical head) acts with its distribution's mode (argmax), mapped
+to the continuous action of its level (``uav_formation_env.actions.level_actions``); the run's
 ``config.json`` sits beside it. Evaluation also takes a plain SB3 actor-critic zip (e.g. the
 README's quick start: ``PPO("MlpPolicy", make_vec_env(...))`` then ``model.save``); without
 metadata it observes the default ObsConfig and acts in rate mode, and its spaces must match.
@@ -21,8 +24,9 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from uav_formation_env.actions import level_actions
 from uav_formation_env.batch_env import random_config
-from uav_formation_env.config import ACTION_MODES, EnvConfig, ObsConfig
+from uav_formation_env.config import ACTION_BINS_RANGE, ACTION_MODES, EnvConfig, ObsConfig
 from uav_formation_env.observations import ObsLayout
 
 #: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
@@ -32,9 +36,10 @@ META_ATTR = "uav_formation"
 
 
 def model_metadata(algo: str, config: EnvConfig) -> dict:
-    """The metadata dict stored in a model zip: format, algorithm, observation config, action mode."""
+    """The metadata dict stored in a model zip: format, algorithm, observation config, action mode and bins."""
     return {"format": MODEL_FORMAT, "algo": algo, "obs": dataclasses.asdict(config.obs),
-            "decision_interval": int(config.decision_interval), "action_mode": config.action_mode}
+            "decision_interval": int(config.decision_interval), "action_mode": config.action_mode,
+            "action_bins": int(config.action_bins)}
 
 
 def metadata_action_mode(meta: dict | None) -> str:
@@ -48,6 +53,37 @@ def metadata_action_mode(meta: dict | None) -> str:
     if mode not in ACTION_MODES:
         raise ValueError(f"model metadata action_mode must be one of {ACTION_MODES}, got {mode!r}")
     return mode
+
+
+def metadata_action_bins(meta: dict | None) -> int:
+    """The action bins of a model's metadata (0, continuous, without metadata or for models saved
+    before the bins existed).
+
+    Raises:
+        ValueError: not 0 nor an odd integer in ``ACTION_BINS_RANGE``.
+    """
+    bins = 0 if meta is None else meta.get("action_bins", 0)
+    lo, hi = ACTION_BINS_RANGE
+    if not (isinstance(bins, int) and not isinstance(bins, bool) and (bins == 0 or (lo <= bins <= hi and bins % 2))):
+        raise ValueError(f"model metadata action_bins must be 0 or an odd integer in [{lo}, {hi}], got {bins!r}")
+    return bins
+
+
+def policy_action_bins(space) -> int:
+    """The levels per channel of a policy's action space: 0 for ``Box(-1, 1, (2,))``, n for
+    ``MultiDiscrete([n, n])`` with n odd in ``ACTION_BINS_RANGE``.
+
+    Raises:
+        ValueError: any other space, naming it.
+    """
+    if isinstance(space, spaces.Box) and space.shape == (2,) and (space.low == -1).all() and (space.high == 1).all():
+        return 0
+    lo, hi = ACTION_BINS_RANGE
+    if isinstance(space, spaces.MultiDiscrete) and space.nvec.shape == (2,) and space.nvec[0] == space.nvec[1] \
+            and lo <= int(space.nvec[0]) <= hi and space.nvec[0] % 2:
+        return int(space.nvec[0])
+    raise ValueError(f"the model's action space {space} does not match the env's Box(-1.0, 1.0, (2,), float32) "
+                     f"(or MultiDiscrete([n, n]) with n odd in [{lo}, {hi}]: EnvConfig.action_bins)")
 
 
 class ObsNormalizer(BaseFeaturesExtractor):
@@ -104,16 +140,18 @@ def own_rate_entries(layout) -> list[int]:
 
 
 def action_mean(policy: ActorCriticPolicy, obs: torch.Tensor) -> torch.Tensor:
-    """The Gaussian mean of the policy's action distribution (M, 2) for observations (M, D).
-
-    This is the deterministic action before clipping; behaviour cloning regresses it.
-    """
+    """The action head's output for observations (M, D): the Gaussian mean (M, 2) of a Box policy
+    (the deterministic action before clipping; behaviour cloning regresses it), or the logits
+    (M, 2 n) of a ``MultiDiscrete([n, n])`` policy (channel c's n levels at columns c n .. c n + n - 1,
+    SB3's MultiCategorical split; behaviour cloning fits them by cross-entropy)."""
     features = BasePolicy.extract_features(policy, obs, policy.pi_features_extractor)
     return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
 
 class LearnedPolicy:
-    """A trained SB3 actor-critic as a policy: the clipped Gaussian mean, one batched forward.
+    """A trained SB3 actor-critic as a policy, one batched forward: the clipped Gaussian mean of a Box
+    policy, or for a ``MultiDiscrete([n, n])`` policy the action of each channel's most probable level
+    (the distribution's mode; ``action_bins``, read from the policy's action space).
 
     Args:
         policy: the SB3 ``ActorCriticPolicy`` (e.g. ``model.policy``).
@@ -134,6 +172,7 @@ class LearnedPolicy:
         self.obs_config = obs_config
         self.action_mode = action_mode
         self.obs_size = int(policy.observation_space.shape[0])
+        self.action_bins = policy_action_bins(policy.action_space)
 
     def env_config(self, config: EnvConfig) -> EnvConfig:
         """``config`` with this model's observation config and action mode (build evaluation envs with it)."""
@@ -159,14 +198,17 @@ class LearnedPolicy:
                              f"{env.config.action_mode!r}; build the env with policy.env_config(config)")
 
     def act(self, env, obs: np.ndarray) -> np.ndarray:
-        """(B, N, 2) actions in [-1, 1] from observations (B, N, D)."""
+        """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions)."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 3 or obs.shape[-1] != self.obs_size:
             raise ValueError(f"obs must have shape (B, N, {self.obs_size}), got {obs.shape}")
         b, n, d = obs.shape
         with torch.no_grad():
-            mean = action_mean(self.policy, torch.from_numpy(obs.reshape(b * n, d)))
-        return np.clip(mean.numpy().astype(np.float64), -1.0, 1.0).reshape(b, n, 2)
+            out = action_mean(self.policy, torch.from_numpy(obs.reshape(b * n, d)))
+        if self.action_bins:
+            levels = out.reshape(b * n, 2, self.action_bins).argmax(-1).numpy()
+            return level_actions(levels, self.action_bins).reshape(b, n, 2)
+        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0).reshape(b, n, 2)
 
 
 def _model_file(path: Path) -> Path:
@@ -186,7 +228,7 @@ def load_model(path, env=None, require_metadata: bool = True, **kwargs):
         env: passed to ``PPO.load`` (needed to continue training).
         require_metadata: refuse a zip without the ``uav_formation`` metadata (training resumes and
             initialises only from its own models); False accepts any SB3 ``PPO.save`` / ``A2C.save``
-            zip with an ActorCriticPolicy and 2 actions.
+            zip with an ActorCriticPolicy and 2 actions (a Box, or MultiDiscrete([n, n]) levels).
 
     Raises:
         FileNotFoundError: no such file. ValueError: not such a model (the message names why).
@@ -207,10 +249,13 @@ def load_model(path, env=None, require_metadata: bool = True, **kwargs):
     if not isinstance(model.policy, ActorCriticPolicy):
         raise ValueError(f"{file}: the model's policy is a {type(model.policy).__name__}, not an SB3 "
                          f"ActorCriticPolicy (PPO, A2C)")
-    act = model.action_space
-    if not (isinstance(act, spaces.Box) and act.shape == (2,) and (act.low == -1).all() and (act.high == 1).all()):
-        raise ValueError(f"{file}: the model's action space {act} does not match the env's "
-                         f"Box(-1.0, 1.0, (2,), float32)")
+    try:
+        bins = policy_action_bins(model.action_space)
+        if meta is not None and metadata_action_bins(meta) != bins:
+            raise ValueError(f"its metadata says action_bins = {metadata_action_bins(meta)}, its action space is "
+                             f"{model.action_space}")
+    except ValueError as exc:
+        raise ValueError(f"{file}: {exc}") from None
     return model
 
 

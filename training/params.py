@@ -89,7 +89,8 @@ class BCParams(_Params):
     teacher: str = param("expert", "the teacher: a baseline name (expert, search, ...)", "str",
                          "a policy name, e.g. expert")
     epochs: int = param(10, "passes over the data", "int", 1)
-    loss: str = param("mse", "regression loss of the action mean", "choice", "mse", "l1")
+    loss: str = param("mse", "loss: of the action mean (mse, l1), or the cross-entropy of a discrete policy's "
+                             "levels (ce: needed with action_bins > 0)", "choice", "mse", "l1", "ce")
     normalize: bool = param(True, "fit an observation normaliser to the teacher's observations", "bool")
     record_every: int = param(4, "record env b's samples at every k-th decision (near duplicates otherwise)", "int", 1)
     label_clip: float = param(1.0, "clip the teacher's commands to +-label_clip (> 1 keeps how far the target is)",

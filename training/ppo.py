@@ -76,7 +76,8 @@ def make_ppo(env, params: dict, seed: int, tb_folder=None, policy_kwargs: dict |
 
 
 def init_from(model: PPO, source: PPO, log_std: float) -> None:
-    """Copy ``source``'s policy weights (BC or DAgger) into ``model``, then set ``log_std``.
+    """Copy ``source``'s policy weights (BC or DAgger) into ``model``, then set ``log_std`` (a Gaussian
+    policy's; a discrete policy explores by its categorical distributions and has none).
 
     Raises:
         ValueError: the two policies differ in architecture or spaces.
@@ -88,13 +89,15 @@ def init_from(model: PPO, source: PPO, log_std: float) -> None:
         model.policy.load_state_dict(source.policy.state_dict(), strict=True)
     except RuntimeError as exc:
         raise ValueError(f"--init model's network differs from this PPO's: {exc}") from exc
-    with torch.no_grad():
-        model.policy.log_std.fill_(float(log_std))
+    if hasattr(model.policy, "log_std"):
+        with torch.no_grad():
+            model.policy.log_std.fill_(float(log_std))
 
 
 def freeze_actor(model: PPO, frozen: bool) -> None:
-    """Freeze (or unfreeze) the actor and log_std, so PPO's update trains only the critic."""
-    for p in actor_parameters(model.policy) + [model.policy.log_std]:
+    """Freeze (or unfreeze) the actor and log_std (if Gaussian), so PPO's update trains only the critic."""
+    std = [model.policy.log_std] if hasattr(model.policy, "log_std") else []
+    for p in actor_parameters(model.policy) + std:
         p.requires_grad_(not frozen)
 
 

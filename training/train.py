@@ -178,6 +178,10 @@ def _setup(args, run: Run) -> tuple[dict, dict | None] | None:
     if args.algo == "dagger":
         params["samples_per_iter"] = max(params["timesteps"] // params["dagger_iters"], 1)
     env_config, encounter = _env_configs(env, enc)
+    if args.algo in ("bc", "dagger") and (params["loss"] == "ce") != bool(env_config.action_bins):
+        raise ValueError(f"loss = {params['loss']!r} does not fit action_bins = {env_config.action_bins}: a "
+                         f"discrete policy (action_bins > 0) is trained with --set loss=ce, a continuous one "
+                         f"(action_bins = 0) with loss=mse or l1")
     if args.algo in ("ppo", "bc-ppo"):
         _check_ppo_setup(params, env_config, encounter, init=True)
     config = {"algo": args.algo, "params": params, "env_overrides": env, "encounter_overrides": enc,
@@ -197,7 +201,7 @@ def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
         raise ValueError(f"batch_size = {p['batch_size']} exceeds the rollout size n_steps x rows = "
                          f"{p['n_steps']} x {rows} = {p['n_steps'] * rows}")
     if init and p.get("init") is not None:
-        from .learned import META_ATTR, load_model, metadata_action_mode
+        from .learned import META_ATTR, load_model, metadata_action_bins, metadata_action_mode
 
         meta = getattr(load_model(p["init"]), META_ATTR)
         if meta["obs"] != dataclasses.asdict(env_config.obs):
@@ -207,6 +211,10 @@ def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
         if mode != env_config.action_mode:
             raise ValueError(f"--init {p['init']} acts in action_mode={mode!r}, this run in "
                              f"{env_config.action_mode!r}: pass --set action_mode={mode}")
+        bins = metadata_action_bins(meta)
+        if bins != env_config.action_bins:
+            raise ValueError(f"--init {p['init']} acts with action_bins={bins}, this run with "
+                             f"{env_config.action_bins}: pass --set action_bins={bins}")
 
 
 def _tuples(d: dict) -> dict:

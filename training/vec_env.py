@@ -31,6 +31,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from uav_formation_env._memory import keep_freed_memory
+from uav_formation_env.actions import action_space, actions_from_levels
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig, EnvConfig
 
@@ -73,7 +74,8 @@ class FormationVecEnv(VecEnv):
         self._flat = self.row_env * self.core.n_max + self.row_uav
         self._all_rows = bool((self.sizes == self.core.n_max).all())  # no padding inside the core: rows are views
         obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
-        act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        act_space = action_space(self.core.config)  # a Box, or MultiDiscrete levels with config.action_bins
+        self._bins = int(self.core.config.action_bins)
         super().__init__(len(self.row_env), obs_space, act_space)
         self._seed_base = seed
         self._actions = None
@@ -123,6 +125,10 @@ class FormationVecEnv(VecEnv):
 
     # -- stepping -------------------------------------------------------------------------------
     def step_async(self, actions):
+        """Actions (R, 2): normalised (Box), or integer levels with ``action_bins`` (rows whose UAV has
+        left may hold anything)."""
+        if self._bins:
+            actions = self._levels_to_actions(actions)
         a = np.asarray(actions, dtype=float)
         if a.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), one row per (env, UAV), got {a.shape}")
@@ -135,6 +141,16 @@ class FormationVecEnv(VecEnv):
                 raise ValueError(f"action of row {r} (env {self.row_env[r]}, UAV {self.row_uav[r]}) is not "
                                  f"finite: {a[r].tolist()}")
         self._actions = a
+
+    def _levels_to_actions(self, levels) -> np.ndarray:
+        """(R, 2) normalised actions of integer levels (R, 2); the live rows' levels are checked."""
+        k = np.asarray(levels)
+        if k.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), one row per (env, UAV), got {k.shape}")
+        live = self._rows(self.core.active)
+        a = np.zeros((self.num_envs, 2))
+        a[live] = actions_from_levels(k[live], self._bins, "actions (levels) of the live rows")
+        return a
 
     def step_wait(self):
         if self._actions is None:

@@ -29,6 +29,13 @@ sees:
   A teacher's setpoint maps back with ``a = clip(wrap(u - u_nominal) / scale, -1, 1)``; beyond
   the range (during a turn of more than 90 deg from u_nominal) the clipped setpoint still
   saturates the rate the same way.
+
+With ``EnvConfig.action_bins = n`` (odd, > 0) an agent acts in ``MultiDiscrete([n, n])`` instead:
+level k of a channel is the action ``a = -1 + 2 k / (n - 1)`` (:func:`level_actions`; the middle
+level is 0), which then means what it means in the mode above. The core stays continuous: the
+adapters (ParallelEnv, VecEnv, single env) map levels with :func:`actions_from_levels`, learned
+discrete policies with :func:`level_actions`, and a continuous label goes to its nearest level
+with :func:`nearest_levels`.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from gymnasium import spaces
 
 from .config import EnvConfig
 from .geometry import clip, stack, wrap_angle
@@ -94,3 +102,45 @@ def check_action(action, name: str = "action") -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{name} is not finite: {a.tolist()}")
     return a
+
+
+def action_space(config: EnvConfig) -> spaces.Space:
+    """One agent's action space: ``Box(-1, 1, (2,), float32)``, or ``MultiDiscrete([n, n])`` with
+    ``config.action_bins = n``."""
+    n = int(config.action_bins)
+    return spaces.MultiDiscrete([n, n]) if n else spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def level_actions(levels, n_bins: int) -> np.ndarray:
+    """Normalised actions ``-1 + 2 k / (n_bins - 1)`` (float64, the shape of ``levels``) of integer
+    levels k in [0, n_bins - 1] (not checked: see :func:`actions_from_levels`)."""
+    return np.asarray(levels, dtype=np.float64) * (2.0 / (n_bins - 1)) - 1.0
+
+
+def nearest_levels(actions, n_bins: int) -> np.ndarray:
+    """int64 levels (the shape of ``actions``) whose :func:`level_actions` are nearest to the actions
+    (clipped to [-1, 1] first, as the env clips what it executes; a tie goes to the even level)."""
+    a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+    return np.rint((a + 1.0) * ((n_bins - 1) / 2.0)).astype(np.int64)
+
+
+def actions_from_levels(levels, n_bins: int, name: str = "action") -> np.ndarray:
+    """Normalised actions (float64) of discrete levels (..., 2), after checking them.
+
+    Raises:
+        ValueError: starting with ``name`` unless every entry is an integer (an integer-valued
+            float is accepted) in [0, n_bins - 1], naming the first bad value.
+    """
+    try:
+        k = np.asarray(levels)
+        valid = k.dtype.kind in "iu" or (k.dtype.kind == "f" and bool(np.isfinite(k).all()))
+    except (ValueError, TypeError):
+        valid = False
+    if not valid or k.dtype.kind == "b":
+        raise ValueError(f"{name} must be integer levels in [0, {n_bins - 1}] (action_bins = {n_bins}), "
+                         f"got {levels!r}")
+    bad = (k < 0) | (k > n_bins - 1) | (k != np.floor(k))
+    if bad.any():
+        raise ValueError(f"{name} must be integer levels in [0, {n_bins - 1}] (action_bins = {n_bins}), got "
+                         f"{k[bad].ravel()[0]!r} in {k.tolist()}")
+    return level_actions(k, n_bins)

@@ -352,6 +352,8 @@ class EpisodeConfig:
 
 #: The values of EnvConfig.action_mode.
 ACTION_MODES = ("rate", "setpoint")
+#: Inclusive range of the odd level counts of EnvConfig.action_bins (0: continuous Box actions).
+ACTION_BINS_RANGE = (3, 101)
 
 
 @dataclass(frozen=True)
@@ -403,7 +405,8 @@ class EnvConfig:
 
     Ranges: ``delay_s`` a multiple of dt in [0, 60] s and at most 10,000 steps, ``decision_interval``
     an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs; ``action_mode`` one of
-    ``ACTION_MODES`` (see ``uav_formation_env.actions``); no ``perturb.failure_t`` with a delay.
+    ``ACTION_MODES`` (see ``uav_formation_env.actions``); ``action_bins`` 0 or an odd integer in
+    ``ACTION_BINS_RANGE``; no ``perturb.failure_t`` with a delay.
 
     Raises:
         ValueError: a sub-config of the wrong type or a field outside its range, naming it.
@@ -422,6 +425,9 @@ class EnvConfig:
     #: (an offset from the nominal guidance's heading and flight path); ``uav_formation_env.actions``
     action_mode: str = "rate"
     perturb: PerturbationConfig = field(default_factory=PerturbationConfig)
+    #: 0: each agent acts in Box(-1, 1, (2,)); n (odd): in MultiDiscrete([n, n]), level k of a channel meaning
+    #: a = -1 + 2 k / (n - 1) (``actions.level_actions``; the adapters map it, the core stays continuous)
+    action_bins: int = 0
 
     def __post_init__(self):
         for name, cls in (("scenario", ScenarioConfig), ("dynamics", DynamicsConfig), ("sensor", SensorConfig),
@@ -435,6 +441,11 @@ class EnvConfig:
         check_range(self, 0.0, 60.0, "s", "delay_s")
         _check(isinstance(self.action_mode, str) and self.action_mode in ACTION_MODES, "EnvConfig.action_mode",
                f"one of {ACTION_MODES}", self.action_mode)
+        lo, hi = ACTION_BINS_RANGE
+        bins = self.action_bins
+        _check(isinstance(bins, (int, np.integer)) and not isinstance(bins, (bool, np.bool_))
+               and (bins == 0 or (lo <= bins <= hi and bins % 2 == 1)), "EnvConfig.action_bins",
+               f"0 (continuous actions) or an odd integer in [{lo}, {hi}] (levels per action channel)", bins)
         g_max = self.dynamics.gamma_max
         _check(bool((np.abs(self.scenario.uav_gamma) <= g_max).all()), "ScenarioConfig.uav_gamma",
                f"within +-gamma_max = {g_max:.4f} rad", self.scenario.uav_gamma.tolist())

@@ -12,7 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from .actions import check_action
+from .actions import action_space, actions_from_levels, check_action
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
 from .render import render_frame
@@ -23,8 +23,10 @@ class UAVFormationParallelEnv(ParallelEnv):
 
     Actions: ``Box(-1, 1, (2,))`` per UAV, normalised heading-rate and flight-path-rate commands
     (see :mod:`uav_formation_env.actions`; finite values outside [-1, 1] are clipped, NaN or inf
-    raise ``ValueError``). Observations: the ego-centric vector of :class:`ObsLayout`
-    (``env.layout``). ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
+    raise ``ValueError``); with ``config.action_bins = n``, ``MultiDiscrete([n, n])`` levels (a level
+    that is not an integer in [0, n - 1] raises ``ValueError``). Observations: the ego-centric
+    vector of :class:`ObsLayout` (``env.layout``).
+    ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
     ``state()`` is the global state for centralised critics. The expert acts from
     ``env.world_state`` (Assumption 2).
 
@@ -63,7 +65,7 @@ class UAVFormationParallelEnv(ParallelEnv):
         self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self._obs_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
-        self._act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._act_space = action_space(self.core.config)
         self.state_space = spaces.Box(-1.0, 1.0, (7 * (self.core.n_max + self.core.k_max),), np.float32)
         self._trail: collections.deque = collections.deque()
         self._ended = True
@@ -124,10 +126,14 @@ class UAVFormationParallelEnv(ParallelEnv):
             acts = np.array([actions[a] for a in agents], dtype=float)
         except (ValueError, TypeError, OverflowError):  # ragged or not numbers: find the agent below
             acts = None
-        if acts is None or acts.shape != (len(agents), 2) or not np.isfinite(acts).all():
+        bins = self.core.config.action_bins
+        if acts is None or acts.shape != (len(agents), 2) or not np.isfinite(acts).all() or (
+                bins and not _valid_levels(acts, bins)):
             for agent in agents:  # name the first bad one
-                _check_action(agent, actions[agent])
+                _check_action(agent, actions[agent], bins)
             acts = np.array([np.asarray(actions[a], dtype=float) for a in agents])  # each one is valid
+        if bins:
+            acts = actions_from_levels(acts, bins)
         rows = [idx[a] for a in agents]
         arr = np.zeros((1, self.core.n_max, 2))
         arr[0, rows] = acts
@@ -198,9 +204,17 @@ def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode
     return UAVFormationParallelEnv(scenario=scenario, config=config, render_mode=render_mode, **kwargs)
 
 
-def _check_action(agent, action) -> None:
-    """ValueError naming ``agent`` unless ``action`` is 2 finite numbers (the ParallelEnv's rule)."""
-    check_action(action, f"action of {agent}")
+def _valid_levels(acts: np.ndarray, bins: int) -> bool:
+    """Every entry of the finite float array ``acts`` is an integer level in [0, bins - 1]."""
+    return bool(((acts >= 0) & (acts <= bins - 1) & (acts == np.floor(acts))).all())
+
+
+def _check_action(agent, action, bins: int = 0) -> None:
+    """ValueError naming ``agent`` unless ``action`` is 2 finite numbers, with ``bins`` > 0 two integer
+    levels in [0, bins - 1] (the ParallelEnv's rule)."""
+    a = check_action(action, f"action of {agent}")
+    if bins:
+        actions_from_levels(a, bins, f"action of {agent}")
 
 
 class _ParallelToAEC(parallel_to_aec_wrapper):
@@ -215,11 +229,11 @@ class _ParallelToAEC(parallel_to_aec_wrapper):
         """Give the action of ``agent_selection`` (None for an agent that has left).
 
         Raises:
-            ValueError: the action is not 2 finite numbers; nothing changes.
+            ValueError: the action is not 2 finite numbers (not 2 levels in range); nothing changes.
         """
         agent = self.agent_selection
         if not (self.terminations[agent] or self.truncations[agent]):
-            _check_action(agent, action)
+            _check_action(agent, action, self.env.core.config.action_bins)
         super().step(action)
 
 

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .actions import check_action
+from .actions import action_space, actions_from_levels, check_action
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
 from .render import render_frame
@@ -36,7 +36,7 @@ class SingleUAVEnv(gym.Env):
         self.core = BatchedEnv("random", 1, config, enc, labels=labels)
         self.render_mode = render_mode
         self.observation_space = spaces.Box(-1.0, 1.0, (self.core.layout.size,), np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = action_space(self.core.config)  # MultiDiscrete levels with config.action_bins
         self._done = True
 
     def reset(self, *, seed=None, options=None):
@@ -54,14 +54,17 @@ class SingleUAVEnv(gym.Env):
         return obs[0, 0], {"encounter": dict(self.core.scenarios[0].info)}
 
     def step(self, action):
-        """One decision under ``action`` (2,), normalised to [-1, 1] (finite values outside are clipped).
+        """One decision under ``action`` (2,), normalised to [-1, 1] (finite values outside are clipped), or
+        with ``config.action_bins = n`` two integer levels in [0, n - 1].
 
         Raises:
-            RuntimeError: before reset() or after the episode ended. ValueError: not 2 finite numbers.
+            RuntimeError: before reset() or after the episode ended. ValueError: not 2 finite numbers
+                (not 2 levels in range).
         """
         if self._done:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        a = check_action(action)
+        bins = self.core.config.action_bins
+        a = check_action(action) if not bins else actions_from_levels(check_action(action), bins)
         obs, rew, term, trunc, info = self.core.step(a[None, None])
         self._done = bool(term[0, 0] or trunc[0, 0])
         out = {"reward_terms": {k: float(v[0, 0]) for k, v in info["reward_terms"].items()}}
