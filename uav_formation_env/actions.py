@@ -142,5 +142,5 @@ def actions_from_levels(levels, n_bins: int, name: str = "action") -> np.ndarray
     bad = (k < 0) | (k > n_bins - 1) | (k != np.floor(k))
     if bad.any():
         raise ValueError(f"{name} must be integer levels in [0, {n_bins - 1}] (action_bins = {n_bins}), got "
-                         f"{k[bad].ravel()[0]!r} in {k.tolist()}")
+                         f"{k[bad].ravel()[0].item()!r} in {k.tolist()}")
     return level_actions(k, n_bins)
