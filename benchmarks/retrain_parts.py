@@ -6,7 +6,8 @@ observation normaliser (fitted to ``part_000``'s observations, as the run fitted
 aggregate of all parts, with the run's env config changed by ``--set`` (e.g. ``action_bins=21``: a
 discrete head trained by cross-entropy on the labels' nearest levels; ``loss`` follows: ``ce`` with
 bins, else the run's), for ``--epochs`` epochs, and saves it as a model zip with the metadata
-``load_policy`` reads. Prints the loss per epoch and the 64-encounter held-out success of the run.
+``load_policy`` reads. ``--init MODEL.zip`` (one this script wrote) trains that model further instead,
+with a fresh optimiser. Prints the loss per epoch and the 64-encounter held-out success of the run.
 Run: ``python benchmarks/retrain_parts.py RUN_FOLDER --out MODEL.zip --set action_bins=21 --epochs 12``.
 """
 
@@ -22,7 +23,7 @@ import torch
 
 from training.cli_args import parse_set
 from training.imitation import as_tensors
-from training.learned import META_ATTR, model_metadata
+from training.learned import META_ATTR, load_model, model_metadata
 from training.train import _bc_model, _env_configs, _evaluate, _trainer
 
 
@@ -46,6 +47,7 @@ def main():
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env config overrides")
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--init", type=Path, default=None, help="continue training this model zip")
     args = parser.parse_args()
     config = json.loads((args.run / "config.json").read_text())
     env = {**config["env_overrides"], **dict(parse_set(args.set))}
@@ -55,8 +57,9 @@ def main():
     t0 = time.perf_counter()
     obs, labels = load_parts(args.run)
     first = np.load(args.run / "data" / "part_000.npz")["obs"]
-    model = _bc_model(env_config, p, "dagger", first)
+    model = _bc_model(env_config, p, "dagger", first) if args.init is None else load_model(args.init)
     trainer = _trainer(model, p)
+    before = 0 if args.init is None else getattr(model, META_ATTR).get("epochs", 0)
     print(f"{len(obs):,} samples from {args.run}, env overrides {env}, loss {p['loss']}, "
           f"net {p['net_arch']}, {time.perf_counter() - t0:.0f} s to load", flush=True)
     obs_t, lab_t = as_tensors(obs, labels)
@@ -64,7 +67,7 @@ def main():
         loss = trainer.epoch(obs_t, lab_t)
         print(f"epoch {e + 1}: loss {loss:.4f}, {time.perf_counter() - t0:.0f} s", flush=True)
     setattr(model, META_ATTR, {**model_metadata("dagger", env_config), "retrained_from": str(args.run),
-                               "epochs": args.epochs, "samples": len(obs)})
+                               "epochs": before + args.epochs, "samples": len(obs)})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
     sr = _evaluate(model, {**p, "eval_episodes": p.get("eval_episodes") or 64}, env_config, encounter)
