@@ -225,3 +225,33 @@ def test_dagger_with_a_discrete_head_and_ppo_from_it(tmp_path, capsys):
     after = tuned.policy.state_dict()
     assert not all(torch.equal(clone[k], after[k]) for k in clone if k.startswith("action_net"))  # PPO moved it
     assert getattr(tuned, META_ATTR)["action_bins"] == 5
+
+
+def test_the_ceiling_policy_flies_its_policy_rounded_to_the_levels(tmp_path):
+    from benchmarks.discrete_ceiling import RoundedPolicy
+    from benchmarks.retrain_parts import load_parts
+
+    class Fixed:
+        name, needs_obs = "fixed", False
+
+        def reset(self, env, rows):
+            pass
+
+        def act(self, env, obs):
+            return np.array([[[0.33, -0.97], [1.7, 0.05]]])
+
+    env = BatchedEnv("random", 1, random_config(), labels=False)
+    rounded = RoundedPolicy(Fixed(), "setpoint", 5)
+    assert rounded.env_config(random_config()).action_mode == "setpoint" and rounded.needs_obs is False
+    np.testing.assert_allclose(rounded.act(env, None), [[[0.5, -1.0], [1.0, 0.0]]])
+    np.testing.assert_allclose(RoundedPolicy(Fixed(), "rate", 0).act(env, None), Fixed().act(env, None))
+    with pytest.raises(ValueError, match=r"bins must be 0 or an odd integer in \[3, 101\], got 4"):
+        RoundedPolicy(Fixed(), "rate", 4)
+    with pytest.raises(FileNotFoundError, match="no part_NNN.npz"):
+        load_parts(tmp_path)
+    (tmp_path / "data").mkdir()
+    for k, m in enumerate((3, 2)):
+        np.savez(tmp_path / "data" / f"part_{k:03d}.npz", obs=np.full((m, 4), k, np.float32),
+                 labels=np.full((m, 2), k, np.float32))
+    obs, labels = load_parts(tmp_path)
+    assert obs.shape == (5, 4) and labels[:, 0].tolist() == [0, 0, 0, 1, 1]
