@@ -24,7 +24,7 @@ import torch
 from training.cli_args import parse_set
 from training.imitation import as_tensors
 from training.learned import META_ATTR, load_model, model_metadata
-from training.train import _bc_model, _env_configs, _evaluate, _trainer
+from training.train_loops import _bc_model, _evaluate, _trainer, env_configs
 
 
 def load_parts(run: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +51,7 @@ def main():
     args = parser.parse_args()
     config = json.loads((args.run / "config.json").read_text())
     env = {**config["env_overrides"], **dict(parse_set(args.set))}
-    env_config, encounter = _env_configs(env, config["encounter_overrides"])
+    env_config, encounter = env_configs(env, config["encounter_overrides"])
     p = {**config["params"], "seed": args.seed, "loss": "ce" if env_config.action_bins else config["params"]["loss"]}
     torch.set_num_threads(p["threads"])
     t0 = time.perf_counter()
