@@ -81,8 +81,9 @@ def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int) -> tuple
     return entries, t_labels
 
 
-def check_batch_args(encounters, seed, workers, batch) -> None:
-    """The checks a batched run shares (montecarlo, sweep): a ValueError naming the argument and its range."""
+def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:
+    """The checks a batched run shares (montecarlo, sweep): a ValueError naming the argument and its range
+    (``rows``: env rows in flight per worker, None for one per encounter)."""
     if not (_is_int(encounters, 1) and encounters <= MAX_ENCOUNTERS):
         raise ValueError(f"--encounters must be an integer in [1, {MAX_ENCOUNTERS}], got {encounters!r}")
     if not (_is_int(seed, 0) and seed < 2**63):
@@ -91,6 +92,8 @@ def check_batch_args(encounters, seed, workers, batch) -> None:
         raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
     if not _is_int(batch, 1):
         raise ValueError(f"--batch must be an integer >= 1, got {batch!r}")
+    if not (rows is None or _is_int(rows, 1)):
+        raise ValueError(f"--rows must be an integer >= 1, got {rows!r}")
 
 
 def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: int, per_encounter: int = 2,

@@ -26,7 +26,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from uav_formation_env.actions import level_actions
 from uav_formation_env.batch_env import random_config
-from uav_formation_env.config import ACTION_BINS_RANGE, ACTION_MODES, EnvConfig, ObsConfig
+from uav_formation_env.config import ACTION_BINS_RANGE, ACTION_MODES, EnvConfig, ObsConfig, valid_action_bins
 from uav_formation_env.observations import ObsLayout
 
 #: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
@@ -63,8 +63,8 @@ def metadata_action_bins(meta: dict | None) -> int:
         ValueError: not 0 nor an odd integer in ``ACTION_BINS_RANGE``.
     """
     bins = 0 if meta is None else meta.get("action_bins", 0)
-    lo, hi = ACTION_BINS_RANGE
-    if not (isinstance(bins, int) and not isinstance(bins, bool) and (bins == 0 or (lo <= bins <= hi and bins % 2))):
+    if not valid_action_bins(bins):
+        lo, hi = ACTION_BINS_RANGE
         raise ValueError(f"model metadata action_bins must be 0 or an odd integer in [{lo}, {hi}], got {bins!r}")
     return bins
 
@@ -78,10 +78,10 @@ def policy_action_bins(space) -> int:
     """
     if isinstance(space, spaces.Box) and space.shape == (2,) and (space.low == -1).all() and (space.high == 1).all():
         return 0
-    lo, hi = ACTION_BINS_RANGE
     if isinstance(space, spaces.MultiDiscrete) and space.nvec.shape == (2,) and space.nvec[0] == space.nvec[1] \
-            and lo <= int(space.nvec[0]) <= hi and space.nvec[0] % 2:
+            and space.nvec[0] > 0 and valid_action_bins(int(space.nvec[0])):
         return int(space.nvec[0])
+    lo, hi = ACTION_BINS_RANGE
     raise ValueError(f"the model's action space {space} does not match the env's Box(-1.0, 1.0, (2,), float32) "
                      f"(or MultiDiscrete([n, n]) with n odd in [{lo}, {hi}]: EnvConfig.action_bins)")
 

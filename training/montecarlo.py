@@ -51,11 +51,11 @@ from .runner import BACKENDS, run_suite_entries
 COUNTERFACTUAL = "goal"
 
 
-def check_args(policy, encounters, seed, workers, batch, backend) -> None:
+def check_args(policy, encounters, seed, workers, batch, backend, rows=None) -> None:
     """Raise ValueError naming the first bad argument and its allowed range."""
     if not (isinstance(policy, str) and policy.strip()):
         raise ValueError(f"--policy must be one of {policy_choices()} or a model zip path, got {policy!r}")
-    check_batch_args(encounters, seed, workers, batch)
+    check_batch_args(encounters, seed, workers, batch, rows)
     if backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
     if backend == "ray":
@@ -96,10 +96,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     Returns:
         The report (also in ``report.json``).
     """
-    check_args(policy, encounters, seed, workers, batch, backend)
-    if not (rows_in_flight is None or (isinstance(rows_in_flight, int) and not isinstance(rows_in_flight, bool)
-                                       and rows_in_flight >= 1)):
-        raise ValueError(f"--rows must be an integer >= 1, got {rows_in_flight!r}")
+    check_args(policy, encounters, seed, workers, batch, backend, rows_in_flight)
     gen = generator(preset, sets)
     resolve_policy(policy)  # an unknown name or a bad model file fails here, before any drawing
     out = Path(out)

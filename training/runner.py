@@ -167,15 +167,16 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
                 extra[i].update(columns(b))
         if record:
             frames.append(_frame(env))
-        refill = [int(b) for b in ended][:max(0, n_total - queued)]
-        if refill:   # reset time, one row each (as above)
-            for b in refill:
-                entry_of[b] = queued
-                env.reset(rows=[b], seeds=[seeds[queued]], options={"scenario": scenarios[queued]}, observe=False)
-                queued += 1
-            policy.reset(env, np.asarray(refill))
+        refill = np.asarray(ended[:max(0, n_total - queued)], dtype=int)
+        if refill.size:   # the next scenarios, one per ended row
+            new = range(queued, queued + refill.size)
+            entry_of[refill] = new
+            env.reset(rows=refill, seeds=[seeds[i] for i in new], options=[{"scenario": scenarios[i]} for i in new],
+                      observe=False)
+            queued += refill.size
+            policy.reset(env, refill)
             if shade is not None:
-                shade.reset(env, np.asarray(refill))
+                shade.reset(env, refill)
             obs = env.observe() if use_obs else None
     missing = [sc.name for sc, m in zip(scenarios, metrics) if m is None]
     if missing:

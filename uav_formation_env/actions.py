@@ -124,6 +124,11 @@ def nearest_levels(actions, n_bins: int) -> np.ndarray:
     return np.rint((a + 1.0) * ((n_bins - 1) / 2.0)).astype(np.int64)
 
 
+def bad_levels(k: np.ndarray, n_bins: int) -> np.ndarray:
+    """Bool mask (the shape of the numeric array ``k``): entries that are not an integer in [0, n_bins - 1]."""
+    return (k < 0) | (k > n_bins - 1) | (k != np.floor(k))
+
+
 def actions_from_levels(levels, n_bins: int, name: str = "action") -> np.ndarray:
     """Normalised actions (float64) of discrete levels (..., 2), after checking them.
 
@@ -139,7 +144,7 @@ def actions_from_levels(levels, n_bins: int, name: str = "action") -> np.ndarray
     if not valid or k.dtype.kind == "b":
         raise ValueError(f"{name} must be integer levels in [0, {n_bins - 1}] (action_bins = {n_bins}), "
                          f"got {levels!r}")
-    bad = (k < 0) | (k > n_bins - 1) | (k != np.floor(k))
+    bad = bad_levels(k, n_bins)
     if bad.any():
         raise ValueError(f"{name} must be integer levels in [0, {n_bins - 1}] (action_bins = {n_bins}), got "
                          f"{k[bad].ravel()[0].item()!r} in {k.tolist()}")

@@ -356,6 +356,13 @@ ACTION_MODES = ("rate", "setpoint")
 ACTION_BINS_RANGE = (3, 101)
 
 
+def valid_action_bins(bins) -> bool:
+    """``bins`` is a value of EnvConfig.action_bins: 0, or an odd integer in ``ACTION_BINS_RANGE``."""
+    lo, hi = ACTION_BINS_RANGE
+    return (isinstance(bins, (int, np.integer)) and not isinstance(bins, (bool, np.bool_))
+            and (bins == 0 or (lo <= bins <= hi and bins % 2 == 1)))
+
+
 @dataclass(frozen=True)
 class PerturbationConfig:
     """Departures from the paper's assumptions, for robustness sweeps (``uav-formation sweep``).
@@ -442,10 +449,9 @@ class EnvConfig:
         _check(isinstance(self.action_mode, str) and self.action_mode in ACTION_MODES, "EnvConfig.action_mode",
                f"one of {ACTION_MODES}", self.action_mode)
         lo, hi = ACTION_BINS_RANGE
-        bins = self.action_bins
-        _check(isinstance(bins, (int, np.integer)) and not isinstance(bins, (bool, np.bool_))
-               and (bins == 0 or (lo <= bins <= hi and bins % 2 == 1)), "EnvConfig.action_bins",
-               f"0 (continuous actions) or an odd integer in [{lo}, {hi}] (levels per action channel)", bins)
+        _check(valid_action_bins(self.action_bins), "EnvConfig.action_bins",
+               f"0 (continuous actions) or an odd integer in [{lo}, {hi}] (levels per action channel)",
+               self.action_bins)
         g_max = self.dynamics.gamma_max
         _check(bool((np.abs(self.scenario.uav_gamma) <= g_max).all()), "ScenarioConfig.uav_gamma",
                f"within +-gamma_max = {g_max:.4f} rad", self.scenario.uav_gamma.tolist())

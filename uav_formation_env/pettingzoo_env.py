@@ -12,7 +12,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from .actions import action_space, actions_from_levels, check_action
+from .actions import action_space, actions_from_levels, bad_levels, check_action
 from .batch_env import BatchedEnv
 from .config import EncounterConfig, EnvConfig
 from .render import render_frame
@@ -128,7 +128,7 @@ class UAVFormationParallelEnv(ParallelEnv):
             acts = None
         bins = self.core.config.action_bins
         if acts is None or acts.shape != (len(agents), 2) or not np.isfinite(acts).all() or (
-                bins and not _valid_levels(acts, bins)):
+                bins and bad_levels(acts, bins).any()):
             for agent in agents:  # name the first bad one
                 _check_action(agent, actions[agent], bins)
             acts = np.array([np.asarray(actions[a], dtype=float) for a in agents])  # each one is valid
@@ -202,11 +202,6 @@ def parallel_env(scenario="random", config: EnvConfig | None = None, render_mode
     """The PettingZoo ParallelEnv (see :class:`UAVFormationParallelEnv`); ``parallel_env("random", n_uavs=3)``
     is the random scenario at a fixed formation size, for clients that need every possible agent at reset."""
     return UAVFormationParallelEnv(scenario=scenario, config=config, render_mode=render_mode, **kwargs)
-
-
-def _valid_levels(acts: np.ndarray, bins: int) -> bool:
-    """Every entry of the finite float array ``acts`` is an integer level in [0, bins - 1]."""
-    return bool(((acts >= 0) & (acts <= bins - 1) & (acts == np.floor(acts))).all())
 
 
 def _check_action(agent, action, bins: int = 0) -> None:
