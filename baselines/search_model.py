@@ -1,12 +1,13 @@
 """The coarse forward model of the manoeuvre search (and of the shield's checks): P envs flown ahead.
 
-The model is the core's (Eq. 3-4 under the rate and flight-path limits) on a coarse step: each
-step turns toward the target by at most ``r_lim dt`` (the rate-saturated first-order loop without
-its 0.5 s tail, so a coarse step cannot overshoot) and moves along the mid-step direction; a UAV
-within goal_radius of its goal has arrived and leaves. A held target is the Eq. (4) setpoint
-itself, so at the suites' 0.5 s decision interval (= tau) the env realises exactly the modelled
-turn. After its hold a candidate flies the nominal guidance (spec 5.12). Single precision, plain
-ufuncs; why it does not call ``dynamics`` and ``formation`` is in docs/layout.md.
+The model is the core's equations on a coarse step of plan_dt: Eq. (4) under the rate and
+flight-path limits at tau = plan_dt (``dynamics.heading_rate``, ``flight_path_rate``: each step
+turns toward the target by at most ``r_lim dt``, the rate-saturated first-order loop without its
+0.5 s tail, so a coarse step cannot overshoot), an Eq. (3) ``dynamics.velocity`` step along the
+mid-step angles, and a UAV within goal_radius of its goal has arrived and leaves. A held target
+is the Eq. (4) setpoint itself, so at the suites' 0.5 s decision interval (= tau) the env
+realises exactly the modelled turn. After its hold a candidate flies the nominal guidance
+(``guidance.nominal_angles``, spec 5.12). Float64, as the core.
 
 :func:`forward_model` compacts the envs being planned to their alive UAV slots and detected
 obstacles; :class:`ForwardModel` flies candidates (P, N, M) against the obstacles
@@ -18,6 +19,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
+from uav_formation_env.dynamics import flight_path_rate, heading_rate, velocity, wrap_angle
+from uav_formation_env.guidance import nominal_angles
 
 #: Far-away coordinate for slots that take no part in a distance [m].
 _FAR = 1e12
@@ -32,8 +36,7 @@ def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
     """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
     nominal guidance in a straight line, plus the pad [s] (``c``: the SearchConfig). It rests on
     the nominal course, not the current one, so a manoeuvre in progress does not move it."""
-    cg = np.cos(gam_nom)
-    vel = s.uav_speed[..., None] * np.stack([cg * np.cos(psi_nom), cg * np.sin(psi_nom), np.sin(gam_nom)], -1)
+    vel = velocity(s.uav_speed, psi_nom, gam_nom)                             # (P,N,3), Eq. 3
     r = obs_pos[:, None] - s.uav_pos[:, :, None]                            # (P,N,K,3)
     w = obs_vel[:, None] - vel[:, :, None]
     t = np.sum(-r * w, -1) / np.maximum(np.sum(w * w, -1), 1e-9)
@@ -99,57 +102,41 @@ class ForwardModel:
     def _steps(self, tpsi, tgam, hold):
         """Yield (k, within (P,1,1), (x, y, z) (P,N,M) each, here (P,N,M)) per forward step.
 
-        A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance:
-        the leader (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of
-        the leader on the same candidate (spec 5.12). Single precision: positions to a few mm.
-        Written with plain ufuncs: at these array sizes numpy's Python-level wrappers would cost
-        as much as the arithmetic.
+        A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance
+        (``guidance.nominal_angles`` without its freeze: a UAV leaves at goal_radius), the leader
+        (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of the leader on
+        the same candidate (spec 5.12). A step is the core's Eq. (4) at tau = plan_dt
+        (``plan_dt * heading_rate``, ``flight_path_rate``, then the gamma_max clip as in
+        ``euler_step``) and an Eq. (3) ``velocity`` step along the mid-step angles: the core's Euler
+        step takes the angles at the start of the step, which on a 3 s step lags a turn by half a
+        step, and no core function takes the mid-step angles, so the position step is written here.
         """
         dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
-        f32 = lambda a: np.asarray(a, np.float32)
-        mini, maxi = np.minimum, np.maximum
-        g_r2 = np.float32(e.episode.goal_radius ** 2)
+        g_r2 = e.episode.goal_radius ** 2
         p, n, m = tpsi.shape
-        rep = lambda a: np.repeat(f32(a)[:, :, None], m, axis=2)
+        rep = lambda a: np.repeat(a[:, :, None], m, axis=2)
         x, y, z = (rep(s.uav_pos[..., i]) for i in range(3))
         psi, gam = rep(s.uav_psi), rep(s.uav_gamma)
-        tpsi, tgam, hold = f32(tpsi), f32(tgam), f32(hold)
-        step = f32(s.uav_speed * dt)[..., None]
-        gx, gy, gz = (f32(s.uav_goal[..., i])[..., None] for i in range(3))
-        lead = np.argmax(s.alive, axis=1)
-        rows = np.arange(p)
-        off = f32(s.slots - s.slots[rows, lead][:, None])                       # slots from the leader
-        look = np.float32(e.formation.lookahead)
-        fwd, left, up = off[..., 0][..., None] + look, off[..., 1][..., None], off[..., 2][..., None]
-        follower = (np.arange(n)[None] != lead[:, None])[..., None]
+        speed = s.uav_speed[..., None]
+        goal = s.uav_goal[:, None]                                               # (P,1,N,3): the (P,M,N) frame
+        gx, gy, gz = (s.uav_goal[..., i][..., None] for i in range(3))
+        slots, alive = s.slots[:, None], s.alive[:, None]
         here = np.broadcast_to(self.alive[..., None], tpsi.shape).copy()       # alive and not arrived
-        r_max, q_max, g_max = (np.float32(v) for v in (dyn.r_lim * dt, dyn.q_lim * dt, dyn.gamma_max))
-        two_pi, half = np.float32(2 * np.pi), np.float32(0.5)
         horizon = self.horizon[:, None, None] + 1e-9
         for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
-            # where the nominal guidance aims: the goal (leader), the slot's lookahead point (followers)
-            ex, ey, ez = gx - x, gy - y, gz - z
-            dh = np.hypot(ex, ey)
-            if n > 1:
-                xl, yl, zl, pl = x[rows, lead][:, None], y[rows, lead][:, None], z[rows, lead][:, None], \
-                    psi[rows, lead][:, None]                                          # (P,1,M)
-                cl, sl = np.cos(pl), np.sin(pl)
-                ex = np.where(follower, xl + cl * fwd - sl * left - x, ex)
-                ey = np.where(follower, yl + sl * fwd + cl * left - y, ey)
-                ez = np.where(follower, zl + up - z, ez)
-                dh = np.where(follower, look, dh)
             held = (k - 1) * dt < hold
-            t_psi = np.where(held, tpsi, np.arctan2(ey, ex))
-            t_gam = np.where(held, tgam, mini(maxi(np.arctan2(ez, dh), -g_max), g_max))
-            err = t_psi - psi
-            err -= two_pi * np.rint(err / two_pi)                           # wrapped heading error
-            dpsi = mini(maxi(err, -r_max), r_max)
-            new_gam = mini(maxi(gam + mini(maxi(t_gam - gam, -q_max), q_max), -g_max), g_max)
-            mp, mg = psi + half * dpsi, half * (gam + new_gam)
-            sh = step * here
-            h = sh * np.cos(mg)
-            x, y, z = x + h * np.cos(mp), y + h * np.sin(mp), z + sh * np.sin(mg)
-            psi, gam = psi + dpsi, new_gam
+            # the guidance reads (P, M, N) views: its UAV axis is the last
+            pos = np.stack([x, y, z], -1).transpose(0, 2, 1, 3)
+            psi_hat, gam_hat = nominal_angles(pos, psi.transpose(0, 2, 1), gam.transpose(0, 2, 1), goal, slots,
+                                              alive, dyn.gamma_max, e.formation.lookahead, 0.0)
+            t_psi = np.where(held, tpsi, psi_hat.transpose(0, 2, 1))
+            t_gam = np.where(held, tgam, gam_hat.transpose(0, 2, 1))
+            dpsi = dt * heading_rate(t_psi, psi, dt, dyn.r_lim)
+            new_gam = np.clip(gam + dt * flight_path_rate(t_gam, gam, dt, dyn.q_lim), -dyn.gamma_max, dyn.gamma_max)
+            v = velocity(speed, psi + 0.5 * dpsi, 0.5 * (gam + new_gam))                # (P,N,M,3)
+            sh = dt * here
+            x, y, z = x + v[..., 0] * sh, y + v[..., 1] * sh, z + v[..., 2] * sh
+            psi, gam = wrap_angle(psi + dpsi), new_gam
             here &= (gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2 >= g_r2
             yield k, k * dt <= horizon, (x, y, z), here
 
@@ -162,20 +149,20 @@ class ForwardModel:
             d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
         """
         p, n, m = tpsi.shape
-        sep2 = np.full((p, n, m), np.inf, np.float32)
-        fr2 = np.full((p, n, m), np.inf, np.float32)
-        d_goal = np.zeros((p, n, m), np.float32)
+        sep2 = np.full((p, n, m), np.inf)
+        fr2 = np.full((p, n, m), np.inf)
+        d_goal = np.zeros((p, n, m))
         last = np.ceil(self.horizon / self.dt - 1e-9).astype(int)[:, None, None]
         diag = np.eye(n, dtype=bool)[:, None, :, None]                                  # (Nj,1,Ni,1)
-        o = np.where(self.valid[..., None], self.obs_pos, _FAR).astype(np.float32).transpose(1, 0, 2)  # (K,P,3)
-        ov = self.obs_vel.astype(np.float32).transpose(1, 0, 2)
+        o = np.where(self.valid[..., None], self.obs_pos, _FAR).transpose(1, 0, 2)  # (K,P,3)
+        ov = self.obs_vel.transpose(1, 0, 2)
         o0 = [o[..., i][:, :, None, None] for i in range(3)]                             # (K,P,1,1)
         v0 = [ov[..., i][:, :, None, None] for i in range(3)]
-        g = [self.s.uav_goal[..., i][..., None].astype(np.float32) for i in range(3)]
+        g = [self.s.uav_goal[..., i][..., None] for i in range(3)]
         for k, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
             live = within & here
             if self.obs_pos.shape[1]:
-                t = np.float32(k * self.dt)
+                t = k * self.dt
                 d2 = ((o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2
                       + (o0[2] + v0[2] * t - z) ** 2).min(0)
                 sep2 = np.where(live, np.minimum(sep2, d2), sep2)
@@ -186,7 +173,7 @@ class ForwardModel:
             if (k == last).any():
                 dist = np.sqrt((g[0] - x) ** 2 + (g[1] - y) ** 2 + (g[2] - z) ** 2)
                 d_goal = np.where(k == last, np.where(here, dist, 0), d_goal)
-        return np.sqrt(sep2).astype(float), np.sqrt(fr2).astype(float), d_goal.astype(float)
+        return np.sqrt(sep2), np.sqrt(fr2), d_goal
 
     def fly_against(self, tpsi, tgam, hold, choice):
         """Every (UAV, candidate) against the other UAVs on their chosen candidates (P, N).
@@ -196,8 +183,8 @@ class ForwardModel:
             pair: (P, N, N) minimum distance between the chosen paths of each pair [m].
         """
         p, n, m = tpsi.shape
-        fr2 = np.full((p, n, m), np.inf, np.float32)
-        pair2 = np.full((p, n, n), np.inf, np.float32)
+        fr2 = np.full((p, n, m), np.inf)
+        pair2 = np.full((p, n, n), np.inf)
         diag = np.eye(n, dtype=bool)
         pi, ni = np.arange(p)[:, None], np.arange(n)[None]
         for _, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
@@ -210,4 +197,4 @@ class ForwardModel:
             dc2 = (c[0][:, :, None] - c[0][:, None]) ** 2 + (c[1][:, :, None] - c[1][:, None]) ** 2 \
                 + (c[2][:, :, None] - c[2][:, None]) ** 2
             pair2 = np.where(within & ~diag, np.minimum(pair2, dc2), pair2)
-        return np.sqrt(fr2).astype(float), np.sqrt(pair2).astype(float)
+        return np.sqrt(fr2), np.sqrt(pair2)

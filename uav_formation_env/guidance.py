@@ -55,7 +55,7 @@ def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: fl
 
     The leader (first alive UAV) tracks its goal point, holding its angles within
     ``freeze_radius`` (horizontal) of it; followers track their slot ``L_ah`` ahead of the
-    leader's heading frame.
+    leader's heading frame (:func:`nominal_angles` on the state's arrays).
 
     Args:
         state: the world state the guidance sees.
@@ -65,24 +65,38 @@ def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: fl
     Returns:
         (psi_hat, gamma_hat), each (B, N) [rad].
     """
-    g_max = env_config.dynamics.gamma_max
-    b, n = state.uav_psi.shape
-    psi, gam, pos = state.uav_psi, state.uav_gamma, state.uav_pos
-    lead0 = np.argmax(state.alive, axis=1)                          # formation leader: first alive
-    to_goal = state.uav_goal - pos
+    return nominal_angles(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_goal, state.slots, state.alive,
+                          env_config.dynamics.gamma_max, env_config.formation.lookahead, freeze_radius)
+
+
+def nominal_angles(pos, psi, gam, goal, slots, alive, gamma_max, lookahead, freeze_radius):
+    """The nominal guidance's desired angles on arrays with any leading axes (the UAV axis last):
+    the one writing of it, for the world state and for the search's forward model (spec 5.12, 5.7).
+
+    Args:
+        pos: (..., N, 3) positions [m]; psi, gam: (..., N) heading and flight-path angle [rad];
+        goal, slots: (..., N, 3) goal points and slot offsets [m]; alive: (..., N) bool, the
+        formation's leader is the first alive UAV (all broadcast together over the leading axes);
+        gamma_max [rad]; lookahead: the followers' L_ah [m]; freeze_radius [m] (0: never freeze).
+
+    Returns:
+        (psi_hat, gamma_hat), each (..., N) [rad].
+    """
+    n = psi.shape[-1]
+    to_goal = goal - pos
     dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
     near = dist_h < freeze_radius
     psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
-    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -g_max, g_max))
+    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -gamma_max, gamma_max))
     if n > 1:
-        lookahead = env_config.formation.lookahead
-        psi_l = psi[np.arange(b), lead0][:, None]
-        slot = slot_positions(pos[np.arange(b), lead0], psi_l[:, 0],
-                              state.slots - state.slots[np.arange(b), lead0][:, None])   # (B,N,3)
+        lead = np.argmax(alive, axis=-1)[..., None]                  # formation leader: first alive (..., 1)
+        psi_l = np.take_along_axis(psi, lead, -1)                   # (..., 1)
+        pos_l = np.take_along_axis(pos, lead[..., None], -2)[..., 0, :]
+        slot = slot_positions(pos_l, psi_l[..., 0], slots - np.take_along_axis(slots, lead[..., None], -2))
         aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
         psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
-        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -g_max, g_max)
-        follower = np.arange(n) != lead0[:, None]
+        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -gamma_max, gamma_max)
+        follower = np.arange(n) != lead
         psi_nom = np.where(follower, psi_f, psi_nom)
         gam_nom = np.where(follower, gam_f, gam_nom)
     return psi_nom, gam_nom
