@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from uav_formation_env.dynamics import flight_path_rate, heading_rate, velocity, wrap_angle
+from uav_formation_env.dynamics import coarse_step, velocity
 from uav_formation_env.guidance import nominal_angles
 
 #: Far-away coordinate for slots that take no part in a distance [m].
@@ -104,41 +104,39 @@ class ForwardModel:
 
         A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance
         (``guidance.nominal_angles`` without its freeze: a UAV leaves at goal_radius), the leader
-        (first alive slot) to its goal, a follower to its slot ``lookahead`` ahead of the leader on
-        the same candidate (spec 5.12). A step is the core's Eq. (4) at tau = plan_dt
-        (``plan_dt * heading_rate``, ``flight_path_rate``, then the gamma_max clip as in
-        ``euler_step``) and an Eq. (3) ``velocity`` step along the mid-step angles: the core's Euler
-        step takes the angles at the start of the step, which on a 3 s step lags a turn by half a
-        step, and no core function takes the mid-step angles, so the position step is written here.
+        (slot 0, the first alive) to its goal, a follower to its slot ``lookahead`` ahead of the
+        leader on the same candidate (spec 5.12). A step is ``dynamics.coarse_step``: the core's
+        Eq. (4) at tau = plan_dt and an Eq. (3) step along the mid-step angles.
+        The step runs on (P, M, N) arrays, the guidance's layout (UAV axis last, contiguous).
         """
         dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
-        g_r2 = e.episode.goal_radius ** 2
+        g_r2, g_max = e.episode.goal_radius ** 2, dyn.gamma_max
+        limits = (dyn.r_lim, dyn.q_lim, g_max)
         p, n, m = tpsi.shape
-        rep = lambda a: np.repeat(a[:, :, None], m, axis=2)
-        x, y, z = (rep(s.uav_pos[..., i]) for i in range(3))
-        psi, gam = rep(s.uav_psi), rep(s.uav_gamma)
-        speed = s.uav_speed[..., None]
-        goal = s.uav_goal[:, None]                                               # (P,1,N,3): the (P,M,N) frame
-        gx, gy, gz = (s.uav_goal[..., i][..., None] for i in range(3))
-        slots, alive = s.slots[:, None], s.alive[:, None]
-        here = np.broadcast_to(self.alive[..., None], tpsi.shape).copy()       # alive and not arrived
+        tpsi, tgam, hold = (np.ascontiguousarray(a.transpose(0, 2, 1)) for a in (tpsi, tgam, hold))   # (P,M,N)
+        rep = lambda a: np.repeat(a[:, None], m, axis=1)
+        pos, psi, gam = rep(s.uav_pos), rep(s.uav_psi), rep(s.uav_gamma)                       # (P,M,N,...)
+        speed, goal = s.uav_speed[:, None], s.uav_goal[:, None]
+        # slot offsets from the leader; forward_model compacts the alive UAVs first, so slot 0 leads
+        offsets = (s.slots - s.slots[:, :1])[:, None]
+        here = np.broadcast_to(self.alive[:, None], tpsi.shape).copy()         # alive and not arrived
         horizon = self.horizon[:, None, None] + 1e-9
         for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
             held = (k - 1) * dt < hold
-            # the guidance reads (P, M, N) views: its UAV axis is the last
-            pos = np.stack([x, y, z], -1).transpose(0, 2, 1, 3)
-            psi_hat, gam_hat = nominal_angles(pos, psi.transpose(0, 2, 1), gam.transpose(0, 2, 1), goal, slots,
-                                              alive, dyn.gamma_max, e.formation.lookahead, 0.0)
-            t_psi = np.where(held, tpsi, psi_hat.transpose(0, 2, 1))
-            t_gam = np.where(held, tgam, gam_hat.transpose(0, 2, 1))
-            dpsi = dt * heading_rate(t_psi, psi, dt, dyn.r_lim)
-            new_gam = np.clip(gam + dt * flight_path_rate(t_gam, gam, dt, dyn.q_lim), -dyn.gamma_max, dyn.gamma_max)
-            v = velocity(speed, psi + 0.5 * dpsi, 0.5 * (gam + new_gam))                # (P,N,M,3)
-            sh = dt * here
-            x, y, z = x + v[..., 0] * sh, y + v[..., 1] * sh, z + v[..., 2] * sh
-            psi, gam = wrap_angle(psi + dpsi), new_gam
-            here &= (gx - x) ** 2 + (gy - y) ** 2 + (gz - z) ** 2 >= g_r2
-            yield k, k * dt <= horizon, (x, y, z), here
+            t_psi, t_gam = tpsi, tgam
+            # the guidance on the candidates released by now only (its trigonometry is half the step)
+            cols = np.flatnonzero(~held.all(axis=(0, 2)))
+            if cols.size:
+                psi_hat, gam_hat = nominal_angles(pos[:, cols], psi[:, cols], gam[:, cols], goal, offsets, 0, g_max,
+                                                  e.formation.lookahead, 0.0)
+                t_psi, t_gam = tpsi.copy(), tgam.copy()
+                t_psi[:, cols] = np.where(held[:, cols], tpsi[:, cols], psi_hat)
+                t_gam[:, cols] = np.where(held[:, cols], tgam[:, cols], gam_hat)
+            coarse_step(pos, psi, gam, speed, (t_psi, t_gam), here, dt, limits)
+            d = goal - pos
+            here &= d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2 >= g_r2
+            x, y, z = (np.ascontiguousarray(pos[..., i].transpose(0, 2, 1)) for i in range(3))
+            yield k, k * dt <= horizon, (x, y, z), here.transpose(0, 2, 1)
 
     def fly(self, tpsi, tgam, hold):
         """Fly every (UAV, candidate) (P, N, M) forward.

@@ -1,12 +1,13 @@
 """The search's forward model (baselines/search_model.py) is the core's Eq. (3)-(4) and nominal guidance."""
 
 import numpy as np
+import pytest
 from policy_helpers import env_of, single
 
 from baselines.search import SearchConfig
 from baselines.search_model import forward_model
 from uav_formation_env import ScenarioConfig
-from uav_formation_env.dynamics import flight_path_rate, heading_rate, velocity, wrap_angle
+from uav_formation_env.dynamics import coarse_step, flight_path_rate, heading_rate, velocity, wrap_angle
 from uav_formation_env.formation import slot_offsets
 from uav_formation_env.guidance import nominal_angles, nominal_guidance
 
@@ -62,7 +63,7 @@ def test_model_follower_flies_the_nominal_guidance_after_its_hold():
                         goal=np.array([25000.0, 5000.0, 0.0]), slots=slots, t_end=600.0)
     model, config, cfg = _model(sc)
     dyn, dt, s = config.dynamics, cfg.plan_dt, model.s
-    psi_hat, gam_hat = nominal_angles(s.uav_pos, s.uav_psi, s.uav_gamma, s.uav_goal, s.slots, s.alive,
+    psi_hat, gam_hat = nominal_angles(s.uav_pos, s.uav_psi, s.uav_gamma, s.uav_goal, s.slots - s.slots[:, :1], 0,
                                       dyn.gamma_max, config.formation.lookahead, 0.0)
     z0 = np.zeros((1, 3, 1))
     _, _, (x, y, z), _ = next(model._steps(z0, z0, z0))
@@ -72,3 +73,31 @@ def test_model_follower_flies_the_nominal_guidance_after_its_hold():
     want = s.uav_pos + dt * velocity(s.uav_speed, s.uav_psi + 0.5 * d_psi, 0.5 * (s.uav_gamma + new_gam))
     np.testing.assert_allclose(np.stack([x, y, z], -1)[:, :, 0], want, rtol=0, atol=1e-9)
     assert np.abs(wrap_angle(psi_hat[0, 1:] - psi_hat[0, 0])).min() > 0.01
+
+
+def test_nominal_angles_takes_the_leader_as_an_index_array_or_an_int():
+    """The guidance of a state (leader index per env) and of the model's layout (leader 0 everywhere)
+    agree where the leader is UAV 0, and a later leader (UAV 0 not alive) is its own goal-seeker."""
+    rng = np.random.default_rng(3)
+    pos, goal = rng.uniform(-5e3, 5e3, (4, 3, 3)), rng.uniform(-5e3, 5e3, (4, 3, 3))
+    psi, gam, off = rng.uniform(-3, 3, (4, 3)), rng.uniform(-0.2, 0.2, (4, 3)), rng.uniform(-2e3, 2e3, (4, 3, 3))
+    a = nominal_angles(pos, psi, gam, goal, off, np.zeros(4, int), 0.3, 1000.0, 0.0)
+    b = nominal_angles(pos, psi, gam, goal, off, 0, 0.3, 1000.0, 0.0)
+    np.testing.assert_array_equal(a, b)
+    lead1 = nominal_angles(pos, psi, gam, goal, off, np.ones(4, int), 0.3, 1000.0, 0.0)[0][:, 1]
+    to_goal = goal[:, 1] - pos[:, 1]
+    np.testing.assert_allclose(lead1, np.arctan2(to_goal[:, 1], to_goal[:, 0]))
+
+
+def test_coarse_step_rejects_arrays_it_cannot_update_in_place():
+    """coarse_step writes its arrays in place: a non-contiguous, float32 or mis-shaped one is an error
+    naming the arrays, not a silent copy that drops the update."""
+    pos, psi, gam, u = np.zeros((2, 3, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.ones((2, 3))
+    moving = np.ones((2, 3), bool)
+    coarse_step(pos, psi, gam, 50.0, (u, u), moving, 3.0, (0.1, 0.05, 0.3))
+    assert np.allclose(psi, 0.3) and np.allclose(gam, 0.15) and np.all(pos[..., 0] > 0)
+    for bad in (dict(psi=np.zeros((3, 2)).T), dict(psi=np.zeros((2, 3), np.float32)), dict(pos=np.zeros((2, 3, 2))),
+                dict(moving=np.ones((2, 3)))):
+        args = dict(pos=pos, psi=psi, gamma=gam, moving=moving) | bad
+        with pytest.raises(ValueError, match="coarse_step: pos"):
+            coarse_step(args["pos"], args["psi"], args["gamma"], 50.0, (u, u), args["moving"], 3.0, (0.1, 0.05, 0.3))

@@ -3,12 +3,12 @@
 Pure, batched over any leading axes. Angles in rad, rates in rad/s, distances in m.
 
 The physics is compiled (numba) and written once: scalar functions, with the array API
-(``wrap_angle``, ``heading_rate``, ``flight_path_rate``, ``velocity``, ``euler_step``) built on
-them and the core's one-pass :func:`physics_step` calling them. The step takes its data as
-NamedTuples of arrays (:class:`UavArrays`, :class:`ObstacleArrays`, :class:`StepParams`,
-:class:`StepOutput`), not as a list of arguments. Every compiled function that another one calls
-lives in this file: numba's on-disk cache only notices edits to the file that defines a function,
-so a callee in another file could run stale.
+(``wrap_angle``, ``heading_rate``, ``flight_path_rate``, ``velocity``, ``euler_step``, and the
+search model's ``coarse_step``) built on them and the core's one-pass :func:`physics_step`
+calling them. The step takes its data as NamedTuples of arrays (:class:`UavArrays`,
+:class:`ObstacleArrays`, :class:`StepParams`, :class:`StepOutput`), not as a list of arguments.
+Every compiled function that another one calls lives in this file: numba's on-disk cache only
+notices edits to the file that defines a function, so a callee in another file could run stale.
 """
 
 from __future__ import annotations
@@ -89,10 +89,16 @@ def attitude_rates(u_psi, u_gamma, psi, gamma, tau_psi, tau_gamma, r_lim, q_lim)
 
 
 @numba.njit(cache=True)
+def _climb(gamma, gamma_dot, dt, gamma_max):
+    """The flight-path angle after ``dt`` at rate ``gamma_dot``, clipped to [-gamma_max, gamma_max] [rad]."""
+    return np.minimum(np.maximum(gamma + gamma_dot * dt, -gamma_max), gamma_max)
+
+
+@numba.njit(cache=True)
 def _euler(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
     """One UAV's explicit Euler step of Eq. (3)-(4) from ``pos`` = (x, y, z); see :func:`euler_step`."""
     vx, vy, vz = _velocity(speed, psi, gamma)
-    new_gamma = np.minimum(np.maximum(gamma + gamma_dot * dt, -gamma_max), gamma_max)
+    new_gamma = _climb(gamma, gamma_dot, dt, gamma_max)
     return (pos[0] + vx * dt, pos[1] + vy * dt, pos[2] + vz * dt, wrap_angle(psi + psi_dot * dt), new_gamma,
             (new_gamma - gamma) / dt)
 
@@ -128,6 +134,51 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
     _euler_steps(np.broadcast_to(pos, shape + (3,)).reshape(-1, 3), motion, out)
     out = out.reshape(shape + (6,))
     return out[..., :3], out[..., 3], out[..., 4], out[..., 5]
+
+
+@numba.njit(cache=True)
+def _coarse_steps(pos, psi, gamma, speed, u_psi, u_gamma, moving, params):
+    """:func:`coarse_step` on flat arrays: pos (M, 3), the others (M,); params = (dt, r_lim, q_lim, gamma_max)."""
+    dt, r_lim, q_lim, gamma_max = params
+    for j in range(psi.size):
+        d_psi = dt * heading_rate(u_psi[j], psi[j], dt, r_lim)
+        new_gamma = _climb(gamma[j], flight_path_rate(u_gamma[j], gamma[j], dt, q_lim), dt, gamma_max)
+        if moving[j]:
+            vx, vy, vz = _velocity(speed[j], psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma))
+            pos[j, 0], pos[j, 1], pos[j, 2] = pos[j, 0] + vx * dt, pos[j, 1] + vy * dt, pos[j, 2] + vz * dt
+        psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
+
+
+def coarse_step(pos, psi, gamma, speed, setpoints, moving, dt, limits):
+    """One coarse step of ``dt`` of Eq. (3)-(4), in place: the search's forward model (baselines/search_model.py).
+
+    Eq. (4) at tau = dt under the rate limits (:func:`heading_rate`, :func:`flight_path_rate`, the
+    gamma_max clip of :func:`euler_step`): a step reaches a setpoint within ``r_lim dt`` and
+    ``q_lim dt`` and never overshoots it. The position moves ``dt`` along the Eq. (3)
+    :func:`velocity` of the mid-step angles, not the start's (Euler's, which on a coarse step lags a
+    turn by half a step).
+
+    Args:
+        pos: (..., 3) positions [m]; psi, gamma: (...,) angles [rad]: C-contiguous float64, updated
+            in place (psi wrapped to [-pi, pi)).
+        speed: (...,) or broadcastable [m/s]; setpoints: (u_psi, u_gamma), each (...,) C-contiguous [rad];
+        moving: (...,) bool C-contiguous, the UAVs that move (the others only turn);
+        dt [s]; limits: (r_lim, q_lim, gamma_max) [rad/s], [rad/s], [rad].
+
+    Raises:
+        ValueError: an array of another shape, or not C-contiguous float64 (bool for ``moving``).
+    """
+    u_psi, u_gamma = setpoints
+    shape = psi.shape
+    flat = [psi, gamma, u_psi, u_gamma]
+    if (pos.shape != shape + (3,) or any(a.shape != shape or a.dtype != np.float64 for a in flat)
+            or moving.shape != shape or moving.dtype != np.bool_ or pos.dtype != np.float64
+            or not all(a.flags.c_contiguous for a in (pos, *flat, moving))):
+        raise ValueError(f"coarse_step: pos (..., 3) and psi, gamma, u_psi, u_gamma, moving (...,) must be "
+                         f"C-contiguous float64 (moving bool) of one shape, got pos {pos.shape}, psi {shape}")
+    speed = np.ascontiguousarray(np.broadcast_to(np.asarray(speed, dtype=float), shape))
+    _coarse_steps(pos.reshape(-1, 3), psi.reshape(-1), gamma.reshape(-1), speed.reshape(-1), u_psi.reshape(-1),
+                  u_gamma.reshape(-1), moving.reshape(-1), (float(dt), *(float(x) for x in limits)))
 
 
 @numba.njit(cache=True)

@@ -65,41 +65,53 @@ def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: fl
     Returns:
         (psi_hat, gamma_hat), each (B, N) [rad].
     """
-    return nominal_angles(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_goal, state.slots, state.alive,
+    lead = np.argmax(state.alive, axis=1)                           # formation leader: first alive
+    offsets = state.slots - state.slots[np.arange(len(lead)), lead][:, None]
+    return nominal_angles(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_goal, offsets, lead,
                           env_config.dynamics.gamma_max, env_config.formation.lookahead, freeze_radius)
 
 
-def nominal_angles(pos, psi, gam, goal, slots, alive, gamma_max, lookahead, freeze_radius):
+def nominal_angles(pos, psi, gam, goal, offsets, lead, gamma_max, lookahead, freeze_radius):
     """The nominal guidance's desired angles on arrays with any leading axes (the UAV axis last):
     the one writing of it, for the world state and for the search's forward model (spec 5.12, 5.7).
 
     Args:
         pos: (..., N, 3) positions [m]; psi, gam: (..., N) heading and flight-path angle [rad];
-        goal, slots: (..., N, 3) goal points and slot offsets [m]; alive: (..., N) bool, the
-        formation's leader is the first alive UAV (all broadcast together over the leading axes);
+            goal: (..., N, 3) goal points [m] (all broadcast together over the leading axes).
+        offsets: (..., N, 3) slot offsets from the leader's slot [m].
+        lead: the leader's UAV index, an int (the same everywhere) or a (...,) int array.
         gamma_max [rad]; lookahead: the followers' L_ah [m]; freeze_radius [m] (0: never freeze).
 
     Returns:
         (psi_hat, gamma_hat), each (..., N) [rad].
     """
     n = psi.shape[-1]
+    if n == 1:
+        return _goal_angles(pos, psi, gam, goal, gamma_max, freeze_radius)
+    # the goal angles of the leader only (the followers' are the slots'): trigonometry costs, even here
+    if isinstance(lead, int):                  # a slice, not a gather: the forward model's leader is slot 0
+        psi_l, gam_l, pos_l, goal_l = psi[..., lead:lead + 1], gam[..., lead:lead + 1], pos[..., lead:lead + 1, :], \
+            goal[..., lead:lead + 1, :]
+    else:
+        lead = np.asarray(lead)[..., None]
+        psi_l, gam_l = np.take_along_axis(psi, lead, -1), np.take_along_axis(gam, lead, -1)
+        pos_l, goal_l = np.take_along_axis(pos, lead[..., None], -2), np.take_along_axis(goal, lead[..., None], -2)
+    psi_g, gam_g = _goal_angles(pos_l, psi_l, gam_l, goal_l, gamma_max, freeze_radius)         # (..., 1)
+    slot = slot_positions(pos_l[..., 0, :], psi_l[..., 0], offsets)                            # (..., N, 3)
+    aim_x, aim_y = slot[..., 0] + lookahead * np.cos(psi_l), slot[..., 1] + lookahead * np.sin(psi_l)
+    psi_f = np.arctan2(aim_y - pos[..., 1], aim_x - pos[..., 0])
+    gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -gamma_max, gamma_max)
+    follower = np.arange(n) != lead
+    return np.where(follower, psi_f, psi_g), np.where(follower, gam_f, gam_g)
+
+
+def _goal_angles(pos, psi, gam, goal, gamma_max, freeze_radius):
+    """The angles toward the goal points, held within ``freeze_radius`` (horizontal) of them (..., N) [rad]."""
     to_goal = goal - pos
     dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
     near = dist_h < freeze_radius
-    psi_nom = np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0]))
-    gam_nom = np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -gamma_max, gamma_max))
-    if n > 1:
-        lead = np.argmax(alive, axis=-1)[..., None]                  # formation leader: first alive (..., 1)
-        psi_l = np.take_along_axis(psi, lead, -1)                   # (..., 1)
-        pos_l = np.take_along_axis(pos, lead[..., None], -2)[..., 0, :]
-        slot = slot_positions(pos_l, psi_l[..., 0], slots - np.take_along_axis(slots, lead[..., None], -2))
-        aim = slot[..., :2] + lookahead * np.stack([np.cos(psi_l), np.sin(psi_l)], -1)
-        psi_f = np.arctan2(aim[..., 1] - pos[..., 1], aim[..., 0] - pos[..., 0])
-        gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -gamma_max, gamma_max)
-        follower = np.arange(n) != lead
-        psi_nom = np.where(follower, psi_f, psi_nom)
-        gam_nom = np.where(follower, gam_f, gam_nom)
-    return psi_nom, gam_nom
+    return (np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0])),
+            np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -gamma_max, gamma_max)))
 
 
 def nominal_setpoints(state: WorldState, env_config: EnvConfig, k_psi: float = K_PSI, k_gamma: float = K_GAMMA,
