@@ -124,14 +124,15 @@ class ForwardModel:
         for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
             held = (k - 1) * dt < hold
             t_psi, t_gam = tpsi, tgam
-            # the guidance on the candidates released by now only (its trigonometry is half the step)
-            cols = np.flatnonzero(~held.all(axis=(0, 2)))
-            if cols.size:
-                psi_hat, gam_hat = nominal_angles(pos[:, cols], psi[:, cols], gam[:, cols], goal, offsets, 0, g_max,
+            # the guidance on the candidates up to the last one released by now (views, no gathers: the
+            # search orders its candidates by hold), not on all: its trigonometry is a third of the step
+            c = m - int(np.argmax(~held.all(axis=(0, 2))[::-1])) if not held.all() else 0
+            if c:
+                psi_hat, gam_hat = nominal_angles(pos[:, :c], psi[:, :c], gam[:, :c], goal, offsets, 0, g_max,
                                                   e.formation.lookahead, 0.0)
                 t_psi, t_gam = tpsi.copy(), tgam.copy()
-                t_psi[:, cols] = np.where(held[:, cols], tpsi[:, cols], psi_hat)
-                t_gam[:, cols] = np.where(held[:, cols], tgam[:, cols], gam_hat)
+                t_psi[:, :c] = np.where(held[:, :c], tpsi[:, :c], psi_hat)
+                t_gam[:, :c] = np.where(held[:, :c], tgam[:, :c], gam_hat)
             coarse_step(pos, psi, gam, speed, (t_psi, t_gam), here, dt, limits)
             d = goal - pos
             here &= d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2 >= g_r2

@@ -109,9 +109,12 @@ def _goal_angles(pos, psi, gam, goal, gamma_max, freeze_radius):
     """The angles toward the goal points, held within ``freeze_radius`` (horizontal) of them (..., N) [rad]."""
     to_goal = goal - pos
     dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
+    psi_g, gam_g = np.arctan2(to_goal[..., 1], to_goal[..., 0]), np.clip(np.arctan2(to_goal[..., 2], dist_h),
+                                                                         -gamma_max, gamma_max)
+    if freeze_radius <= 0:
+        return psi_g, gam_g
     near = dist_h < freeze_radius
-    return (np.where(near, psi, np.arctan2(to_goal[..., 1], to_goal[..., 0])),
-            np.where(near, gam, np.clip(np.arctan2(to_goal[..., 2], dist_h), -gamma_max, gamma_max)))
+    return np.where(near, psi, psi_g), np.where(near, gam, gam_g)
 
 
 def nominal_setpoints(state: WorldState, env_config: EnvConfig, k_psi: float = K_PSI, k_gamma: float = K_GAMMA,
