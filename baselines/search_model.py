@@ -121,12 +121,14 @@ class ForwardModel:
         offsets = (s.slots - s.slots[:, :1])[:, None]
         here = np.broadcast_to(self.alive[:, None], tpsi.shape).copy()         # alive and not arrived
         horizon = self.horizon[:, None, None] + 1e-9
+        released = hold.min(axis=(0, 2))                    # (M,) when a candidate's first UAV is released [s]
         for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
             held = (k - 1) * dt < hold
             t_psi, t_gam = tpsi, tgam
             # the guidance on the candidates up to the last one released by now (views, no gathers: the
             # search orders its candidates by hold), not on all: its trigonometry is a third of the step
-            c = m - int(np.argmax(~held.all(axis=(0, 2))[::-1])) if not held.all() else 0
+            free = np.flatnonzero(released <= (k - 1) * dt)
+            c = int(free[-1]) + 1 if free.size else 0
             if c:
                 psi_hat, gam_hat = nominal_angles(pos[:, :c], psi[:, :c], gam[:, :c], goal, offsets, 0, g_max,
                                                   e.formation.lookahead, 0.0)
