@@ -311,7 +311,8 @@ class SearchPolicy(SetpointPolicy):
 
         Order: the nominal guidance (hold 0), the current plan (its remaining hold), then (if
         ``full``) the manoeuvre set once per hold of ``hold_s``; headings from the leader's goal
-        direction.
+        direction. With ascending ``hold_s`` (the default) the holds ascend after the first two, so
+        the forward model's guidance, which runs up to the last candidate released, covers few held ones.
         """
         p, n = psi_nom.shape
         man = manoeuvres(gamma_max, self.config.heading_step_deg)
