@@ -137,6 +137,7 @@ class _PPOCommon(_Params):
     eval_every: int = param(8, "rollouts between held-out evaluations (0: none)", "int", 0)
     eval_episodes: int = param(64, "held-out random encounters per evaluation", "int", 0)
     keep_best: bool = param(True, "model.zip is the checkpoint of the best held-out success", "bool")
+    vf_warmup_rollouts: int = param(0, "rollouts that train only the critic (the actor frozen)", "int", 0)
 
     def _rules(self) -> None:
         # a best is committed with the checkpoint of its rollout, so a resume never keeps a discarded one
@@ -146,7 +147,7 @@ class _PPOCommon(_Params):
 
 @dataclass(frozen=True)
 class PPOParams(_PPOCommon):
-    """PPO from scratch (``train ppo``)."""
+    """PPO from scratch (``train ppo``); in ``action_mode=residual`` its action net starts at zero (the expert)."""
 
     net_arch: list = param([64, 64], "hidden layer widths of the actor and the critic", "layers")
 
@@ -160,7 +161,8 @@ class BCPPOParams(_PPOCommon):
                                     "num_or_none", 0.0, 10.0, True)
     log_std_init: float = param(-1.2, "initial log standard deviation (std 0.3: the clone's mean is kept)",
                                 "num", -20.0, 5.0)
-    vf_warmup_rollouts: int = param(3, "rollouts that train only the critic (the actor frozen)", "int", 0)
+    vf_warmup_rollouts: int = param(3, "rollouts that train only the critic (the actor frozen: the clone's "
+                                       "critic head is untrained)", "int", 0)
     init: str | None = param(None, "the BC or DAgger model to start from", "str",
                              "the path of a BC or DAgger model (--init runs/NAME/model.zip)")
 

@@ -28,6 +28,11 @@ advantages of a random critic are noise that degrades the clone before the criti
 A smaller learning rate (1e-4) and ``target_kl = 0.02`` (SB3 stops an update's epochs early past
 1.5 x target_kl) keep the updates close to the clone.
 
+Residual PPO (``train ppo --set action_mode=residual``, docs/learning.md section 7) acts as a
+correction to the collision-cone expert's command; the action net starts at zero
+(:func:`zero_actor_mean`), so the untrained policy is the expert, and ``vf_warmup_rollouts`` (0 by default
+for ``ppo``) trains the critic on the expert's returns before the actor moves.
+
 ``keep_best`` (the default) keeps the best evaluated checkpoint as ``model.zip``; the best of many
 evaluations on the same 64 encounters is biased upwards, so judge it on the validation set
 (``benchmarks/validation.py``). How these settings were reached: docs/experiments.md.
@@ -92,6 +97,19 @@ def init_from(model: PPO, source: PPO, log_std: float) -> None:
     if hasattr(model.policy, "log_std"):
         with torch.no_grad():
             model.policy.log_std.fill_(float(log_std))
+
+
+def zero_actor_mean(model: PPO) -> None:
+    """Zero the action net's weights and bias, so the Gaussian policy's mean is 0 for every observation.
+
+    ``train ppo`` does it in ``action_mode="residual"``: a mean of 0 adds nothing to the expert's command,
+    so the untrained policy flies the expert and PPO explores corrections around it (SB3's own init,
+    orthogonal with gain 0.01, gives means of a few hundredths: an expert with a bias). The gradients
+    through the zero layer are not zero (they are the hidden activations), so it learns as usual.
+    """
+    with torch.no_grad():
+        model.policy.action_net.weight.zero_()
+        model.policy.action_net.bias.zero_()
 
 
 def freeze_actor(model: PPO, frozen: bool) -> None:

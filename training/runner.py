@@ -73,6 +73,8 @@ class ExpertShadow:
         info = self.policy.expert.info
         on = env.active
         a = np.clip(actions, -1.0, 1.0)
+        if env.config.action_mode == "residual":  # the learner's actions correct the expert's: compare what is flown
+            a = np.clip(e + a, -1.0, 1.0)
         err = np.where(on[..., None], a - e, 0.0)
         self.n += on.sum(-1)
         self.abs += np.abs(err).sum(1)
@@ -133,6 +135,10 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
         raise ValueError("record=True needs one row per scenario (batch=None)")
     if hasattr(policy, "env_config"):
         config = policy.env_config(config)
+    if config.action_mode == "residual" and not is_learned(policy):
+        raise ValueError(f"policy {getattr(policy, 'name', policy)!r} computes whole commands; action_mode = "
+                         f"'residual' takes corrections to the expert's (a learned residual policy): fly it in "
+                         f"action_mode 'rate'")
     env = BatchedEnv(scenarios[0], b_total, config=config, labels=False,
                      max_uavs=max_uavs or max(sc.n_uavs for sc in scenarios),
                      max_obstacles=max(sc.n_obstacles for sc in scenarios) if max_obstacles is None else max_obstacles)

@@ -180,6 +180,9 @@ def _setup(args, run: Run) -> tuple[dict, dict | None] | None:
     if args.algo == "dagger":
         params["samples_per_iter"] = max(params["timesteps"] // params["dagger_iters"], 1)
     env_config, encounter = env_configs(env, enc)
+    if args.algo in ("bc", "dagger") and env_config.action_mode == "residual":
+        raise ValueError(f"action_mode = 'residual' does not fit train {args.algo}: a teacher's labels are whole "
+                         f"commands, not corrections to the expert's; clone in action_mode rate or setpoint")
     if args.algo in ("bc", "dagger") and (params["loss"] == "ce") != bool(env_config.action_bins):
         raise ValueError(f"loss = {params['loss']!r} does not fit action_bins = {env_config.action_bins}: a "
                          f"discrete policy (action_bins > 0) is trained with --set loss=ce, a continuous one "
@@ -198,6 +201,10 @@ def _check_ppo_setup(p: dict, env_config, encounter, init: bool) -> None:
     --init model that does not load or observes otherwise than this run."""
     from .vec_env import formation_sizes
 
+    if env_config.action_mode == "residual" and env_config.action_bins:
+        # a categorical head's zero logits tie every level (its mode is level 0, a = -1): no zero correction
+        raise ValueError(f"action_mode = 'residual' needs continuous actions (action_bins = 0), got action_bins = "
+                         f"{env_config.action_bins}")
     rows = sum(formation_sizes(p["n_envs"], encounter))  # make_vec_env's rows: the real UAVs of the B envs
     if p["batch_size"] > p["n_steps"] * rows:
         raise ValueError(f"batch_size = {p['batch_size']} exceeds the rollout size n_steps x rows = "

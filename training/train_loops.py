@@ -216,7 +216,7 @@ def train_ppo(run: Run, config: dict, state: dict | None) -> None:
     from tqdm import tqdm
 
     from .learned import META_ATTR, load_model, model_metadata
-    from .ppo import RolloutLog, freeze_actor, init_from, make_ppo
+    from .ppo import RolloutLog, freeze_actor, init_from, make_ppo, zero_actor_mean
     from .vec_env import make_vec_env
 
     p = config["params"]
@@ -246,6 +246,8 @@ def train_ppo(run: Run, config: dict, state: dict | None) -> None:
     else:
         model = make_ppo(env, p, p["seed"], tb_folder=run.path("tb"))
         setattr(model, META_ATTR, model_metadata(algo, env_config))
+        if env_config.action_mode == "residual":
+            zero_actor_mean(model)
     rows_per_rollout = env.num_envs * p["n_steps"]
     warmup = p.get("vf_warmup_rollouts", 0) * rows_per_rollout
     total = p["timesteps"]

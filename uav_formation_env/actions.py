@@ -1,8 +1,8 @@
-"""Normalised actions <-> Eq. (4) setpoints, in the two modes of ``EnvConfig.action_mode``.
+"""Normalised actions <-> Eq. (4) setpoints, in the modes of ``EnvConfig.action_mode``.
 
-A learner acts per UAV in Box(-1, 1, (2,)), one entry per channel (heading, flight path). Either
-mode maps an action to setpoints ``u = anchor + a * scale`` per channel, from the state the policy
-sees:
+A learner acts per UAV in Box(-1, 1, (2,)), one entry per channel (heading, flight path). Either of
+the first two modes maps an action to setpoints ``u = anchor + a * scale`` per channel, from the state
+the policy sees:
 
 * ``"rate"`` (default, the mission's action): normalised heading-rate and flight-path-rate
   commands, anchored at the observed attitude and re-anchored at every physics step of a decision
@@ -30,6 +30,13 @@ sees:
   the range (during a turn of more than 90 deg from u_nominal) the clipped setpoint still
   saturates the rate the same way.
 
+* ``"residual"``: a correction to the paper's controller. The env's own
+  :class:`~baselines.expert.CollisionConeExpert` (``BatchedEnv``'s ``reference_policy``) acts on the
+  state the policy sees; the action applied is ``clip(expert_action + a, -1, 1)`` in the rate mode's
+  terms (the mapping below is the rate mode's), so a = 0 flies the expert exactly (residual RL:
+  PPO starts from the expert and learns only corrections). ``BatchedEnv.step`` adds it; the functions
+  here take the applied action.
+
 With ``EnvConfig.action_bins = n`` (odd, > 0) an agent acts in ``MultiDiscrete([n, n])`` instead:
 level k of a channel is the action ``a = -1 + 2 k / (n - 1)`` (:func:`level_actions`; the middle
 level is 0), which then means what it means in the mode above. The core stays continuous: the
@@ -56,7 +63,7 @@ SETPOINT_HEADING_OFFSET = math.pi / 2
 
 def action_scale(config: EnvConfig) -> np.ndarray:
     """(2,) setpoint range per unit action [rad]: ``rate_limit * (tau + delay_s)`` per channel in rate
-    mode, ``max_offset`` (90 deg of heading, gamma_max of flight path) in setpoint mode."""
+    (and residual) mode, ``max_offset`` (90 deg of heading, gamma_max of flight path) in setpoint mode."""
     d = config.dynamics
     if config.action_mode == "setpoint":
         return np.array([SETPOINT_HEADING_OFFSET, d.gamma_max])

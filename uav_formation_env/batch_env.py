@@ -106,7 +106,9 @@ class BatchedEnv:
         labels: compute each encounter's margins at detection and avoidability label at reset.
         max_uavs, max_obstacles: padding (defaults: the scenario's or the generator's maxima).
         reference_policy: the policy of the ``expert_agreement`` reward term (e.g. a
-            ``baselines.CollisionConeExpert``); needed when that weight is not 0.
+            ``baselines.CollisionConeExpert``); needed when that weight is not 0. In
+            ``action_mode="residual"`` it is also the expert the actions correct (default there: a
+            ``CollisionConeExpert(config)`` of its own).
         env_n_uavs: (B,) a fixed formation size for each env's random encounters (each within
             ``encounter.n_uavs``; env b draws with ``n_uavs = (n_b, n_b)``), or None: drawn per
             episode. The SB3 VecEnv uses it so that every row is a real UAV.
@@ -182,6 +184,11 @@ class BatchedEnv:
         self.rngs = [np.random.default_rng() for _ in range(self.n_envs)]
         self.scenarios: list[ScenarioConfig | None] = [None] * self.n_envs
         self.state: WorldState | None = None
+        if reference_policy is None and config.action_mode == "residual":
+            # the one place the core builds a baseline: imported here, baselines imports the core at import time
+            from baselines.expert import CollisionConeExpert
+
+            reference_policy = CollisionConeExpert(config)
         self._expert = reference_policy
         self._acc = EpisodeArrays.allocate(self.n_envs, self.n_max)
         d, ep = config.dynamics, config.episode
@@ -413,7 +420,8 @@ class BatchedEnv:
 
         Args:
             actions: (B, N, 2) in [-1, 1] (finite values outside are clipped); rows of UAVs not in
-                their episode are ignored.
+                their episode are ignored. In ``action_mode="residual"`` the action applied is
+                ``clip(expert_actions + actions, -1, 1)`` (the clipped actions added to the expert's).
 
         Raises:
             RuntimeError: before the first reset(). ValueError: actions not numbers, of the wrong
@@ -444,8 +452,11 @@ class BatchedEnv:
         a = clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
         cfg, acc = self.config, self._acc
         agreement = None
-        if self._expert is not None:
-            agreement = np.mean((a - self.expert_actions(self._expert)) ** 2, axis=-1)
+        if self._expert is not None:  # one expert call per decision: the expert keeps a memory between calls
+            expert = self.expert_actions(self._expert)
+            if cfg.action_mode == "residual":
+                a = clip(np.where(active0[..., None], expert + a, 0.0), -1.0, 1.0)
+            agreement = np.mean((a - expert) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)
         b, n = active0.shape
         # fresh every decision: info returns them

@@ -351,7 +351,7 @@ class EpisodeConfig:
 
 
 #: The values of EnvConfig.action_mode.
-ACTION_MODES = ("rate", "setpoint")
+ACTION_MODES = ("rate", "setpoint", "residual")
 #: Inclusive range of the odd level counts of EnvConfig.action_bins (0: continuous Box actions).
 ACTION_BINS_RANGE = (3, 101)
 
@@ -428,8 +428,9 @@ class EnvConfig:
     obs: ObsConfig = field(default_factory=ObsConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
-    #: what a normalised action names: "rate" (turn and climb rates, the mission's action) or "setpoint"
-    #: (an offset from the nominal guidance's heading and flight path); ``uav_formation_env.actions``
+    #: what a normalised action names: "rate" (turn and climb rates, the mission's action), "setpoint"
+    #: (an offset from the nominal guidance's heading and flight path) or "residual" (a correction added to
+    #: the collision-cone expert's rate command, clipped to [-1, 1]); ``uav_formation_env.actions``
     action_mode: str = "rate"
     perturb: PerturbationConfig = field(default_factory=PerturbationConfig)
     #: 0: each agent acts in Box(-1, 1, (2,)); n (odd): in MultiDiscrete([n, n]), level k of a channel meaning

@@ -1,0 +1,103 @@
+"""action_mode="residual" (issue 13, docs/learning.md section 7): a learned correction added to the
+collision-cone expert's rate command, so a zero-mean policy flies the expert."""
+
+import numpy as np
+import pytest
+
+from baselines import make_policy
+from training.learned import LearnedPolicy
+from training.params import defaults
+from training.ppo import make_ppo, zero_actor_mean
+from training.runner import run_entries
+from training.vec_env import make_vec_env
+from uav_formation_env.batch_env import BatchedEnv, random_config
+from uav_formation_env.config import ACTION_MODES, EncounterConfig, EnvConfig
+from uav_formation_env.scenarios import sample_encounter
+from uav_formation_env.suites import base_config
+
+#: Small encounters whose obstacles start at the detection range: the expert avoids from the first decision.
+NEAR = EncounterConfig(n_uavs=(2, 3), n_obstacles=(1, 2), start_range=(1.0, 1.1))
+
+
+def _zero_residual_model():
+    """A fresh ``train ppo`` network in residual mode, its action net zeroed as the command does."""
+    config = random_config(action_mode="residual")
+    env = make_vec_env("random", n_envs=1, seed=0, config=config)
+    params = {**defaults("ppo"), "n_steps": 8, "batch_size": 8, "log_std_init": -1.6}
+    model = make_ppo(env, params, seed=0)
+    zero_actor_mean(model)
+    return model
+
+
+def test_residual_is_an_action_mode_and_a_bad_mode_names_the_field_and_the_choices():
+    assert "residual" in ACTION_MODES
+    with pytest.raises(ValueError, match=r"EnvConfig.action_mode must be one of \('rate', 'setpoint', 'residual'\), "
+                                         r"got 'residuals'"):
+        random_config(action_mode="residuals")
+    assert random_config(action_mode="residual").action_mode == "residual"
+
+
+def test_the_residual_is_added_to_the_expert_and_clipped():
+    """a = +1 on an expert command of 0.5 applies 1 (not 1.5); a = -0.2 applies 0.3; inactive rows are ignored."""
+    env = BatchedEnv("random", 2, random_config(action_mode="residual"), encounter=NEAR, labels=False)
+    env.reset(seeds=[3, 4], observe=False)
+    expert = env._expert
+    assert type(expert).__name__ == "CollisionConeExpert"  # built by the core, none passed
+
+    class Half:
+        """Stands in for the expert: rate commands of 0.5 on both channels (setpoints 0.5 scale ahead)."""
+
+        def reset(self, state, rows=None):
+            pass
+
+        def act(self, state):
+            return np.stack([state.uav_psi + 0.5 * env.scale[0], state.uav_gamma + 0.5 * env.scale[1]], -1)
+
+    env._expert = Half()
+    a = np.zeros((2, env.n_max, 2))
+    a[..., 0], a[..., 1] = 1.0, -0.2
+    on = env.active.copy()
+    _, _, _, _, info = env.step(a, observe=False)
+    effort_rate = env.state.psi_rate[on] / env.config.dynamics.r_lim
+    assert np.allclose(effort_rate, 1.0)              # 0.5 + 1 clipped to 1: the full heading rate
+    gamma_rate = env.state.gamma_rate[on] / env.config.dynamics.q_lim
+    assert np.allclose(gamma_rate, 0.3)               # 0.5 - 0.2
+    assert np.isfinite(info["d_obs_min"][on]).all()
+
+
+def _rows_as_compared(rows):
+    keys = ("scenario", "end_reason", "success", "min_separation_obstacle_m", "min_separation_uav_m",
+            "episode_length_s", "time_to_goal_s")
+    return [{k: r.get(k) for k in keys} for r in rows]
+
+
+def test_a_zero_mean_residual_policy_flies_exactly_as_the_expert():
+    """The same rows, through training.runner, for the expert (rate mode) and the untrained residual model;
+    a rate-mode policy of zeros (what a residual the env did not add would fly) differs."""
+    rng = np.random.default_rng(11)
+    config = base_config({})
+    scenarios = [sample_encounter(rng, NEAR, config, name=f"near_{i}") for i in range(3)]
+    expert = run_entries(make_policy("expert"), scenarios, config)
+    model = _zero_residual_model()
+    residual = run_entries(LearnedPolicy(model.policy, name="zero", action_mode="residual"), scenarios, config)
+    assert _rows_as_compared(residual) == _rows_as_compared(expert)
+    assert any(r["agree_decisions"] for r in residual)
+    assert all(r["agree_mae_heading"] == 0.0 for r in residual if r["agree_decisions"])  # it flies the expert
+    straight = run_entries(LearnedPolicy(model.policy, name="zero", action_mode="rate"), scenarios, config)
+    assert _rows_as_compared(straight) != _rows_as_compared(expert)
+
+
+def test_a_scripted_policy_is_refused_in_residual_mode():
+    sc = sample_encounter(np.random.default_rng(0), NEAR, base_config({}), name="near")
+    with pytest.raises(ValueError, match="policy 'expert' computes whole commands; action_mode = 'residual'"):
+        run_entries(make_policy("expert"), [sc], base_config({"action_mode": "residual"}))
+
+
+def test_residual_mode_keeps_its_configured_expert():
+    """A reference_policy passed in residual mode is the expert the actions correct (no second one built)."""
+    from baselines.expert import CollisionConeExpert
+
+    config = random_config(action_mode="residual")
+    mine = CollisionConeExpert(config)
+    env = BatchedEnv("random", 1, config, reference_policy=mine, labels=False)
+    assert env._expert is mine and isinstance(config, EnvConfig)
