@@ -5,18 +5,20 @@ import numpy as np
 import pytest
 
 from baselines import make_policy
-from training.learned import LearnedPolicy
+from training.cli import main
+from training.learned import META_ATTR, LearnedPolicy, load_model, load_policy
 from training.params import defaults
 from training.ppo import make_ppo, zero_actor_mean
 from training.runner import run_entries
 from training.vec_env import make_vec_env
 from uav_formation_env.batch_env import BatchedEnv, random_config
-from uav_formation_env.config import ACTION_MODES, EncounterConfig, EnvConfig
+from uav_formation_env.config import ACTION_MODES, EncounterConfig, EnvConfig, RewardConfig
 from uav_formation_env.scenarios import sample_encounter
 from uav_formation_env.suites import base_config
 
-#: Small encounters whose obstacles start at the detection range: the expert avoids from the first decision.
-NEAR = EncounterConfig(n_uavs=(2, 3), n_obstacles=(1, 2), start_range=(1.0, 1.1))
+#: Small, short encounters whose obstacles start at the detection range: the expert avoids from the first decision.
+NEAR = EncounterConfig(n_uavs=(1, 3), n_obstacles=(1, 2), start_range=(1.0, 1.1), max_encounter_time=60.0,
+                       goal_margin=20.0, time_limit=(1.6, 30.0))
 
 
 def _zero_residual_model():
@@ -38,11 +40,12 @@ def test_residual_is_an_action_mode_and_a_bad_mode_names_the_field_and_the_choic
 
 
 def test_the_residual_is_added_to_the_expert_and_clipped():
-    """a = +1 on an expert command of 0.5 applies 1 (not 1.5); a = -0.2 applies 0.3; inactive rows are ignored."""
-    env = BatchedEnv("random", 2, random_config(action_mode="residual"), encounter=NEAR, labels=False)
+    """a = +1 on an expert command of 0.5 applies 1 (not 1.5); a = -0.2 applies 0.3. The applied action
+    shows in the expert_agreement term, mean((applied - expert)^2): (0.5^2 + 0.2^2) / 2 = 0.145 (unclipped: 0.52)."""
+    config = random_config(action_mode="residual", reward=RewardConfig(expert_agreement=1.0))
+    env = BatchedEnv("random", 2, config, encounter=NEAR, labels=False)
     env.reset(seeds=[3, 4], observe=False)
-    expert = env._expert
-    assert type(expert).__name__ == "CollisionConeExpert"  # built by the core, none passed
+    assert type(env._expert).__name__ == "CollisionConeExpert"  # built by the core, none passed
 
     class Half:
         """Stands in for the expert: rate commands of 0.5 on both channels (setpoints 0.5 scale ahead)."""
@@ -58,11 +61,11 @@ def test_the_residual_is_added_to_the_expert_and_clipped():
     a[..., 0], a[..., 1] = 1.0, -0.2
     on = env.active.copy()
     _, _, _, _, info = env.step(a, observe=False)
-    effort_rate = env.state.psi_rate[on] / env.config.dynamics.r_lim
-    assert np.allclose(effort_rate, 1.0)              # 0.5 + 1 clipped to 1: the full heading rate
+    heading_rate = env.state.psi_rate[on] / env.config.dynamics.r_lim
+    assert np.allclose(heading_rate, 1.0)             # 0.5 + 1 clipped to 1: the full heading rate
     gamma_rate = env.state.gamma_rate[on] / env.config.dynamics.q_lim
     assert np.allclose(gamma_rate, 0.3)               # 0.5 - 0.2
-    assert np.isfinite(info["d_obs_min"][on]).all()
+    assert np.allclose(info["reward_terms"]["expert_agreement"][on], -0.145)
 
 
 def _rows_as_compared(rows):
@@ -74,10 +77,11 @@ def _rows_as_compared(rows):
 def test_a_zero_mean_residual_policy_flies_exactly_as_the_expert():
     """The same rows, through training.runner, for the expert (rate mode) and the untrained residual model;
     a rate-mode policy of zeros (what a residual the env did not add would fly) differs."""
-    rng = np.random.default_rng(11)
+    rng = np.random.default_rng(12)
     config = base_config({})
     scenarios = [sample_encounter(rng, NEAR, config, name=f"near_{i}") for i in range(3)]
     expert = run_entries(make_policy("expert"), scenarios, config)
+    assert sorted(r["end_reason"] for r in expert) == ["arrived", "arrived", "timeout"]  # not one kind of end
     model = _zero_residual_model()
     residual = run_entries(LearnedPolicy(model.policy, name="zero", action_mode="residual"), scenarios, config)
     assert _rows_as_compared(residual) == _rows_as_compared(expert)
@@ -101,3 +105,24 @@ def test_residual_mode_keeps_its_configured_expert():
     mine = CollisionConeExpert(config)
     env = BatchedEnv("random", 1, config, reference_policy=mine, labels=False)
     assert env._expert is mine and isinstance(config, EnvConfig)
+
+
+def test_train_ppo_in_residual_mode_starts_as_the_expert_and_refuses_what_cannot_be_residual(tmp_path, capsys):
+    """The run's model (actor frozen for its one rollout) has a zero action net: its mean is 0, the expert;
+    bc / dagger and discrete residual actions fail before a run folder is written."""
+    tiny = ["--timesteps", "16", "--n-envs", "2", "--set", "action_mode=residual", "--set", "n_steps=8",
+            "--set", "batch_size=8", "--set", "eval_episodes=0", "--set", "log_std_init=-1.6"]
+    out = tmp_path / "zero"
+    assert main(["train", "ppo", "--out", str(out), "--set", "vf_warmup_rollouts=1", *tiny]) == 0
+    model = load_model(out / "model.zip")
+    assert getattr(model, META_ATTR)["action_mode"] == "residual"
+    assert not model.policy.action_net.weight.any() and not model.policy.action_net.bias.any()
+    assert np.allclose(model.policy.log_std.detach().numpy(), -1.6)
+    policy = load_policy(out)
+    assert policy.action_mode == "residual" and policy.env_config(random_config()).action_mode == "residual"
+    assert main(["train", "ppo", "--out", str(tmp_path / "disc"), "--set", "action_bins=5", *tiny]) == 2
+    assert "action_mode = 'residual' needs continuous actions (action_bins = 0)" in capsys.readouterr().err
+    assert main(["train", "bc", "--out", str(tmp_path / "bc"), "--timesteps", "16", "--set",
+                 "action_mode=residual"]) == 2
+    assert "action_mode = 'residual' does not fit train bc" in capsys.readouterr().err
+    assert not (tmp_path / "disc").exists() and not (tmp_path / "bc").exists()
