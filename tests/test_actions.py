@@ -149,7 +149,8 @@ def test_a_scripted_policys_setpoints_round_trip(policy):
 
 def test_modes_are_validated_with_the_field_and_the_allowed_values():
     for bad in ("heading", "", None, 1, "Rate"):
-        with pytest.raises(ValueError, match=r"EnvConfig.action_mode must be one of \('rate', 'setpoint', 'residual'\)"):
+        allowed = r"\('rate', 'setpoint', 'residual'\)"
+        with pytest.raises(ValueError, match=r"EnvConfig.action_mode must be one of " + allowed):
             random_config(action_mode=bad)
     with pytest.raises(ValueError, match="EnvConfig.action_mode"):
         random_config().replace(action_mode="rates")
