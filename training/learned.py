@@ -26,7 +26,14 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from uav_formation_env.actions import level_actions
 from uav_formation_env.batch_env import random_config
-from uav_formation_env.config import ACTION_BINS_RANGE, ACTION_MODES, EnvConfig, ObsConfig, valid_action_bins
+from uav_formation_env.config import (
+    ACTION_BINS_RANGE,
+    ACTION_MODES,
+    RESIDUAL_GATES,
+    EnvConfig,
+    ObsConfig,
+    valid_action_bins,
+)
 from uav_formation_env.observations import ObsLayout
 
 #: Version of the metadata written into every model zip (``model.uav_formation["format"]``).
@@ -36,10 +43,11 @@ META_ATTR = "uav_formation"
 
 
 def model_metadata(algo: str, config: EnvConfig) -> dict:
-    """The metadata dict stored in a model zip: format, algorithm, observation config, action mode and bins."""
+    """The metadata dict stored in a model zip: format, algorithm, observation config, action mode, residual
+    gate and bins."""
     return {"format": MODEL_FORMAT, "algo": algo, "obs": dataclasses.asdict(config.obs),
             "decision_interval": int(config.decision_interval), "action_mode": config.action_mode,
-            "action_bins": int(config.action_bins)}
+            "residual_gate": config.residual_gate, "action_bins": int(config.action_bins)}
 
 
 def metadata_action_mode(meta: dict | None) -> str:
@@ -53,6 +61,19 @@ def metadata_action_mode(meta: dict | None) -> str:
     if mode not in ACTION_MODES:
         raise ValueError(f"model metadata action_mode must be one of {ACTION_MODES}, got {mode!r}")
     return mode
+
+
+def metadata_residual_gate(meta: dict | None) -> str:
+    """The residual gate of a model's metadata (``"always"`` without metadata or for models saved before
+    the gate existed).
+
+    Raises:
+        ValueError: a gate that is not one of ``RESIDUAL_GATES``.
+    """
+    gate = "always" if meta is None else meta.get("residual_gate", "always")
+    if gate not in RESIDUAL_GATES:
+        raise ValueError(f"model metadata residual_gate must be one of {RESIDUAL_GATES}, got {gate!r}")
+    return gate
 
 
 def metadata_action_bins(meta: dict | None) -> int:
@@ -159,31 +180,36 @@ class LearnedPolicy:
         obs_config: the observation config the policy was trained on (checked at ``reset``);
             None skips the layout check (the observation size is still checked).
         action_mode: the ``EnvConfig.action_mode`` its actions mean (checked at ``reset``).
+        residual_gate: the ``EnvConfig.residual_gate`` it was trained under (checked at ``reset``).
     """
 
     def __init__(self, policy: ActorCriticPolicy, name: str = "learned", obs_config: ObsConfig | None = None,
-                 action_mode: str = "rate"):
+                 action_mode: str = "rate", residual_gate: str = "always"):
         if not isinstance(policy, ActorCriticPolicy):
             raise ValueError(f"policy must be an SB3 ActorCriticPolicy, got {type(policy).__name__}")
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
+        if residual_gate not in RESIDUAL_GATES:
+            raise ValueError(f"residual_gate must be one of {RESIDUAL_GATES}, got {residual_gate!r}")
         self.policy = policy
         self.name = name
         self.obs_config = obs_config
         self.action_mode = action_mode
+        self.residual_gate = residual_gate
         self.obs_size = int(policy.observation_space.shape[0])
         self.action_bins = policy_action_bins(policy.action_space)
 
     def env_config(self, config: EnvConfig) -> EnvConfig:
-        """``config`` with this model's observation config and action mode (build evaluation envs with it)."""
-        config = dataclasses.replace(config, action_mode=self.action_mode)
+        """``config`` with this model's observation config, action mode and residual gate (build evaluation envs
+        with it)."""
+        config = dataclasses.replace(config, action_mode=self.action_mode, residual_gate=self.residual_gate)
         return config if self.obs_config is None else dataclasses.replace(config, obs=self.obs_config)
 
     def reset(self, env, rows) -> None:
         """Check that ``env`` produces the observations this model was trained on (stateless otherwise).
 
         Raises:
-            ValueError: the observation size, the observation config or the action mode differ.
+            ValueError: the observation size, the observation config, the action mode or the residual gate differ.
         """
         size = env.layout.size
         if size != self.obs_size:
@@ -196,6 +222,9 @@ class LearnedPolicy:
         if env.config.action_mode != self.action_mode:
             raise ValueError(f"model {self.name!r} acts in action_mode={self.action_mode!r}, this env in "
                              f"{env.config.action_mode!r}; build the env with policy.env_config(config)")
+        if env.config.residual_gate != self.residual_gate:
+            raise ValueError(f"model {self.name!r} was trained with residual_gate={self.residual_gate!r}, this env "
+                             f"has {env.config.residual_gate!r}; build the env with policy.env_config(config)")
 
     def act(self, env, obs: np.ndarray) -> np.ndarray:
         """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions)."""
@@ -294,7 +323,8 @@ def load_policy(path, name: str | None = None) -> LearnedPolicy:
     default = file.parent.name if file.name in ("model.zip", "checkpoint.zip") else file.stem
     model.policy.set_training_mode(False)
     try:
-        mode = metadata_action_mode(meta)
+        mode, gate = metadata_action_mode(meta), metadata_residual_gate(meta)
     except ValueError as exc:
         raise ValueError(f"{file}: {exc}") from None
-    return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config, action_mode=mode)
+    return LearnedPolicy(model.policy, name=name or default, obs_config=obs_config, action_mode=mode,
+                         residual_gate=gate)

@@ -100,8 +100,8 @@ def _evaluate(model, params, env_config, encounter) -> float | None:
     if params["eval_episodes"] == 0:
         return None
     # fixed evaluation encounters, disjoint from the training seeds (seed + b, seed + 100_003 i + b)
-    return success_rate(LearnedPolicy(model.policy, action_mode=env_config.action_mode), params["eval_episodes"],
-                        seed=10_000_019 + params["seed"],
+    policy = LearnedPolicy(model.policy, action_mode=env_config.action_mode, residual_gate=env_config.residual_gate)
+    return success_rate(policy, params["eval_episodes"], seed=10_000_019 + params["seed"],
                         config=env_config, encounter=encounter)
 
 

@@ -35,7 +35,8 @@ the policy sees:
   state the policy sees; the action applied is ``clip(expert_action + a, -1, 1)`` in the rate mode's
   terms (the mapping below is the rate mode's), so a = 0 flies the expert exactly (residual RL:
   PPO starts from the expert and learns only corrections). ``BatchedEnv.step`` adds it; the functions
-  here take the applied action.
+  here take the applied action. With ``EnvConfig.residual_gate = "idle"`` it adds it only for UAVs whose
+  expert is not avoiding (``batch_env.expert_avoiding``); the others apply the expert's action unchanged.
 
 With ``EnvConfig.action_bins = n`` (odd, > 0) an agent acts in ``MultiDiscrete([n, n])`` instead:
 level k of a channel is the action ``a = -1 + 2 k / (n - 1)`` (:func:`level_actions`; the middle

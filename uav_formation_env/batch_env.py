@@ -50,6 +50,27 @@ def random_config(**overrides) -> EnvConfig:
     return make_scenario("paper_iv_b", decision_interval=10, **overrides)
 
 
+def expert_avoiding(info: dict) -> np.ndarray:
+    """(B, N) bool: the UAVs a ``CollisionConeExpert`` is avoiding with at its last ``act`` (its ``info``): an
+    avoidance plane latched, an Eq. 44 friendly copy, the friendly guard or the reachable escape active.
+
+    Raises:
+        ValueError: ``info`` has no ``"plane"`` (the expert has not acted, or is not a CollisionConeExpert).
+    """
+    from baselines.expert_memory import IDLE  # baselines imports the core at import time
+
+    if "plane" not in info:
+        raise ValueError("residual_gate = 'idle' reads the expert's info['plane'] (a CollisionConeExpert's, after "
+                         f"act); got info keys {sorted(info)}")
+    on = info["plane"] != IDLE
+    for key in ("friendly_active", "reachable_escape"):  # (B, N) bool
+        if key in info:
+            on = on | info[key]
+    if "friendly_guard" in info:  # (B, N) the UAV each copies, -1 for none
+        on = on | (info["friendly_guard"] >= 0)
+    return on
+
+
 def check_scenario_config(scenario, config: EnvConfig | None):
     """Refuse a paper scenario name given with a config of another encounter.
 
@@ -421,7 +442,9 @@ class BatchedEnv:
         Args:
             actions: (B, N, 2) in [-1, 1] (finite values outside are clipped); rows of UAVs not in
                 their episode are ignored. In ``action_mode="residual"`` the action applied is
-                ``clip(expert_actions + actions, -1, 1)`` (the clipped actions added to the expert's).
+                ``clip(expert_actions + actions, -1, 1)`` (the clipped actions added to the expert's);
+                with ``residual_gate="idle"`` a UAV whose expert is avoiding (:func:`expert_avoiding`)
+                gets ``expert_actions`` whatever its action.
 
         Raises:
             RuntimeError: before the first reset(). ValueError: actions not numbers, of the wrong
@@ -455,6 +478,8 @@ class BatchedEnv:
         if self._expert is not None:  # one expert call per decision: the expert keeps a memory between calls
             expert = self.expert_actions(self._expert)
             if cfg.action_mode == "residual":
+                if cfg.residual_gate == "idle":  # an avoiding UAV flies the expert's command as it is
+                    a = np.where(expert_avoiding(self._expert.info)[..., None], 0.0, a)
                 a = clip(np.where(active0[..., None], expert + a, 0.0), -1.0, 1.0)
             agreement = np.mean((a - expert) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)

@@ -352,6 +352,8 @@ class EpisodeConfig:
 
 #: The values of EnvConfig.action_mode.
 ACTION_MODES = ("rate", "setpoint", "residual")
+#: The values of EnvConfig.residual_gate: where a residual action corrects the expert.
+RESIDUAL_GATES = ("always", "idle")
 #: Inclusive range of the odd level counts of EnvConfig.action_bins (0: continuous Box actions).
 ACTION_BINS_RANGE = (3, 101)
 
@@ -412,7 +414,8 @@ class EnvConfig:
 
     Ranges: ``delay_s`` a multiple of dt in [0, 60] s and at most 10,000 steps, ``decision_interval``
     an integer in [1, 10,000]; d_fs < d_c, friendly_radius < d_fs; ``action_mode`` one of
-    ``ACTION_MODES`` (see ``uav_formation_env.actions``); ``action_bins`` 0 or an odd integer in
+    ``ACTION_MODES`` (see ``uav_formation_env.actions``); ``residual_gate`` one of ``RESIDUAL_GATES``,
+    "idle" only with ``action_mode="residual"``; ``action_bins`` 0 or an odd integer in
     ``ACTION_BINS_RANGE``; no ``perturb.failure_t`` with a delay.
 
     Raises:
@@ -432,6 +435,9 @@ class EnvConfig:
     #: (an offset from the nominal guidance's heading and flight path) or "residual" (a correction added to
     #: the collision-cone expert's rate command, clipped to [-1, 1]); ``uav_formation_env.actions``
     action_mode: str = "rate"
+    #: where a residual action corrects the expert: "always" (every UAV in its episode) or "idle" (only
+    #: UAVs whose expert is not avoiding; the others fly the expert's command unchanged); ``actions``
+    residual_gate: str = "always"
     perturb: PerturbationConfig = field(default_factory=PerturbationConfig)
     #: 0: each agent acts in Box(-1, 1, (2,)); n (odd): in MultiDiscrete([n, n]), level k of a channel meaning
     #: a = -1 + 2 k / (n - 1) (``actions.level_actions``; the adapters map it, the core stays continuous)
@@ -449,6 +455,11 @@ class EnvConfig:
         check_range(self, 0.0, 60.0, "s", "delay_s")
         _check(isinstance(self.action_mode, str) and self.action_mode in ACTION_MODES, "EnvConfig.action_mode",
                f"one of {ACTION_MODES}", self.action_mode)
+        _check(isinstance(self.residual_gate, str) and self.residual_gate in RESIDUAL_GATES, "EnvConfig.residual_gate",
+               f"one of {RESIDUAL_GATES}", self.residual_gate)
+        _check(self.residual_gate == "always" or self.action_mode == "residual", "EnvConfig.residual_gate",
+               f"'always' unless action_mode = 'residual' (it gates the residual; action_mode = {self.action_mode!r})",
+               self.residual_gate)
         lo, hi = ACTION_BINS_RANGE
         _check(valid_action_bins(self.action_bins), "EnvConfig.action_bins",
                f"0 (continuous actions) or an odd integer in [{lo}, {hi}] (levels per action channel)",
