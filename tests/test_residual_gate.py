@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from baselines.expert_memory import IDLE, H
-from training.learned import META_ATTR, LearnedPolicy, load_policy, model_metadata
+from training.learned import (META_ATTR, LearnedPolicy, load_policy, metadata_action_mode, metadata_residual_gate,
+                              model_metadata)
 from training.params import defaults
 from training.ppo import make_ppo, zero_actor_mean
 from training.runner import run_entries
@@ -154,3 +155,13 @@ def test_the_runner_shadow_compares_what_a_gated_model_flies():
     assert all(r["agree_same_side"] == 1.0 for r in rows["idle"] if r["agree_avoid_decisions"])
     assert any(r["agree_same_side"] < 1.0 for r in rows["always"] if r["agree_avoid_decisions"])
     assert all(r["agree_mae_heading"] > 0 for r in rows["idle"])   # the idle decisions are corrected
+
+
+def test_model_metadata_choices_default_for_old_models_and_name_a_bad_value():
+    assert metadata_action_mode(None) == "rate" and metadata_action_mode({}) == "rate"
+    assert metadata_residual_gate(None) == "always" and metadata_residual_gate({"action_mode": "residual"}) == "always"
+    assert metadata_residual_gate({"residual_gate": "idle"}) == "idle"
+    with pytest.raises(ValueError, match=r"model metadata action_mode must be one of .*'residual'\), got 'x'"):
+        metadata_action_mode({"action_mode": "x"})
+    with pytest.raises(ValueError, match=r"model metadata residual_gate must be one of \('always', 'idle'\), got 'x'"):
+        metadata_residual_gate({"residual_gate": "x"})

@@ -50,30 +50,26 @@ def model_metadata(algo: str, config: EnvConfig) -> dict:
             "residual_gate": config.residual_gate, "action_bins": int(config.action_bins)}
 
 
-def metadata_action_mode(meta: dict | None) -> str:
-    """The action mode of a model's metadata (``"rate"`` without metadata or for models saved before
-    the mode existed).
+def _metadata_choice(meta: dict | None, key: str, default: str, allowed: tuple) -> str:
+    """``meta[key]``, or ``default`` without metadata or for models saved before the key existed.
 
     Raises:
-        ValueError: a mode that is not one of ``ACTION_MODES``.
+        ValueError: a value that is not one of ``allowed``, naming the key.
     """
-    mode = "rate" if meta is None else meta.get("action_mode", "rate")
-    if mode not in ACTION_MODES:
-        raise ValueError(f"model metadata action_mode must be one of {ACTION_MODES}, got {mode!r}")
-    return mode
+    value = default if meta is None else meta.get(key, default)
+    if value not in allowed:
+        raise ValueError(f"model metadata {key} must be one of {allowed}, got {value!r}")
+    return value
+
+
+def metadata_action_mode(meta: dict | None) -> str:
+    """The action mode of a model's metadata (``"rate"`` for models saved before the mode existed)."""
+    return _metadata_choice(meta, "action_mode", "rate", ACTION_MODES)
 
 
 def metadata_residual_gate(meta: dict | None) -> str:
-    """The residual gate of a model's metadata (``"always"`` without metadata or for models saved before
-    the gate existed).
-
-    Raises:
-        ValueError: a gate that is not one of ``RESIDUAL_GATES``.
-    """
-    gate = "always" if meta is None else meta.get("residual_gate", "always")
-    if gate not in RESIDUAL_GATES:
-        raise ValueError(f"model metadata residual_gate must be one of {RESIDUAL_GATES}, got {gate!r}")
-    return gate
+    """The residual gate of a model's metadata (``"always"`` for models saved before the gate existed)."""
+    return _metadata_choice(meta, "residual_gate", "always", RESIDUAL_GATES)
 
 
 def metadata_action_bins(meta: dict | None) -> int:
