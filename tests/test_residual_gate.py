@@ -8,8 +8,14 @@ import pytest
 import torch
 
 from baselines.expert_memory import IDLE, H
-from training.learned import (META_ATTR, LearnedPolicy, load_policy, metadata_action_mode, metadata_residual_gate,
-                              model_metadata)
+from training.learned import (
+    META_ATTR,
+    LearnedPolicy,
+    load_policy,
+    metadata_action_mode,
+    metadata_residual_gate,
+    model_metadata,
+)
 from training.params import defaults
 from training.ppo import make_ppo, zero_actor_mean
 from training.runner import run_entries
