@@ -25,7 +25,7 @@ import numpy as np
 
 from baselines.expert import BOTH, IDLE, V
 from baselines.policy import ExpertPolicy
-from uav_formation_env.batch_env import BatchedEnv, expert_avoiding
+from uav_formation_env.batch_env import BatchedEnv, residual_applied
 from uav_formation_env.cones import take_along
 from uav_formation_env.suites import base_config, primary_obstacle, speed_band, stratum
 
@@ -74,9 +74,7 @@ class ExpertShadow:
         on = env.active
         a = np.clip(actions, -1.0, 1.0)
         if env.config.action_mode == "residual":  # the learner's actions correct the expert's: compare what is flown
-            if env.config.residual_gate == "idle":
-                a = np.where(expert_avoiding(info)[..., None], 0.0, a)
-            a = np.clip(e + a, -1.0, 1.0)
+            a = residual_applied(a, e, self.policy.expert, env.config)
         err = np.where(on[..., None], a - e, 0.0)
         self.n += on.sum(-1)
         self.abs += np.abs(err).sum(1)

@@ -50,6 +50,20 @@ def random_config(**overrides) -> EnvConfig:
     return make_scenario("paper_iv_b", decision_interval=10, **overrides)
 
 
+def residual_applied(actions, expert_actions, expert, config: EnvConfig) -> np.ndarray:
+    """(B, N, 2) the action flown in ``action_mode="residual"``: ``clip(expert_actions + actions, -1, 1)``, with
+    ``residual_gate="idle"`` the expert's own action for the UAVs it is avoiding with (:func:`expert_avoiding`).
+
+    Args:
+        actions: (B, N, 2) the residual actions in [-1, 1]; expert_actions: (B, N, 2) the expert's normalised
+            actions; expert: the expert that gave them (its ``info`` is read with the gate); config: the env's
+            EnvConfig.
+    """
+    if config.residual_gate == "idle":  # an avoiding UAV flies the expert's command as it is
+        actions = np.where(expert_avoiding(expert.info)[..., None], 0.0, actions)
+    return clip(expert_actions + actions, -1.0, 1.0)
+
+
 def expert_avoiding(info: dict) -> np.ndarray:
     """(B, N) bool: the UAVs a ``CollisionConeExpert`` is avoiding with at its last ``act`` (its ``info``): an
     avoidance plane latched, an Eq. 44 friendly copy, the friendly guard or the reachable escape active.
@@ -478,9 +492,7 @@ class BatchedEnv:
         if self._expert is not None:  # one expert call per decision: the expert keeps a memory between calls
             expert = self.expert_actions(self._expert)
             if cfg.action_mode == "residual":
-                if cfg.residual_gate == "idle":  # an avoiding UAV flies the expert's command as it is
-                    a = np.where(expert_avoiding(self._expert.info)[..., None], 0.0, a)
-                a = clip(np.where(active0[..., None], expert + a, 0.0), -1.0, 1.0)
+                a = np.where(active0[..., None], residual_applied(a, expert, self._expert, cfg), 0.0)
             agreement = np.mean((a - expert) ** 2, axis=-1)
         running0 = reduce_last(np.logical_or, active0)
         b, n = active0.shape
