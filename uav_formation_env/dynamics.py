@@ -206,7 +206,8 @@ class UavArrays(NamedTuple):
 
     Attributes:
         pos: (B, N, 3) [m]; psi, gamma: (B, N) heading, flight-path angle [rad]; speed: (B, N) [m/s];
-        alive: (B, N) bool, the UAVs that fly (the others stay where they are).
+        alive: (B, N) bool, the UAVs that fly (the others stay where they are);
+        psi_rate, gamma_rate: (B, N) the last step's rates [rad/s] (what a frozen env keeps).
     """
 
     pos: np.ndarray
@@ -214,6 +215,8 @@ class UavArrays(NamedTuple):
     gamma: np.ndarray
     speed: np.ndarray
     alive: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
 
 
 class ObstacleArrays(NamedTuple):
@@ -266,7 +269,7 @@ class StepOutput(NamedTuple):
     d_uav: np.ndarray
 
 
-def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, out: StepOutput) -> None:
+def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, moving, out: StepOutput) -> None:
     """One physics step of every env into ``out``, and the separations of the new state:
     Eq. (4) rates (:func:`heading_rate`, :func:`flight_path_rate`) and the Euler step of
     Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
@@ -278,22 +281,33 @@ def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, out
 
     Args:
         u: (B, N, 2) Eq. (4) setpoints (u_psi, u_gamma) [rad].
+        moving: (B,) bool, the envs stepped; the others are frozen: ``out`` holds their state as it
+            is (positions, angles, rates and obstacles), only their separations are computed.
     """
     # numba types a NamedTuple argument in Python (about 0.3 us a value: 8 us here, a fifth of a B = 1
     # step) and a plain tuple in C: the kernel takes plain tuples and names them again
-    _physics_step(u, tuple(uav), tuple(obs), tuple(params), tuple(out))
+    _physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(out))
 
 
 @numba.njit(cache=True)
-def _physics_step(u, uav_t, obs_t, params_t, out_t):
+def _physics_step(u, uav_t, obs_t, params_t, moving, out_t):
     uav, obs, p, out = UavArrays(*uav_t), ObstacleArrays(*obs_t), StepParams(*params_t), StepOutput(*out_t)
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
     pos, psi, gamma, speed, alive = uav.pos, uav.psi, uav.gamma, uav.speed, uav.alive
     obs_pos, obs_vel, obs_turn = obs.pos, obs.vel, obs.turn
     pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o = out.pos, out.psi, out.gamma, out.psi_rate, out.gamma_rate
     obs_pos_o, obs_vel_o = out.obs_pos, out.obs_vel
+    psi_rate, gamma_rate = uav.psi_rate, uav.gamma_rate
     n_env, n = alive.shape
     for b in range(n_env):
+        if not moving[b]:  # a frozen env (its episode ended) keeps its state exactly
+            for i in range(n):
+                pos_o[b, i] = pos[b, i]
+                psi_o[b, i], gamma_o[b, i] = psi[b, i], gamma[b, i]
+                psi_rate_o[b, i], gamma_rate_o[b, i] = psi_rate[b, i], gamma_rate[b, i]
+            obs_pos_o[b] = obs_pos[b]
+            obs_vel_o[b] = obs_vel[b]
+            continue
         for i in range(n):
             if alive[b, i]:
                 psi_dot = heading_rate(u[b, i, 0], psi[b, i], p.tau_psi, p.r_lim)
@@ -318,6 +332,73 @@ def _physics_step(u, uav_t, obs_t, params_t, out_t):
             for x in range(3):
                 obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel_o[b, k, x] * p.dt
     separation_distances(pos_o, obs_pos_o, alive, obs.mask, out.d_obs, out.d_uav)
+
+
+class ManoeuvreArrays(NamedTuple):
+    """What :func:`manoeuvre_separations` flies: UAVs, their constant-velocity obstacles and the manoeuvres.
+
+    Attributes:
+        pos: (B, N, 3) [m]; psi, gamma: (B, N) [rad]; speed: (B, N) [m/s]; test: (B, N) bool, the UAVs
+        flown (the others get +inf); obs_pos, obs_vel: (B, K, 3) [m], [m/s]; obs_mask: (B, K) bool, the
+        obstacles that count; targets: (M, 2) Eq. (4) setpoint offsets (heading added to the UAV's own,
+        flight-path angle absolute) [rad].
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    test: np.ndarray
+    obs_pos: np.ndarray
+    obs_vel: np.ndarray
+    obs_mask: np.ndarray
+    targets: np.ndarray
+
+
+def manoeuvre_separations(arrays: ManoeuvreArrays, params: StepParams, steps: int, out) -> None:
+    """Minimum obstacle distance of every UAV flying every manoeuvre, into ``out`` (B, N, M) [m].
+
+    UAV i of env b holds the setpoints ``(psi_0 + targets[m, 0], targets[m, 1])`` for ``steps``
+    Euler steps of ``params.dt`` (Eq. 4 rates :func:`heading_rate`, :func:`flight_path_rate` under
+    the limits of ``params``, Eq. 3-4 by the core's :func:`_euler`), against obstacles at constant
+    velocity (Assumption 1); the distance is taken at t = 0, dt, ..., steps * dt, to the obstacles
+    of ``obs_mask`` (+inf with none). One trajectory at a time, the loop over time inside: the
+    reachability test's forward simulation (``reachability.best_separation``).
+    """
+    _manoeuvre_separations(tuple(arrays), tuple(params), steps, out)
+
+
+@numba.njit(cache=True)
+def _manoeuvre_separations(arrays_t, params_t, steps, out):
+    a, p = ManoeuvreArrays(*arrays_t), StepParams(*params_t)
+    pos, psi, gamma, speed, test = a.pos, a.psi, a.gamma, a.speed, a.test
+    obs_pos, obs_vel, obs_mask, targets = a.obs_pos, a.obs_vel, a.obs_mask, a.targets
+    n_env, n = psi.shape
+    n_obs = obs_pos.shape[1]
+    for b in range(n_env):
+        for i in range(n):
+            for m in range(targets.shape[0]):
+                if not test[b, i]:
+                    out[b, i, m] = np.inf
+                    continue
+                x, y, z, h, g = pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i]
+                u_psi, u_gamma = psi[b, i] + targets[m, 0], targets[m, 1]
+                best = np.inf
+                for s in range(steps + 1):
+                    t = s * p.dt
+                    for k in range(n_obs):
+                        if obs_mask[b, k]:
+                            # (obstacle + velocity * t) - UAV, squared and summed in x, y, z order, as NumPy did
+                            dx = obs_pos[b, k, 0] + obs_vel[b, k, 0] * t - x
+                            dy = obs_pos[b, k, 1] + obs_vel[b, k, 1] * t - y
+                            dz = obs_pos[b, k, 2] + obs_vel[b, k, 2] * t - z
+                            best = min(best, np.sqrt(dx * dx + dy * dy + dz * dz))
+                    if s == steps:  # the last distance needs no step after it
+                        break
+                    psi_dot = heading_rate(u_psi, h, p.tau_psi, p.r_lim)
+                    gamma_dot = flight_path_rate(u_gamma, g, p.tau_gamma, p.q_lim)
+                    x, y, z, h, g, _ = _euler((x, y, z), h, g, speed[b, i], psi_dot, gamma_dot, p.dt, p.gamma_max)
+                out[b, i, m] = best
 
 
 def guidance_command(angle, angle_hat, k, tau, wrap=False):

@@ -8,8 +8,8 @@ single manoeuvre of the set reaches d_C, ``marginal`` in between. ``no_simple_es
 "infeasible": a closed loop that chains turns, holds, climbs and dives can do better (29 of the 85
 entries encounters_v0 called ``infeasible`` were flown without a loss, 27 of them by ``search``), so
 the v1 suites name the level for what it measures; the v0 files keep ``infeasible`` (V0_LABELS).
-It is a batched forward simulation of the same dynamics as the core (no loop over envs, UAVs,
-manoeuvres or obstacles; the loop is over time), exact for the model, and independent of the
+It is a compiled forward simulation of the same dynamics as the core (its scalar Eq. 3-4 functions,
+:func:`~uav_formation_env.dynamics.manoeuvre_separations`), exact for the model, and independent of the
 margin S (which section 9 shows can be wrong).
 """
 
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dynamics import attitude_rates, euler_step
+from .dynamics import ManoeuvreArrays, StepParams, manoeuvre_separations
 
 LABELS = ("feasible", "marginal", "no_simple_escape")
 #: The names the v0 suites were written with (same levels; the third was called ``infeasible``).
@@ -46,38 +46,52 @@ def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, ob
                     horizon, dt=0.5, uav_mask=None):
     """Minimum obstacle distance of every manoeuvre, flown by every UAV independently.
 
+    A compiled forward simulation (:func:`~uav_formation_env.dynamics.manoeuvre_separations`, the
+    core's Eq. 3-4 functions) of ``ceil(horizon / dt)`` Euler steps, the distances taken at every
+    step's start and after the last.
+
     Args:
         uav_pos: (B, N, 3); uav_psi, uav_gamma, uav_speed: (B, N).
         obs_pos, obs_vel: (B, K, 3); obs_mask: (B, K) bool.
         dynamics: a DynamicsConfig (rate limits, time constants, gamma_max).
-        horizon: seconds to fly; dt: step of the forward simulation [s].
+        horizon: seconds to fly (>= 0); dt: step of the forward simulation [s] (> 0).
         uav_mask: optional (B, N) bool, UAVs to test (others get +inf).
 
     Returns:
         (B, N, M) minimum distance to any real obstacle over the horizon [m]; manoeuvre order as
         in :func:`manoeuvres` (index :func:`hold_index` is the hold manoeuvre).
+
+    Raises:
+        ValueError: an array of another shape or not finite, ``horizon`` < 0 or ``dt`` <= 0 (or not finite).
     """
+    if not (np.isfinite(horizon) and horizon >= 0 and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"best_separation: horizon must be >= 0 and dt > 0 (finite) [s], got horizon={horizon!r}, "
+                         f"dt={dt!r}")
+    uav_pos, obs_pos = np.asarray(uav_pos), np.asarray(obs_pos)
+    if uav_pos.ndim != 3 or obs_pos.ndim != 3:
+        raise ValueError(f"best_separation: uav_pos must be (B, N, 3) and obs_pos (B, K, 3), got {uav_pos.shape} and "
+                         f"{obs_pos.shape}")
+    b, n, k = uav_pos.shape[0], uav_pos.shape[1], obs_pos.shape[1]
+    if uav_mask is None:
+        uav_mask = np.ones((b, n), bool)
+    arrays = {"uav_pos": (uav_pos, (b, n, 3)), "uav_psi": (uav_psi, (b, n)), "uav_gamma": (uav_gamma, (b, n)),
+              "uav_speed": (uav_speed, (b, n)), "uav_mask": (uav_mask, (b, n)), "obs_pos": (obs_pos, (b, k, 3)),
+              "obs_vel": (obs_vel, (b, k, 3)), "obs_mask": (obs_mask, (b, k))}
+    flat = {}
+    for name, (x, shape) in arrays.items():
+        x = np.asarray(x)
+        if x.shape != shape:
+            raise ValueError(f"best_separation: {name} must have shape {shape}, got {x.shape}")
+        flat[name] = np.ascontiguousarray(x, dtype=bool if name.endswith("mask") else float)
+        if not name.endswith("mask") and not np.isfinite(flat[name]).all():
+            raise ValueError(f"best_separation: {name} must be finite (no NaN or inf)")
     man = manoeuvres(dynamics.gamma_max)
-    m = len(man)
-    pos = np.repeat(uav_pos[:, :, None, :], m, axis=2)                   # (B,N,M,3)
-    psi = np.repeat(uav_psi[:, :, None], m, axis=2)
-    gam = np.repeat(uav_gamma[:, :, None], m, axis=2)
-    speed = np.repeat(uav_speed[:, :, None], m, axis=2)
-    target_psi = uav_psi[:, :, None] + man[:, 0]
-    target_gam = np.broadcast_to(man[:, 1], gam.shape)
-    opos = obs_pos[:, None, None, :, :]                                  # (B,1,1,K,3)
-    ovel = obs_vel[:, None, None, :, :]
-    valid = obs_mask[:, None, None, :]
-    best = np.full(pos.shape[:3], np.inf)
-    steps = int(np.ceil(horizon / dt))
-    for s in range(steps + 1):
-        d = np.sqrt(np.sum((opos + ovel * (s * dt) - pos[..., None, :]) ** 2, axis=-1))
-        best = np.minimum(best, np.where(valid, d, np.inf).min(-1, initial=np.inf))
-        psi_dot, gam_dot = attitude_rates(target_psi, target_gam, psi, gam, dynamics.tau_psi,
-                                          dynamics.tau_gamma, dynamics.r_lim, dynamics.q_lim)
-        pos, psi, gam, _ = euler_step(pos, psi, gam, speed, psi_dot, gam_dot, dt, dynamics.gamma_max)
-    if uav_mask is not None:
-        best = np.where(uav_mask[..., None], best, np.inf)
+    arrays = ManoeuvreArrays(flat["uav_pos"], flat["uav_psi"], flat["uav_gamma"], flat["uav_speed"],
+                             flat["uav_mask"], flat["obs_pos"], flat["obs_vel"], flat["obs_mask"], man)
+    params = StepParams(float(dynamics.tau_psi), float(dynamics.tau_gamma), float(dynamics.r_lim),
+                        float(dynamics.q_lim), float(dt), float(dynamics.gamma_max))
+    best = np.empty((b, n, len(man)))
+    manoeuvre_separations(arrays, params, int(np.ceil(horizon / dt)), best)
     return best
 
 
