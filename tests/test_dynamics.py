@@ -10,6 +10,7 @@ from hypothesis.extra import numpy as hnp
 
 from uav_formation_env import FormationSim, initial_state, make_scenario
 from uav_formation_env import dynamics as dyn
+from uav_formation_env.core import separations
 from uav_formation_env.state import HISTORY_FIELDS
 
 DEG = math.pi / 180.0
@@ -224,6 +225,38 @@ def test_step_does_not_mutate_input(seed, delay):
     assert (nxt.t == state.t + 1).all()
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), delay=st.sampled_from([0, 3]), turn=st.booleans())
+def test_frozen_envs_keep_their_state_and_the_others_step_as_alone(seed, delay, turn):
+    """``moving``: a frozen env keeps every field (t, rates, obstacles, delay buffer) as it was; a moving env
+    steps exactly as in a step of every env; the separations are those of the new state."""
+    rng = np.random.default_rng(seed)
+    b = 4
+    state = _random_state(rng, b, delay_steps=delay)
+    obs_turn = rng.uniform(-0.05, 0.05, (b, state.n_obstacles)) if turn else None
+    for _ in range(2):  # rates and delay buffer of a real step, not the initial zeros
+        state = SIM.step(state, rng.uniform(-4, 4, (b, 3, 2)), obs_turn).state
+    moving = np.array([True, False, True, False])
+    cmd = rng.uniform(-4, 4, (b, 3, 2))
+    part, full = SIM.step(state, cmd, obs_turn, moving=moving), SIM.step(state, cmd, obs_turn)
+    got, stepped, kept = part.state.arrays(), full.state.arrays(), state.arrays()
+    assert got.keys() == kept.keys()
+    for name, a in got.items():
+        np.testing.assert_array_equal(a[moving], stepped[name][moving], err_msg=name)
+        np.testing.assert_array_equal(a[~moving], kept[name][~moving], err_msg=name)
+    np.testing.assert_array_equal(part.d_obs[moving], full.d_obs[moving])
+    np.testing.assert_array_equal(part.d_obs[~moving], separations(state)[0][~moving])
+    np.testing.assert_array_equal(part.d_uav[~moving], separations(state)[1][~moving])
+    assert not np.array_equal(got["uav_pos"][moving], kept["uav_pos"][moving])  # the moving envs did move
+
+
+def test_step_rejects_a_bad_moving_mask():
+    state = SIM.reset(2)
+    for bad in (np.ones(3, bool), np.ones(2), [True, False]):
+        with pytest.raises(ValueError, match=r"moving must be None or a bool array of shape \(2,\)"):
+            SIM.step(state, np.zeros((2, 3, 2)), moving=bad)
+
+
 def test_step_separations():
     state = SIM.reset(1)
     tr = SIM.step(state, np.zeros((1, 3, 2)))
@@ -336,7 +369,8 @@ def test_physics_step_takes_named_tuples_or_plain_tuples():
     b, n, k = 3, 2, 2
     d = SIM.config.dynamics
     uav = dyn.UavArrays(rng.normal(0, 1000, (b, n, 3)), rng.uniform(-3, 3, (b, n)), rng.uniform(-0.1, 0.1, (b, n)),
-                        np.full((b, n), 56.0), np.array([[True, False]] * b))
+                        np.full((b, n), 56.0), np.array([[True, False]] * b), rng.uniform(-0.05, 0.05, (b, n)),
+                        rng.uniform(-0.05, 0.05, (b, n)))
     obs = dyn.ObstacleArrays(rng.normal(0, 1000, (b, k, 3)), rng.normal(0, 30, (b, k, 3)), np.ones((b, k), bool),
                              np.broadcast_to(np.array([[0.0, 0.05]]), (b, k)))  # as the core passes it
     params = dyn.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
@@ -347,8 +381,9 @@ def test_physics_step_takes_named_tuples_or_plain_tuples():
                                                               (b, k, 3), (b, n, k), (b, n, n))))
 
     named, plain = fresh(), fresh()
-    dyn.physics_step(u, uav, obs, params, named)
-    dyn._physics_step(u, tuple(uav), tuple(obs), tuple(params), tuple(plain))
+    moving = np.ones(b, bool)
+    dyn.physics_step(u, uav, obs, params, moving, named)
+    dyn._physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(plain))
     for field, x, y in zip(dyn.StepOutput._fields, named, plain):
         np.testing.assert_array_equal(x, y, err_msg=field)
     np.testing.assert_array_equal(named.pos[:, 1], uav.pos[:, 1])      # not alive: stays, rates 0
@@ -360,8 +395,6 @@ def test_physics_step_takes_named_tuples_or_plain_tuples():
 
 def test_compiled_passes_refuse_inconsistent_shapes():
     """The kernels index without bounds checks, so shapes are checked before them."""
-    from uav_formation_env.core import separations
-
     with pytest.raises(ValueError, match=r"pos must have shape \(\.\.\., 3\)"):
         dyn.euler_step(np.zeros((2, 4)), 0.0, 0.0, 56.0, 0.1, 0.1, 0.05, 0.5)
     state = SIM.reset(2)

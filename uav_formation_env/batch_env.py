@@ -506,14 +506,11 @@ class BatchedEnv:
         turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
         fold = self._perturb is not None and self._perturb.failure_t is not None
         for _ in range(cfg.decision_interval):
+            # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
             tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)) if held is None else held,
-                               turn)
+                               turn, moving=dec.running)
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
-            if dec.running.all():
-                nxt = tr.state
-            else:  # an env whose episode ended earlier in this decision stays exactly as it ended
-                idle = np.flatnonzero(~dec.running)
-                nxt = tr.state.put(idle, st.take(idle))
+            nxt = tr.state
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
             step = StepArrays(d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate, nxt.t,
                               nxt.uav_pos, nxt.uav_psi, st.slots)

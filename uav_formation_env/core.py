@@ -28,6 +28,22 @@ def _zero_turn(b: int, k: int) -> np.ndarray:
     return np.broadcast_to(_ZERO_TURN, (b, k))
 
 
+@functools.cache
+def _all_moving(b: int) -> np.ndarray:
+    """(B,) True, read-only: ``moving`` of a step of every env."""
+    out = np.ones(b, bool)
+    out.flags.writeable = False
+    return out
+
+
+def _frozen_history(state: WorldState, moving: np.ndarray) -> tuple:
+    """The delay buffer after a step in which only the envs ``moving`` (B,) moved: theirs shifted by one
+    snapshot (this state's appended), the frozen envs' as it was."""
+    shifted = state.history[1:] + (state.snapshot(),)
+    return tuple({f: np.where(moving.reshape((-1,) + (1,) * (a.ndim - 1)), new[f], a) for f, a in old.items()}
+                 for old, new in zip(state.history, shifted))
+
+
 @dataclass(frozen=True)
 class Transition:
     """Result of one core step.
@@ -90,14 +106,16 @@ class FormationSim:
         """What the guidance sees: the snapshot ``delay_s`` old (identity without delay)."""
         return state.delayed()
 
-    def step(self, state: WorldState, command, obs_turn=None) -> Transition:
+    def step(self, state: WorldState, command, obs_turn=None, moving=None) -> Transition:
         """Advance every env by dt under the setpoints ``command`` (B, N, 2) [rad]. Pure.
 
         ``obs_turn``: None (constant-velocity obstacles, Assumption 1) or (B, K) turn rates [rad/s]
         of manoeuvring obstacles (``PerturbationConfig.turn_rate``); their velocities then change.
+        ``moving``: None (every env) or (B,) bool, the envs stepped: the others (ended episodes) keep
+        their state exactly, ``t`` and delay buffer included; their separations are those of that state.
 
         Raises:
-            ValueError: command or obs_turn of the wrong shape or not finite.
+            ValueError: command, obs_turn or moving of the wrong shape, type or not finite.
         """
         state.check_shapes()
         u = np.asarray(command, dtype=float)
@@ -108,6 +126,11 @@ class FormationSim:
             raise ValueError("command must be finite (no NaN or inf)")
         b, n = state.alive.shape
         k = state.n_obstacles
+        if moving is None:
+            moving = _all_moving(b)
+        elif not (isinstance(moving, np.ndarray) and moving.shape == (b,) and moving.dtype == np.bool_):
+            raise ValueError(f"moving must be None or a bool array of shape {(b,)} (the envs stepped), got "
+                             f"{type(moving).__name__} {np.shape(moving)}")
         if obs_turn is None:
             turn = _zero_turn(b, k)
         else:
@@ -121,14 +144,17 @@ class FormationSim:
                                   obs_pos=np.empty((b, k, 3)), obs_vel=np.empty((b, k, 3)),
                                   d_obs=np.empty((b, n, k)), d_uav=np.empty((b, n, n)))
         dynamics.physics_step(
-            u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive),
+            u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
+                                  state.psi_rate, state.gamma_rate),
             dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, turn),
-            self._params, out)
-        new = dict(t=state.t + 1, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
+            self._params, moving, out)
+        new = dict(t=state.t + moving, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
                    gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:
             new["obs_vel"] = out.obs_vel
-        if state.history:  # drop the oldest snapshot, append this step's (no array is copied)
-            new["history"] = state.history[1:] + (state.snapshot(),)
+        if state.history and (moving is _all_moving(b) or moving.all()):
+            new["history"] = state.history[1:] + (state.snapshot(),)  # drop the oldest, append this step's: no copy
+        elif state.history:
+            new["history"] = _frozen_history(state, moving)
         nxt = state.evolve(**new)
         return Transition(nxt, out.d_obs, out.d_uav)
