@@ -95,12 +95,17 @@ def _climb(gamma, gamma_dot, dt, gamma_max):
 
 
 @numba.njit(cache=True)
+def _euler_at(pos, vel, psi, gamma, psi_dot, gamma_dot, dt, gamma_max):
+    """:func:`_euler` given the Eq. (3) velocity ``vel`` = :func:`_velocity` of (speed, psi, gamma)."""
+    new_gamma = _climb(gamma, gamma_dot, dt, gamma_max)
+    return (pos[0] + vel[0] * dt, pos[1] + vel[1] * dt, pos[2] + vel[2] * dt, wrap_angle(psi + psi_dot * dt),
+            new_gamma, (new_gamma - gamma) / dt)
+
+
+@numba.njit(cache=True)
 def _euler(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
     """One UAV's explicit Euler step of Eq. (3)-(4) from ``pos`` = (x, y, z); see :func:`euler_step`."""
-    vx, vy, vz = _velocity(speed, psi, gamma)
-    new_gamma = _climb(gamma, gamma_dot, dt, gamma_max)
-    return (pos[0] + vx * dt, pos[1] + vy * dt, pos[2] + vz * dt, wrap_angle(psi + psi_dot * dt), new_gamma,
-            (new_gamma - gamma) / dt)
+    return _euler_at(pos, _velocity(speed, psi, gamma), psi, gamma, psi_dot, gamma_dot, dt, gamma_max)
 
 
 @numba.njit(cache=True)
@@ -374,31 +379,59 @@ def _manoeuvre_separations(arrays_t, params_t, steps, out):
     pos, psi, gamma, speed, test = a.pos, a.psi, a.gamma, a.speed, a.test
     obs_pos, obs_vel, obs_mask, targets = a.obs_pos, a.obs_vel, a.obs_mask, a.targets
     n_env, n = psi.shape
-    n_obs = obs_pos.shape[1]
+    n_man = targets.shape[0]
+    track = np.empty((steps + 1, obs_pos.shape[1], 3))  # one env's real obstacles at every sample time
+    # one UAV's M trajectories, flown in lockstep: M independent chains of divisions and roundings a step
+    # (each step of one trajectory waits for the last), which the CPU overlaps
+    state = np.empty((6, n_man))
+    x, y, z, h, g, best = state[0], state[1], state[2], state[3], state[4], state[5]
+    # the Eq. (3) velocities of each trajectory's last two attitudes: once a manoeuvre holds its attitude
+    # (or, at dt > tau, swings between two), a step needs no cos / sin (exact: the same inputs)
+    seen = np.empty((n_man, 2, 2))
+    vel = np.empty((n_man, 2, 3))
     for b in range(n_env):
-        for i in range(n):
-            for m in range(targets.shape[0]):
-                if not test[b, i]:
-                    out[b, i, m] = np.inf
-                    continue
-                x, y, z, h, g = pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i]
-                u_psi, u_gamma = psi[b, i] + targets[m, 0], targets[m, 1]
-                best = np.inf
+        n_obs = 0
+        for k in range(obs_pos.shape[1]):
+            if obs_mask[b, k]:
                 for s in range(steps + 1):
-                    t = s * p.dt
-                    for k in range(n_obs):
-                        if obs_mask[b, k]:
-                            # (obstacle + velocity * t) - UAV, squared and summed in x, y, z order, as NumPy did
-                            dx = obs_pos[b, k, 0] + obs_vel[b, k, 0] * t - x
-                            dy = obs_pos[b, k, 1] + obs_vel[b, k, 1] * t - y
-                            dz = obs_pos[b, k, 2] + obs_vel[b, k, 2] * t - z
-                            best = min(best, np.sqrt(dx * dx + dy * dy + dz * dz))
-                    if s == steps:  # the last distance needs no step after it
-                        break
-                    psi_dot = heading_rate(u_psi, h, p.tau_psi, p.r_lim)
-                    gamma_dot = flight_path_rate(u_gamma, g, p.tau_gamma, p.q_lim)
-                    x, y, z, h, g, _ = _euler((x, y, z), h, g, speed[b, i], psi_dot, gamma_dot, p.dt, p.gamma_max)
-                out[b, i, m] = best
+                    for c in range(3):
+                        track[s, n_obs, c] = obs_pos[b, k, c] + obs_vel[b, k, c] * (s * p.dt)
+                n_obs += 1
+        for i in range(n):
+            if not test[b, i]:
+                out[b, i, :] = np.inf
+                continue
+            for m in range(n_man):
+                x[m], y[m], z[m], h[m], g[m], best[m] = pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], \
+                    gamma[b, i], np.inf
+                seen[m] = np.nan
+            for s in range(steps + 1):
+                for k in range(n_obs):
+                    ox, oy, oz = track[s, k, 0], track[s, k, 1], track[s, k, 2]
+                    for m in range(n_man):
+                        # (obstacle + velocity * t) - UAV, squared and summed in x, y, z order, as NumPy did;
+                        # the least square, its root at the end: sqrt is monotone and correctly rounded
+                        dx, dy, dz = ox - x[m], oy - y[m], oz - z[m]
+                        best[m] = min(best[m], dx * dx + dy * dy + dz * dz)
+                if s == steps:  # the last distance needs no step after it
+                    break
+                for m in range(n_man):
+                    hm, gm = h[m], g[m]
+                    if hm == seen[m, 0, 0] and gm == seen[m, 0, 1]:
+                        v = (vel[m, 0, 0], vel[m, 0, 1], vel[m, 0, 2])
+                    elif hm == seen[m, 1, 0] and gm == seen[m, 1, 1]:
+                        v = (vel[m, 1, 0], vel[m, 1, 1], vel[m, 1, 2])
+                    else:
+                        v = _velocity(speed[b, i], hm, gm)
+                        seen[m, 1], vel[m, 1] = seen[m, 0], vel[m, 0]
+                        seen[m, 0, 0], seen[m, 0, 1] = hm, gm
+                        vel[m, 0, 0], vel[m, 0, 1], vel[m, 0, 2] = v
+                    psi_dot = heading_rate(psi[b, i] + targets[m, 0], hm, p.tau_psi, p.r_lim)
+                    gamma_dot = flight_path_rate(targets[m, 1], gm, p.tau_gamma, p.q_lim)
+                    x[m], y[m], z[m], h[m], g[m], _ = _euler_at((x[m], y[m], z[m]), v, hm, gm, psi_dot, gamma_dot,
+                                                               p.dt, p.gamma_max)
+            for m in range(n_man):
+                out[b, i, m] = np.sqrt(best[m])
 
 
 def guidance_command(angle, angle_hat, k, tau, wrap=False):
