@@ -345,6 +345,7 @@ def test_compiled_step_is_the_equation_functions_composed():
     d_uav = np.linalg.norm(s.uav_pos[:, None] - s.uav_pos[:, :, None], axis=-1)
     np.testing.assert_allclose(tr.d_uav[pair], d_uav[pair], rtol=1e-14)
     assert np.isinf(tr.d_uav[~pair]).all()
+    np.testing.assert_array_equal(tr.d_uav, tr.d_uav.transpose(0, 2, 1))  # one distance a pair, both ways
 
 
 def test_equation_functions_broadcast_like_numpy():

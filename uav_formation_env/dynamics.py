@@ -201,9 +201,10 @@ def separation_distances(uav_pos, obs_pos, alive, obs_mask, d_obs, d_uav):
         for i in range(n):
             for k in range(obs_pos.shape[1]):
                 d_obs[b, i, k] = _distance(uav_pos[b, i], obs_pos[b, k]) if alive[b, i] and obs_mask[b, k] else np.inf
-            for j in range(n):
-                d_uav[b, i, j] = _distance(uav_pos[b, i], uav_pos[b, j]) if alive[b, i] and alive[b, j] and i != j \
-                    else np.inf
+            d_uav[b, i, i] = np.inf
+            for j in range(i + 1, n):  # |p_j - p_i| is |p_i - p_j| bit for bit (the differences only change sign)
+                d_uav[b, i, j] = d_uav[b, j, i] = _distance(uav_pos[b, i], uav_pos[b, j]) \
+                    if alive[b, i] and alive[b, j] else np.inf
 
 
 class UavArrays(NamedTuple):
