@@ -366,10 +366,10 @@ def manoeuvre_separations(arrays: ManoeuvreArrays, params: StepParams, steps: in
 
     UAV i of env b holds the setpoints ``(psi_0 + targets[m, 0], targets[m, 1])`` for ``steps``
     Euler steps of ``params.dt`` (Eq. 4 rates :func:`heading_rate`, :func:`flight_path_rate` under
-    the limits of ``params``, Eq. 3-4 by the core's :func:`_euler`), against obstacles at constant
-    velocity (Assumption 1); the distance is taken at t = 0, dt, ..., steps * dt, to the obstacles
-    of ``obs_mask`` (+inf with none). One trajectory at a time, the loop over time inside: the
-    reachability test's forward simulation (``reachability.best_separation``).
+    the limits of ``params``, Eq. 3-4 by :func:`_euler_at`, the core's Euler step), against obstacles
+    at constant velocity (Assumption 1); the distance is taken at t = 0, dt, ..., steps * dt, to the
+    obstacles of ``obs_mask`` (+inf with none). A UAV's M trajectories in lockstep, the loop over
+    time inside: the reachability test's forward simulation (``reachability.best_separation``).
     """
     _manoeuvre_separations(tuple(arrays), tuple(params), steps, out)
 
