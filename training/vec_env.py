@@ -20,6 +20,11 @@ ends (arrival, or loss of separation with ``terminate_on_loss=False``) takes its
 the step it leaves; until the env's episode ends its row returns reward 0, ``done=False`` and its
 last real observation (VecNormalize's statistics see real observations), and its actions are
 ignored. Its episode is terminated, never truncated. No SuperSuit.
+
+A time-out is ``TimeLimit.truncated`` (SB3 bootstraps the value of its terminal observation) unless
+``ObsConfig.time_feature`` is on: the observation then holds the time left, the limit is part of the
+state, and a time-out is a real termination (``TimeLimit.truncated`` False, no bootstrap), so
+``RewardConfig.timeout`` is the whole cost of it.
 """
 
 from __future__ import annotations

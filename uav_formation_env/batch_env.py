@@ -429,7 +429,11 @@ class BatchedEnv:
             c = self.config
             cone = analyze_cones(ws, geo, np.zeros(geo.dist.shape, bool), c.sensor.d_c,
                                  1.05 * c.sensor.d_c, c.dynamics)
-        return observe(ws, self.config, self.layout, cone, mask=mask)
+        time_left = None
+        if self.layout.time_feature:  # the true clock (not the delayed snapshot's): a UAV knows the time
+            r = slice(None) if rows is None else np.asarray(rows)
+            time_left = 1.0 - self.state.t[r] / self._acc.rules.limit[r]
+        return observe(ws, self.config, self.layout, cone, mask=mask, time_left=time_left)
 
     def setpoints_from_actions(self, actions, observed: WorldState | None = None) -> np.ndarray:
         """(B, N, 2) Eq. (4) setpoints [rad] that normalised actions (B, N, 2) command from ``observed``
@@ -469,7 +473,10 @@ class BatchedEnv:
             (B, N), (B, N), (B, N) and a
             dict of (B, N) arrays (``reward_terms``, separations, events) plus ``ended`` (the int
             indices of the envs whose episode ended in this step) and ``episode_metrics``, a list
-            with a dict for each of those envs (else None).
+            with a dict for each of those envs (else None). A UAV still flying when its episode reaches
+            the time limit is truncated and pays ``RewardConfig.timeout``; with ``ObsConfig.time_feature``
+            (the time left is observed, so the limit is part of the state) it is terminated instead, and
+            ``truncated`` is all False.
         """
         self._require_reset()
         try:
@@ -531,7 +538,10 @@ class BatchedEnv:
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
         terms = reward_terms(cfg, progress_m=acc.d_goal - d_goal, formation_err=ferr,
                              formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
-                             effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement)
+                             effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement,
+                             timed_out=truncated)
+        if cfg.obs.time_feature:  # the time left is observed, so the limit is part of the state: a real end
+            terminated, truncated = terminated | truncated, np.zeros_like(truncated)
         terms = np.where(active0, terms, 0.0)
         reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc.d_goal[...] = d_goal

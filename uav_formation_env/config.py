@@ -245,7 +245,7 @@ class ObsConfig:
     Raises:
         ValueError: ``position_scale`` or ``velocity_scale`` outside [1e-3, 1e3] (beyond that the
             float32 observation loses the scaled entries to 0 or to the clip), a count outside
-            [0, 64] or not an integer, naming the field.
+            [0, 64] or not an integer, a feature flag not a bool, naming the field.
     """
 
     k_obstacles: int = 4         #: nearest detected obstacles observed
@@ -253,11 +253,14 @@ class ObsConfig:
     cone_features: bool = False  #: add phi_s, beta, CPA, S_H, S_V per observed obstacle
     #: add (d - d_C), (CPA - d_C) in units of 0.1 d_C and time to CPA / 60 s per observed obstacle
     margin_features: bool = False
+    #: add the remaining fraction of the episode's time limit (1 at reset, 0 at the limit); a time-out is then a
+    #: termination, not a truncation (the limit is part of the state the policy sees)
+    time_feature: bool = False
     position_scale: float = 4.0  #: relative positions are divided by this x d_RG
     velocity_scale: float = 2.5  #: relative velocities are divided by this x the UAV speed
 
     def __post_init__(self):
-        check_bool(self, "cone_features", "margin_features")
+        check_bool(self, "cone_features", "margin_features", "time_feature")
         check_range(self, 1e-3, 1e3, "", "position_scale", "velocity_scale")
         for name, hi in (("k_obstacles", 64), ("n_others", 64)):
             v = getattr(self, name)
@@ -277,7 +280,9 @@ class RewardConfig:
     goal region), ``collision`` (minus 1 on a loss of separation; with ``terminate_on_loss`` for
     every UAV of the formation, whose episode it ends: success is the formation's, so is this
     failure), ``expert_agreement`` (minus the mean squared difference from the expert's action;
-    the expert runs only when this weight is not 0).
+    the expert runs only when this weight is not 0), ``timeout`` (minus 1 for every UAV still in its
+    episode when the episode ends at its time limit; 0 by default: a time-out costs only the terms it
+    forgoes).
 
     ``collision`` is sized against the progress a loss keeps: the progress of one episode reaches 640
     per UAV on the validation set, so with the former 100 a policy that flew at the goal and lost
@@ -301,6 +306,7 @@ class RewardConfig:
     arrival: float = 10.0
     collision: float = 1000.0
     expert_agreement: float = 0.0
+    timeout: float = 0.0
     warn_factor: float = 1.5     #: warning band of the separation term, in units of d_C
 
     def __post_init__(self):
@@ -310,7 +316,7 @@ class RewardConfig:
     @property
     def terms(self) -> tuple:
         return ("progress", "formation", "separation", "friendly", "control", "arrival", "collision",
-                "expert_agreement")
+                "expert_agreement", "timeout")
 
 
 #: Arrival rules of :class:`EpisodeConfig`.

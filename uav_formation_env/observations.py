@@ -34,6 +34,7 @@ _BLOCKS = {
     "cone": ("phi_s_H / pi, beta_H / (pi/2), CPA / d_RG, S_H / d_RG, S_V / d_RG (0 where undefined)", 5),
     "margin": ("(d - d_C) / (0.1 d_C), (CPA - d_C) / (0.1 d_C), time to CPA / 60 s (3-D, 0 when not closing)", 3),
     "other": ("relative position / P (3), relative velocity / W (3), distance / P, valid", 8),
+    "time": ("remaining fraction of the episode's time limit, 1 - t / t_limit (1 at reset, 0 at the limit)", 1),
 }
 
 
@@ -49,11 +50,12 @@ class ObsLayout:
     n_others: int
     cone_features: bool
     margin_features: bool = False
+    time_feature: bool = False
 
     @classmethod
     def from_config(cls, config: EnvConfig) -> ObsLayout:
         o = config.obs
-        return cls(o.k_obstacles, o.n_others, o.cone_features, o.margin_features)
+        return cls(o.k_obstacles, o.n_others, o.cone_features, o.margin_features, o.time_feature)
 
     @cached_property
     def blocks(self) -> tuple[tuple[str, int, int], ...]:
@@ -64,6 +66,8 @@ class ObsLayout:
         if self.margin_features:
             out.append(("margin", self.k_obstacles, 3))
         out.append(("other", self.n_others, 8))
+        if self.time_feature:  # last: the other blocks keep their indices
+            out.append(("time", 1, 1))
         return tuple(out)
 
     @cached_property
@@ -300,7 +304,8 @@ def _observe_kernel(uav_t, obs_t, params_t, out):
     return out
 
 
-def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None) -> np.ndarray:
+def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, mask=None,
+            time_left=None) -> np.ndarray:
     """Observation of every UAV, (B, N, layout.size) float32 in [-1, 1].
 
     Args:
@@ -312,6 +317,8 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         mask: (B, N) bool, the UAVs to observe and to count as present (default ``state.alive``;
             the env passes the UAVs that were in the episode at the start of the decision, so the
             last observation of a UAV that just left is a real one).
+        time_left: (B,) the remaining fraction of each env's time limit (required when
+            ``layout.time_feature``; clipped to [0, 1]).
 
     The entries are computed by one compiled pass (:func:`_observe_kernel`); the slots are
     ``formation.formation_slots`` around the first UAV of ``mask``.
@@ -342,9 +349,18 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
            state.uav_goal, slot, lead, mask)
     params = (np.array([d.gamma_max, d.speed, d.r_lim, d.q_lim]), sen.d_rg, sen.d_rg * config.obs.position_scale,
               d.speed * config.obs.velocity_scale, layout.offsets, layout.k_obstacles, layout.n_others)
+    if layout.time_feature:
+        if time_left is None:
+            raise ValueError("observe: the time feature needs the remaining fraction of the time limit (time_left=)")
+        time_left = np.asarray(time_left, dtype=float)
+        if time_left.shape != (b,) or not np.isfinite(time_left).all():
+            raise ValueError(f"observe: time_left must be a finite ({b},) array, got {time_left!r}")
     # plain tuples: numba types a NamedTuple argument in Python, a plain tuple in C (dynamics.physics_step)
-    return _observe_kernel(uav, (state.obs_pos, state.obs_vel, state.obs_mask, cone_f, margin_f), params,
-                           np.empty((b, n, layout.size), np.float32))
+    out = _observe_kernel(uav, (state.obs_pos, state.obs_vel, state.obs_mask, cone_f, margin_f), params,
+                          np.empty((b, n, layout.size), np.float32))
+    if layout.time_feature:  # the kernel left the entry 0; UAVs not observed keep it 0, as their other entries
+        out[..., layout["time"].start] = np.where(mask, np.clip(time_left, 0.0, 1.0)[:, None], 0.0)
+    return out
 
 
 def margin_entries(uav_pos, uav_vel, obs_pos, obs_vel, d_c: float) -> np.ndarray:

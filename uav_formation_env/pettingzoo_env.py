@@ -25,7 +25,8 @@ class UAVFormationParallelEnv(ParallelEnv):
     (see :mod:`uav_formation_env.actions`; finite values outside [-1, 1] are clipped, NaN or inf
     raise ``ValueError``); with ``config.action_bins = n``, ``MultiDiscrete([n, n])`` levels (a level
     that is not an integer in [0, n - 1] raises ``ValueError``). Observations: the ego-centric
-    vector of :class:`ObsLayout` (``env.layout``).
+    vector of :class:`ObsLayout` (``env.layout``). A time-out is a truncation, or with
+    ``ObsConfig.time_feature`` (the time left observed) a termination.
     ``reset(seed=, options={"scenario": name | "random" | ScenarioConfig})``.
     ``state()`` is the global state for centralised critics. The expert acts from
     ``env.world_state`` (Assumption 2).

@@ -8,11 +8,12 @@ from .config import EnvConfig
 from .geometry import clip, stack
 
 #: The reward terms, in the order of :func:`reward_terms`' rows.
-TERMS = ("progress", "formation", "separation", "friendly", "control", "arrival", "collision", "expert_agreement")
+TERMS = ("progress", "formation", "separation", "friendly", "control", "arrival", "collision", "expert_agreement",
+         "timeout")
 
 
 def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scale, d_obs_min,
-                 d_uav_min, effort, arrived, lost, agreement=None) -> np.ndarray:
+                 d_uav_min, effort, arrived, lost, agreement=None, timed_out=None) -> np.ndarray:
     """Weighted reward terms per UAV, (len(TERMS), B, N) float64, one row per term of ``TERMS``.
 
     Args:
@@ -21,6 +22,7 @@ def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scal
         d_obs_min, d_uav_min: (B, N) nearest obstacle / UAV distance [m] (inf if none).
         effort: (B, N) mean squared normalised action; arrived, lost: (B, N) bool events.
         agreement: (B, N) mean squared action difference from the expert, or None.
+        timed_out: (B, N) bool, the UAVs whose episode the time limit ended in this decision, or None (none).
     """
     w, d = config.reward, config.dynamics
     d_c, d_fs = config.sensor.d_c, config.formation.d_fs
@@ -36,4 +38,5 @@ def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scal
         w.arrival * arrived,
         -w.collision * lost,
         -w.expert_agreement * agreement if agreement is not None else np.zeros(np.shape(progress_m)),
+        -w.timeout * timed_out if timed_out is not None else np.zeros(np.shape(progress_m)),
     ]).astype(np.float64, copy=False)
