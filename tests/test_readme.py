@@ -29,7 +29,9 @@ def test_links_resolve():
 
 
 def test_observation_table_is_the_layout():
-    assert ObsLayout.from_config(random_config()).table() in (ROOT / "docs" / "environment.md").read_text()
+    page = (ROOT / "docs" / "environment.md").read_text()
+    assert ObsLayout.from_config(random_config()).table() in page
+    assert ObsLayout.from_config(random_config(time_feature=True)).table() in page
 
 
 def test_environment_example_runs(capsys):
