@@ -5,12 +5,15 @@ Stable-Baselines3 ``PPO.save`` zip whose policy is an SB3 ``ActorCriticPolicy``,
 reads them all and a cloned policy can initialise PPO. The zip carries a ``uav_formation``
 metadata dict (format version, algorithm, the observation config, action mode and action bins the
 model was trained on; models written before the action mode existed act in ``"rate"``, before the
-bins existed in continuous actions). A discrete model (``EnvConfig.action_bins = n``:
-``MultiDiscrete([n, n])``, a categorical head) acts with its distribution's mode (argmax), mapped
-to the continuous action of its level (``uav_formation_env.actions.level_actions``); the run's
-``config.json`` sits beside it. Evaluation also takes a plain SB3 actor-critic zip (e.g. the
-README's quick start: ``PPO("MlpPolicy", make_vec_env(...))`` then ``model.save``); without
-metadata it observes the default ObsConfig and acts in rate mode, and its spaces must match.
+bins existed in continuous actions, before ``ObsConfig.time_feature`` existed observe without the time
+entry). The reward weights (e.g. ``RewardConfig.timeout``) are not part of it: they change what a model
+was trained for, not what its actions mean (the run's ``config.json`` holds them). A discrete model
+(``EnvConfig.action_bins = n``: ``MultiDiscrete([n, n])``, a categorical head) acts with its
+distribution's mode (argmax), mapped to the continuous action of its level
+(``uav_formation_env.actions.level_actions``); the run's ``config.json`` sits beside it. Evaluation
+also takes a plain SB3 actor-critic zip (e.g. the README's quick start: ``PPO("MlpPolicy",
+make_vec_env(...))`` then ``model.save``); without metadata it observes the default ObsConfig and acts
+in rate mode, and its spaces must match.
 """
 
 from __future__ import annotations
