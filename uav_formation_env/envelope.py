@@ -3,35 +3,17 @@
 Pure and batched over any leading axes. ``phi`` is the unsigned detection angle in the plane of
 the manoeuvre, ``w`` the relative speed in that plane, ``rate`` the angular-rate limit of the
 plane (r_lim horizontal, q_lim vertical) in rad/s. See spec.md section 3 for why Fig. 6 is
-Eq. (28) with sigma fixed, not Eq. (30).
+Eq. (28) with sigma fixed, not Eq. (30). ``margin`` (Eq. 26) and ``entry_distance`` are the compiled ufuncs
+of :mod:`~uav_formation_env.cone_kernels` (the cone analysis calls them there).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import EPS
+from .cone_kernels import EPS, cone_half_angle, entry_distance, margin
 
-
-def _entry_distance(distance, phi, d_c):
-    """Distance along w to the collision circle, ``D cos(phi) - sqrt(d_C^2 - D^2 sin^2 phi)``."""
-    s = distance * np.sin(phi)
-    return distance * np.cos(phi) - np.sqrt(np.maximum(d_c * d_c - s * s, 0.0))
-
-
-def margin(distance, phi, w, rate, d_c):
-    """Collision-avoidance margin S, Eq. (26) (= Eq. 33 horizontal, Eq. 34 vertical) [m].
-
-    ``S = D cos(phi) - sqrt(d_C^2 - D^2 sin^2 phi) - |w| (asin(d_C/D) - phi) / rate``.
-    Defined on a collision course outside the circle (``D sin(phi) < d_C < D``, phi < pi/2);
-    NaN elsewhere.
-    """
-    distance = np.asarray(distance, dtype=float)
-    phi = np.asarray(phi, dtype=float)
-    beta = np.arcsin(np.clip(d_c / np.maximum(distance, EPS), 0.0, 1.0))
-    s = _entry_distance(distance, phi, d_c) - w * (beta - phi) / rate
-    defined = (distance > d_c) & (distance * np.sin(phi) < d_c) & (phi < np.pi / 2)
-    return np.where(defined, s, np.nan)
+__all__ = ["entry_distance", "margin", "margin_at_detection", "required_clearance", "required_clearance_eq30"]
 
 
 def margin_at_detection(d_rg, phi, w, rate, d_c):
@@ -67,7 +49,7 @@ def required_clearance_eq30(phi, w, rate, d_c, iters=80):
     hi = np.minimum(upper, d_c + 1e3 + 10.0 * np.asarray(w, dtype=float) * (np.pi / 2) / rate)
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        s = _entry_distance(mid, phi, d_c) - w * (np.arcsin(np.clip(d_c / mid, 0, 1)) - phi) / rate
+        s = entry_distance(mid, phi, d_c) - w * (cone_half_angle(mid, d_c) - phi) / rate
         lo = np.where(s > 0, lo, mid)
         hi = np.where(s > 0, mid, hi)
     return np.where(phi < np.pi / 2, hi, np.nan)

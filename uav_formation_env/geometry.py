@@ -5,7 +5,10 @@ psi counter-clockwise from +x (psi increasing = left turn); gamma > 0 climbs.
 Line of sight ``r = r_o - r_u`` (UAV to obstacle) and relative velocity ``w = v_u - v_o``; this is
 the paper's (r_s, v_ou) pair with both vectors negated, which leaves every angle unchanged.
 
-Every function is pure and batched over any leading axes; vectors sit on the last axis.
+Every function is pure and batched over any leading axes; vectors sit on the last axis. The cone
+equations the compiled cone analysis calls (``cone_half_angle``, ``signed_angle``, ``escape_union``,
+``heading_change``) are defined in :mod:`~uav_formation_env.cone_kernels`; here they are its ufuncs or
+thin wrappers around its compiled loops.
 """
 
 from __future__ import annotations
@@ -14,9 +17,13 @@ import functools
 
 import numpy as np
 
+from .cone_kernels import EPS, cone_half_angle, escape_cells, heading_changes, signed_angle_xy
 from .dynamics import wrap_angle  # defined with the compiled physics that calls it
 
-EPS = 1e-9
+__all__ = ["EPS", "PLANE_H", "PLANE_V", "clip", "cone_half_angle", "cpa_distance", "cross2", "detection_angle",
+           "escape_union", "heading_change", "heading_for_relative_velocity", "is_opening", "is_threat",
+           "line_of_sight", "norm", "off_diagonal", "plane_axes", "project", "project_planes", "reduce_last",
+           "relative_velocity", "signed_angle", "stack", "wrap_angle"]
 
 #: Plane indices used on stacked plane axes: horizontal (XY, heading) and vertical (XZ, gamma).
 PLANE_H, PLANE_V = 0, 1
@@ -121,15 +128,6 @@ def cpa_distance(distance, phi):
     return distance * np.sin(phi)
 
 
-def cone_half_angle(distance, radius):
-    """Collision-cone half-angle beta+ of Eq. (29) (beta- = -beta+, Eq. 32) [rad].
-
-    ``beta = arcsin(radius / D)``, clamped to pi/2 inside the circle (D <= radius).
-    """
-    d = np.asarray(distance, dtype=float)
-    return np.arcsin(np.clip(radius / np.maximum(d, EPS), 0.0, 1.0))
-
-
 def is_threat(cos_phi, distance, phi, d_c):
     """Threat test of Eq. (19)-(20): closing (r.w >= 0) and CPA below the collision radius."""
     return (cos_phi >= 0.0) & (cpa_distance(distance, phi) < d_c)
@@ -150,9 +148,10 @@ def signed_angle(p, q):
 
     ``phi_s = atan2(cross(p, q), dot(p, q))``; positive is counter-clockwise: left in the XY plane,
     up in the XZ plane. With p = r and q = w, ``|phi_s|`` is Eq. (8) in that plane and the sign is
-    the one Eq. (10) needs (spec A5).
+    the one Eq. (10) needs (spec A5). p, q: (..., 2); returns (...,) (:func:`cone_kernels.signed_angle_xy`).
     """
-    return np.arctan2(cross2(p, q), np.sum(p * q, axis=-1))
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    return signed_angle_xy(p[..., 0], p[..., 1], q[..., 0], q[..., 1])
 
 
 def plane_axes(w, vertical_plane="xz"):
@@ -218,7 +217,7 @@ def escape_union(lo, hi, use):
     the outer edges of the connected component of the union of the used intervals that contains
     0: the outermost left (sigma_L >= 0) and right (sigma_R <= 0) tangents of overlapping cones.
     For one obstacle this is Eq. (10) with the signed angle; when no cone contains w both are 0
-    ("no change", Eq. 7). K passes chain any number of overlapping cones (K is small and fixed).
+    ("no change", Eq. 7). Compiled: :func:`cone_kernels.escape_cell` per row.
 
     Args:
         lo, hi: (..., K) interval bounds [rad], lo < hi.
@@ -228,21 +227,15 @@ def escape_union(lo, hi, use):
         (sigma_L, sigma_R, n_used): (...,) escape rotations [rad] and the number of intervals
         that form the component (0 when w is in no cone).
     """
-    # Obstacles on the leading axis: the per-pass reductions then run over contiguous rows.
-    lo_k = np.ascontiguousarray(np.moveaxis(np.where(use, lo, np.inf), -1, 0))
-    hi_k = np.ascontiguousarray(np.moveaxis(np.where(use, hi, -np.inf), -1, 0))
-    s_l = np.zeros(lo.shape[:-1])
-    s_r = np.zeros(lo.shape[:-1])
-    for _ in range(lo.shape[-1]):  # each pass can add one more chained cone; stop when stable
-        new_l = np.where((lo_k < s_l) & (s_l < hi_k), hi_k, -np.inf).max(0)
-        new_r = np.where((lo_k < s_r) & (s_r < hi_k), lo_k, np.inf).min(0)
-        grown = (new_l > s_l) | (new_r < s_r)
-        s_l = np.maximum(s_l, new_l)
-        s_r = np.minimum(s_r, new_r)
-        if not grown.any():
-            break
-    n_used = ((lo_k < s_l) & (hi_k > s_r) & (s_l > s_r)).sum(0)
-    return s_l, s_r, n_used
+    lo, hi, use = np.broadcast_arrays(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float),
+                                      np.asarray(use, dtype=bool))
+    if lo.ndim == 0:
+        raise ValueError(f"escape_union: lo, hi and use must have shape (..., K), got {lo.shape}")
+    shape, k = lo.shape[:-1], lo.shape[-1]
+    m = int(np.prod(shape))
+    out = (np.empty(m), np.empty(m), np.empty(m, np.int64))
+    escape_cells(lo.reshape(m, k), hi.reshape(m, k), use.reshape(m, k), out)
+    return tuple(x.reshape(shape) for x in out)
 
 
 def heading_change(ex, ey, obs_vel_h, v_h, psi):
@@ -264,33 +257,16 @@ def heading_change(ex, ey, obs_vel_h, v_h, psi):
     Returns:
         (d_psi, reachable): the heading change ``wrap(psi* - psi)`` [rad] and a bool flag.
     """
+    ex, ey, v_h, psi = (np.asarray(x, dtype=float) for x in (ex, ey, v_h, psi))
     obs_vel_h = np.asarray(obs_vel_h, dtype=float)
-    psi = np.asarray(psi, dtype=float)  # scalar (0-d) inputs are valid "(...,)" shapes
-    vx, vy = obs_vel_h[..., 0], obs_vel_h[..., 1]
-    cp, sp = np.cos(psi), np.sin(psi)
-    b = vx * ex + vy * ey
-    vo2 = vx * vx + vy * vy
-    disc = b * b - (vo2 - v_h * v_h)
-    sq = np.sqrt(np.maximum(disc, 0.0))
-    lam1, lam2 = -b + sq, -b - sq  # lam1 >= lam2: a valid lam2 implies a valid lam1
-    reachable = (disc >= 0.0) & (lam1 > EPS)
-    valid2 = (disc >= 0.0) & (lam2 > EPS)
-    # Both candidates have speed v_h, so the one nearer the heading has the larger dot product.
-    along = cp * ex + sp * ey
-    lam = np.where(valid2 & (lam2 * along > lam1 * along), lam2, lam1)
-    ux, uy = vx + lam * ex, vy + lam * ey
-    if not reachable.all():
-        vo_n = np.sqrt(vo2)
-        ang_back = np.arctan2(-vy, -vx)
-        half = np.arcsin(np.clip(v_h / np.maximum(vo_n, EPS), 0.0, 1.0))
-        eb = ang_back + np.where(ex * np.sin(ang_back) - ey * np.cos(ang_back) <= 0.0, half, -half)
-        ebx, eby = np.cos(eb), np.sin(eb)
-        lam_b = -(vx * ebx + vy * eby)
-        faster = vo_n > v_h + EPS
-        ux = np.where(reachable, ux, np.where(faster, vx + lam_b * ebx, vx))
-        uy = np.where(reachable, uy, np.where(faster, vy + lam_b * eby, vy))
-    d_psi = np.arctan2(cp * uy - sp * ux, cp * ux + sp * uy)
-    return d_psi, reachable
+    if obs_vel_h.ndim == 0 or obs_vel_h.shape[-1] != 2:
+        raise ValueError(f"heading_change: obs_vel_h must have shape (..., 2), got {obs_vel_h.shape}")
+    shape = np.broadcast_shapes(ex.shape, ey.shape, obs_vel_h.shape[:-1], v_h.shape, psi.shape)
+    e = np.stack([np.broadcast_to(ex, shape), np.broadcast_to(ey, shape)], -1).reshape(-1, 2)
+    d_psi, reachable = np.empty(e.shape[0]), np.empty(e.shape[0], bool)
+    heading_changes(e, np.broadcast_to(obs_vel_h, shape + (2,)).reshape(-1, 2), np.broadcast_to(v_h, shape).ravel(),
+                    np.broadcast_to(psi, shape).ravel(), d_psi, reachable)
+    return d_psi.reshape(shape), reachable.reshape(shape)
 
 
 def heading_for_relative_velocity(direction, obs_vel_h, v_h, psi):

@@ -1,0 +1,357 @@
+"""The compiled equations of the collision-cone analysis (spec 5.4-5.8), written once.
+
+Scalar numba functions and ufuncs: the cone half-angle (Eq. 29), the signed detection angle
+(Eq. 8 in a plane), the entry distance and margin (Eq. 26), the exact heading solver (5.6), the cone
+merge (Eq. 12-18) and the joint heading (spec 9.2); and :func:`cone_analysis`, the one-pass kernel of
+:func:`~uav_formation_env.cones.analyze_cones` over envs and UAVs that calls them. The array API that
+other code calls (``geometry.cone_half_angle``, ``geometry.signed_angle``, ``geometry.heading_change``,
+``geometry.escape_union``, ``envelope.margin``, ``cones.joint_heading_change``) is these functions or a
+thin wrapper around their compiled loops. Every compiled function that another one calls lives in
+this file: numba's on-disk cache only notices edits to the file that defines a function.
+
+Each function keeps the operation order of the NumPy code it replaced, so the results are the same
+bits (the libm NumPy and numba call is the same).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+#: Small positive floor of norms and divisors (also ``geometry.EPS``).
+EPS = 1e-9
+
+
+@numba.vectorize(["float64(float64, float64)"], cache=True)
+def cone_half_angle(distance, radius):
+    """Collision-cone half-angle beta+ of Eq. (29) (beta- = -beta+, Eq. 32) [rad], a ufunc.
+
+    ``beta = arcsin(radius / D)``, clamped to pi/2 inside the circle (D <= radius).
+    """
+    return np.arcsin(np.minimum(np.maximum(radius / np.maximum(distance, EPS), 0.0), 1.0))
+
+
+@numba.vectorize(["float64(float64, float64, float64, float64)"], cache=True)
+def signed_angle_xy(px, py, qx, qy):
+    """Signed angle from p = (px, py) to q = (qx, qy), ``atan2(cross(p, q), dot(p, q))`` in (-pi, pi], a ufunc
+    (see :func:`~uav_formation_env.geometry.signed_angle`)."""
+    return np.arctan2(px * qy - py * qx, px * qx + py * qy)
+
+
+@numba.vectorize(["float64(float64, float64, float64)"], cache=True)
+def entry_distance(distance, phi, d_c):
+    """Distance along w to the collision circle, ``D cos(phi) - sqrt(d_C^2 - D^2 sin^2 phi)`` [m]
+    (the first terms of Eq. 26), a ufunc."""
+    s = distance * np.sin(phi)
+    return distance * np.cos(phi) - np.sqrt(np.maximum(d_c * d_c - s * s, 0.0))
+
+
+@numba.vectorize(["float64(float64, float64, float64, float64, float64)"], cache=True)
+def margin(distance, phi, w, rate, d_c):
+    """Collision-avoidance margin S, Eq. (26) (= Eq. 33 horizontal, Eq. 34 vertical) [m], a ufunc.
+
+    ``S = D cos(phi) - sqrt(d_C^2 - D^2 sin^2 phi) - |w| (asin(d_C/D) - phi) / rate``.
+    Defined on a collision course outside the circle (``D sin(phi) < d_C < D``, phi < pi/2);
+    NaN elsewhere.
+    """
+    if distance > d_c and distance * np.sin(phi) < d_c and phi < np.pi / 2:
+        return entry_distance(distance, phi, d_c) - w * (cone_half_angle(distance, d_c) - phi) / rate
+    return np.nan
+
+
+@numba.njit(cache=True)
+def heading_change_xy(ex, ey, vx, vy, v_h, psi):
+    """Exact heading change for a desired direction e = (ex, ey) of w (spec 5.6, A12-A13), one UAV.
+
+    See :func:`~uav_formation_env.geometry.heading_change`; (vx, vy) is the horizontal obstacle
+    velocity [m/s]. Returns (d_psi [rad], reachable).
+    """
+    cp, sp = np.cos(psi), np.sin(psi)
+    b = vx * ex + vy * ey
+    vo2 = vx * vx + vy * vy
+    disc = b * b - (vo2 - v_h * v_h)
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    lam1, lam2 = -b + sq, -b - sq  # lam1 >= lam2: a valid lam2 implies a valid lam1
+    reachable = disc >= 0.0 and lam1 > EPS
+    # Both candidates have speed v_h, so the one nearer the heading has the larger dot product.
+    along = cp * ex + sp * ey
+    lam = lam2 if (disc >= 0.0 and lam2 > EPS) and lam2 * along > lam1 * along else lam1
+    ux, uy = vx + lam * ex, vy + lam * ey
+    if not reachable:  # the boundary of the reachable cone of w, asin(v_h / |v_o|) off the backward direction
+        vo_n = np.sqrt(vo2)
+        ang_back = np.arctan2(-vy, -vx)
+        half = cone_half_angle(vo_n, v_h)
+        eb = ang_back + (half if ex * np.sin(ang_back) - ey * np.cos(ang_back) <= 0.0 else -half)
+        ebx, eby = np.cos(eb), np.sin(eb)
+        lam_b = -(vx * ebx + vy * eby)
+        if vo_n > v_h + EPS:
+            ux, uy = vx + lam_b * ebx, vy + lam_b * eby
+        else:
+            ux, uy = vx, vy
+    return np.arctan2(cp * uy - sp * ux, cp * ux + sp * uy), reachable
+
+
+@numba.njit(cache=True)
+def heading_changes(e, obs_vel_h, v_h, psi, d_psi, reachable):
+    """:func:`heading_change_xy` of M rows: e, obs_vel_h (M, 2); v_h, psi (M,); into d_psi, reachable (M,)."""
+    for j in range(psi.size):
+        d_psi[j], reachable[j] = heading_change_xy(e[j, 0], e[j, 1], obs_vel_h[j, 0], obs_vel_h[j, 1], v_h[j],
+                                                   psi[j])
+
+
+@numba.njit(cache=True)
+def escape_cell(lo, hi, use):
+    """Escape rotations from the union of blocked intervals (Eq. 12-18, spec 5.5, A7-A8), one UAV.
+
+    lo, hi: (K,) interval bounds [rad]; use: (K,) bool. Returns (sigma_L, sigma_R, n_used); see
+    :func:`~uav_formation_env.geometry.escape_union`. Each pass can add one more chained cone (K at most).
+    """
+    s_l = s_r = 0.0
+    for _ in range(lo.size):
+        new_l, new_r = -np.inf, np.inf
+        for k in range(lo.size):
+            if use[k]:
+                if lo[k] < s_l and s_l < hi[k] and hi[k] > new_l:
+                    new_l = hi[k]
+                if lo[k] < s_r and s_r < hi[k] and lo[k] < new_r:
+                    new_r = lo[k]
+        grown = new_l > s_l or new_r < s_r
+        s_l, s_r = np.maximum(s_l, new_l), np.minimum(s_r, new_r)
+        if not grown:
+            break
+    n_used = 0
+    for k in range(lo.size):
+        if use[k] and lo[k] < s_l and hi[k] > s_r and s_l > s_r:
+            n_used += 1
+    return s_l, s_r, n_used
+
+
+@numba.njit(cache=True)
+def escape_cells(lo, hi, use, out):
+    """:func:`escape_cell` of M rows: lo, hi, use (M, K); out: (sigma_L (M,), sigma_R (M,), n_used (M,) int)."""
+    for j in range(lo.shape[0]):
+        out[0][j], out[1][j], out[2][j] = escape_cell(lo[j], hi[j], use[j])
+
+
+@numba.njit(cache=True)
+def _clear(head, r_h, vo_h, beta, v_h, block):
+    """Whether heading ``head`` puts w outside the cone (half-angle beta, (K,)) of every obstacle in ``block``."""
+    vx, vy = v_h * np.cos(head), v_h * np.sin(head)
+    for k in range(block.size):
+        if block[k]:
+            wx, wy = vx - vo_h[k, 0], vy - vo_h[k, 1]
+            if (r_h[k, 0] * wx + r_h[k, 1] * wy > 0.0
+                    and np.abs(signed_angle_xy(r_h[k, 0], r_h[k, 1], wx, wy)) < beta[k]):
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def joint_cell(r_h, vo_h, beta, v_h, psi, block, push):
+    """The joint heading change of one UAV (spec 9.2), see :func:`~uav_formation_env.cones.joint_heading_change`.
+
+    r_h, vo_h: (K, 2) [m], [m/s]; beta: (K,) cone half-angles on d_g [rad]; v_h [m/s]; psi [rad];
+    block: (K,) bool; push [rad]. Returns (delta_L, delta_R, found_L, found_R).
+    """
+    left, right = np.inf, -np.inf
+    if _clear(psi + 0.0, r_h, vo_h, beta, v_h, block):  # the current heading (psi + 0: NumPy's -0.0 -> 0.0)
+        left, right = 0.0, 0.0
+    for flip in (0.0, np.pi):  # the root nearest the heading and the other one
+        for side in (-1.0, 1.0):
+            for k in range(block.size):
+                tangent = np.arctan2(r_h[k, 1], r_h[k, 0]) + side * beta[k]
+                d, _ = heading_change_xy(np.cos(tangent), np.sin(tangent), vo_h[k, 0], vo_h[k, 1], v_h, psi + flip)
+                d = np.arctan2(np.sin(d + flip), np.cos(d + flip))            # relative to psi again
+                cand = np.minimum(np.maximum(d + np.sign(d) * push, -np.pi), np.pi)
+                if (cand < left and cand >= 0.0 or cand > right and cand <= 0.0) and _clear(
+                        psi + cand, r_h, vo_h, beta, v_h, block):
+                    if cand >= 0.0:
+                        left = np.minimum(left, cand)
+                    if cand <= 0.0:
+                        right = np.maximum(right, cand)
+    found_l, found_r = np.isfinite(left), np.isfinite(right)
+    return left if found_l else 0.0, right if found_r else 0.0, found_l, found_r
+
+
+@numba.njit(cache=True)
+def joint_cells(r_h, vo_h, beta, v_h, psi, block, push, out):
+    """:func:`joint_cell` of M rows: r_h, vo_h (M, K, 2); beta, block (M, K); v_h, psi (M,);
+    out: (delta (2, M), found (2, M) bool)."""
+    delta, found = out
+    for j in range(psi.size):
+        delta[0, j], delta[1, j], found[0, j], found[1, j] = joint_cell(r_h[j], vo_h[j], beta[j], v_h[j], psi[j],
+                                                                        block[j], push)
+
+
+class ConeInputs(NamedTuple):
+    """What the cone analysis reads. Plane axis P (H, V) first.
+
+    Attributes:
+        r_p, w_p, vu_p: (P,B,N,K,2) in-plane line of sight [m], relative and UAV velocity [m/s].
+        psi, gamma, speed: (B,N) heading, flight-path angle [rad], speed [m/s].
+        obs_mask: (B,K) bool; avoiding: (B,N,K) bool, the cones that are merged;
+        block: (B,N,K) bool, the cones the joint heading must clear (read with ``ConeParams.joint``).
+    """
+
+    r_p: np.ndarray
+    w_p: np.ndarray
+    vu_p: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    obs_mask: np.ndarray
+    avoiding: np.ndarray
+    block: np.ndarray
+
+
+class ConeParams(NamedTuple):
+    """Constants of the cone analysis: radii d_c (margins), d_g (cones) [m]; rate limits r_lim, q_lim
+    [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
+    push: joint heading's step past a cone edge [rad]."""
+
+    d_c: float
+    d_g: float
+    r_lim: float
+    q_lim: float
+    gamma_max: float
+    exact: bool
+    joint: bool
+    push: float
+
+
+class ConeOutputs(NamedTuple):
+    """What the cone analysis writes: the fields of :class:`~uav_formation_env.cones.ConeAnalysis`, same order
+    and shapes (s: the side axis, left/up then right/down).
+
+    Attributes:
+        phi_s, aphi, d_p, w_pn, beta: (P,B,N,K); closing, ontrack, use: (P,B,N,K) bool;
+        sigma: (P,s,B,N); n_int: (P,B,N) int; delta: (P,s,B,N) [rad]; reach: (P,s,B,N) bool;
+        s_paper: (P,B,N,K) [m], NaN where undefined; s_dec: (P,s,B,N) [m].
+    """
+
+    phi_s: np.ndarray
+    aphi: np.ndarray
+    d_p: np.ndarray
+    w_pn: np.ndarray
+    beta: np.ndarray
+    closing: np.ndarray
+    ontrack: np.ndarray
+    use: np.ndarray
+    sigma: np.ndarray
+    n_int: np.ndarray
+    delta: np.ndarray
+    reach: np.ndarray
+    s_paper: np.ndarray
+    s_dec: np.ndarray
+
+
+def cone_analysis(inp: ConeInputs, params: ConeParams, out: ConeOutputs) -> None:
+    """Spec 5.4-5.8 for every env and UAV into ``out``: detection angles and cones per plane, the
+    escape rotations (:func:`escape_cell`), the steering changes (:func:`heading_change_xy` for the
+    most demanding obstacle, or :func:`joint_cell`; delta gamma = sigma / (d theta_w / d gamma)) and
+    the margins S_paper (:func:`margin`, Eq. 26) and S_dec (spec 5.8)."""
+    # NamedTuples cost numba a Python-side typing of every field: plain tuples in, names again inside
+    _cone_analysis(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _most_demanding(best_k, best, d):
+    """One step of 5.6's argmax of |d| over the used obstacles (first maximum; NaN wins, as np.argmax)."""
+    v = np.abs(d)
+    if best_k < 0 or (not np.isnan(best) and (np.isnan(v) or v > best)):
+        return True, v
+    return False, best
+
+
+@numba.njit(cache=True)
+def _cone_analysis(inp_t, params_t, out_t):
+    inp, p, out = ConeInputs(*inp_t), ConeParams(*params_t), ConeOutputs(*out_t)
+    r_p, w_p, vu_p, obs_mask, avoiding = inp.r_p, inp.w_p, inp.vu_p, inp.obs_mask, inp.avoiding
+    phi_s, aphi, d_p, w_pn, beta = out.phi_s, out.aphi, out.d_p, out.w_pn, out.beta
+    closing, ontrack, use, sigma, delta, reach = out.closing, out.ontrack, out.use, out.sigma, out.delta, out.reach
+    n_env, n, k_n = inp.psi.shape[0], inp.psi.shape[1], obs_mask.shape[1]
+    rates = (p.r_lim, p.q_lim)
+    lo, hi, entry = np.empty(k_n), np.empty(k_n), np.empty((2, k_n))
+    vo_h, block = np.empty((k_n, 2)), np.empty(k_n, np.bool_)
+    for b in range(n_env):
+        for i in range(n):
+            psi, gam = inp.psi[b, i], inp.gamma[b, i]
+            v_h = inp.speed[b, i] * np.cos(gam)
+            for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
+                for k in range(k_n):
+                    rx, ry, wx, wy = r_p[q, b, i, k, 0], r_p[q, b, i, k, 1], w_p[q, b, i, k, 0], w_p[q, b, i, k, 1]
+                    d = np.sqrt(rx * rx + ry * ry)
+                    ph = signed_angle_xy(rx, ry, wx, wy)
+                    a = np.abs(ph)
+                    close = rx * wx + ry * wy > 0.0
+                    d_p[q, b, i, k], w_pn[q, b, i, k], phi_s[q, b, i, k], aphi[q, b, i, k] = d, np.sqrt(
+                        wx * wx + wy * wy), ph, a
+                    closing[q, b, i, k] = close
+                    ontrack[q, b, i, k] = close and d * np.sin(a) < p.d_c
+                    entry[q, k] = entry_distance(d, a, p.d_c)
+                    bt = cone_half_angle(d, p.d_g)
+                    beta[q, b, i, k] = bt
+                    use[q, b, i, k] = avoiding[b, i, k] and close and obs_mask[b, k]
+                    lo[k], hi[k] = -bt - ph, bt - ph
+                sigma[q, 0, b, i], sigma[q, 1, b, i], out.n_int[q, b, i] = escape_cell(lo, hi, use[q, b, i])
+            for s in range(2):  # 5.6 steering change per side: heading (exact solver or sigma) and flight path
+                sig_h, sig_v = sigma[0, s, b, i], sigma[1, s, b, i]
+                d_psi, reach_h = sig_h, True
+                if p.exact:
+                    cs, sn = np.cos(sig_h), np.sin(sig_h)  # w_H rotated by sigma
+                    best_k, best, d_psi = -1, -1.0, 0.0
+                    for k in range(k_n):
+                        if use[0, b, i, k]:
+                            wx, wy = w_p[0, b, i, k, 0], w_p[0, b, i, k, 1]
+                            inv = 1.0 / np.maximum(w_pn[0, b, i, k], EPS)
+                            d, ok = heading_change_xy((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
+                                                      vu_p[0, b, i, k, 0] - wx, vu_p[0, b, i, k, 1] - wy, v_h, psi)
+                            reach_h &= ok
+                            take, best = _most_demanding(best_k, best, d)
+                            if take:
+                                best_k, d_psi = k, d
+                if sig_h == 0.0:
+                    d_psi = 0.0
+                best_k, best, d_gam = -1, -1.0, 0.0
+                for k in range(k_n):
+                    if use[1, b, i, k]:
+                        wx, wy = w_p[1, b, i, k, 0], w_p[1, b, i, k, 1]
+                        g = (wx * vu_p[1, b, i, k, 0] + wy * vu_p[1, b, i, k, 1]) / np.maximum(
+                            w_pn[1, b, i, k] * w_pn[1, b, i, k], EPS)                   # d(theta_w)/d(gamma)
+                        d = 0.0 if sig_v == 0.0 else (sig_v / g if np.abs(g) > EPS else np.inf)
+                        take, best = _most_demanding(best_k, best, d)
+                        if take:
+                            best_k, d_gam = k, d
+                delta[0, s, b, i], delta[1, s, b, i] = d_psi, d_gam
+                reach[0, s, b, i], reach[1, s, b, i] = reach_h, np.abs(gam + d_gam) <= p.gamma_max + 1e-12
+            if p.joint:
+                # with one cone to clear, the 5.6 change is already the nearest tangent, and its side is the
+                # side of w (the overtaking case turns the heading the other way, A12): keep it
+                count = 0
+                for k in range(k_n):
+                    block[k] = inp.block[b, i, k] and obs_mask[b, k]
+                    if block[k]:
+                        count += 1
+                    vo_h[k, 0], vo_h[k, 1] = vu_p[0, b, i, k, 0] - w_p[0, b, i, k, 0], vu_p[0, b, i, k, 1] - w_p[
+                        0, b, i, k, 1]
+                if count >= 2:
+                    left, right, found_l, found_r = joint_cell(r_p[0, b, i], vo_h, beta[0, b, i], v_h, psi, block,
+                                                               p.push)
+                    if found_l:
+                        delta[0, 0, b, i], reach[0, 0, b, i] = left, True
+                    if found_r:
+                        delta[0, 1, b, i], reach[0, 1, b, i] = right, True
+            for q in range(2):  # 5.8 margins: S_paper (Eq. 26, with d_C) and S_dec (the actual steering change)
+                for k in range(k_n):
+                    out.s_paper[q, b, i, k] = margin(d_p[q, b, i, k], aphi[q, b, i, k], w_pn[q, b, i, k], rates[q],
+                                                     p.d_c) if obs_mask[b, k] and closing[q, b, i, k] else np.nan
+                for s in range(2):
+                    dl = delta[q, s, b, i]
+                    turn = np.abs(dl) if np.isfinite(dl) else 0.0
+                    s_dec = np.inf
+                    for k in range(k_n):
+                        if use[q, b, i, k] and ontrack[q, b, i, k]:
+                            s_dec = np.minimum(s_dec, entry[q, k] - w_pn[q, b, i, k] * turn / rates[q])
+                    out.s_dec[q, s, b, i] = s_dec if reach[q, s, b, i] else -np.inf
