@@ -1,6 +1,7 @@
 """Cone analysis (spec 5.4-5.8): the joint heading solved cell by cell equals the whole-batch solve."""
 
 import numpy as np
+import pytest
 
 from uav_formation_env.cones import H, analyze_cones, joint_heading_change, relative_geometry
 from uav_formation_env.config import DynamicsConfig
@@ -44,3 +45,15 @@ def test_joint_heading_on_the_blocked_cells_only_equals_the_whole_batch_solve():
     np.testing.assert_allclose(got.delta[H], expect, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(got.reach[H], paper.reach[H] | (found & multi))
     np.testing.assert_array_equal(got.delta[H][:, ~multi], paper.delta[H][:, ~multi])
+
+
+def test_bad_cell_masks_are_named():
+    """analyze_cones names a mask that does not broadcast to (B, N, K) (the compiled kernel reads every cell)."""
+    rng = np.random.default_rng(2)
+    state = _random_state(rng, 3, 2, 4)
+    geo = relative_geometry(state)
+    with pytest.raises(ValueError, match=r"avoiding must broadcast to \(B, N, K\) = \(3, 2, 4\), got \(3, 2, 5\)"):
+        analyze_cones(state, geo, np.ones((3, 2, 5), bool), 2900.0, 3045.0, DynamicsConfig())
+    with pytest.raises(ValueError, match=r"block must broadcast to .* got \(3, 4\)"):
+        analyze_cones(state, geo, np.ones((3, 1, 4), bool), 2900.0, 3045.0, DynamicsConfig(), block=np.ones((3, 4)))
+

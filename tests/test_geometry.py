@@ -457,3 +457,27 @@ def test_heading_slower_obstacle_always_reachable(vo_speed, vo_dir, direction, p
     ang, lam, _ = _w_dir(float(psi_star), vo, 56.0)
     assert lam > 0.5
     assert abs(float(g.wrap_angle(ang - direction))) < 1e-7
+
+
+def test_heading_change_names_an_obstacle_velocity_that_is_not_2d():
+    """The compiled solver reads (vx, vy): a 3-D velocity used to be cut to its first two components silently."""
+    with pytest.raises(ValueError, match=r"obs_vel_h must have shape \(\.\.\., 2\), got \(3,\)"):
+        g.heading_change(1.0, 0.0, np.array([-56.0, 0.0, 1.0]), 56.0, 0.0)
+    with pytest.raises(ValueError, match=r"obs_vel_h must have shape \(\.\.\., 2\), got \(\)"):
+        g.heading_for_relative_velocity(0.0, 0.0, 56.0, 0.0)
+
+
+def test_heading_change_broadcasts_like_its_arguments():
+    """(...,) arguments broadcast together; each element is the scalar solve of its own arguments."""
+    psi = np.linspace(-1.0, 1.0, 6).reshape(2, 3)
+    vo = np.array([[-56.0, 10.0]])                                    # (1, 2): one obstacle for all
+    d, ok = g.heading_change(np.cos(0.3), np.sin(0.3), vo, np.full((2, 1), 56.0), psi)
+    assert d.shape == ok.shape == (2, 3) and ok.dtype == bool
+    for i, j in np.ndindex(2, 3):
+        d1, ok1 = g.heading_change(np.cos(0.3), np.sin(0.3), vo[0], 56.0, psi[i, j])
+        assert d1.shape == () and d[i, j] == d1 and ok[i, j] == ok1
+
+
+def test_escape_union_needs_an_interval_axis():
+    with pytest.raises(ValueError, match=r"escape_union: lo, hi and use must have shape \(\.\.\., K\), got \(\)"):
+        g.escape_union(-0.1, 0.1, True)

@@ -73,6 +73,15 @@ def take_along(a, idx, axis):
     return np.squeeze(np.take_along_axis(a, np.expand_dims(idx, axis), axis), axis)
 
 
+def _cells(x, name, shape):
+    """``x`` as a bool array of ``shape`` (B,N,K) (a read-only broadcast view), or a ValueError naming it."""
+    x = np.asarray(x, dtype=bool)
+    try:
+        return np.broadcast_to(x, shape)
+    except ValueError:
+        raise ValueError(f"analyze_cones: {name} must broadcast to (B, N, K) = {shape}, got {x.shape}") from None
+
+
 def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
     """Per side, the smallest heading change that keeps w outside every blocking cone at once.
 
@@ -140,9 +149,9 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     r_p = project_planes(geo.r, geo.w, vertical_plane)                 # (P,B,N,K,2)
     w_p = project_planes(geo.w, geo.w, vertical_plane)
     vu_p = project_planes(vu, geo.w, vertical_plane)
-    flat = np.broadcast_to(np.asarray(avoiding, dtype=bool), (b, n, k))
-    inp = ConeInputs(r_p, w_p, vu_p, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, flat,
-                     flat if block is None else np.broadcast_to(np.asarray(block, dtype=bool), (b, n, k)))
+    avoiding = _cells(avoiding, "avoiding", (b, n, k))
+    inp = ConeInputs(r_p, w_p, vu_p, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
+                     avoiding if block is None else _cells(block, "block", (b, n, k)))
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH)
     f, t = (2, b, n, k), (2, 2, b, n)
