@@ -2,14 +2,20 @@
 (spec 9), the ordered split, friendly conflicts (spec 9.1) and the nominal course's re-entry test.
 
 Each is a pure function of batched arrays; :class:`~baselines.expert.CollisionConeExpert` calls them.
+``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
+equations are written once, in the scalar numba functions below; every compiled function they call is
+in this file). Their 3-vector norms sum x, y, z in order, where NumPy's einsum sums in an order that
+depends on the array's shape: the miss distances can differ from the NumPy version's in the last bit
+(tests/test_compiled_expert.py holds the decisions to the NumPy version's).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from uav_formation_env.dynamics import velocity
-from uav_formation_env.geometry import EPS, norm
+from uav_formation_env.geometry import EPS
 from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
@@ -84,6 +90,48 @@ def ordered_turns(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
     return valid[np.arange(b), best][:, None] & changed[np.arange(b), best]
 
 
+@numba.njit(cache=True)
+def _dot3(a, b):
+    """a . b of two 3-vectors, summed x, y, z in order."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(cache=True)
+def _conflict(r, w, radius, horizon, eps):
+    """Closing (r.w > 0) with a closest approach nearer than ``radius`` within ``horizon`` s, for the line of
+    sight r = p_j - p_i and the relative velocity w = v_i - v_j (3-vectors) [m], [m/s], [s]."""
+    rw = _dot3(r, w)
+    t_cpa = rw / np.maximum(_dot3(w, w), eps)
+    d = (r[0] - w[0] * t_cpa, r[1] - w[1] * t_cpa, r[2] - w[2] * t_cpa)
+    return rw > 0.0 and t_cpa < horizon and np.sqrt(_dot3(d, d)) < radius
+
+
+@numba.njit(cache=True)
+def _friendly_conflicts(pos, vels, alive, margin, params, out):
+    """:func:`friendly_conflicts` into ``out`` (B,N) int: vels is (V,B,N,3), V = 1 or 2 velocity sets;
+    params = (radius, horizon, eps)."""
+    radius, horizon, eps = params
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            target, best = -1, np.inf
+            for j in range(n):
+                if not (alive[b, i] and alive[b, j] and i != j):
+                    continue
+                m_i, m_j = margin[b, i], margin[b, j]
+                if not (m_i > m_j or (m_i == m_j and i > j)):  # of a pair, the less constrained UAV copies
+                    continue
+                r = (pos[b, j, 0] - pos[b, i, 0], pos[b, j, 1] - pos[b, i, 1], pos[b, j, 2] - pos[b, i, 2])
+                hit = False
+                for v in range(vels.shape[0]):
+                    w = (vels[v, b, i, 0] - vels[v, b, j, 0], vels[v, b, i, 1] - vels[v, b, j, 1],
+                         vels[v, b, i, 2] - vels[v, b, j, 2])
+                    hit = hit or _conflict(r, w, radius, horizon, eps)
+                if hit and m_j < best:  # the first smallest margin (a copied margin is below m_i: not NaN)
+                    target, best = j, m_j
+            out[b, i] = target
+
+
 def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, vel_cmd=None) -> np.ndarray:
     """The UAV each UAV copies to resolve a friendly conflict (spec 9.1), or -1.
 
@@ -103,20 +151,26 @@ def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, v
     Returns:
         (B,N) int: the index of the UAV to copy, -1 for none.
     """
-    n = pos.shape[1]
-    r = pos[:, None] - pos[:, :, None]                                  # (B,i,j,3): p_j - p_i
-    conflict = np.zeros(r.shape[:3], bool)
-    for v in (vel,) if vel_cmd is None else (vel, vel_cmd):
-        w = v[:, :, None] - v[:, None]                                  # v_i - v_j
-        rw = np.sum(r * w, axis=-1)
-        t_cpa = rw / np.maximum(np.sum(w * w, axis=-1), EPS)
-        conflict |= (rw > 0.0) & (t_cpa < horizon) & (norm(r - w * t_cpa[..., None]) < radius)
-    conflict &= alive[:, :, None] & alive[:, None] & ~np.eye(n, dtype=bool)
-    m_i, m_j = margin[:, :, None], margin[:, None, :]
-    idx = np.arange(n)
-    copies = conflict & ((m_i > m_j) | ((m_i == m_j) & (idx[:, None] > idx[None])))
-    target = np.argmin(np.where(copies, m_j, np.inf), axis=-1)
-    return np.where(copies.any(-1), target, -1)
+    vels = (vel,) if vel_cmd is None else (vel, vel_cmd)
+    vels = np.stack([np.broadcast_to(np.asarray(v, dtype=float), pos.shape) for v in vels])
+    out = np.empty(pos.shape[:2], np.int64)
+    _friendly_conflicts(np.asarray(pos, dtype=float), vels, np.asarray(alive, dtype=bool),
+                        np.asarray(margin, dtype=float), (float(radius), float(horizon), EPS), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _reenters(r, vel, obs_vel, params, out):
+    """:func:`reenters` into ``out`` (B,N,K) bool: r (B,N,K,3), vel (B,N,3), obs_vel (B,K,3); params = (d_g, eps)."""
+    d_g, eps = params
+    n_env, n, k_n = out.shape
+    for b in range(n_env):
+        for i in range(n):
+            for k in range(k_n):
+                w = (vel[b, i, 0] - obs_vel[b, k, 0], vel[b, i, 1] - obs_vel[b, k, 1], vel[b, i, 2] - obs_vel[b, k, 2])
+                q = (r[b, i, k, 0], r[b, i, k, 1], r[b, i, k, 2])
+                c = (q[1] * w[2] - q[2] * w[1], q[2] * w[0] - q[0] * w[2], q[0] * w[1] - q[1] * w[0])   # r x w
+                out[b, i, k] = _dot3(q, w) > 0.0 and np.sqrt(_dot3(c, c)) / np.maximum(np.sqrt(_dot3(w, w)), eps) < d_g
 
 
 def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray:
@@ -130,7 +184,7 @@ def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray
     Returns:
         (B,N,K) bool: closing and a miss distance below d_g with the nominal velocity.
     """
-    w = velocity(state.uav_speed, psi_nom, gam_nom)[:, :, None, :] - state.obs_vel[:, None]
-    closing = np.sum(geo.r * w, axis=-1) > 0.0
-    miss = norm(np.cross(geo.r, w)) / np.maximum(norm(w), EPS)
-    return closing & (miss < d_g)
+    out = np.empty(geo.r.shape[:3], bool)
+    _reenters(geo.r, velocity(state.uav_speed, psi_nom, gam_nom), np.asarray(state.obs_vel, dtype=float),
+              (float(d_g), EPS), out)
+    return out
