@@ -7,8 +7,9 @@ Eq. 44), goal tracking and formation keeping (spec 5.12).
 
 The controller reads the world state, not one UAV's observation (Assumption 2: lossless
 communication), and is stateful (avoidance latches, completion timers, groups, split flags): it
-keeps batched arrays of its own. Everything is vectorised over (B envs, N UAVs, K obstacles);
-the only Python loops are over the K cone-merge passes of :func:`escape_union`.
+keeps batched arrays of its own. Everything is batched over (B envs, N UAVs, K obstacles) with no
+Python loop over them: NumPy here, and compiled loops in the cone analysis
+(:func:`~uav_formation_env.cones.analyze_cones`), ``friendly_conflicts`` and ``reenters``.
 
 The controller's parameters are in :mod:`baselines.expert_config`, its memory and step records in
 :mod:`baselines.expert_memory`, its stateless rules in :mod:`baselines.expert_rules`; this module
