@@ -246,7 +246,8 @@ def heading_change(ex, ey, obs_vel_h, v_h, psi):
     ``c = |v_o|^2 - v_h^2``. Of the valid roots the one nearest the current heading is taken (the
     larger ``v_u . (cos psi, sin psi)``). When no root exists (an obstacle at least as fast as the
     UAV) the boundary of the reachable relative-velocity cone nearest e is flown, where v_u is
-    perpendicular to it, and the result is flagged unreachable.
+    perpendicular to it, and the result is flagged unreachable. Compiled:
+    :func:`cone_kernels.heading_change_xy` per element (all arguments broadcast together).
 
     Args:
         ex, ey: (...,) unit vector of the desired direction of w in the XY plane.
