@@ -54,6 +54,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import EnvConfig
+from .dynamics import rate_setpoints
 from .geometry import clip, stack, wrap_angle
 from .guidance import nominal_setpoints
 from .state import WorldState
@@ -78,8 +79,10 @@ def setpoints_from_actions(actions, observed: WorldState, scale, config: EnvConf
     if config.action_mode == "setpoint":
         u_nom = nominal_setpoints(observed, config)
         return stack([u_nom[..., 0] + a[..., 0] * scale[0], u_nom[..., 1] + a[..., 1] * scale[1]], -1)
-    return stack([wrap_angle(observed.uav_psi + a[..., 0] * scale[0]),
-                     observed.uav_gamma + a[..., 1] * scale[1]], -1)
+    shape = observed.uav_psi.shape + (2,)
+    a = np.asarray(a, dtype=np.float64)  # float32 actions: the same products (float32 -> float64 is exact)
+    return rate_setpoints(observed.uav_psi, observed.uav_gamma, a if a.shape == shape else np.broadcast_to(a, shape),
+                          np.asarray(scale, dtype=np.float64))
 
 
 def commands_from_setpoints(u, observed: WorldState, scale, config: EnvConfig) -> np.ndarray:

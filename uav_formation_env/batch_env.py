@@ -21,7 +21,7 @@ from .actions import action_scale, commands_from_setpoints, setpoints_from_actio
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
-from .dynamics import velocity
+from .dynamics import rate_setpoints, velocity
 from .episode_rules import (
     END_REASONS,
     EPISODE_FIELDS,
@@ -503,12 +503,17 @@ class BatchedEnv:
         # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
+        # the rate (and residual) mode's setpoints of each physics step: actions.setpoints_from_actions' compiled
+        # mapping (a is clipped float64 already) into one buffer, which the physics step only reads
+        u = np.empty((b, n, 2)) if held is None else held
         turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
         fold = self._perturb is not None and self._perturb.failure_t is not None
         for _ in range(cfg.decision_interval):
+            if held is None:
+                seen = self.sim.observed(st)
+                rate_setpoints(seen.uav_psi, seen.uav_gamma, a, self.scale, u)
             # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
-            tr = self.sim.step(st, self.setpoints_from_actions(a, self.sim.observed(st)) if held is None else held,
-                               turn, moving=dec.running)
+            tr = self.sim.step(st, u, turn, moving=dec.running)
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
             nxt = tr.state
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)

@@ -75,6 +75,39 @@ def flight_path_rate(u_gamma, gamma, tau_gamma, q_lim):
     return np.minimum(np.maximum((u_gamma - gamma) / tau_gamma, -q_lim), q_lim)
 
 
+@numba.njit(cache=True)
+def _rate_setpoints(psi, gamma, actions, scale, out):
+    s0, s1 = scale[0], scale[1]
+    for b in range(psi.shape[0]):
+        for i in range(psi.shape[1]):
+            out[b, i, 0] = wrap_angle(psi[b, i] + actions[b, i, 0] * s0)
+            out[b, i, 1] = gamma[b, i] + actions[b, i, 1] * s1
+
+
+def rate_setpoints(psi, gamma, actions, scale, out=None):
+    """The rate mode's Eq. (4) setpoints (``actions.setpoints_from_actions``), anchored at the attitude:
+    ``u = (wrap(psi + a_0 scale_0), gamma + a_1 scale_1)`` [rad], into ``out`` if given.
+
+    Args:
+        psi, gamma: (B, N) float64 observed attitude [rad]; actions: (B, N, 2) float64, already clipped
+            to [-1, 1]; scale: (2,) float64 setpoint range per unit action [rad]; out: None or (B, N, 2) float64.
+
+    Raises:
+        ValueError: arrays of other shapes or not float64.
+    """
+    b_n = psi.shape
+    if len(b_n) != 2 or gamma.shape != b_n or actions.shape != b_n + (2,) or np.shape(scale) != (2,) or any(
+            x.dtype != np.float64 for x in (psi, gamma, actions, scale)):
+        raise ValueError(f"rate_setpoints: psi, gamma (B, N), actions (B, N, 2) and scale (2,) must be float64, "
+                         f"got {psi.shape}, {gamma.shape}, {actions.shape}, {np.shape(scale)}")
+    if out is None:
+        out = np.empty(b_n + (2,))
+    elif out.shape != b_n + (2,) or out.dtype != np.float64:
+        raise ValueError(f"rate_setpoints: out must be float64 of shape {b_n + (2,)}, got {out.shape} {out.dtype}")
+    _rate_setpoints(psi, gamma, actions, scale, out)
+    return out
+
+
 def attitude_rates(u_psi, u_gamma, psi, gamma, tau_psi, tau_gamma, r_lim, q_lim):
     """Heading and flight-path-angle rates of Eq. (4) under the rate limits (spec 5.1).
 
