@@ -117,7 +117,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             t0 = time.perf_counter()
             entries, t_lab = draw_batch(seed, i, size, gen, i * batch)
             t1 = time.perf_counter()
-            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight)
+            # no expert shadow: its agreement columns are not among the rows' ROW_KEYS (for a learned policy it
+            # was more than half of the flight)
+            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False)
             t2 = time.perf_counter()
             rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight)
             t3 = time.perf_counter()

@@ -223,14 +223,14 @@ def _single_thread_torch() -> None:
 
 def _run_task(task) -> list[dict]:
     """Worker: one chunk of one override group -> its rows (with their suite indices)."""
-    policy, indices, scenarios, overrides, n_max, k_max, rows_in_flight = task
+    policy, indices, scenarios, overrides, n_max, k_max, rows_in_flight, shadow = task
     policy = resolve_policy(policy) if isinstance(policy, str) else policy
     _single_thread_torch()
-    rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max, batch=rows_in_flight)
+    rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max, shadow=shadow, batch=rows_in_flight)
     return [{"index": i, **r} for i, r in zip(indices, rows)]
 
 
-def _tasks(policy, entries: list, workers: int, rows: int | None = None) -> list[tuple]:
+def _tasks(policy, entries: list, workers: int, rows: int | None = None, shadow: bool | None = None) -> list[tuple]:
     """Chunks: per override group (in first-appearance order), ``workers`` strided slices."""
     groups: dict[str, list] = {}
     for i, (sc, over) in enumerate(entries):
@@ -241,7 +241,8 @@ def _tasks(policy, entries: list, workers: int, rows: int | None = None) -> list
         k_max = max(sc.n_obstacles for _, sc, _ in members)
         for w in range(min(workers, len(members))):
             part = members[w::workers]
-            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max, rows))
+            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max, rows,
+                          shadow))
     return tasks
 
 
@@ -256,7 +257,7 @@ BACKENDS = ("process", "ray")
 
 
 def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process",
-                      rows: int | None = None) -> list[dict]:
+                      rows: int | None = None, shadow: bool | None = None) -> list[dict]:
     """Rows of every entry (``load_suite`` pairs), in entry order, with ``workers`` processes.
 
     Args:
@@ -267,10 +268,12 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
         rows: env rows in flight per chunk (``run_entries``' ``batch``; default: one per entry). Fewer
             rows than a chunk's entries refill each ended row with the next entry: 300 expert entries
             at 100 rows took 85 s against 124-134 s as three batches of 100 (docs/performance.md).
+        shadow: run the expert shadow (``run_entries``; default: for learned policies), whose ``agree_*``
+            columns cost a whole expert decision per decision: False where nothing reads them.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
-    tasks = _tasks(policy, entries, workers, rows)
+    tasks = _tasks(policy, entries, workers, rows, shadow)
     if backend == "ray":
         from .ray_backend import ray_map
 
