@@ -87,3 +87,26 @@ def test_montecarlo_flies_a_learned_policy_without_the_expert_shadow(tiny_model,
     rows = [json.loads(line) for line in (tmp_path / "mc" / mc.ROWS_FILE).read_text().splitlines()]
     policy_rows = sorted((r for r in rows if r["role"] == "policy"), key=lambda r: r["index"])
     assert [r["success"] for r in policy_rows] == [r["success"] for r in plain]
+
+
+def test_learned_policy_forwards_only_the_active_rows(tiny_model):
+    """The UAVs not in their episode (padding here) get 0 without a forward; the others the full batch's actions."""
+    import torch
+
+    from training.learned import action_mean
+    from training.policies import resolve_policy
+
+    policy = resolve_policy(tiny_model)
+    config = policy.env_config(random_config())
+    env = BatchedEnv("random", 3, config=config, max_uavs=6, env_n_uavs=[2, 4, 6])
+    obs = env.reset(seeds=[0, 1, 2])
+    active = env.active
+    assert not active.all() and active.any()
+    actions = policy.act(env, obs)
+    assert actions.shape == (3, 6, 2) and (actions[~active] == 0).all()
+    with torch.no_grad():
+        full = action_mean(policy.policy, torch.from_numpy(obs.reshape(18, -1).astype(np.float32))).numpy()
+    full = np.clip(full.astype(np.float64), -1.0, 1.0).reshape(3, 6, 2)
+    np.testing.assert_allclose(actions[active], full[active], rtol=0, atol=1e-6)
+    assert (np.abs(actions[active]) > 0).any()
+    np.testing.assert_array_equal(policy.act(None, obs), full)  # no env to ask: every row, as before

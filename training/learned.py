@@ -223,17 +223,33 @@ class LearnedPolicy:
                              f"has {env.config.residual_gate!r}; build the env with policy.env_config(config)")
 
     def act(self, env, obs: np.ndarray) -> np.ndarray:
-        """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions)."""
+        """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions).
+
+        Only the rows of UAVs in their episode (``env.active``, when ``env`` has one of shape (B, N)) go
+        through the network; the others, which the env ignores (padding, UAVs that left), get 0. (Torch's
+        kernels may round the last bits differently with the batch's shape, as they do with ``workers``.)
+        """
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 3 or obs.shape[-1] != self.obs_size:
             raise ValueError(f"obs must have shape (B, N, {self.obs_size}), got {obs.shape}")
         b, n, d = obs.shape
+        flat = obs.reshape(b * n, d)
+        active = getattr(env, "active", None)
+        rows = active.reshape(-1) if isinstance(active, np.ndarray) and active.shape == (b, n) \
+            and not active.all() else None
+        if rows is not None and not rows.any():
+            return np.zeros((b, n, 2))
         with torch.no_grad():
-            out = action_mean(self.policy, torch.from_numpy(obs.reshape(b * n, d)))
+            out = action_mean(self.policy, torch.from_numpy(flat if rows is None else flat[rows]))
         if self.action_bins:
-            levels = out.reshape(b * n, 2, self.action_bins).argmax(-1).numpy()
-            return level_actions(levels, self.action_bins).reshape(b, n, 2)
-        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0).reshape(b, n, 2)
+            act = level_actions(out.reshape(-1, 2, self.action_bins).argmax(-1).numpy(), self.action_bins)
+        else:
+            act = np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
+        if rows is None:
+            return act.reshape(b, n, 2)
+        full = np.zeros((b * n, 2))
+        full[rows] = act
+        return full.reshape(b, n, 2)
 
 
 def _model_file(path: Path) -> Path:
