@@ -369,9 +369,12 @@ def test_learned_policy_acts_like_the_sb3_mean_clipped(bc_run):
     pol.reset(env, np.arange(5))
     a = pol.act(env, obs)
     assert a.shape == (5, env.n_max, 2) and np.all(np.abs(a) <= 1.0)
-    assert np.any(np.abs(a) == 1.0) and np.any(np.abs(a) < 1.0)
+    assert np.any(np.abs(a[env.active]) == 1.0) and np.any(np.abs(a[env.active]) < 1.0)
     flat, _ = model.predict(obs.reshape(-1, obs.shape[-1]), deterministic=True)  # SB3: mean, clipped
-    np.testing.assert_allclose(a.reshape(-1, 2), flat, atol=1e-6)
+    on = env.active.reshape(-1)   # only the UAVs in their episode go through the network, the others get 0
+    assert on.any() and not on.all()
+    np.testing.assert_allclose(a.reshape(-1, 2)[on], flat[on], atol=1e-6)
+    assert (a.reshape(-1, 2)[~on] == 0).all()
     obs2, *_ = env.step(a)
     assert obs2.shape == obs.shape
     with pytest.raises(ValueError, match="obs must have shape"):
