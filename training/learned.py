@@ -228,7 +228,7 @@ class LearnedPolicy:
     def act(self, env, obs: np.ndarray) -> np.ndarray:
         """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions).
 
-        Only the rows of UAVs in their episode (``env.active``, when ``env`` has one of shape (B, N)) go
+        Only the rows of UAVs in their episode (``env.state.alive``, when ``env`` has one of shape (B, N)) go
         through the network; the others, which the env ignores (padding, UAVs that left), get 0. (Torch's
         kernels may round the last bits differently with the batch's shape, as they do with ``workers``.)
         """
@@ -237,7 +237,8 @@ class LearnedPolicy:
             raise ValueError(f"obs must have shape (B, N, {self.obs_size}), got {obs.shape}")
         b, n, d = obs.shape
         flat = obs.reshape(b * n, d)
-        active = getattr(env, "active", None)
+        state = getattr(env, "state", None)  # an env not reset yet (or not a BatchedEnv): every row
+        active = None if state is None else getattr(state, "alive", None)
         rows = active.reshape(-1) if isinstance(active, np.ndarray) and active.shape == (b, n) \
             and not active.all() else None
         if rows is not None and not rows.any():
