@@ -20,8 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from uav_formation_env.dynamics import coarse_step, velocity
-from uav_formation_env.guidance import nominal_angles
+from uav_formation_env.dynamics import RolloutPlan, RolloutState, search_rollouts, search_trajectories, velocity
 
 #: Far-away coordinate for slots that take no part in a distance [m].
 _FAR = 1e12
@@ -80,8 +79,8 @@ _UAV_FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "uav_speed", "psi_rate", "gamm
 class ForwardModel:
     """The coarse forward model of P envs: compacted state, detected obstacles, horizons (P,).
 
-    Positions are kept per component, and the minima over obstacles and over other UAVs run
-    over a leading axis (elementwise minima of whole blocks, not reductions of a tiny axis).
+    The roll-outs are one compiled pass per env (``dynamics.search_rollouts``, next to the
+    coarse step and the scalar functions it calls): no NumPy call per forward step.
     """
 
     def __init__(self, s, config, obs_pos, obs_vel, valid, horizon, search_config):
@@ -99,47 +98,35 @@ class ForwardModel:
         return ForwardModel(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
                       self.horizon[sub], self.search)
 
-    def _steps(self, tpsi, tgam, hold):
-        """Yield (k, within (P,1,1), (x, y, z) (P,N,M) each, here (P,N,M)) per forward step.
+    def _arrays(self, tpsi, tgam, hold):
+        """(RolloutState, RolloutPlan) of candidates (P, N, M) from this model (dynamics.search_rollouts).
 
         A candidate holds (tpsi, tgam) for ``hold`` seconds, then flies the nominal guidance
         (``guidance.nominal_angles`` without its freeze: a UAV leaves at goal_radius), the leader
         (slot 0, the first alive) to its goal, a follower to its slot ``lookahead`` ahead of the
-        leader on the same candidate (spec 5.12). A step is ``dynamics.coarse_step``: the core's
+        leader on the same candidate (spec 5.12). A step is ``dynamics.coarse_step``'s: the core's
         Eq. (4) at tau = plan_dt and an Eq. (3) step along the mid-step angles.
-        The step runs on (P, M, N) arrays, the guidance's layout (UAV axis last, contiguous).
         """
-        dyn, dt, s, e = self.config.dynamics, self.dt, self.s, self.config
-        g_r2, g_max = e.episode.goal_radius ** 2, dyn.gamma_max
-        limits = (dyn.r_lim, dyn.q_lim, g_max)
-        p, n, m = tpsi.shape
-        tpsi, tgam, hold = (np.ascontiguousarray(a.transpose(0, 2, 1)) for a in (tpsi, tgam, hold))   # (P,M,N)
-        rep = lambda a: np.repeat(a[:, None], m, axis=1)
-        pos, psi, gam = rep(s.uav_pos), rep(s.uav_psi), rep(s.uav_gamma)                       # (P,M,N,...)
-        speed, goal = s.uav_speed[:, None], s.uav_goal[:, None]
+        dyn, s, e = self.config.dynamics, self.s, self.config
+        f64 = lambda a: np.ascontiguousarray(a, dtype=float)
         # slot offsets from the leader; forward_model compacts the alive UAVs first, so slot 0 leads
-        offsets = (s.slots - s.slots[:, :1])[:, None]
-        here = np.broadcast_to(self.alive[:, None], tpsi.shape).copy()         # alive and not arrived
-        horizon = self.horizon[:, None, None] + 1e-9
-        released = hold.min(axis=(0, 2))                    # (M,) when a candidate's first UAV is released [s]
-        for k in range(1, int(np.ceil(self.horizon.max() / dt - 1e-9)) + 1):
-            held = (k - 1) * dt < hold
-            t_psi, t_gam = tpsi, tgam
-            # the guidance on the candidates up to the last one released by now (views, no gathers: the
-            # search orders its candidates by hold), not on all: its trigonometry is a third of the step
-            free = np.flatnonzero(released <= (k - 1) * dt)
-            c = int(free[-1]) + 1 if free.size else 0
-            if c:
-                psi_hat, gam_hat = nominal_angles(pos[:, :c], psi[:, :c], gam[:, :c], goal, offsets, 0, g_max,
-                                                  e.formation.lookahead, 0.0)
-                t_psi, t_gam = tpsi.copy(), tgam.copy()
-                t_psi[:, :c] = np.where(held[:, :c], tpsi[:, :c], psi_hat)
-                t_gam[:, :c] = np.where(held[:, :c], tgam[:, :c], gam_hat)
-            coarse_step(pos, psi, gam, speed, (t_psi, t_gam), here, dt, limits)
-            d = goal - pos
-            here &= d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2 >= g_r2
-            x, y, z = (np.ascontiguousarray(pos[..., i].transpose(0, 2, 1)) for i in range(3))
-            yield k, k * dt <= horizon, (x, y, z), here.transpose(0, 2, 1)
+        state = RolloutState(f64(s.uav_pos), f64(s.uav_psi), f64(s.uav_gamma), f64(s.uav_speed), f64(s.uav_goal),
+                             f64(s.slots - s.slots[:, :1]), np.ascontiguousarray(self.alive, dtype=bool),
+                             f64(np.where(self.valid[..., None], self.obs_pos, _FAR)), f64(self.obs_vel))
+        last = np.ceil(self.horizon / self.dt - 1e-9).astype(np.int64)
+        params = (float(self.dt), float(dyn.r_lim), float(dyn.q_lim), float(dyn.gamma_max),
+                  float(e.episode.goal_radius ** 2), float(e.formation.lookahead), _FAR)
+        plan = RolloutPlan(f64(tpsi), f64(tgam), f64(hold), f64(self.horizon + 1e-9), last, params)
+        return state, plan
+
+    def _rollouts(self, tpsi, tgam, hold, choice=None):
+        return search_rollouts(*self._arrays(tpsi, tgam, hold), choice)
+
+    def trajectories(self, tpsi, tgam, hold):
+        """The paths of candidates (P, N, M): positions (P, S, N, M, 3) [m] and still-flying masks (P, S, N, M)
+        after each forward step k = 1..S (an env's steps past its horizon: nan, False)."""
+        pos, here = search_trajectories(*self._arrays(tpsi, tgam, hold))
+        return pos.transpose(0, 1, 3, 2, 4), here.transpose(0, 1, 3, 2)
 
     def fly(self, tpsi, tgam, hold):
         """Fly every (UAV, candidate) (P, N, M) forward.
@@ -149,31 +136,7 @@ class ForwardModel:
             fr: (P, N, M) minimum distance to any other UAV flying the same candidate [m];
             d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
         """
-        p, n, m = tpsi.shape
-        sep2 = np.full((p, n, m), np.inf)
-        fr2 = np.full((p, n, m), np.inf)
-        d_goal = np.zeros((p, n, m))
-        last = np.ceil(self.horizon / self.dt - 1e-9).astype(int)[:, None, None]
-        diag = np.eye(n, dtype=bool)[:, None, :, None]                                  # (Nj,1,Ni,1)
-        o = np.where(self.valid[..., None], self.obs_pos, _FAR).transpose(1, 0, 2)  # (K,P,3)
-        ov = self.obs_vel.transpose(1, 0, 2)
-        o0 = [o[..., i][:, :, None, None] for i in range(3)]                             # (K,P,1,1)
-        v0 = [ov[..., i][:, :, None, None] for i in range(3)]
-        g = [self.s.uav_goal[..., i][..., None] for i in range(3)]
-        for k, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
-            live = within & here
-            if self.obs_pos.shape[1]:
-                t = k * self.dt
-                d2 = ((o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2
-                      + (o0[2] + v0[2] * t - z) ** 2).min(0)
-                sep2 = np.where(live, np.minimum(sep2, d2), sep2)
-            if n > 1:   # UAV j on the same candidate; j = i, or j gone, is far
-                xj, yj, zj = (np.where(here, a, _FAR).transpose(1, 0, 2)[:, :, None, :] for a in (x, y, z))
-                du2 = np.where(diag, np.inf, (xj - x) ** 2 + (yj - y) ** 2 + (zj - z) ** 2).min(0)
-                fr2 = np.where(live, np.minimum(fr2, du2), fr2)
-            if (k == last).any():
-                dist = np.sqrt((g[0] - x) ** 2 + (g[1] - y) ** 2 + (g[2] - z) ** 2)
-                d_goal = np.where(k == last, np.where(here, dist, 0), d_goal)
+        sep2, fr2, d_goal = self._rollouts(tpsi, tgam, hold)
         return np.sqrt(sep2), np.sqrt(fr2), d_goal
 
     def fly_against(self, tpsi, tgam, hold, choice):
@@ -183,19 +146,5 @@ class ForwardModel:
             fr_other: (P, N, M) minimum distance to any other UAV on its chosen path [m];
             pair: (P, N, N) minimum distance between the chosen paths of each pair [m].
         """
-        p, n, m = tpsi.shape
-        fr2 = np.full((p, n, m), np.inf)
-        pair2 = np.full((p, n, n), np.inf)
-        diag = np.eye(n, dtype=bool)
-        pi, ni = np.arange(p)[:, None], np.arange(n)[None]
-        for _, within, (x, y, z), here in self._steps(tpsi, tgam, hold):
-            h_c = here[pi, ni, choice]                                                   # (P,N)
-            c = [np.where(h_c, a[pi, ni, choice], _FAR) for a in (x, y, z)]             # chosen paths (P,N)
-            cj = [a.T[:, :, None, None] for a in c]                                      # (Nj,P,1,1)
-            d2 = (cj[0] - x) ** 2 + (cj[1] - y) ** 2 + (cj[2] - z) ** 2                   # (Nj,P,Ni,M)
-            d2 = np.where(diag[:, None, :, None], np.inf, d2).min(0)
-            fr2 = np.where(within & here, np.minimum(fr2, d2), fr2)
-            dc2 = (c[0][:, :, None] - c[0][:, None]) ** 2 + (c[1][:, :, None] - c[1][:, None]) ** 2 \
-                + (c[2][:, :, None] - c[2][:, None]) ** 2
-            pair2 = np.where(within & ~diag, np.minimum(pair2, dc2), pair2)
+        fr2, pair2 = self._rollouts(tpsi, tgam, hold, choice)
         return np.sqrt(fr2), np.sqrt(pair2)

@@ -33,14 +33,16 @@ def test_model_flies_a_held_target_by_the_cores_eq4_with_a_mid_step_velocity_ste
     s = model.s
     pos, psi, gam, v = s.uav_pos[0, 0].copy(), s.uav_psi[0, 0], s.uav_gamma[0, 0], s.uav_speed[0, 0]
     turns, steps = [], 0
-    for k, _, (x, y, z), here in model._steps(tpsi, tgam, hold):
+    path, flying = model.trajectories(tpsi, tgam, hold)
+    for k in range(1, path.shape[1] + 1):
+        (x, y, z), here = path[0, k - 1, 0, 0], flying[0, k - 1, 0, 0]
         d_psi = dt * heading_rate(t_psi, psi, dt, dyn.r_lim)
         new_gam = np.clip(gam + dt * flight_path_rate(t_gam, gam, dt, dyn.q_lim), -dyn.gamma_max, dyn.gamma_max)
         pos = pos + dt * velocity(v, psi + 0.5 * d_psi, 0.5 * (gam + new_gam))
         psi, gam = wrap_angle(psi + d_psi), new_gam
         turns.append(d_psi)
-        np.testing.assert_allclose([x[0, 0, 0], y[0, 0, 0], z[0, 0, 0]], pos, rtol=0, atol=1e-9)
-        assert here[0, 0, 0]
+        np.testing.assert_allclose([x, y, z], pos, rtol=0, atol=1e-9)
+        assert here
         steps = k
     assert steps == round(model.horizon[0] / dt)
     turns = np.array(turns)
@@ -66,12 +68,12 @@ def test_model_follower_flies_the_nominal_guidance_after_its_hold():
     psi_hat, gam_hat = nominal_angles(s.uav_pos, s.uav_psi, s.uav_gamma, s.uav_goal, s.slots - s.slots[:, :1], 0,
                                       dyn.gamma_max, config.formation.lookahead, 0.0)
     z0 = np.zeros((1, 3, 1))
-    _, _, (x, y, z), _ = next(model._steps(z0, z0, z0))
+    first = model.trajectories(z0, z0, z0)[0][:, 0, :, 0]
     d_psi = dt * heading_rate(psi_hat, s.uav_psi, dt, dyn.r_lim)
     new_gam = np.clip(s.uav_gamma + dt * flight_path_rate(gam_hat, s.uav_gamma, dt, dyn.q_lim),
                       -dyn.gamma_max, dyn.gamma_max)
     want = s.uav_pos + dt * velocity(s.uav_speed, s.uav_psi + 0.5 * d_psi, 0.5 * (s.uav_gamma + new_gam))
-    np.testing.assert_allclose(np.stack([x, y, z], -1)[:, :, 0], want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(first, want, rtol=0, atol=1e-9)
     assert np.abs(wrap_angle(psi_hat[0, 1:] - psi_hat[0, 0])).min() > 0.01
 
 

@@ -451,3 +451,232 @@ def guidance_command(angle, angle_hat, k, tau, wrap=False):
     if wrap:
         err = wrap_angle(err)
     return angle - k * tau * err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The manoeuvre search's roll-outs (baselines/search_model.py), compiled next to the coarse step they call.
+
+
+class RolloutState(NamedTuple):
+    """The P envs a search flies forward: alive UAV slots compacted first, detected obstacles.
+
+    Attributes:
+        pos, goal: (P, N, 3) [m]; psi, gamma: (P, N) [rad]; speed: (P, N) [m/s];
+        offsets: (P, N, 3) slot offsets from the leader's (slot 0) [m]; alive: (P, N) bool;
+        obs_pos, obs_vel: (P, K, 3) [m], [m/s], positions far away for slots not detected.
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    goal: np.ndarray
+    offsets: np.ndarray
+    alive: np.ndarray
+    obs_pos: np.ndarray
+    obs_vel: np.ndarray
+
+
+class RolloutPlan(NamedTuple):
+    """Candidates and horizons of a roll-out.
+
+    Attributes:
+        psi, gamma, hold: (P, N, M) held targets [rad] and how long they are held [s];
+        horizon: (P,) [s] (plus the 1e-9 s tolerance); last: (P,) int64, the step whose goal distance counts;
+        params: (dt, r_lim, q_lim, gamma_max, goal_radius ** 2, lookahead, far) [s], [rad/s], [rad/s],
+        [rad], [m^2], [m], [m] (far: the coordinate of a UAV gone).
+    """
+
+    psi: np.ndarray
+    gamma: np.ndarray
+    hold: np.ndarray
+    horizon: np.ndarray
+    last: np.ndarray
+    params: tuple
+
+
+@numba.njit(cache=True)
+def _goal_angles_at(pos, goal, gamma_max):
+    """The nominal guidance toward a goal without its freeze (``guidance.nominal_angles``, spec 5.12):
+    (psi, gamma) [rad], in its operation order."""
+    tx, ty, tz = goal[0] - pos[0], goal[1] - pos[1], goal[2] - pos[2]
+    return np.arctan2(ty, tx), min(max(np.arctan2(tz, np.hypot(tx, ty)), -gamma_max), gamma_max)
+
+
+@numba.njit(cache=True)
+def _slot_angles_at(lead, psi_lead, off, pos, lookahead, gamma_max):
+    """A follower's nominal guidance (``guidance.nominal_angles``, spec 5.12): toward its slot
+    ``lead + R(psi_lead) off`` (``formation.slot_point``) ``lookahead`` ahead, in its operation order."""
+    c, s = np.cos(psi_lead), np.sin(psi_lead)
+    sx, sy, sz = lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
+    aim_x, aim_y = sx + lookahead * np.cos(psi_lead), sy + lookahead * np.sin(psi_lead)
+    return np.arctan2(aim_y - pos[1], aim_x - pos[0]), min(max(np.arctan2(sz - pos[2], lookahead), -gamma_max),
+                                                           gamma_max)
+
+
+@numba.njit(cache=True)
+def _rollout_step(p, k, st, plan, traj, u):
+    """Step k of every candidate of env p, in place: traj = (pos (M, N, 3), psi, gamma (M, N), here (M, N) bool);
+    u: (2, N) scratch. A UAV holds its candidate's target while ``(k - 1) dt < hold``, then flies the
+    nominal guidance, the leader (slot 0) to its goal, a follower to its slot; then :func:`_coarse_steps`."""
+    dt, r_lim, q_lim, gamma_max, goal_r2, lookahead = plan.params[:6]
+    pos, psi, gam, here = traj
+    n, n_cand = psi.shape[1], psi.shape[0]
+    t_rel = (k - 1) * dt
+    for m in range(n_cand):
+        for i in range(n):
+            if t_rel < plan.hold[p, i, m]:
+                u[0, i], u[1, i] = plan.psi[p, i, m], plan.gamma[p, i, m]
+            elif i == 0:
+                u[0, i], u[1, i] = _goal_angles_at(pos[m, 0], st.goal[p, 0], gamma_max)
+            else:
+                u[0, i], u[1, i] = _slot_angles_at(pos[m, 0], psi[m, 0], st.offsets[p, i], pos[m, i], lookahead,
+                                                   gamma_max)
+        _coarse_steps(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], (dt, r_lim, q_lim, gamma_max))
+        for i in range(n):
+            d0, d1, d2 = st.goal[p, i, 0] - pos[m, i, 0], st.goal[p, i, 1] - pos[m, i, 1], \
+                st.goal[p, i, 2] - pos[m, i, 2]
+            here[m, i] = here[m, i] and d0 * d0 + d1 * d1 + d2 * d2 >= goal_r2
+
+
+@numba.njit(cache=True)
+def _squared(ax, ay, az, bx, by, bz):
+    dx, dy, dz = ax - bx, ay - by, az - bz
+    return dx * dx + dy * dy + dz * dz
+
+
+def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None):
+    """Fly every (env, UAV, candidate) of the search forward (the coarse model of baselines/search_model.py).
+
+    Args:
+        state, plan: see :class:`RolloutState`, :class:`RolloutPlan` (C-contiguous float64, bool alive).
+        choice: None, or (P, N) int64, each UAV's chosen candidate (then against the chosen paths).
+
+    Returns:
+        without ``choice``: (sep2, fr2, d_goal), each (P, N, M): least squared distance to the obstacles and
+        to another UAV on the same candidate over (0, horizon] [m^2], distance to the own goal at step
+        ``last`` (0 once arrived) [m]. With ``choice``: (fr2 (P, N, M), pair2 (P, N, N)): least squared
+        distance to another UAV's chosen path, and between the chosen paths of each pair [m^2].
+    """
+    p, n, m = plan.psi.shape
+    if choice is None:
+        out = (np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
+        _fly(tuple(state), tuple(plan), out)
+    else:
+        out = (np.full((p, n, m), np.inf), np.full((p, n, n), np.inf))
+        _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _start(p, st, traj):
+    """Every candidate of env p at the start state: traj = (pos, psi, gamma, here), see :func:`_rollout_step`."""
+    pos, psi, gam, here = traj
+    for m in range(psi.shape[0]):
+        for i in range(psi.shape[1]):
+            pos[m, i] = st.pos[p, i]
+            psi[m, i], gam[m, i], here[m, i] = st.psi[p, i], st.gamma[p, i], st.alive[p, i]
+
+
+@numba.njit(cache=True)
+def _trajectory_arrays(n_cand, n):
+    return (np.empty((n_cand, n, 3)), np.empty((n_cand, n)), np.empty((n_cand, n)), np.empty((n_cand, n), np.bool_))
+
+
+@numba.njit(cache=True)
+def _fly(state_t, plan_t, out):
+    st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
+    sep2, fr2, d_goal = out
+    dt, far = plan.params[0], plan.params[6]
+    n_env, n, n_cand = plan.psi.shape
+    traj = _trajectory_arrays(n_cand, n)
+    pos, here = traj[0], traj[3]
+    u = np.empty((2, n))
+    for p in range(n_env):
+        _start(p, st, traj)
+        for k in range(1, plan.last[p] + 1):
+            _rollout_step(p, k, st, plan, traj, u)
+            within = k * dt <= plan.horizon[p]
+            t = k * dt
+            for m in range(n_cand):
+                for i in range(n):
+                    if k == plan.last[p]:
+                        d_goal[p, i, m] = np.sqrt(_squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2],
+                                                           pos[m, i, 0], pos[m, i, 1], pos[m, i, 2])) \
+                            if here[m, i] else 0.0
+                    if not (within and here[m, i]):
+                        continue
+                    best = np.inf
+                    for o in range(st.obs_pos.shape[1]):
+                        best = min(best, _squared(st.obs_pos[p, o, 0] + st.obs_vel[p, o, 0] * t,
+                                                  st.obs_pos[p, o, 1] + st.obs_vel[p, o, 1] * t,
+                                                  st.obs_pos[p, o, 2] + st.obs_vel[p, o, 2] * t,
+                                                  pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]))
+                    sep2[p, i, m] = min(sep2[p, i, m], best)
+                    if n > 1:   # the other UAVs on the same candidate; one gone is far
+                        best = np.inf
+                        for j in range(n):
+                            if j != i:
+                                xj, yj, zj = (pos[m, j, 0], pos[m, j, 1], pos[m, j, 2]) if here[m, j] else \
+                                    (far, far, far)
+                                best = min(best, _squared(xj, yj, zj, pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]))
+                        fr2[p, i, m] = min(fr2[p, i, m], best)
+
+
+@numba.njit(cache=True)
+def _fly_against(state_t, plan_t, choice, out):
+    st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
+    fr2, pair2 = out
+    dt, far = plan.params[0], plan.params[6]
+    n_env, n, n_cand = plan.psi.shape
+    traj = _trajectory_arrays(n_cand, n)
+    pos, here = traj[0], traj[3]
+    u = np.empty((2, n))
+    cx, cy, cz = np.empty(n), np.empty(n), np.empty(n)
+    for p in range(n_env):
+        _start(p, st, traj)
+        for k in range(1, plan.last[p] + 1):
+            _rollout_step(p, k, st, plan, traj, u)
+            if not k * dt <= plan.horizon[p]:
+                continue
+            for j in range(n):      # the chosen paths; a UAV gone is far
+                c = choice[p, j]
+                if here[c, j]:
+                    cx[j], cy[j], cz[j] = pos[c, j, 0], pos[c, j, 1], pos[c, j, 2]
+                else:
+                    cx[j], cy[j], cz[j] = far, far, far
+            for i in range(n):
+                for j in range(n):
+                    if j != i:
+                        pair2[p, i, j] = min(pair2[p, i, j], _squared(cx[i], cy[i], cz[i], cx[j], cy[j], cz[j]))
+                for m in range(n_cand):
+                    if here[m, i]:
+                        best = np.inf
+                        for j in range(n):
+                            if j != i:
+                                best = min(best, _squared(cx[j], cy[j], cz[j], pos[m, i, 0], pos[m, i, 1],
+                                                          pos[m, i, 2]))
+                        fr2[p, i, m] = min(fr2[p, i, m], best)
+
+def search_trajectories(state: RolloutState, plan: RolloutPlan):
+    """The paths :func:`search_rollouts` flies: positions (P, S, M, N, 3) [m] and still-flying masks
+    (P, S, M, N) after each step k = 1..S, S = ``plan.last.max()`` (an env's steps past its ``last``: nan, False)."""
+    p, n, m = plan.psi.shape
+    steps = int(plan.last.max(initial=0))
+    pos, here = np.full((p, steps, m, n, 3), np.nan), np.zeros((p, steps, m, n), np.bool_)
+    _trajectories(tuple(state), tuple(plan), pos, here)
+    return pos, here
+
+
+@numba.njit(cache=True)
+def _trajectories(state_t, plan_t, pos_out, here_out):
+    st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
+    n_env, n, n_cand = plan.psi.shape
+    traj = _trajectory_arrays(n_cand, n)
+    u = np.empty((2, n))
+    for p in range(n_env):
+        _start(p, st, traj)
+        for k in range(1, plan.last[p] + 1):
+            _rollout_step(p, k, st, plan, traj, u)
+            pos_out[p, k - 1] = traj[0]
+            here_out[p, k - 1] = traj[3]
