@@ -504,12 +504,13 @@ def _goal_angles_at(pos, goal, gamma_max):
 
 
 @numba.njit(cache=True)
-def _slot_angles_at(lead, psi_lead, off, pos, lookahead, gamma_max):
+def _slot_angles_at(lead, cos_lead, sin_lead, off, pos, lookahead, gamma_max):
     """A follower's nominal guidance (``guidance.nominal_angles``, spec 5.12): toward its slot
-    ``lead + R(psi_lead) off`` (``formation.slot_point``) ``lookahead`` ahead, in its operation order."""
-    c, s = np.cos(psi_lead), np.sin(psi_lead)
+    ``lead + R(psi_lead) off`` (``formation.slot_point``) ``lookahead`` ahead, in its operation order
+    (``cos_lead``, ``sin_lead``: of the leader's heading)."""
+    c, s = cos_lead, sin_lead
     sx, sy, sz = lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
-    aim_x, aim_y = sx + lookahead * np.cos(psi_lead), sy + lookahead * np.sin(psi_lead)
+    aim_x, aim_y = sx + lookahead * c, sy + lookahead * s
     return np.arctan2(aim_y - pos[1], aim_x - pos[0]), min(max(np.arctan2(sz - pos[2], lookahead), -gamma_max),
                                                            gamma_max)
 
@@ -524,13 +525,17 @@ def _rollout_step(p, k, st, plan, traj, u):
     n, n_cand = psi.shape[1], psi.shape[0]
     t_rel = (k - 1) * dt
     for m in range(n_cand):
+        trig = False    # the leader's cos / sin, once for all followers (NumPy's values: the same libm calls)
+        c, s = 0.0, 0.0
         for i in range(n):
             if t_rel < plan.hold[p, i, m]:
                 u[0, i], u[1, i] = plan.psi[p, i, m], plan.gamma[p, i, m]
             elif i == 0:
                 u[0, i], u[1, i] = _goal_angles_at(pos[m, 0], st.goal[p, 0], gamma_max)
             else:
-                u[0, i], u[1, i] = _slot_angles_at(pos[m, 0], psi[m, 0], st.offsets[p, i], pos[m, i], lookahead,
+                if not trig:
+                    c, s, trig = np.cos(psi[m, 0]), np.sin(psi[m, 0]), True
+                u[0, i], u[1, i] = _slot_angles_at(pos[m, 0], c, s, st.offsets[p, i], pos[m, i], lookahead,
                                                    gamma_max)
         _coarse_steps(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], (dt, r_lim, q_lim, gamma_max))
         for i in range(n):
