@@ -131,7 +131,8 @@ class SearchConfig(NominalGains):
 
 def _take(a, idx):
     """``a[p, i, idx[p, i]]`` for a (P, N, M, ...) array and (P, N) indices."""
-    return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=2)[:, :, 0]
+    p, n = idx.shape
+    return a[np.arange(p)[:, None], np.arange(n), idx]     # an index, not take_along_axis: a third of the time
 
 
 class SearchPolicy(SetpointPolicy):

@@ -28,7 +28,7 @@ _FAR = 1e12
 
 def gather(a, slot):
     """``a[p, slot[p, j]]`` for a (P, N, ...) array and (P, n) slot indices: (P, n, ...)."""
-    return np.take_along_axis(a, slot.reshape(slot.shape + (1,) * (a.ndim - 2)), axis=1)
+    return a[np.arange(len(slot))[:, None], slot]        # an index, not take_along_axis: a third of the time
 
 
 def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
