@@ -31,10 +31,10 @@ Work is spent only where it is needed. Without a detected obstacle the nominal g
 and the current plan: the nominal guidance is flown if it is safe, the current plan is kept if
 it is safe and younger than ``refresh_s``, and only otherwise is the full set searched.
 
-The candidates are flown by the coarse forward model of :mod:`baselines.search_model`. Batched
-over (envs, UAVs, candidates, obstacles); the only Python loops are over the forward simulation's
-time steps. The search covers only the envs being re-planned, their detected obstacles and the
-UAV slots alive in them.
+The candidates are flown by the coarse forward model of :mod:`baselines.search_model`, one compiled
+pass per env (``dynamics.search_rollouts``: the loops over time steps, candidates, UAVs and obstacles
+are inside it); the choice is NumPy over (envs, UAVs, candidates). The search covers only the envs
+being re-planned, their detected obstacles and the UAV slots alive in them.
 """
 
 from __future__ import annotations
