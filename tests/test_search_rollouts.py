@@ -8,7 +8,13 @@ from policy_helpers import env_of
 from baselines.search import SearchConfig
 from baselines.search_model import _FAR, forward_model
 from uav_formation_env import ScenarioConfig
-from uav_formation_env.dynamics import _goal_angles_at, _slot_angles_at, coarse_step
+from uav_formation_env.dynamics import (
+    _goal_angles_at,
+    _slot_angles_at,
+    coarse_step,
+    search_rollouts,
+    search_trajectories,
+)
 from uav_formation_env.formation import slot_offsets
 from uav_formation_env.guidance import nominal_angles, nominal_guidance
 
@@ -151,3 +157,22 @@ def test_scalar_guidance_is_nominal_angles_bit_for_bit():
         for i in (1, 2):
             np.testing.assert_array_equal(_slot_angles_at(pos[b, 0], c, s, off[b, i], pos[b, i], ahead, g_max),
                                           want[b, i])
+
+
+def test_rollouts_reject_arrays_the_kernel_would_read_past(case):
+    """The kernels check no bounds: a short or mistyped array, or a choice out of range, is an error naming it."""
+    model, tpsi, tgam, hold = case
+    state, plan = model._arrays(tpsi, tgam, hold)
+    bad = [(state._replace(goal=state.goal[:, :2]), plan, None, "state.goal"),
+           (state._replace(alive=state.alive.astype(float)), plan, None, "state.alive"),
+           (state._replace(obs_vel=state.obs_vel[:, :1]), plan, None, "state.obs_vel"),
+           (state, plan._replace(hold=plan.hold[..., :3]), None, "plan.hold"),
+           (state, plan._replace(last=plan.last.astype(float)), None, "plan.last"),
+           (state, plan._replace(psi=plan.psi[0]), None, "plan.psi"),
+           (state, plan, np.full((2, 3), 11), "choice"),
+           (state, plan, np.zeros((2, 2), int), "choice")]
+    for st, pl, choice, name in bad:
+        with pytest.raises(ValueError, match=f"search_rollouts: {name}"):
+            search_rollouts(st, pl, choice)
+    with pytest.raises(ValueError, match="search_rollouts: state.goal"):
+        search_trajectories(state._replace(goal=state.goal[:, :2]), plan)

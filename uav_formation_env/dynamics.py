@@ -563,7 +563,7 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None):
         ``last`` (0 once arrived) [m]. With ``choice``: (fr2 (P, N, M), pair2 (P, N, N)): least squared
         distance to another UAV's chosen path, and between the chosen paths of each pair [m^2].
     """
-    p, n, m = plan.psi.shape
+    p, n, m = _check_rollout(state, plan, choice)
     if choice is None:
         out = (np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
         _fly(tuple(state), tuple(plan), out)
@@ -571,6 +571,36 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None):
         out = (np.full((p, n, m), np.inf), np.full((p, n, n), np.inf))
         _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), out)
     return out
+
+
+def _check_rollout(state: RolloutState, plan: RolloutPlan, choice=None):
+    """(P, N, M) of a roll-out, or ValueError naming the array of another shape or dtype (the kernels do not
+    check bounds: a short array would be read past its end)."""
+    if np.ndim(plan.psi) != 3:
+        raise ValueError(f"search_rollouts: plan.psi must be (P, N, M), got shape {np.shape(plan.psi)}")
+    p, n, m = plan.psi.shape
+    k = np.shape(state.obs_pos)[1] if np.ndim(state.obs_pos) == 3 else -1
+    want = {"psi": (p, n), "gamma": (p, n), "speed": (p, n), "alive": (p, n), "pos": (p, n, 3), "goal": (p, n, 3),
+            "offsets": (p, n, 3), "obs_pos": (p, k, 3), "obs_vel": (p, k, 3)}
+    arrays = [(f"state.{f}", getattr(state, f), shape) for f, shape in want.items()]
+    arrays += [("plan.gamma", plan.gamma, (p, n, m)), ("plan.hold", plan.hold, (p, n, m)),
+               ("plan.horizon", plan.horizon, (p,)), ("plan.last", plan.last, (p,))]
+    for name, a, shape in arrays:
+        kind = np.bool_ if name == "state.alive" else np.int64 if name == "plan.last" else np.float64
+        if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != kind or not a.flags.c_contiguous:
+            raise ValueError(f"search_rollouts: {name} must be a C-contiguous {np.dtype(kind).name} array of shape "
+                             f"{shape} (P, N, M = {p}, {n}, {m}), got {getattr(a, 'dtype', type(a).__name__)} "
+                             f"{np.shape(a)}")
+    if len(plan.params) != 7:
+        raise ValueError(f"search_rollouts: plan.params must be 7 numbers (dt, r_lim, q_lim, gamma_max, "
+                         f"goal_radius ** 2, lookahead, far), got {len(plan.params)}")
+    if p and plan.last.min() < 0:
+        raise ValueError(f"search_rollouts: plan.last must be >= 0 steps, got {plan.last.min()}")
+    if choice is not None and (np.shape(choice) != (p, n) or np.any((np.asarray(choice) < 0)
+                                                                   | (np.asarray(choice) >= m))):
+        raise ValueError(f"search_rollouts: choice must be (P, N) = ({p}, {n}) candidate indices in [0, {m}), "
+                         f"got shape {np.shape(choice)}")
+    return p, n, m
 
 
 @numba.njit(cache=True)
@@ -666,7 +696,7 @@ def _fly_against(state_t, plan_t, choice, out):
 def search_trajectories(state: RolloutState, plan: RolloutPlan):
     """The paths :func:`search_rollouts` flies: positions (P, S, M, N, 3) [m] and still-flying masks
     (P, S, M, N) after each step k = 1..S, S = ``plan.last.max()`` (an env's steps past its ``last``: nan, False)."""
-    p, n, m = plan.psi.shape
+    p, n, m = _check_rollout(state, plan)
     steps = int(plan.last.max(initial=0))
     pos, here = np.full((p, steps, m, n, 3), np.nan), np.zeros((p, steps, m, n), np.bool_)
     _trajectories(tuple(state), tuple(plan), pos, here)
