@@ -487,6 +487,61 @@ def guidance_command(angle, angle_hat, k, tau, wrap=False):
 
 
 # ---------------------------------------------------------------------------------------------------------
+# The formation's slots and the nominal guidance (spec 5.12), here because the search's roll-outs below call them
+# (numba's cache rule); formation.py and guidance.py give their array API.
+
+
+@numba.njit(cache=True)
+def slot_point(lead, c, s, off):
+    """One slot's world position ``p_L + R(psi_L) o`` (spec 5.12), the one writing of the rotation.
+
+    Args:
+        lead: (x, y, z) leader position [m]; c, s: cos and sin of the leader heading psi_L;
+        off: (forward, left, up) slot offset from the leader [m].
+
+    Returns:
+        (x, y, z) slot position [m].
+    """
+    return lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
+
+
+@numba.guvectorize(["void(f8[:], f8, f8[:, :], f8[:, :])"], "(c),(),(n,c)->(n,c)", cache=True)
+def _slot_gufunc(lead, psi, off, out):
+    c, s = np.cos(psi), np.sin(psi)
+    for i in range(off.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = slot_point((lead[0], lead[1], lead[2]), c, s,
+                                                     (off[i, 0], off[i, 1], off[i, 2]))
+
+
+@numba.njit(cache=True)
+def formation_slots(pos, psi, slots, mask):
+    """Every env's leader and slot positions around it, as the observation reads them.
+
+    Args:
+        pos: (B, N, 3) UAV positions [m]; psi: (B, N) headings [rad]; slots: (B, N, 3) slot offsets
+            [m]; mask: (B, N) bool, the UAVs present.
+
+    Returns:
+        (slot_pos, lead): (B, N, 3) slot positions around the leader [m] (:func:`slot_point`) and
+        (B,) the leader, the first UAV present (0 if none).
+    """
+    n_env, n = mask.shape
+    out, lead = np.empty((n_env, n, 3)), np.zeros(n_env, np.int64)
+    for b in range(n_env):
+        for i in range(n):
+            if mask[b, i]:
+                lead[b] = i
+                break
+        ld = lead[b]
+        c, s = np.cos(psi[b, ld]), np.sin(psi[b, ld])
+        for i in range(n):
+            out[b, i, 0], out[b, i, 1], out[b, i, 2] = slot_point(
+                (pos[b, ld, 0], pos[b, ld, 1], pos[b, ld, 2]), c, s,
+                (slots[b, i, 0] - slots[b, ld, 0], slots[b, i, 1] - slots[b, ld, 1], slots[b, i, 2] - slots[b, ld, 2]))
+    return out, lead
+
+
+# ---------------------------------------------------------------------------------------------------------
 # The manoeuvre search's roll-outs (baselines/search_model.py), compiled next to the coarse step they call.
 
 
@@ -539,13 +594,71 @@ def _goal_angles_at(pos, goal, gamma_max):
 @numba.njit(cache=True)
 def _slot_angles_at(lead, cos_lead, sin_lead, off, pos, lookahead, gamma_max):
     """A follower's nominal guidance (``guidance.nominal_angles``, spec 5.12): toward its slot
-    ``lead + R(psi_lead) off`` (``formation.slot_point``) ``lookahead`` ahead, in its operation order
+    ``lead + R(psi_lead) off`` (:func:`slot_point`) ``lookahead`` ahead, in its operation order
     (``cos_lead``, ``sin_lead``: of the leader's heading)."""
     c, s = cos_lead, sin_lead
-    sx, sy, sz = lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
+    sx, sy, sz = slot_point((lead[0], lead[1], lead[2]), c, s, (off[0], off[1], off[2]))
     aim_x, aim_y = sx + lookahead * c, sy + lookahead * s
     return np.arctan2(aim_y - pos[1], aim_x - pos[0]), min(max(np.arctan2(sz - pos[2], lookahead), -gamma_max),
                                                            gamma_max)
+
+
+@numba.njit(cache=True)
+def _goal_angles_cells(pos, goal, gamma_max, psi, gam):
+    for j in range(pos.shape[0]):
+        psi[j], gam[j] = _goal_angles_at(pos[j], goal[j], gamma_max)
+
+
+def goal_angles(pos, goal, gamma_max):
+    """The nominal guidance toward goal points (spec 5.12, no freeze; :func:`_goal_angles_at` per point).
+
+    Args:
+        pos, goal: (..., 3) positions and goal points [m] (broadcast together); gamma_max [rad].
+
+    Returns:
+        (psi, gamma), each (...) [rad].
+    """
+    pos, goal = np.broadcast_arrays(np.asarray(pos, dtype=float), np.asarray(goal, dtype=float))
+    shape = pos.shape[:-1]
+    p, g = np.ascontiguousarray(pos.reshape(-1, 3)), np.ascontiguousarray(goal.reshape(-1, 3))
+    psi, gam = np.empty(len(p)), np.empty(len(p))
+    _goal_angles_cells(p, g, float(gamma_max), psi, gam)
+    return psi.reshape(shape), gam.reshape(shape)
+
+
+@numba.njit(cache=True)
+def _slot_angles_cells(lead, lead_psi, off, pos, params, psi, gam):
+    lookahead, gamma_max = params
+    for j in range(lead.shape[0]):
+        c, s = np.cos(lead_psi[j]), np.sin(lead_psi[j])
+        for i in range(off.shape[1]):
+            psi[j, i], gam[j, i] = _slot_angles_at(lead[j], c, s, off[j, i], pos[j, i], lookahead, gamma_max)
+
+
+def slot_angles(lead_pos, lead_psi, offsets, pos, lookahead, gamma_max):
+    """The followers' nominal guidance (spec 5.12; :func:`_slot_angles_at` per UAV): toward the slot
+    ``lookahead`` ahead of the leader's heading frame.
+
+    Args:
+        lead_pos: (..., 3) leader position [m]; lead_psi: (...) leader heading [rad];
+        offsets: (..., N, 3) slot offsets from the leader's slot [m]; pos: (..., N, 3) positions [m];
+        lookahead [m]; gamma_max [rad].
+
+    Returns:
+        (psi, gamma), each (..., N) [rad] (for every UAV, the leader's too).
+    """
+    lead_pos, lead_psi = np.asarray(lead_pos, dtype=float), np.asarray(lead_psi, dtype=float)
+    offsets, pos = np.asarray(offsets, dtype=float), np.asarray(pos, dtype=float)
+    n = max(offsets.shape[-2], pos.shape[-2])
+    lead_shape = np.broadcast_shapes(lead_pos.shape[:-1], lead_psi.shape, offsets.shape[:-2], pos.shape[:-2])
+    m = int(np.prod(lead_shape))
+    lp = np.ascontiguousarray(np.broadcast_to(lead_pos, lead_shape + (3,)).reshape(m, 3))
+    ls = np.ascontiguousarray(np.broadcast_to(lead_psi, lead_shape).reshape(m))
+    off = np.ascontiguousarray(np.broadcast_to(offsets, lead_shape + (n, 3)).reshape(m, n, 3))
+    p = np.ascontiguousarray(np.broadcast_to(pos, lead_shape + (n, 3)).reshape(m, n, 3))
+    psi, gam = np.empty((m, n)), np.empty((m, n))
+    _slot_angles_cells(lp, ls, off, p, (float(lookahead), float(gamma_max)), psi, gam)
+    return psi.reshape(lead_shape + (n,)), gam.reshape(lead_shape + (n,))
 
 
 @numba.njit(cache=True)

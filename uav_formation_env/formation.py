@@ -6,9 +6,9 @@ leader at the origin. Every shape is built so that the nearest neighbours are ``
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from .dynamics import _slot_gufunc, formation_slots, slot_point  # noqa: F401  (compiled in dynamics: the cache rule)
 from .geometry import norm, off_diagonal, reduce_last
 
 #: Shapes that exist for one formation size only.
@@ -69,28 +69,6 @@ def slot_offsets(shape, n, spacing):
     return np.zeros((1, 3))
 
 
-@numba.njit(cache=True)
-def slot_point(lead, c, s, off):
-    """One slot's world position ``p_L + R(psi_L) o`` (spec 5.12), the one writing of the rotation.
-
-    Args:
-        lead: (x, y, z) leader position [m]; c, s: cos and sin of the leader heading psi_L;
-        off: (forward, left, up) slot offset from the leader [m].
-
-    Returns:
-        (x, y, z) slot position [m].
-    """
-    return lead[0] + (c * off[0] - s * off[1]), lead[1] + (s * off[0] + c * off[1]), lead[2] + off[2]
-
-
-@numba.guvectorize(["void(f8[:], f8, f8[:, :], f8[:, :])"], "(c),(),(n,c)->(n,c)", cache=True)
-def _slot_gufunc(lead, psi, off, out):
-    c, s = np.cos(psi), np.sin(psi)
-    for i in range(off.shape[0]):
-        out[i, 0], out[i, 1], out[i, 2] = slot_point((lead[0], lead[1], lead[2]), c, s,
-                                                     (off[i, 0], off[i, 1], off[i, 2]))
-
-
 def slot_positions(leader_pos, leader_psi, offsets):
     """World positions of the slots, ``p_L + R(psi_L) o`` (spec 5.12; :func:`slot_point` per slot).
 
@@ -111,34 +89,6 @@ def slot_positions(leader_pos, leader_psi, offsets):
         raise ValueError(f"slot_positions: leader_pos must have shape (..., 3) and offsets (..., N, 3), got "
                          f"{leader_pos.shape} and {offsets.shape}")
     return _slot_gufunc(leader_pos, leader_psi, offsets)
-
-
-@numba.njit(cache=True)
-def formation_slots(pos, psi, slots, mask):
-    """Every env's leader and slot positions around it, as the observation reads them.
-
-    Args:
-        pos: (B, N, 3) UAV positions [m]; psi: (B, N) headings [rad]; slots: (B, N, 3) slot offsets
-            [m]; mask: (B, N) bool, the UAVs present.
-
-    Returns:
-        (slot_pos, lead): (B, N, 3) slot positions around the leader [m] (:func:`slot_point`) and
-        (B,) the leader, the first UAV present (0 if none).
-    """
-    n_env, n = mask.shape
-    out, lead = np.empty((n_env, n, 3)), np.zeros(n_env, np.int64)
-    for b in range(n_env):
-        for i in range(n):
-            if mask[b, i]:
-                lead[b] = i
-                break
-        ld = lead[b]
-        c, s = np.cos(psi[b, ld]), np.sin(psi[b, ld])
-        for i in range(n):
-            out[b, i, 0], out[b, i, 1], out[b, i, 2] = slot_point(
-                (pos[b, ld, 0], pos[b, ld, 1], pos[b, ld, 2]), c, s,
-                (slots[b, i, 0] - slots[b, ld, 0], slots[b, i, 1] - slots[b, ld, 1], slots[b, i, 2] - slots[b, ld, 2]))
-    return out, lead
 
 
 def formation_error(uav_pos, leader_psi, offsets):

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import EnvConfig, check_positive
-from .dynamics import guidance_command
-from .formation import slot_positions
+from .dynamics import goal_angles, guidance_command, slot_angles
 from .state import WorldState
 
 #: Gains of the nominal guidance's Eq. (23) [1/s] and its freeze radius [m]: ExpertConfig's defaults.
@@ -72,8 +71,9 @@ def nominal_guidance(state: WorldState, env_config: EnvConfig, freeze_radius: fl
 
 
 def nominal_angles(pos, psi, gam, goal, offsets, lead, gamma_max, lookahead, freeze_radius):
-    """The nominal guidance's desired angles on arrays with any leading axes (the UAV axis last):
-    the one writing of it, for the world state and for the search's forward model (spec 5.12, 5.7).
+    """The nominal guidance's desired angles on arrays with any leading axes (the UAV axis last), for the
+    world state (spec 5.12, 5.7). Its two formulas are ``dynamics._goal_angles_at`` and ``_slot_angles_at``,
+    which the search's compiled roll-outs call: one writing of each.
 
     Args:
         pos: (..., N, 3) positions [m]; psi, gam: (..., N) heading and flight-path angle [rad];
@@ -97,23 +97,18 @@ def nominal_angles(pos, psi, gam, goal, offsets, lead, gamma_max, lookahead, fre
         psi_l, gam_l = np.take_along_axis(psi, lead, -1), np.take_along_axis(gam, lead, -1)
         pos_l, goal_l = np.take_along_axis(pos, lead[..., None], -2), np.take_along_axis(goal, lead[..., None], -2)
     psi_g, gam_g = _goal_angles(pos_l, psi_l, gam_l, goal_l, gamma_max, freeze_radius)         # (..., 1)
-    slot = slot_positions(pos_l[..., 0, :], psi_l[..., 0], offsets)                            # (..., N, 3)
-    aim_x, aim_y = slot[..., 0] + lookahead * np.cos(psi_l), slot[..., 1] + lookahead * np.sin(psi_l)
-    psi_f = np.arctan2(aim_y - pos[..., 1], aim_x - pos[..., 0])
-    gam_f = np.clip(np.arctan2(slot[..., 2] - pos[..., 2], lookahead), -gamma_max, gamma_max)
+    psi_f, gam_f = slot_angles(pos_l[..., 0, :], psi_l[..., 0], offsets, pos, lookahead, gamma_max)   # (..., N)
     follower = np.arange(n) != lead
     return np.where(follower, psi_f, psi_g), np.where(follower, gam_f, gam_g)
 
 
 def _goal_angles(pos, psi, gam, goal, gamma_max, freeze_radius):
     """The angles toward the goal points, held within ``freeze_radius`` (horizontal) of them (..., N) [rad]."""
-    to_goal = goal - pos
-    dist_h = np.hypot(to_goal[..., 0], to_goal[..., 1])
-    psi_g, gam_g = np.arctan2(to_goal[..., 1], to_goal[..., 0]), np.clip(np.arctan2(to_goal[..., 2], dist_h),
-                                                                         -gamma_max, gamma_max)
+    psi_g, gam_g = goal_angles(pos, goal, gamma_max)
     if freeze_radius <= 0:
         return psi_g, gam_g
-    near = dist_h < freeze_radius
+    to_goal = goal - pos
+    near = np.hypot(to_goal[..., 0], to_goal[..., 1]) < freeze_radius
     return np.where(near, psi, psi_g), np.where(near, gam, gam_g)
 
 
