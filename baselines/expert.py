@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from uav_formation_env.cones import ConeAnalysis, analyze_cones, relative_geometry, take_along
+from uav_formation_env.cones import ConeAnalysis, analyze_cones, relative_geometry
 from uav_formation_env.config import EnvConfig
 from uav_formation_env.dynamics import velocity
 from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
@@ -49,6 +49,15 @@ from .expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, ree
 __all__ = ["BOTH", "COMPLETIONS", "ESCAPES", "H", "HEADING_SOLVERS", "IDLE", "LEADERS", "LEFT_UP", "RIGHT_DOWN",
            "V", "VERTICAL_PLANES", "CollisionConeExpert", "ExpertConfig", "ExpertMemory", "best_manoeuvre",
            "friendly_conflicts", "nominal_guidance", "ordered_turns", "reenters", "turn_direction"]
+
+
+def pick(a, idx, axis: int) -> np.ndarray:
+    """``a`` taken along its two-entry ``axis`` (a side or a plane axis) at ``idx`` (0 or 1), the axis dropped.
+
+    The expert's gathers, as :func:`~uav_formation_env.cones.take_along` but one ``np.where`` (about a
+    quarter of ``take_along_axis``'s fixed cost); the expert's side and plane codes are 0 or 1 only.
+    """
+    return np.where(idx == 0, a.take(0, axis), a.take(1, axis))
 
 
 class CollisionConeExpert:
@@ -154,17 +163,16 @@ class CollisionConeExpert:
         tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
                              np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
         side_new = np.where(tie, tie_side, np.where(s_a >= s_b, LEFT_UP, RIGHT_DOWN))
-        turn_new = turn_direction(take_along(delta, side_new, 1), side_new)
+        turn_new = turn_direction(pick(delta, side_new, 1), side_new)
         plane = np.where(episode, np.where(event, plane_new, m.plane), IDLE)
+        s_kept, s_other = pick(s_dec, m.side, 1), pick(s_dec, 1 - m.side, 1)          # (2P,B,N)
         if c.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
-            s_kept = take_along(s_dec, m.side, 1)                                      # (2P,B,N)
-            s_other = take_along(s_dec, 1 - m.side, 1)
             failed = (s_kept <= 0) & (s_other > 0)
             decide = event[None] & (~m.episode[None] | failed)                         # per plane
         else:
             decide = np.broadcast_to(event[None], side_new.shape)
         if c.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
-            emptied = np.isneginf(take_along(s_dec, m.side, 1)) & (take_along(s_dec, 1 - m.side, 1) > 0)
+            emptied = np.isneginf(s_kept) & (s_other > 0)
             decide = decide | ((episode & m.episode)[None] & emptied)
         side = np.where(decide, side_new, m.side)
         turn = np.where(decide, turn_new, m.turn)
@@ -172,11 +180,11 @@ class CollisionConeExpert:
         if c.ordered_split and episode.shape[1] > 1:  # no split whose groups turn into each other (Remark 3.3)
             part = episode & (plane == H)
             alt = 1 - side[H]
-            turn_alt = turn_direction(take_along(delta[H], alt, 0), alt)
-            s_alt = take_along(s_dec[H], alt, 0)
+            turn_alt = turn_direction(pick(delta[H], alt, 0), alt)
+            s_alt = pick(s_dec[H], alt, 0)
             can = part & decide[H].any(1, keepdims=True) & (turn_alt != turn[H]) & (s_alt > c.split_margin)
             flip = ordered_turns(state.uav_pos, state.uav_psi, part, turn[H], can,
-                                 take_along(s_dec[H], side[H], 0), s_alt)
+                                 pick(s_dec[H], side[H], 0), s_alt)
             side[H] = np.where(flip, alt, side[H])
             turn[H] = np.where(flip, turn_alt, turn[H])
         return Decision(plane, side, turn, flip, event & (plane_new == BOTH), s_best, v_ok)
@@ -224,7 +232,7 @@ class CollisionConeExpert:
         c, m, episode, group, main = self.config, self.memory, det.episode, grp.group, grp.main
         env = np.arange(episode.shape[0])
         rows = env[:, None]
-        s_own = np.stack([take_along(cone.s_dec[P], dec.side[P], 0) for P in (H, V)])  # (2P,B,N)
+        s_own = pick(cone.s_dec, dec.side, 1)                                     # (2P,B,N)
         s_sel = np.where(dec.plane == V, s_own[V], np.where(dec.plane == BOTH, s_own.min(0), s_own[H]))
         s_sel = np.clip(s_sel, -1e300, 1e300)
         same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
@@ -254,9 +262,9 @@ class CollisionConeExpert:
         g_max = self.env_config.dynamics.gamma_max
         avoid_h = (dec.plane == H) | (dec.plane == BOTH)
         avoid_v = (dec.plane == V) | (dec.plane == BOTH)
-        psi_hat = np.where(avoid_h, state.uav_psi + take_along(cone.delta[H], dec.side[H], 0), det.psi_nom)
-        gam_hat = np.where(avoid_v, np.clip(state.uav_gamma + take_along(cone.delta[V], dec.side[V], 0), -g_max, g_max),
-                           det.gam_nom)
+        delta = pick(cone.delta, dec.side, 1)                                     # (2P,B,N)
+        psi_hat = np.where(avoid_h, state.uav_psi + delta[H], det.psi_nom)
+        gam_hat = np.where(avoid_v, np.clip(state.uav_gamma + delta[V], -g_max, g_max), det.gam_nom)
         u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, self.config, self.env_config), -1, 0)
         return Command(np.where(esc.on, esc.u[..., 0], u_psi), np.where(esc.on, esc.u[..., 1], u_gam))
 
@@ -335,12 +343,12 @@ class CollisionConeExpert:
         plane_idx = np.where(dec.plane == V, V, H)
         return {
             "plane": dec.plane, "side_h": dec.side[H], "side_v": dec.side[V],
-            "turn_dir": np.where(det.episode, take_along(dec.turn, plane_idx, 0), 0),
+            "turn_dir": np.where(det.episode, pick(dec.turn, plane_idx, 0), 0),
             "episode": det.episode, "detected": np.broadcast_to(det.detected, det.avoiding.shape),
             "avoiding": det.avoiding, "decide": det.new, "done": det.done,
             "unavoidable": dec.unavoidable, "S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V],
             "S_dec": np.moveaxis(cone.s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(cone.delta, (0, 1), (2, 3)),
-            "phi_s_h": cone.phi_s[H], "n_intervals": take_along(cone.n_int, plane_idx, 0),
+            "phi_s_h": cone.phi_s[H], "n_intervals": pick(cone.n_int, plane_idx, 0),
             "group": grp.group, "lead": np.where(grp.group > 0, lead.lead, -1), "main": grp.main,
             "split": grp.split, "friendly_active": eq44.active, "first_done": eq44.first,
             "friendly_guard": guard, "reachable_escape": esc.on, "split_flip": dec.flip,
