@@ -74,6 +74,17 @@ def ordered_turns(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
     Returns:
         (B,N) bool: the UAVs to flip.
     """
+    # An env without a participant allowed to flip keeps its turns (any candidate would change a UAV that
+    # may not): only the others are solved, row by row as on the whole batch (the rows are independent).
+    rows = np.flatnonzero((np.asarray(part, bool) & np.asarray(can, bool)).any(1))
+    flip = np.zeros(np.shape(turn), bool)
+    if rows.size:
+        flip[rows] = _ordered_rows(*(np.asarray(x)[rows] for x in (pos, psi, part, turn, can, s_own, s_alt)))
+    return flip
+
+
+def _ordered_rows(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
+    """:func:`ordered_turns` of every env given (same arguments and result)."""
     b, n = turn.shape
     ref = np.arctan2(np.where(part, np.sin(psi), 0.0).sum(1), np.where(part, np.cos(psi), 0.0).sum(1))[:, None]
     y = np.where(part, np.cos(ref) * pos[..., 1] - np.sin(ref) * pos[..., 0], -np.inf)     # left of the mean track

@@ -529,3 +529,19 @@ def test_pick_gathers_as_take_along():
         got, want = pick(a, idx, axis), take_along(a, idx, axis)
         assert got.shape == want.shape and got.dtype == want.dtype
         assert np.array_equal(got, want)
+
+
+def test_ordered_turns_solves_only_envs_with_a_uav_allowed_to_flip():
+    """Solving only the envs with a participant allowed to flip gives the whole batch's solve, flips and all
+    (random crossing turns, half the envs with no such UAV)."""
+    from baselines.expert_rules import _ordered_rows
+
+    rng = np.random.default_rng(5)
+    b, n = 400, 5
+    pos, psi = rng.normal(0.0, 3000.0, (b, n, 3)), rng.uniform(-np.pi, np.pi, (b, n))
+    part, turn = rng.random((b, n)) < 0.8, rng.choice([-1, 1], (b, n))
+    can = part & (rng.random((b, n)) < 0.6) & (rng.random((b, 1)) < 0.5)
+    s_own, s_alt = rng.normal(2000.0, 1000.0, (b, n)), rng.normal(2000.0, 1000.0, (b, n))
+    got = ordered_turns(pos, psi, part, turn, can, s_own, s_alt)
+    np.testing.assert_array_equal(got, _ordered_rows(pos, psi, part, turn, can, s_own, s_alt))
+    assert 20 < got.any(1).sum() and not got[~(part & can).any(1)].any()
