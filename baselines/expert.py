@@ -44,7 +44,7 @@ from .expert_memory import (
     Leaders,
     V,
 )
-from .expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters, turn_direction
+from .expert_rules import best_manoeuvre, friendly_conflicts, groups, ordered_turns, reenters, turn_direction
 
 __all__ = ["BOTH", "COMPLETIONS", "ESCAPES", "H", "HEADING_SOLVERS", "IDLE", "LEADERS", "LEFT_UP", "RIGHT_DOWN",
            "V", "VERTICAL_PLANES", "CollisionConeExpert", "ExpertConfig", "ExpertMemory", "best_manoeuvre",
@@ -206,25 +206,10 @@ class CollisionConeExpert:
 
     def _group(self, det: Detection, dec: Decision) -> Groups:
         """Spec 5.10 grouping at events by (plane, turn) key, splitting (Remark 3.3, Eq. 39-43) and the
-        dissolution of groups without avoiding members; leaders are left to :meth:`_leaders`."""
-        m, episode, plane, turn = self.memory, det.episode, dec.plane, dec.turn
-        env = np.arange(episode.shape[0])
-        key = np.where(plane == H, 1 + (turn[H] > 0),
-                       np.where(plane == V, 3 + (turn[V] > 0), 5 + 2 * (turn[H] > 0) + (turn[V] > 0)))
-        key = np.where(episode, key, 0)
-        env_event = det.event.any(1)
-        same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
-        counts = np.where(episode, same_new.sum(-1), -1)
-        main_idx = np.where(episode[env, det.lead0], det.lead0, np.argmax(counts, axis=1))
-        main_new = key[env, main_idx]
-        group = np.where(env_event[:, None] & episode, key, m.group)
-        main = np.where(env_event, main_new, m.main)
-        split = m.split | (env_event[:, None] & episode & (key != main_new[:, None]))
-        same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
-        group = np.where((same & episode[:, None, :]).any(-1), group, 0)
-        main = np.where(((group == main[:, None]) & episode).any(-1), main, 0)
-        split &= episode.any(1, keepdims=True)
-        return Groups(group, main, split)
+        dissolution of groups without avoiding members (:func:`groups`, a compiled loop over envs and UAVs);
+        leaders are left to :meth:`_leaders`."""
+        m = self.memory
+        return Groups(*groups(det.episode, det.event, dec.plane, dec.turn, det.lead0, m.group, m.main, m.split))
 
     def _leaders(self, det: Detection, cone: ConeAnalysis, dec: Decision, grp: Groups) -> Leaders:
         """Spec 5.10 leaders: S_min of the members still avoiding (Eq. 38), every step, with the leader

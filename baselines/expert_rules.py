@@ -1,8 +1,9 @@
 """The expert's stateless rules over the world state: turn directions, the reachable escape's manoeuvre
-(spec 9), the ordered split, friendly conflicts (spec 9.1) and the nominal course's re-entry test.
+(spec 9), the ordered split, the groups (spec 5.10), friendly conflicts (spec 9.1) and the nominal course's
+re-entry test.
 
 Each is a pure function of batched arrays; :class:`~baselines.expert.CollisionConeExpert` calls them.
-``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
+``groups``, ``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
 equations are written once, in the scalar numba functions below; every compiled function they call is
 in this file). Their 3-vector norms sum x, y, z in order, where NumPy's einsum sums in an order that
 depends on the array's shape: the miss distances can differ from the NumPy version's in the last bit
@@ -199,3 +200,72 @@ def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray
     _reenters(geo.r, velocity(state.uav_speed, psi_nom, gam_nom), np.asarray(state.obs_vel, dtype=float),
               (float(d_g), EPS), out)
     return out
+
+
+@numba.njit(cache=True)
+def _groups(episode, event, plane, turn, lead0, group, main, split):
+    """Spec 5.10 grouping (see :func:`groups`) of (B,N) episode, event, plane codes, (2P,B,N) turns, (B,)
+    formation leaders and the remembered (B,N) group keys, (B,) main keys, (B,N) split flags."""
+    n_env, n = episode.shape
+    group, main, split = group.copy(), main.copy(), split.copy()
+    key = np.zeros(n, np.int64)
+    for b in range(n_env):
+        env_event, any_episode = False, False
+        for i in range(n):
+            env_event |= event[b, i]
+            any_episode |= episode[b, i]
+            left, up = turn[0, b, i] > 0, turn[1, b, i] > 0
+            p = plane[b, i]
+            k = 1 + left if p == 0 else (3 + up if p == 1 else 5 + 2 * left + up)
+            key[i] = k if episode[b, i] else 0
+        main_idx, best = 0, -2
+        for i in range(n):  # the first UAV with the most avoiding UAVs of its key
+            count = -1
+            if episode[b, i]:
+                count = 0
+                for j in range(n):
+                    if episode[b, j] and key[j] == key[i]:
+                        count += 1
+            if count > best:
+                main_idx, best = i, count
+        if episode[b, lead0[b]]:
+            main_idx = lead0[b]
+        main_new = key[main_idx]
+        if env_event:
+            main[b] = main_new
+            for i in range(n):
+                if episode[b, i]:
+                    group[b, i] = key[i]
+                    split[b, i] |= key[i] != main_new
+        kept = np.zeros(n, np.bool_)
+        for i in range(n):  # a group without avoiding members dissolves
+            for j in range(n):
+                kept[i] |= group[b, i] > 0 and group[b, i] == group[b, j] and episode[b, j]
+        main_kept = False
+        for i in range(n):
+            if not kept[i]:
+                group[b, i] = 0
+            main_kept |= group[b, i] == main[b] and episode[b, i]
+        if not main_kept:
+            main[b] = 0
+        for i in range(n):
+            split[b, i] &= any_episode
+    return group, main, split
+
+
+def groups(episode, event, plane, turn, lead0, group, main, split):
+    """Spec 5.10 grouping at events by (plane, turn) key, splitting (Remark 3.3, Eq. 39-43) and the dissolution
+    of groups without avoiding members.
+
+    Args:
+        episode, event: (B,N) bool, avoiding some obstacle / some obstacle newly latched.
+        plane: (B,N) plane codes (H, V, BOTH; IDLE when not avoiding); turn: (2P,B,N) turn directions.
+        lead0: (B,) the formation leader (the main group is its key when it avoids).
+        group, main, split: the remembered (B,N) group keys (0: none), (B,) main keys, (B,N) split flags.
+
+    Returns:
+        (group, main, split) after this decision, new arrays of the same shapes (int64, int64, bool).
+    """
+    return _groups(*(np.ascontiguousarray(x, dtype) for x, dtype in (
+        (episode, np.bool_), (event, np.bool_), (plane, np.int64), (turn, np.int64), (lead0, np.int64),
+        (group, np.int64), (main, np.int64), (split, np.bool_))))

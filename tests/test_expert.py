@@ -545,3 +545,49 @@ def test_ordered_turns_solves_only_envs_with_a_uav_allowed_to_flip():
     got = ordered_turns(pos, psi, part, turn, can, s_own, s_alt)
     np.testing.assert_array_equal(got, _ordered_rows(pos, psi, part, turn, can, s_own, s_alt))
     assert 20 < got.any(1).sum() and not got[~(part & can).any(1)].any()
+
+
+def _numpy_groups(episode, event, plane, turn, lead0, m_group, m_main, m_split):
+    """The NumPy grouping of ``CollisionConeExpert._group`` before it was compiled (44bb953), the reference."""
+    env = np.arange(episode.shape[0])
+    key = np.where(plane == H, 1 + (turn[H] > 0),
+                   np.where(plane == V, 3 + (turn[V] > 0), 5 + 2 * (turn[H] > 0) + (turn[V] > 0)))
+    key = np.where(episode, key, 0)
+    env_event = event.any(1)
+    same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
+    counts = np.where(episode, same_new.sum(-1), -1)
+    main_idx = np.where(episode[env, lead0], lead0, np.argmax(counts, axis=1))
+    main_new = key[env, main_idx]
+    group = np.where(env_event[:, None] & episode, key, m_group)
+    main = np.where(env_event, main_new, m_main)
+    split = m_split | (env_event[:, None] & episode & (key != main_new[:, None]))
+    same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
+    group = np.where((same & episode[:, None, :]).any(-1), group, 0)
+    main = np.where(((group == main[:, None]) & episode).any(-1), main, 0)
+    split &= episode.any(1, keepdims=True)
+    return group, main, split
+
+
+def test_compiled_groups_equal_the_numpy_grouping():
+    """groups (compiled) gives the NumPy grouping's keys, main keys and split flags, dtypes too, on random
+    episodes, events, planes, turns and memories (N = 1..6), and leaves its inputs as they were."""
+    from baselines.expert_rules import groups
+
+    rng = np.random.default_rng(11)
+    for n in range(1, 7):
+        b = 300
+        episode = rng.random((b, n)) < 0.6
+        event = episode & (rng.random((b, n)) < 0.3)
+        plane = np.where(episode, rng.integers(0, 3, (b, n)), -1)
+        turn = rng.choice([-1, 1], (2, b, n))
+        lead0 = rng.integers(0, n, b)
+        m_group = np.where(rng.random((b, n)) < 0.5, rng.integers(1, 9, (b, n)), 0)
+        m_main, m_split = rng.integers(0, 9, b), rng.random((b, n)) < 0.2
+        before = [a.copy() for a in (m_group, m_main, m_split)]
+        got = groups(episode, event, plane, turn, lead0, m_group, m_main, m_split)
+        want = _numpy_groups(episode, event, plane, turn, lead0, m_group, m_main, m_split)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype
+            np.testing.assert_array_equal(g, w)
+        assert all(np.array_equal(a, c) for a, c in zip((m_group, m_main, m_split), before))
+        assert (got[0] > 0).any() and (got[1] > 0).any()
