@@ -6,12 +6,12 @@ import hashlib
 import numpy as np
 import pytest
 
-from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns
+from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns, pick
 from baselines.policy import ExpertPolicy
 from training.runner import run_entries
 from training.simulate import run_scenario
 from uav_formation_env import FormationSim, ScenarioConfig, initial_state, make_scenario
-from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry
+from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry, take_along
 from uav_formation_env.scenarios import scenario_names
 from uav_formation_env.suites import base_config, load_suite
 
@@ -515,3 +515,79 @@ def test_ordered_turns_changes_the_fewest_allowed_uavs():
         # [-1, 1, -1]: flipping UAV 0 or UAV 1 orders them; UAV 1's other side has only 500 m
         assert _abreast_flips(rot, [-1, 1, -1], s_alt=[3000.0, 500.0, 3000.0]) == [True, False, False]
         assert _abreast_flips(rot, [-1, 1, -1], s_alt=[500.0, 3000.0, 3000.0]) == [False, True, False]
+
+
+def test_pick_gathers_as_take_along():
+    """The expert's two-way gather equals take_along_axis on every axis and dtype it is used with: the side
+    axis of (2P, 2S, B, N) margins, a plane's (2S, B, N) changes and the (2P, B, N) int turns."""
+    rng = np.random.default_rng(3)
+    s_dec = rng.normal(size=(2, 2, 7, 4))
+    s_dec[0, 1, 2] = -np.inf
+    side, plane = rng.integers(0, 2, (2, 7, 4)), rng.integers(0, 2, (7, 4))
+    turn = rng.choice([-1, 1], (2, 7, 4))
+    for a, idx, axis in ((s_dec, side, 1), (s_dec, 1 - side, 1), (s_dec[H], side[H], 0), (turn, plane, 0)):
+        got, want = pick(a, idx, axis), take_along(a, idx, axis)
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert np.array_equal(got, want)
+
+
+def test_ordered_turns_solves_only_envs_with_a_uav_allowed_to_flip():
+    """Solving only the envs with a participant allowed to flip gives the whole batch's solve, flips and all
+    (random crossing turns, half the envs with no such UAV)."""
+    from baselines.expert_rules import _ordered_rows
+
+    rng = np.random.default_rng(5)
+    b, n = 400, 5
+    pos, psi = rng.normal(0.0, 3000.0, (b, n, 3)), rng.uniform(-np.pi, np.pi, (b, n))
+    part, turn = rng.random((b, n)) < 0.8, rng.choice([-1, 1], (b, n))
+    can = part & (rng.random((b, n)) < 0.6) & (rng.random((b, 1)) < 0.5)
+    s_own, s_alt = rng.normal(2000.0, 1000.0, (b, n)), rng.normal(2000.0, 1000.0, (b, n))
+    got = ordered_turns(pos, psi, part, turn, can, s_own, s_alt)
+    np.testing.assert_array_equal(got, _ordered_rows(pos, psi, part, turn, can, s_own, s_alt))
+    assert 20 < got.any(1).sum() and not got[~(part & can).any(1)].any()
+
+
+def _numpy_groups(episode, event, plane, turn, lead0, m_group, m_main, m_split):
+    """The NumPy grouping of ``CollisionConeExpert._group`` before it was compiled (44bb953), the reference."""
+    env = np.arange(episode.shape[0])
+    key = np.where(plane == H, 1 + (turn[H] > 0),
+                   np.where(plane == V, 3 + (turn[V] > 0), 5 + 2 * (turn[H] > 0) + (turn[V] > 0)))
+    key = np.where(episode, key, 0)
+    env_event = event.any(1)
+    same_new = (key[:, :, None] == key[:, None, :]) & episode[:, None, :]
+    counts = np.where(episode, same_new.sum(-1), -1)
+    main_idx = np.where(episode[env, lead0], lead0, np.argmax(counts, axis=1))
+    main_new = key[env, main_idx]
+    group = np.where(env_event[:, None] & episode, key, m_group)
+    main = np.where(env_event, main_new, m_main)
+    split = m_split | (env_event[:, None] & episode & (key != main_new[:, None]))
+    same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
+    group = np.where((same & episode[:, None, :]).any(-1), group, 0)
+    main = np.where(((group == main[:, None]) & episode).any(-1), main, 0)
+    split &= episode.any(1, keepdims=True)
+    return group, main, split
+
+
+def test_compiled_groups_equal_the_numpy_grouping():
+    """groups (compiled) gives the NumPy grouping's keys, main keys and split flags, dtypes too, on random
+    episodes, events, planes, turns and memories (N = 1..6), and leaves its inputs as they were."""
+    from baselines.expert_rules import groups
+
+    rng = np.random.default_rng(11)
+    for n in range(1, 7):
+        b = 300
+        episode = rng.random((b, n)) < 0.6
+        event = episode & (rng.random((b, n)) < 0.3)
+        plane = np.where(episode, rng.integers(0, 3, (b, n)), -1)
+        turn = rng.choice([-1, 1], (2, b, n))
+        lead0 = rng.integers(0, n, b)
+        m_group = np.where(rng.random((b, n)) < 0.5, rng.integers(1, 9, (b, n)), 0)
+        m_main, m_split = rng.integers(0, 9, b), rng.random((b, n)) < 0.2
+        before = [a.copy() for a in (m_group, m_main, m_split)]
+        got = groups(episode, event, plane, turn, lead0, m_group, m_main, m_split)
+        want = _numpy_groups(episode, event, plane, turn, lead0, m_group, m_main, m_split)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype
+            np.testing.assert_array_equal(g, w)
+        assert all(np.array_equal(a, c) for a, c in zip((m_group, m_main, m_split), before))
+        assert (got[0] > 0).any() and (got[1] > 0).any()
