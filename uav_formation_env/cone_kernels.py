@@ -222,13 +222,16 @@ class ConeParams(NamedTuple):
 
 
 class ConeOutputs(NamedTuple):
-    """What the cone analysis writes: the fields of :class:`~uav_formation_env.cones.ConeAnalysis`, same order
-    and shapes (s: the side axis, left/up then right/down).
+    """Per-plane cone quantities, what the cone analysis writes (``cones.ConeAnalysis`` is this class).
+    Leading axis P (H, V); side axis s (left/up, right/down).
 
     Attributes:
-        phi_s, aphi, d_p, w_pn, beta: (P,B,N,K); closing, ontrack, use: (P,B,N,K) bool;
-        sigma: (P,s,B,N); n_int: (P,B,N) int; delta: (P,s,B,N) [rad]; reach: (P,s,B,N) bool;
-        s_paper: (P,B,N,K) [m], NaN where undefined; s_dec: (P,s,B,N) [m].
+        phi_s, aphi, d_p, w_pn, beta: (P,B,N,K) signed / unsigned detection angle, in-plane
+            distance and relative speed, cone half-angle on the guidance radius.
+        closing, ontrack, use: (P,B,N,K) bool; ``use`` = avoided, closing and real.
+        sigma: (P,s,B,N) escape rotations; n_int: (P,B,N) int, cones merged.
+        delta: (P,s,B,N) steering change (delta psi, delta gamma) [rad]; reach: (P,s,B,N) bool.
+        s_paper: (P,B,N,K) Eq. (26) with d_C [m], NaN where undefined; s_dec: (P,s,B,N) [m].
     """
 
     phi_s: np.ndarray

@@ -39,33 +39,9 @@ class Geometry:
     phi: np.ndarray
 
 
-@dataclass(frozen=True)
-class ConeAnalysis:
-    """Per-plane cone quantities. Leading axis P (H, V); side axis s (left/up, right/down).
-
-    Attributes:
-        phi_s, aphi, d_p, w_pn, beta: (P,B,N,K) signed / unsigned detection angle, in-plane
-            distance and relative speed, cone half-angle on the guidance radius.
-        closing, ontrack, use: (P,B,N,K) bool; ``use`` = avoided, closing and real.
-        sigma: (P,s,B,N) escape rotations; n_int: (P,B,N) cones merged.
-        delta: (P,s,B,N) steering change (delta psi, delta gamma) [rad]; reach: (P,s,B,N) bool.
-        s_paper: (P,B,N,K) Eq. (26) with d_C, NaN where undefined; s_dec: (P,s,B,N) [m].
-    """
-
-    phi_s: np.ndarray
-    aphi: np.ndarray
-    d_p: np.ndarray
-    w_pn: np.ndarray
-    beta: np.ndarray
-    closing: np.ndarray
-    ontrack: np.ndarray
-    use: np.ndarray
-    sigma: np.ndarray
-    n_int: np.ndarray
-    delta: np.ndarray
-    reach: np.ndarray
-    s_paper: np.ndarray
-    s_dec: np.ndarray
+#: Per-plane cone quantities (the kernel's outputs): leading axis P (H, V), side axis s (left/up,
+#: right/down); fields in :class:`~uav_formation_env.cone_kernels.ConeOutputs`.
+ConeAnalysis = ConeOutputs
 
 
 def take_along(a, idx, axis):
@@ -158,4 +134,4 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     out = ConeOutputs(*(np.empty(f) for _ in range(5)), *(np.empty(f, bool) for _ in range(3)), np.empty(t),
                       np.empty((2, b, n), np.int64), np.empty(t), np.empty(t, bool), np.empty(f), np.empty(t))
     cone_analysis(inp, params, out)
-    return ConeAnalysis(*out)
+    return out
