@@ -152,7 +152,7 @@ class FormationSim:
                    gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:
             new["obs_vel"] = out.obs_vel
-        if state.history and (moving is _all_moving(b) or moving.all()):
+        if state.history and moving.all():
             new["history"] = state.history[1:] + (state.snapshot(),)  # drop the oldest, append this step's: no copy
         elif state.history:
             new["history"] = _frozen_history(state, moving)

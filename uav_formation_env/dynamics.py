@@ -220,9 +220,15 @@ def coarse_step(pos, psi, gamma, speed, setpoints, moving, dt, limits):
 
 
 @numba.njit(cache=True)
+def _squared(ax, ay, az, bx, by, bz):
+    """|a - b|^2, summed in x, y, z order (NumPy's order for these sums)."""
+    dx, dy, dz = ax - bx, ay - by, az - bz
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True)
 def _distance(p, q):
-    d0, d1, d2 = q[0] - p[0], q[1] - p[1], q[2] - p[2]
-    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return np.sqrt(_squared(q[0], q[1], q[2], p[0], p[1], p[2]))
 
 
 @numba.njit(cache=True)
@@ -445,8 +451,7 @@ def _manoeuvre_separations(arrays_t, params_t, steps, out):
                     for m in range(n_man):
                         # (obstacle + velocity * t) - UAV, squared and summed in x, y, z order, as NumPy did;
                         # the least square, its root at the end: sqrt is monotone and correctly rounded
-                        dx, dy, dz = ox - x[m], oy - y[m], oz - z[m]
-                        best[m] = min(best[m], dx * dx + dy * dy + dz * dz)
+                        best[m] = min(best[m], _squared(ox, oy, oz, x[m], y[m], z[m]))
                 if s == steps:  # the last distance needs no step after it
                     break
                 for m in range(n_man):
@@ -685,15 +690,8 @@ def _rollout_step(p, k, st, plan, traj, u):
                                                    gamma_max)
         _coarse_steps(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], (dt, r_lim, q_lim, gamma_max))
         for i in range(n):
-            d0, d1, d2 = st.goal[p, i, 0] - pos[m, i, 0], st.goal[p, i, 1] - pos[m, i, 1], \
-                st.goal[p, i, 2] - pos[m, i, 2]
-            here[m, i] = here[m, i] and d0 * d0 + d1 * d1 + d2 * d2 >= goal_r2
-
-
-@numba.njit(cache=True)
-def _squared(ax, ay, az, bx, by, bz):
-    dx, dy, dz = ax - bx, ay - by, az - bz
-    return dx * dx + dy * dy + dz * dz
+            here[m, i] = here[m, i] and _squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2], pos[m, i, 0],
+                                                 pos[m, i, 1], pos[m, i, 2]) >= goal_r2
 
 
 def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None):
