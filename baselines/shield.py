@@ -34,13 +34,15 @@ Counters per env (for the evaluation): UAV-decisions of active UAVs and how many
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from uav_formation_env.batch_env import residual_applied
 from uav_formation_env.config import is_real
 
-from .expert import nominal_guidance
+from .expert import CollisionConeExpert, nominal_guidance
 from .policy import SetpointPolicy, config_or_default
 from .search import SearchConfig, SearchPolicy
 from .search_model import forward_model, gather
@@ -97,6 +99,53 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig.scope must be one of {SCOPES}, got {self.scope!r}")
 
 
+class ExpertResidual:
+    """A residual policy (``action_mode="residual"``: corrections to the expert's actions) flown in a rate-mode env.
+
+    The shield must predict the action that is flown, and in a residual-mode env that action is made inside
+    ``BatchedEnv.step`` (the env's expert plus the correction), out of the shield's sight. This adapter makes it
+    here instead, with the env's own operations: its own :class:`CollisionConeExpert` (reset with every episode,
+    called once a decision on the observed state), ``env.expert_actions`` and
+    ``uav_formation_env.batch_env.residual_applied`` (the model's gate included), so that with nothing overridden
+    the rate-mode env flies what the residual-mode env flies (a test holds the rows equal).
+
+    Args:
+        inner: a residual policy (``action_mode == "residual"``, ``env_config(config)``, ``reset(env, rows,
+            config=...)``, ``act(env, obs)``): a ``training.learned.LearnedPolicy`` of a residual model.
+    """
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = getattr(inner, "name", type(inner).__name__)
+        self.needs_obs = True
+        self.expert: CollisionConeExpert | None = None
+        self._own = None    # the model's own (residual-mode) config of the env it flies in
+
+    def env_config(self, config):
+        """The model's env config in the rate mode (the actions this adapter returns are whole commands)."""
+        return dataclasses.replace(self.inner.env_config(config), action_mode="rate", residual_gate="always")
+
+    def reset(self, env, rows) -> None:
+        if env.config.action_mode != "rate":
+            raise ValueError(f"ExpertResidual flies {self.name!r} in a rate-mode env (env_config), got action_mode="
+                             f"{env.config.action_mode!r}")
+        self._own = self.inner.env_config(env.config)
+        self.inner.reset(env, rows, config=self._own)
+        ws = env.world_state
+        if self.expert is None or self.expert.env_config is not env.config:
+            self.expert = CollisionConeExpert(env.config)
+            self.expert.reset(ws)
+        else:
+            self.expert.reset(ws, rows=rows)
+
+    def act(self, env, obs) -> np.ndarray:
+        """(B, N, 2) the actions the residual-mode env would fly: the expert's plus the model's correction."""
+        if self.expert is None:
+            raise RuntimeError("ExpertResidual.act: call reset(env, rows) after the env's reset")
+        correction = np.clip(np.asarray(self.inner.act(env, obs), dtype=float), -1.0, 1.0)
+        return residual_applied(correction, env.expert_actions(self.expert), self.expert, self._own)
+
+
 class ShieldPolicy:
     """``inner`` behind a safety shield (name ``"shield:<inner name>"``); see the module docstring.
 
@@ -111,7 +160,8 @@ class ShieldPolicy:
                              f"{type(inner).__name__}")
         if isinstance(inner, ShieldPolicy):
             raise ValueError(f"inner is already shielded ({inner.name}); a shield of a shield is not supported")
-        self.inner = inner
+        # a residual model's actions are corrections the env adds to its expert's: the shield flies the sum itself
+        self.inner = ExpertResidual(inner) if getattr(inner, "action_mode", None) == "residual" else inner
         self.config = config_or_default(config, ShieldConfig, "config")
         self.search = SearchPolicy(self.config.search)
         self.name = f"shield:{getattr(inner, 'name', type(inner).__name__)}"
@@ -212,4 +262,4 @@ class ShieldPolicy:
                 "shield_intervened": k > 0}
 
 
-__all__ = ["SCOPES", "ShieldConfig", "ShieldPolicy"]
+__all__ = ["SCOPES", "ExpertResidual", "ShieldConfig", "ShieldPolicy"]

@@ -126,3 +126,39 @@ def test_train_ppo_in_residual_mode_starts_as_the_expert_and_refuses_what_cannot
                  "action_mode=residual"]) == 2
     assert "action_mode = 'residual' does not fit train bc" in capsys.readouterr().err
     assert not (tmp_path / "disc").exists() and not (tmp_path / "bc").exists()
+
+
+def _constant_residual_policy(heading=0.3, path=-0.2, gate="always"):
+    """A residual LearnedPolicy whose correction is the constant (heading, path) everywhere."""
+    import torch
+
+    model = _zero_residual_model()
+    with torch.no_grad():
+        model.policy.action_net.bias.copy_(torch.tensor([heading, path]))
+    return LearnedPolicy(model.policy, name="const", action_mode="residual", residual_gate=gate)
+
+
+@pytest.mark.parametrize("gate", ["always", "idle"])
+def test_the_shield_adapter_flies_a_residual_model_in_rate_mode_as_the_residual_env_does(gate):
+    """``baselines.shield.ExpertResidual`` (its own expert + the correction, in a rate-mode env) gives the rows the
+    residual-mode env gives the same model; a shield over a residual model flies (it was refused: 'computes
+    whole commands')."""
+    from baselines.shield import ExpertResidual, ShieldPolicy
+
+    rng = np.random.default_rng(12)
+    config = base_config({})
+    scenarios = [sample_encounter(rng, NEAR, config, name=f"near_{i}") for i in range(3)]
+    policy = _constant_residual_policy(gate=gate)
+    residual = run_entries(policy, scenarios, config, shadow=False)
+    adapter = ExpertResidual(policy)
+    assert adapter.env_config(config).action_mode == "rate" and adapter.name == "const"
+    flown = run_entries(adapter, scenarios, config, shadow=False)
+    assert _rows_as_compared(flown) == _rows_as_compared(residual)
+    assert _rows_as_compared(flown) != _rows_as_compared(run_entries(make_policy("expert"), scenarios, config))
+    shield = ShieldPolicy(policy)
+    assert isinstance(shield.inner, ExpertResidual) and shield.name == "shield:const"
+    rows = run_entries(shield, scenarios, config)
+    assert all(r["shield_decisions"] > 0 for r in rows)
+    residual_env = BatchedEnv(scenarios[0], 1, config=policy.env_config(config), labels=False)
+    with pytest.raises(ValueError, match="ExpertResidual flies 'const' in a rate-mode env"):
+        ExpertResidual(policy).reset(residual_env, [0])

@@ -204,12 +204,19 @@ class LearnedPolicy:
         config = dataclasses.replace(config, action_mode=self.action_mode, residual_gate=self.residual_gate)
         return config if self.obs_config is None else dataclasses.replace(config, obs=self.obs_config)
 
-    def reset(self, env, rows) -> None:
+    def reset(self, env, rows, config: EnvConfig | None = None) -> None:
         """Check that ``env`` produces the observations this model was trained on (stateless otherwise).
+
+        Args:
+            env, rows: the env and the rows starting an episode.
+            config: the EnvConfig whose action mode and gate the model's actions are flown in (default
+                ``env.config``); a wrapper that applies the actions itself (the shield's residual adapter,
+                ``baselines.shield.ExpertResidual``, in a rate-mode env) passes the model's own.
 
         Raises:
             ValueError: the observation size, the observation config, the action mode or the residual gate differ.
         """
+        config = env.config if config is None else config
         size = env.layout.size
         if size != self.obs_size:
             raise ValueError(f"model {self.name!r} expects observations of size {self.obs_size}, this env gives "
@@ -218,12 +225,12 @@ class LearnedPolicy:
         if self.obs_config is not None and env.config.obs != self.obs_config:
             raise ValueError(f"model {self.name!r} was trained on {self.obs_config}, this env observes "
                              f"{env.config.obs} ({env.layout})")
-        if env.config.action_mode != self.action_mode:
+        if config.action_mode != self.action_mode:
             raise ValueError(f"model {self.name!r} acts in action_mode={self.action_mode!r}, this env in "
-                             f"{env.config.action_mode!r}; build the env with policy.env_config(config)")
-        if env.config.residual_gate != self.residual_gate:
+                             f"{config.action_mode!r}; build the env with policy.env_config(config)")
+        if config.residual_gate != self.residual_gate:
             raise ValueError(f"model {self.name!r} was trained with residual_gate={self.residual_gate!r}, this env "
-                             f"has {env.config.residual_gate!r}; build the env with policy.env_config(config)")
+                             f"has {config.residual_gate!r}; build the env with policy.env_config(config)")
 
     def act(self, env, obs: np.ndarray) -> np.ndarray:
         """(B, N, 2) actions in [-1, 1] from observations (B, N, D) (a discrete policy's are levels' actions).
