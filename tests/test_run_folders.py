@@ -134,6 +134,20 @@ def test_a_crash_at_the_checkpoint_loses_and_repeats_no_progress(tmp_path, when,
     assert [p.name for p in (out / "checkpoints").iterdir()] == [state["checkpoint"].split("/")[-1]]
 
 
+def test_keep_weights_keeps_every_checkpoint_by_steps_and_survives_a_resume(tmp_path):
+    """``--set keep_weights=true``: weights/<steps>.zip for each checkpoint (checkpoint_every=1: each rollout),
+    each loading as the model of that step; the snapshot folder still holds only the latest; a resume adds the
+    next ones; without the flag there is no weights folder."""
+    out = tmp_path / "keep"
+    assert ppo(out, 2 * R, "--set", "keep_weights=true") == 0
+    assert ppo(out, 3 * R, "--set", "keep_weights=true", "--resume") == 0
+    kept = sorted((out / "weights").iterdir())
+    assert [f.name for f in kept] == [f"{k * R:010d}.zip" for k in (1, 2, 3)]
+    assert [load_model(f).num_timesteps for f in kept] == [R, 2 * R, 3 * R]
+    assert len(list((out / "checkpoints").iterdir())) == 1
+    assert ppo(tmp_path / "plain", R) == 0 and not (tmp_path / "plain" / "weights").exists()
+
+
 IMITATION = {  # commits: bc after its data (epoch 0) and each epoch; dagger after each iteration (+ its data part)
     "bc": (["--timesteps", "1000", "--n-envs", "4", "--set", "epochs=3", "--set", "eval_episodes=0",
             "--set", "net_arch=[16,16]"], "epoch", 1, ["1", "2", "3"]),

@@ -137,6 +137,8 @@ class _PPOCommon(_Params):
     eval_every: int = param(8, "rollouts between held-out evaluations (0: none)", "int", 0)
     eval_episodes: int = param(64, "held-out random encounters per evaluation", "int", 0)
     keep_best: bool = param(True, "model.zip is the checkpoint of the best held-out success", "bool")
+    keep_weights: bool = param(False, "also keep every checkpoint's weights, weights/<steps>.zip (to choose a model "
+                               "on a validation set afterwards)", "bool")
     vf_warmup_rollouts: int = param(0, "rollouts that train only the critic (the actor frozen)", "int", 0)
 
     def _rules(self) -> None:

@@ -31,8 +31,10 @@ COLUMNS["bc-ppo"] = COLUMNS["ppo"]
 LOCK_FILE = "train.lock"
 #: Folder of the checkpoint snapshots, one sub-folder per commit (``state.json`` names the committed one).
 SNAPSHOTS = "checkpoints"
+#: Folder of the weights of every checkpoint, ``<timesteps>.zip`` (PPO's ``keep_weights``).
+WEIGHTS = "weights"
 #: Files and folders of which any one makes a folder a run (a new run refuses such a folder).
-_RUN_FILES = ("config.json", "state.json", "progress.csv", "model.zip", "checkpoint.zip", SNAPSHOTS)
+_RUN_FILES = ("config.json", "state.json", "progress.csv", "model.zip", "checkpoint.zip", SNAPSHOTS, WEIGHTS)
 
 
 class Run:
@@ -172,6 +174,22 @@ class Run:
                 shutil.rmtree(stale)
         for legacy in ("checkpoint.zip", "trainer.pt"):  # a run saved before snapshots, now superseded
             self.path(legacy).unlink(missing_ok=True)
+
+    def keep_weights(self, state: dict) -> Path:
+        """Link the committed snapshot's ``checkpoint.zip`` as ``weights/<timesteps>.zip`` (zero-padded to 10
+        digits, so they sort by steps) and return that path; a resume that commits the same step again
+        replaces it."""
+        folder = self.path(WEIGHTS)
+        folder.mkdir(exist_ok=True)
+        dst = folder / f"{int(state['timesteps']):010d}.zip"
+        tmp = dst.with_suffix(".tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(self.snapshot(state) / "checkpoint.zip", tmp)  # the same bytes, no copy
+        except OSError:  # a filesystem without hard links
+            shutil.copyfile(self.snapshot(state) / "checkpoint.zip", tmp)
+        os.replace(tmp, dst)
+        return dst
 
     def publish(self, state: dict, name: str) -> None:
         """Copy the committed snapshot's ``name`` into the run folder, atomically."""

@@ -51,7 +51,8 @@ from .run_folder import COLUMNS, SNAPSHOTS, Run  # noqa: F401 (COLUMNS: the prog
 from .train_loops import RUNNERS, env_configs
 
 #: Parameters added after runs were saved, with the value those runs used (filled in on --resume).
-_LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "eval_episodes": 0, "keep_best": False}
+_LEGACY = {"label_clip": 1.0, "drop_own_rates": False, "eval_every": 0, "eval_episodes": 0, "keep_best": False,
+           "keep_weights": False}
 #: The integers state.json holds for each algorithm (a resume refuses a state without them).
 _STATE_KEYS = {"bc": ("epoch", "data_parts"), "dagger": ("iteration", "data_parts"), "ppo": ("timesteps", "rollouts"),
                "bc-ppo": ("timesteps", "rollouts")}

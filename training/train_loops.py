@@ -260,6 +260,8 @@ def train_ppo(run: Run, config: dict, state: dict | None) -> None:
         best = bool(new_best)  # the best found in this rollout, committed with its checkpoint
         run.commit(state, {"checkpoint.zip": m.save, **({"best_model.zip": m.save} if best else {})},
                    keep=() if best else ("best_model.zip",))
+        if p["keep_weights"]:
+            run.keep_weights(state)
         if best:
             run.publish(state, "best_model.zip")
             new_best.clear()
