@@ -9,10 +9,12 @@ The controller reads the world state, not one UAV's observation (Assumption 2: l
 communication), and is stateful (avoidance latches, completion timers, groups, split flags): it
 keeps batched arrays of its own. Everything is batched over (B envs, N UAVs, K obstacles) with no
 Python loop over them: NumPy here, and compiled loops in the cone analysis
-(:func:`~uav_formation_env.cones.analyze_cones`), ``friendly_conflicts`` and ``reenters``.
+(:func:`~uav_formation_env.cones.analyze_cones`), ``friendly_conflicts``, ``reenters`` and the decision's
+bookkeeping (:mod:`baselines.expert_kernels`: spec 5.9 in one pass, 5.10-5.11 in another).
 
 The controller's parameters are in :mod:`baselines.expert_config`, its memory and step records in
-:mod:`baselines.expert_memory`, its stateless rules in :mod:`baselines.expert_rules`; this module
+:mod:`baselines.expert_memory`, its stateless rules in :mod:`baselines.expert_rules`, its compiled passes in
+:mod:`baselines.expert_kernels`; this module
 re-exports their public names.
 """
 
@@ -28,36 +30,25 @@ from uav_formation_env.guidance import eq23_setpoints, nominal_guidance
 from uav_formation_env.state import WorldState
 
 from .expert_config import COMPLETIONS, ESCAPES, HEADING_SOLVERS, LEADERS, VERTICAL_PLANES, ExpertConfig
-from .expert_memory import (
-    BOTH,
-    IDLE,
-    LEFT_UP,
-    RIGHT_DOWN,
-    Command,
-    Decision,
-    Detection,
-    Escape,
-    ExpertMemory,
-    Friendly,
-    Groups,
-    H,
-    Leaders,
-    V,
+from .expert_kernels import (
+    EVERY_STEP,
+    HYSTERESIS,
+    KEPT,
+    CommandInputs,
+    CommandOutputs,
+    CommandParams,
+    DecideInputs,
+    DecideOutputs,
+    DecideParams,
+    command_cells,
+    decide_cells,
 )
-from .expert_rules import best_manoeuvre, friendly_conflicts, groups, ordered_turns, reenters, turn_direction
+from .expert_memory import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, Command, Decision, Detection, Escape, ExpertMemory, H, V
+from .expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters, turn_direction
 
 __all__ = ["BOTH", "COMPLETIONS", "ESCAPES", "H", "HEADING_SOLVERS", "IDLE", "LEADERS", "LEFT_UP", "RIGHT_DOWN",
            "V", "VERTICAL_PLANES", "CollisionConeExpert", "ExpertConfig", "ExpertMemory", "best_manoeuvre",
            "friendly_conflicts", "nominal_guidance", "ordered_turns", "reenters", "turn_direction"]
-
-
-def pick(a, idx, axis: int) -> np.ndarray:
-    """``a`` taken along its two-entry ``axis`` (a side or a plane axis) at ``idx`` (0 or 1), the axis dropped.
-
-    The expert's gathers, as :func:`~uav_formation_env.cones.take_along` but one ``np.where`` (about a
-    quarter of ``take_along_axis``'s fixed cost); the expert's side and plane codes are 0 or 1 only.
-    """
-    return np.where(idx == 0, a.take(0, axis), a.take(1, axis))
 
 
 class CollisionConeExpert:
@@ -99,15 +90,11 @@ class CollisionConeExpert:
                                f"this shape; got (B, N, K) = {shape}")
         det = self._detect(state)
         cone = self._cones(state, det)
-        dec = self._decide(state, det, cone)
-        esc = self._escape(state, det, dec)
-        grp = self._group(det, dec)
-        lead = self._leaders(det, cone, dec, grp)
-        u = self._share(det, grp, lead, esc, self._steer(state, det, cone, dec, esc))
-        eq44 = self._eq44(state, det, u)
-        u, guard = self._guard(state, det, lead, eq44.u)
-        self.info = self._log(det, cone, dec, esc, grp, lead, eq44, guard)
-        self._remember(state, det, dec, esc, grp, lead, eq44)
+        dec, esc, first = self._decide(state, det, cone)
+        cmd, d_first = self._command(state, det, cone, dec, esc, first)
+        u, guard = self._guard(state, det, cmd)
+        self.info = self._log(det, cone, dec, esc, cmd, first, guard)
+        self._remember(state, det, dec, esc, cmd, first, d_first)
         return np.stack([u.psi, u.gam], axis=-1)
 
     # ----------------------------------------------------------------------------------------
@@ -145,162 +132,82 @@ class CollisionConeExpert:
         return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
                              c.vertical_plane, det.detected & det.valid if joint else None)
 
-    def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> Decision:
-        """Spec 5.9 decisions at events: plane (Remark 3.1) and side (Remark 3.2), with the side latch,
-        the re-latch of an emptied side and the ordered split (:func:`ordered_turns`)."""
-        c, m = self.config, self.memory
-        s_dec, delta, episode, event = cone.s_dec, cone.delta, det.episode, det.event
-        s_best = s_dec.max(1)                                          # (2P,B,N)
-        v_ok = s_best[V] > 0
-        if c.empty_v_guard:  # S_V = +inf means nothing is on track in V: its escape is sigma = 0
-            v_ok &= np.isfinite(s_best[V])
-        plane_new = np.where(s_best[H] > 0, H, np.where(v_ok, V, BOTH))
-        s_a, s_b = s_dec[:, LEFT_UP], s_dec[:, RIGHT_DOWN]
-        with np.errstate(invalid="ignore"):
-            tie = (np.abs(s_a - s_b) <= c.tie_tol_s) | (s_a == s_b)
-        tie |= cone.use.any(-1) & (np.where(cone.use, cone.aphi, -np.inf).max(-1, initial=-np.inf) <= c.tie_tol_phi)
-        d_a, d_b = delta[:, LEFT_UP], delta[:, RIGHT_DOWN]
-        tie_side = np.stack([np.where((d_a[H] <= 0) & (d_b[H] > 0), LEFT_UP, RIGHT_DOWN),
-                             np.where((d_b[V] >= 0) & (d_a[V] < 0), RIGHT_DOWN, LEFT_UP)])
-        side_new = np.where(tie, tie_side, np.where(s_a >= s_b, LEFT_UP, RIGHT_DOWN))
-        turn_new = turn_direction(pick(delta, side_new, 1), side_new)
-        plane = np.where(episode, np.where(event, plane_new, m.plane), IDLE)
-        s_kept, s_other = pick(s_dec, m.side, 1), pick(s_dec, 1 - m.side, 1)          # (2P,B,N)
-        if c.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
-            failed = (s_kept <= 0) & (s_other > 0)
-            decide = event[None] & (~m.episode[None] | failed)                         # per plane
-        else:
-            decide = np.broadcast_to(event[None], side_new.shape)
-        if c.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
-            emptied = np.isneginf(s_kept) & (s_other > 0)
-            decide = decide | ((episode & m.episode)[None] & emptied)
-        side = np.where(decide, side_new, m.side)
-        turn = np.where(decide, turn_new, m.turn)
-        flip = np.zeros(episode.shape, bool)
-        if c.ordered_split and episode.shape[1] > 1:  # no split whose groups turn into each other (Remark 3.3)
-            part = episode & (plane == H)
-            alt = 1 - side[H]
-            turn_alt = turn_direction(pick(delta[H], alt, 0), alt)
-            s_alt = pick(s_dec[H], alt, 0)
-            can = part & decide[H].any(1, keepdims=True) & (turn_alt != turn[H]) & (s_alt > c.split_margin)
-            flip = ordered_turns(state.uav_pos, state.uav_psi, part, turn[H], can,
-                                 pick(s_dec[H], side[H], 0), s_alt)
-            side[H] = np.where(flip, alt, side[H])
-            turn[H] = np.where(flip, turn_alt, turn[H])
-        return Decision(plane, side, turn, flip, event & (plane_new == BOTH), s_best, v_ok)
+    def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray]:
+        """Spec 5.9 decisions at events: plane (Remark 3.1) and side (Remark 3.2), with the side latch, the re-latch
+        of an emptied side and the ordered split (:func:`ordered_turns`); the reachable escape (spec 9): once the
+        cone law's margin runs short, the label family's best manoeuvre (:func:`best_manoeuvre`), kept for the
+        episode and re-planned at events still short; and Eq. (44)'s first UAV to complete (B,).
 
-    def _escape(self, state: WorldState, det: Detection, dec: Decision) -> Escape:
-        """The reachable escape (spec 9): once the cone law's margin runs short, the label family's best
-        manoeuvre (:func:`best_manoeuvre`), kept for the episode and re-planned at events still short."""
-        c, m = self.config, self.memory
-        esc, esc_u = m.esc & det.episode, m.esc_u
-        if c.reachable_escape:
-            short = ~((dec.s_best[H] > c.escape_margin) | (dec.v_ok & (dec.s_best[V] > c.escape_margin)))
-            plan = det.episode & short & (~esc | det.event)
-            if plan.any():
-                esc_u = esc_u.copy()
-                esc_u[plan] = best_manoeuvre(state, plan, det.detected & det.valid, self.env_config.dynamics,
+        One compiled pass (:func:`~baselines.expert_kernels.decide_cells`); the ordered split's solve and the
+        manoeuvre run in NumPy for the few UAVs that need them."""
+        c, m, (b, n) = self.config, self.memory, det.episode.shape
+        cells, pairs = (lambda dtype=float: np.empty((b, n), dtype)), (lambda dtype=float: np.empty((2, b, n), dtype))
+        out = DecideOutputs(cells(np.int64), pairs(np.int64), pairs(np.int64), cells(bool), pairs(), cells(bool),
+                            cells(bool), cells(bool), cells(), cells(), cells(np.int64), cells(bool), cells(bool),
+                            np.empty(b, np.int64))
+        params = DecideParams(c.empty_v_guard, float(c.tie_tol_s), float(c.tie_tol_phi), c.side_latch, c.side_relatch,
+                              c.ordered_split and n > 1, float(c.split_margin), c.reachable_escape,
+                              float(c.escape_margin))
+        n_can, n_plan = decide_cells(DecideInputs(cone.s_dec, cone.delta, cone.use, cone.aphi, det.episode, det.event,
+                                                  det.alive, m.plane, m.side, m.turn, m.episode, m.esc, m.first),
+                                     params, out)
+        side, turn, flip = out.side, out.turn, np.zeros((b, n), bool)
+        if n_can:  # no split whose groups turn into each other (Remark 3.3)
+            flip = ordered_turns(state.uav_pos, state.uav_psi, out.part, turn[H], out.can, out.s_own, out.s_alt)
+            side[H] = np.where(flip, 1 - side[H], side[H])
+            turn[H] = np.where(flip, out.turn_alt, turn[H])
+        esc_u = m.esc_u
+        if n_plan:
+            esc_u = esc_u.copy()
+            esc_u[out.plan] = best_manoeuvre(state, out.plan, det.detected & det.valid, self.env_config.dynamics,
                                              c.escape_horizon)
-            esc |= plan
-        return Escape(esc, esc_u)
+        return (Decision(out.plane, side, turn, flip, out.unavoidable, out.s_best, out.v_ok), Escape(out.esc, esc_u),
+                out.first)
 
-    def _group(self, det: Detection, dec: Decision) -> Groups:
-        """Spec 5.10 grouping at events by (plane, turn) key, splitting (Remark 3.3, Eq. 39-43) and the
-        dissolution of groups without avoiding members (:func:`groups`, a compiled loop over envs and UAVs);
-        leaders are left to :meth:`_leaders`."""
-        m = self.memory
-        return Groups(*groups(det.episode, det.event, dec.plane, dec.turn, det.lead0, m.group, m.main, m.split))
+    def _command(self, state: WorldState, det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape,
+                 first: np.ndarray) -> tuple[CommandOutputs, np.ndarray]:
+        """Spec 5.10 groups at events by (plane, turn) key with splitting (Remark 3.3, Eq. 39-43) and dissolution;
+        leaders, S_min of the members still avoiding (Eq. 38), every step, with the leader hysteresis or kept;
+        each UAV's command (spec 5.6 / 5.7: the avoidance override of the nominal angles in the latched plane,
+        then Eq. 23; a UAV on its reachable escape flies the manoeuvre's setpoints); the sharing (members copy
+        their group leader, idle members the main group's leader, not a UAV on its reachable escape); and Eq. (44)
+        (spec 5.11, Remark 3.4: after the first completion, UAVs within d_FS of the first to complete copy it).
 
-    def _leaders(self, det: Detection, cone: ConeAnalysis, dec: Decision, grp: Groups) -> Leaders:
-        """Spec 5.10 leaders: S_min of the members still avoiding (Eq. 38), every step, with the leader
-        hysteresis, or kept (``leader="kept"``)."""
-        c, m, episode, group, main = self.config, self.memory, det.episode, grp.group, grp.main
-        env = np.arange(episode.shape[0])
-        rows = env[:, None]
-        s_own = pick(cone.s_dec, dec.side, 1)                                     # (2P,B,N)
-        s_sel = np.where(dec.plane == V, s_own[V], np.where(dec.plane == BOTH, s_own.min(0), s_own[H]))
-        s_sel = np.clip(s_sel, -1e300, 1e300)
-        same = (group[:, :, None] == group[:, None, :]) & (group > 0)[:, :, None]
-        members = same & episode[:, None, :]                                      # (B,i,j)
-        lead = np.argmin(np.where(members, s_sel[:, None, :], np.inf), axis=-1)
-        in_main = (group == main[:, None]) & episode & (main > 0)[:, None]
-        main_lead = np.argmin(np.where(in_main, s_sel, np.inf), axis=-1)
-        if c.leader == "kept":  # an incumbent leader still avoiding in the group stays leader
-            incumbent = members & m.is_lead[:, None, :]
-            lead = np.where(incumbent.any(-1), np.argmax(incumbent, axis=-1), lead)
-            keep_main = (m.main_lead >= 0) & in_main[env, np.maximum(m.main_lead, 0)]
-            main_lead = np.where(keep_main, m.main_lead, main_lead)
-        elif c.leader_hysteresis > 0:  # the incumbent stays unless another member's margin is lower by the hysteresis
-            incumbent = members & m.is_lead[:, None, :]
-            inc = np.argmax(incumbent, axis=-1)
-            lead = np.where(incumbent.any(-1) & (s_sel[rows, inc] <= s_sel[rows, lead] + c.leader_hysteresis),
-                            inc, lead)
-            old = np.maximum(m.main_lead, 0)
-            keep_main = ((m.main_lead >= 0) & in_main[env, old]
-                         & (s_sel[env, old] <= s_sel[env, main_lead] + c.leader_hysteresis))
-            main_lead = np.where(keep_main, m.main_lead, main_lead)
-        return Leaders(s_sel, lead, main_lead, in_main)
+        One compiled pass (:func:`~baselines.expert_kernels.command_cells`). Its Eq. (23) setpoints, for the
+        nominal angles and the avoidance of either side, and the distances to the first UAV to complete come from
+        NumPy, whose trigonometry and einsum sums a kernel would not reproduce bit for bit. Returns the kernel's
+        outputs and (B,N) those distances [m]."""
+        c, e, m, (b, n) = self.config, self.env_config, self.memory, det.episode.shape
+        g_max = e.dynamics.gamma_max
+        psi_hat = np.concatenate([det.psi_nom[None], state.uav_psi + cone.delta[H]])          # (1+s,B,N)
+        gam_hat = np.concatenate([det.gam_nom[None], np.clip(state.uav_gamma + cone.delta[V], -g_max, g_max)])
+        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, c, e), -1, 0)
+        d_first = norm(state.uav_pos - state.uav_pos[np.arange(b), np.maximum(first, 0)][:, None])
+        leader = KEPT if c.leader == "kept" else (HYSTERESIS if c.leader_hysteresis > 0 else EVERY_STEP)
+        params = CommandParams(leader, float(c.leader_hysteresis), float(e.formation.d_fs),
+                               c.friendly_requires_closing, c.eq44_leader_free)
+        cells = lambda dtype=float: np.empty((b, n), dtype)  # noqa: E731
+        out = CommandOutputs(cells(np.int64), np.empty(b, np.int64), cells(bool), cells(), cells(np.int64),
+                             np.empty(b, np.int64), cells(bool), cells(), cells(), cells(), cells(bool), cells(bool),
+                             np.empty(b, np.int64), cells(np.int64), cells(np.int64), cells(np.int64))
+        command_cells(CommandInputs(cone.s_dec, cone.n_int, dec.plane, dec.side, dec.turn, det.episode, det.event,
+                                    det.alive, det.lead0, u_psi, u_gam, esc.on, esc.u, first, d_first, m.group, m.main,
+                                    m.split, m.is_lead, m.main_lead, m.first, m.d_first), params, out)
+        return out, d_first
 
-    def _steer(self, state: WorldState, det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape) -> Command:
-        """Spec 5.6 / 5.7: the avoidance override of the nominal angles in the latched plane, then Eq. (23);
-        a UAV on its reachable escape flies the manoeuvre's setpoints."""
-        g_max = self.env_config.dynamics.gamma_max
-        avoid_h = (dec.plane == H) | (dec.plane == BOTH)
-        avoid_v = (dec.plane == V) | (dec.plane == BOTH)
-        delta = pick(cone.delta, dec.side, 1)                                     # (2P,B,N)
-        psi_hat = np.where(avoid_h, state.uav_psi + delta[H], det.psi_nom)
-        gam_hat = np.where(avoid_v, np.clip(state.uav_gamma + delta[V], -g_max, g_max), det.gam_nom)
-        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, self.config, self.env_config), -1, 0)
-        return Command(np.where(esc.on, esc.u[..., 0], u_psi), np.where(esc.on, esc.u[..., 1], u_gam))
-
-    def _share(self, det: Detection, grp: Groups, lead: Leaders, esc: Escape, u: Command) -> Command:
-        """Spec 5.10 sharing: members copy their group leader, idle members the main group's leader (not
-        a UAV on its reachable escape)."""
-        in_group = grp.group > 0
-        g_plane = (grp.group - 1) // 2
-        idle = det.alive & ~det.episode & ~in_group & ~grp.split & (grp.main > 0)[:, None]
-        m_plane = ((grp.main - 1) // 2)[:, None]
-        src = np.where(idle, lead.main_lead[:, None], lead.lead)
-        copy_h = (in_group & (g_plane != V)) | (idle & (m_plane != V))
-        copy_v = (in_group & (g_plane != H)) | (idle & (m_plane != H))
-        copy_h &= ~esc.on
-        copy_v &= ~esc.on
-        rows = np.arange(src.shape[0])[:, None]
-        return Command(np.where(copy_h, u.psi[rows, src], u.psi), np.where(copy_v, u.gam[rows, src], u.gam))
-
-    def _eq44(self, state: WorldState, det: Detection, u: Command) -> Friendly:
-        """Spec 5.11 friendly-collision prevention (Remark 3.4, Eq. 44): after the first completion, UAVs
-        within d_FS of the first to complete copy its command."""
-        c, m, episode, alive = self.config, self.memory, det.episode, det.alive
-        b, n = episode.shape
-        env = np.arange(b)
-        first = np.where(episode.any(1) & ~m.episode.any(1), -1, m.first)
-        ended = m.episode & ~episode & alive
-        first = np.where((first < 0) & ended.any(1), np.argmax(ended, axis=1), first)
-        f_idx = np.maximum(first, 0)
-        d_first = norm(state.uav_pos - state.uav_pos[env, f_idx][:, None])
-        friendly = (alive & (first >= 0)[:, None] & (np.arange(n) != first[:, None]) & ~episode
-                    & (d_first <= self.env_config.formation.d_fs))
-        if c.friendly_requires_closing:
-            friendly &= (d_first < m.d_first) & (first == m.first)[:, None]
-        if c.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
-            friendly &= np.arange(n) != det.lead0[:, None]
-        u = Command(np.where(friendly, u.psi[env, f_idx][:, None], u.psi),
-                    np.where(friendly, u.gam[env, f_idx][:, None], u.gam))
-        return Friendly(u, friendly, first, d_first)
-
-    def _guard(self, state: WorldState, det: Detection, lead: Leaders, u: Command) -> tuple[Command, np.ndarray]:
+    def _guard(self, state: WorldState, det: Detection, cmd: CommandOutputs) -> tuple[Command, np.ndarray]:
         """The friendly guard (spec 9.1, :func:`friendly_conflicts`): the more constrained UAV of a
         conflicting pair keeps its command, the other copies it unless that enters a detected obstacle's
         cone. Returns the setpoints and (B,N) the UAV each copies, -1 for none."""
         c, (b, n) = self.config, det.episode.shape
+        u = Command(cmd.u_psi, cmd.u_gam)
         guard = np.full((b, n), -1)
         if not (c.friendly_guard and n > 1):
             return u, guard
         rows = np.arange(b)[:, None]
         vel_cmd = velocity(state.uav_speed, u.psi, u.gam) if c.guard_commanded else None
-        guard = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, np.where(det.episode, lead.s_sel, 1e300),
-                                   c.guard_radius, c.guard_horizon, vel_cmd)
+        guard = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, cmd.margin, c.guard_radius,
+                                   c.guard_horizon, vel_cmd)
         src = np.maximum(guard, 0)
         blocked = (reenters(state, det.geo, u.psi[rows, src], u.gam[rows, src], self._d_g)
                    & det.detected & det.valid).any(-1)
@@ -309,32 +216,26 @@ class CollisionConeExpert:
         copy = guard >= 0
         return Command(np.where(copy, u.psi[rows, src], u.psi), np.where(copy, u.gam[rows, src], u.gam)), guard
 
-    def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, grp: Groups, lead: Leaders,
-                  eq44: Friendly) -> None:
+    def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, cmd: CommandOutputs,
+                  first: np.ndarray, d_first: np.ndarray) -> None:
         """The memory for the next step (replaced, never written into: :attr:`info` shares its arrays)."""
-        n = det.episode.shape[1]
-        in_group = grp.group > 0
-        is_lead = ((lead.lead[:, :, None] == np.arange(n)) & in_group[:, :, None] & det.episode[:, :, None]).any(1)
         self.memory = ExpertMemory(
             avoiding=det.avoiding, timer=det.timer, episode=det.episode, plane=dec.plane, side=dec.side,
-            turn=dec.turn, group=grp.group, main=grp.main, split=grp.split, is_lead=is_lead,
-            main_lead=np.where((grp.main > 0) & lead.in_main.any(-1), lead.main_lead, -1), first=eq44.first,
-            d_first=eq44.d_first, t_seen=state.t.copy(), esc=esc.on, esc_u=esc.u)
+            turn=dec.turn, group=cmd.group, main=cmd.main, split=cmd.split, is_lead=cmd.is_lead,
+            main_lead=cmd.m_main_lead, first=first, d_first=d_first, t_seen=state.t.copy(), esc=esc.on, esc_u=esc.u)
 
     @staticmethod
-    def _log(det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape, grp: Groups, lead: Leaders,
-             eq44: Friendly, guard: np.ndarray) -> dict[str, np.ndarray]:
+    def _log(det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape, cmd: CommandOutputs, first: np.ndarray,
+             guard: np.ndarray) -> dict[str, np.ndarray]:
         """:attr:`info`: the step's decisions and events (spec 5.14's log)."""
-        plane_idx = np.where(dec.plane == V, V, H)
         return {
-            "plane": dec.plane, "side_h": dec.side[H], "side_v": dec.side[V],
-            "turn_dir": np.where(det.episode, pick(dec.turn, plane_idx, 0), 0),
+            "plane": dec.plane, "side_h": dec.side[H], "side_v": dec.side[V], "turn_dir": cmd.turn_dir,
             "episode": det.episode, "detected": np.broadcast_to(det.detected, det.avoiding.shape),
             "avoiding": det.avoiding, "decide": det.new, "done": det.done,
             "unavoidable": dec.unavoidable, "S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V],
             "S_dec": np.moveaxis(cone.s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(cone.delta, (0, 1), (2, 3)),
-            "phi_s_h": cone.phi_s[H], "n_intervals": pick(cone.n_int, plane_idx, 0),
-            "group": grp.group, "lead": np.where(grp.group > 0, lead.lead, -1), "main": grp.main,
-            "split": grp.split, "friendly_active": eq44.active, "first_done": eq44.first,
+            "phi_s_h": cone.phi_s[H], "n_intervals": cmd.n_intervals,
+            "group": cmd.group, "lead": cmd.lead_log, "main": cmd.main,
+            "split": cmd.split, "friendly_active": cmd.friendly, "first_done": first,
             "friendly_guard": guard, "reachable_escape": esc.on, "split_flip": dec.flip,
         }

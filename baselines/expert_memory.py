@@ -1,7 +1,8 @@
 """What the expert keeps between decisions (:class:`ExpertMemory`) and the records its steps pass on.
 
-The records are NamedTuples of batched arrays, one per named step of :meth:`CollisionConeExpert.act`
-(detect, decide, escape, group, leaders, steer and share, Eq. 44, guard), in spec 5.14's order.
+The records are NamedTuples of batched arrays passed on by the steps of :meth:`CollisionConeExpert.act`
+(detect, decide and escape, the guard's commands); the groups, leaders, sharing and Eq. (44) are
+:class:`~baselines.expert_kernels.CommandOutputs`.
 """
 
 from __future__ import annotations
@@ -102,33 +103,7 @@ class Decision(NamedTuple):
 
 
 class Escape(NamedTuple):
-    """The reachable escape (spec 9, :meth:`_escape`)."""
+    """The reachable escape (spec 9, :meth:`_decide`)."""
 
     on: np.ndarray  #: (B,N) bool, the UAV flies its manoeuvre
     u: np.ndarray   #: (B,N,2) the manoeuvre's Eq. (4) setpoints [rad]
-
-
-class Groups(NamedTuple):
-    """Spec 5.10 groups (Remark 3.3, Eq. 37-43) (:meth:`_group`)."""
-
-    group: np.ndarray      #: (B,N) group key, 0: none
-    main: np.ndarray       #: (B,) the main group's key, 0: none
-    split: np.ndarray      #: (B,N) bool, split flag
-
-
-class Leaders(NamedTuple):
-    """Spec 5.10 leaders (Eq. 38) (:meth:`_leaders`)."""
-
-    s_sel: np.ndarray      #: (B,N) S_dec of each UAV's decision, clipped finite [m]
-    lead: np.ndarray       #: (B,N) each UAV's group leader
-    main_lead: np.ndarray  #: (B,) the main group's leader
-    in_main: np.ndarray    #: (B,N) bool, avoiding in the main group
-
-
-class Friendly(NamedTuple):
-    """Spec 5.11 friendly-collision prevention, Eq. (44) (:meth:`_eq44`)."""
-
-    u: Command             #: setpoints after the copies
-    active: np.ndarray     #: (B,N) bool, the UAV copies the first to complete
-    first: np.ndarray      #: (B,) the first UAV to complete, -1: none
-    d_first: np.ndarray    #: (B,N) distance to it [m]

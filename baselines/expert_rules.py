@@ -3,9 +3,10 @@
 re-entry test.
 
 Each is a pure function of batched arrays; :class:`~baselines.expert.CollisionConeExpert` calls them.
-``groups``, ``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
+``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
 equations are written once, in the scalar numba functions below; every compiled function they call is
-in this file). Their 3-vector norms sum x, y, z in order, where NumPy's einsum sums in an order that
+in this file); ``turn_direction`` and ``groups``' loop are defined in :mod:`baselines.expert_kernels`, whose
+passes call them. Their 3-vector norms sum x, y, z in order, where NumPy's einsum sums in an order that
 depends on the array's shape: the miss distances can differ from the NumPy version's in the last bit
 (tests/test_compiled_expert.py holds the decisions to the NumPy version's).
 """
@@ -20,13 +21,7 @@ from uav_formation_env.geometry import EPS
 from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
-from .expert_memory import LEFT_UP
-
-
-def turn_direction(delta, side) -> np.ndarray:
-    """Turn direction (+1 left / up, -1 right / down) of steering changes ``delta`` [rad] on ``side``
-    (the side's own direction when the change is 0)."""
-    return np.where(delta > 0, 1, np.where(delta < 0, -1, np.where(side == LEFT_UP, 1, -1)))
+from .expert_kernels import _groups, turn_direction  # noqa: F401 (turn_direction: the rules' public API)
 
 
 def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float) -> np.ndarray:
@@ -200,57 +195,6 @@ def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray
     _reenters(geo.r, velocity(state.uav_speed, psi_nom, gam_nom), np.asarray(state.obs_vel, dtype=float),
               (float(d_g), EPS), out)
     return out
-
-
-@numba.njit(cache=True)
-def _groups(episode, event, plane, turn, lead0, group, main, split):
-    """Spec 5.10 grouping (see :func:`groups`) of (B,N) episode, event, plane codes, (2P,B,N) turns, (B,)
-    formation leaders and the remembered (B,N) group keys, (B,) main keys, (B,N) split flags."""
-    n_env, n = episode.shape
-    group, main, split = group.copy(), main.copy(), split.copy()
-    key = np.zeros(n, np.int64)
-    for b in range(n_env):
-        env_event, any_episode = False, False
-        for i in range(n):
-            env_event |= event[b, i]
-            any_episode |= episode[b, i]
-            left, up = turn[0, b, i] > 0, turn[1, b, i] > 0
-            p = plane[b, i]
-            k = 1 + left if p == 0 else (3 + up if p == 1 else 5 + 2 * left + up)
-            key[i] = k if episode[b, i] else 0
-        main_idx, best = 0, -2
-        for i in range(n):  # the first UAV with the most avoiding UAVs of its key
-            count = -1
-            if episode[b, i]:
-                count = 0
-                for j in range(n):
-                    if episode[b, j] and key[j] == key[i]:
-                        count += 1
-            if count > best:
-                main_idx, best = i, count
-        if episode[b, lead0[b]]:
-            main_idx = lead0[b]
-        main_new = key[main_idx]
-        if env_event:
-            main[b] = main_new
-            for i in range(n):
-                if episode[b, i]:
-                    group[b, i] = key[i]
-                    split[b, i] |= key[i] != main_new
-        kept = np.zeros(n, np.bool_)
-        for i in range(n):  # a group without avoiding members dissolves
-            for j in range(n):
-                kept[i] |= group[b, i] > 0 and group[b, i] == group[b, j] and episode[b, j]
-        main_kept = False
-        for i in range(n):
-            if not kept[i]:
-                group[b, i] = 0
-            main_kept |= group[b, i] == main[b] and episode[b, i]
-        if not main_kept:
-            main[b] = 0
-        for i in range(n):
-            split[b, i] &= any_episode
-    return group, main, split
 
 
 def groups(episode, event, plane, turn, lead0, group, main, split):

@@ -6,12 +6,12 @@ import hashlib
 import numpy as np
 import pytest
 
-from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns, pick
+from baselines.expert import BOTH, CollisionConeExpert, ExpertConfig, H, V, ordered_turns
 from baselines.policy import ExpertPolicy
 from training.runner import run_entries
 from training.simulate import run_scenario
 from uav_formation_env import FormationSim, ScenarioConfig, initial_state, make_scenario
-from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry, take_along
+from uav_formation_env.cones import analyze_cones, joint_heading_change, relative_geometry
 from uav_formation_env.scenarios import scenario_names
 from uav_formation_env.suites import base_config, load_suite
 
@@ -515,20 +515,6 @@ def test_ordered_turns_changes_the_fewest_allowed_uavs():
         # [-1, 1, -1]: flipping UAV 0 or UAV 1 orders them; UAV 1's other side has only 500 m
         assert _abreast_flips(rot, [-1, 1, -1], s_alt=[3000.0, 500.0, 3000.0]) == [True, False, False]
         assert _abreast_flips(rot, [-1, 1, -1], s_alt=[500.0, 3000.0, 3000.0]) == [False, True, False]
-
-
-def test_pick_gathers_as_take_along():
-    """The expert's two-way gather equals take_along_axis on every axis and dtype it is used with: the side
-    axis of (2P, 2S, B, N) margins, a plane's (2S, B, N) changes and the (2P, B, N) int turns."""
-    rng = np.random.default_rng(3)
-    s_dec = rng.normal(size=(2, 2, 7, 4))
-    s_dec[0, 1, 2] = -np.inf
-    side, plane = rng.integers(0, 2, (2, 7, 4)), rng.integers(0, 2, (7, 4))
-    turn = rng.choice([-1, 1], (2, 7, 4))
-    for a, idx, axis in ((s_dec, side, 1), (s_dec, 1 - side, 1), (s_dec[H], side[H], 0), (turn, plane, 0)):
-        got, want = pick(a, idx, axis), take_along(a, idx, axis)
-        assert got.shape == want.shape and got.dtype == want.dtype
-        assert np.array_equal(got, want)
 
 
 def test_ordered_turns_solves_only_envs_with_a_uav_allowed_to_flip():

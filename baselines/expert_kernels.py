@@ -1,0 +1,422 @@
+"""The expert's per-decision bookkeeping as compiled passes over (env, UAV) cells (issue 14).
+
+:class:`~baselines.expert.CollisionConeExpert` runs two kernels a decision around its NumPy and compiled
+helpers: :func:`decide_cells` (spec 5.9 plane and side with the latches, the ordered split's candidates, the
+reachable escape's plan mask and Eq. 44's first UAV to complete) and :func:`command_cells` (spec 5.10 groups,
+leaders with the hysteresis, the 5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader
+fields). What they cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23)
+setpoints (trigonometry), the distance to the first UAV to complete (einsum's summation order), and the
+ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
+
+Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
+(``np.maximum`` / ``np.minimum`` propagate it, ``np.argmin`` returns the first NaN), so the decisions are
+NumPy's. Every compiled function the kernels call is in this file (numba's cache rule).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from .expert_memory import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, H, V
+
+#: ``leader`` modes of :class:`CommandParams`: spec 5.10's S_min every step, the incumbent kept, the hysteresis.
+EVERY_STEP, KEPT, HYSTERESIS = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _turn(delta, side):
+    """Turn direction (+1 left / up, -1 right / down) of a steering change ``delta`` [rad] on ``side``."""
+    if delta > 0:
+        return 1
+    if delta < 0:
+        return -1
+    return 1 if side == LEFT_UP else -1
+
+
+@numba.vectorize(["int64(float64, int64)"], cache=True)
+def turn_direction(delta, side):
+    """Turn direction (+1 left / up, -1 right / down) of steering changes ``delta`` [rad] on ``side``
+    (the side's own direction when the change is 0), a ufunc (int64)."""
+    return _turn(delta, side)
+
+
+@numba.njit(cache=True)
+def _max2(a, b):
+    """``np.maximum(a, b)``: NaN propagates."""
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(cache=True)
+def _min2(a, b):
+    """``np.minimum(a, b)``: NaN propagates."""
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(cache=True)
+def _clip(x, lo, hi):
+    """``np.clip(x, lo, hi)``: NaN passes through."""
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+class DecideInputs(NamedTuple):
+    """Inputs of :func:`decide_cells`: the cone analysis (P planes, s sides), the detection and the memory."""
+
+    s_dec: np.ndarray       #: (P,s,B,N) margins S_dec [m]
+    delta: np.ndarray       #: (P,s,B,N) steering changes [rad]
+    use: np.ndarray         #: (P,B,N,K) bool, cones in use
+    aphi: np.ndarray        #: (P,B,N,K) unsigned in-plane detection angles [rad]
+    episode: np.ndarray     #: (B,N) bool, avoiding some obstacle
+    event: np.ndarray       #: (B,N) bool, some obstacle newly latched
+    alive: np.ndarray       #: (B,N) bool
+    m_plane: np.ndarray     #: (B,N) remembered plane codes
+    m_side: np.ndarray      #: (P,B,N) remembered sides
+    m_turn: np.ndarray      #: (P,B,N) remembered turn directions
+    m_episode: np.ndarray   #: (B,N) bool, remembered episodes
+    m_esc: np.ndarray       #: (B,N) bool, remembered reachable escapes
+    m_first: np.ndarray     #: (B,) remembered first UAV to complete, -1: none
+
+
+class DecideParams(NamedTuple):
+    """:class:`~baselines.expert_config.ExpertConfig` fields of :func:`decide_cells` (ordered_split: and N > 1)."""
+
+    empty_v_guard: bool
+    tie_tol_s: float
+    tie_tol_phi: float
+    side_latch: bool
+    side_relatch: bool
+    ordered_split: bool
+    split_margin: float
+    reachable_escape: bool
+    escape_margin: float
+
+
+class DecideOutputs(NamedTuple):
+    """What :func:`decide_cells` writes."""
+
+    plane: np.ndarray        #: (B,N) int64 plane code, IDLE when not avoiding
+    side: np.ndarray         #: (P,B,N) int64 side per plane (before the ordered split)
+    turn: np.ndarray         #: (P,B,N) int64 turn direction per plane (before the ordered split)
+    unavoidable: np.ndarray  #: (B,N) bool, event whose plane is BOTH
+    s_best: np.ndarray       #: (P,B,N) best S_dec per plane [m]
+    v_ok: np.ndarray         #: (B,N) bool, plane V has an escape
+    part: np.ndarray         #: (B,N) bool, ordered split: avoiding in H
+    can: np.ndarray          #: (B,N) bool, ordered split: may take its other turn
+    s_own: np.ndarray        #: (B,N) S_dec of the chosen H side [m]
+    s_alt: np.ndarray        #: (B,N) S_dec of the other H side [m]
+    turn_alt: np.ndarray     #: (B,N) int64 turn direction of the other H side
+    esc: np.ndarray          #: (B,N) bool, on the reachable escape (kept or planned now)
+    plan: np.ndarray         #: (B,N) bool, reachable escape planned now
+    first: np.ndarray        #: (B,) int64 first UAV to complete (Eq. 44), -1: none
+
+
+def decide_cells(inp: DecideInputs, params: DecideParams, out: DecideOutputs) -> tuple[int, int]:
+    """Spec 5.9 for every env and UAV into ``out``: the plane (Remark 3.1) and side (Remark 3.2) decisions with
+    the side latch and re-latch, the ordered split's candidates (``part``, ``can``, margins and the other turn;
+    the solve is :func:`~baselines.expert_rules.ordered_turns`), the reachable escape's kept and planned UAVs
+    (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`) and Eq. (44)'s first UAV to complete.
+
+    Returns:
+        (UAVs allowed to flip, UAVs whose escape is planned now): the counts that call the NumPy rules.
+    """
+    # NamedTuples cost numba a Python-side typing of every field: plain tuples in, names again inside
+    return _decide_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _decide_cells(inp_t, params_t, out_t):
+    inp, p, out = DecideInputs(*inp_t), DecideParams(*params_t), DecideOutputs(*out_t)
+    s_dec, delta, use, aphi, episode, event = inp.s_dec, inp.delta, inp.use, inp.aphi, inp.episode, inp.event
+    n_env, n = episode.shape
+    k_n = use.shape[3]
+    n_can, n_plan = 0, 0
+    for b in range(n_env):
+        decide_h = False  # some UAV of the env (re)chooses its H side now
+        for i in range(n):
+            ep, ev = episode[b, i], event[b, i]
+            best_h, best_v = _max2(s_dec[H, 0, b, i], s_dec[H, 1, b, i]), _max2(s_dec[V, 0, b, i], s_dec[V, 1, b, i])
+            v_ok = best_v > 0 and (not p.empty_v_guard or np.isfinite(best_v))  # S_V = +inf: nothing on track in V
+            plane_new = H if best_h > 0 else (V if v_ok else BOTH)
+            for q in range(2):
+                s_a, s_b = s_dec[q, LEFT_UP, b, i], s_dec[q, RIGHT_DOWN, b, i]
+                tie = np.abs(s_a - s_b) <= p.tie_tol_s or s_a == s_b
+                used, phi_max = False, -np.inf
+                for k in range(k_n):
+                    if use[q, b, i, k]:
+                        used, phi_max = True, _max2(phi_max, aphi[q, b, i, k])
+                tie = tie or (used and phi_max <= p.tie_tol_phi)
+                d_a, d_b = delta[q, LEFT_UP, b, i], delta[q, RIGHT_DOWN, b, i]
+                if q == H:
+                    tie_side = LEFT_UP if (d_a <= 0 and d_b > 0) else RIGHT_DOWN
+                else:
+                    tie_side = RIGHT_DOWN if (d_b >= 0 and d_a < 0) else LEFT_UP
+                side_new = tie_side if tie else (LEFT_UP if s_a >= s_b else RIGHT_DOWN)
+                kept = inp.m_side[q, b, i]
+                s_kept, s_other = s_dec[q, kept, b, i], s_dec[q, 1 - kept, b, i]
+                if p.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
+                    decide = ev and (not inp.m_episode[b, i] or (s_kept <= 0 and s_other > 0))
+                else:
+                    decide = ev
+                if p.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
+                    decide = decide or (ep and inp.m_episode[b, i] and s_kept == -np.inf and s_other > 0)
+                if decide:
+                    out.side[q, b, i], out.turn[q, b, i] = side_new, _turn(delta[q, side_new, b, i], side_new)
+                else:
+                    out.side[q, b, i], out.turn[q, b, i] = kept, inp.m_turn[q, b, i]
+                if q == H:
+                    decide_h |= decide
+            out.plane[b, i] = (plane_new if ev else inp.m_plane[b, i]) if ep else IDLE
+            out.unavoidable[b, i] = ev and plane_new == BOTH
+            out.s_best[H, b, i], out.s_best[V, b, i], out.v_ok[b, i] = best_h, best_v, v_ok
+            esc = inp.m_esc[b, i] and ep
+            plan = False
+            if p.reachable_escape:
+                short = not (best_h > p.escape_margin or (v_ok and best_v > p.escape_margin))
+                plan = ep and short and (not esc or ev)
+            out.esc[b, i], out.plan[b, i] = esc or plan, plan
+            n_plan += plan
+        for i in range(n):  # the ordered split's candidates need the env's decide_h
+            side = out.side[H, b, i]
+            alt = 1 - side
+            part = p.ordered_split and episode[b, i] and out.plane[b, i] == H
+            turn_alt = _turn(delta[H, alt, b, i], alt)
+            s_alt = s_dec[H, alt, b, i]
+            can = part and decide_h and turn_alt != out.turn[H, b, i] and s_alt > p.split_margin
+            out.part[b, i], out.can[b, i], out.turn_alt[b, i] = part, can, turn_alt
+            out.s_own[b, i], out.s_alt[b, i] = s_dec[H, side, b, i], s_alt
+            n_can += can
+        # Eq. (44): the first UAV to complete after the formation's first detection
+        any_now, any_before = False, False
+        for i in range(n):
+            any_now |= episode[b, i]
+            any_before |= inp.m_episode[b, i]
+        first = -1 if (any_now and not any_before) else inp.m_first[b]
+        if first < 0:
+            for i in range(n):
+                if inp.m_episode[b, i] and not episode[b, i] and inp.alive[b, i]:
+                    first = i
+                    break
+        out.first[b] = first
+    return n_can, n_plan
+
+
+@numba.njit(cache=True)
+def _groups(episode, event, plane, turn, lead0, group, main, split):
+    """Spec 5.10 grouping (see :func:`~baselines.expert_rules.groups`) of (B,N) episode, event, plane codes,
+    (2P,B,N) turns, (B,) formation leaders and the remembered (B,N) group keys, (B,) main keys, (B,N) split
+    flags."""
+    n_env, n = episode.shape
+    group, main, split = group.copy(), main.copy(), split.copy()
+    key = np.zeros(n, np.int64)
+    for b in range(n_env):
+        env_event, any_episode = False, False
+        for i in range(n):
+            env_event |= event[b, i]
+            any_episode |= episode[b, i]
+            left, up = turn[0, b, i] > 0, turn[1, b, i] > 0
+            p = plane[b, i]
+            k = 1 + left if p == 0 else (3 + up if p == 1 else 5 + 2 * left + up)
+            key[i] = k if episode[b, i] else 0
+        main_idx, best = 0, -2
+        for i in range(n):  # the first UAV with the most avoiding UAVs of its key
+            count = -1
+            if episode[b, i]:
+                count = 0
+                for j in range(n):
+                    if episode[b, j] and key[j] == key[i]:
+                        count += 1
+            if count > best:
+                main_idx, best = i, count
+        if episode[b, lead0[b]]:
+            main_idx = lead0[b]
+        main_new = key[main_idx]
+        if env_event:
+            main[b] = main_new
+            for i in range(n):
+                if episode[b, i]:
+                    group[b, i] = key[i]
+                    split[b, i] |= key[i] != main_new
+        kept = np.zeros(n, np.bool_)
+        for i in range(n):  # a group without avoiding members dissolves
+            for j in range(n):
+                kept[i] |= group[b, i] > 0 and group[b, i] == group[b, j] and episode[b, j]
+        main_kept = False
+        for i in range(n):
+            if not kept[i]:
+                group[b, i] = 0
+            main_kept |= group[b, i] == main[b] and episode[b, i]
+        if not main_kept:
+            main[b] = 0
+        for i in range(n):
+            split[b, i] &= any_episode
+    return group, main, split
+
+
+class CommandInputs(NamedTuple):
+    """Inputs of :func:`command_cells`: the decisions, the candidate commands and the memory."""
+
+    s_dec: np.ndarray        #: (P,s,B,N) margins S_dec [m]
+    n_int: np.ndarray        #: (P,B,N) int, cones merged
+    plane: np.ndarray        #: (B,N) plane codes
+    side: np.ndarray         #: (P,B,N) sides (after the ordered split)
+    turn: np.ndarray         #: (P,B,N) turn directions (after the ordered split)
+    episode: np.ndarray      #: (B,N) bool
+    event: np.ndarray        #: (B,N) bool
+    alive: np.ndarray        #: (B,N) bool
+    lead0: np.ndarray        #: (B,) formation leader
+    u_psi: np.ndarray        #: (1+s,B,N) Eq. (23) heading setpoints: nominal, then avoiding on each side [rad]
+    u_gam: np.ndarray        #: (1+s,B,N) the same for the flight-path angle [rad]
+    esc: np.ndarray          #: (B,N) bool, on the reachable escape
+    esc_u: np.ndarray        #: (B,N,2) its setpoints [rad]
+    first: np.ndarray        #: (B,) first UAV to complete, -1: none
+    d_first: np.ndarray      #: (B,N) distance to it [m]
+    m_group: np.ndarray      #: (B,N) remembered group keys
+    m_main: np.ndarray       #: (B,) remembered main keys
+    m_split: np.ndarray      #: (B,N) bool, remembered split flags
+    m_is_lead: np.ndarray    #: (B,N) bool, remembered leaders
+    m_main_lead: np.ndarray  #: (B,) remembered main leader, -1: none
+    m_first: np.ndarray      #: (B,) remembered first UAV to complete
+    m_d_first: np.ndarray    #: (B,N) remembered distance to it [m]
+
+
+class CommandParams(NamedTuple):
+    """:class:`~baselines.expert_config.ExpertConfig` and formation fields of :func:`command_cells`."""
+
+    leader: int                  #: EVERY_STEP, KEPT or HYSTERESIS
+    leader_hysteresis: float     #: [m]
+    d_fs: float                  #: Eq. (44) radius [m]
+    friendly_requires_closing: bool
+    eq44_leader_free: bool
+
+
+class CommandOutputs(NamedTuple):
+    """What :func:`command_cells` writes (B,N unless noted)."""
+
+    group: np.ndarray        #: int64 group key, 0: none
+    main: np.ndarray         #: (B,) int64 main key
+    split: np.ndarray        #: bool split flag
+    s_sel: np.ndarray        #: S_dec of each UAV's decision, clipped finite [m]
+    lead: np.ndarray         #: int64 each UAV's group leader
+    main_lead: np.ndarray    #: (B,) int64 the main group's leader
+    in_main: np.ndarray      #: bool, avoiding in the main group
+    margin: np.ndarray       #: the friendly guard's margin: s_sel, 1e300 when not avoiding [m]
+    u_psi: np.ndarray        #: heading setpoint after the sharing and Eq. (44) [rad]
+    u_gam: np.ndarray        #: flight-path angle setpoint after them [rad]
+    friendly: np.ndarray     #: bool, copies the first UAV to complete (Eq. 44)
+    is_lead: np.ndarray      #: bool, leads its group (memory)
+    m_main_lead: np.ndarray  #: (B,) int64 the main leader to remember, -1: none
+    lead_log: np.ndarray     #: int64 the leader of a grouped UAV, -1 otherwise
+    turn_dir: np.ndarray     #: int64 turn direction in the decision's plane, 0 when not avoiding
+    n_intervals: np.ndarray  #: int64 cones merged in the decision's plane
+
+
+def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs) -> None:
+    """Spec 5.10 to 5.11 for every env and UAV into ``out``: the groups (:func:`_groups`), the leaders (S_min of
+    the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (the
+    Eq. 23 setpoint of its avoidance plane's side or the nominal one, the reachable escape's), the sharing
+    (members copy their group leader, idle members the main group's leader), Eq. (44) (UAVs within d_FS of the
+    first to complete copy it) and the step's leader and log fields."""
+    _command_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _argmin_masked(values, mask):
+    """``np.argmin(np.where(mask, values, inf))`` of one row: first minimum, first NaN wins, 0 when none."""
+    idx, best = 0, np.inf
+    for j in range(values.size):
+        if mask[j]:
+            v = values[j]
+            if v != v:
+                return j
+            if v < best:
+                idx, best = j, v
+    return idx
+
+
+@numba.njit(cache=True)
+def _command_cells(inp_t, params_t, out_t):
+    inp, p, out = CommandInputs(*inp_t), CommandParams(*params_t), CommandOutputs(*out_t)
+    episode, alive, plane, side = inp.episode, inp.alive, inp.plane, inp.side
+    group, main, split = _groups(episode, inp.event, plane, inp.turn, inp.lead0, inp.m_group, inp.m_main,
+                                 inp.m_split)
+    n_env, n = episode.shape
+    member, own_psi, own_gam = np.empty(n, np.bool_), np.empty(n), np.empty(n)
+    shared_psi, shared_gam = np.empty(n), np.empty(n)
+    for b in range(n_env):
+        s_sel = out.s_sel[b]
+        for i in range(n):
+            out.group[b, i], out.split[b, i] = group[b, i], split[b, i]
+            s_h, s_v = inp.s_dec[H, side[H, b, i], b, i], inp.s_dec[V, side[V, b, i], b, i]
+            pl = plane[b, i]
+            s_sel[i] = _clip(s_v if pl == V else (_min2(s_h, s_v) if pl == BOTH else s_h), -1e300, 1e300)
+            out.margin[b, i] = s_sel[i] if episode[b, i] else 1e300
+        out.main[b] = main[b]
+        # leaders (Eq. 38): the S_min member still avoiding; the incumbent kept, or kept within the hysteresis
+        for i in range(n):
+            inc = -1
+            for j in range(n):
+                member[j] = group[b, i] > 0 and group[b, j] == group[b, i] and episode[b, j]
+                if inc < 0 and member[j] and inp.m_is_lead[b, j]:
+                    inc = j
+            lead = _argmin_masked(s_sel, member)
+            if inc >= 0 and (p.leader == KEPT or (p.leader == HYSTERESIS
+                                                  and s_sel[inc] <= s_sel[lead] + p.leader_hysteresis)):
+                lead = inc
+            out.lead[b, i] = lead
+        any_main = False
+        for i in range(n):
+            out.in_main[b, i] = group[b, i] == main[b] and episode[b, i] and main[b] > 0
+            any_main |= out.in_main[b, i]
+        main_lead = _argmin_masked(s_sel, out.in_main[b])
+        old = inp.m_main_lead[b]
+        if p.leader != EVERY_STEP and old >= 0 and out.in_main[b, old] and (
+                p.leader == KEPT or s_sel[old] <= s_sel[main_lead] + p.leader_hysteresis):
+            main_lead = old
+        out.main_lead[b] = main_lead
+        out.m_main_lead[b] = main_lead if (main[b] > 0 and any_main) else -1
+        # each UAV's own command (spec 5.6 / 5.7, or the reachable escape's), then the sharing (spec 5.10)
+        for i in range(n):
+            pl = plane[b, i]
+            avoid_h, avoid_v = pl == H or pl == BOTH, pl == V or pl == BOTH
+            own_psi[i] = inp.u_psi[1 + side[H, b, i], b, i] if avoid_h else inp.u_psi[0, b, i]
+            own_gam[i] = inp.u_gam[1 + side[V, b, i], b, i] if avoid_v else inp.u_gam[0, b, i]
+            if inp.esc[b, i]:
+                own_psi[i], own_gam[i] = inp.esc_u[b, i, 0], inp.esc_u[b, i, 1]
+            out.is_lead[b, i] = False
+        m_plane = (main[b] - 1) // 2
+        for i in range(n):
+            in_group = group[b, i] > 0
+            g_plane = (group[b, i] - 1) // 2
+            idle = alive[b, i] and not episode[b, i] and not in_group and not split[b, i] and main[b] > 0
+            src = main_lead if idle else out.lead[b, i]
+            on_esc = inp.esc[b, i]
+            copy_h = ((in_group and g_plane != V) or (idle and m_plane != V)) and not on_esc
+            copy_v = ((in_group and g_plane != H) or (idle and m_plane != H)) and not on_esc
+            shared_psi[i] = own_psi[src] if copy_h else own_psi[i]
+            shared_gam[i] = own_gam[src] if copy_v else own_gam[i]
+            if in_group and episode[b, i]:
+                out.is_lead[b, out.lead[b, i]] = True
+            out.lead_log[b, i] = out.lead[b, i] if in_group else -1
+            q = V if plane[b, i] == V else H  # the log's plane: BOTH and IDLE log as H
+            out.turn_dir[b, i] = inp.turn[q, b, i] if episode[b, i] else 0
+            out.n_intervals[b, i] = inp.n_int[q, b, i]
+        # Eq. (44) (spec 5.11): after the first completion, UAVs within d_FS of the first to complete copy it
+        first = inp.first[b]
+        f_idx = max(first, 0)
+        for i in range(n):
+            d = inp.d_first[b, i]
+            friendly = alive[b, i] and first >= 0 and i != first and not episode[b, i] and d <= p.d_fs
+            if p.friendly_requires_closing:
+                friendly = friendly and d < inp.m_d_first[b, i] and first == inp.m_first[b]
+            if p.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
+                friendly = friendly and i != inp.lead0[b]
+            out.friendly[b, i] = friendly
+            out.u_psi[b, i] = shared_psi[f_idx] if friendly else shared_psi[i]
+            out.u_gam[b, i] = shared_gam[f_idx] if friendly else shared_gam[i]
+
