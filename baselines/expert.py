@@ -40,8 +40,11 @@ from .expert_kernels import (
     DecideInputs,
     DecideOutputs,
     DecideParams,
+    GuardInputs,
+    GuardOutputs,
     command_cells,
     decide_cells,
+    guard_cells,
 )
 from .expert_memory import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, Command, Decision, Detection, Escape, ExpertMemory, H, V
 from .expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters, turn_direction
@@ -198,23 +201,21 @@ class CollisionConeExpert:
     def _guard(self, state: WorldState, det: Detection, cmd: CommandOutputs) -> tuple[Command, np.ndarray]:
         """The friendly guard (spec 9.1, :func:`friendly_conflicts`): the more constrained UAV of a
         conflicting pair keeps its command, the other copies it unless that enters a detected obstacle's
-        cone. Returns the setpoints and (B,N) the UAV each copies, -1 for none."""
+        cone. Returns the setpoints and (B,N) the UAV each copies, -1 for none.
+
+        One compiled pass (:func:`~baselines.expert_kernels.guard_cells`) on the velocities of every UAV flying
+        every UAV's command (B,N,N,3), from NumPy-side :func:`velocity` (its trigonometry)."""
         c, (b, n) = self.config, det.episode.shape
-        u = Command(cmd.u_psi, cmd.u_gam)
-        guard = np.full((b, n), -1)
         if not (c.friendly_guard and n > 1):
-            return u, guard
-        rows = np.arange(b)[:, None]
-        vel_cmd = velocity(state.uav_speed, u.psi, u.gam) if c.guard_commanded else None
-        guard = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, cmd.margin, c.guard_radius,
-                                   c.guard_horizon, vel_cmd)
-        src = np.maximum(guard, 0)
-        blocked = (reenters(state, det.geo, u.psi[rows, src], u.gam[rows, src], self._d_g)
-                   & det.detected & det.valid).any(-1)
-        guard = np.where(blocked, -1, guard)
-        src = np.maximum(guard, 0)
-        copy = guard >= 0
-        return Command(np.where(copy, u.psi[rows, src], u.psi), np.where(copy, u.gam[rows, src], u.gam)), guard
+            return Command(cmd.u_psi, cmd.u_gam), np.full((b, n), -1)
+        vel_pair = velocity(state.uav_speed[:, :, None], cmd.u_psi[:, None, :], cmd.u_gam[:, None, :])
+        diag = np.arange(n)
+        vels = np.stack([det.geo.vel, vel_pair[:, diag, diag]]) if c.guard_commanded else det.geo.vel[None]
+        out = GuardOutputs(np.empty((b, n), np.int64), np.empty((b, n)), np.empty((b, n)))
+        guard_cells(GuardInputs(state.uav_pos, vels, det.alive, cmd.margin, vel_pair, det.geo.r,
+                                np.asarray(state.obs_vel, dtype=float), det.detected & det.valid),
+                    (float(c.guard_radius), float(c.guard_horizon), EPS, float(self._d_g)), cmd.u_psi, cmd.u_gam, out)
+        return Command(out.u_psi, out.u_gam), out.guard
 
     def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, cmd: CommandOutputs,
                   first: np.ndarray, d_first: np.ndarray) -> None:

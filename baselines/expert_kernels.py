@@ -1,11 +1,13 @@
 """The expert's per-decision bookkeeping as compiled passes over (env, UAV) cells (issue 14).
 
-:class:`~baselines.expert.CollisionConeExpert` runs two kernels a decision around its NumPy and compiled
+:class:`~baselines.expert.CollisionConeExpert` runs three kernels a decision around its NumPy and compiled
 helpers: :func:`decide_cells` (spec 5.9 plane and side with the latches, the ordered split's candidates, the
-reachable escape's plan mask and Eq. 44's first UAV to complete) and :func:`command_cells` (spec 5.10 groups,
+reachable escape's plan mask and Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups,
 leaders with the hysteresis, the 5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader
-fields). What they cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23)
-setpoints (trigonometry), the distance to the first UAV to complete (einsum's summation order), and the
+fields) and :func:`guard_cells` (the friendly guard, spec 9.1). The rules' array loops of
+:mod:`baselines.expert_rules` (groups, friendly conflicts, the re-entry test) are here too, on the same scalar
+functions. What they cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23)
+setpoints and velocities (trigonometry), the distance to the first UAV to complete (einsum's summation order), and the
 ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
 
 Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
@@ -420,3 +422,126 @@ def _command_cells(inp_t, params_t, out_t):
             out.u_psi[b, i] = shared_psi[f_idx] if friendly else shared_psi[i]
             out.u_gam[b, i] = shared_gam[f_idx] if friendly else shared_gam[i]
 
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The friendly guard (spec 9.1) and the nominal course's re-entry test: their scalar rules, the array loops of
+# baselines.expert_rules and the guard's pass.
+
+
+@numba.njit(cache=True)
+def _dot3(a, b):
+    """a . b of two 3-vectors, summed x, y, z in order."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(cache=True)
+def _conflict(r, w, radius, horizon, eps):
+    """Closing (r.w > 0) with a closest approach nearer than ``radius`` within ``horizon`` s, for the line of
+    sight r = p_j - p_i and the relative velocity w = v_i - v_j (3-vectors) [m], [m/s], [s]."""
+    rw = _dot3(r, w)
+    t_cpa = rw / np.maximum(_dot3(w, w), eps)
+    d = (r[0] - w[0] * t_cpa, r[1] - w[1] * t_cpa, r[2] - w[2] * t_cpa)
+    return rw > 0.0 and t_cpa < horizon and np.sqrt(_dot3(d, d)) < radius
+
+
+@numba.njit(cache=True)
+def _target(pos, vels, alive, margin, b, i, params):
+    """The UAV that UAV i of env b copies to resolve a friendly conflict, or -1 (:func:`friendly_conflicts`):
+    vels (V,B,N,3), V = 1 or 2 velocity sets; params = (radius, horizon, eps)."""
+    radius, horizon, eps = params
+    target, best = -1, np.inf
+    for j in range(alive.shape[1]):
+        if not (alive[b, i] and alive[b, j] and i != j):
+            continue
+        m_i, m_j = margin[b, i], margin[b, j]
+        if not (m_i > m_j or (m_i == m_j and i > j)):  # of a pair, the less constrained UAV copies
+            continue
+        r = (pos[b, j, 0] - pos[b, i, 0], pos[b, j, 1] - pos[b, i, 1], pos[b, j, 2] - pos[b, i, 2])
+        hit = False
+        for v in range(vels.shape[0]):
+            w = (vels[v, b, i, 0] - vels[v, b, j, 0], vels[v, b, i, 1] - vels[v, b, j, 1],
+                 vels[v, b, i, 2] - vels[v, b, j, 2])
+            hit = hit or _conflict(r, w, radius, horizon, eps)
+        if hit and m_j < best:  # the first smallest margin (a copied margin is below m_i: not NaN)
+            target, best = j, m_j
+    return target
+
+
+@numba.njit(cache=True)
+def _friendly_conflicts(pos, vels, alive, margin, params, out):
+    """:func:`~baselines.expert_rules.friendly_conflicts` into ``out`` (B,N) int (see :func:`_target`)."""
+    n_env, n = alive.shape
+    for b in range(n_env):
+        for i in range(n):
+            out[b, i] = _target(pos, vels, alive, margin, b, i, params)
+
+
+@numba.njit(cache=True)
+def _enters(r, vel, obs_vel, d_g, eps):
+    """Whether the UAV velocity ``vel`` puts w = vel - obs_vel inside the cone on ``d_g`` of the line of sight
+    ``r`` (3-vectors) [m], [m/s]: closing and a miss distance below d_g."""
+    w = (vel[0] - obs_vel[0], vel[1] - obs_vel[1], vel[2] - obs_vel[2])
+    c = (r[1] * w[2] - r[2] * w[1], r[2] * w[0] - r[0] * w[2], r[0] * w[1] - r[1] * w[0])   # r x w
+    return _dot3(r, w) > 0.0 and np.sqrt(_dot3(c, c)) / np.maximum(np.sqrt(_dot3(w, w)), eps) < d_g
+
+
+@numba.njit(cache=True)
+def _reenters(r, vel, obs_vel, params, out):
+    """:func:`~baselines.expert_rules.reenters` into ``out`` (B,N,K) bool: r (B,N,K,3), vel (B,N,3), obs_vel
+    (B,K,3); params = (d_g, eps)."""
+    d_g, eps = params
+    n_env, n, k_n = out.shape
+    for b in range(n_env):
+        for i in range(n):
+            for k in range(k_n):
+                out[b, i, k] = _enters(r[b, i, k], vel[b, i], obs_vel[b, k], d_g, eps)
+
+
+class GuardInputs(NamedTuple):
+    """Inputs of :func:`guard_cells`."""
+
+    pos: np.ndarray       #: (B,N,3) UAV positions [m]
+    vels: np.ndarray      #: (V,B,N,3) the velocity sets the conflicts are looked for with [m/s]
+    alive: np.ndarray     #: (B,N) bool
+    margin: np.ndarray    #: (B,N) obstacle margins, 1e300 when not avoiding [m]
+    vel_pair: np.ndarray  #: (B,N,N,3) velocity of UAV i flying UAV j's command [m/s]
+    r: np.ndarray         #: (B,N,K,3) lines of sight [m]
+    obs_vel: np.ndarray   #: (B,K,3) obstacle velocities [m/s]
+    blocking: np.ndarray  #: (B,N,K) bool, the obstacles a copied command must not enter (detected, valid)
+
+
+class GuardOutputs(NamedTuple):
+    """What :func:`guard_cells` writes (B,N)."""
+
+    guard: np.ndarray  #: int64 the UAV each copies, -1 for none
+    u_psi: np.ndarray  #: heading setpoints after the copies [rad]
+    u_gam: np.ndarray  #: flight-path angle setpoints after them [rad]
+
+
+def guard_cells(inp: GuardInputs, params: tuple, u_psi, u_gam, out: GuardOutputs) -> None:
+    """The friendly guard (spec 9.1) for every env and UAV into ``out``: the UAV each copies to resolve a
+    friendly conflict (:func:`_target`), dropped where flying its command would enter a blocking obstacle's
+    cone on d_g (:func:`_enters`), and the copies of the (B,N) setpoints ``u_psi``, ``u_gam`` [rad].
+    ``params`` = (radius, horizon, eps, d_g)."""
+    _guard_cells(tuple(inp), params, u_psi, u_gam, tuple(out))
+
+
+@numba.njit(cache=True)
+def _guard_cells(inp_t, params, u_psi, u_gam, out_t):
+    inp, out = GuardInputs(*inp_t), GuardOutputs(*out_t)
+    radius, horizon, eps, d_g = params
+    n_env, n = inp.alive.shape
+    k_n = inp.r.shape[2]
+    for b in range(n_env):
+        for i in range(n):
+            g = _target(inp.pos, inp.vels, inp.alive, inp.margin, b, i, (radius, horizon, eps))
+            if g >= 0:
+                for k in range(k_n):
+                    if inp.blocking[b, i, k] and _enters(inp.r[b, i, k], inp.vel_pair[b, i, g], inp.obs_vel[b, k],
+                                                         d_g, eps):
+                        g = -1
+                        break
+            out.guard[b, i] = g
+            src = g if g >= 0 else i
+            out.u_psi[b, i], out.u_gam[b, i] = u_psi[b, src], u_gam[b, src]

@@ -3,17 +3,15 @@
 re-entry test.
 
 Each is a pure function of batched arrays; :class:`~baselines.expert.CollisionConeExpert` calls them.
-``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs and obstacles (their
-equations are written once, in the scalar numba functions below; every compiled function they call is
-in this file); ``turn_direction`` and ``groups``' loop are defined in :mod:`baselines.expert_kernels`, whose
-passes call them. Their 3-vector norms sum x, y, z in order, where NumPy's einsum sums in an order that
-depends on the array's shape: the miss distances can differ from the NumPy version's in the last bit
-(tests/test_compiled_expert.py holds the decisions to the NumPy version's).
+``turn_direction``, ``groups``, ``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs
+and obstacles, defined (their equations written once, in scalar numba functions) in
+:mod:`baselines.expert_kernels`, whose passes call them too. Their 3-vector norms sum x, y, z in order, where
+NumPy's einsum sums in an order that depends on the array's shape: the miss distances can differ from the NumPy
+version's in the last bit (tests/test_compiled_expert.py holds the decisions to the NumPy version's).
 """
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from uav_formation_env.dynamics import velocity
@@ -21,7 +19,7 @@ from uav_formation_env.geometry import EPS
 from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
-from .expert_kernels import _groups, turn_direction  # noqa: F401 (turn_direction: the rules' public API)
+from .expert_kernels import _friendly_conflicts, _groups, _reenters, turn_direction  # noqa: F401 (public API)
 
 
 def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float) -> np.ndarray:
@@ -97,48 +95,6 @@ def _ordered_rows(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
     return valid[np.arange(b), best][:, None] & changed[np.arange(b), best]
 
 
-@numba.njit(cache=True)
-def _dot3(a, b):
-    """a . b of two 3-vectors, summed x, y, z in order."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@numba.njit(cache=True)
-def _conflict(r, w, radius, horizon, eps):
-    """Closing (r.w > 0) with a closest approach nearer than ``radius`` within ``horizon`` s, for the line of
-    sight r = p_j - p_i and the relative velocity w = v_i - v_j (3-vectors) [m], [m/s], [s]."""
-    rw = _dot3(r, w)
-    t_cpa = rw / np.maximum(_dot3(w, w), eps)
-    d = (r[0] - w[0] * t_cpa, r[1] - w[1] * t_cpa, r[2] - w[2] * t_cpa)
-    return rw > 0.0 and t_cpa < horizon and np.sqrt(_dot3(d, d)) < radius
-
-
-@numba.njit(cache=True)
-def _friendly_conflicts(pos, vels, alive, margin, params, out):
-    """:func:`friendly_conflicts` into ``out`` (B,N) int: vels is (V,B,N,3), V = 1 or 2 velocity sets;
-    params = (radius, horizon, eps)."""
-    radius, horizon, eps = params
-    n_env, n = alive.shape
-    for b in range(n_env):
-        for i in range(n):
-            target, best = -1, np.inf
-            for j in range(n):
-                if not (alive[b, i] and alive[b, j] and i != j):
-                    continue
-                m_i, m_j = margin[b, i], margin[b, j]
-                if not (m_i > m_j or (m_i == m_j and i > j)):  # of a pair, the less constrained UAV copies
-                    continue
-                r = (pos[b, j, 0] - pos[b, i, 0], pos[b, j, 1] - pos[b, i, 1], pos[b, j, 2] - pos[b, i, 2])
-                hit = False
-                for v in range(vels.shape[0]):
-                    w = (vels[v, b, i, 0] - vels[v, b, j, 0], vels[v, b, i, 1] - vels[v, b, j, 1],
-                         vels[v, b, i, 2] - vels[v, b, j, 2])
-                    hit = hit or _conflict(r, w, radius, horizon, eps)
-                if hit and m_j < best:  # the first smallest margin (a copied margin is below m_i: not NaN)
-                    target, best = j, m_j
-            out[b, i] = target
-
-
 def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, vel_cmd=None) -> np.ndarray:
     """The UAV each UAV copies to resolve a friendly conflict (spec 9.1), or -1.
 
@@ -164,20 +120,6 @@ def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, v
     _friendly_conflicts(np.asarray(pos, dtype=float), vels, np.asarray(alive, dtype=bool),
                         np.asarray(margin, dtype=float), (float(radius), float(horizon), EPS), out)
     return out
-
-
-@numba.njit(cache=True)
-def _reenters(r, vel, obs_vel, params, out):
-    """:func:`reenters` into ``out`` (B,N,K) bool: r (B,N,K,3), vel (B,N,3), obs_vel (B,K,3); params = (d_g, eps)."""
-    d_g, eps = params
-    n_env, n, k_n = out.shape
-    for b in range(n_env):
-        for i in range(n):
-            for k in range(k_n):
-                w = (vel[b, i, 0] - obs_vel[b, k, 0], vel[b, i, 1] - obs_vel[b, k, 1], vel[b, i, 2] - obs_vel[b, k, 2])
-                q = (r[b, i, k, 0], r[b, i, k, 1], r[b, i, k, 2])
-                c = (q[1] * w[2] - q[2] * w[1], q[2] * w[0] - q[0] * w[2], q[0] * w[1] - q[1] * w[0])   # r x w
-                out[b, i, k] = _dot3(q, w) > 0.0 and np.sqrt(_dot3(c, c)) / np.maximum(np.sqrt(_dot3(w, w)), eps) < d_g
 
 
 def reenters(state: WorldState, geo, psi_nom, gam_nom, d_g: float) -> np.ndarray:
