@@ -40,10 +40,14 @@ from .expert_kernels import (
     DecideInputs,
     DecideOutputs,
     DecideParams,
+    DetectInputs,
+    DetectOutputs,
+    DetectParams,
     GuardInputs,
     GuardOutputs,
     command_cells,
     decide_cells,
+    detect_cells,
     guard_cells,
 )
 from .expert_memory import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, Command, Decision, Detection, Escape, ExpertMemory, H, V
@@ -104,29 +108,27 @@ class CollisionConeExpert:
     def _detect(self, state: WorldState) -> Detection:
         """Spec 5.2-5.3: relative geometry (Eq. 8, 9), detection (Eq. 2, shared per spec A17), threats
         (Eq. 19-21), the latch and the completion (Def. 3.3 plus t_m; "goal_clear" also asks the 5.12
-        nominal heading not to turn back in)."""
+        nominal heading not to turn back in).
+
+        The geometry, its threat and opening tests and the re-entry test in NumPy and the compiled rules; the
+        latch and the timers in one compiled pass (:func:`~baselines.expert_kernels.detect_cells`)."""
         c, e, m = self.config, self.env_config, self.memory
-        d_c, d_rg = e.sensor.d_c, e.sensor.d_rg
+        b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
         geo = relative_geometry(state)
-        alive = state.alive
-        valid = state.obs_mask[:, None, :] & alive[:, :, None]
-        detected = (geo.dist < d_rg) & valid                           # Eq. (2)
-        if c.shared_detection:
-            detected = detected.any(1, keepdims=True)
-        threat = detected & valid & (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, d_c)
-        new = threat & ~m.avoiding
-        avoiding = (m.avoiding & valid) | new                          # a masked slot drops out
-        opening = is_opening(geo.cphi)
-        elapsed = (state.t - m.t_seen)[:, None, None] * e.dynamics.dt  # decision interval, delay
-        timer = np.where(avoiding & opening, m.timer + elapsed, 0.0)
-        done = avoiding & opening & (timer >= c.t_m - 1e-9)
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
-        if c.completion == "goal_clear":  # no completion while the nominal heading would turn back in
-            done &= ~reenters(state, geo, psi_nom, gam_nom, self._d_g) | (geo.dist >= d_rg)
-        avoiding &= ~done
-        timer = np.where(done, 0.0, timer)
-        return Detection(geo, alive, valid, np.argmax(alive, axis=1), detected, new, avoiding, timer, done,
-                         avoiding.any(-1), new.any(-1), psi_nom, gam_nom)
+        goal_clear = c.completion == "goal_clear"
+        reenter = reenters(state, geo, psi_nom, gam_nom, self._d_g) if goal_clear else np.zeros((b, n, k), bool)
+        cells = lambda dtype=bool: np.empty((b, n, k), dtype)  # noqa: E731
+        out = DetectOutputs(cells(), np.empty((b, 1 if c.shared_detection else n, k), bool), cells(), cells(),
+                            cells(float), cells(), np.empty((b, n), bool), np.empty((b, n), bool),
+                            np.empty(b, np.int64))
+        threat = (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, e.sensor.d_c)
+        elapsed = (state.t - m.t_seen) * e.dynamics.dt                  # decision interval, delay
+        detect_cells(DetectInputs(geo.dist, threat, is_opening(geo.cphi), reenter, state.obs_mask, state.alive,
+                                  m.avoiding, m.timer, elapsed),
+                     DetectParams(float(e.sensor.d_rg), c.t_m - 1e-9, c.shared_detection, goal_clear), out)
+        return Detection(geo, state.alive, out.valid, out.lead0, out.detected, out.new, out.avoiding, out.timer,
+                         out.done, out.episode, out.event, psi_nom, gam_nom)
 
     def _cones(self, state: WorldState, det: Detection) -> ConeAnalysis:
         """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_paper, S_dec."""

@@ -67,6 +67,87 @@ def _clip(x, lo, hi):
     return x
 
 
+class DetectInputs(NamedTuple):
+    """Inputs of :func:`detect_cells`: the relative geometry's tests (NumPy) and the memory."""
+
+    dist: np.ndarray        #: (B,N,K) distances [m]
+    threat: np.ndarray      #: (B,N,K) bool, the geometric threat test (Eq. 19-20, |w| > EPS)
+    opening: np.ndarray     #: (B,N,K) bool, Def. 3.3's opening test
+    reenter: np.ndarray     #: (B,N,K) bool, the nominal heading would turn back in ("goal_clear")
+    obs_mask: np.ndarray    #: (B,K) bool, obstacle slots in use
+    alive: np.ndarray       #: (B,N) bool
+    m_avoiding: np.ndarray  #: (B,N,K) bool, remembered latches
+    m_timer: np.ndarray     #: (B,N,K) remembered opening timers [s]
+    elapsed: np.ndarray     #: (B,) time since the last decision [s]
+
+
+class DetectParams(NamedTuple):
+    """Fields of :func:`detect_cells`."""
+
+    d_rg: float          #: detection range [m]
+    t_done: float        #: the completion's time margin less 1e-9 [s]
+    shared: bool         #: a detection by one UAV is a detection by all (spec A17)
+    goal_clear: bool     #: no completion while the nominal heading would turn back in
+
+
+class DetectOutputs(NamedTuple):
+    """What :func:`detect_cells` writes."""
+
+    valid: np.ndarray     #: (B,N,K) bool, obstacle slot in use and UAV alive
+    detected: np.ndarray  #: (B,N,K), or (B,1,K) when shared, bool
+    new: np.ndarray       #: (B,N,K) bool, threat newly latched
+    avoiding: np.ndarray  #: (B,N,K) bool, latched after the completions
+    timer: np.ndarray     #: (B,N,K) opening timers [s]
+    done: np.ndarray      #: (B,N,K) bool, completed now
+    episode: np.ndarray   #: (B,N) bool, avoiding some obstacle
+    event: np.ndarray     #: (B,N) bool, some obstacle newly latched
+    lead0: np.ndarray     #: (B,) int64 formation leader, the first alive UAV
+
+
+def detect_cells(inp: DetectInputs, params: DetectParams, out: DetectOutputs) -> None:
+    """Spec 5.2-5.3 for every env, UAV and obstacle into ``out``: detection (Eq. 2, shared per spec A17), the
+    threat latch (Eq. 19-21), the opening timers and the completion (Def. 3.3 plus t_m; with ``goal_clear`` not
+    while the nominal heading would turn back in and the obstacle is within d_rg)."""
+    _detect_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _detect_cells(inp_t, params_t, out_t):
+    inp, p, out = DetectInputs(*inp_t), DetectParams(*params_t), DetectOutputs(*out_t)
+    n_env, n, k_n = inp.dist.shape
+    for b in range(n_env):
+        lead0 = -1
+        for i in range(n):
+            if lead0 < 0 and inp.alive[b, i]:
+                lead0 = i
+            for k in range(k_n):
+                valid = inp.obs_mask[b, k] and inp.alive[b, i]
+                out.valid[b, i, k] = valid
+                seen = inp.dist[b, i, k] < p.d_rg and valid           # Eq. (2)
+                if p.shared:
+                    out.detected[b, 0, k] = seen or (i > 0 and out.detected[b, 0, k])
+                else:
+                    out.detected[b, i, k] = seen
+        out.lead0[b] = max(lead0, 0)
+        for i in range(n):
+            episode, event = False, False
+            for k in range(k_n):
+                valid = out.valid[b, i, k]
+                detected = out.detected[b, 0, k] if p.shared else out.detected[b, i, k]
+                new = detected and valid and inp.threat[b, i, k] and not inp.m_avoiding[b, i, k]
+                avoiding = (inp.m_avoiding[b, i, k] and valid) or new    # a masked slot drops out
+                timer = inp.m_timer[b, i, k] + inp.elapsed[b] if (avoiding and inp.opening[b, i, k]) else 0.0
+                done = avoiding and inp.opening[b, i, k] and timer >= p.t_done
+                if p.goal_clear:
+                    done = done and (not inp.reenter[b, i, k] or inp.dist[b, i, k] >= p.d_rg)
+                out.new[b, i, k], out.done[b, i, k] = new, done
+                out.avoiding[b, i, k] = avoiding and not done
+                out.timer[b, i, k] = 0.0 if done else timer
+                episode |= avoiding and not done
+                event |= new
+            out.episode[b, i], out.event[b, i] = episode, event
+
+
 class DecideInputs(NamedTuple):
     """Inputs of :func:`decide_cells`: the cone analysis (P planes, s sides), the detection and the memory."""
 

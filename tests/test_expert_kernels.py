@@ -1,7 +1,7 @@
 """The expert's compiled bookkeeping (baselines/expert_kernels.py, issue 14) against the NumPy code it replaced.
 
 ``NumpyBookkeeping`` is :class:`CollisionConeExpert` with spec 5.9-5.11's steps as they were in NumPy at c33345a
-(the decide .. remember methods, copied; turn directions and groups in NumPy too). Both fly the same states in
+(the detect, decide .. remember methods, copied; turn directions and groups in NumPy too). Both fly the same states in
 lockstep, each with its own memory, under the default config and each resolution flag's other branch: the
 setpoints, every info array and every memory field must be equal bit for bit at every decision.
 """
@@ -18,11 +18,11 @@ from baselines.expert_kernels import _argmin_masked, _clip, _max2, _min2, turn_d
 from baselines.expert_memory import Command, Decision, Detection, Escape, ExpertMemory
 from baselines.expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters
 from uav_formation_env.batch_env import BatchedEnv, random_config
-from uav_formation_env.cones import ConeAnalysis
+from uav_formation_env.cones import ConeAnalysis, relative_geometry
 from uav_formation_env.config import EncounterConfig
 from uav_formation_env.dynamics import velocity
-from uav_formation_env.geometry import norm
-from uav_formation_env.guidance import eq23_setpoints
+from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
+from uav_formation_env.guidance import eq23_setpoints, nominal_guidance
 from uav_formation_env.state import WorldState
 
 
@@ -58,7 +58,8 @@ class Friendly(NamedTuple):
 
 
 class NumpyBookkeeping(CollisionConeExpert):
-    """The expert with its decide .. remember steps in NumPy, as at c33345a."""
+    """The expert with its detect .. remember steps in NumPy, as at c33345a (the geometry and cone analysis
+    shared)."""
 
     def act(self, state):
         det = self._detect(state)
@@ -73,6 +74,30 @@ class NumpyBookkeeping(CollisionConeExpert):
         self.info = self._log(det, cone, dec, esc, grp, lead, eq44, guard)
         self._remember(state, det, dec, esc, grp, lead, eq44)
         return np.stack([u.psi, u.gam], axis=-1)
+
+    def _detect(self, state: WorldState) -> Detection:
+        c, e, m = self.config, self.env_config, self.memory
+        d_c, d_rg = e.sensor.d_c, e.sensor.d_rg
+        geo = relative_geometry(state)
+        alive = state.alive
+        valid = state.obs_mask[:, None, :] & alive[:, :, None]
+        detected = (geo.dist < d_rg) & valid                           # Eq. (2)
+        if c.shared_detection:
+            detected = detected.any(1, keepdims=True)
+        threat = detected & valid & (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, d_c)
+        new = threat & ~m.avoiding
+        avoiding = (m.avoiding & valid) | new                          # a masked slot drops out
+        opening = is_opening(geo.cphi)
+        elapsed = (state.t - m.t_seen)[:, None, None] * e.dynamics.dt  # decision interval, delay
+        timer = np.where(avoiding & opening, m.timer + elapsed, 0.0)
+        done = avoiding & opening & (timer >= c.t_m - 1e-9)
+        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        if c.completion == "goal_clear":  # no completion while the nominal heading would turn back in
+            done &= ~reenters(state, geo, psi_nom, gam_nom, self._d_g) | (geo.dist >= d_rg)
+        avoiding &= ~done
+        timer = np.where(done, 0.0, timer)
+        return Detection(geo, alive, valid, np.argmax(alive, axis=1), detected, new, avoiding, timer, done,
+                         avoiding.any(-1), new.any(-1), psi_nom, gam_nom)
 
     def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> Decision:
         c, m = self.config, self.memory
@@ -255,7 +280,8 @@ CONFIGS = {
     "default": ExpertConfig(),
     "paper": ExpertConfig.paper(),
     "kept_leader": ExpertConfig(leader="kept"),
-    "no_hysteresis_closing": ExpertConfig(leader_hysteresis=0.0, friendly_requires_closing=True),
+    "no_hysteresis_closing_unshared": ExpertConfig(leader_hysteresis=0.0, friendly_requires_closing=True,
+                                                   shared_detection=False),
     "no_latch_most_demanding": ExpertConfig(side_latch=False, escape="most_demanding", empty_v_guard=False,
                                             eq44_leader_free=False, guard_commanded=False),
 }
@@ -276,7 +302,7 @@ def _fly(expert_config, b=32, decisions=300, seed=0):
     got.reset(env.world_state)
     want.reset(env.world_state)
     seen = dict.fromkeys(("episode", "group", "split", "friendly_active", "friendly_guard", "reachable_escape",
-                          "unavoidable", "split_flip"), 0)
+                          "unavoidable", "split_flip", "decide", "done"), 0)
     for k in range(decisions):
         ws = env.world_state
         u_got, u_want = got.act(ws), want.act(ws)
@@ -300,14 +326,15 @@ def _fly(expert_config, b=32, decisions=300, seed=0):
 @pytest.mark.parametrize("name", CONFIGS)
 def test_compiled_bookkeeping_decides_as_the_numpy_steps(name):
     """Setpoints, info and memory bit-identical to the NumPy steps over 300 decisions of 32 random encounters
-    (2-5 UAVs, 1-3 obstacles, ended rows refilled), with avoidance, groups, splits, Eq. (44), unavoidable
-    decisions and (where the config has them) the guard and the reachable escape happening."""
+    (2-5 UAVs, 1-3 obstacles, ended rows refilled), with latches, completions, groups, splits and Eq. (44)
+    happening, and (where the config has them) the guard, the reachable escape and the ordered split's flips."""
     seen = _fly(CONFIGS[name])
-    assert min(seen[k] for k in ("episode", "group", "split", "friendly_active", "unavoidable")) > 0, seen
+    assert min(seen[k] for k in ("decide", "done", "episode", "group", "split", "friendly_active")) > 0, seen
     c = CONFIGS[name]
     assert (seen["friendly_guard"] > 0) == c.friendly_guard and (seen["reachable_escape"] > 0) == c.reachable_escape
-    if name == "default":
-        assert seen["split_flip"] > 0, seen
+    assert (seen["split_flip"] > 0) == c.ordered_split, seen
+    if name in ("default", "paper"):
+        assert seen["unavoidable"] > 0, seen
 
 
 def test_scalar_rules_follow_numpy_on_nan_inf_and_signed_zero():
