@@ -203,20 +203,19 @@ class CollisionConeExpert:
     def _guard(self, state: WorldState, det: Detection, cmd: CommandOutputs) -> tuple[Command, np.ndarray]:
         """The friendly guard (spec 9.1, :func:`friendly_conflicts`): the more constrained UAV of a
         conflicting pair keeps its command, the other copies it unless that enters a detected obstacle's
-        cone. Returns the setpoints and (B,N) the UAV each copies, -1 for none.
-
-        One compiled pass (:func:`~baselines.expert_kernels.guard_cells`) on the velocities of every UAV flying
-        every UAV's command (B,N,N,3), from NumPy-side :func:`velocity` (its trigonometry)."""
+        cone (:func:`~baselines.expert_kernels.guard_cells`). Returns the setpoints and (B,N) the UAV each copies,
+        -1 for none."""
         c, (b, n) = self.config, det.episode.shape
         if not (c.friendly_guard and n > 1):
             return Command(cmd.u_psi, cmd.u_gam), np.full((b, n), -1)
-        vel_pair = velocity(state.uav_speed[:, :, None], cmd.u_psi[:, None, :], cmd.u_gam[:, None, :])
-        diag = np.arange(n)
-        vels = np.stack([det.geo.vel, vel_pair[:, diag, diag]]) if c.guard_commanded else det.geo.vel[None]
+        vel_cmd = velocity(state.uav_speed, cmd.u_psi, cmd.u_gam) if c.guard_commanded else None
+        target = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, cmd.margin, c.guard_radius,
+                                    c.guard_horizon, vel_cmd)
+        rows, src = np.arange(b)[:, None], np.maximum(target, 0)
+        vel_src = velocity(state.uav_speed, cmd.u_psi[rows, src], cmd.u_gam[rows, src])
         out = GuardOutputs(np.empty((b, n), np.int64), np.empty((b, n)), np.empty((b, n)))
-        guard_cells(GuardInputs(state.uav_pos, vels, det.alive, cmd.margin, vel_pair, det.geo.r,
-                                np.asarray(state.obs_vel, dtype=float), det.detected & det.valid),
-                    (float(c.guard_radius), float(c.guard_horizon), EPS, float(self._d_g)), cmd.u_psi, cmd.u_gam, out)
+        guard_cells(GuardInputs(target, vel_src, det.geo.r, np.asarray(state.obs_vel, dtype=float),
+                                det.detected & det.valid, cmd.u_psi, cmd.u_gam), (float(self._d_g), EPS), out)
         return Command(out.u_psi, out.u_gam), out.guard
 
     def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, cmd: CommandOutputs,

@@ -582,14 +582,13 @@ def _reenters(r, vel, obs_vel, params, out):
 class GuardInputs(NamedTuple):
     """Inputs of :func:`guard_cells`."""
 
-    pos: np.ndarray       #: (B,N,3) UAV positions [m]
-    vels: np.ndarray      #: (V,B,N,3) the velocity sets the conflicts are looked for with [m/s]
-    alive: np.ndarray     #: (B,N) bool
-    margin: np.ndarray    #: (B,N) obstacle margins, 1e300 when not avoiding [m]
-    vel_pair: np.ndarray  #: (B,N,N,3) velocity of UAV i flying UAV j's command [m/s]
+    target: np.ndarray    #: (B,N) int the UAV each would copy (:func:`_friendly_conflicts`), -1 for none
+    vel_src: np.ndarray   #: (B,N,3) velocity of each UAV flying its target's command (its own: none) [m/s]
     r: np.ndarray         #: (B,N,K,3) lines of sight [m]
     obs_vel: np.ndarray   #: (B,K,3) obstacle velocities [m/s]
     blocking: np.ndarray  #: (B,N,K) bool, the obstacles a copied command must not enter (detected, valid)
+    u_psi: np.ndarray     #: (B,N) heading setpoints before the copies [rad]
+    u_gam: np.ndarray     #: (B,N) flight-path angle setpoints before them [rad]
 
 
 class GuardOutputs(NamedTuple):
@@ -600,29 +599,27 @@ class GuardOutputs(NamedTuple):
     u_gam: np.ndarray  #: flight-path angle setpoints after them [rad]
 
 
-def guard_cells(inp: GuardInputs, params: tuple, u_psi, u_gam, out: GuardOutputs) -> None:
-    """The friendly guard (spec 9.1) for every env and UAV into ``out``: the UAV each copies to resolve a
-    friendly conflict (:func:`_target`), dropped where flying its command would enter a blocking obstacle's
-    cone on d_g (:func:`_enters`), and the copies of the (B,N) setpoints ``u_psi``, ``u_gam`` [rad].
-    ``params`` = (radius, horizon, eps, d_g)."""
-    _guard_cells(tuple(inp), params, u_psi, u_gam, tuple(out))
+def guard_cells(inp: GuardInputs, params: tuple, out: GuardOutputs) -> None:
+    """The friendly guard's copies (spec 9.1) for every env and UAV into ``out``: a UAV copies its target unless
+    flying the target's command would enter a blocking obstacle's cone on d_g (:func:`_enters`).
+    ``params`` = (d_g, eps)."""
+    _guard_cells(tuple(inp), params, tuple(out))
 
 
 @numba.njit(cache=True)
-def _guard_cells(inp_t, params, u_psi, u_gam, out_t):
+def _guard_cells(inp_t, params, out_t):
     inp, out = GuardInputs(*inp_t), GuardOutputs(*out_t)
-    radius, horizon, eps, d_g = params
-    n_env, n = inp.alive.shape
-    k_n = inp.r.shape[2]
+    d_g, eps = params
+    n_env, n, k_n = inp.blocking.shape
     for b in range(n_env):
         for i in range(n):
-            g = _target(inp.pos, inp.vels, inp.alive, inp.margin, b, i, (radius, horizon, eps))
+            g = inp.target[b, i]
             if g >= 0:
                 for k in range(k_n):
-                    if inp.blocking[b, i, k] and _enters(inp.r[b, i, k], inp.vel_pair[b, i, g], inp.obs_vel[b, k],
-                                                         d_g, eps):
+                    if inp.blocking[b, i, k] and _enters(inp.r[b, i, k], inp.vel_src[b, i], inp.obs_vel[b, k], d_g,
+                                                         eps):
                         g = -1
                         break
             out.guard[b, i] = g
             src = g if g >= 0 else i
-            out.u_psi[b, i], out.u_gam[b, i] = u_psi[b, src], u_gam[b, src]
+            out.u_psi[b, i], out.u_gam[b, i] = inp.u_psi[b, src], inp.u_gam[b, src]
