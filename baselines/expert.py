@@ -110,23 +110,26 @@ class CollisionConeExpert:
         (Eq. 19-21), the latch and the completion (Def. 3.3 plus t_m; "goal_clear" also asks the 5.12
         nominal heading not to turn back in).
 
-        The geometry, its threat and opening tests and the re-entry test in NumPy and the compiled rules; the
-        latch and the timers in one compiled pass (:func:`~baselines.expert_kernels.detect_cells`)."""
+        The geometry, its threat and opening tests and the nominal velocity in NumPy; the latch, the timers and
+        the completions with their re-entry test in one compiled pass
+        (:func:`~baselines.expert_kernels.detect_cells`)."""
         c, e, m = self.config, self.env_config, self.memory
         b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
         geo = relative_geometry(state)
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
         goal_clear = c.completion == "goal_clear"
-        reenter = reenters(state, geo, psi_nom, gam_nom, self._d_g) if goal_clear else np.zeros((b, n, k), bool)
+        vel_nom = velocity(state.uav_speed, psi_nom, gam_nom) if goal_clear else geo.vel   # geo.vel: not read
         cells = lambda dtype=bool: np.empty((b, n, k), dtype)  # noqa: E731
         out = DetectOutputs(cells(), np.empty((b, 1 if c.shared_detection else n, k), bool), cells(), cells(),
                             cells(float), cells(), np.empty((b, n), bool), np.empty((b, n), bool),
                             np.empty(b, np.int64))
         threat = (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, e.sensor.d_c)
         elapsed = (state.t - m.t_seen) * e.dynamics.dt                  # decision interval, delay
-        detect_cells(DetectInputs(geo.dist, threat, is_opening(geo.cphi), reenter, state.obs_mask, state.alive,
-                                  m.avoiding, m.timer, elapsed),
-                     DetectParams(float(e.sensor.d_rg), c.t_m - 1e-9, c.shared_detection, goal_clear), out)
+        detect_cells(DetectInputs(geo.dist, threat, is_opening(geo.cphi), geo.r, vel_nom,
+                                  np.asarray(state.obs_vel, dtype=float), state.obs_mask, state.alive, m.avoiding,
+                                  m.timer, elapsed),
+                     DetectParams(float(e.sensor.d_rg), c.t_m - 1e-9, c.shared_detection, goal_clear,
+                                  float(self._d_g), EPS), out)
         return Detection(geo, state.alive, out.valid, out.lead0, out.detected, out.new, out.avoiding, out.timer,
                          out.done, out.episode, out.event, psi_nom, gam_nom)
 

@@ -73,7 +73,9 @@ class DetectInputs(NamedTuple):
     dist: np.ndarray        #: (B,N,K) distances [m]
     threat: np.ndarray      #: (B,N,K) bool, the geometric threat test (Eq. 19-20, |w| > EPS)
     opening: np.ndarray     #: (B,N,K) bool, Def. 3.3's opening test
-    reenter: np.ndarray     #: (B,N,K) bool, the nominal heading would turn back in ("goal_clear")
+    r: np.ndarray           #: (B,N,K,3) lines of sight [m]
+    vel_nom: np.ndarray     #: (B,N,3) velocity of the nominal angles (read with ``goal_clear`` only) [m/s]
+    obs_vel: np.ndarray     #: (B,K,3) obstacle velocities [m/s]
     obs_mask: np.ndarray    #: (B,K) bool, obstacle slots in use
     alive: np.ndarray       #: (B,N) bool
     m_avoiding: np.ndarray  #: (B,N,K) bool, remembered latches
@@ -88,6 +90,8 @@ class DetectParams(NamedTuple):
     t_done: float        #: the completion's time margin less 1e-9 [s]
     shared: bool         #: a detection by one UAV is a detection by all (spec A17)
     goal_clear: bool     #: no completion while the nominal heading would turn back in
+    d_g: float           #: guidance radius of the re-entry test [m]
+    eps: float           #: the re-entry test's floor on |w| [m/s]
 
 
 class DetectOutputs(NamedTuple):
@@ -107,7 +111,8 @@ class DetectOutputs(NamedTuple):
 def detect_cells(inp: DetectInputs, params: DetectParams, out: DetectOutputs) -> None:
     """Spec 5.2-5.3 for every env, UAV and obstacle into ``out``: detection (Eq. 2, shared per spec A17), the
     threat latch (Eq. 19-21), the opening timers and the completion (Def. 3.3 plus t_m; with ``goal_clear`` not
-    while the nominal heading would turn back in and the obstacle is within d_rg)."""
+    while the obstacle is within d_rg and the nominal velocity would turn back into its cone, :func:`_enters`,
+    tested only for the completions pending)."""
     _detect_cells(tuple(inp), tuple(params), tuple(out))
 
 
@@ -138,8 +143,8 @@ def _detect_cells(inp_t, params_t, out_t):
                 avoiding = (inp.m_avoiding[b, i, k] and valid) or new    # a masked slot drops out
                 timer = inp.m_timer[b, i, k] + inp.elapsed[b] if (avoiding and inp.opening[b, i, k]) else 0.0
                 done = avoiding and inp.opening[b, i, k] and timer >= p.t_done
-                if p.goal_clear:
-                    done = done and (not inp.reenter[b, i, k] or inp.dist[b, i, k] >= p.d_rg)
+                if p.goal_clear and done and inp.dist[b, i, k] < p.d_rg:
+                    done = not _enters(inp.r[b, i, k], inp.vel_nom[b, i], inp.obs_vel[b, k], p.d_g, p.eps)
                 out.new[b, i, k], out.done[b, i, k] = new, done
                 out.avoiding[b, i, k] = avoiding and not done
                 out.timer[b, i, k] = 0.0 if done else timer
