@@ -543,13 +543,15 @@ def _target(pos, vels, alive, margin, b, i, params):
         m_i, m_j = margin[b, i], margin[b, j]
         if not (m_i > m_j or (m_i == m_j and i > j)):  # of a pair, the less constrained UAV copies
             continue
+        if not m_j < best:  # a conflict with j would not replace the target: no need to look
+            continue
         r = (pos[b, j, 0] - pos[b, i, 0], pos[b, j, 1] - pos[b, i, 1], pos[b, j, 2] - pos[b, i, 2])
         hit = False
         for v in range(vels.shape[0]):
             w = (vels[v, b, i, 0] - vels[v, b, j, 0], vels[v, b, i, 1] - vels[v, b, j, 1],
                  vels[v, b, i, 2] - vels[v, b, j, 2])
             hit = hit or _conflict(r, w, radius, horizon, eps)
-        if hit and m_j < best:  # the first smallest margin (a copied margin is below m_i: not NaN)
+        if hit:  # the first smallest margin (a copied margin is below m_i: not NaN)
             target, best = j, m_j
     return target
 
