@@ -1,14 +1,15 @@
 """The expert's per-decision bookkeeping as compiled passes over (env, UAV) cells (issue 14).
 
-:class:`~baselines.expert.CollisionConeExpert` runs three kernels a decision around its NumPy and compiled
-helpers: :func:`decide_cells` (spec 5.9 plane and side with the latches, the ordered split's candidates, the
-reachable escape's plan mask and Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups,
-leaders with the hysteresis, the 5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader
-fields) and :func:`guard_cells` (the friendly guard, spec 9.1). The rules' array loops of
-:mod:`baselines.expert_rules` (groups, friendly conflicts, the re-entry test) are here too, on the same scalar
-functions. What they cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23)
-setpoints and velocities (trigonometry), the distance to the first UAV to complete (einsum's summation order), and the
-ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
+:class:`~baselines.expert.CollisionConeExpert` runs four kernels a decision around its NumPy and compiled
+helpers: :func:`detect_cells` (spec 5.2-5.3 detection, latch, timers and completion), :func:`decide_cells`
+(spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask and
+Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups, leaders with the hysteresis, the
+5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader fields) and :func:`guard_cells` (the
+friendly guard's copies, spec 9.1). The rules' array loops of :mod:`baselines.expert_rules` (groups, friendly
+conflicts, the re-entry test) are here too, on the same scalar functions. What the kernels cannot compute bit
+for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23) setpoints and the velocities
+(trigonometry), the threat test (its ``sin``), the distance to the first UAV to complete (einsum's summation
+order), and the ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
 
 Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
 (``np.maximum`` / ``np.minimum`` propagate it, ``np.argmin`` returns the first NaN), so the decisions are
