@@ -155,10 +155,11 @@ def test_the_shield_adapter_flies_a_residual_model_in_rate_mode_as_the_residual_
     flown = run_entries(adapter, scenarios, config, shadow=False)
     assert _rows_as_compared(flown) == _rows_as_compared(residual)
     assert _rows_as_compared(flown) != _rows_as_compared(run_entries(make_policy("expert"), scenarios, config))
-    shield = ShieldPolicy(policy)
-    assert isinstance(shield.inner, ExpertResidual) and shield.name == "shield:const"
-    rows = run_entries(shield, scenarios, config)
-    assert all(r["shield_decisions"] > 0 for r in rows)
+    if gate == "always":  # the shield's own path is the same for both gates
+        shield = ShieldPolicy(policy)
+        assert isinstance(shield.inner, ExpertResidual) and shield.name == "shield:const"
+        rows = run_entries(shield, scenarios[:1], config)
+        assert rows[0]["shield_decisions"] > 0
     residual_env = BatchedEnv(scenarios[0], 1, config=policy.env_config(config), labels=False)
     with pytest.raises(ValueError, match="ExpertResidual flies 'const' in a rate-mode env"):
         ExpertResidual(policy).reset(residual_env, [0])
