@@ -42,8 +42,8 @@ import numpy as np
 from uav_formation_env.batch_env import residual_applied
 from uav_formation_env.config import is_real
 
-from .expert import CollisionConeExpert, nominal_guidance
-from .policy import SetpointPolicy, config_or_default
+from .expert import nominal_guidance
+from .policy import ExpertPolicy, SetpointPolicy, config_or_default
 from .search import SearchConfig, SearchPolicy
 from .search_model import forward_model, gather
 
@@ -104,8 +104,8 @@ class ExpertResidual:
 
     The shield must predict the action that is flown, and in a residual-mode env that action is made inside
     ``BatchedEnv.step`` (the env's expert plus the correction), out of the shield's sight. This adapter makes it
-    here instead, with the env's own operations: its own :class:`CollisionConeExpert` (reset with every episode,
-    called once a decision on the observed state), ``env.expert_actions`` and
+    here instead, with the env's own operations: its own ``CollisionConeExpert`` (an :class:`ExpertPolicy`'s, reset
+    with every episode, called once a decision on the observed state), ``env.expert_actions`` and
     ``uav_formation_env.batch_env.residual_applied`` (the model's gate included), so that with nothing overridden
     the rate-mode env flies what the residual-mode env flies (a test holds the rows equal).
 
@@ -118,7 +118,7 @@ class ExpertResidual:
         self.inner = inner
         self.name = getattr(inner, "name", type(inner).__name__)
         self.needs_obs = True
-        self.expert: CollisionConeExpert | None = None
+        self.reference = ExpertPolicy()   # the expert the correction is added to (its memory, reset per episode)
         self._own = None    # the model's own (residual-mode) config of the env it flies in
 
     def env_config(self, config):
@@ -131,19 +131,15 @@ class ExpertResidual:
                              f"{env.config.action_mode!r}")
         self._own = self.inner.env_config(env.config)
         self.inner.reset(env, rows, config=self._own)
-        ws = env.world_state
-        if self.expert is None or self.expert.env_config is not env.config:
-            self.expert = CollisionConeExpert(env.config)
-            self.expert.reset(ws)
-        else:
-            self.expert.reset(ws, rows=rows)
+        self.reference.reset(env, rows)
 
     def act(self, env, obs) -> np.ndarray:
         """(B, N, 2) the actions the residual-mode env would fly: the expert's plus the model's correction."""
-        if self.expert is None:
+        expert = self.reference.expert
+        if expert is None:
             raise RuntimeError("ExpertResidual.act: call reset(env, rows) after the env's reset")
         correction = np.clip(np.asarray(self.inner.act(env, obs), dtype=float), -1.0, 1.0)
-        return residual_applied(correction, env.expert_actions(self.expert), self.expert, self._own)
+        return residual_applied(correction, env.expert_actions(expert), expert, self._own)
 
 
 class ShieldPolicy:

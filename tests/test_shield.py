@@ -174,7 +174,9 @@ def test_resolve_policy_shield_names():
     ppo = resolve_policy("shield:ppo")
     assert ppo.name == "shield:ppo" and ppo.needs_obs and ppo.inner.name == "ppo"
     config = base_config({})
-    assert ppo.env_config(config).obs == ppo.inner.obs_config and goal.env_config(config) is config
+    model = getattr(ppo.inner, "inner", ppo.inner)  # the shipped ppo is residual: flown through ExpertResidual
+    assert ppo.env_config(config).obs == model.obs_config and goal.env_config(config) is config
+    assert ppo.env_config(config).action_mode == "rate"  # the shield flies whole commands
     from training.policies import SHIPPED_MODELS
 
     path = str(SHIPPED_MODELS["ppo"])
