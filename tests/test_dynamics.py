@@ -278,6 +278,17 @@ def test_step_rejects_bad_commands():
         SIM.step(state, bad)
 
 
+
+def test_step_rejects_bad_obstacle_turn_rates():
+    """``step`` keeps its checks of ``obs_turn`` (``advance``, the unchecked path, is BatchedEnv's)."""
+    state, cmd = SIM.reset(2), np.zeros((2, 3, 2))
+    k = state.n_obstacles
+    for bad in (np.zeros((2, k + 1)), np.full((2, k), np.nan), np.zeros(2)):
+        with pytest.raises(ValueError, match=rf"obs_turn must be None or a finite array of shape \(2, {k}\)"):
+            SIM.step(state, cmd, bad)
+    zero_turn = SIM.step(state, cmd, np.zeros((2, k))).state
+    np.testing.assert_array_equal(zero_turn.uav_pos, SIM.step(state, cmd).state.uav_pos)
+
 # ---------------------------------------------------------------- delay buffer (spec 5.13)
 
 def test_delay_buffer_indexing():

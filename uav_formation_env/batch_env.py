@@ -520,7 +520,7 @@ class BatchedEnv:
                 seen = self.sim.observed(st)
                 rate_setpoints(seen.uav_psi, seen.uav_gamma, a, self.scale, u)
             # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
-            tr = self.sim.step(st, u, turn, moving=dec.running)
+            tr = self.sim.advance(st, u, turn, dec.running)  # u, turn and running are valid by construction
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
             nxt = tr.state
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)

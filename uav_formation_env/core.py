@@ -131,14 +131,28 @@ class FormationSim:
         elif not (isinstance(moving, np.ndarray) and moving.shape == (b,) and moving.dtype == np.bool_):
             raise ValueError(f"moving must be None or a bool array of shape {(b,)} (the envs stepped), got "
                              f"{type(moving).__name__} {np.shape(moving)}")
-        if obs_turn is None:
-            turn = _zero_turn(b, k)
-        else:
+        turn = None
+        if obs_turn is not None:
             turn = np.asarray(obs_turn, dtype=float)
             if turn.shape != (b, k) or not np.isfinite(turn).all():
                 raise ValueError(f"obs_turn must be None or a finite array of shape {(b, k)} [rad/s], "
                                  f"got shape {turn.shape}")
-            turn = np.broadcast_to(turn, (b, k))  # read-only, as the zero view: the same compiled step
+        return self.advance(state, u, turn, moving)
+
+    def advance(self, state: WorldState, u: np.ndarray, obs_turn: np.ndarray | None,
+                moving: np.ndarray) -> Transition:
+        """:meth:`step` without its checks (about 10 us a call at B = 100), for a caller whose arrays are
+        valid by construction (``BatchedEnv.step``: its setpoints come from clipped finite actions).
+
+        Args:
+            state: a WorldState whose arrays have the shapes it implies (built by ``reset`` or ``evolve``).
+            u: (B, N, 2) finite float64 setpoints [rad]; obs_turn: None or (B, K) finite float64 [rad/s];
+                moving: (B,) bool.
+        """
+        b, n = state.alive.shape
+        k = state.n_obstacles
+        # read-only either way (the zero view, or a broadcast of the rates): the same compiled step
+        turn = _zero_turn(b, k) if obs_turn is None else np.broadcast_to(obs_turn, (b, k))
         out = dynamics.StepOutput(pos=np.empty((b, n, 3)), psi=np.empty((b, n)), gamma=np.empty((b, n)),
                                   psi_rate=np.empty((b, n)), gamma_rate=np.empty((b, n)),
                                   obs_pos=np.empty((b, k, 3)), obs_vel=np.empty((b, k, 3)),
