@@ -1,6 +1,7 @@
 """The step's remaining overhead (issue 14): the rate mode's compiled setpoints equal the NumPy mapping bit for
 bit, and montecarlo flies a learned policy without the expert shadow whose columns it drops."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -110,3 +111,68 @@ def test_learned_policy_forwards_only_the_active_rows(tiny_model):
     np.testing.assert_allclose(actions[active], full[active], rtol=0, atol=1e-6)
     assert (np.abs(actions[active]) > 0).any()
     np.testing.assert_array_equal(policy.act(None, obs), full)  # no env to ask: every row, as before
+
+
+def _numpy_reward_terms(config, active, progress_m, formation_err, formation_scale, d_obs_min, d_uav_min, effort,
+                        arrived, lost, agreement, timed_out):
+    """The NumPy expressions the env computed its terms with before the compiled pass (the reference)."""
+    w, d = config.reward, config.dynamics
+    d_c, d_fs = config.sensor.d_c, config.formation.d_fs
+    per_decision = d.speed * d.dt * config.decision_interval
+    warn = w.warn_factor * d_c
+    zeros = np.zeros(np.shape(progress_m))
+    terms = stack([
+        w.progress * progress_m / per_decision,
+        -w.formation * np.minimum(formation_err / formation_scale, 1.0),
+        -w.separation * np.clip((warn - d_obs_min) / (warn - d_c), 0.0, 1.0),
+        -w.friendly * np.clip((d_fs - d_uav_min) / max(d_fs - config.episode.friendly_radius, 1e-9), 0.0, 1.0),
+        -w.control * effort, w.arrival * arrived, -w.collision * lost,
+        -w.expert_agreement * agreement if agreement is not None else zeros,
+        -w.timeout * timed_out if timed_out is not None else zeros,
+    ])
+    terms = np.where(active, terms, 0.0)
+    return terms, sum(terms)
+
+
+@pytest.mark.parametrize("b, n", [(1, 1), (7, 3), (100, 6)])
+def test_compiled_reward_terms_equal_the_numpy_expressions_bit_for_bit(b, n):
+    """Every term, sign of zero included, and their sum in TERMS order; infinite separations (no obstacle or
+    peer), separations beyond the warning band and a NaN formation error (zero spacing) as NumPy gives them."""
+    from uav_formation_env.config import RewardConfig
+    from uav_formation_env.rewards import reward_terms
+
+    rng = np.random.default_rng(b)
+    weights = dict(zip(("formation", "expert_agreement", "timeout"), rng.uniform(0.1, 2, 3)))
+    config = dataclasses.replace(random_config(), reward=RewardConfig(**weights))
+    d_c = config.sensor.d_c
+    active = rng.random((b, n)) < 0.8
+    d_obs = rng.uniform(0.5 * d_c, 2.5 * d_c, (b, n))
+    d_obs[rng.random((b, n)) < 0.2] = np.inf
+    d_uav = rng.uniform(0, 3 * config.formation.d_fs, (b, n))
+    d_uav[rng.random((b, n)) < 0.2] = np.inf
+    ferr, scale = rng.uniform(0, 800, (b, n)), rng.uniform(100, 600, (b, 1))
+    scale[0, 0], ferr[0, 0] = 0.0, 0.0  # 0 / 0: NaN
+    inputs = dict(progress_m=rng.uniform(-300, 300, (b, n)), formation_err=ferr, formation_scale=scale,
+                  d_obs_min=d_obs, d_uav_min=d_uav, effort=rng.uniform(0, 1, (b, n)),
+                  arrived=rng.random((b, n)) < 0.3, lost=rng.random((b, n)) < 0.3)
+    for agreement, timed_out in ((None, None), (rng.uniform(0, 4, (b, n)), rng.random((b, n)) < 0.5)):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            want_terms, want_reward = _numpy_reward_terms(config, active, agreement=agreement, timed_out=timed_out,
+                                                          **inputs)
+        terms, reward = reward_terms(config, active, agreement=agreement, timed_out=timed_out, **inputs)
+        assert terms.shape == (9, b, n) and terms.dtype == np.float64
+        np.testing.assert_array_equal(terms, want_terms)
+        np.testing.assert_array_equal(reward, want_reward)
+        assert np.array_equal(np.signbit(terms), np.signbit(want_terms))
+        assert np.array_equal(np.signbit(reward), np.signbit(want_reward))
+    assert np.isnan(terms[1, 0, 0]) == bool(active[0, 0])
+
+
+def test_reward_terms_reject_inputs_of_another_shape():
+    from uav_formation_env.rewards import reward_terms
+
+    z = np.zeros((2, 3))
+    kw = dict(progress_m=z, formation_err=z, formation_scale=np.ones((2, 1)), d_obs_min=z, d_uav_min=z, effort=z,
+              arrived=z > 0, lost=z > 0)
+    with pytest.raises(ValueError, match=r"reward_terms: d_uav_min must have shape \(2, 3\) like active"):
+        reward_terms(random_config(), z > 0, **{**kw, "d_uav_min": np.zeros((2, 4))})

@@ -538,14 +538,12 @@ class BatchedEnv:
                                                                  dec.timeout, a, cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
-        terms = reward_terms(cfg, progress_m=acc.d_goal - d_goal, formation_err=ferr,
-                             formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
-                             effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement,
-                             timed_out=truncated)
+        terms, reward = reward_terms(cfg, active0, progress_m=acc.d_goal - d_goal, formation_err=ferr,
+                                     formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min,
+                                     d_uav_min=dec.d_uav_min, effort=effort, arrived=dec.arrived, lost=lost_all,
+                                     agreement=agreement, timed_out=truncated)
         if cfg.obs.time_feature:  # the time left is observed, so the limit is part of the state: a real end
             terminated, truncated = terminated | truncated, np.zeros_like(truncated)
-        terms = np.where(active0, terms, 0.0)
-        reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc.d_goal[...] = d_goal
         decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc.decision)
         ended = (running0 & ~dec.running).nonzero()[0]

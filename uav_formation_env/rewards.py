@@ -1,42 +1,147 @@
-"""Named reward terms (RewardConfig documents each); every weighted term is reported in info."""
+"""Named reward terms (RewardConfig documents each); every weighted term is reported in info.
+
+One compiled pass per decision (:func:`reward_terms`) writes every term and their sum; every compiled
+function here calls only compiled functions of this file.
+"""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import numba
 import numpy as np
 
 from .config import EnvConfig
-from .geometry import clip, stack
 
 #: The reward terms, in the order of :func:`reward_terms`' rows.
 TERMS = ("progress", "formation", "separation", "friendly", "control", "arrival", "collision", "expert_agreement",
          "timeout")
 
 
-def reward_terms(config: EnvConfig, *, progress_m, formation_err, formation_scale, d_obs_min,
-                 d_uav_min, effort, arrived, lost, agreement=None, timed_out=None) -> np.ndarray:
-    """Weighted reward terms per UAV, (len(TERMS), B, N) float64, one row per term of ``TERMS``.
+class RewardInputs(NamedTuple):
+    """What the terms of one decision read, each (B, N) unless said (see :func:`reward_terms`).
+
+    Attributes:
+        progress_m [m]; formation_err [m]; formation_scale: (B, 1) [m]; d_obs_min, d_uav_min [m];
+        effort; arrived, lost: bool; agreement: float64 (zeros without one); timed_out: bool.
+    """
+
+    progress_m: np.ndarray
+    formation_err: np.ndarray
+    formation_scale: np.ndarray
+    d_obs_min: np.ndarray
+    d_uav_min: np.ndarray
+    effort: np.ndarray
+    arrived: np.ndarray
+    lost: np.ndarray
+    agreement: np.ndarray
+    timed_out: np.ndarray
+
+
+class RewardWeights(NamedTuple):
+    """The weights of ``RewardConfig`` and the constants of the terms, as floats.
+
+    Attributes:
+        w: the nine weights in ``TERMS`` order; per_decision: full-speed distance of a decision [m];
+        warn, d_c, d_fs [m]; friendly_span: ``max(d_fs - friendly_radius, 1e-9)`` [m];
+        agreement, timeout: whether those inputs are given (else their terms are 0).
+    """
+
+    w: tuple
+    per_decision: float
+    warn: float
+    d_c: float
+    d_fs: float
+    friendly_span: float
+    agreement: bool
+    timeout: bool
+
+
+@numba.njit(cache=True)
+def _clip01(x):
+    """``np.minimum(np.maximum(x, 0.0), 1.0)`` of a float, NaN kept (NumPy's rule: a NaN operand wins)."""
+    x = x if (x >= 0.0 or x != x) else 0.0
+    return x if (x <= 1.0 or x != x) else 1.0
+
+
+@numba.njit(cache=True, error_model="numpy")  # x / 0 is inf or NaN, as in NumPy, not an exception
+def _reward_terms(inputs_t, weights_t, active, terms, reward):
+    x, p = RewardInputs(*inputs_t), RewardWeights(*weights_t)
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    progress_m, formation_err, formation_scale = x.progress_m, x.formation_err, x.formation_scale
+    d_obs_min, d_uav_min, effort, arrived, lost = x.d_obs_min, x.d_uav_min, x.effort, x.arrived, x.lost
+    agreement, timed_out = x.agreement, x.timed_out
+    w = p.w
+    # the constants as NumPy's expressions computed them: the weight's sign first, then the product
+    n_formation, n_separation, n_friendly = -w[1], -w[2], -w[3]
+    n_control, n_collision, n_agreement, n_timeout = -w[4], -w[6], -w[7], -w[8]
+    separation_span = p.warn - p.d_c
+    n_env, n = active.shape
+    t = np.empty(9)
+    for b in range(n_env):
+        for i in range(n):
+            if not active[b, i]:  # a UAV not in its episode earns nothing
+                for k in range(9):
+                    terms[k, b, i] = 0.0
+                reward[b, i] = 0.0
+                continue
+            e = formation_err[b, i] / formation_scale[b, 0]
+            t[0] = w[0] * progress_m[b, i] / p.per_decision
+            t[1] = n_formation * (e if (e <= 1.0 or e != e) else 1.0)
+            t[2] = n_separation * _clip01((p.warn - d_obs_min[b, i]) / separation_span)
+            t[3] = n_friendly * _clip01((p.d_fs - d_uav_min[b, i]) / p.friendly_span)
+            t[4] = n_control * effort[b, i]
+            t[5] = w[5] * (1.0 if arrived[b, i] else 0.0)
+            t[6] = n_collision * (1.0 if lost[b, i] else 0.0)
+            t[7] = n_agreement * agreement[b, i] if p.agreement else 0.0
+            t[8] = n_timeout * (1.0 if timed_out[b, i] else 0.0) if p.timeout else 0.0
+            r = 0.0  # in TERMS order, as Python's sum over the rows adds them
+            for k in range(9):
+                terms[k, b, i] = t[k]
+                r += t[k]
+            reward[b, i] = r
+
+
+def reward_terms(config: EnvConfig, active, *, progress_m, formation_err, formation_scale, d_obs_min,
+                 d_uav_min, effort, arrived, lost, agreement=None, timed_out=None):
+    """Weighted reward terms per UAV and their sum, 0 for the UAVs not ``active``.
+
+    The terms: ``progress * progress_m / per_decision`` (``per_decision``: speed * dt * decision_interval),
+    ``-formation * min(formation_err / formation_scale, 1)``,
+    ``-separation * clip((warn - d_obs_min) / (warn - d_C), 0, 1)`` (``warn = warn_factor * d_C``),
+    ``-friendly * clip((d_fs - d_uav_min) / max(d_fs - friendly_radius, 1e-9), 0, 1)``, ``-control * effort``,
+    ``arrival * arrived``, ``-collision * lost``, ``-expert_agreement * agreement`` and ``-timeout * timed_out``.
 
     Args:
+        active: (B, N) bool, the UAVs in their episode at the decision's start.
         progress_m: (B, N) metres closed on the own goal over the decision.
         formation_err: (B, N) distance from the own slot [m]; formation_scale: (B, 1) spacing [m].
         d_obs_min, d_uav_min: (B, N) nearest obstacle / UAV distance [m] (inf if none).
         effort: (B, N) mean squared normalised action; arrived, lost: (B, N) bool events.
         agreement: (B, N) mean squared action difference from the expert, or None.
         timed_out: (B, N) bool, the UAVs whose episode the time limit ended in this decision, or None (none).
+
+    Returns:
+        (terms, reward): (len(TERMS), B, N) float64, one row per term of ``TERMS``, and (B, N) float64,
+        the rows added in order.
     """
     w, d = config.reward, config.dynamics
     d_c, d_fs = config.sensor.d_c, config.formation.d_fs
-    fr = config.episode.friendly_radius
-    per_decision = d.speed * d.dt * config.decision_interval
-    warn = w.warn_factor * d_c
-    return stack([
-        w.progress * progress_m / per_decision,
-        -w.formation * np.minimum(formation_err / formation_scale, 1.0),
-        -w.separation * clip((warn - d_obs_min) / (warn - d_c), 0.0, 1.0),
-        -w.friendly * clip((d_fs - d_uav_min) / max(d_fs - fr, 1e-9), 0.0, 1.0),
-        -w.control * effort,
-        w.arrival * arrived,
-        -w.collision * lost,
-        -w.expert_agreement * agreement if agreement is not None else np.zeros(np.shape(progress_m)),
-        -w.timeout * timed_out if timed_out is not None else np.zeros(np.shape(progress_m)),
-    ]).astype(np.float64, copy=False)
+    weights = RewardWeights(
+        tuple(float(getattr(w, name)) for name in TERMS), d.speed * d.dt * config.decision_interval,
+        w.warn_factor * d_c, d_c, d_fs, max(d_fs - config.episode.friendly_radius, 1e-9),
+        agreement is not None, timed_out is not None)
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)
+    shape = np.shape(active)
+    inputs = RewardInputs(
+        f64(progress_m), f64(formation_err), f64(np.broadcast_to(formation_scale, shape[:1] + (1,))),
+        f64(d_obs_min), f64(d_uav_min), f64(effort), np.ascontiguousarray(arrived, dtype=bool),
+        np.ascontiguousarray(lost, dtype=bool), f64(np.zeros(shape) if agreement is None else agreement),
+        np.ascontiguousarray(np.zeros(shape, bool) if timed_out is None else timed_out, dtype=bool))
+    for name, a in inputs._asdict().items():  # the compiled pass indexes them without bounds checks
+        if a.shape != (shape[:1] + (1,) if name == "formation_scale" else shape):
+            raise ValueError(f"reward_terms: {name} must have shape {shape} like active, got {a.shape}")
+    terms, reward = np.empty((len(TERMS),) + shape), np.empty(shape)
+    # numba types a NamedTuple argument in Python and a plain tuple in C (see dynamics.physics_step)
+    _reward_terms(tuple(inputs), tuple(weights), np.ascontiguousarray(active, dtype=bool), terms, reward)
+    return terms, reward
