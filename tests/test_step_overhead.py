@@ -176,3 +176,41 @@ def test_reward_terms_reject_inputs_of_another_shape():
               arrived=z > 0, lost=z > 0)
     with pytest.raises(ValueError, match=r"reward_terms: d_uav_min must have shape \(2, 3\) like active"):
         reward_terms(random_config(), z > 0, **{**kw, "d_uav_min": np.zeros((2, 4))})
+
+
+def test_decision_start_clips_like_numpy_and_names_the_first_non_finite_action():
+    from uav_formation_env.episode_rules import decision_start
+
+    rng = np.random.default_rng(3)
+    for b, n in ((1, 1), (5, 3), (64, 6)):
+        active = rng.random((b, n)) < 0.7
+        active[0, 0] = True
+        acts = rng.uniform(-3, 3, (b, n, 2))
+        acts[0, 0] = (-0.0, 1.0)
+        acts[~active] = np.nan  # rows not in an episode may hold anything
+        a, dec, bad = decision_start(acts, active)
+        assert bad is None
+        want = np.clip(np.where(active[..., None], acts, 0.0), -1.0, 1.0)
+        np.testing.assert_array_equal(a, want)
+        assert np.array_equal(np.signbit(a), np.signbit(want))
+        np.testing.assert_array_equal(dec.running, active.any(axis=1))
+        assert np.isposinf(dec.d_obs_min).all() and np.isposinf(dec.d_uav_min).all()
+        assert not (dec.arrived.any() or dec.lost.any() or dec.timeout.any())
+        assert dec.arrived.shape == dec.lost.shape == (b, n) and dec.timeout.shape == (b,)
+    active = np.ones((3, 2), bool)
+    active[0, 1] = False
+    acts = np.zeros((3, 2, 2))
+    acts[0, 1, 0] = np.inf  # not in its episode: ignored
+    acts[2, 0, 1], acts[1, 1, 0] = np.nan, -np.inf
+    assert decision_start(acts, active) == (None, None, (1, 1))
+
+
+def test_step_rejects_a_non_finite_action_of_a_uav_in_its_episode():
+    env = BatchedEnv("random", 2, config=random_config())
+    env.reset(seeds=[3, 4], observe=False)
+    acts = np.zeros((2, env.n_max, 2))
+    acts[~env.state.alive] = np.nan
+    env.step(acts, observe=False)  # the rows not in an episode are ignored
+    acts[1, 0, 1] = np.nan
+    with pytest.raises(ValueError, match=r"action of env 1, UAV 0 is not finite: \[0.0, nan\]"):
+        env.step(acts, observe=False)

@@ -33,11 +33,12 @@ from .episode_rules import (
     StepArrays,
     decision_accumulate,
     decision_ends,
+    decision_start,
     end_reason,
     physics_step_rules,
 )
 from .formation import shape_error
-from .geometry import clip, norm, reduce_last
+from .geometry import clip, norm
 from .observations import ObsLayout, observe
 from .perturb import perceive, receive
 from .rewards import TERMS, reward_terms
@@ -488,12 +489,11 @@ class BatchedEnv:
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
         st = self.state
         active0 = st.alive
-        if not np.isfinite(a).all():  # rows not in an episode may hold anything
-            bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
-            if bad.any():
-                b, i = np.argwhere(bad)[0]
-                raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
-        a = clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
+        clipped, dec, bad = decision_start(a, active0)  # dec: fresh every decision, info returns its arrays
+        if bad is not None:  # rows not in an episode may hold anything
+            b, i = bad
+            raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
+        a = clipped
         cfg, acc = self.config, self._acc
         agreement = None
         if self._expert is not None:  # one expert call per decision: the expert keeps a memory between calls
@@ -501,12 +501,8 @@ class BatchedEnv:
             if cfg.action_mode == "residual":
                 a = np.where(active0[..., None], residual_applied(a, expert, self._expert, cfg), 0.0)
             agreement = np.mean((a - expert) ** 2, axis=-1)
-        running0 = reduce_last(np.logical_or, active0)
+        running0 = dec.running.copy()
         b, n = active0.shape
-        # fresh every decision: info returns them
-        dec = DecisionArrays(running=running0.copy(), d_obs_min=np.full((b, n), np.inf),
-                             d_uav_min=np.full((b, n), np.inf), arrived=np.zeros((b, n), bool),
-                             lost=np.zeros((b, n), bool), timeout=np.zeros(b, bool))
         # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None

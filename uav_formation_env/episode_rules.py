@@ -320,6 +320,46 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
     return any_running, any_new
 
 
+def decision_start(actions: np.ndarray, active0: np.ndarray):
+    """The actions a decision applies and its fresh running values, in one compiled pass.
+
+    Args:
+        actions: (B, N, 2) float64; active0: (B, N) bool, the UAVs in their episode.
+
+    Returns:
+        (a, dec, bad): ``a`` (B, N, 2), the actions clipped to [-1, 1] (``np.clip``'s values), 0 for the
+        UAVs not in their episode; ``dec`` the :class:`DecisionArrays` at the decision's start (running:
+        the envs with a UAV in its episode; minima inf; events False); ``bad`` (env, UAV) of the first UAV
+        in its episode (in C order) whose action is not finite, else None (then ``a`` and ``dec`` are None).
+    """
+    a, running, d_obs_min, d_uav_min, arrived, lost, timeout, b, i = _decision_start(actions, active0)
+    if b >= 0:
+        return None, None, (b, i)
+    return a, DecisionArrays(running, d_obs_min, d_uav_min, arrived, lost, timeout), None
+
+
+@numba.njit(cache=True)
+def _decision_start(actions, active0):
+    n_env, n = active0.shape
+    a = np.empty((n_env, n, 2))
+    running = np.zeros(n_env, np.bool_)
+    d_obs_min, d_uav_min = np.full((n_env, n), np.inf), np.full((n_env, n), np.inf)
+    arrived, lost, timeout = np.zeros((n_env, n), np.bool_), np.zeros((n_env, n), np.bool_), np.zeros(n_env, np.bool_)
+    for b in range(n_env):
+        for i in range(n):
+            act = active0[b, i]
+            running[b] |= act
+            for c in range(2):
+                x = actions[b, i, c]
+                if not act:  # a UAV not in its episode may send anything
+                    x = 0.0
+                elif not np.isfinite(x):
+                    return a, running, d_obs_min, d_uav_min, arrived, lost, timeout, b, i
+                x = x if x >= -1.0 else -1.0  # the finite values of np.minimum(np.maximum(x, -1), 1)
+                a[b, i, c] = x if x <= 1.0 else 1.0
+    return a, running, d_obs_min, d_uav_min, arrived, lost, timeout, -1, -1
+
+
 @numba.njit(cache=True)
 def decision_ends(active0, alive, arrived, lost, timeout, actions, terminate_on_loss):
     """(terminated, truncated, lost, effort), each (B, N), at the end of a decision.
