@@ -174,8 +174,14 @@ def test_reward_terms_reject_inputs_of_another_shape():
     z = np.zeros((2, 3))
     kw = dict(progress_m=z, formation_err=z, formation_scale=np.ones((2, 1)), d_obs_min=z, d_uav_min=z, effort=z,
               arrived=z > 0, lost=z > 0)
-    with pytest.raises(ValueError, match=r"reward_terms: d_uav_min must have shape \(2, 3\) like active"):
+    with pytest.raises(ValueError, match=r"reward_terms: d_uav_min must be a float64 array of shape \(2, 3\)"):
         reward_terms(random_config(), z > 0, **{**kw, "d_uav_min": np.zeros((2, 4))})
+    with pytest.raises(ValueError, match=r"reward_terms: lost must be a bool array of shape \(2, 3\)"):
+        reward_terms(random_config(), z > 0, **{**kw, "lost": z})
+    with pytest.raises(ValueError, match=r"reward_terms: formation_scale must be a float64 array of shape \(2, 1\)"):
+        reward_terms(random_config(), z > 0, **{**kw, "formation_scale": np.ones(2)})
+    with pytest.raises(ValueError, match="reward_terms: active must be a bool array, got float64"):
+        reward_terms(random_config(), z, **kw)
 
 
 def test_decision_start_clips_like_numpy_and_names_the_first_non_finite_action():

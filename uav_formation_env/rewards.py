@@ -127,21 +127,27 @@ def reward_terms(config: EnvConfig, active, *, progress_m, formation_err, format
     """
     w, d = config.reward, config.dynamics
     d_c, d_fs = config.sensor.d_c, config.formation.d_fs
-    weights = RewardWeights(
-        tuple(float(getattr(w, name)) for name in TERMS), d.speed * d.dt * config.decision_interval,
-        w.warn_factor * d_c, d_c, d_fs, max(d_fs - config.episode.friendly_radius, 1e-9),
-        agreement is not None, timed_out is not None)
-    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)
-    shape = np.shape(active)
-    inputs = RewardInputs(
-        f64(progress_m), f64(formation_err), f64(np.broadcast_to(formation_scale, shape[:1] + (1,))),
-        f64(d_obs_min), f64(d_uav_min), f64(effort), np.ascontiguousarray(arrived, dtype=bool),
-        np.ascontiguousarray(lost, dtype=bool), f64(np.zeros(shape) if agreement is None else agreement),
-        np.ascontiguousarray(np.zeros(shape, bool) if timed_out is None else timed_out, dtype=bool))
-    for name, a in inputs._asdict().items():  # the compiled pass indexes them without bounds checks
-        if a.shape != (shape[:1] + (1,) if name == "formation_scale" else shape):
-            raise ValueError(f"reward_terms: {name} must have shape {shape} like active, got {a.shape}")
+    weights = (tuple([float(getattr(w, name)) for name in TERMS]), d.speed * d.dt * config.decision_interval,
+               w.warn_factor * d_c, d_c, d_fs, max(d_fs - config.episode.friendly_radius, 1e-9),
+               agreement is not None, timed_out is not None)  # RewardWeights' fields, a plain tuple for numba
+    active = np.asarray(active)
+    shape = active.shape
+    none = np.zeros(shape) if agreement is None or timed_out is None else None
+    inputs = (progress_m, formation_err, formation_scale, d_obs_min, d_uav_min, effort, arrived, lost,
+              none if agreement is None else agreement, none.astype(bool) if timed_out is None else timed_out)
+    want = [shape] * len(inputs)
+    want[2] = shape[:1] + (1,)
+    dtypes = [np.dtype(np.float64)] * 6 + [np.dtype(bool)] * 2 + [np.dtype(np.float64), np.dtype(bool)]
+    try:  # the compiled pass indexes them without bounds checks
+        ok = active.dtype == np.bool_ and all(x.shape == s and x.dtype == t for x, s, t in zip(inputs, want, dtypes))
+    except AttributeError:  # not an array
+        ok = False
+    if not ok:
+        for name, x, s, t in zip(RewardInputs._fields, inputs, want, dtypes):
+            if np.shape(x) != s or np.asarray(x).dtype != t:
+                raise ValueError(f"reward_terms: {name} must be a {t} array of shape {s} (active's {shape}), "
+                                 f"got {np.asarray(x).dtype} {np.shape(x)}")
+        raise ValueError(f"reward_terms: active must be a bool array, got {active.dtype}")
     terms, reward = np.empty((len(TERMS),) + shape), np.empty(shape)
-    # numba types a NamedTuple argument in Python and a plain tuple in C (see dynamics.physics_step)
-    _reward_terms(tuple(inputs), tuple(weights), np.ascontiguousarray(active, dtype=bool), terms, reward)
+    _reward_terms(inputs, weights, active, terms, reward)
     return terms, reward
