@@ -395,9 +395,21 @@ def test_physics_step_takes_named_tuples_or_plain_tuples():
     named, plain = fresh(), fresh()
     moving = np.ones(b, bool)
     dyn.physics_step(u, uav, obs, params, moving, named)
-    dyn._physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(plain))
+    dyn._physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(plain), dyn._NO_ANCHOR)
     for field, x, y in zip(dyn.StepOutput._fields, named, plain):
         np.testing.assert_array_equal(x, y, err_msg=field)
+    # the rate mode's anchor: its setpoints written into u by the same pass, the step as from rate_setpoints' u
+    acts, scale = np.clip(rng.uniform(-1.5, 1.5, (b, n, 2)), -1.0, 1.0), np.array([0.4, 0.2])
+    seen = rng.uniform(-3, 3, (b, n)), rng.uniform(-0.2, 0.2, (b, n))
+    want_u, anchored, given = dyn.rate_setpoints(*seen, acts, scale), fresh(), fresh()
+    dyn.physics_step(want_u, uav, obs, params, moving, given)
+    written = np.full((b, n, 2), np.nan)
+    dyn.physics_step(written, uav, obs, params, moving, anchored, dyn.RateAnchor(*seen, acts, scale))
+    np.testing.assert_array_equal(written, want_u)
+    for field, x, y in zip(dyn.StepOutput._fields, anchored, given):
+        np.testing.assert_array_equal(x, y, err_msg=field)
+    with pytest.raises(ValueError, match=r"physics_step: anchor psi, gamma \(3, 2\), actions \(3, 2, 2\)"):
+        dyn.physics_step(written, uav, obs, params, moving, anchored, dyn.RateAnchor(*seen, acts[:, :1], scale))
     np.testing.assert_array_equal(named.pos[:, 1], uav.pos[:, 1])      # not alive: stays, rates 0
     assert (named.psi_rate[:, 1] == 0).all() and (named.gamma_rate[:, 1] == 0).all()
     np.testing.assert_array_equal(named.obs_vel[:, 0], obs.vel[:, 0])  # turn rate 0: constant velocity

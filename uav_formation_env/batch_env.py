@@ -21,7 +21,7 @@ from .actions import action_scale, commands_from_setpoints, setpoints_from_actio
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
-from .dynamics import rate_setpoints, velocity
+from .dynamics import RateAnchor, velocity
 from .episode_rules import (
     END_REASONS,
     EPISODE_FIELDS,
@@ -507,16 +507,17 @@ class BatchedEnv:
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
         # the rate (and residual) mode's setpoints of each physics step: actions.setpoints_from_actions' compiled
-        # mapping (a is clipped float64 already) into one buffer, which the physics step only reads
+        # mapping (a is clipped float64 already), written by the physics pass into one buffer before it reads it
         u = np.empty((b, n, 2)) if held is None else held
         turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
         fold = self._perturb is not None and self._perturb.failure_t is not None
         for _ in range(cfg.decision_interval):
-            if held is None:
+            anchor = None
+            if held is None:  # the physics pass writes u from the observed attitude (dynamics.RateAnchor)
                 seen = self.sim.observed(st)
-                rate_setpoints(seen.uav_psi, seen.uav_gamma, a, self.scale, u)
+                anchor = RateAnchor(seen.uav_psi, seen.uav_gamma, a, self.scale)
             # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
-            tr = self.sim.advance(st, u, turn, dec.running)  # u, turn and running are valid by construction
+            tr = self.sim.advance(st, u, turn, dec.running, anchor)  # its arrays are valid by construction
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
             nxt = tr.state
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)

@@ -314,7 +314,27 @@ class StepOutput(NamedTuple):
     d_uav: np.ndarray
 
 
-def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, moving, out: StepOutput) -> None:
+class RateAnchor(NamedTuple):
+    """What the rate mode's Eq. (4) setpoints of a physics step are made of, in its pass:
+    ``u = rate_setpoints(psi, gamma, actions, scale)``.
+
+    Attributes:
+        psi, gamma: (B, N) float64 observed attitude [rad]; actions: (B, N, 2) float64, clipped to
+        [-1, 1]; scale: (2,) float64 setpoint range per unit action [rad].
+    """
+
+    psi: np.ndarray
+    gamma: np.ndarray
+    actions: np.ndarray
+    scale: np.ndarray
+
+
+#: The anchor of a step whose setpoints are given: empty arrays of the anchor's types (one compiled step)
+_NO_ANCHOR = (np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0, 2)), np.zeros(2))
+
+
+def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, moving, out: StepOutput,
+                 anchor: RateAnchor | None = None) -> None:
     """One physics step of every env into ``out``, and the separations of the new state:
     Eq. (4) rates (:func:`heading_rate`, :func:`flight_path_rate`) and the Euler step of
     Eq. (3)-(4) for the UAVs alive (the others stay where they are, rates 0), and
@@ -325,18 +345,31 @@ def physics_step(u, uav: UavArrays, obs: ObstacleArrays, params: StepParams, mov
     the step is Assumption 1's, bit for bit.
 
     Args:
-        u: (B, N, 2) Eq. (4) setpoints (u_psi, u_gamma) [rad].
+        u: (B, N, 2) Eq. (4) setpoints (u_psi, u_gamma) [rad]; with ``anchor``, written first by
+            :func:`rate_setpoints` of the anchor (the rate mode's setpoints of this step, in the same pass).
         moving: (B,) bool, the envs stepped; the others are frozen: ``out`` holds their state as it
             is (positions, angles, rates and obstacles), only their separations are computed.
+
+    Raises:
+        ValueError: an anchor of other shapes than u's.
     """
+    if anchor is not None and (anchor.psi.shape != u.shape[:2] or anchor.gamma.shape != u.shape[:2]
+                               or anchor.actions.shape != u.shape or anchor.scale.shape != (2,)):
+        raise ValueError(f"physics_step: anchor psi, gamma {u.shape[:2]}, actions {u.shape} and scale (2,) must "
+                         f"match u, got {anchor.psi.shape}, {anchor.gamma.shape}, {anchor.actions.shape}, "
+                         f"{anchor.scale.shape}")
     # numba types a NamedTuple argument in Python (about 0.3 us a value: 8 us here, a fifth of a B = 1
     # step) and a plain tuple in C: the kernel takes plain tuples and names them again
-    _physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(out))
+    _physics_step(u, tuple(uav), tuple(obs), tuple(params), moving, tuple(out),
+                  _NO_ANCHOR if anchor is None else tuple(anchor))
 
 
 @numba.njit(cache=True)
-def _physics_step(u, uav_t, obs_t, params_t, moving, out_t):
+def _physics_step(u, uav_t, obs_t, params_t, moving, out_t, anchor_t):
     uav, obs, p, out = UavArrays(*uav_t), ObstacleArrays(*obs_t), StepParams(*params_t), StepOutput(*out_t)
+    anchor = RateAnchor(*anchor_t)
+    if anchor.psi.shape[0] > 0:  # the rate mode: this step's setpoints from the observed attitude first
+        _rate_setpoints(anchor.psi, anchor.gamma, anchor.actions, anchor.scale, u)
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
     pos, psi, gamma, speed, alive = uav.pos, uav.psi, uav.gamma, uav.speed, uav.alive
     obs_pos, obs_vel, obs_turn = obs.pos, obs.vel, obs.turn
