@@ -21,7 +21,7 @@ from .actions import action_scale, commands_from_setpoints, setpoints_from_actio
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
-from .dynamics import rate_setpoints, velocity
+from .dynamics import RateAnchor, velocity
 from .episode_rules import (
     END_REASONS,
     EPISODE_FIELDS,
@@ -33,11 +33,12 @@ from .episode_rules import (
     StepArrays,
     decision_accumulate,
     decision_ends,
+    decision_start,
     end_reason,
     physics_step_rules,
 )
 from .formation import shape_error
-from .geometry import clip, norm, reduce_last
+from .geometry import clip, norm
 from .observations import ObsLayout, observe
 from .perturb import perceive, receive
 from .rewards import TERMS, reward_terms
@@ -488,12 +489,11 @@ class BatchedEnv:
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_max, 2)}, got {a.shape}")
         st = self.state
         active0 = st.alive
-        if not np.isfinite(a).all():  # rows not in an episode may hold anything
-            bad = ~reduce_last(np.logical_and, np.isfinite(a)) & active0
-            if bad.any():
-                b, i = np.argwhere(bad)[0]
-                raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
-        a = clip(np.where(active0[..., None], a, 0.0), -1.0, 1.0)
+        clipped, dec, bad = decision_start(a, active0)  # dec: fresh every decision, info returns its arrays
+        if bad is not None:  # rows not in an episode may hold anything
+            b, i = bad
+            raise ValueError(f"action of env {b}, UAV {i} is not finite: {a[b, i].tolist()}")
+        a = clipped
         cfg, acc = self.config, self._acc
         agreement = None
         if self._expert is not None:  # one expert call per decision: the expert keeps a memory between calls
@@ -501,26 +501,23 @@ class BatchedEnv:
             if cfg.action_mode == "residual":
                 a = np.where(active0[..., None], residual_applied(a, expert, self._expert, cfg), 0.0)
             agreement = np.mean((a - expert) ** 2, axis=-1)
-        running0 = reduce_last(np.logical_or, active0)
+        running0 = dec.running.copy()
         b, n = active0.shape
-        # fresh every decision: info returns them
-        dec = DecisionArrays(running=running0.copy(), d_obs_min=np.full((b, n), np.inf),
-                             d_uav_min=np.full((b, n), np.inf), arrived=np.zeros((b, n), bool),
-                             lost=np.zeros((b, n), bool), timeout=np.zeros(b, bool))
         # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
         # the rate (and residual) mode's setpoints of each physics step: actions.setpoints_from_actions' compiled
-        # mapping (a is clipped float64 already) into one buffer, which the physics step only reads
+        # mapping (a is clipped float64 already), written by the physics pass into one buffer before it reads it
         u = np.empty((b, n, 2)) if held is None else held
         turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
         fold = self._perturb is not None and self._perturb.failure_t is not None
         for _ in range(cfg.decision_interval):
-            if held is None:
+            anchor = None
+            if held is None:  # the physics pass writes u from the observed attitude (dynamics.RateAnchor)
                 seen = self.sim.observed(st)
-                rate_setpoints(seen.uav_psi, seen.uav_gamma, a, self.scale, u)
+                anchor = RateAnchor(seen.uav_psi, seen.uav_gamma, a, self.scale)
             # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
-            tr = self.sim.step(st, u, turn, moving=dec.running)
+            tr = self.sim.advance(st, u, turn, dec.running, anchor)  # its arrays are valid by construction
             d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
             nxt = tr.state
             still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
@@ -538,14 +535,12 @@ class BatchedEnv:
                                                                  dec.timeout, a, cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
         ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
-        terms = reward_terms(cfg, progress_m=acc.d_goal - d_goal, formation_err=ferr,
-                             formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min, d_uav_min=dec.d_uav_min,
-                             effort=effort, arrived=dec.arrived, lost=lost_all, agreement=agreement,
-                             timed_out=truncated)
+        terms, reward = reward_terms(cfg, active0, progress_m=acc.d_goal - d_goal, formation_err=ferr,
+                                     formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min,
+                                     d_uav_min=dec.d_uav_min, effort=effort, arrived=dec.arrived, lost=lost_all,
+                                     agreement=agreement, timed_out=truncated)
         if cfg.obs.time_feature:  # the time left is observed, so the limit is part of the state: a real end
             terminated, truncated = terminated | truncated, np.zeros_like(truncated)
-        terms = np.where(active0, terms, 0.0)
-        reward = sum(terms)  # row by row, in order (np.add.reduce adds pairwise when B * N = 1)
         acc.d_goal[...] = d_goal
         decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc.decision)
         ended = (running0 & ~dec.running).nonzero()[0]
