@@ -157,11 +157,7 @@ class Run:
             fsync(folder / file)
         for file in keep:
             if old is not None and (old / file).is_file():
-                try:
-                    os.link(old / file, folder / file)  # unchanged: the same bytes, no copy
-                except OSError:  # a filesystem without hard links
-                    shutil.copyfile(old / file, folder / file)
-                    fsync(folder / file)
+                _link_or_copy(old / file, folder / file)  # unchanged: the same bytes
         fsync(folder)
         fsync(self.path(SNAPSHOTS))
         if self.path("progress.csv").exists():  # the rows up to this checkpoint are on disk before it commits
@@ -184,10 +180,7 @@ class Run:
         dst = folder / f"{int(state['timesteps']):010d}.zip"
         tmp = dst.with_suffix(".tmp")
         tmp.unlink(missing_ok=True)
-        try:
-            os.link(self.snapshot(state) / "checkpoint.zip", tmp)  # the same bytes, no copy
-        except OSError:  # a filesystem without hard links
-            shutil.copyfile(self.snapshot(state) / "checkpoint.zip", tmp)
+        _link_or_copy(self.snapshot(state) / "checkpoint.zip", tmp)
         os.replace(tmp, dst)
         return dst
 
@@ -293,6 +286,16 @@ class Run:
                 entry.unlink()
         if created and not any(self.out.iterdir()):
             self.out.rmdir()
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """``dst`` as a hard link to ``src`` (the same bytes, no copy), or a flushed copy on a filesystem without
+    hard links."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+        fsync(dst)
 
 
 def fsync(path: Path) -> None:
