@@ -161,6 +161,8 @@ def joint_cell(r_h, vo_h, beta, v_h, psi, block, push):
     for flip in (0.0, np.pi):  # the root nearest the heading and the other one
         for side in (-1.0, 1.0):
             for k in range(block.size):
+                if not block[k]:   # only the edges of the blocked set (a masked slot's junk cone is not one)
+                    continue
                 tangent = np.arctan2(r_h[k, 1], r_h[k, 0]) + side * beta[k]
                 d, _ = heading_change_xy(np.cos(tangent), np.sin(tangent), vo_h[k, 0], vo_h[k, 1], v_h, psi + flip)
                 d = np.arctan2(np.sin(d + flip), np.cos(d + flip))            # relative to psi again

@@ -67,7 +67,8 @@ def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
     obstacle in ``block`` lies outside its cone on ``d_g`` (the union of all blocked sets, not only
     the component around 0). Such a heading is 0 or an edge of a blocked set, i.e. a heading whose
     w lies on a tangent of a cone: both roots of the exact solver (5.6) for both tangents of each
-    obstacle, pushed ``push`` outwards, are the candidates (1 + 4 K of them, a fixed count).
+    obstacle in ``block``, pushed ``push`` outwards, are the candidates (at most 1 + 4 K; a slot outside
+    ``block``, padded or not blocking, gives none, so the answer does not depend on the padding).
 
     Args:
         r_h: (B,N,K,2) horizontal line of sight [m]; vo_h: (B,N,K,2) obstacle velocity [m/s].
