@@ -1,14 +1,14 @@
 """Fly a policy over suite entries: one batched env per chunk, in this process, a process pool or Ray.
 
 How entries run: the entries are grouped by their config overrides (``suites.base_config``;
-``vertical_v0`` has an ``r_lim`` override, ``paper_v0`` a decision interval and delays), and an
-unperturbed group into shape buckets (UAVs and obstacles padded to half or all of the group's maxima,
-:func:`_tasks`; the buckets do not depend on ``workers``). Each bucket is split into at most ``workers``
-strided chunks; a chunk is ONE :class:`BatchedEnv` with one row per entry, every row reset to its entry,
-stepped until no row is active; or, with ``rows``, fewer rows than entries, each row reset to the next
-entry when its episode ends. Rows are independent and do not depend on their padding, so the results are
-identical whatever ``workers`` or ``rows`` (tests; a learned policy's torch kernels may differ in the last
-bits with the batch's shape).
+``vertical_v0`` has an ``r_lim`` override, ``paper_v0`` a decision interval and delays). Each group
+is split into ``workers`` strided chunks; a chunk is ONE :class:`BatchedEnv` with one row per
+entry (UAVs and obstacles padded to the group's maxima, over the whole group so that the padding
+does not depend on ``workers``), every row reset to its entry, stepped until no row is active; or,
+with ``rows``, fewer rows than entries, each row reset to the next entry when its episode ends.
+Rows are independent and do not depend on the padding (a row's per-obstacle columns hold its real
+obstacles), so the results are identical whatever ``workers`` or ``rows`` (tests; a learned policy's torch
+kernels may differ in the last bits with the batch's shape).
 """
 
 from __future__ import annotations
@@ -232,22 +232,8 @@ def _run_task(task) -> list[dict]:
     return [{"index": i, **r} for i, r in zip(indices, rows)]
 
 
-def _ceiling(n: int, top: int) -> int:
-    """The padding of a shape bucket: half the group's maximum (rounded up) if ``n`` fits, else the maximum."""
-    half = -(-top // 2)
-    return half if n <= half else top
-
-
 def _tasks(policy, entries: list, workers: int, rows: int | None = None, shadow: bool | None = None) -> list[tuple]:
-    """Chunks: per override group (in first-appearance order) and shape bucket, strided slices.
-
-    An unperturbed group is split into shape buckets, (UAV, obstacle) padding of half or all of the
-    group's maxima (:func:`_ceiling`), so that an encounter with 2 UAVs and 3 obstacles is not flown in
-    arrays of 6 x 8 (on ``encounters_v1`` the real UAV-obstacle cells were 13 of 48). A row does not
-    depend on its padding (a test), so the rows are the same; a perturbed group keeps one padding, because
-    its per-slot draws (turn rates, noise) are part of its stream. A bucket is split into at most
-    ``workers`` chunks, and into fewer when ``rows`` would leave its chunks under-filled. Largest first.
-    """
+    """Chunks: per override group (in first-appearance order), ``workers`` strided slices."""
     groups: dict[str, list] = {}
     for i, (sc, over) in enumerate(entries):
         groups.setdefault(json.dumps(over, sort_keys=True), []).append((i, sc, over))
@@ -255,18 +241,11 @@ def _tasks(policy, entries: list, workers: int, rows: int | None = None, shadow:
     for members in groups.values():
         n_max = max(sc.n_uavs for _, sc, _ in members)
         k_max = max(sc.n_obstacles for _, sc, _ in members)
-        buckets: dict[tuple, list] = {}
-        split = not base_config(members[0][2]).perturb.active
-        for m in members:
-            shape = (_ceiling(m[1].n_uavs, n_max), _ceiling(m[1].n_obstacles, k_max)) if split else (n_max, k_max)
-            buckets.setdefault(shape, []).append(m)
-        for (n_pad, k_pad), part_all in buckets.items():
-            chunks = min(workers, len(part_all) if rows is None else max(1, math.ceil(len(part_all) / rows)))
-            for w in range(chunks):
-                part = part_all[w::chunks]
-                tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_pad, k_pad,
-                              rows, shadow))
-    return sorted(tasks, key=lambda t: -len(t[1]))
+        for w in range(min(workers, len(members))):
+            part = members[w::workers]
+            tasks.append((policy, [i for i, _, _ in part], [sc for _, sc, _ in part], part[0][2], n_max, k_max, rows,
+                          shadow))
+    return tasks
 
 
 def _quiet_worker() -> None:
