@@ -119,8 +119,9 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
         batch: rows in flight (default: one row per scenario). With fewer rows than scenarios, a row
             whose episode ends is reset at once to the next scenario (its policy state and shadow
             too), so the batch stays full until the last episodes; a row depends only on its
-            scenario and the padding, so the rows are the same whatever ``batch`` (a test).
-            Not with ``record``.
+            scenario, so the rows are the same whatever ``batch`` (a test). The longest time limits
+            (``t_end``) fly first, so the short episodes fill the rows at the end and the batch waits
+            less for its last ones. Not with ``record``.
 
     Returns:
         One dict per scenario: the env's episode metrics, ``approach`` / ``speed_band`` (primary
@@ -140,14 +141,18 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
         raise ValueError(f"policy {getattr(policy, 'name', policy)!r} computes whole commands; action_mode = "
                          f"'residual' takes corrections to the expert's (a learned residual policy): fly it in "
                          f"action_mode 'rate'")
-    env = BatchedEnv(scenarios[0], b_total, config=config, labels=False,
+    # flight order: with refilled rows, the longest time limits first (stable; the rows do not depend on it)
+    order = list(range(n_total)) if b_total == n_total else sorted(range(n_total), key=lambda i: -scenarios[i].t_end)
+    env = BatchedEnv(scenarios[order[0]], b_total, config=config, labels=False,
                      max_uavs=max_uavs or max(sc.n_uavs for sc in scenarios),
                      max_obstacles=max(sc.n_obstacles for sc in scenarios) if max_obstacles is None else max_obstacles)
     # an entry's "seed" (set by the sweep) seeds its env's generator, which draws config.perturb's randomness
     seeds = [sc.info.get("seed") for sc in scenarios]
-    env.reset(seeds=seeds[:1] + [None] * (b_total - 1), options={"scenario": scenarios[0]}, observe=False)
+    first = order[0]
+    env.reset(seeds=[seeds[first]] + [None] * (b_total - 1), options={"scenario": scenarios[first]}, observe=False)
     for b in range(1, b_total):  # reset time, one row each
-        env.reset(rows=[b], seeds=[seeds[b]], options={"scenario": scenarios[b]}, observe=False)
+        i = order[b]
+        env.reset(rows=[b], seeds=[seeds[i]], options={"scenario": scenarios[i]}, observe=False)
     policy.reset(env, np.arange(b_total))
     use_obs = needs_obs(policy)
     shade = ExpertShadow(env) if (is_learned(policy) if shadow is None else shadow) else None
@@ -156,7 +161,7 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
     obs = env.observe() if use_obs else None
     metrics: list[dict | None] = [None] * n_total
     extra: list[dict] = [{} for _ in range(n_total)]
-    entry_of = np.arange(b_total)          # the scenario each row flies
+    entry_of = np.array(order[:b_total])   # the scenario each row flies
     queued = b_total                       # the next scenario to start
     frames = [_frame(env)] if record else None
     while env.active.any():
@@ -176,7 +181,7 @@ def run_entries(policy, scenarios: list, config, max_uavs: int | None = None, ma
             frames.append(_frame(env))
         refill = np.asarray(ended[:max(0, n_total - queued)], dtype=int)
         if refill.size:   # the next scenarios, one per ended row
-            new = range(queued, queued + refill.size)
+            new = order[queued:queued + refill.size]
             entry_of[refill] = new
             env.reset(rows=refill, seeds=[seeds[i] for i in new], options=[{"scenario": scenarios[i]} for i in new],
                       observe=False)
