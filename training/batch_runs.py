@@ -8,6 +8,7 @@ of what is done (a batch counts once all its rows are there), ``state.json`` the
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import math
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from uav_formation_env.config import EncounterConfig
-from uav_formation_env.scenarios import encounter_labels, sample_encounter
+from uav_formation_env.scenarios import encounters_labels, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
 #: ``--preset`` names: the suites' generators (variants with their shares); ``dense`` / ``vertical``
@@ -66,19 +67,20 @@ def generator(preset: str | None, sets: dict | None = None) -> dict:
 
 def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int) -> tuple[list, float]:
     """The encounters of one batch, labelled, as (ScenarioConfig, overrides) entries; and the seconds
-    spent in ``encounter_labels``. Deterministic in (seed, batch)."""
+    spent in ``encounters_labels`` (the whole batch labelled at once). Deterministic in (seed, batch)."""
     rng = np.random.default_rng([seed, batch])
     config = base_config(gen["overrides"])
-    shares = np.array([s for s, _ in gen["variants"]])
-    entries, t_labels = [], 0.0
-    for j in range(size):  # generation time, not the step
-        enc = gen["variants"][int(rng.choice(len(shares), p=shares))][1]
-        sc = sample_encounter(rng, enc, config, name=f"mc_{start + j:07d}")
-        t0 = time.perf_counter()
-        labels = encounter_labels(sc, config, label_names=gen["labels"])
-        t_labels += time.perf_counter() - t0
-        entries.append((dataclasses.replace(sc, info={**sc.info, **labels}), gen["overrides"]))
-    return entries, t_labels
+    variants = [enc for _, enc in gen["variants"]]
+    cdf = np.array([s for s, _ in gen["variants"]]).cumsum()
+    cdf = (cdf / cdf[-1]).tolist()    # Generator.choice(p=shares)'s cdf: one rng.random() a draw, as it takes
+    scenarios = [sample_encounter(rng, variants[bisect.bisect_right(cdf, rng.random())], config,
+                                  name=f"mc_{start + j:07d}") for j in range(size)]   # generation time, not the step
+    t0 = time.perf_counter()
+    labels = encounters_labels(scenarios, config, label_names=gen["labels"])
+    t_labels = time.perf_counter() - t0
+    for sc, lab in zip(scenarios, labels):
+        sc.info.update(lab)  # the fresh encounter's own dict: no second validation of a ScenarioConfig
+    return [(sc, gen["overrides"]) for sc in scenarios], t_labels
 
 
 def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:

@@ -506,6 +506,77 @@ def _manoeuvre_separations(arrays_t, params_t, steps, out):
                 out[b, i, m] = np.sqrt(best[m])
 
 
+def manoeuvre_extremes(arrays: ManoeuvreArrays, params: StepParams, steps, hold: int, out) -> None:
+    """The two figures of :func:`manoeuvre_separations` the encounter labels read, into ``out`` (2, B, N) [m]:
+    the largest minimum distance over the manoeuvres and manoeuvre ``hold``'s, with ``steps[b]`` (B,) int64
+    steps for env b. Bit for bit ``out[b, i].max()`` and ``out[b, i, hold]`` of that kernel run at ``steps[b]``.
+
+    Exact, and cheaper than all M trajectories: a UAV's minimum only falls as its trajectory goes on, so once
+    one manoeuvre's running minimum is at or below the largest final minimum of those flown to the end, it
+    cannot be the largest and is dropped (``hold`` is flown in full first). Each trajectory is the same chain of
+    operations as in :func:`manoeuvre_separations`, one manoeuvre at a time.
+    """
+    _manoeuvre_extremes(tuple(arrays), tuple(params), steps, hold, out)
+
+
+@numba.njit(cache=True)
+def _fly_manoeuvre(track, n_obs, steps, x, y, z, psi0, gamma0, speed, u_psi, u_gamma, p, floor):
+    """One UAV holding the setpoints (u_psi, u_gamma) from (x, y, z, psi0, gamma0): its least squared distance
+    to the ``n_obs`` obstacles of ``track`` over ``steps`` steps, or, as soon as the running least is <= floor,
+    that running value."""
+    h, g, best = psi0, gamma0, np.inf
+    # the Eq. (3) velocities of the last two attitudes, as in _manoeuvre_separations (exact: the same inputs)
+    h0, g0, h1, g1 = np.nan, np.nan, np.nan, np.nan
+    v0 = v1 = (0.0, 0.0, 0.0)
+    for s in range(steps + 1):
+        for k in range(n_obs):
+            best = min(best, _squared(track[s, k, 0], track[s, k, 1], track[s, k, 2], x, y, z))
+        if best <= floor or s == steps:
+            return best
+        if h == h0 and g == g0:
+            v = v0
+        elif h == h1 and g == g1:
+            v = v1
+        else:
+            v = _velocity(speed, h, g)
+            h1, g1, v1 = h0, g0, v0
+            h0, g0, v0 = h, g, v
+        psi_dot = heading_rate(u_psi, h, p.tau_psi, p.r_lim)
+        gamma_dot = flight_path_rate(u_gamma, g, p.tau_gamma, p.q_lim)
+        x, y, z, h, g, _ = _euler_at((x, y, z), v, h, g, psi_dot, gamma_dot, p.dt, p.gamma_max)
+    return best
+
+
+@numba.njit(cache=True)
+def _manoeuvre_extremes(arrays_t, params_t, steps, hold, out):
+    a, p = ManoeuvreArrays(*arrays_t), StepParams(*params_t)
+    pos, psi, gamma, speed, test = a.pos, a.psi, a.gamma, a.speed, a.test
+    obs_pos, obs_vel, obs_mask, targets = a.obs_pos, a.obs_vel, a.obs_mask, a.targets
+    n_env, n = psi.shape
+    track = np.empty((steps.max() + 1 if n_env else 1, obs_pos.shape[1], 3))
+    for b in range(n_env):
+        n_obs = 0
+        for k in range(obs_pos.shape[1]):
+            if obs_mask[b, k]:
+                for s in range(steps[b] + 1):
+                    for c in range(3):
+                        track[s, n_obs, c] = obs_pos[b, k, c] + obs_vel[b, k, c] * (s * p.dt)
+                n_obs += 1
+        for i in range(n):
+            if not test[b, i]:
+                out[0, b, i] = out[1, b, i] = np.inf
+                continue
+            args = (pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i], speed[b, i])
+            held = _fly_manoeuvre(track, n_obs, steps[b], *args, psi[b, i] + targets[hold, 0], targets[hold, 1], p,
+                                  -np.inf)
+            top = held
+            for m in range(targets.shape[0]):
+                if m != hold:
+                    top = max(top, _fly_manoeuvre(track, n_obs, steps[b], *args, psi[b, i] + targets[m, 0],
+                                                  targets[m, 1], p, top))
+            out[0, b, i], out[1, b, i] = np.sqrt(top), np.sqrt(held)
+
+
 def guidance_command(angle, angle_hat, k, tau, wrap=False):
     """Lyapunov guidance law, Eq. (23): ``u = x - k tau (x - x_hat)``.
 

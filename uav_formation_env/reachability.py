@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dynamics import ManoeuvreArrays, StepParams, manoeuvre_separations
+from .dynamics import ManoeuvreArrays, StepParams, manoeuvre_extremes, manoeuvre_separations
 
 LABELS = ("feasible", "marginal", "no_simple_escape")
 #: The names the v0 suites were written with (same levels; the third was called ``infeasible``).
@@ -67,9 +67,52 @@ def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, ob
     if not (np.isfinite(horizon) and horizon >= 0 and np.isfinite(dt) and dt > 0):
         raise ValueError(f"best_separation: horizon must be >= 0 and dt > 0 (finite) [s], got horizon={horizon!r}, "
                          f"dt={dt!r}")
+    arrays, params = _kernel_inputs("best_separation", uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel,
+                                    obs_mask, dynamics, dt, uav_mask)
+    b, n = arrays.psi.shape
+    man = arrays.targets
+    best = np.empty((b, n, len(man)))
+    manoeuvre_separations(arrays, params, int(np.ceil(horizon / dt)), best)
+    return best
+
+
+def best_and_hold(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_mask, dynamics, horizon, dt=0.5,
+                  uav_mask=None):
+    """Per UAV the best manoeuvre's and the hold manoeuvre's minimum obstacle distance, a horizon per env: bit for
+    bit ``best.max(-1)`` and ``best[..., hold_index()]`` of :func:`best_separation` with env b's ``horizon[b]``, at
+    a fraction of its cost (:func:`~uav_formation_env.dynamics.manoeuvre_extremes` drops the manoeuvres that can no
+    longer be the best).
+
+    Args:
+        uav_pos .. uav_mask: as in :func:`best_separation`.
+        horizon: (B,) seconds to fly per env (>= 0); dt: step of the forward simulation [s] (> 0).
+
+    Returns:
+        (best, hold): each (B, N) [m], +inf for UAVs outside ``uav_mask`` or with no real obstacle.
+
+    Raises:
+        ValueError: as :func:`best_separation`, or ``horizon`` not of shape (B,).
+    """
+    horizon = np.asarray(horizon, dtype=float)
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"best_and_hold: dt must be > 0 and finite [s], got {dt!r}")
+    arrays, params = _kernel_inputs("best_and_hold", uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel,
+                                    obs_mask, dynamics, dt, uav_mask)
+    b, n = arrays.psi.shape
+    if horizon.shape != (b,) or not (np.isfinite(horizon).all() and (horizon >= 0).all()):
+        raise ValueError(f"best_and_hold: horizon must be (B,) = ({b},) finite seconds >= 0, got {horizon!r}")
+    steps = np.ceil(horizon / dt).astype(np.int64)   # best_separation's int(np.ceil(horizon / dt)) per env
+    out = np.empty((2, b, n))
+    manoeuvre_extremes(arrays, params, steps, hold_index(), out)
+    return out[0], out[1]
+
+
+def _kernel_inputs(fn, uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, obs_mask, dynamics, dt, uav_mask):
+    """The checked, contiguous float64 / bool kernel inputs of :func:`best_separation` and :func:`best_and_hold`
+    (``fn`` names the caller in the errors): (ManoeuvreArrays, StepParams)."""
     uav_pos, obs_pos = np.asarray(uav_pos), np.asarray(obs_pos)
     if uav_pos.ndim != 3 or obs_pos.ndim != 3:
-        raise ValueError(f"best_separation: uav_pos must be (B, N, 3) and obs_pos (B, K, 3), got {uav_pos.shape} and "
+        raise ValueError(f"{fn}: uav_pos must be (B, N, 3) and obs_pos (B, K, 3), got {uav_pos.shape} and "
                          f"{obs_pos.shape}")
     b, n, k = uav_pos.shape[0], uav_pos.shape[1], obs_pos.shape[1]
     if uav_mask is None:
@@ -81,18 +124,16 @@ def best_separation(uav_pos, uav_psi, uav_gamma, uav_speed, obs_pos, obs_vel, ob
     for name, (x, shape) in arrays.items():
         x = np.asarray(x)
         if x.shape != shape:
-            raise ValueError(f"best_separation: {name} must have shape {shape}, got {x.shape}")
+            raise ValueError(f"{fn}: {name} must have shape {shape}, got {x.shape}")
         flat[name] = np.ascontiguousarray(x, dtype=bool if name.endswith("mask") else float)
         if not name.endswith("mask") and not np.isfinite(flat[name]).all():
-            raise ValueError(f"best_separation: {name} must be finite (no NaN or inf)")
+            raise ValueError(f"{fn}: {name} must be finite (no NaN or inf)")
     man = manoeuvres(dynamics.gamma_max)
     arrays = ManoeuvreArrays(flat["uav_pos"], flat["uav_psi"], flat["uav_gamma"], flat["uav_speed"],
                              flat["uav_mask"], flat["obs_pos"], flat["obs_vel"], flat["obs_mask"], man)
     params = StepParams(float(dynamics.tau_psi), float(dynamics.tau_gamma), float(dynamics.r_lim),
                         float(dynamics.q_lim), float(dt), float(dynamics.gamma_max))
-    best = np.empty((b, n, len(man)))
-    manoeuvre_separations(arrays, params, int(np.ceil(horizon / dt)), best)
-    return best
+    return arrays, params
 
 
 def label(best_min_distance, d_c, margin_frac=0.05):

@@ -15,7 +15,7 @@ from .config import APPROACHES, DynamicsConfig, EncounterConfig, EnvConfig, Scen
 from .dynamics import velocity
 from .formation import FIXED_SIZE, slot_offsets
 from .geometry import is_threat
-from .reachability import LABELS, best_separation, hold_index, label
+from .reachability import LABELS, best_and_hold, label
 from .state import initial_state
 
 GOAL = (30000.0, 0.0, 0.0)
@@ -158,13 +158,33 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
                           t_end=t_end, info=info)
 
 
-def _detection_time(scenario: ScenarioConfig, speed: float, d_rg: float) -> float:
-    """First time any UAV comes within d_RG of any obstacle in straight flight (inf if never)."""
-    if scenario.n_obstacles == 0:
-        return np.inf
-    vel = velocity(np.full(scenario.n_uavs, speed), scenario.uav_psi, scenario.uav_gamma)
-    r0 = scenario.obs_pos[None] - scenario.uav_pos[:, None]        # (N,K,3)
-    w = vel[:, None] - scenario.obs_vel[None]
+def _padded(scenarios: list) -> dict:
+    """The encounters' arrays padded to the largest N and K (copies of UAV 0 / obstacle 0, so every value stays
+    finite) with the masks of the real ones: uav_pos, slots (B, N, 3), uav_psi, uav_gamma, uav (B, N),
+    obs_pos, obs_vel (B, K, 3), obs (B, K), t_end (B,)."""
+    n, k = max(sc.n_uavs for sc in scenarios), max(sc.n_obstacles for sc in scenarios)
+    b = len(scenarios)
+    uav, obs = np.zeros((b, n), bool), np.zeros((b, k), bool)
+    out = {name: np.empty((b, n, 3)) for name in ("uav_pos", "slots")}
+    out.update({name: np.empty((b, n)) for name in ("uav_psi", "uav_gamma")})
+    out.update({name: np.empty((b, k, 3)) for name in ("obs_pos", "obs_vel")})
+    for j, sc in enumerate(scenarios):  # generation time, not the step
+        nj, kj = sc.n_uavs, sc.n_obstacles
+        uav[j, :nj], obs[j, :kj] = True, True
+        for name, size in (("uav_pos", nj), ("slots", nj), ("uav_psi", nj), ("uav_gamma", nj), ("obs_pos", kj),
+                           ("obs_vel", kj)):
+            a = getattr(sc, name)
+            out[name][j, :size] = a
+            out[name][j, size:] = a[0] if size else 0.0
+    return {**out, "uav": uav, "obs": obs, "t_end": np.array([sc.t_end for sc in scenarios], float)}
+
+
+def _detection_times(p: dict, speed: float, d_rg: float) -> np.ndarray:
+    """(B,) first time any UAV comes within d_RG of any obstacle in straight flight (inf if never) [s];
+    ``p`` from :func:`_padded` (padding never counts)."""
+    vel = velocity(np.full(p["uav_psi"].shape, speed), p["uav_psi"], p["uav_gamma"])
+    r0 = p["obs_pos"][:, None] - p["uav_pos"][:, :, None]           # (B,N,K,3)
+    w = vel[:, :, None] - p["obs_vel"][:, None]
     a = np.sum(w * w, -1)
     b = np.sum(r0 * w, -1)
     c = np.sum(r0 * r0, -1) - d_rg * d_rg
@@ -172,7 +192,8 @@ def _detection_time(scenario: ScenarioConfig, speed: float, d_rg: float) -> floa
     ok = (a > 1e-12) & (disc >= 0)
     t = np.where(ok, (b - np.sqrt(np.maximum(disc, 0))) / np.where(a > 1e-12, a, 1.0), np.inf)
     t = np.where(c <= 0, 0.0, np.where(t >= 0, t, np.inf))
-    return float(t.min())
+    t = np.where(p["uav"][:, :, None] & p["obs"][:, None], t, np.inf)
+    return t.min(axis=(1, 2)) if t.size else np.full(len(t), np.inf)
 
 
 def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margin: float = 1.05,
@@ -187,38 +208,57 @@ def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margi
     ``reachability.V0_LABELS``) and ``counterfactual_loss`` (straight flight loses separation).
     S values are None where no pair is threatened or the margin is undefined.
     """
+    return encounters_labels([scenario], config, guidance_margin, label_names)[0]
+
+
+def encounters_labels(scenarios: list, config: EnvConfig, guidance_margin: float = 1.05,
+                      label_names: tuple = LABELS) -> list[dict]:
+    """:func:`encounter_labels` of every encounter of a list, computed for all of them at once (the encounters
+    padded to the largest N and K; each label is the same, bit for bit, as computed alone)."""
     dyn, sen = config.dynamics, config.sensor
-    t_det = _detection_time(scenario, dyn.speed, sen.d_rg)
-    out = {"t_detect": None, "threat": False, "S_paper_h": None, "S_paper_v": None, "S_dec": None,
-           "best_min_distance": None, "label": "feasible", "counterfactual_loss": False}
-    if not np.isfinite(t_det):
-        return out
-    n, k = scenario.n_uavs, scenario.n_obstacles
-    vel = velocity(np.full(n, dyn.speed), scenario.uav_psi, scenario.uav_gamma)
-    state = initial_state(
-        (scenario.uav_pos + vel * t_det)[None], scenario.uav_psi[None], scenario.uav_gamma[None],
-        np.full((1, n), dyn.speed), (scenario.obs_pos + scenario.obs_vel * t_det)[None],
-        scenario.obs_vel[None], np.ones((1, k), bool), scenario.goal[None], scenario.slots[None])
+    outs = [{"t_detect": None, "threat": False, "S_paper_h": None, "S_paper_v": None, "S_dec": None,
+             "best_min_distance": None, "label": "feasible", "counterfactual_loss": False} for _ in scenarios]
+    if not scenarios:
+        return outs
+    p = _padded(scenarios)
+    t_all = _detection_times(p, dyn.speed, sen.d_rg)
+    seen = np.flatnonzero(np.isfinite(t_all))                          # detected at all: has obstacles
+    if not seen.size:
+        return outs
+    p = {name: a[seen] for name, a in p.items()}
+    t_det, uav, obs = t_all[seen], p["uav"], p["obs"]
+    b, n = uav.shape
+    vel = velocity(np.full((b, n), dyn.speed), p["uav_psi"], p["uav_gamma"])
+    goal = np.array([scenarios[j].goal for j in seen], float)
+    state = initial_state(p["uav_pos"] + vel * t_det[:, None, None], p["uav_psi"], p["uav_gamma"],
+                          np.full((b, n), dyn.speed), p["obs_pos"] + p["obs_vel"] * t_det[:, None, None],
+                          p["obs_vel"], obs, goal, p["slots"])
     geo = relative_geometry(state)
-    detected = (geo.dist <= sen.d_rg + 1.0).any(1, keepdims=True)     # shared detection (spec 5.3)
-    threat = detected & is_threat(geo.cphi, geo.dist, geo.phi, sen.d_c) & (geo.wn > 1e-9)
+    pair = uav[:, :, None] & obs[:, None]
+    detected = (pair & (geo.dist <= sen.d_rg + 1.0)).any(1, keepdims=True)   # shared detection (spec 5.3)
+    threat = pair & detected & is_threat(geo.cphi, geo.dist, geo.phi, sen.d_c) & (geo.wn > 1e-9)
     cone = analyze_cones(state, geo, threat, sen.d_c, guidance_margin * sen.d_c, dyn)
-    horizon = max(scenario.t_end - t_det, 1.0)
-    best = best_separation(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed,
-                           state.obs_pos, state.obs_vel, state.obs_mask, dyn, min(horizon, 600.0),
-                           dt=1.0)[0]                                  # (N, M)
-    labels = label(best.max(-1), sen.d_c)
-    hold = np.minimum(best[:, hold_index()], np.linalg.norm(                 # straight flight up to now
-        scenario.obs_pos[None] - scenario.uav_pos[:, None], axis=-1).min(-1))
-    out.update(t_detect=round(t_det, 3), threat=bool(threat.any()),
-               best_min_distance=[round(float(x), 1) for x in best.max(-1)],
-               label=label_names[int(labels.max())], counterfactual_loss=bool((hold <= sen.d_c).any()))
-    if threat.any():
-        s_p = cone.s_paper[:, 0][:, threat[0]]                         # (P, pairs)
-        if np.isfinite(s_p[0]).any():
-            out["S_paper_h"] = round(float(np.nanmin(s_p[0])), 1)
-        if np.isfinite(s_p[1]).any():
-            out["S_paper_v"] = round(float(np.nanmin(s_p[1])), 1)
-        s_dec = cone.s_dec[:, :, 0].max(axis=(0, 1))[threat[0].any(-1)]   # best plane/side per UAV
-        out["S_dec"] = float(np.clip(s_dec.min(), -1e9, 1e9).round(1))
-    return out
+    horizon = np.minimum(np.maximum(p["t_end"] - t_det, 1.0), 600.0)
+    best, hold = best_and_hold(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_pos,
+                               state.obs_vel, obs, dyn, horizon, dt=1.0, uav_mask=uav)   # (B, N)
+    start = np.where(pair, np.linalg.norm(p["obs_pos"][:, None] - p["uav_pos"][:, :, None], axis=-1), np.inf)
+    loss = ((np.minimum(hold, start.min(-1)) <= sen.d_c) & uav).any(-1)   # straight flight up to now, then hold
+    level = np.where(uav, label(best, sen.d_c), 0).max(-1)
+    s_p = np.where(threat, cone.s_paper, np.nan)                        # (P, B, N, K)
+    s_p_min = np.where(np.isnan(s_p), np.inf, s_p).min(axis=(2, 3))    # nanmin over the threatened pairs
+    s_p_any = np.isfinite(s_p).any(axis=(2, 3))
+    threat_uav = threat.any(-1)
+    s_dec = np.where(threat_uav, cone.s_dec.max(axis=(0, 1)), np.inf).min(-1)   # best plane/side, worst UAV
+    for j, e in enumerate(seen):
+        out = outs[e]
+        nj = scenarios[e].n_uavs
+        out.update(t_detect=round(float(t_det[j]), 3), threat=bool(threat_uav[j].any()),
+                   best_min_distance=[round(float(x), 1) for x in best[j, :nj]],
+                   label=label_names[int(level[j])], counterfactual_loss=bool(loss[j]))
+        if out["threat"]:
+            if s_p_any[0, j]:
+                out["S_paper_h"] = round(float(s_p_min[0, j]), 1)
+            if s_p_any[1, j]:
+                out["S_paper_v"] = round(float(s_p_min[1, j]), 1)
+            out["S_dec"] = float(np.clip(s_dec[j], -1e9, 1e9).round(1))
+    return outs
