@@ -511,23 +511,74 @@ def manoeuvre_extremes(arrays: ManoeuvreArrays, params: StepParams, steps, hold:
     the largest minimum distance over the manoeuvres and manoeuvre ``hold``'s, with ``steps[b]`` (B,) int64
     steps for env b. Bit for bit ``out[b, i].max()`` and ``out[b, i, hold]`` of that kernel run at ``steps[b]``.
 
-    Exact, and cheaper than all M trajectories: a UAV's minimum only falls as its trajectory goes on, so once
-    one manoeuvre's running minimum is at or below the largest final minimum of those flown to the end, it
-    cannot be the largest and is dropped (``hold`` is flown in full first). Each trajectory is the same chain of
-    operations as in :func:`manoeuvre_separations`, one manoeuvre at a time.
+    Exact, and a fraction of the cost of all M trajectories in full. Each trajectory is the same chain of
+    operations as in :func:`manoeuvre_separations`, one manoeuvre at a time, ``hold`` first, then the others in
+    the order of their straight-line miss distance (the likely best first). A trajectory stops early when the
+    rest cannot change the figures: (1) its running minimum only falls, so once it is at or below the largest
+    final minimum found it cannot be the largest (:func:`_fly_manoeuvre`'s floor); (2) once its attitude repeats
+    with period 1 or 2 (the Eq. 4 loop settled or swinging), UAV and obstacles move on lines, and when it is
+    opening from every obstacle, with the distances above the running minimum by more than the rounding of
+    the remaining steps can move them, no later sample can be lower (:func:`_opening`).
     """
     _manoeuvre_extremes(tuple(arrays), tuple(params), steps, hold, out)
 
 
 @numba.njit(cache=True)
-def _fly_manoeuvre(track, n_obs, steps, x, y, z, psi0, gamma0, speed, u_psi, u_gamma, p, floor):
+def _line_fate(track, vel_obs, n_obs, s, steps, x, y, z, va, vb, dt, best, floor):
+    """What the samples after ``s`` hold for a UAV at (x, y, z) moving by ``va``, ``vb``, ``va``, ... [m/s] per
+    step, and in how many steps to ask again (the last vertex of a closing line, >= 1): fate 1 when none can
+    come below ``best`` (squared [m^2]), 2 when one is sure to be at or below ``floor``, else 0.
+
+    For each obstacle and each parity of the later samples the relative motion over two steps ``W`` is a line:
+    ``|r + j W|^2`` grows with j when ``r . W >= 0``, else it is least at the sample nearest its vertex; either
+    claim holds with a margin that absorbs the rounding of the remaining steps (a position error below
+    ``delta``)."""
+    left = steps - s
+    opening, wait = True, 1
+    for k in range(n_obs):
+        ox, oy, oz = vel_obs[k, 0], vel_obs[k, 1], vel_obs[k, 2]
+        wx = 2.0 * dt * ox - (va[0] * dt + vb[0] * dt)
+        wy = 2.0 * dt * oy - (va[1] * dt + vb[1] * dt)
+        wz = 2.0 * dt * oz - (va[2] * dt + vb[2] * dt)
+        ww = wx * wx + wy * wy + wz * wz
+        # every coordinate stays within `scale` [m] over the remaining steps: the rounding error of a position
+        # after `left` more additions is below left * scale * 2^-52; `delta` bounds it four times over
+        scale = (abs(x) + abs(y) + abs(z) + abs(track[s, k, 0]) + abs(track[s, k, 1]) + abs(track[s, k, 2])
+                 + (left + 2) * dt * (abs(va[0]) + abs(va[1]) + abs(va[2]) + abs(vb[0]) + abs(vb[1]) + abs(vb[2])
+                                      + abs(ox) + abs(oy) + abs(oz)))
+        delta = 4.0 * (left + 2) * scale * 2.220446049250313e-16 + 1e-9
+        for q in range(2):  # the even samples s, s+2, ... and the odd ones s+1, s+3, ...
+            px, py, pz = (x, y, z) if q == 0 else (x + va[0] * dt, y + va[1] * dt, z + va[2] * dt)
+            rx, ry, rz = track[s + q, k, 0] - px, track[s + q, k, 1] - py, track[s + q, k, 2] - pz
+            rw = rx * wx + ry * wy + rz * wz
+            rr = rx * rx + ry * ry + rz * rz
+            if rw >= 0.0:
+                if rr * (1.0 - 1e-12) - 4.0 * np.sqrt(rr) * delta - 4.0 * delta * delta < best:
+                    opening = False
+                continue
+            opening = False
+            j = min(np.floor(-rw / ww + 0.5), float((left - q) // 2))   # the sample nearest the vertex, in range
+            wait = max(wait, 2 * int(j))
+            dx, dy, dz = rx + wx * j, ry + wy * j, rz + wz * j
+            dd = dx * dx + dy * dy + dz * dz
+            if dd * (1.0 + 1e-12) + 4.0 * np.sqrt(dd) * delta + 4.0 * delta * delta <= floor:
+                return 2, wait
+    return (1 if opening else 0), wait
+
+
+@numba.njit(cache=True)
+def _fly_manoeuvre(track, vel_obs, n_obs, steps, x, y, z, psi0, gamma0, speed, u_psi, u_gamma, p, floor):
     """One UAV holding the setpoints (u_psi, u_gamma) from (x, y, z, psi0, gamma0): its least squared distance
-    to the ``n_obs`` obstacles of ``track`` over ``steps`` steps, or, as soon as the running least is <= floor,
-    that running value."""
+    to the ``n_obs`` obstacles of ``track`` over ``steps`` steps, or a value <= floor as soon as that least is
+    sure to be <= floor (the running least is, or a later sample will be: :func:`_line_fate`). It stops once no
+    later sample can be lower (:func:`_line_fate`)."""
     h, g, best = psi0, gamma0, np.inf
-    # the Eq. (3) velocities of the last two attitudes, as in _manoeuvre_separations (exact: the same inputs)
+    # the Eq. (3) velocities of the last two attitudes, as in _manoeuvre_separations (exact: the same inputs);
+    # the attitudes of the last two steps (ha, ga one step back with its velocity va, hb, gb two)
     h0, g0, h1, g1 = np.nan, np.nan, np.nan, np.nan
-    v0 = v1 = (0.0, 0.0, 0.0)
+    ha, ga, hb, gb = np.nan, np.nan, np.nan, np.nan
+    v0 = v1 = va = (0.0, 0.0, 0.0)
+    check = 0  # the next step worth a _line_fate
     for s in range(steps + 1):
         for k in range(n_obs):
             best = min(best, _squared(track[s, k, 0], track[s, k, 1], track[s, k, 2], x, y, z))
@@ -541,6 +592,15 @@ def _fly_manoeuvre(track, n_obs, steps, x, y, z, psi0, gamma0, speed, u_psi, u_g
             v = _velocity(speed, h, g)
             h1, g1, v1 = h0, g0, v0
             h0, g0, v0 = h, g, v
+        # the attitude two steps back again: period 1 or 2 from here on (the Eq. 4 update depends on it alone)
+        if s >= check and h == hb and g == gb and s + 1 < steps:
+            fate, wait = _line_fate(track, vel_obs, n_obs, s, steps, x, y, z, v, va, p.dt, best, floor)
+            if fate == 1:
+                return best
+            if fate == 2:
+                return floor
+            check = s + wait
+        hb, gb, ha, ga, va = ha, ga, h, g, v
         psi_dot = heading_rate(u_psi, h, p.tau_psi, p.r_lim)
         gamma_dot = flight_path_rate(u_gamma, g, p.tau_gamma, p.q_lim)
         x, y, z, h, g, _ = _euler_at((x, y, z), v, h, g, psi_dot, gamma_dot, p.dt, p.gamma_max)
@@ -553,7 +613,10 @@ def _manoeuvre_extremes(arrays_t, params_t, steps, hold, out):
     pos, psi, gamma, speed, test = a.pos, a.psi, a.gamma, a.speed, a.test
     obs_pos, obs_vel, obs_mask, targets = a.obs_pos, a.obs_vel, a.obs_mask, a.targets
     n_env, n = psi.shape
+    n_man = targets.shape[0]
     track = np.empty((steps.max() + 1 if n_env else 1, obs_pos.shape[1], 3))
+    vel_obs = np.empty((obs_pos.shape[1], 3))
+    miss = np.empty(n_man)
     for b in range(n_env):
         n_obs = 0
         for k in range(obs_pos.shape[1]):
@@ -561,18 +624,30 @@ def _manoeuvre_extremes(arrays_t, params_t, steps, hold, out):
                 for s in range(steps[b] + 1):
                     for c in range(3):
                         track[s, n_obs, c] = obs_pos[b, k, c] + obs_vel[b, k, c] * (s * p.dt)
+                vel_obs[n_obs] = obs_vel[b, k]
                 n_obs += 1
+        horizon = steps[b] * p.dt
         for i in range(n):
             if not test[b, i]:
                 out[0, b, i] = out[1, b, i] = np.inf
                 continue
             args = (pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i], speed[b, i])
-            held = _fly_manoeuvre(track, n_obs, steps[b], *args, psi[b, i] + targets[hold, 0], targets[hold, 1], p,
-                                  -np.inf)
+            held = _fly_manoeuvre(track, vel_obs, n_obs, steps[b], *args, psi[b, i] + targets[hold, 0],
+                                  targets[hold, 1], p, -np.inf)
+            # the order only: each manoeuvre's miss distance flying straight at its target attitude from now on
+            for m in range(n_man):
+                vx, vy, vz = _velocity(speed[b, i], psi[b, i] + targets[m, 0], targets[m, 1])
+                miss[m] = np.inf
+                for k in range(n_obs):
+                    rx, ry, rz = track[0, k, 0] - args[0], track[0, k, 1] - args[1], track[0, k, 2] - args[2]
+                    wx, wy, wz = vel_obs[k, 0] - vx, vel_obs[k, 1] - vy, vel_obs[k, 2] - vz
+                    ww = wx * wx + wy * wy + wz * wz
+                    t = min(max(-(rx * wx + ry * wy + rz * wz) / ww, 0.0), horizon) if ww > 0.0 else 0.0
+                    miss[m] = min(miss[m], _squared(rx + wx * t, ry + wy * t, rz + wz * t, 0.0, 0.0, 0.0))
             top = held
-            for m in range(targets.shape[0]):
+            for m in np.argsort(-miss):
                 if m != hold:
-                    top = max(top, _fly_manoeuvre(track, n_obs, steps[b], *args, psi[b, i] + targets[m, 0],
+                    top = max(top, _fly_manoeuvre(track, vel_obs, n_obs, steps[b], *args, psi[b, i] + targets[m, 0],
                                                   targets[m, 1], p, top))
             out[0, b, i], out[1, b, i] = np.sqrt(top), np.sqrt(held)
 

@@ -6,6 +6,7 @@ its sub-configs can be overridden by name, e.g. ``make_scenario("paper_iv_b", d_
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -81,22 +82,29 @@ def make_scenario(name: str, **overrides) -> EnvConfig:
 # ------------------------------------------------------------------------------------------------
 # Random encounters (scenario="random")
 
+#: The approach cones' bounds [rad], np.radians of the degrees as the draws always took them.
+_DEG = {d: float(np.radians(d)) for d in (10, 20, 45, 50, 135)}
+_SIGNS = np.array([-1.0, 1.0])
+
+
 def _obstacle_velocity(rng, approach, enc, v):
-    """Obstacle velocity for an approach type, relative to a formation flying along +x."""
-    deg = np.radians
+    """Obstacle velocity (x, y, z) [m/s] for an approach type, relative to a formation flying along +x, and its
+    speed ratio."""
     if approach == "static":
-        return np.zeros(3), 0.0
+        return (0.0, 0.0, 0.0), 0.0
+    # rng.choice(_SIGNS) draws as before: one rng.integers(0, 2)
     if approach == "overtaking":
-        chi, ratio = rng.uniform(-deg(20), deg(20)), rng.uniform(0.2, 0.6)
+        chi, ratio = rng.uniform(-_DEG[20], _DEG[20]), rng.uniform(0.2, 0.6)
     elif approach == "from_behind":
-        chi = rng.choice([-1.0, 1.0]) * rng.uniform(deg(10), deg(50))
+        chi = rng.choice(_SIGNS) * rng.uniform(_DEG[10], _DEG[50])
         ratio = rng.uniform(1.2, max(enc.max_speed_ratio, 1.2))
     else:
-        chi = (np.pi + rng.uniform(-deg(20), deg(20)) if approach == "head_on"
-               else rng.choice([-1.0, 1.0]) * rng.uniform(deg(45), deg(135)))
+        chi = (np.pi + rng.uniform(-_DEG[20], _DEG[20]) if approach == "head_on"
+               else rng.choice(_SIGNS) * rng.uniform(_DEG[45], _DEG[135]))
         fast = rng.random() < enc.fast_fraction
         ratio = rng.uniform(1.0, enc.max_speed_ratio) if fast else rng.uniform(0.3, 1.0)
-    return ratio * v * np.array([np.cos(chi), np.sin(chi), 0.0]), ratio
+    speed = ratio * v
+    return (speed * float(np.cos(chi)), speed * float(np.sin(chi)), speed * 0.0), ratio
 
 
 def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: EnvConfig,
@@ -107,6 +115,9 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
     the frame costs nothing); each obstacle is aimed at a point on one member's straight path and
     starts beyond d_RG of every UAV. The result's ``info`` holds the approach types, speed ratios
     and, from :func:`encounter_labels`, the margins at detection and the avoidability label.
+
+    The draws and the arithmetic are those of the published streams (6ec61bf), written on Python floats where
+    NumPy's were elementwise (the same IEEE operations in the same order); the 3-vector norm stays NumPy's dot.
     """
     v, d_rg = config.dynamics.speed, config.sensor.d_rg
     n = int(rng.integers(enc.n_uavs[0], enc.n_uavs[1] + 1))
@@ -119,25 +130,29 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
         slots = slot_offsets(shape, n, spacing)
     k = int(rng.integers(enc.n_obstacles[0], enc.n_obstacles[1] + 1))
     three_d = bool(rng.random() < enc.p_3d)
-    weights = np.asarray(enc.approach_weights, float) / np.sum(enc.approach_weights)
-    v_u = np.array([v, 0.0, 0.0])
+    # rng.choice(APPROACHES, p=weights) is one rng.random() against this cdf (Generator.choice's own)
+    cdf = (np.asarray(enc.approach_weights, float) / np.sum(enc.approach_weights)).cumsum()
+    cdf = (cdf / cdf[-1]).tolist()
+    slot_rows = slots.tolist()
     obs_pos, obs_vel, approaches, ratios, times = [], [], [], [], []
     for _ in range(k):  # generation time, not the step: a loop over obstacles is fine here
         for _ in range(max_tries):
-            approach = str(rng.choice(APPROACHES, p=weights))
+            approach = APPROACHES[bisect.bisect_right(cdf, rng.random())]
             vel, ratio = _obstacle_velocity(rng, approach, enc, v)
-            w = v_u - vel
-            wn = np.linalg.norm(w)
+            w = (v - vel[0], 0.0 - vel[1], 0.0 - vel[2])              # v_u - vel, v_u = (v, 0, 0)
+            w_arr = np.array(w)
+            wn = math.sqrt(w_arr.dot(w_arr))                            # np.linalg.norm(w)
             t_c = rng.uniform(*enc.start_range) * d_rg / max(wn, 1e-9)
             if wn < 1.0 or t_c > enc.max_encounter_time:
                 continue
-            across = np.array([-w[1], w[0], 0.0]) / max(np.hypot(w[0], w[1]), 1e-9)
-            offset = across * rng.uniform(*enc.cpa_offset)
+            h = max(float(np.hypot(w[0], w[1])), 1e-9)
+            c = rng.uniform(*enc.cpa_offset)
+            offset = [-w[1] / h * c, w[0] / h * c, 0.0 / h * c]
             if three_d:
                 offset[2] = rng.uniform(*enc.altitude_offset)
-            target = slots[int(rng.integers(n))]
-            pos = target + v_u * t_c + offset - vel * t_c
-            if np.linalg.norm(pos[None] - slots, axis=-1).min() > 1.05 * d_rg:
+            target = slot_rows[int(rng.integers(n))]
+            pos = [target[i] + u * t_c + offset[i] - vel[i] * t_c for i, u in enumerate((v, 0.0, 0.0))]
+            if np.linalg.norm(np.array(pos) - slots, axis=-1).min() > 1.05 * d_rg:
                 break
         else:
             raise RuntimeError(f"could not place obstacle {len(obs_pos)} in {max_tries} tries; "
