@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from training.batch_runs import base_config, draw_batch, generator
+from training.batch_runs import base_config, draw_batch, generator, label_entries
 from uav_formation_env.cones import analyze_cones, relative_geometry
 from uav_formation_env.config import APPROACHES, DynamicsConfig, ScenarioConfig
 from uav_formation_env.dynamics import velocity
 from uav_formation_env.formation import FIXED_SIZE, slot_offsets
 from uav_formation_env.geometry import is_threat
 from uav_formation_env.reachability import LABELS, best_and_hold, best_separation, hold_index, label
-from uav_formation_env.scenarios import encounter_labels, encounters_labels, sample_encounter
+from uav_formation_env.scenarios import _clear_of, encounter_labels, encounters_labels, sample_encounter
 from uav_formation_env.state import initial_state
 
 FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "obs_pos", "obs_vel", "goal", "slots")
@@ -256,3 +256,28 @@ def test_best_and_hold_refuses_bad_horizons():
         best_and_hold(*args, np.ones(2), dt=0.0)
     with pytest.raises(ValueError, match="best_and_hold: uav_psi must have shape"):
         best_and_hold(*args[:1], np.zeros(2), *args[2:], np.ones(2))
+
+
+def test_labels_left_to_the_workers_are_the_same():
+    gen = generator("encounters_v1", {"n_uavs": [1, 3], "n_obstacles": [1, 3]})
+    whole, _ = draw_batch(3, 1, 40, gen, 0)
+    bare, seconds = draw_batch(3, 1, 40, gen, 0, label=False)
+    assert seconds == 0.0 and "label" not in bare[0][0].info
+    assert label_entries(bare[:13], gen) > 0 and label_entries(bare[13:], gen) > 0   # two workers' shares
+    for (sc, _), (ref, _) in zip(bare, whole):
+        assert_same_scenario(sc, ref)
+
+
+def test_clear_of_is_numpys_answer_at_the_threshold():
+    rng = np.random.default_rng(4)
+    slots = rng.uniform(-3000, 3000, (5, 3))
+    radius = 6300.0
+    cases = [slots[2] + radius * np.array([1.0, 0.0, 0.0]), slots[0] + radius * np.array([0.6, 0.8, 0.0])]
+    for _ in range(200):  # on the sphere around a slot: Python's sums in doubt, NumPy asked
+        u = rng.normal(size=3)
+        cases.append(slots[rng.integers(5)] + radius * u / np.linalg.norm(u) * (1 + rng.uniform(-1e-13, 1e-13)))
+    cases += list(rng.uniform(-12000, 12000, (200, 3)))
+    for pos in cases:
+        pos = [float(x) for x in pos]
+        want = bool(np.linalg.norm(np.array(pos) - slots, axis=-1).min() > radius)
+        assert _clear_of(pos, slots.tolist(), slots, radius) == want

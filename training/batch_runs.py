@@ -65,22 +65,30 @@ def generator(preset: str | None, sets: dict | None = None) -> dict:
     return {"variants": variants, "overrides": dict(gen["overrides"]), "labels": gen["labels"]}
 
 
-def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int) -> tuple[list, float]:
+def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int, label: bool = True) -> tuple[list, float]:
     """The encounters of one batch, labelled, as (ScenarioConfig, overrides) entries; and the seconds
-    spent in ``encounters_labels`` (the whole batch labelled at once). Deterministic in (seed, batch)."""
+    spent labelling them (:func:`label_entries`, the whole batch at once). Deterministic in (seed, batch).
+    ``label`` False leaves the labels to :func:`label_entries` (in the worker that flies them, say; the
+    labels do not depend on how the encounters are grouped) and gives 0 seconds."""
     rng = np.random.default_rng([seed, batch])
     config = base_config(gen["overrides"])
     variants = [enc for _, enc in gen["variants"]]
     cdf = np.array([s for s, _ in gen["variants"]]).cumsum()
     cdf = (cdf / cdf[-1]).tolist()    # Generator.choice(p=shares)'s cdf: one rng.random() a draw, as it takes
-    scenarios = [sample_encounter(rng, variants[bisect.bisect_right(cdf, rng.random())], config,
-                                  name=f"mc_{start + j:07d}") for j in range(size)]   # generation time, not the step
+    entries = [(sample_encounter(rng, variants[bisect.bisect_right(cdf, rng.random())], config,
+                                 name=f"mc_{start + j:07d}"), gen["overrides"]) for j in range(size)]
+    return entries, (label_entries(entries, gen) if label else 0.0)
+
+
+def label_entries(entries: list, gen: dict) -> float:
+    """Label :func:`draw_batch`'s entries of ``gen`` in place, all at once (``scenarios.encounters_labels``):
+    each encounter's ``info`` gets its labels. Returns the seconds it took."""
     t0 = time.perf_counter()
-    labels = encounters_labels(scenarios, config, label_names=gen["labels"])
-    t_labels = time.perf_counter() - t0
+    scenarios = [sc for sc, _ in entries]
+    labels = encounters_labels(scenarios, base_config(gen["overrides"]), label_names=gen["labels"])
     for sc, lab in zip(scenarios, labels):
-        sc.info.update(lab)  # the fresh encounter's own dict: no second validation of a ScenarioConfig
-    return [(sc, gen["overrides"]) for sc in scenarios], t_labels
+        sc.info.update(lab)  # the encounter's own dict: no second validation of a ScenarioConfig
+    return time.perf_counter() - t0
 
 
 def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:

@@ -92,19 +92,31 @@ def _obstacle_velocity(rng, approach, enc, v):
     speed ratio."""
     if approach == "static":
         return (0.0, 0.0, 0.0), 0.0
-    # rng.choice(_SIGNS) draws as before: one rng.integers(0, 2)
+    # _SIGNS[rng.integers(2)] is rng.choice(_SIGNS): Generator.choice draws its index by rng.integers(0, 2)
     if approach == "overtaking":
         chi, ratio = rng.uniform(-_DEG[20], _DEG[20]), rng.uniform(0.2, 0.6)
     elif approach == "from_behind":
-        chi = rng.choice(_SIGNS) * rng.uniform(_DEG[10], _DEG[50])
+        chi = _SIGNS[rng.integers(2)] * rng.uniform(_DEG[10], _DEG[50])
         ratio = rng.uniform(1.2, max(enc.max_speed_ratio, 1.2))
     else:
         chi = (np.pi + rng.uniform(-_DEG[20], _DEG[20]) if approach == "head_on"
-               else rng.choice(_SIGNS) * rng.uniform(_DEG[45], _DEG[135]))
+               else _SIGNS[rng.integers(2)] * rng.uniform(_DEG[45], _DEG[135]))
         fast = rng.random() < enc.fast_fraction
         ratio = rng.uniform(1.0, enc.max_speed_ratio) if fast else rng.uniform(0.3, 1.0)
     speed = ratio * v
     return (speed * float(np.cos(chi)), speed * float(np.sin(chi)), speed * 0.0), ratio
+
+
+def _clear_of(pos, slot_rows, slots, radius) -> bool:
+    """``np.linalg.norm(pos - slots, axis=-1).min() > radius``, NumPy's answer: Python's sums of squares decide
+    when they are clear of the threshold by far more than the last bits a summation order can move (1e-12
+    relative); NumPy is asked only in between."""
+    d2 = min((pos[0] - q[0]) * (pos[0] - q[0]) + (pos[1] - q[1]) * (pos[1] - q[1]) + (pos[2] - q[2]) * (pos[2] - q[2])
+             for q in slot_rows)
+    r2 = radius * radius
+    if d2 > r2 * (1.0 + 1e-12) or d2 < r2 * (1.0 - 1e-12):
+        return d2 > r2
+    return bool(np.linalg.norm(np.array(pos) - slots, axis=-1).min() > radius)
 
 
 def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: EnvConfig,
@@ -152,7 +164,7 @@ def sample_encounter(rng: np.random.Generator, enc: EncounterConfig, config: Env
                 offset[2] = rng.uniform(*enc.altitude_offset)
             target = slot_rows[int(rng.integers(n))]
             pos = [target[i] + u * t_c + offset[i] - vel[i] * t_c for i, u in enumerate((v, 0.0, 0.0))]
-            if np.linalg.norm(np.array(pos) - slots, axis=-1).min() > 1.05 * d_rg:
+            if _clear_of(pos, slot_rows, slots, 1.05 * d_rg):
                 break
         else:
             raise RuntimeError(f"could not place obstacle {len(obs_pos)} in {max_tries} tries; "
