@@ -222,8 +222,10 @@ def test_encounters_labels_equal_the_labels_one_at_a_time():
 
 
 # -- the pruned reachability kernel --------------------------------------------------------------------------------
-def test_best_and_hold_equals_best_separation_env_by_env():
-    dyn = DynamicsConfig()
+@pytest.mark.parametrize("dt, dyn", [(1.0, DynamicsConfig()),                       # the labels' step, a swing
+                                     (0.5, DynamicsConfig(tau_psi=2.0, tau_gamma=3.0)),  # settling, no swing
+                                     (0.7, DynamicsConfig(r_lim=0.02, gamma_max=0.6))])  # vertical's limits
+def test_best_and_hold_equals_best_separation_env_by_env(dt, dyn):
     rng = np.random.default_rng(1)
     b, n, k = 24, 3, 3
     pos = rng.uniform(-600, 600, (b, n, 3)) * [1, 1, 0.1]
@@ -234,11 +236,11 @@ def test_best_and_hold_equals_best_separation_env_by_env():
     obs_mask[0] = False                                                        # an env without obstacles
     horizon = rng.uniform(0, 200, b)
     horizon[1] = 0.0
-    best, hold = best_and_hold(pos, psi, gam, spd, obs, vel, obs_mask, dyn, horizon, dt=1.0, uav_mask=uav_mask)
+    best, hold = best_and_hold(pos, psi, gam, spd, obs, vel, obs_mask, dyn, horizon, dt=dt, uav_mask=uav_mask)
     for j in range(b):
         one = slice(j, j + 1)
         ref = best_separation(pos[one], psi[one], gam[one], spd[one], obs[one], vel[one], obs_mask[one], dyn,
-                              horizon[j], dt=1.0, uav_mask=uav_mask[one])[0]
+                              horizon[j], dt=dt, uav_mask=uav_mask[one])[0]
         np.testing.assert_array_equal(best[j], ref.max(-1))
         np.testing.assert_array_equal(hold[j], ref[:, hold_index()])
     assert np.isinf(best[0]).all() and np.isinf(best[~uav_mask]).all()
