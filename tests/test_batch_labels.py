@@ -14,7 +14,7 @@ from uav_formation_env.dynamics import velocity
 from uav_formation_env.formation import FIXED_SIZE, slot_offsets
 from uav_formation_env.geometry import is_threat
 from uav_formation_env.reachability import LABELS, best_and_hold, best_separation, hold_index, label
-from uav_formation_env.scenarios import _clear_of, encounter_labels, encounters_labels, sample_encounter
+from uav_formation_env.scenarios import _clear_of, encounter_labels, label_encounters, sample_encounter
 from uav_formation_env.state import initial_state
 
 FIELDS = ("uav_pos", "uav_psi", "uav_gamma", "obs_pos", "obs_vel", "goal", "slots")
@@ -209,16 +209,16 @@ def test_sample_encounter_consumes_the_generator_as_before():
         assert rng.bit_generator.state == ref.bit_generator.state
 
 
-def test_encounters_labels_equal_the_labels_one_at_a_time():
+def test_label_encounters_equal_the_labels_one_at_a_time():
     gen = generator("dense_v1", None)
     config = base_config(gen["overrides"])
     rng = np.random.default_rng(2)
     scs = [ref_sample_encounter(rng, gen["variants"][0][1], config) for _ in range(30)]
-    batched = encounters_labels(scs, config, label_names=gen["labels"])
+    batched = label_encounters(scs, config, label_names=gen["labels"])
     for sc, lab in zip(scs, batched):
         want = ref_encounter_labels(sc, config, label_names=gen["labels"])
         assert same_value(lab, want) and same_value(encounter_labels(sc, config, label_names=gen["labels"]), want)
-    assert encounters_labels([], config) == []
+    assert label_encounters([], config) == []
 
 
 # -- the pruned reachability kernel --------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from uav_formation_env.config import EncounterConfig
-from uav_formation_env.scenarios import encounters_labels, sample_encounter
+from uav_formation_env.scenarios import label_encounters, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
 #: ``--preset`` names: the suites' generators (variants with their shares); ``dense`` / ``vertical``
@@ -81,11 +81,11 @@ def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int, label: b
 
 
 def label_entries(entries: list, gen: dict) -> float:
-    """Label :func:`draw_batch`'s entries of ``gen`` in place, all at once (``scenarios.encounters_labels``):
+    """Label :func:`draw_batch`'s entries of ``gen`` in place, all at once (``scenarios.label_encounters``):
     each encounter's ``info`` gets its labels. Returns the seconds it took."""
     t0 = time.perf_counter()
     scenarios = [sc for sc, _ in entries]
-    labels = encounters_labels(scenarios, base_config(gen["overrides"]), label_names=gen["labels"])
+    labels = label_encounters(scenarios, base_config(gen["overrides"]), label_names=gen["labels"])
     for sc, lab in zip(scenarios, labels):
         sc.info.update(lab)  # the encounter's own dict: no second validation of a ScenarioConfig
     return time.perf_counter() - t0

@@ -235,13 +235,15 @@ def encounter_labels(scenario: ScenarioConfig, config: EnvConfig, guidance_margi
     ``reachability.V0_LABELS``) and ``counterfactual_loss`` (straight flight loses separation).
     S values are None where no pair is threatened or the margin is undefined.
     """
-    return encounters_labels([scenario], config, guidance_margin, label_names)[0]
+    return label_encounters([scenario], config, guidance_margin, label_names)[0]
 
 
-def encounters_labels(scenarios: list, config: EnvConfig, guidance_margin: float = 1.05,
-                      label_names: tuple = LABELS) -> list[dict]:
-    """:func:`encounter_labels` of every encounter of a list, computed for all of them at once (the encounters
-    padded to the largest N and K; each label is the same, bit for bit, as computed alone)."""
+def label_encounters(scenarios: list, config: EnvConfig, guidance_margin: float = 1.05,
+                     label_names: tuple = LABELS) -> list[dict]:
+    """:func:`encounter_labels` of every encounter of a list, computed for all of them at once: the encounters
+    padded to the largest N and K, the padded obstacles outside ``obs_mask`` and the threats, the padded UAVs
+    outside the shared detection and the reachability test, so each label is the one computed alone, bit for
+    bit."""
     dyn, sen = config.dynamics, config.sensor
     outs = [{"t_detect": None, "threat": False, "S_paper_h": None, "S_paper_v": None, "S_dec": None,
              "best_min_distance": None, "label": "feasible", "counterfactual_loss": False} for _ in scenarios]
