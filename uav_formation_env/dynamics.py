@@ -514,11 +514,12 @@ def manoeuvre_extremes(arrays: ManoeuvreArrays, params: StepParams, steps, hold:
     Exact, and a fraction of the cost of all M trajectories in full. Each trajectory is the same chain of
     operations as in :func:`manoeuvre_separations`, one manoeuvre at a time, ``hold`` first, then the others in
     the order of their straight-line miss distance (the likely best first). A trajectory stops early when the
-    rest cannot change the figures: (1) its running minimum only falls, so once it is at or below the largest
-    final minimum found it cannot be the largest (:func:`_fly_manoeuvre`'s floor); (2) once its attitude repeats
-    with period 1 or 2 (the Eq. 4 loop settled or swinging), UAV and obstacles move on lines, and when it is
-    opening from every obstacle, with the distances above the running minimum by more than the rounding of
-    the remaining steps can move them, no later sample can be lower (:func:`_opening`).
+    rest cannot change the figures: (1) its minimum only falls, so once it is sure to end at or below the
+    largest final minimum found it cannot be the largest (:func:`_fly_manoeuvre`'s floor); (2) once its attitude
+    repeats with period 1 or 2 (the Eq. 4 loop settled, or swinging at dt > tau), UAV and obstacles move on
+    lines: opening from every obstacle, with the distances above the running minimum by more than the rounding
+    of the remaining steps can move them, no later sample can be lower; closing, the sample nearest a line's
+    vertex bounds the minimum from above (:func:`_line_fate`).
     """
     _manoeuvre_extremes(tuple(arrays), tuple(params), steps, hold, out)
 
