@@ -8,6 +8,7 @@ of what is done (a batch counts once all its rows are there), ``state.json`` the
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import math
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from uav_formation_env.config import EncounterConfig
-from uav_formation_env.scenarios import encounter_labels, sample_encounter
+from uav_formation_env.scenarios import label_encounters, sample_encounter
 from uav_formation_env.suites import _GENERATORS, base_config
 
 #: ``--preset`` names: the suites' generators (variants with their shares); ``dense`` / ``vertical``
@@ -64,21 +65,30 @@ def generator(preset: str | None, sets: dict | None = None) -> dict:
     return {"variants": variants, "overrides": dict(gen["overrides"]), "labels": gen["labels"]}
 
 
-def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int) -> tuple[list, float]:
+def draw_batch(seed: int, batch: int, size: int, gen: dict, start: int, label: bool = True) -> tuple[list, float]:
     """The encounters of one batch, labelled, as (ScenarioConfig, overrides) entries; and the seconds
-    spent in ``encounter_labels``. Deterministic in (seed, batch)."""
+    spent labelling them (:func:`label_entries`, the whole batch at once). Deterministic in (seed, batch).
+    ``label`` False leaves the labels to :func:`label_entries` (in the worker that flies them, say; the
+    labels do not depend on how the encounters are grouped) and gives 0 seconds."""
     rng = np.random.default_rng([seed, batch])
     config = base_config(gen["overrides"])
-    shares = np.array([s for s, _ in gen["variants"]])
-    entries, t_labels = [], 0.0
-    for j in range(size):  # generation time, not the step
-        enc = gen["variants"][int(rng.choice(len(shares), p=shares))][1]
-        sc = sample_encounter(rng, enc, config, name=f"mc_{start + j:07d}")
-        t0 = time.perf_counter()
-        labels = encounter_labels(sc, config, label_names=gen["labels"])
-        t_labels += time.perf_counter() - t0
-        entries.append((dataclasses.replace(sc, info={**sc.info, **labels}), gen["overrides"]))
-    return entries, t_labels
+    variants = [enc for _, enc in gen["variants"]]
+    cdf = np.array([s for s, _ in gen["variants"]]).cumsum()
+    cdf = (cdf / cdf[-1]).tolist()    # Generator.choice(p=shares)'s cdf: one rng.random() a draw, as it takes
+    entries = [(sample_encounter(rng, variants[bisect.bisect_right(cdf, rng.random())], config,
+                                 name=f"mc_{start + j:07d}"), gen["overrides"]) for j in range(size)]
+    return entries, (label_entries(entries, gen) if label else 0.0)
+
+
+def label_entries(entries: list, gen: dict) -> float:
+    """Label :func:`draw_batch`'s entries of ``gen`` in place, all at once (``scenarios.label_encounters``):
+    each encounter's ``info`` gets its labels. Returns the seconds it took."""
+    t0 = time.perf_counter()
+    scenarios = [sc for sc, _ in entries]
+    labels = label_encounters(scenarios, base_config(gen["overrides"]), label_names=gen["labels"])
+    for sc, lab in zip(scenarios, labels):
+        sc.info.update(lab)  # the encounter's own dict: no second validation of a ScenarioConfig
+    return time.perf_counter() - t0
 
 
 def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:
