@@ -46,7 +46,7 @@ from .cli_args import add_batch_args, parse_set, run_resumable
 from .intervals import betainc, clopper_pearson, paired_risk_ratio, rate
 from .mc_report import markdown_report, pct, risk_ratio_text, summarise, write_report
 from .policies import policy_choices, resolve_policy
-from .runner import BACKENDS, run_suite_entries
+from .runner import BACKENDS, run_suite_entries, worker_pool
 
 COUNTERFACTUAL = "goal"
 
@@ -111,6 +111,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
 
         bar = tqdm(total=encounters, initial=encounters - sum(min(batch, encounters - i * batch) for i in todo),
                    unit="enc", desc=f"montecarlo {policy}")
+    pool = worker_pool(workers, backend) if todo else None   # one pool for every batch: its workers stay warm
     try:
         for i in todo:
             size = min(batch, encounters - i * batch)
@@ -119,9 +120,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             t1 = time.perf_counter()
             # no expert shadow: its agreement columns are not among the rows' ROW_KEYS (for a learned policy it
             # was more than half of the flight)
-            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False)
+            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False, pool=pool)
             t2 = time.perf_counter()
-            rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight)
+            rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight, pool=pool)
             t3 = time.perf_counter()
             lines = []
             for role, rows in (("policy", rows_p), ("goal", rows_g)):
@@ -137,6 +138,8 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             if on_batch is not None:
                 on_batch(i)
     finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
         if bar is not None:
             bar.close()
         if timing["encounters_flown"]:

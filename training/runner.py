@@ -228,10 +228,18 @@ def _single_thread_torch() -> None:
         torch.set_num_threads(1)
 
 
+#: A worker's resolved policies by name: a task flies a copy, as the in-process path does, so a
+#: reused worker (``worker_pool``) loads a model once, not once a task (about 2 s for ``ppo``).
+_PROTOTYPES: dict = {}
+
+
 def _run_task(task) -> list[dict]:
     """Worker: one chunk of one override group -> its rows (with their suite indices)."""
     policy, indices, scenarios, overrides, n_max, k_max, rows_in_flight, shadow = task
-    policy = resolve_policy(policy) if isinstance(policy, str) else policy
+    if isinstance(policy, str):
+        if policy not in _PROTOTYPES:
+            _PROTOTYPES[policy] = resolve_policy(policy)
+        policy = copy.deepcopy(_PROTOTYPES[policy])
     _single_thread_torch()
     rows = run_entries(policy, scenarios, base_config(overrides), n_max, k_max, shadow=shadow, batch=rows_in_flight)
     return [{"index": i, **r} for i, r in zip(indices, rows)]
@@ -263,8 +271,20 @@ def _quiet_worker() -> None:
 BACKENDS = ("process", "ray")
 
 
+def worker_pool(workers: int, backend: str = "process") -> ProcessPoolExecutor | None:
+    """A process pool to pass to several :func:`run_suite_entries` calls (None: no pool is needed, for one
+    worker or Ray). Its workers stay up between the calls: a fresh spawned worker pays about 4.5 s of imports,
+    and a learned model about 2 s of loading, once, not once a call. Fork, unless torch is imported
+    (its thread pools are not fork-safe): then spawn. Use it as a context manager (``with``) or shut it down."""
+    if workers == 1 or backend != "process":
+        return None
+    ctx = get_context("fork" if "torch" not in sys.modules else "spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_quiet_worker)
+
+
 def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process",
-                      rows: int | None = None, shadow: bool | None = None) -> list[dict]:
+                      rows: int | None = None, shadow: bool | None = None,
+                      pool: ProcessPoolExecutor | None = None) -> list[dict]:
     """Rows of every entry (``load_suite`` pairs), in entry order, with ``workers`` processes.
 
     Args:
@@ -277,6 +297,8 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
             at 100 rows took 85 s against 124-134 s as three batches of 100 (docs/performance.md).
         shadow: run the expert shadow (``run_entries``; default: for learned policies), whose ``agree_*``
             columns cost a whole expert decision per decision: False where nothing reads them.
+        pool: a :func:`worker_pool` to run the chunks in (with the process backend and ``workers`` > 1);
+            by default a pool is made for this call and shut down after it.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
@@ -288,11 +310,10 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
     elif workers == 1 or len(tasks) == 1:
         own = resolve_policy(policy) if isinstance(policy, str) else policy
         results = [_run_task((copy.deepcopy(own),) + t[1:]) for t in tasks]
+    elif pool is not None:
+        results = list(pool.map(_run_task, tasks))
     else:
-        # fork is quick and safe for NumPy; torch's thread pools are not fork-safe: spawn then
-        ctx = get_context("fork" if "torch" not in sys.modules else "spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
-                                 initializer=_quiet_worker) as pool:
-            results = list(pool.map(_run_task, tasks))
+        with worker_pool(min(workers, len(tasks))) as own_pool:
+            results = list(own_pool.map(_run_task, tasks))
     rows = [r for chunk in results for r in chunk]
     return sorted(rows, key=lambda r: r["index"])

@@ -32,7 +32,7 @@ from .intervals import rate
 from .mc_report import pct
 from .policies import policy_choices, policy_label, resolve_policy
 from .report_md import md_table
-from .runner import run_suite_entries
+from .runner import run_suite_entries, worker_pool
 
 #: Sweep parameters: name -> (unit, (low, high), whether "none" is a value, the EnvConfig overrides of
 #: a value). The first value of each range is the paper's assumption (none: no failure).
@@ -138,6 +138,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
         total = encounters * per_encounter
         bar = tqdm(total=total, initial=total - sum(size(i) for i in todo) * per_encounter, unit="enc",
                    desc=f"sweep {param}")
+    pool = worker_pool(workers) if todo else None   # one pool for every batch, value and policy
     try:
         for i in todo:
             entries, _ = batch_runs.draw_batch(seed, i, size(i), gen, i * batch)
@@ -148,7 +149,7 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
                 over = {**gen["overrides"], **PARAMS[param][3](v)}
                 for p in policies:
                     t0 = time.perf_counter()
-                    rows = run_suite_entries(p, [(sc, over) for sc, _ in entries], workers)
+                    rows = run_suite_entries(p, [(sc, over) for sc, _ in entries], workers, pool=pool)
                     seconds[policy_label(p)] += time.perf_counter() - t0
                     lines += [{"index": i * batch + r["index"], "batch": i, "value_index": vi, "value": v,
                                "policy": policy_label(p), "scenario": entries[r["index"]][0].name,
@@ -160,6 +161,8 @@ def run_sweep(policies: list[str], param: str, values, encounters: int, out, see
             if on_batch is not None:
                 on_batch(i)
     finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
         if bar is not None:
             bar.close()
         if flown:
