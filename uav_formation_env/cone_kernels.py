@@ -68,7 +68,13 @@ def heading_change_xy(ex, ey, vx, vy, v_h, psi):
     See :func:`~uav_formation_env.geometry.heading_change`; (vx, vy) is the horizontal obstacle
     velocity [m/s]. Returns (d_psi [rad], reachable).
     """
-    cp, sp = np.cos(psi), np.sin(psi)
+    return _heading_change_cs(ex, ey, vx, vy, v_h, np.cos(psi), np.sin(psi))
+
+
+@numba.njit(cache=True)
+def _heading_change_cs(ex, ey, vx, vy, v_h, cp, sp):
+    """:func:`heading_change_xy` given (cp, sp) = (cos psi, sin psi): callers that solve many directions for one
+    heading compute them once."""
     b = vx * ex + vy * ey
     vo2 = vx * vx + vy * vy
     disc = b * b - (vo2 - v_h * v_h)
@@ -154,16 +160,24 @@ def joint_cell(r_h, vo_h, beta, v_h, psi, block, push):
 
     r_h, vo_h: (K, 2) [m], [m/s]; beta: (K,) cone half-angles on d_g [rad]; v_h [m/s]; psi [rad];
     block: (K,) bool; push [rad]. Returns (delta_L, delta_R, found_L, found_R).
+
+    Each side's answer is the smallest clear candidate (no candidate is -0.0: ``d + 0.0`` and the push make
+    every zero +0.0), so the order of the candidates does not matter: they are taken per obstacle, each
+    obstacle's direction and tangents computed once.
     """
-    left, right = np.inf, -np.inf
     if _clear(psi + 0.0, r_h, vo_h, beta, v_h, block):  # the current heading (psi + 0: NumPy's -0.0 -> 0.0)
-        left, right = 0.0, 0.0
-    for flip in (0.0, np.pi):  # the root nearest the heading and the other one
+        return 0.0, 0.0, True, True                       # no candidate beats 0 on either side
+    left, right = np.inf, -np.inf
+    flips = (0.0, np.pi)  # the root nearest the heading and the other one
+    cps, sps = (np.cos(psi + flips[0]), np.cos(psi + flips[1])), (np.sin(psi + flips[0]), np.sin(psi + flips[1]))
+    for k in range(block.size):
+        ang = np.arctan2(r_h[k, 1], r_h[k, 0])
         for side in (-1.0, 1.0):
-            for k in range(block.size):
-                tangent = np.arctan2(r_h[k, 1], r_h[k, 0]) + side * beta[k]
-                d, _ = heading_change_xy(np.cos(tangent), np.sin(tangent), vo_h[k, 0], vo_h[k, 1], v_h, psi + flip)
-                d = np.arctan2(np.sin(d + flip), np.cos(d + flip))            # relative to psi again
+            tangent = ang + side * beta[k]
+            ex, ey = np.cos(tangent), np.sin(tangent)
+            for f in range(2):
+                d, _ = _heading_change_cs(ex, ey, vo_h[k, 0], vo_h[k, 1], v_h, cps[f], sps[f])
+                d = np.arctan2(np.sin(d + flips[f]), np.cos(d + flips[f]))            # relative to psi again
                 cand = np.minimum(np.maximum(d + np.sign(d) * push, -np.pi), np.pi)
                 if (cand < left and cand >= 0.0 or cand > right and cand <= 0.0) and _clear(
                         psi + cand, r_h, vo_h, beta, v_h, block):
@@ -276,12 +290,13 @@ def _cone_analysis(inp_t, params_t, out_t):
     closing, ontrack, use, sigma, delta, reach = out.closing, out.ontrack, out.use, out.sigma, out.delta, out.reach
     n_env, n, k_n = inp.psi.shape[0], inp.psi.shape[1], obs_mask.shape[1]
     rates = (p.r_lim, p.q_lim)
-    lo, hi, entry = np.empty(k_n), np.empty(k_n), np.empty((2, k_n))
+    lo, hi = np.empty(k_n), np.empty(k_n)
     vo_h, block = np.empty((k_n, 2)), np.empty(k_n, np.bool_)
     for b in range(n_env):
         for i in range(n):
             psi, gam = inp.psi[b, i], inp.gamma[b, i]
             v_h = inp.speed[b, i] * np.cos(gam)
+            cp, sp = np.cos(psi), np.sin(psi)
             for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
                 for k in range(k_n):
                     rx, ry, wx, wy = r_p[q, b, i, k, 0], r_p[q, b, i, k, 1], w_p[q, b, i, k, 0], w_p[q, b, i, k, 1]
@@ -293,7 +308,6 @@ def _cone_analysis(inp_t, params_t, out_t):
                         wx * wx + wy * wy), ph, a
                     closing[q, b, i, k] = close
                     ontrack[q, b, i, k] = close and d * np.sin(a) < p.d_c
-                    entry[q, k] = entry_distance(d, a, p.d_c)
                     bt = cone_half_angle(d, p.d_g)
                     beta[q, b, i, k] = bt
                     use[q, b, i, k] = avoiding[b, i, k] and close and obs_mask[b, k]
@@ -309,8 +323,9 @@ def _cone_analysis(inp_t, params_t, out_t):
                         if use[0, b, i, k]:
                             wx, wy = w_p[0, b, i, k, 0], w_p[0, b, i, k, 1]
                             inv = 1.0 / np.maximum(w_pn[0, b, i, k], EPS)
-                            d, ok = heading_change_xy((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
-                                                      vu_p[0, b, i, k, 0] - wx, vu_p[0, b, i, k, 1] - wy, v_h, psi)
+                            d, ok = _heading_change_cs((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
+                                                       vu_p[0, b, i, k, 0] - wx, vu_p[0, b, i, k, 1] - wy, v_h,
+                                                       cp, sp)
                             reach_h &= ok
                             take, best = _most_demanding(best_k, best, d)
                             if take:
@@ -356,5 +371,6 @@ def _cone_analysis(inp_t, params_t, out_t):
                     s_dec = np.inf
                     for k in range(k_n):
                         if use[q, b, i, k] and ontrack[q, b, i, k]:
-                            s_dec = np.minimum(s_dec, entry[q, k] - w_pn[q, b, i, k] * turn / rates[q])
+                            entry = entry_distance(d_p[q, b, i, k], aphi[q, b, i, k], p.d_c)
+                            s_dec = np.minimum(s_dec, entry - w_pn[q, b, i, k] * turn / rates[q])
                     out.s_dec[q, s, b, i] = s_dec if reach[q, s, b, i] else -np.inf
