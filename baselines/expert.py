@@ -134,11 +134,12 @@ class CollisionConeExpert:
                          out.done, out.episode, out.event, psi_nom, gam_nom)
 
     def _cones(self, state: WorldState, det: Detection) -> ConeAnalysis:
-        """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_paper, S_dec."""
+        """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_paper, S_dec (a lean
+        analysis: only the cells the expert and its :attr:`info` read)."""
         c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
         return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane, det.detected & det.valid if joint else None)
+                             c.vertical_plane, det.detected & det.valid if joint else None, full=False)
 
     def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray]:
         """Spec 5.9 decisions at events: plane (Remark 3.1) and side (Remark 3.2), with the side latch, the re-latch

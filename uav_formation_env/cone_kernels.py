@@ -223,7 +223,8 @@ class ConeInputs(NamedTuple):
 class ConeParams(NamedTuple):
     """Constants of the cone analysis: radii d_c (margins), d_g (cones) [m]; rate limits r_lim, q_lim
     [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
-    push: joint heading's step past a cone edge [rad]."""
+    push: joint heading's step past a cone edge [rad]; full: write every cell of every output, else (lean) only
+    the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`)."""
 
     d_c: float
     d_g: float
@@ -233,6 +234,7 @@ class ConeParams(NamedTuple):
     exact: bool
     joint: bool
     push: float
+    full: bool
 
 
 class ConeOutputs(NamedTuple):
@@ -246,6 +248,11 @@ class ConeOutputs(NamedTuple):
         sigma: (P,s,B,N) escape rotations; n_int: (P,B,N) int, cones merged.
         delta: (P,s,B,N) steering change (delta psi, delta gamma) [rad]; reach: (P,s,B,N) bool.
         s_paper: (P,B,N,K) Eq. (26) with d_C [m], NaN where undefined; s_dec: (P,s,B,N) [m].
+
+    A lean analysis (``ConeParams.full`` False) writes the same values on the cells the expert reads and skips the
+    others' transcendentals: ``phi_s`` / ``aphi`` in the vertical plane only where closing and real (NaN
+    elsewhere), ``beta`` only where used or on a UAV of a joint heading (horizontal plane; NaN elsewhere),
+    ``ontrack`` only where used (False elsewhere); every other output in full.
     """
 
     phi_s: np.ndarray
@@ -295,28 +302,38 @@ def _cone_analysis(inp_t, params_t, out_t):
     for b in range(n_env):
         for i in range(n):
             psi, gam = inp.psi[b, i], inp.gamma[b, i]
-            v_h = inp.speed[b, i] * np.cos(gam)
-            cp, sp = np.cos(psi), np.sin(psi)
+            count = 0  # the cones the joint heading clears (it solves with two or more)
+            if p.joint:
+                for k in range(k_n):
+                    block[k] = inp.block[b, i, k] and obs_mask[b, k]
+                    if block[k]:
+                        count += 1
+            any_h = False  # some cone is avoided in the heading plane
             for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
                 for k in range(k_n):
                     rx, ry, wx, wy = r_p[q, b, i, k, 0], r_p[q, b, i, k, 1], w_p[q, b, i, k, 0], w_p[q, b, i, k, 1]
                     d = np.sqrt(rx * rx + ry * ry)
-                    ph = signed_angle_xy(rx, ry, wx, wy)
-                    a = np.abs(ph)
                     close = rx * wx + ry * wy > 0.0
+                    u = avoiding[b, i, k] and close and obs_mask[b, k]
+                    # lean: phi_s in the heading plane (the expert's log) and where S_paper or a cone reads it
+                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or q == 0 or (close and obs_mask[b, k]) else np.nan
+                    a = np.abs(ph)
                     d_p[q, b, i, k], w_pn[q, b, i, k], phi_s[q, b, i, k], aphi[q, b, i, k] = d, np.sqrt(
                         wx * wx + wy * wy), ph, a
-                    closing[q, b, i, k] = close
-                    ontrack[q, b, i, k] = close and d * np.sin(a) < p.d_c
-                    bt = cone_half_angle(d, p.d_g)
+                    closing[q, b, i, k], use[q, b, i, k] = close, u
+                    ontrack[q, b, i, k] = (p.full or u) and close and d * np.sin(a) < p.d_c
+                    # lean: the cones merged, and every cone of a joint heading's UAV (its tangents are candidates)
+                    bt = cone_half_angle(d, p.d_g) if p.full or u or (q == 0 and count >= 2) else np.nan
                     beta[q, b, i, k] = bt
-                    use[q, b, i, k] = avoiding[b, i, k] and close and obs_mask[b, k]
                     lo[k], hi[k] = -bt - ph, bt - ph
+                    any_h |= u and q == 0
                 sigma[q, 0, b, i], sigma[q, 1, b, i], out.n_int[q, b, i] = escape_cell(lo, hi, use[q, b, i])
+            v_h = inp.speed[b, i] * np.cos(gam) if any_h or count >= 2 else 0.0  # read by the heading solvers only
+            cp, sp = (np.cos(psi), np.sin(psi)) if p.exact and any_h else (0.0, 0.0)
             for s in range(2):  # 5.6 steering change per side: heading (exact solver or sigma) and flight path
                 sig_h, sig_v = sigma[0, s, b, i], sigma[1, s, b, i]
                 d_psi, reach_h = sig_h, True
-                if p.exact:
+                if p.exact and any_h:
                     cs, sn = np.cos(sig_h), np.sin(sig_h)  # w_H rotated by sigma
                     best_k, best, d_psi = -1, -1.0, 0.0
                     for k in range(k_n):
@@ -347,16 +364,12 @@ def _cone_analysis(inp_t, params_t, out_t):
             if p.joint:
                 # with one cone to clear, the 5.6 change is already the nearest tangent, and its side is the
                 # side of w (the overtaking case turns the heading the other way, A12): keep it
-                count = 0
-                for k in range(k_n):
-                    block[k] = inp.block[b, i, k] and obs_mask[b, k]
-                    if block[k]:
-                        count += 1
-                    vo_h[k, 0], vo_h[k, 1] = vu_p[0, b, i, k, 0] - w_p[0, b, i, k, 0], vu_p[0, b, i, k, 1] - w_p[
-                        0, b, i, k, 1]
                 if count >= 2:
-                    left, right, found_l, found_r = joint_cell(r_p[0, b, i], vo_h, beta[0, b, i], v_h, psi, block,
-                                                               p.push)
+                    for k in range(k_n):
+                        vo_h[k, 0] = vu_p[0, b, i, k, 0] - w_p[0, b, i, k, 0]
+                        vo_h[k, 1] = vu_p[0, b, i, k, 1] - w_p[0, b, i, k, 1]
+                    left, right, found_l, found_r = joint_cell(r_p[0, b, i], vo_h, beta[0, b, i], v_h, psi,
+                                                               block, p.push)
                     if found_l:
                         delta[0, 0, b, i], reach[0, 0, b, i] = left, True
                     if found_r:

@@ -103,7 +103,7 @@ def relative_geometry(state: WorldState) -> Geometry:
 
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
-                  heading_solver="exact", vertical_plane="xz", block=None) -> ConeAnalysis:
+                  heading_solver="exact", vertical_plane="xz", block=None, full=True) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -116,6 +116,8 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
         block: None (spec 5.6: the most demanding obstacle's heading change per side) or (B,N,K)
             bool, the obstacles whose cones the heading must clear at once (exact solver only,
             :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
+        full: every output on every cell (observations, labels); False: only the cells the expert reads, the
+            others' angles and cones skipped (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
     """
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
@@ -129,7 +131,8 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     inp = ConeInputs(r_p, w_p, vu_p, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
                      avoiding if block is None else _cells(block, "block", (b, n, k)))
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
-                        float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH)
+                        float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
+                        bool(full))
     f, t = (2, b, n, k), (2, 2, b, n)
     out = ConeOutputs(*(np.empty(f) for _ in range(5)), *(np.empty(f, bool) for _ in range(3)), np.empty(t),
                       np.empty((2, b, n), np.int64), np.empty(t), np.empty(t, bool), np.empty(f), np.empty(t))

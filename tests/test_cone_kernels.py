@@ -1,0 +1,157 @@
+"""The cone analysis' cheaper cells (issue 14): the joint heading's candidates taken per obstacle give the
+candidate loop's answer bit for bit, and the lean analysis the expert runs writes the full analysis' values on
+every cell the expert reads."""
+
+import dataclasses
+
+import numba
+import numpy as np
+import pytest
+from test_cones import _random_state
+
+from baselines.expert import CollisionConeExpert, ExpertConfig
+from baselines.expert_memory import ExpertMemory
+from uav_formation_env import cone_kernels as ck
+from uav_formation_env.batch_env import BatchedEnv, random_config
+from uav_formation_env.cones import analyze_cones, relative_geometry
+from uav_formation_env.config import DynamicsConfig, EncounterConfig
+
+
+@numba.njit
+def _joint_reference(r_h, vo_h, beta, v_h, psi, block, push):
+    """The joint heading as the candidate loop of 6ec61bf wrote it: flip, side, obstacle; every candidate
+    solved, the current heading tested first but the loop run anyway."""
+    left, right = np.inf, -np.inf
+    if ck._clear(psi + 0.0, r_h, vo_h, beta, v_h, block):
+        left, right = 0.0, 0.0
+    for flip in (0.0, np.pi):
+        for side in (-1.0, 1.0):
+            for k in range(block.size):
+                tangent = np.arctan2(r_h[k, 1], r_h[k, 0]) + side * beta[k]
+                d, _ = ck.heading_change_xy(np.cos(tangent), np.sin(tangent), vo_h[k, 0], vo_h[k, 1], v_h, psi + flip)
+                d = np.arctan2(np.sin(d + flip), np.cos(d + flip))
+                cand = np.minimum(np.maximum(d + np.sign(d) * push, -np.pi), np.pi)
+                if (cand < left and cand >= 0.0 or cand > right and cand <= 0.0) and ck._clear(
+                        psi + cand, r_h, vo_h, beta, v_h, block):
+                    if cand >= 0.0:
+                        left = np.minimum(left, cand)
+                    if cand <= 0.0:
+                        right = np.maximum(right, cand)
+    found_l, found_r = np.isfinite(left), np.isfinite(right)
+    return left if found_l else 0.0, right if found_r else 0.0, found_l, found_r
+
+
+@numba.njit
+def _joint_reference_rows(r_h, vo_h, beta, v_h, psi, block, push, out):
+    for j in range(psi.size):
+        out[0][j], out[1][j], out[2][j], out[3][j] = _joint_reference(r_h[j], vo_h[j], beta[j], v_h[j], psi[j],
+                                                                      block[j], push)
+
+
+def test_joint_heading_per_obstacle_equals_the_candidate_loop():
+    """3,000 UAVs of 2-6 cones to clear (some at the UAV's heading, some obstacles faster than the UAV, empty
+    slots of zero line of sight among the candidates): the same left / right changes and flags, bits and signs
+    of zero included, on rows whose heading is clear, rows solved on both sides and rows with a side unsolved."""
+    rng = np.random.default_rng(5)
+    m, k = 3000, 6
+    ang, dist = rng.uniform(-1.2, 1.2, (m, k)), rng.uniform(3100.0, 9000.0, (m, k))
+    r_h = np.stack([dist * np.cos(ang), dist * np.sin(ang)], -1)
+    r_h[rng.random((m, k)) < 0.1] = 0.0
+    speed, heading = rng.uniform(0.0, 90.0, (m, k)), rng.uniform(-np.pi, np.pi, (m, k))
+    vo_h = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1)
+    beta = ck.cone_half_angle(np.sqrt(np.einsum("...i,...i->...", r_h, r_h)), 3045.0)
+    v_h, psi = np.full(m, 56.0), rng.uniform(-0.6, 0.6, m)
+    psi[:300] = 0.0
+    block = rng.random((m, k)) < 0.5
+    block[:, :2] = True
+    got = (np.empty(m), np.empty(m), np.empty(m, bool), np.empty(m, bool))
+    want = tuple(np.empty_like(x) for x in got)
+    for j in range(m):
+        got[0][j], got[1][j], got[2][j], got[3][j] = ck.joint_cell(r_h[j], vo_h[j], beta[j], v_h[j], psi[j],
+                                                                   block[j], 1e-4)
+    _joint_reference_rows(r_h, vo_h, beta, v_h, psi, block, 1e-4, want)
+    for g, w in zip(got, want):
+        assert g.tobytes() == w.tobytes()
+    clear = (got[0] == 0.0) & (got[1] == 0.0) & got[2] & got[3]
+    assert 100 < clear.sum() < m - 1000                                    # every kind of row is there
+    assert (got[2] & got[3] & ~clear).sum() > 500 and (~got[2] | ~got[3]).sum() > 0
+
+
+def _read_cells(cone, state, block):
+    """Per output the (bool) cells the expert reads of a lean analysis; None: all of them."""
+    real = np.broadcast_to(state.obs_mask[None, :, None, :], cone.closing.shape)
+    angles = cone.closing & real
+    angles[0] = True                                            # the heading plane's phi_s is logged
+    beta = cone.use.copy()
+    if block is not None:
+        beta[0] |= ((block & state.obs_mask[:, None, :]).sum(-1) >= 2)[..., None]
+    return {"phi_s": angles, "aphi": angles, "beta": beta, "ontrack": cone.use}
+
+
+@pytest.mark.parametrize("solver, plane, joint", [("exact", "xz", True), ("exact", "relvel", False),
+                                                  ("rotate_sigma", "xz", False)])
+def test_lean_analysis_equals_the_full_one_where_the_expert_reads(solver, plane, joint):
+    """On random states (empty slots, avoided and blocked cones) the lean analysis writes the full one's bits on
+    the cells the expert reads, NaN / False on the cells it skips, and every other output in full."""
+    rng = np.random.default_rng(3)
+    b, n, k = 60, 4, 5
+    state = _random_state(rng, b, n, k)
+    geo = relative_geometry(state)
+    avoiding = rng.random((b, n, k)) < 0.6
+    block = rng.random((b, n, k)) < 0.6 if joint else None
+    args = (state, geo, avoiding, 2900.0, 3045.0, DynamicsConfig(), solver, plane, block)
+    full, lean = analyze_cones(*args), analyze_cones(*args, full=False)
+    read = _read_cells(full, state, block)
+    skipped = 0
+    for name, a, w in zip(ck.ConeOutputs._fields, lean, full):
+        cells = read.get(name, np.ones(a.shape, bool))
+        assert np.array_equal(a[cells], w[cells], equal_nan=True), name
+        assert (np.signbit(a[cells]) == np.signbit(w[cells])).all(), name
+        if name in read:
+            skipped += (~cells).sum()
+            assert (np.isnan(a[~cells]) if a.dtype.kind == "f" else ~a[~cells]).all(), name
+    assert skipped > 0.25 * 4 * full.beta.size                # a good part of those cells is skipped
+    if joint:
+        assert (read["beta"] & ~full.use).any()                 # a joint heading's unused cones are kept
+
+
+ENC = EncounterConfig(n_uavs=(2, 5), n_obstacles=(1, 3), max_encounter_time=100.0, goal_margin=20.0)
+
+
+class _FullConesExpert(CollisionConeExpert):
+    """The expert on the full cone analysis (as before the lean one)."""
+
+    def _cones(self, state, det):
+        c, e = self.config, self.env_config
+        joint = c.escape == "joint" and c.heading_solver == "exact"
+        return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
+                             c.vertical_plane, det.detected & det.valid if joint else None)
+
+
+@pytest.mark.parametrize("expert_config", [ExpertConfig(), ExpertConfig.paper()], ids=["default", "paper"])
+def test_expert_on_the_lean_analysis_acts_as_on_the_full_one(expert_config):
+    """120 decisions of 24 random encounters (ended rows refilled): setpoints, every info array and every memory
+    field equal at every decision, with cones avoided and joint headings solved on the way."""
+    cfg = random_config()
+    env = BatchedEnv("random", 24, cfg, encounter=ENC, labels=False)
+    got, want = CollisionConeExpert(cfg, expert_config), _FullConesExpert(cfg, expert_config)
+    env.reset(seeds=list(range(40, 64)))
+    got.reset(env.world_state)
+    want.reset(env.world_state)
+    multi = avoided = 0
+    for step in range(120):
+        ws = env.world_state
+        u = got.act(ws)
+        assert np.array_equal(u, want.act(ws)), step
+        for key in want.info:
+            assert np.array_equal(got.info[key], want.info[key], equal_nan=True), (key, step)
+        for f in dataclasses.fields(ExpertMemory):
+            assert np.array_equal(getattr(got.memory, f.name), getattr(want.memory, f.name), equal_nan=True)
+        det = got.memory.avoiding & ws.obs_mask[:, None, :]
+        multi, avoided = multi + (det.sum(-1) >= 2).sum(), avoided + det.any(-1).sum()
+        _, _, _, _, info = env.step(np.clip(env.commands_from_setpoints(u, ws), -1.0, 1.0))
+        if len(info["ended"]):
+            env.reset(rows=info["ended"])
+            got.reset(env.world_state, rows=info["ended"])
+            want.reset(env.world_state, rows=info["ended"])
+    assert avoided > 100 and multi > 0, (avoided, multi)
