@@ -155,3 +155,50 @@ def test_expert_on_the_lean_analysis_acts_as_on_the_full_one(expert_config):
             got.reset(env.world_state, rows=info["ended"])
             want.reset(env.world_state, rows=info["ended"])
     assert avoided > 100 and multi > 0, (avoided, multi)
+
+
+def _special(rng, shape):
+    """Random values of many magnitudes with zeros of both signs, infinities and NaN mixed in."""
+    x = rng.normal(0.0, 1.0, shape) * 10.0 ** rng.integers(-6, 7, shape)
+    pick = rng.random(shape)
+    x[pick < 0.05] = 0.0
+    x[(pick >= 0.05) & (pick < 0.1)] = -0.0
+    x[(pick >= 0.1) & (pick < 0.11)] = np.inf
+    x[(pick >= 0.11) & (pick < 0.12)] = np.nan
+    return x
+
+
+def test_pair_vectors_equal_the_broadcast_differences():
+    """line_of_sight and relative_velocity (gufuncs) give NumPy's broadcast differences bit for bit, leading axes
+    broadcast, signs of zero included."""
+    from uav_formation_env.geometry import line_of_sight, relative_velocity
+    rng = np.random.default_rng(8)
+    for lead_u, lead_o in (((30,), (30,)), ((4, 1), (1, 5)), ((), ()), ((2,), ())):
+        u, o = _special(rng, lead_u + (6, 3)), _special(rng, lead_o + (4, 3))
+        with np.errstate(invalid="ignore"):  # inf - inf
+            want_r, want_w = o[..., None, :, :] - u[..., :, None, :], u[..., :, None, :] - o[..., None, :, :]
+            for got, want in ((line_of_sight(u, o), want_r), (relative_velocity(u, o), want_w)):
+                assert got.shape == want.shape and got.tobytes() == want.tobytes()
+
+
+def test_detection_angle_equals_the_numpy_expression():
+    """cos(phi) of the compiled ufunc equals the NumPy expression it replaced (``np.sum(r * w, -1)`` over
+    ``where``-guarded norms, clipped), bit for bit, in 3-D and 2-D, with zero, huge and non-finite vectors; the
+    norms a caller passes give the same result; other vector sizes are named in an error."""
+    from uav_formation_env.geometry import EPS, detection_angle, norm
+    rng = np.random.default_rng(9)
+    for c in (3, 2):
+        r, w = _special(rng, (4000, c)), _special(rng, (4000, c))
+        r[:200] = 0.0
+        w[200:400] = -0.0
+        with np.errstate(invalid="ignore", over="ignore"):
+            dn, wn = norm(r), norm(w)
+            ok = (dn > EPS) & (wn > EPS)
+            want = np.clip(np.where(ok, np.sum(r * w, axis=-1) / np.where(ok, dn * wn, 1.0), 0.0), -1.0, 1.0)
+            for got in (detection_angle(r, w), detection_angle(r, w, dn, wn)):
+                assert got[0].tobytes() == want.tobytes()
+                assert np.array_equal(got[1], np.arccos(want), equal_nan=True)
+        assert (want == 0).sum() > 400 and np.isnan(want).any() and (np.abs(want) == 1).any()  # the special cases
+    with pytest.raises(ValueError, match=r"detection_angle: r and w must have shape \(\.\.\., 3\) or \(\.\.\., 2\), "
+                                         r"got \(5, 4\) and \(5, 4\)"):
+        detection_angle(np.ones((5, 4)), np.ones((5, 4)))

@@ -24,6 +24,40 @@ import numpy as np
 EPS = 1e-9
 
 
+@numba.guvectorize(["void(float64[:, :], float64[:, :], float64[:, :, :])"], "(n,c),(k,c)->(n,k,c)", cache=True)
+def line_of_sight(uav_pos, obs_pos, out):
+    """Line of sight ``r = r_o - r_u`` of every (UAV, obstacle) pair (Def. 2.1, Eq. 1), a gufunc:
+    (..., N, C), (..., K, C) -> (..., N, K, C) [m] (see :func:`~uav_formation_env.geometry.line_of_sight`)."""
+    for i in range(uav_pos.shape[0]):
+        for k in range(obs_pos.shape[0]):
+            for c in range(uav_pos.shape[1]):
+                out[i, k, c] = obs_pos[k, c] - uav_pos[i, c]
+
+
+@numba.guvectorize(["void(float64[:, :], float64[:, :], float64[:, :, :])"], "(n,c),(k,c)->(n,k,c)", cache=True)
+def relative_velocity(uav_vel, obs_vel, out):
+    """Relative velocity ``w = v_u - v_o`` of every (UAV, obstacle) pair, a gufunc: (..., N, C), (..., K, C) ->
+    (..., N, K, C) [m/s] (see :func:`~uav_formation_env.geometry.relative_velocity`)."""
+    for i in range(uav_vel.shape[0]):
+        for k in range(obs_vel.shape[0]):
+            for c in range(uav_vel.shape[1]):
+                out[i, k, c] = uav_vel[i, c] - obs_vel[k, c]
+
+
+@numba.vectorize(["float64(float64, float64, float64, float64, float64, float64, float64, float64)"], cache=True)
+def cos_detection(rx, ry, rz, wx, wy, wz, r_norm, w_norm):
+    """cos(phi) of Eq. (8), ``r.w / (|r||w|)`` clipped to [-1, 1], 0 when |r| or |w| <= EPS (spec A4), a ufunc
+    (see :func:`~uav_formation_env.geometry.detection_angle`; 2-D vectors with rz = wz = 0).
+
+    r.w is added in order from 0.0, as NumPy's ``np.sum(r * w, axis=-1)`` adds a short axis (bit for bit);
+    the norms come from the caller (einsum's summation order is its own).
+    """
+    if r_norm > EPS and w_norm > EPS:
+        c = (((0.0 + rx * wx) + ry * wy) + rz * wz) / (r_norm * w_norm)
+        return -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)  # np.clip's values, NaN kept
+    return 0.0
+
+
 @numba.vectorize(["float64(float64, float64)"], cache=True)
 def cone_half_angle(distance, radius):
     """Collision-cone half-angle beta+ of Eq. (29) (beta- = -beta+, Eq. 32) [rad], a ufunc.

@@ -98,7 +98,7 @@ def relative_geometry(state: WorldState) -> Geometry:
     r = line_of_sight(state.uav_pos, state.obs_pos)
     w = relative_velocity(vel, state.obs_vel)
     dist, wn = norm(r), norm(w)
-    cphi, phi = detection_angle(r, w)
+    cphi, phi = detection_angle(r, w, dist, wn)
     return Geometry(r, w, vel, dist, wn, cphi, phi)
 
 

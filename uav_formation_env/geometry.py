@@ -17,7 +17,9 @@ import functools
 
 import numpy as np
 
-from .cone_kernels import EPS, cone_half_angle, escape_cells, heading_changes, signed_angle_xy
+from .cone_kernels import EPS, cone_half_angle, cos_detection, escape_cells, heading_changes, signed_angle_xy
+from .cone_kernels import line_of_sight as _line_of_sight
+from .cone_kernels import relative_velocity as _relative_velocity
 from .dynamics import wrap_angle  # defined with the compiled physics that calls it
 
 __all__ = ["EPS", "PLANE_H", "PLANE_V", "clip", "cone_half_angle", "cpa_distance", "cross2", "detection_angle",
@@ -83,9 +85,9 @@ def line_of_sight(uav_pos, obs_pos):
         obs_pos: (..., K, 3) obstacle positions [m].
 
     Returns:
-        (..., N, K, 3) vectors from each UAV to each obstacle [m].
+        (..., N, K, 3) float64 vectors from each UAV to each obstacle [m] (:func:`cone_kernels.line_of_sight`).
     """
-    return obs_pos[..., None, :, :] - uav_pos[..., :, None, :]
+    return _line_of_sight(uav_pos, obs_pos)
 
 
 def relative_velocity(uav_vel, obs_vel):
@@ -97,12 +99,12 @@ def relative_velocity(uav_vel, obs_vel):
         obs_vel: (..., K, 3) obstacle velocities [m/s].
 
     Returns:
-        (..., N, K, 3) [m/s].
+        (..., N, K, 3) float64 [m/s] (:func:`cone_kernels.relative_velocity`).
     """
-    return uav_vel[..., :, None, :] - obs_vel[..., None, :, :]
+    return _relative_velocity(uav_vel, obs_vel)
 
 
-def detection_angle(r, w):
+def detection_angle(r, w, r_norm=None, w_norm=None):
     """Collision detection angle, Eq. (8) (Def. 3.1).
 
     ``phi = arccos(r.w / (|r||w|))``; ``phi := pi/2`` when r = 0 *or* w = 0 (the paper's "and" is
@@ -111,15 +113,18 @@ def detection_angle(r, w):
     Args:
         r: (..., 3) or (..., 2) line of sight.
         w: same shape, relative velocity.
+        r_norm, w_norm: (...,) ``norm(r)`` and ``norm(w)`` if the caller has them (computed otherwise).
 
     Returns:
-        (cos_phi, phi): both (...,); cos_phi is 0 in the zero-vector cases.
+        (cos_phi, phi): both (...,); cos_phi is 0 in the zero-vector cases (:func:`cone_kernels.cos_detection`).
     """
-    dn = norm(r)
-    wn = norm(w)
-    ok = (dn > EPS) & (wn > EPS)
-    cphi = np.where(ok, np.sum(r * w, axis=-1) / np.where(ok, dn * wn, 1.0), 0.0)
-    cphi = np.clip(cphi, -1.0, 1.0)
+    r, w = np.asarray(r, dtype=float), np.asarray(w, dtype=float)
+    if r.ndim == 0 or r.shape[-1] not in (2, 3) or w.shape[-1:] != r.shape[-1:]:
+        raise ValueError(f"detection_angle: r and w must have shape (..., 3) or (..., 2), got {r.shape} and {w.shape}")
+    r_norm = norm(r) if r_norm is None else r_norm
+    w_norm = norm(w) if w_norm is None else w_norm
+    rz, wz = (r[..., 2], w[..., 2]) if r.shape[-1] == 3 else (0.0, 0.0)
+    cphi = cos_detection(r[..., 0], r[..., 1], rz, w[..., 0], w[..., 1], wz, r_norm, w_norm)
     return cphi, np.arccos(cphi)
 
 
