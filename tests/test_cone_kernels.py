@@ -202,3 +202,25 @@ def test_detection_angle_equals_the_numpy_expression():
     with pytest.raises(ValueError, match=r"detection_angle: r and w must have shape \(\.\.\., 3\) or \(\.\.\., 2\), "
                                          r"got \(5, 4\) and \(5, 4\)"):
         detection_angle(np.ones((5, 4)), np.ones((5, 4)))
+
+
+def test_xz_components_read_in_place_equal_the_projected_coordinates():
+    """analyze_cones hands the kernel the 3-D vectors with the XZ plane's components (0, 2); fed the packed
+    in-plane coordinates of project_planes instead (the relvel path's layout), it writes the same bits."""
+    from uav_formation_env.geometry import project_planes
+    rng = np.random.default_rng(4)
+    b, n, k = 30, 3, 4
+    state = _random_state(rng, b, n, k)
+    geo = relative_geometry(state)
+    avoiding, block = rng.random((b, n, k)) < 0.6, rng.random((b, n, k)) < 0.6
+    got = analyze_cones(state, geo, avoiding, 2900.0, 3045.0, DynamicsConfig(), block=block)
+    vu = np.broadcast_to(geo.vel[:, :, None, :], geo.w.shape)
+    packed = [np.moveaxis(project_planes(v, geo.w), 0, -2).reshape(b, n, k, 4) for v in (geo.r, geo.w, vu)]
+    want = ck.ConeOutputs(*(np.empty_like(x) for x in got))
+    ck.cone_analysis(ck.ConeInputs(*packed, np.array([[0, 1], [2, 3]]), state.uav_psi, state.uav_gamma,
+                                   state.uav_speed, state.obs_mask, avoiding, block),
+                     ck.ConeParams(2900.0, 3045.0, DynamicsConfig().r_lim, DynamicsConfig().q_lim,
+                                   DynamicsConfig().gamma_max, True, True, 1e-4, True), want)
+    for name, a, w in zip(ck.ConeOutputs._fields, got, want):
+        assert a.tobytes() == w.tobytes(), name
+    assert got.use.any() and (got.delta[0] != 0).any()

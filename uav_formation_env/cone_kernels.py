@@ -237,15 +237,18 @@ class ConeInputs(NamedTuple):
     """What the cone analysis reads. Plane axis P (H, V) first.
 
     Attributes:
-        r_p, w_p, vu_p: (P,B,N,K,2) in-plane line of sight [m], relative and UAV velocity [m/s].
+        r, w, vu: (B,N,K,C) line of sight [m], relative and UAV velocity [m/s], or their in-plane coordinates.
+        axes: (P,2) int, the components of r, w, vu that are each plane's (a, b) coordinates: (0, 1) for the
+            heading plane (XY), (0, 2) for the XZ plane of 3-D vectors, (2, 3) for packed coordinates.
         psi, gamma, speed: (B,N) heading, flight-path angle [rad], speed [m/s].
         obs_mask: (B,K) bool; avoiding: (B,N,K) bool, the cones that are merged;
         block: (B,N,K) bool, the cones the joint heading must clear (read with ``ConeParams.joint``).
     """
 
-    r_p: np.ndarray
-    w_p: np.ndarray
-    vu_p: np.ndarray
+    r: np.ndarray
+    w: np.ndarray
+    vu: np.ndarray
+    axes: np.ndarray
     psi: np.ndarray
     gamma: np.ndarray
     speed: np.ndarray
@@ -326,11 +329,12 @@ def _most_demanding(best_k, best, d):
 @numba.njit(cache=True)
 def _cone_analysis(inp_t, params_t, out_t):
     inp, p, out = ConeInputs(*inp_t), ConeParams(*params_t), ConeOutputs(*out_t)
-    r_p, w_p, vu_p, obs_mask, avoiding = inp.r_p, inp.w_p, inp.vu_p, inp.obs_mask, inp.avoiding
+    r_3, w_3, vu_3, axes, obs_mask, avoiding = inp.r, inp.w, inp.vu, inp.axes, inp.obs_mask, inp.avoiding
     phi_s, aphi, d_p, w_pn, beta = out.phi_s, out.aphi, out.d_p, out.w_pn, out.beta
     closing, ontrack, use, sigma, delta, reach = out.closing, out.ontrack, out.use, out.sigma, out.delta, out.reach
     n_env, n, k_n = inp.psi.shape[0], inp.psi.shape[1], obs_mask.shape[1]
     rates = (p.r_lim, p.q_lim)
+    va, vb = axes[1, 0], axes[1, 1]
     lo, hi = np.empty(k_n), np.empty(k_n)
     vo_h, block = np.empty((k_n, 2)), np.empty(k_n, np.bool_)
     for b in range(n_env):
@@ -344,8 +348,9 @@ def _cone_analysis(inp_t, params_t, out_t):
                         count += 1
             any_h = False  # some cone is avoided in the heading plane
             for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
+                ca, cb = axes[q, 0], axes[q, 1]
                 for k in range(k_n):
-                    rx, ry, wx, wy = r_p[q, b, i, k, 0], r_p[q, b, i, k, 1], w_p[q, b, i, k, 0], w_p[q, b, i, k, 1]
+                    rx, ry, wx, wy = r_3[b, i, k, ca], r_3[b, i, k, cb], w_3[b, i, k, ca], w_3[b, i, k, cb]
                     d = np.sqrt(rx * rx + ry * ry)
                     close = rx * wx + ry * wy > 0.0
                     u = avoiding[b, i, k] and close and obs_mask[b, k]
@@ -372,10 +377,10 @@ def _cone_analysis(inp_t, params_t, out_t):
                     best_k, best, d_psi = -1, -1.0, 0.0
                     for k in range(k_n):
                         if use[0, b, i, k]:
-                            wx, wy = w_p[0, b, i, k, 0], w_p[0, b, i, k, 1]
+                            wx, wy = w_3[b, i, k, 0], w_3[b, i, k, 1]
                             inv = 1.0 / np.maximum(w_pn[0, b, i, k], EPS)
                             d, ok = _heading_change_cs((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
-                                                       vu_p[0, b, i, k, 0] - wx, vu_p[0, b, i, k, 1] - wy, v_h,
+                                                       vu_3[b, i, k, 0] - wx, vu_3[b, i, k, 1] - wy, v_h,
                                                        cp, sp)
                             reach_h &= ok
                             take, best = _most_demanding(best_k, best, d)
@@ -386,8 +391,8 @@ def _cone_analysis(inp_t, params_t, out_t):
                 best_k, best, d_gam = -1, -1.0, 0.0
                 for k in range(k_n):
                     if use[1, b, i, k]:
-                        wx, wy = w_p[1, b, i, k, 0], w_p[1, b, i, k, 1]
-                        g = (wx * vu_p[1, b, i, k, 0] + wy * vu_p[1, b, i, k, 1]) / np.maximum(
+                        wx, wy = w_3[b, i, k, va], w_3[b, i, k, vb]
+                        g = (wx * vu_3[b, i, k, va] + wy * vu_3[b, i, k, vb]) / np.maximum(
                             w_pn[1, b, i, k] * w_pn[1, b, i, k], EPS)                   # d(theta_w)/d(gamma)
                         d = 0.0 if sig_v == 0.0 else (sig_v / g if np.abs(g) > EPS else np.inf)
                         take, best = _most_demanding(best_k, best, d)
@@ -400,9 +405,9 @@ def _cone_analysis(inp_t, params_t, out_t):
                 # side of w (the overtaking case turns the heading the other way, A12): keep it
                 if count >= 2:
                     for k in range(k_n):
-                        vo_h[k, 0] = vu_p[0, b, i, k, 0] - w_p[0, b, i, k, 0]
-                        vo_h[k, 1] = vu_p[0, b, i, k, 1] - w_p[0, b, i, k, 1]
-                    left, right, found_l, found_r = joint_cell(r_p[0, b, i], vo_h, beta[0, b, i], v_h, psi,
+                        vo_h[k, 0] = vu_3[b, i, k, 0] - w_3[b, i, k, 0]
+                        vo_h[k, 1] = vu_3[b, i, k, 1] - w_3[b, i, k, 1]
+                    left, right, found_l, found_r = joint_cell(r_3[b, i, :, 0:2], vo_h, beta[0, b, i], v_h, psi,
                                                                block, p.push)
                     if found_l:
                         delta[0, 0, b, i], reach[0, 0, b, i] = left, True

@@ -24,6 +24,8 @@ from .state import WorldState
 H, V = PLANE_H, PLANE_V
 #: The joint heading's step past a cone edge [rad].
 PUSH = 1e-4
+#: ``ConeInputs.axes``: the planes' (a, b) components of 3-D vectors (XY, XZ) and of packed in-plane coordinates.
+_XZ, _PACKED = np.array([[0, 1], [0, 2]]), np.array([[0, 1], [2, 3]])
 
 
 @dataclass(frozen=True)
@@ -122,13 +124,16 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
         raise ValueError(f"analyze_cones: block needs heading_solver='exact', got {heading_solver!r}")
-    # 5.4 projections: axis 0 is the plane
+    # 5.4 projections: the XY and XZ planes are components of the 3-D vectors, the kernel reads them in place
     vu = np.broadcast_to(geo.vel[:, :, None, :], geo.w.shape)
-    r_p = project_planes(geo.r, geo.w, vertical_plane)                 # (P,B,N,K,2)
-    w_p = project_planes(geo.w, geo.w, vertical_plane)
-    vu_p = project_planes(vu, geo.w, vertical_plane)
+    if vertical_plane == "xz":
+        r_p, w_p, vu_p, axes = geo.r, geo.w, vu, _XZ
+    else:  # in-plane coordinates, (B,N,K,4): (a, b) of the heading plane, then of the vertical one
+        r_p, w_p, vu_p = (np.moveaxis(project_planes(v, geo.w, vertical_plane), 0, -2).reshape(b, n, k, 4)
+                          for v in (geo.r, geo.w, vu))
+        axes = _PACKED
     avoiding = _cells(avoiding, "avoiding", (b, n, k))
-    inp = ConeInputs(r_p, w_p, vu_p, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
+    inp = ConeInputs(r_p, w_p, vu_p, axes, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
                      avoiding if block is None else _cells(block, "block", (b, n, k)))
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
