@@ -1,10 +1,12 @@
 """The compiled equations of the collision-cone analysis (spec 5.4-5.8), written once.
 
-Scalar numba functions and ufuncs: the cone half-angle (Eq. 29), the signed detection angle
-(Eq. 8 in a plane), the entry distance and margin (Eq. 26), the exact heading solver (5.6), the cone
-merge (Eq. 12-18) and the joint heading (spec 9.2); and :func:`cone_analysis`, the one-pass kernel of
+Scalar numba functions, ufuncs and gufuncs: the pairs' line of sight and relative velocity (Eq. 1, 8), the
+detection angle's cosine (Eq. 8), the cone half-angle (Eq. 29), the signed detection angle (Eq. 8 in a
+plane), the entry distance and margin (Eq. 26), the exact heading solver (5.6), the cone merge (Eq. 12-18) and
+the joint heading (spec 9.2); and :func:`cone_analysis`, the one-pass kernel of
 :func:`~uav_formation_env.cones.analyze_cones` over envs and UAVs that calls them. The array API that
-other code calls (``geometry.cone_half_angle``, ``geometry.signed_angle``, ``geometry.heading_change``,
+other code calls (``geometry.line_of_sight``, ``geometry.relative_velocity``, ``geometry.detection_angle``,
+``geometry.cone_half_angle``, ``geometry.signed_angle``, ``geometry.heading_change``,
 ``geometry.escape_union``, ``envelope.margin``, ``cones.joint_heading_change``) is these functions or a
 thin wrapper around their compiled loops. Every compiled function that another one calls lives in
 this file: numba's on-disk cache only notices edits to the file that defines a function.

@@ -5,9 +5,9 @@ encounter labels and the observation's cone features.
 onto the horizontal (XY) and vertical (XZ) planes, builds the cones on the guidance radius, merges
 the blocked intervals of the obstacles being avoided (Eq. 10-18), turns the escape rotations into
 steering changes (exact heading solver, first-order flight-path mapping) and evaluates the
-margins S_paper (Eq. 26) and S_dec (spec 5.8). Everything is batched: ``analyze_cones`` projects with
-NumPy and runs the compiled one-pass kernel :func:`cone_kernels.cone_analysis` over envs and UAVs, where
-the equations are defined.
+margins S_paper (Eq. 26) and S_dec (spec 5.8). Everything is batched: ``analyze_cones`` hands the 3-D
+vectors (or, for the "relvel" plane, their NumPy projections) to the compiled one-pass kernel
+:func:`cone_kernels.cone_analysis` over envs and UAVs, where the equations are defined.
 """
 
 from __future__ import annotations

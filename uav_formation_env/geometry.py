@@ -5,10 +5,11 @@ psi counter-clockwise from +x (psi increasing = left turn); gamma > 0 climbs.
 Line of sight ``r = r_o - r_u`` (UAV to obstacle) and relative velocity ``w = v_u - v_o``; this is
 the paper's (r_s, v_ou) pair with both vectors negated, which leaves every angle unchanged.
 
-Every function is pure and batched over any leading axes; vectors sit on the last axis. The cone
-equations the compiled cone analysis calls (``cone_half_angle``, ``signed_angle``, ``escape_union``,
-``heading_change``) are defined in :mod:`~uav_formation_env.cone_kernels`; here they are its ufuncs or
-thin wrappers around its compiled loops.
+Every function is pure and batched over any leading axes; vectors sit on the last axis. The pairs'
+vectors (``line_of_sight``, ``relative_velocity``), cos(phi) of ``detection_angle`` and the cone equations
+the compiled cone analysis calls (``cone_half_angle``, ``signed_angle``, ``escape_union``,
+``heading_change``) are defined in :mod:`~uav_formation_env.cone_kernels`; here they are its ufuncs and
+gufuncs or thin wrappers around its compiled loops.
 """
 
 from __future__ import annotations
