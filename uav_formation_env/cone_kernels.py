@@ -1,10 +1,12 @@
 """The compiled equations of the collision-cone analysis (spec 5.4-5.8), written once.
 
-Scalar numba functions and ufuncs: the cone half-angle (Eq. 29), the signed detection angle
-(Eq. 8 in a plane), the entry distance and margin (Eq. 26), the exact heading solver (5.6), the cone
-merge (Eq. 12-18) and the joint heading (spec 9.2); and :func:`cone_analysis`, the one-pass kernel of
+Scalar numba functions, ufuncs and gufuncs: the pairs' line of sight and relative velocity (Eq. 1, 8), the
+detection angle's cosine (Eq. 8), the cone half-angle (Eq. 29), the signed detection angle (Eq. 8 in a
+plane), the entry distance and margin (Eq. 26), the exact heading solver (5.6), the cone merge (Eq. 12-18) and
+the joint heading (spec 9.2); and :func:`cone_analysis`, the one-pass kernel of
 :func:`~uav_formation_env.cones.analyze_cones` over envs and UAVs that calls them. The array API that
-other code calls (``geometry.cone_half_angle``, ``geometry.signed_angle``, ``geometry.heading_change``,
+other code calls (``geometry.line_of_sight``, ``geometry.relative_velocity``, ``geometry.detection_angle``,
+``geometry.cone_half_angle``, ``geometry.signed_angle``, ``geometry.heading_change``,
 ``geometry.escape_union``, ``envelope.margin``, ``cones.joint_heading_change``) is these functions or a
 thin wrapper around their compiled loops. Every compiled function that another one calls lives in
 this file: numba's on-disk cache only notices edits to the file that defines a function.
@@ -22,6 +24,40 @@ import numpy as np
 
 #: Small positive floor of norms and divisors (also ``geometry.EPS``).
 EPS = 1e-9
+
+
+@numba.guvectorize(["void(float64[:, :], float64[:, :], float64[:, :, :])"], "(n,c),(k,c)->(n,k,c)", cache=True)
+def line_of_sight(uav_pos, obs_pos, out):
+    """Line of sight ``r = r_o - r_u`` of every (UAV, obstacle) pair (Def. 2.1, Eq. 1), a gufunc:
+    (..., N, C), (..., K, C) -> (..., N, K, C) [m] (see :func:`~uav_formation_env.geometry.line_of_sight`)."""
+    for i in range(uav_pos.shape[0]):
+        for k in range(obs_pos.shape[0]):
+            for c in range(uav_pos.shape[1]):
+                out[i, k, c] = obs_pos[k, c] - uav_pos[i, c]
+
+
+@numba.guvectorize(["void(float64[:, :], float64[:, :], float64[:, :, :])"], "(n,c),(k,c)->(n,k,c)", cache=True)
+def relative_velocity(uav_vel, obs_vel, out):
+    """Relative velocity ``w = v_u - v_o`` of every (UAV, obstacle) pair, a gufunc: (..., N, C), (..., K, C) ->
+    (..., N, K, C) [m/s] (see :func:`~uav_formation_env.geometry.relative_velocity`)."""
+    for i in range(uav_vel.shape[0]):
+        for k in range(obs_vel.shape[0]):
+            for c in range(uav_vel.shape[1]):
+                out[i, k, c] = uav_vel[i, c] - obs_vel[k, c]
+
+
+@numba.vectorize(["float64(float64, float64, float64, float64, float64, float64, float64, float64)"], cache=True)
+def cos_detection(rx, ry, rz, wx, wy, wz, r_norm, w_norm):
+    """cos(phi) of Eq. (8), ``r.w / (|r||w|)`` clipped to [-1, 1], 0 when |r| or |w| <= EPS (spec A4), a ufunc
+    (see :func:`~uav_formation_env.geometry.detection_angle`; 2-D vectors with rz = wz = 0).
+
+    r.w is added in order from 0.0, as NumPy's ``np.sum(r * w, axis=-1)`` adds a short axis (bit for bit);
+    the norms come from the caller (einsum's summation order is its own).
+    """
+    if r_norm > EPS and w_norm > EPS:
+        c = (((0.0 + rx * wx) + ry * wy) + rz * wz) / (r_norm * w_norm)
+        return -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)  # np.clip's values, NaN kept
+    return 0.0
 
 
 @numba.vectorize(["float64(float64, float64)"], cache=True)
@@ -68,7 +104,13 @@ def heading_change_xy(ex, ey, vx, vy, v_h, psi):
     See :func:`~uav_formation_env.geometry.heading_change`; (vx, vy) is the horizontal obstacle
     velocity [m/s]. Returns (d_psi [rad], reachable).
     """
-    cp, sp = np.cos(psi), np.sin(psi)
+    return _heading_change_cs(ex, ey, vx, vy, v_h, np.cos(psi), np.sin(psi))
+
+
+@numba.njit(cache=True)
+def _heading_change_cs(ex, ey, vx, vy, v_h, cp, sp):
+    """:func:`heading_change_xy` given (cp, sp) = (cos psi, sin psi): callers that solve many directions for one
+    heading compute them once."""
     b = vx * ex + vy * ey
     vo2 = vx * vx + vy * vy
     disc = b * b - (vo2 - v_h * v_h)
@@ -154,18 +196,26 @@ def joint_cell(r_h, vo_h, beta, v_h, psi, block, push):
 
     r_h, vo_h: (K, 2) [m], [m/s]; beta: (K,) cone half-angles on d_g [rad]; v_h [m/s]; psi [rad];
     block: (K,) bool; push [rad]. Returns (delta_L, delta_R, found_L, found_R).
+
+    Each side's answer is the smallest clear candidate (no candidate is -0.0: ``d + 0.0`` and the push make
+    every zero +0.0), so the order of the candidates does not matter: they are taken per obstacle, each
+    obstacle's direction and tangents computed once.
     """
-    left, right = np.inf, -np.inf
     if _clear(psi + 0.0, r_h, vo_h, beta, v_h, block):  # the current heading (psi + 0: NumPy's -0.0 -> 0.0)
-        left, right = 0.0, 0.0
-    for flip in (0.0, np.pi):  # the root nearest the heading and the other one
+        return 0.0, 0.0, True, True                       # no candidate beats 0 on either side
+    left, right = np.inf, -np.inf
+    flips = (0.0, np.pi)  # the root nearest the heading and the other one
+    cps, sps = (np.cos(psi + flips[0]), np.cos(psi + flips[1])), (np.sin(psi + flips[0]), np.sin(psi + flips[1]))
+    for k in range(block.size):
+        if not block[k]:   # only the edges of the blocked set (a masked slot's junk cone is not one)
+            continue
+        ang = np.arctan2(r_h[k, 1], r_h[k, 0])
         for side in (-1.0, 1.0):
-            for k in range(block.size):
-                if not block[k]:   # only the edges of the blocked set (a masked slot's junk cone is not one)
-                    continue
-                tangent = np.arctan2(r_h[k, 1], r_h[k, 0]) + side * beta[k]
-                d, _ = heading_change_xy(np.cos(tangent), np.sin(tangent), vo_h[k, 0], vo_h[k, 1], v_h, psi + flip)
-                d = np.arctan2(np.sin(d + flip), np.cos(d + flip))            # relative to psi again
+            tangent = ang + side * beta[k]
+            ex, ey = np.cos(tangent), np.sin(tangent)
+            for f in range(2):
+                d, _ = _heading_change_cs(ex, ey, vo_h[k, 0], vo_h[k, 1], v_h, cps[f], sps[f])
+                d = np.arctan2(np.sin(d + flips[f]), np.cos(d + flips[f]))            # relative to psi again
                 cand = np.minimum(np.maximum(d + np.sign(d) * push, -np.pi), np.pi)
                 if (cand < left and cand >= 0.0 or cand > right and cand <= 0.0) and _clear(
                         psi + cand, r_h, vo_h, beta, v_h, block):
@@ -191,15 +241,18 @@ class ConeInputs(NamedTuple):
     """What the cone analysis reads. Plane axis P (H, V) first.
 
     Attributes:
-        r_p, w_p, vu_p: (P,B,N,K,2) in-plane line of sight [m], relative and UAV velocity [m/s].
+        r, w, vu: (B,N,K,C) line of sight [m], relative and UAV velocity [m/s], or their in-plane coordinates.
+        axes: (P,2) int, the components of r, w, vu that are each plane's (a, b) coordinates: (0, 1) for the
+            heading plane (XY), (0, 2) for the XZ plane of 3-D vectors, (2, 3) for packed coordinates.
         psi, gamma, speed: (B,N) heading, flight-path angle [rad], speed [m/s].
         obs_mask: (B,K) bool; avoiding: (B,N,K) bool, the cones that are merged;
         block: (B,N,K) bool, the cones the joint heading must clear (read with ``ConeParams.joint``).
     """
 
-    r_p: np.ndarray
-    w_p: np.ndarray
-    vu_p: np.ndarray
+    r: np.ndarray
+    w: np.ndarray
+    vu: np.ndarray
+    axes: np.ndarray
     psi: np.ndarray
     gamma: np.ndarray
     speed: np.ndarray
@@ -211,7 +264,8 @@ class ConeInputs(NamedTuple):
 class ConeParams(NamedTuple):
     """Constants of the cone analysis: radii d_c (margins), d_g (cones) [m]; rate limits r_lim, q_lim
     [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
-    push: joint heading's step past a cone edge [rad]."""
+    push: joint heading's step past a cone edge [rad]; full: write every cell of every output, else (lean) only
+    the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`)."""
 
     d_c: float
     d_g: float
@@ -221,6 +275,7 @@ class ConeParams(NamedTuple):
     exact: bool
     joint: bool
     push: float
+    full: bool
 
 
 class ConeOutputs(NamedTuple):
@@ -234,6 +289,11 @@ class ConeOutputs(NamedTuple):
         sigma: (P,s,B,N) escape rotations; n_int: (P,B,N) int, cones merged.
         delta: (P,s,B,N) steering change (delta psi, delta gamma) [rad]; reach: (P,s,B,N) bool.
         s_paper: (P,B,N,K) Eq. (26) with d_C [m], NaN where undefined; s_dec: (P,s,B,N) [m].
+
+    A lean analysis (``ConeParams.full`` False) writes the same values on the cells the expert reads and skips the
+    others' transcendentals: ``phi_s`` / ``aphi`` in the vertical plane only where closing and real (NaN
+    elsewhere), ``beta`` only where used or on a UAV of a joint heading (horizontal plane; NaN elsewhere),
+    ``ontrack`` only where used (False elsewhere); every other output in full.
     """
 
     phi_s: np.ndarray
@@ -273,46 +333,59 @@ def _most_demanding(best_k, best, d):
 @numba.njit(cache=True)
 def _cone_analysis(inp_t, params_t, out_t):
     inp, p, out = ConeInputs(*inp_t), ConeParams(*params_t), ConeOutputs(*out_t)
-    r_p, w_p, vu_p, obs_mask, avoiding = inp.r_p, inp.w_p, inp.vu_p, inp.obs_mask, inp.avoiding
+    r_3, w_3, vu_3, axes, obs_mask, avoiding = inp.r, inp.w, inp.vu, inp.axes, inp.obs_mask, inp.avoiding
     phi_s, aphi, d_p, w_pn, beta = out.phi_s, out.aphi, out.d_p, out.w_pn, out.beta
     closing, ontrack, use, sigma, delta, reach = out.closing, out.ontrack, out.use, out.sigma, out.delta, out.reach
     n_env, n, k_n = inp.psi.shape[0], inp.psi.shape[1], obs_mask.shape[1]
     rates = (p.r_lim, p.q_lim)
-    lo, hi, entry = np.empty(k_n), np.empty(k_n), np.empty((2, k_n))
+    va, vb = axes[1, 0], axes[1, 1]
+    lo, hi = np.empty(k_n), np.empty(k_n)
     vo_h, block = np.empty((k_n, 2)), np.empty(k_n, np.bool_)
     for b in range(n_env):
         for i in range(n):
             psi, gam = inp.psi[b, i], inp.gamma[b, i]
-            v_h = inp.speed[b, i] * np.cos(gam)
-            for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
+            count = 0  # the cones the joint heading clears (it solves with two or more)
+            if p.joint:
                 for k in range(k_n):
-                    rx, ry, wx, wy = r_p[q, b, i, k, 0], r_p[q, b, i, k, 1], w_p[q, b, i, k, 0], w_p[q, b, i, k, 1]
+                    block[k] = inp.block[b, i, k] and obs_mask[b, k]
+                    if block[k]:
+                        count += 1
+            any_h = False  # some cone is avoided in the heading plane
+            for q in range(2):  # 5.4 planes; 5.5 cones on d_g and the union of their blocked intervals
+                ca, cb = axes[q, 0], axes[q, 1]
+                for k in range(k_n):
+                    rx, ry, wx, wy = r_3[b, i, k, ca], r_3[b, i, k, cb], w_3[b, i, k, ca], w_3[b, i, k, cb]
                     d = np.sqrt(rx * rx + ry * ry)
-                    ph = signed_angle_xy(rx, ry, wx, wy)
-                    a = np.abs(ph)
                     close = rx * wx + ry * wy > 0.0
+                    u = avoiding[b, i, k] and close and obs_mask[b, k]
+                    # lean: phi_s in the heading plane (the expert's log) and where S_paper or a cone reads it
+                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or q == 0 or (close and obs_mask[b, k]) else np.nan
+                    a = np.abs(ph)
                     d_p[q, b, i, k], w_pn[q, b, i, k], phi_s[q, b, i, k], aphi[q, b, i, k] = d, np.sqrt(
                         wx * wx + wy * wy), ph, a
-                    closing[q, b, i, k] = close
-                    ontrack[q, b, i, k] = close and d * np.sin(a) < p.d_c
-                    entry[q, k] = entry_distance(d, a, p.d_c)
-                    bt = cone_half_angle(d, p.d_g)
+                    closing[q, b, i, k], use[q, b, i, k] = close, u
+                    ontrack[q, b, i, k] = (p.full or u) and close and d * np.sin(a) < p.d_c
+                    # lean: the cones merged, and every cone of a joint heading's UAV (its tangents are candidates)
+                    bt = cone_half_angle(d, p.d_g) if p.full or u or (q == 0 and count >= 2) else np.nan
                     beta[q, b, i, k] = bt
-                    use[q, b, i, k] = avoiding[b, i, k] and close and obs_mask[b, k]
                     lo[k], hi[k] = -bt - ph, bt - ph
+                    any_h |= u and q == 0
                 sigma[q, 0, b, i], sigma[q, 1, b, i], out.n_int[q, b, i] = escape_cell(lo, hi, use[q, b, i])
+            v_h = inp.speed[b, i] * np.cos(gam) if any_h or count >= 2 else 0.0  # read by the heading solvers only
+            cp, sp = (np.cos(psi), np.sin(psi)) if p.exact and any_h else (0.0, 0.0)
             for s in range(2):  # 5.6 steering change per side: heading (exact solver or sigma) and flight path
                 sig_h, sig_v = sigma[0, s, b, i], sigma[1, s, b, i]
                 d_psi, reach_h = sig_h, True
-                if p.exact:
+                if p.exact and any_h:
                     cs, sn = np.cos(sig_h), np.sin(sig_h)  # w_H rotated by sigma
                     best_k, best, d_psi = -1, -1.0, 0.0
                     for k in range(k_n):
                         if use[0, b, i, k]:
-                            wx, wy = w_p[0, b, i, k, 0], w_p[0, b, i, k, 1]
+                            wx, wy = w_3[b, i, k, 0], w_3[b, i, k, 1]
                             inv = 1.0 / np.maximum(w_pn[0, b, i, k], EPS)
-                            d, ok = heading_change_xy((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
-                                                      vu_p[0, b, i, k, 0] - wx, vu_p[0, b, i, k, 1] - wy, v_h, psi)
+                            d, ok = _heading_change_cs((cs * wx - sn * wy) * inv, (sn * wx + cs * wy) * inv,
+                                                       vu_3[b, i, k, 0] - wx, vu_3[b, i, k, 1] - wy, v_h,
+                                                       cp, sp)
                             reach_h &= ok
                             take, best = _most_demanding(best_k, best, d)
                             if take:
@@ -322,8 +395,8 @@ def _cone_analysis(inp_t, params_t, out_t):
                 best_k, best, d_gam = -1, -1.0, 0.0
                 for k in range(k_n):
                     if use[1, b, i, k]:
-                        wx, wy = w_p[1, b, i, k, 0], w_p[1, b, i, k, 1]
-                        g = (wx * vu_p[1, b, i, k, 0] + wy * vu_p[1, b, i, k, 1]) / np.maximum(
+                        wx, wy = w_3[b, i, k, va], w_3[b, i, k, vb]
+                        g = (wx * vu_3[b, i, k, va] + wy * vu_3[b, i, k, vb]) / np.maximum(
                             w_pn[1, b, i, k] * w_pn[1, b, i, k], EPS)                   # d(theta_w)/d(gamma)
                         d = 0.0 if sig_v == 0.0 else (sig_v / g if np.abs(g) > EPS else np.inf)
                         take, best = _most_demanding(best_k, best, d)
@@ -334,16 +407,12 @@ def _cone_analysis(inp_t, params_t, out_t):
             if p.joint:
                 # with one cone to clear, the 5.6 change is already the nearest tangent, and its side is the
                 # side of w (the overtaking case turns the heading the other way, A12): keep it
-                count = 0
-                for k in range(k_n):
-                    block[k] = inp.block[b, i, k] and obs_mask[b, k]
-                    if block[k]:
-                        count += 1
-                    vo_h[k, 0], vo_h[k, 1] = vu_p[0, b, i, k, 0] - w_p[0, b, i, k, 0], vu_p[0, b, i, k, 1] - w_p[
-                        0, b, i, k, 1]
                 if count >= 2:
-                    left, right, found_l, found_r = joint_cell(r_p[0, b, i], vo_h, beta[0, b, i], v_h, psi, block,
-                                                               p.push)
+                    for k in range(k_n):
+                        vo_h[k, 0] = vu_3[b, i, k, 0] - w_3[b, i, k, 0]
+                        vo_h[k, 1] = vu_3[b, i, k, 1] - w_3[b, i, k, 1]
+                    left, right, found_l, found_r = joint_cell(r_3[b, i, :, 0:2], vo_h, beta[0, b, i], v_h, psi,
+                                                               block, p.push)
                     if found_l:
                         delta[0, 0, b, i], reach[0, 0, b, i] = left, True
                     if found_r:
@@ -358,5 +427,6 @@ def _cone_analysis(inp_t, params_t, out_t):
                     s_dec = np.inf
                     for k in range(k_n):
                         if use[q, b, i, k] and ontrack[q, b, i, k]:
-                            s_dec = np.minimum(s_dec, entry[q, k] - w_pn[q, b, i, k] * turn / rates[q])
+                            entry = entry_distance(d_p[q, b, i, k], aphi[q, b, i, k], p.d_c)
+                            s_dec = np.minimum(s_dec, entry - w_pn[q, b, i, k] * turn / rates[q])
                     out.s_dec[q, s, b, i] = s_dec if reach[q, s, b, i] else -np.inf

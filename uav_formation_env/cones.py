@@ -5,9 +5,9 @@ encounter labels and the observation's cone features.
 onto the horizontal (XY) and vertical (XZ) planes, builds the cones on the guidance radius, merges
 the blocked intervals of the obstacles being avoided (Eq. 10-18), turns the escape rotations into
 steering changes (exact heading solver, first-order flight-path mapping) and evaluates the
-margins S_paper (Eq. 26) and S_dec (spec 5.8). Everything is batched: ``analyze_cones`` projects with
-NumPy and runs the compiled one-pass kernel :func:`cone_kernels.cone_analysis` over envs and UAVs, where
-the equations are defined.
+margins S_paper (Eq. 26) and S_dec (spec 5.8). Everything is batched: ``analyze_cones`` hands the 3-D
+vectors (or, for the "relvel" plane, their NumPy projections) to the compiled one-pass kernel
+:func:`cone_kernels.cone_analysis` over envs and UAVs, where the equations are defined.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from .state import WorldState
 H, V = PLANE_H, PLANE_V
 #: The joint heading's step past a cone edge [rad].
 PUSH = 1e-4
+#: ``ConeInputs.axes``: the planes' (a, b) components of 3-D vectors (XY, XZ) and of packed in-plane coordinates.
+_XZ, _PACKED = np.array([[0, 1], [0, 2]]), np.array([[0, 1], [2, 3]])
 
 
 @dataclass(frozen=True)
@@ -99,12 +101,12 @@ def relative_geometry(state: WorldState) -> Geometry:
     r = line_of_sight(state.uav_pos, state.obs_pos)
     w = relative_velocity(vel, state.obs_vel)
     dist, wn = norm(r), norm(w)
-    cphi, phi = detection_angle(r, w)
+    cphi, phi = detection_angle(r, w, dist, wn)
     return Geometry(r, w, vel, dist, wn, cphi, phi)
 
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
-                  heading_solver="exact", vertical_plane="xz", block=None) -> ConeAnalysis:
+                  heading_solver="exact", vertical_plane="xz", block=None, full=True) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -117,20 +119,26 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
         block: None (spec 5.6: the most demanding obstacle's heading change per side) or (B,N,K)
             bool, the obstacles whose cones the heading must clear at once (exact solver only,
             :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
+        full: every output on every cell (observations, labels); False: only the cells the expert reads, the
+            others' angles and cones skipped (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
     """
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
         raise ValueError(f"analyze_cones: block needs heading_solver='exact', got {heading_solver!r}")
-    # 5.4 projections: axis 0 is the plane
+    # 5.4 projections: the XY and XZ planes are components of the 3-D vectors, the kernel reads them in place
     vu = np.broadcast_to(geo.vel[:, :, None, :], geo.w.shape)
-    r_p = project_planes(geo.r, geo.w, vertical_plane)                 # (P,B,N,K,2)
-    w_p = project_planes(geo.w, geo.w, vertical_plane)
-    vu_p = project_planes(vu, geo.w, vertical_plane)
+    if vertical_plane == "xz":
+        r_p, w_p, vu_p, axes = geo.r, geo.w, vu, _XZ
+    else:  # in-plane coordinates, (B,N,K,4): (a, b) of the heading plane, then of the vertical one
+        r_p, w_p, vu_p = (np.moveaxis(project_planes(v, geo.w, vertical_plane), 0, -2).reshape(b, n, k, 4)
+                          for v in (geo.r, geo.w, vu))
+        axes = _PACKED
     avoiding = _cells(avoiding, "avoiding", (b, n, k))
-    inp = ConeInputs(r_p, w_p, vu_p, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
+    inp = ConeInputs(r_p, w_p, vu_p, axes, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
                      avoiding if block is None else _cells(block, "block", (b, n, k)))
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
-                        float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH)
+                        float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
+                        bool(full))
     f, t = (2, b, n, k), (2, 2, b, n)
     out = ConeOutputs(*(np.empty(f) for _ in range(5)), *(np.empty(f, bool) for _ in range(3)), np.empty(t),
                       np.empty((2, b, n), np.int64), np.empty(t), np.empty(t, bool), np.empty(f), np.empty(t))
