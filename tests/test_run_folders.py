@@ -379,6 +379,26 @@ def test_ctrl_c_on_evaluate_with_workers_prints_no_traceback(tmp_path):
     assert p.returncode == 130 and "Traceback" not in err and err.strip() == "interrupted", err
 
 
+
+@pytest.mark.slow
+def test_a_background_montecarlo_with_workers_ignores_sigint(tmp_path):
+    """A run started with SIGINT ignored (a shell's background job) keeps its workers too: a SIGINT to the
+    process group changes nothing and the run finishes. Before, the workers died and the parent, which
+    ignores SIGINT, failed with a BrokenProcessPool traceback."""
+    p = subprocess.Popen([sys.executable, "-m", "training.cli", "montecarlo", "--policy", "expert", "--encounters",
+                          "40", "--batch", "20", "--workers", "2", "--out", str(tmp_path / "mc")],
+                         stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
+                         start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    children = Path(f"/proc/{p.pid}/task/{p.pid}/children")
+    deadline = time.time() + 60
+    while time.time() < deadline and len(children.read_text().split()) < 2:
+        time.sleep(0.2)
+    time.sleep(1.0)  # the workers are flying
+    os.killpg(p.pid, signal.SIGINT)
+    err = p.communicate(timeout=300)[1]
+    assert p.returncode == 0 and "Traceback" not in err, err
+    assert len((tmp_path / "mc" / "rows.jsonl").read_text().splitlines()) == 80
+
 # -- damaged files -------------------------------------------------------------------------------------------
 def test_a_random_bytes_expert_cache_is_recomputed(tmp_path, monkeypatch):
     runs = []

@@ -263,8 +263,10 @@ def _tasks(policy, entries: list, workers: int, rows: int | None = None, shadow:
 
 def _quiet_worker() -> None:
     """Pool initializer: Ctrl-C, sent to the whole process group, ends a worker at once and without a
-    traceback; the parent alone reports the interrupt."""
-    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(128 + signum))
+    traceback; the parent alone reports the interrupt. A run that ignores SIGINT (a shell's background job)
+    keeps ignoring it in its workers: before, they died and the parent, deaf to it, failed with a broken pool."""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, lambda signum, frame: os._exit(128 + signum))
 
 
 #: How chunks run: ``process`` (this process or a ProcessPoolExecutor), ``ray`` (Ray tasks, the ray extra).
