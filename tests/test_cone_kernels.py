@@ -223,7 +223,41 @@ def test_xz_components_read_in_place_equal_the_projected_coordinates():
     ck.cone_analysis(ck.ConeInputs(*packed, np.array([[0, 1], [2, 3]]), state.uav_psi, state.uav_gamma,
                                    state.uav_speed, state.obs_mask, avoiding, block),
                      ck.ConeParams(2900.0, 3045.0, DynamicsConfig().r_lim, DynamicsConfig().q_lim,
-                                   DynamicsConfig().gamma_max, True, True, 1e-4, True), want)
+                                   DynamicsConfig().gamma_max, True, True, 1e-4, True, False), want)
     for name, a, w in zip(ck.ConeOutputs._fields, got, want):
         assert a.tobytes() == w.tobytes(), name
     assert got.use.any() and (got.delta[0] != 0).any()
+
+
+def test_observations_on_the_lean_analysis_equal_the_full_ones():
+    """The env's cone features (phi_s, beta, d_p sin|phi| of the heading plane, S_paper of both planes) read the
+    lean analysis with every heading-plane cone (``heading_cones=True``): the same observations, bit for bit, as
+    on the full analysis, over 40 decisions of random encounters; the analysis itself skips cells."""
+    from uav_formation_env import batch_env as be
+    from uav_formation_env.config import ObsConfig
+
+    config = dataclasses.replace(random_config(), obs=ObsConfig(cone_features=True, margin_features=True))
+    env = BatchedEnv("random", 16, config=config, encounter=ENC, labels=False)
+    env.reset(seeds=list(range(4, 20)))
+    calls = []
+    real = be.analyze_cones
+
+    def both(*args, **kw):
+        lean = real(*args, **kw)
+        calls.append((lean, real(*args)))
+        return lean
+
+    full_obs = []
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(be, "analyze_cones", both)
+        for _ in range(40):
+            obs = env.observe()
+            with pytest.MonkeyPatch.context() as m2:
+                m2.setattr(be, "analyze_cones", lambda *a, **kw: real(*a))
+                full_obs.append((obs, env.observe()))
+            env.step(np.zeros((16, env.n_max, 2)) + 0.3, observe=False)
+    for lean_o, full_o in full_obs:
+        assert lean_o.tobytes() == full_o.tobytes()
+    lean, full = calls[-1]
+    assert np.isnan(lean.beta[1]).any() and not np.isnan(full.beta[1]).any()   # cells skipped
+    assert not np.isnan(lean.beta[0]).any()

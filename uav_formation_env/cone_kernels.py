@@ -265,7 +265,8 @@ class ConeParams(NamedTuple):
     """Constants of the cone analysis: radii d_c (margins), d_g (cones) [m]; rate limits r_lim, q_lim
     [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
     push: joint heading's step past a cone edge [rad]; full: write every cell of every output, else (lean) only
-    the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`)."""
+    the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`); heading_cones:
+    lean, and the heading plane's cone half-angle on every cell too (what the observation's cone features read)."""
 
     d_c: float
     d_g: float
@@ -276,6 +277,7 @@ class ConeParams(NamedTuple):
     joint: bool
     push: float
     full: bool
+    heading_cones: bool
 
 
 class ConeOutputs(NamedTuple):
@@ -366,7 +368,8 @@ def _cone_analysis(inp_t, params_t, out_t):
                     closing[q, b, i, k], use[q, b, i, k] = close, u
                     ontrack[q, b, i, k] = (p.full or u) and close and d * np.sin(a) < p.d_c
                     # lean: the cones merged, and every cone of a joint heading's UAV (its tangents are candidates)
-                    bt = cone_half_angle(d, p.d_g) if p.full or u or (q == 0 and count >= 2) else np.nan
+                    bt = cone_half_angle(d, p.d_g) if p.full or u or (q == 0 and (count >= 2 or p.heading_cones)) \
+                        else np.nan
                     beta[q, b, i, k] = bt
                     lo[k], hi[k] = -bt - ph, bt - ph
                     any_h |= u and q == 0

@@ -106,7 +106,8 @@ def relative_geometry(state: WorldState) -> Geometry:
 
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
-                  heading_solver="exact", vertical_plane="xz", block=None, full=True) -> ConeAnalysis:
+                  heading_solver="exact", vertical_plane="xz", block=None, full=True,
+                  heading_cones=False) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -121,6 +122,8 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
             :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
         full: every output on every cell (observations, labels); False: only the cells the expert reads, the
             others' angles and cones skipped (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
+        heading_cones: with ``full=False``, also the heading plane's cone half-angle of every cell: the lean
+            analysis then holds every cell the observation's cone features read (``BatchedEnv.observe``).
     """
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
@@ -138,7 +141,7 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
                      avoiding if block is None else _cells(block, "block", (b, n, k)))
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
-                        bool(full))
+                        bool(full), bool(heading_cones))
     f, t = (2, b, n, k), (2, 2, b, n)
     out = ConeOutputs(*(np.empty(f) for _ in range(5)), *(np.empty(f, bool) for _ in range(3)), np.empty(t),
                       np.empty((2, b, n), np.int64), np.empty(t), np.empty(t, bool), np.empty(f), np.empty(t))
