@@ -246,8 +246,8 @@ class SearchPolicy(SetpointPolicy):
     def _check(self, rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now):
         """The nominal guidance and the current plan of envs ``rows``; returns those to search."""
         c, alive = self.config, model.alive
-        sep, fr, _ = model.fly(tpsi, tgam, hold)
         req = np.stack([d_req, d_keep], -1)
+        sep, fr, _, _ = model.fly_until(tpsi, tgam, hold, req)     # only sep >= req and fr >= fr_safe are read
         safe = (((sep >= req) & (fr >= fr_safe)) | ~alive[..., None]).all(1)               # (P,2)
         nominal = safe[:, C_NOM]
         keep = ~nominal & safe[:, C_PREV] & (self._mode[rows] != NOMINAL) & ~new & (
@@ -265,35 +265,17 @@ class SearchPolicy(SetpointPolicy):
         self.counts["searched"] += len(rows)
         req = np.repeat(d_req[..., None], tpsi.shape[2], -1)
         req[..., C_PREV] = d_keep
-        sep, fr, d_goal = model.fly(tpsi, tgam, hold)
         side = _side_code(tpsi, tgam, psi_nom, gam_nom)
         prev_side = gather(self._side[rows], slot)[..., None]
-        cost = d_goal + c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))   # (P,N,M) [m]
-        cost[..., C_PREV] -= np.where(gather(self._own[rows], slot), 0.0, c.keep_bonus)      # commitment
-        cost = np.where(alive[..., None], cost, 0.0)
-        ok = (sep >= req) | ~alive[..., None]
-        n_alive = np.maximum(alive.sum(-1), 1)
-        # 1. one candidate for the whole formation
-        form_ok = (ok & ((fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
-        form_cost = np.where(form_ok, cost.sum(1) / n_alive[:, None], np.inf)
-        m_form = np.argmin(form_cost, axis=-1)
-        best_form = form_cost[np.arange(len(rows)), m_form]
-        # 2. split: each UAV its own cheapest safe candidate, else its largest separation
-        own = np.where(ok.any(-1), np.argmin(np.where(ok, cost, np.inf), axis=-1), np.argmax(sep, axis=-1))
-        split = (alive.sum(-1) > 1) & (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form)
-        split |= ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
-        choice = np.where(split[:, None], own, m_form[:, None])
-        multi = np.flatnonzero(split & (alive.sum(-1) > 1))
-        if multi.size:
-            choice[multi] = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
-                                     sep[multi], ok[multi], cost[multi], fr_safe)
-            # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
-            # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
-            lost = ~(_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
-            back = np.isfinite(best_form[multi]) & (lost | (
-                _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi]))
-            choice[multi[back]] = m_form[multi[back], None]      # unsafe, or the resolved split no longer pays
-            split[multi[back]] = False
+        switch = c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))        # (P,N,M) [m]
+        bonus = np.where(gather(self._own[rows], slot), 0.0, c.keep_bonus)                     # commitment
+        args = (model, tpsi, tgam, hold, req, fr_safe, switch, bonus)
+        # the roll-outs stop where a UAV falls below req; the choice reads what they leave out only where a
+        # UAV has no candidate above req, and then every candidate is flown in full
+        picked = self._choose(*args, *model.fly_until(tpsi, tgam, hold, req))
+        if picked is None:
+            picked = self._choose(*args, *model.fly(tpsi, tgam, hold), None)
+        choice, split, best_form, cost, sep = picked
         self.counts["split"] += int((split & (alive.sum(-1) > 1)).sum())
         on_nom = (choice == C_NOM) | ~alive
         self._mode[rows] = np.where(split & (alive.sum(-1) > 1), SPLIT, np.where(on_nom.all(-1), NOMINAL, FORMATION))
@@ -306,6 +288,45 @@ class SearchPolicy(SetpointPolicy):
         self.info = {"rows": rows, "slots": slot, "choice": choice, "split": split, "target": self._target[r, cc],
                      "hold": _take(hold, choice), "cost": _take(cost, choice), "sep": _take(sep, choice),
                      "best_formation_cost": best_form, "horizon": model.horizon}
+
+    def _choose(self, model, tpsi, tgam, hold, req, fr_safe, switch, bonus, sep, fr, d_goal, exact):
+        """The choice of :meth:`_search` from the roll-outs (``ForwardModel.fly_until``'s, or ``fly``'s with
+        ``exact`` None): (choice (P, N), split (P,), best formation cost (P,), cost, sep (P, N, M)), or None
+        where it would read a figure that is not ``exact``."""
+        c, alive = self.config, model.alive
+        cost = d_goal + switch
+        cost[..., C_PREV] -= bonus
+        cost = np.where(alive[..., None], cost, 0.0)
+        ok = (sep >= req) | ~alive[..., None]
+        n_alive = np.maximum(alive.sum(-1), 1)
+        # 1. one candidate for the whole formation
+        form_ok = (ok & ((fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
+        form_cost = np.where(form_ok, cost.sum(1) / n_alive[:, None], np.inf)
+        m_form = np.argmin(form_cost, axis=-1)
+        best_form = form_cost[np.arange(len(tpsi)), m_form]
+        # 2. split: each UAV its own cheapest safe candidate, else its largest separation
+        stuck = ~ok.any(-1)
+        if exact is not None and (stuck & ~exact.all(-1)).any():
+            return None
+        own = np.where(stuck, np.argmax(sep, axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
+        split = (alive.sum(-1) > 1) & (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form)
+        split |= ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
+        choice = np.where(split[:, None], own, m_form[:, None])
+        multi = np.flatnonzero(split & (alive.sum(-1) > 1))
+        if multi.size:
+            resolved = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi], sep[multi],
+                                ok[multi], cost[multi], fr_safe, None if exact is None else exact[multi])
+            if resolved is None:
+                return None
+            choice[multi] = resolved
+            # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
+            # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
+            lost = ~(_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
+            back = np.isfinite(best_form[multi]) & (lost | (
+                _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi]))
+            choice[multi[back]] = m_form[multi[back], None]      # unsafe, or the resolved split no longer pays
+            split[multi[back]] = False
+        return choice, split, best_form, cost, sep
 
     def _candidates(self, psi_nom, gam_nom, alive, rows, slot, now, gamma_max, full=True):
         """Targets (P, N, M): heading, flight-path angle [rad] and hold [s] of every candidate.
@@ -348,23 +369,27 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
     return side.astype(np.int64)
 
 
-def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
+def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact=None):
     """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
     priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
-    Returns the new choice (P, N)."""
+    Returns the new choice (P, N), or None where a re-choice would read a ``sep`` that is not ``exact``
+    (P, N, M; None: all are)."""
     pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
     _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
     conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
     if not conf.size:
         return choice
     out = choice.copy()
-    out[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf], ok[conf],
-                      cost[conf], fr_safe)
+    redo = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf], ok[conf],
+                 cost[conf], fr_safe, None if exact is None else exact[conf])
+    if redo is None:
+        return None
+    out[conf] = redo
     return out
 
 
-def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
-    """The re-choice of :func:`_resolve` for envs with a conflict."""
+def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
+    """The re-choice of :func:`_resolve` for envs with a conflict (None: it would read a ``sep`` not ``exact``)."""
     n = choice.shape[1]
     alive = model.alive
     fr_other, pair = model.fly_against(tpsi, tgam, hold, choice)
@@ -377,5 +402,7 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe):
     d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
+    if exact is not None and (redo & ~good.any(-1) & ~exact.all(-1)).any():   # the best effort reads every sep
+        return None
     best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
     return np.where(redo, best, choice)

@@ -119,8 +119,8 @@ class ForwardModel:
         plan = RolloutPlan(f64(tpsi), f64(tgam), f64(hold), f64(self.horizon + 1e-9), last, params)
         return state, plan
 
-    def _rollouts(self, tpsi, tgam, hold, choice=None):
-        return search_rollouts(*self._arrays(tpsi, tgam, hold), choice)
+    def _rollouts(self, tpsi, tgam, hold, choice=None, req=None):
+        return search_rollouts(*self._arrays(tpsi, tgam, hold), choice, req)
 
     def trajectories(self, tpsi, tgam, hold):
         """The paths of candidates (P, N, M): positions (P, S, N, M, 3) [m] and still-flying masks (P, S, N, M)
@@ -138,6 +138,20 @@ class ForwardModel:
         """
         sep2, fr2, d_goal = self._rollouts(tpsi, tgam, hold)
         return np.sqrt(sep2), np.sqrt(fr2), d_goal
+
+    def fly_until(self, tpsi, tgam, hold, req):
+        """:meth:`fly` for a caller that reads a UAV's figures of a candidate only while ``sep >= req``.
+
+        Args:
+            req: (P, N, M) separations [m]: a UAV whose obstacle distance falls below its req is flown no further.
+
+        Returns:
+            (sep, fr, d_goal, exact): as :meth:`fly` where ``exact`` (P, N, M) is true; elsewhere sep is below
+            req (the minimum so far) and d_goal unknown. ``fr`` of a candidate is :meth:`fly`'s where every
+            alive UAV is ``exact`` (``dynamics.search_rollouts`` with ``req``).
+        """
+        sep2, fr2, d_goal, exact = self._rollouts(tpsi, tgam, hold, req=np.ascontiguousarray(req, dtype=float))
+        return np.sqrt(sep2), np.sqrt(fr2), d_goal, exact
 
     def fly_against(self, tpsi, tgam, hold, choice):
         """Every (UAV, candidate) against the other UAVs on their chosen candidates (P, N).

@@ -176,3 +176,30 @@ def test_rollouts_reject_arrays_the_kernel_would_read_past(case):
             search_rollouts(st, pl, choice)
     with pytest.raises(ValueError, match="search_rollouts: state.goal"):
         search_trajectories(state._replace(goal=state.goal[:, :2]), plan)
+
+
+def test_fly_until_stops_only_where_nothing_read_changes(case):
+    """fly_until is fly wherever its figures are read: a UAV stops exactly when sep < req (a req equal to
+    the full minimum keeps it flying to the end, one ulp above stops it), its leader flies on for it, and
+    the friendly distance of a candidate with every UAV exact is fly's."""
+    model, tpsi, tgam, hold = case
+    sep, fr, d_goal = model.fly(tpsi, tgam, hold)
+    rng = np.random.default_rng(3)
+    pick = rng.integers(0, 4, sep.shape)
+    finite = np.isfinite(sep)
+    req = np.select([pick == 0, pick == 1, pick == 2], [sep, np.nextafter(sep, np.inf), 0.5 * sep], 2.0 * sep)
+    req = np.where(finite, req, 1e5)
+    req[0, 0, :3] = np.nextafter(sep[0, 0, :3], np.inf)      # leaders below, their followers on
+    req[0, 1:, :3] = sep[0, 1:, :3]
+    got_sep, got_fr, got_goal, exact = model.fly_until(tpsi, tgam, hold, req)
+    want_exact = ~(sep < req)
+    np.testing.assert_array_equal(exact, want_exact)
+    assert exact[0, 1:, :3].all() and not exact[0, 0, :3].any() and (~exact).sum() > 10 and exact.sum() > 10
+    np.testing.assert_array_equal(got_sep[exact], sep[exact])
+    np.testing.assert_array_equal(got_goal[exact], d_goal[exact])
+    assert (got_sep[~exact] < req[~exact]).all() and (got_sep[~exact] >= sep[~exact]).all()
+    whole = (exact | ~model.alive[..., None]).all(1)[:, None, :] & np.ones_like(exact)
+    np.testing.assert_array_equal(got_fr[whole], fr[whole])
+    assert whole.any()
+    with pytest.raises(ValueError, match="search_rollouts: req"):
+        model.fly_until(tpsi, tgam, hold, req[..., :3])

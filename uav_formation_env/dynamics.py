@@ -177,14 +177,20 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
 @numba.njit(cache=True)
 def _coarse_steps(pos, psi, gamma, speed, u_psi, u_gamma, moving, params):
     """:func:`coarse_step` on flat arrays: pos (M, 3), the others (M,); params = (dt, r_lim, q_lim, gamma_max)."""
-    dt, r_lim, q_lim, gamma_max = params
     for j in range(psi.size):
-        d_psi = dt * heading_rate(u_psi[j], psi[j], dt, r_lim)
-        new_gamma = _climb(gamma[j], flight_path_rate(u_gamma[j], gamma[j], dt, q_lim), dt, gamma_max)
-        if moving[j]:
-            vx, vy, vz = _velocity(speed[j], psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma))
-            pos[j, 0], pos[j, 1], pos[j, 2] = pos[j, 0] + vx * dt, pos[j, 1] + vy * dt, pos[j, 2] + vz * dt
-        psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
+        _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params)
+
+
+@numba.njit(cache=True)
+def _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params):
+    """UAV j's step of :func:`_coarse_steps` (the arrays as there), in place."""
+    dt, r_lim, q_lim, gamma_max = params
+    d_psi = dt * heading_rate(u_psi[j], psi[j], dt, r_lim)
+    new_gamma = _climb(gamma[j], flight_path_rate(u_gamma[j], gamma[j], dt, q_lim), dt, gamma_max)
+    if moving[j]:
+        vx, vy, vz = _velocity(speed[j], psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma))
+        pos[j, 0], pos[j, 1], pos[j, 2] = pos[j, 0] + vx * dt, pos[j, 1] + vy * dt, pos[j, 2] + vz * dt
+    psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
 
 
 def coarse_step(pos, psi, gamma, speed, setpoints, moving, dt, limits):
@@ -847,18 +853,24 @@ def slot_angles(lead_pos, lead_psi, offsets, pos, lookahead, gamma_max):
 
 
 @numba.njit(cache=True)
-def _rollout_step(p, k, st, plan, traj, u):
+def _rollout_step(p, k, st, plan, traj, u, active):
     """Step k of every candidate of env p, in place: traj = (pos (M, N, 3), psi, gamma (M, N), here (M, N) bool);
-    u: (2, N) scratch. A UAV holds its candidate's target while ``(k - 1) dt < hold``, then flies the
-    nominal guidance, the leader (slot 0) to its goal, a follower to its slot; then :func:`_coarse_steps`."""
+    u: (2, N) scratch; active: (M, N) bool, the UAVs stepped (a candidate whose leader, slot 0, is not active
+    is not stepped at all; the others need their leader's path). A UAV holds its candidate's target while
+    ``(k - 1) dt < hold``, then flies the nominal guidance, the leader to its goal, a follower to its slot;
+    then :func:`_coarse_step_at`."""
     dt, r_lim, q_lim, gamma_max, goal_r2, lookahead = plan.params[:6]
     pos, psi, gam, here = traj
     n, n_cand = psi.shape[1], psi.shape[0]
     t_rel = (k - 1) * dt
     for m in range(n_cand):
+        if not active[m, 0]:
+            continue
         trig = False    # the leader's cos / sin, once for all followers (NumPy's values: the same libm calls)
         c, s = 0.0, 0.0
         for i in range(n):
+            if not active[m, i]:
+                continue
             if t_rel < plan.hold[p, i, m]:
                 u[0, i], u[1, i] = plan.psi[p, i, m], plan.gamma[p, i, m]
             elif i == 0:
@@ -868,32 +880,53 @@ def _rollout_step(p, k, st, plan, traj, u):
                     c, s, trig = np.cos(psi[m, 0]), np.sin(psi[m, 0]), True
                 u[0, i], u[1, i] = _slot_angles_at(pos[m, 0], c, s, st.offsets[p, i], pos[m, i], lookahead,
                                                    gamma_max)
-        _coarse_steps(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], (dt, r_lim, q_lim, gamma_max))
-        for i in range(n):
-            here[m, i] = here[m, i] and _squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2], pos[m, i, 0],
-                                                 pos[m, i, 1], pos[m, i, 2]) >= goal_r2
+        for i in range(n):      # after every UAV's guidance: the followers aim from the leader's start of step
+            if active[m, i]:
+                _coarse_step_at(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], i,
+                                (dt, r_lim, q_lim, gamma_max))
+                here[m, i] = here[m, i] and _squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2],
+                                                     pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]) >= goal_r2
 
 
-def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None):
+def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=None):
     """Fly every (env, UAV, candidate) of the search forward (the coarse model of baselines/search_model.py).
 
     Args:
         state, plan: see :class:`RolloutState`, :class:`RolloutPlan` (C-contiguous float64, bool alive).
         choice: None, or (P, N) int64, each UAV's chosen candidate (then against the chosen paths).
+        req: None, or (P, N, M) float64 [m], thresholds that let a roll-out stop early (not with ``choice``).
 
     Returns:
         without ``choice``: (sep2, fr2, d_goal), each (P, N, M): least squared distance to the obstacles and
         to another UAV on the same candidate over (0, horizon] [m^2], distance to the own goal at step
         ``last`` (0 once arrived) [m]. With ``choice``: (fr2 (P, N, M), pair2 (P, N, N)): least squared
         distance to another UAV's chosen path, and between the chosen paths of each pair [m^2].
+
+        With ``req``, (sep2, fr2, d_goal, exact): ``exact`` (P, N, M) bool. A UAV whose distance to the
+        obstacles falls below its ``req`` (``sqrt(sep2) < req``: it stays below, the minimum only falls) is
+        not flown on (a follower: its leader is flown while a follower needs it) and is not ``exact``: its
+        sep2 is the minimum so far (still below req) and its d_goal unknown (0). Once any UAV of a candidate
+        is below, that candidate's fr2 stops (a formation manoeuvre needs every UAV above req). Every
+        ``exact`` value and every ``fr2`` of a candidate with every alive UAV ``exact`` is the value without
+        ``req``, bit for bit.
     """
     p, n, m = _check_rollout(state, plan, choice)
     if choice is None:
         out = (np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
-        _fly(tuple(state), tuple(plan), out)
-    else:
-        out = (np.full((p, n, m), np.inf), np.full((p, n, n), np.inf))
-        _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), out)
+        if req is None:
+            _fly(tuple(state), tuple(plan), np.empty((0, 0, 0)), out, np.empty((0, 0, 0), np.bool_))
+            return out
+        if not (isinstance(req, np.ndarray) and req.shape == (p, n, m) and req.dtype == np.float64
+                and req.flags.c_contiguous):
+            raise ValueError(f"search_rollouts: req must be a C-contiguous float64 array of shape {(p, n, m)} "
+                             f"(P, N, M), got {getattr(req, 'dtype', type(req).__name__)} {np.shape(req)}")
+        exact = np.ones((p, n, m), np.bool_)
+        _fly(tuple(state), tuple(plan), req, out, exact)
+        return out + (exact,)
+    if req is not None:
+        raise ValueError("search_rollouts: req stops the roll-outs against the obstacles only, not with choice")
+    out = (np.full((p, n, m), np.inf), np.full((p, n, n), np.inf))
+    _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), out)
     return out
 
 
@@ -928,13 +961,15 @@ def _check_rollout(state: RolloutState, plan: RolloutPlan, choice=None):
 
 
 @numba.njit(cache=True)
-def _start(p, st, traj):
-    """Every candidate of env p at the start state: traj = (pos, psi, gamma, here), see :func:`_rollout_step`."""
+def _start(p, st, traj, active):
+    """Every candidate of env p at the start state: traj = (pos, psi, gamma, here), see :func:`_rollout_step`;
+    every UAV active (the leader always: the followers' guidance reads it)."""
     pos, psi, gam, here = traj
     for m in range(psi.shape[0]):
         for i in range(psi.shape[1]):
             pos[m, i] = st.pos[p, i]
             psi[m, i], gam[m, i], here[m, i] = st.psi[p, i], st.gamma[p, i], st.alive[p, i]
+            active[m, i] = True
 
 
 @numba.njit(cache=True)
@@ -943,22 +978,32 @@ def _trajectory_arrays(n_cand, n):
 
 
 @numba.njit(cache=True)
-def _fly(state_t, plan_t, out):
+def _fly(state_t, plan_t, req, out, exact):
+    """:func:`search_rollouts` without ``choice``; ``req`` (P, N, M), or empty for no early stop."""
     st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
     sep2, fr2, d_goal = out
+    stops = req.size > 0
     dt, far = plan.params[0], plan.params[6]
     n_env, n, n_cand = plan.psi.shape
     traj = _trajectory_arrays(n_cand, n)
     pos, here = traj[0], traj[3]
     u = np.empty((2, n))
+    active = np.empty((n_cand, n), np.bool_)
+    below = np.empty((n_cand, n), np.bool_)      # sqrt(sep2) < req already: the UAV rejects the candidate
+    hurt = np.empty(n_cand, np.bool_)            # some UAV below: the candidate's fr2 is no longer read
     for p in range(n_env):
-        _start(p, st, traj)
+        _start(p, st, traj, active)
+        below[:], hurt[:] = False, False
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u)
+            _rollout_step(p, k, st, plan, traj, u, active)
             within = k * dt <= plan.horizon[p]
             t = k * dt
             for m in range(n_cand):
+                if not active[m, 0]:
+                    continue
                 for i in range(n):
+                    if not active[m, i]:
+                        continue
                     if k == plan.last[p]:
                         d_goal[p, i, m] = np.sqrt(_squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2],
                                                            pos[m, i, 0], pos[m, i, 1], pos[m, i, 2])) \
@@ -972,7 +1017,10 @@ def _fly(state_t, plan_t, out):
                                                   st.obs_pos[p, o, 2] + st.obs_vel[p, o, 2] * t,
                                                   pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]))
                     sep2[p, i, m] = min(sep2[p, i, m], best)
-                    if n > 1:   # the other UAVs on the same candidate; one gone is far
+                    # the caller's test, np.sqrt(sep2) >= req, on the running minimum: once false it stays false
+                    if stops and not below[m, i] and np.sqrt(sep2[p, i, m]) < req[p, i, m]:
+                        below[m, i], hurt[m] = True, True
+                    if n > 1 and not hurt[m]:   # the other UAVs on the same candidate; one gone is far
                         best = np.inf
                         for j in range(n):
                             if j != i:
@@ -980,6 +1028,18 @@ def _fly(state_t, plan_t, out):
                                     (far, far, far)
                                 best = min(best, _squared(xj, yj, zj, pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]))
                         fr2[p, i, m] = min(fr2[p, i, m], best)
+                if hurt[m]:
+                    # a follower below stops; the leader once no alive UAV of the candidate still needs a figure
+                    needed = st.alive[p, 0] and not below[m, 0]
+                    for i in range(1, n):
+                        if below[m, i]:
+                            active[m, i] = False
+                        needed = needed or (active[m, i] and st.alive[p, i])
+                    active[m, 0] = needed
+        if stops:
+            for m in range(n_cand):
+                for i in range(n):
+                    exact[p, i, m] = not below[m, i]
 
 
 @numba.njit(cache=True)
@@ -991,11 +1051,12 @@ def _fly_against(state_t, plan_t, choice, out):
     traj = _trajectory_arrays(n_cand, n)
     pos, here = traj[0], traj[3]
     u = np.empty((2, n))
+    active = np.empty((n_cand, n), np.bool_)
     cx, cy, cz = np.empty(n), np.empty(n), np.empty(n)
     for p in range(n_env):
-        _start(p, st, traj)
+        _start(p, st, traj, active)
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u)
+            _rollout_step(p, k, st, plan, traj, u, active)
             if not k * dt <= plan.horizon[p]:
                 continue
             for j in range(n):      # the chosen paths; a UAV gone is far
@@ -1033,9 +1094,10 @@ def _trajectories(state_t, plan_t, pos_out, here_out):
     n_env, n, n_cand = plan.psi.shape
     traj = _trajectory_arrays(n_cand, n)
     u = np.empty((2, n))
+    active = np.empty((n_cand, n), np.bool_)
     for p in range(n_env):
-        _start(p, st, traj)
+        _start(p, st, traj, active)
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u)
+            _rollout_step(p, k, st, plan, traj, u, active)
             pos_out[p, k - 1] = traj[0]
             here_out[p, k - 1] = traj[3]
