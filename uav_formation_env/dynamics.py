@@ -177,20 +177,40 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
 @numba.njit(cache=True)
 def _coarse_steps(pos, psi, gamma, speed, u_psi, u_gamma, moving, params):
     """:func:`coarse_step` on flat arrays: pos (M, 3), the others (M,); params = (dt, r_lim, q_lim, gamma_max)."""
+    memo = np.empty((0, 2, 5))
     for j in range(psi.size):
-        _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params)
+        _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params, memo)
 
 
 @numba.njit(cache=True)
-def _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params):
-    """UAV j's step of :func:`_coarse_steps` (the arrays as there), in place."""
+def _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params, memo):
+    """UAV j's step of :func:`_coarse_steps` (the arrays as there), in place; memo: (M, 2, 5), see
+    :func:`_memo_velocity`, or empty (0, 2, 5)."""
     dt, r_lim, q_lim, gamma_max = params
     d_psi = dt * heading_rate(u_psi[j], psi[j], dt, r_lim)
     new_gamma = _climb(gamma[j], flight_path_rate(u_gamma[j], gamma[j], dt, q_lim), dt, gamma_max)
     if moving[j]:
-        vx, vy, vz = _velocity(speed[j], psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma))
+        mid_psi, mid_gamma = psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma)
+        if memo.shape[0] == 0:
+            vx, vy, vz = _velocity(speed[j], mid_psi, mid_gamma)
+        else:
+            vx, vy, vz = _memo_velocity(memo[j], speed[j], mid_psi, mid_gamma)
         pos[j, 0], pos[j, 1], pos[j, 2] = pos[j, 0] + vx * dt, pos[j, 1] + vy * dt, pos[j, 2] + vz * dt
     psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
+
+
+@numba.njit(cache=True)
+def _memo_velocity(memo, speed, psi, gamma):
+    """:func:`_velocity` of one UAV (its speed fixed) remembering its last two inputs and values, memo (2, 5) =
+    (psi, gamma, v_x, v_y, v_z) rows (nan: none): a held attitude (or one swinging between two) needs no cos /
+    sin (exact: the same inputs)."""
+    for e in range(2):
+        if psi == memo[e, 0] and gamma == memo[e, 1]:
+            return memo[e, 2], memo[e, 3], memo[e, 4]
+    vx, vy, vz = _velocity(speed, psi, gamma)
+    memo[1, :] = memo[0, :]
+    memo[0, 0], memo[0, 1], memo[0, 2], memo[0, 3], memo[0, 4] = psi, gamma, vx, vy, vz
+    return vx, vy, vz
 
 
 def coarse_step(pos, psi, gamma, speed, setpoints, moving, dt, limits):
@@ -853,10 +873,11 @@ def slot_angles(lead_pos, lead_psi, offsets, pos, lookahead, gamma_max):
 
 
 @numba.njit(cache=True)
-def _rollout_step(p, k, st, plan, traj, u, active):
+def _rollout_step(p, k, st, plan, traj, u, active, memo):
     """Step k of every candidate of env p, in place: traj = (pos (M, N, 3), psi, gamma (M, N), here (M, N) bool);
     u: (2, N) scratch; active: (M, N) bool, the UAVs stepped (a candidate whose leader, slot 0, is not active
-    is not stepped at all; the others need their leader's path). A UAV holds its candidate's target while
+    is not stepped at all; the others need their leader's path); memo: (M, N, 2, 5), the velocities of
+    :func:`_memo_velocity` (reset by :func:`_start`). A UAV holds its candidate's target while
     ``(k - 1) dt < hold``, then flies the nominal guidance, the leader to its goal, a follower to its slot;
     then :func:`_coarse_step_at`."""
     dt, r_lim, q_lim, gamma_max, goal_r2, lookahead = plan.params[:6]
@@ -883,7 +904,7 @@ def _rollout_step(p, k, st, plan, traj, u, active):
         for i in range(n):      # after every UAV's guidance: the followers aim from the leader's start of step
             if active[m, i]:
                 _coarse_step_at(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], i,
-                                (dt, r_lim, q_lim, gamma_max))
+                                (dt, r_lim, q_lim, gamma_max), memo[m])
                 here[m, i] = here[m, i] and _squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2],
                                                      pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]) >= goal_r2
 
@@ -961,7 +982,7 @@ def _check_rollout(state: RolloutState, plan: RolloutPlan, choice=None):
 
 
 @numba.njit(cache=True)
-def _start(p, st, traj, active):
+def _start(p, st, traj, active, memo):
     """Every candidate of env p at the start state: traj = (pos, psi, gamma, here), see :func:`_rollout_step`;
     every UAV active (the leader always: the followers' guidance reads it)."""
     pos, psi, gam, here = traj
@@ -970,6 +991,7 @@ def _start(p, st, traj, active):
             pos[m, i] = st.pos[p, i]
             psi[m, i], gam[m, i], here[m, i] = st.psi[p, i], st.gamma[p, i], st.alive[p, i]
             active[m, i] = True
+    memo[:] = np.nan        # env p's speeds: nothing remembered
 
 
 @numba.njit(cache=True)
@@ -989,13 +1011,14 @@ def _fly(state_t, plan_t, req, out, exact):
     pos, here = traj[0], traj[3]
     u = np.empty((2, n))
     active = np.empty((n_cand, n), np.bool_)
+    memo = np.empty((n_cand, n, 2, 5))
     below = np.empty((n_cand, n), np.bool_)      # sqrt(sep2) < req already: the UAV rejects the candidate
     hurt = np.empty(n_cand, np.bool_)            # some UAV below: the candidate's fr2 is no longer read
     for p in range(n_env):
-        _start(p, st, traj, active)
+        _start(p, st, traj, active, memo)
         below[:], hurt[:] = False, False
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u, active)
+            _rollout_step(p, k, st, plan, traj, u, active, memo)
             within = k * dt <= plan.horizon[p]
             t = k * dt
             for m in range(n_cand):
@@ -1052,11 +1075,12 @@ def _fly_against(state_t, plan_t, choice, out):
     pos, here = traj[0], traj[3]
     u = np.empty((2, n))
     active = np.empty((n_cand, n), np.bool_)
+    memo = np.empty((n_cand, n, 2, 5))
     cx, cy, cz = np.empty(n), np.empty(n), np.empty(n)
     for p in range(n_env):
-        _start(p, st, traj, active)
+        _start(p, st, traj, active, memo)
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u, active)
+            _rollout_step(p, k, st, plan, traj, u, active, memo)
             if not k * dt <= plan.horizon[p]:
                 continue
             for j in range(n):      # the chosen paths; a UAV gone is far
@@ -1095,9 +1119,10 @@ def _trajectories(state_t, plan_t, pos_out, here_out):
     traj = _trajectory_arrays(n_cand, n)
     u = np.empty((2, n))
     active = np.empty((n_cand, n), np.bool_)
+    memo = np.empty((n_cand, n, 2, 5))
     for p in range(n_env):
-        _start(p, st, traj, active)
+        _start(p, st, traj, active, memo)
         for k in range(1, plan.last[p] + 1):
-            _rollout_step(p, k, st, plan, traj, u, active)
+            _rollout_step(p, k, st, plan, traj, u, active, memo)
             pos_out[p, k - 1] = traj[0]
             here_out[p, k - 1] = traj[3]
