@@ -392,9 +392,10 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
     """The re-choice of :func:`_resolve` for envs with a conflict (None: it would read a ``sep`` not ``exact``)."""
     n = choice.shape[1]
     alive = model.alive
-    fr_other, pair = model.fly_against(tpsi, tgam, hold, choice)
+    _, pair = model.fly_against(tpsi, tgam, hold, choice, need=np.zeros(choice.shape, bool))   # chosen paths
     conflict = (pair < fr_safe) & alive[:, :, None] & alive[:, None, :]
     redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
+    fr_other, _ = model.fly_against(tpsi, tgam, hold, choice, need=redo)        # read for the re-choosers only
     good = ok & (fr_other >= fr_safe)
     # best effort: the worst margin above its loss line (d_C, friendly_radius), each in units of its
     # safety margin; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above

@@ -153,12 +153,14 @@ class ForwardModel:
         sep2, fr2, d_goal, exact = self._rollouts(tpsi, tgam, hold, req=np.ascontiguousarray(req, dtype=float))
         return np.sqrt(sep2), np.sqrt(fr2), d_goal, exact
 
-    def fly_against(self, tpsi, tgam, hold, choice):
+    def fly_against(self, tpsi, tgam, hold, choice, need=None):
         """Every (UAV, candidate) against the other UAVs on their chosen candidates (P, N).
+
+        ``need``: (P, N) bool, the UAVs whose fr_other is wanted (default all); the others' stay inf.
 
         Returns:
             fr_other: (P, N, M) minimum distance to any other UAV on its chosen path [m];
             pair: (P, N, N) minimum distance between the chosen paths of each pair [m].
         """
-        fr2, pair2 = self._rollouts(tpsi, tgam, hold, choice)
+        fr2, pair2 = search_rollouts(*self._arrays(tpsi, tgam, hold), choice, need=need)
         return np.sqrt(fr2), np.sqrt(pair2)

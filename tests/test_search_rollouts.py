@@ -127,6 +127,21 @@ def test_fly_against_is_the_numpy_forward_model_bit_for_bit(case):
         np.testing.assert_array_equal(g, w)
 
 
+def test_fly_against_the_needed_uavs_only(case):
+    """fly_against with ``need``: the needed UAVs' distances and every pair's as without it; the others inf."""
+    model, tpsi, tgam, hold = case
+    choice = np.array([[3, 4, 9], [2, 2, 7]])
+    fr, pair = model.fly_against(tpsi, tgam, hold, choice)
+    for need in (np.array([[False, False, True], [False, True, False]]), np.zeros((2, 3), bool),
+                 np.array([[True, False, False], [True, True, True]])):
+        got_fr, got_pair = model.fly_against(tpsi, tgam, hold, choice, need=need)
+        np.testing.assert_array_equal(got_pair, pair)
+        np.testing.assert_array_equal(got_fr[need], fr[need])
+        assert np.isinf(got_fr[~need]).all()
+    with pytest.raises(ValueError, match="search_rollouts: need"):
+        model.fly_against(tpsi, tgam, hold, choice, need=need[:, :2])
+
+
 def test_trajectories_are_the_numpy_forward_models_paths(case):
     model, tpsi, tgam, hold = case
     path, flying = model.trajectories(tpsi, tgam, hold)

@@ -177,39 +177,42 @@ def euler_step(pos, psi, gamma, speed, psi_dot, gamma_dot, dt, gamma_max):
 @numba.njit(cache=True)
 def _coarse_steps(pos, psi, gamma, speed, u_psi, u_gamma, moving, params):
     """:func:`coarse_step` on flat arrays: pos (M, 3), the others (M,); params = (dt, r_lim, q_lim, gamma_max)."""
-    memo = np.empty((0, 2, 5))
     for j in range(psi.size):
-        _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params, memo)
-
-
-@numba.njit(cache=True)
-def _coarse_step_at(pos, psi, gamma, speed, u_psi, u_gamma, moving, j, params, memo):
-    """UAV j's step of :func:`_coarse_steps` (the arrays as there), in place; memo: (M, 2, 5), see
-    :func:`_memo_velocity`, or empty (0, 2, 5)."""
-    dt, r_lim, q_lim, gamma_max = params
-    d_psi = dt * heading_rate(u_psi[j], psi[j], dt, r_lim)
-    new_gamma = _climb(gamma[j], flight_path_rate(u_gamma[j], gamma[j], dt, q_lim), dt, gamma_max)
-    if moving[j]:
-        mid_psi, mid_gamma = psi[j] + 0.5 * d_psi, 0.5 * (gamma[j] + new_gamma)
-        if memo.shape[0] == 0:
+        d_psi, new_gamma, mid_psi, mid_gamma = _coarse_angles(psi[j], gamma[j], u_psi[j], u_gamma[j], params)
+        if moving[j]:
             vx, vy, vz = _velocity(speed[j], mid_psi, mid_gamma)
-        else:
-            vx, vy, vz = _memo_velocity(memo[j], speed[j], mid_psi, mid_gamma)
-        pos[j, 0], pos[j, 1], pos[j, 2] = pos[j, 0] + vx * dt, pos[j, 1] + vy * dt, pos[j, 2] + vz * dt
-    psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
+            pos[j, 0], pos[j, 1], pos[j, 2] = _coarse_move(pos[j, 0], pos[j, 1], pos[j, 2], vx, vy, vz, params[0])
+        psi[j], gamma[j] = wrap_angle(psi[j] + d_psi), new_gamma
 
 
 @numba.njit(cache=True)
-def _memo_velocity(memo, speed, psi, gamma):
-    """:func:`_velocity` of one UAV (its speed fixed) remembering its last two inputs and values, memo (2, 5) =
-    (psi, gamma, v_x, v_y, v_z) rows (nan: none): a held attitude (or one swinging between two) needs no cos /
-    sin (exact: the same inputs)."""
+def _coarse_angles(psi, gamma, u_psi, u_gamma, params):
+    """One UAV's Eq. (4) on a coarse step (:func:`coarse_step`): the heading change, the new flight-path angle
+    and the mid-step angles (psi, gamma) its Eq. (3) velocity is taken at [rad]."""
+    dt, r_lim, q_lim, gamma_max = params
+    d_psi = dt * heading_rate(u_psi, psi, dt, r_lim)
+    new_gamma = _climb(gamma, flight_path_rate(u_gamma, gamma, dt, q_lim), dt, gamma_max)
+    return d_psi, new_gamma, psi + 0.5 * d_psi, 0.5 * (gamma + new_gamma)
+
+
+@numba.njit(cache=True)
+def _coarse_move(x, y, z, vx, vy, vz, dt):
+    """The position after a coarse step at velocity (vx, vy, vz) [m]."""
+    return x + vx * dt, y + vy * dt, z + vz * dt
+
+
+@numba.njit(cache=True)
+def _memo_velocity(memo, m, i, speed, psi, gamma):
+    """:func:`_velocity` of one UAV of one candidate (its speed fixed) remembering its last two inputs and
+    values, ``memo[m, i]`` (2, 5) = (psi, gamma, v_x, v_y, v_z) rows (nan: none): a held attitude (or one
+    swinging between two) needs no cos / sin (exact: the same inputs)."""
     for e in range(2):
-        if psi == memo[e, 0] and gamma == memo[e, 1]:
-            return memo[e, 2], memo[e, 3], memo[e, 4]
+        if psi == memo[m, i, e, 0] and gamma == memo[m, i, e, 1]:
+            return memo[m, i, e, 2], memo[m, i, e, 3], memo[m, i, e, 4]
     vx, vy, vz = _velocity(speed, psi, gamma)
-    memo[1, :] = memo[0, :]
-    memo[0, 0], memo[0, 1], memo[0, 2], memo[0, 3], memo[0, 4] = psi, gamma, vx, vy, vz
+    for c in range(5):
+        memo[m, i, 1, c] = memo[m, i, 0, c]
+    memo[m, i, 0, 0], memo[m, i, 0, 1], memo[m, i, 0, 2], memo[m, i, 0, 3], memo[m, i, 0, 4] = psi, gamma, vx, vy, vz
     return vx, vy, vz
 
 
@@ -879,7 +882,7 @@ def _rollout_step(p, k, st, plan, traj, u, active, memo):
     is not stepped at all; the others need their leader's path); memo: (M, N, 2, 5), the velocities of
     :func:`_memo_velocity` (reset by :func:`_start`). A UAV holds its candidate's target while
     ``(k - 1) dt < hold``, then flies the nominal guidance, the leader to its goal, a follower to its slot;
-    then :func:`_coarse_step_at`."""
+    then :func:`_coarse_steps`' step."""
     dt, r_lim, q_lim, gamma_max, goal_r2, lookahead = plan.params[:6]
     pos, psi, gam, here = traj
     n, n_cand = psi.shape[1], psi.shape[0]
@@ -903,19 +906,26 @@ def _rollout_step(p, k, st, plan, traj, u, active, memo):
                                                    gamma_max)
         for i in range(n):      # after every UAV's guidance: the followers aim from the leader's start of step
             if active[m, i]:
-                _coarse_step_at(pos[m], psi[m], gam[m], st.speed[p], u[0], u[1], here[m], i,
-                                (dt, r_lim, q_lim, gamma_max), memo[m])
+                d_psi, new_gamma, mid_psi, mid_gamma = _coarse_angles(psi[m, i], gam[m, i], u[0, i], u[1, i],
+                                                                      (dt, r_lim, q_lim, gamma_max))
+                if here[m, i]:
+                    vx, vy, vz = _memo_velocity(memo, m, i, st.speed[p, i], mid_psi, mid_gamma)
+                    pos[m, i, 0], pos[m, i, 1], pos[m, i, 2] = _coarse_move(pos[m, i, 0], pos[m, i, 1],
+                                                                            pos[m, i, 2], vx, vy, vz, dt)
+                psi[m, i], gam[m, i] = wrap_angle(psi[m, i] + d_psi), new_gamma
                 here[m, i] = here[m, i] and _squared(st.goal[p, i, 0], st.goal[p, i, 1], st.goal[p, i, 2],
                                                      pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]) >= goal_r2
 
 
-def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=None):
+def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=None, need=None):
     """Fly every (env, UAV, candidate) of the search forward (the coarse model of baselines/search_model.py).
 
     Args:
         state, plan: see :class:`RolloutState`, :class:`RolloutPlan` (C-contiguous float64, bool alive).
         choice: None, or (P, N) int64, each UAV's chosen candidate (then against the chosen paths).
         req: None, or (P, N, M) float64 [m], thresholds that let a roll-out stop early (not with ``choice``).
+        need: None (all), or with ``choice`` (P, N) bool, the UAVs whose fr2 is wanted: the others' fr2 stay
+            inf and they fly their chosen candidate only (the leader flies every candidate a UAV flies).
 
     Returns:
         without ``choice``: (sep2, fr2, d_goal), each (P, N, M): least squared distance to the obstacles and
@@ -946,8 +956,13 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=Non
         return out + (exact,)
     if req is not None:
         raise ValueError("search_rollouts: req stops the roll-outs against the obstacles only, not with choice")
+    need = np.ones((p, n), np.bool_) if need is None else need
+    if not (isinstance(need, np.ndarray) and need.shape == (p, n) and need.dtype == np.bool_
+            and need.flags.c_contiguous):
+        raise ValueError(f"search_rollouts: need must be a C-contiguous bool array of shape {(p, n)} (P, N), got "
+                         f"{getattr(need, 'dtype', type(need).__name__)} {np.shape(need)}")
     out = (np.full((p, n, m), np.inf), np.full((p, n, n), np.inf))
-    _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), out)
+    _fly_against(tuple(state), tuple(plan), np.ascontiguousarray(choice, dtype=np.int64), need, out)
     return out
 
 
@@ -1066,7 +1081,7 @@ def _fly(state_t, plan_t, req, out, exact):
 
 
 @numba.njit(cache=True)
-def _fly_against(state_t, plan_t, choice, out):
+def _fly_against(state_t, plan_t, choice, need, out):
     st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
     fr2, pair2 = out
     dt, far = plan.params[0], plan.params[6]
@@ -1079,6 +1094,12 @@ def _fly_against(state_t, plan_t, choice, out):
     cx, cy, cz = np.empty(n), np.empty(n), np.empty(n)
     for p in range(n_env):
         _start(p, st, traj, active, memo)
+        for m in range(n_cand):     # the UAVs not needed fly their chosen path only; the leader what they fly
+            lead = need[p, 0] or choice[p, 0] == m
+            for i in range(1, n):
+                active[m, i] = need[p, i] or choice[p, i] == m
+                lead = lead or active[m, i]
+            active[m, 0] = lead
         for k in range(1, plan.last[p] + 1):
             _rollout_step(p, k, st, plan, traj, u, active, memo)
             if not k * dt <= plan.horizon[p]:
@@ -1093,6 +1114,8 @@ def _fly_against(state_t, plan_t, choice, out):
                 for j in range(n):
                     if j != i:
                         pair2[p, i, j] = min(pair2[p, i, j], _squared(cx[i], cy[i], cz[i], cx[j], cy[j], cz[j]))
+                if not need[p, i]:
+                    continue
                 for m in range(n_cand):
                     if here[m, i]:
                         best = np.inf
