@@ -33,8 +33,11 @@ it is safe and younger than ``refresh_s``, and only otherwise is the full set se
 
 The candidates are flown by the coarse forward model of :mod:`baselines.search_model`, one compiled
 pass per env (``dynamics.search_rollouts``: the loops over time steps, candidates, UAVs and obstacles
-are inside it); the choice is NumPy over (envs, UAVs, candidates). The search covers only the envs
-being re-planned, their detected obstacles and the UAV slots alive in them.
+are inside it); the choice is NumPy over (envs, UAVs, candidates). A UAV's roll-out of a candidate stops
+once it comes nearer the obstacles than the candidate allows (``ForwardModel.fly_until``: its figures
+are then not read, and where a fallback would read them every candidate is flown in full), and the
+re-choice flies every candidate only for the UAVs that re-choose: the same choices as flying everything.
+The search covers only the envs being re-planned, their detected obstacles and the UAV slots alive in them.
 """
 
 from __future__ import annotations

@@ -140,6 +140,8 @@ def test_fly_against_the_needed_uavs_only(case):
         assert np.isinf(got_fr[~need]).all()
     with pytest.raises(ValueError, match="search_rollouts: need"):
         model.fly_against(tpsi, tgam, hold, choice, need=need[:, :2])
+    with pytest.raises(ValueError, match="search_rollouts: need"):
+        search_rollouts(*model._arrays(tpsi, tgam, hold), need=need)
 
 
 def test_trajectories_are_the_numpy_forward_models_paths(case):

@@ -943,6 +943,8 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=Non
     """
     p, n, m = _check_rollout(state, plan, choice)
     if choice is None:
+        if need is not None:
+            raise ValueError("search_rollouts: need picks the UAVs flown against the chosen paths: only with choice")
         out = (np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
         if req is None:
             _fly(tuple(state), tuple(plan), np.empty((0, 0, 0)), out, np.empty((0, 0, 0), np.bool_))
