@@ -273,11 +273,16 @@ class SearchPolicy(SetpointPolicy):
         switch = c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))        # (P,N,M) [m]
         bonus = np.where(gather(self._own[rows], slot), 0.0, c.keep_bonus)                     # commitment
         args = (model, tpsi, tgam, hold, req, fr_safe, switch, bonus)
-        # the roll-outs stop where a UAV falls below req; the choice reads what they leave out only where a
-        # UAV has no candidate above req, and then every candidate is flown in full
-        picked = self._choose(*args, *model.fly_until(tpsi, tgam, hold, req))
-        if picked is None:
-            picked = self._choose(*args, *model.fly(tpsi, tgam, hold), None)
+        # the roll-outs stop where a UAV falls below req; the choice reads what they leave out only in a
+        # fallback (a UAV with no candidate above req, or in a re-choice none clear of the others' paths as
+        # well): those envs are flown again in full (each env's roll-outs and choice are its own) and chosen again
+        sep, fr, d_goal, exact = model.fly_until(tpsi, tgam, hold, req)
+        picked, again = self._choose(*args, sep, fr, d_goal, exact)
+        while picked is None:
+            sub = np.flatnonzero(again)
+            sep[sub], fr[sub], d_goal[sub] = model.take(sub).fly(tpsi[sub], tgam[sub], hold[sub])
+            exact[sub] = True
+            picked, again = self._choose(*args, sep, fr, d_goal, exact)
         choice, split, best_form, cost, sep = picked
         self.counts["split"] += int((split & (alive.sum(-1) > 1)).sum())
         on_nom = (choice == C_NOM) | ~alive
@@ -293,9 +298,9 @@ class SearchPolicy(SetpointPolicy):
                      "best_formation_cost": best_form, "horizon": model.horizon}
 
     def _choose(self, model, tpsi, tgam, hold, req, fr_safe, switch, bonus, sep, fr, d_goal, exact):
-        """The choice of :meth:`_search` from the roll-outs (``ForwardModel.fly_until``'s, or ``fly``'s with
-        ``exact`` None): (choice (P, N), split (P,), best formation cost (P,), cost, sep (P, N, M)), or None
-        where it would read a figure that is not ``exact``."""
+        """The choice of :meth:`_search` from the roll-outs (``ForwardModel.fly_until``'s): ((choice (P, N), split
+        (P,), best formation cost (P,), cost, sep (P, N, M)), None), or (None, again (P,) bool) when it would read
+        figures that are not ``exact`` of the envs ``again``."""
         c, alive = self.config, model.alive
         cost = d_goal + switch
         cost[..., C_PREV] -= bonus
@@ -309,18 +314,19 @@ class SearchPolicy(SetpointPolicy):
         best_form = form_cost[np.arange(len(tpsi)), m_form]
         # 2. split: each UAV its own cheapest safe candidate, else its largest separation
         stuck = ~ok.any(-1)
-        if exact is not None and (stuck & ~exact.all(-1)).any():
-            return None
+        again = (stuck & ~exact.all(-1)).any(-1)
+        if again.any():
+            return None, again
         own = np.where(stuck, np.argmax(sep, axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
         split = (alive.sum(-1) > 1) & (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form)
         split |= ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
         choice = np.where(split[:, None], own, m_form[:, None])
         multi = np.flatnonzero(split & (alive.sum(-1) > 1))
         if multi.size:
-            resolved = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi], sep[multi],
-                                ok[multi], cost[multi], fr_safe, None if exact is None else exact[multi])
-            if resolved is None:
-                return None
+            resolved, again[multi] = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
+                                              sep[multi], ok[multi], cost[multi], fr_safe, exact[multi])
+            if again.any():
+                return None, again
             choice[multi] = resolved
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
             # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
@@ -329,7 +335,7 @@ class SearchPolicy(SetpointPolicy):
                 _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi]))
             choice[multi[back]] = m_form[multi[back], None]      # unsafe, or the resolved split no longer pays
             split[multi[back]] = False
-        return choice, split, best_form, cost, sep
+        return (choice, split, best_form, cost, sep), None
 
     def _candidates(self, psi_nom, gam_nom, alive, rows, slot, now, gamma_max, full=True):
         """Targets (P, N, M): heading, flight-path angle [rad] and hold [s] of every candidate.
@@ -372,27 +378,26 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
     return side.astype(np.int64)
 
 
-def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact=None):
+def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
     """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
     priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
-    Returns the new choice (P, N), or None where a re-choice would read a ``sep`` that is not ``exact``
-    (P, N, M; None: all are)."""
+    Returns the new choice (P, N) and again (P,) bool, the envs whose re-choice would read a ``sep`` that is
+    not ``exact`` (P, N, M)."""
     pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
     _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
     conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
+    again = np.zeros(len(choice), bool)
     if not conf.size:
-        return choice
+        return choice, again
     out = choice.copy()
-    redo = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf], ok[conf],
-                 cost[conf], fr_safe, None if exact is None else exact[conf])
-    if redo is None:
-        return None
-    out[conf] = redo
-    return out
+    out[conf], again[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf],
+                                   ok[conf], cost[conf], fr_safe, exact[conf])
+    return out, again
 
 
 def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
-    """The re-choice of :func:`_resolve` for envs with a conflict (None: it would read a ``sep`` not ``exact``)."""
+    """The re-choice of :func:`_resolve` for envs with a conflict, and the envs whose re-choice would read a
+    ``sep`` that is not ``exact``."""
     n = choice.shape[1]
     alive = model.alive
     _, pair = model.fly_against(tpsi, tgam, hold, choice, need=np.zeros(choice.shape, bool))   # chosen paths
@@ -406,7 +411,6 @@ def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
     d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
-    if exact is not None and (redo & ~good.any(-1) & ~exact.all(-1)).any():   # the best effort reads every sep
-        return None
+    again = (redo & ~good.any(-1) & ~exact.all(-1)).any(-1)       # the best effort reads every sep
     best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
-    return np.where(redo, best, choice)
+    return np.where(redo, best, choice), again

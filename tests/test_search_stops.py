@@ -32,18 +32,17 @@ def _in_full(self, tpsi, tgam, hold, req):
 
 
 def test_search_with_stopping_roll_outs_is_the_search_in_full(monkeypatch):
-    # encounters_v1 entries 3 and 6: a UAV with no candidate above req, so the choice re-flies (counted)
+    # encounters_v1 entries 3 and 6: a UAV with no candidate above req, so the search re-flies envs (counted)
     entries = [load_suite("encounters_v1")[j] for j in (3, 6)]
-    choose, refly = SearchPolicy._choose, []
+    fly, refly = ForwardModel.fly, []
 
-    def counted(self, *args):
-        out = choose(self, *args)
-        refly.append(out is None)
-        return out
+    def counted(self, tpsi, tgam, hold):
+        refly.append(tpsi.shape[2] > 2)        # the whole candidate set: a re-fly (a re-choice flies one each)
+        return fly(self, tpsi, tgam, hold)
 
-    monkeypatch.setattr(SearchPolicy, "_choose", counted)
+    monkeypatch.setattr(ForwardModel, "fly", counted)
     rows, log = _flight(entries)
-    assert sum(refly) >= 2 and len(refly) > 100
+    assert sum(refly) >= 2
     monkeypatch.setattr(ForwardModel, "fly_until", _in_full)
     want_rows, want_log = _flight(entries)
     assert rows == want_rows
