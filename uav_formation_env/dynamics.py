@@ -554,15 +554,19 @@ def manoeuvre_extremes(arrays: ManoeuvreArrays, params: StepParams, steps, hold:
 
 
 @numba.njit(cache=True)
-def _line_fate(track, vel_obs, n_obs, s, steps, x, y, z, va, vb, dt, best, floor):
-    """What the samples after ``s`` hold for a UAV at (x, y, z) moving by ``va``, ``vb``, ``va``, ... [m/s] per
-    step, and in how many steps to ask again (the last vertex of a closing line, >= 1): fate 1 when none can
-    come below ``best`` (squared [m^2]), 2 when one is sure to be at or below ``floor``, else 0.
+def _line_fate(obs, s, steps, at, vels, dt, best, floor):
+    """What the samples after ``s`` hold for a UAV at ``at`` = (x, y, z) moving by ``vels`` = (va, vb): va, vb,
+    va, ... [m/s] per step, among ``obs`` = (track, vel_obs, n_obs), and in how many steps to ask again (the last
+    vertex of a closing line, >= 1): fate 1 when none can come below ``best`` (squared [m^2]), 2 when one is
+    sure to be at or below ``floor``, else 0.
 
     For each obstacle and each parity of the later samples the relative motion over two steps ``W`` is a line:
     ``|r + j W|^2`` grows with j when ``r . W >= 0``, else it is least at the sample nearest its vertex; either
     claim holds with a margin that absorbs the rounding of the remaining steps (a position error below
     ``delta``)."""
+    track, vel_obs, n_obs = obs
+    x, y, z = at
+    va, vb = vels
     left = steps - s
     opening, wait = True, 1
     for k in range(n_obs):
@@ -597,11 +601,14 @@ def _line_fate(track, vel_obs, n_obs, s, steps, x, y, z, va, vb, dt, best, floor
 
 
 @numba.njit(cache=True)
-def _fly_manoeuvre(track, vel_obs, n_obs, steps, x, y, z, psi0, gamma0, speed, u_psi, u_gamma, p, floor):
-    """One UAV holding the setpoints (u_psi, u_gamma) from (x, y, z, psi0, gamma0): its least squared distance
-    to the ``n_obs`` obstacles of ``track`` over ``steps`` steps, or a value <= floor as soon as that least is
-    sure to be <= floor (the running least is, or a later sample will be: :func:`_line_fate`). It stops once no
-    later sample can be lower (:func:`_line_fate`)."""
+def _fly_manoeuvre(obs, steps, start, u, p, floor):
+    """One UAV holding the setpoints ``u`` = (u_psi, u_gamma) from ``start`` = (x, y, z, psi0, gamma0, speed): its
+    least squared distance to the ``n_obs`` obstacles of ``obs`` = (track, vel_obs, n_obs) over ``steps`` steps,
+    or a value <= floor as soon as that least is sure to be <= floor (the running least is, or a later sample
+    will be: :func:`_line_fate`). It stops once no later sample can be lower (:func:`_line_fate`)."""
+    track, vel_obs, n_obs = obs
+    x, y, z, psi0, gamma0, speed = start
+    u_psi, u_gamma = u
     h, g, best = psi0, gamma0, np.inf
     # the Eq. (3) velocities of the last two attitudes, as in _manoeuvre_separations (exact: the same inputs);
     # the attitudes of the last two steps (ha, ga one step back with its velocity va, hb, gb two)
@@ -624,7 +631,7 @@ def _fly_manoeuvre(track, vel_obs, n_obs, steps, x, y, z, psi0, gamma0, speed, u
             h0, g0, v0 = h, g, v
         # the attitude two steps back again: period 1 or 2 from here on (the Eq. 4 update depends on it alone)
         if s >= check and h == hb and g == gb and s + 1 < steps:
-            fate, wait = _line_fate(track, vel_obs, n_obs, s, steps, x, y, z, v, va, p.dt, best, floor)
+            fate, wait = _line_fate(obs, s, steps, (x, y, z), (v, va), p.dt, best, floor)
             if fate == 1:
                 return best
             if fate == 2:
@@ -662,8 +669,8 @@ def _manoeuvre_extremes(arrays_t, params_t, steps, hold, out):
                 out[0, b, i] = out[1, b, i] = np.inf
                 continue
             args = (pos[b, i, 0], pos[b, i, 1], pos[b, i, 2], psi[b, i], gamma[b, i], speed[b, i])
-            held = _fly_manoeuvre(track, vel_obs, n_obs, steps[b], *args, psi[b, i] + targets[hold, 0],
-                                  targets[hold, 1], p, -np.inf)
+            obs = (track, vel_obs, n_obs)
+            held = _fly_manoeuvre(obs, steps[b], args, (psi[b, i] + targets[hold, 0], targets[hold, 1]), p, -np.inf)
             # the order only: each manoeuvre's miss distance flying straight at its target attitude from now on
             for m in range(n_man):
                 vx, vy, vz = _velocity(speed[b, i], psi[b, i] + targets[m, 0], targets[m, 1])
@@ -677,8 +684,8 @@ def _manoeuvre_extremes(arrays_t, params_t, steps, hold, out):
             top = held
             for m in np.argsort(-miss):
                 if m != hold:
-                    top = max(top, _fly_manoeuvre(track, vel_obs, n_obs, steps[b], *args, psi[b, i] + targets[m, 0],
-                                                  targets[m, 1], p, top))
+                    top = max(top, _fly_manoeuvre(obs, steps[b], args, (psi[b, i] + targets[m, 0], targets[m, 1]), p,
+                                                  top))
             out[0, b, i], out[1, b, i] = np.sqrt(top), np.sqrt(held)
 
 
