@@ -4,6 +4,7 @@ resume after a crash (and a torn write) equal to an uninterrupted run, Ctrl-C, b
 import importlib.util
 import json
 import math
+import os
 import re
 
 import numpy as np
@@ -253,3 +254,21 @@ def test_argparse_errors_are_one_line(capsys, args):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("uav-formation montecarlo: error: argument "), err
+
+
+def test_the_cli_uses_the_available_cpus_and_refilled_rows_by_default(monkeypatch, tmp_path):
+    """A bare ``montecarlo`` (the issue's command) runs one worker per CPU it may use, 250 rows each; the flags win."""
+    from training import sweep
+    from training.cli_args import available_cpus
+
+    seen = []
+    monkeypatch.setattr(mc, "run_montecarlo", lambda *a, **k: seen.append(k) or None)
+    monkeypatch.setattr(sweep, "run_sweep", lambda *a, **k: seen.append(k) or None)
+    assert main(["montecarlo", "--policy", "goal", "--encounters", "4", "--out", str(tmp_path / "a")]) == 130
+    assert main(["montecarlo", "--policy", "goal", "--encounters", "4", "--workers", "1", "--rows", "7",
+                 "--out", str(tmp_path / "b")]) == 130
+    assert main(["sweep", "--policy", "goal", "--param", "comm_loss", "--values", "0", "--encounters", "2",
+                 "--out", str(tmp_path / "c")]) == 130
+    cpus = available_cpus()
+    assert cpus == (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    assert [(k["workers"], k.get("rows_in_flight")) for k in seen] == [(cpus, mc.DEFAULT_ROWS), (1, 7), (cpus, None)]

@@ -45,13 +45,23 @@ def check_out_dir(out, flag: str = "--out") -> Path:
     return path
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one, else ``os.cpu_count()``)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(len(os.sched_getaffinity(0)), 1)
+    return max(os.cpu_count() or 1, 1)
+
+
 def add_batch_args(parser, batch_default: int, preset_default: str, presets) -> None:
     """``--seed``, ``--workers``, ``--batch``, ``--preset`` of the batched-run commands (montecarlo, sweep).
 
-    Argparse's own errors (not an int, a bad choice) then print one line naming the command, not the usage.
+    ``--workers`` defaults to :func:`available_cpus`: the rows do not depend on it (a test), so a batched run uses
+    the machine unless told otherwise. Argparse's own errors (not an int, a bad choice) then print one line naming
+    the command, not the usage.
     """
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0); batch i draws from rng([seed, i])")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--workers", type=int, default=available_cpus(),
+                        help=f"processes (default: the CPUs this process may use, {available_cpus()} here)")
     parser.add_argument("--batch", type=int, default=batch_default,
                         help=f"encounters per batch, one fsync'd write each (default {batch_default})")
     parser.add_argument("--preset", default=preset_default,

@@ -49,6 +49,10 @@ from .policies import policy_choices, resolve_policy
 from .runner import BACKENDS, run_suite_entries, worker_pool
 
 COUNTERFACTUAL = "goal"
+#: the CLI's env rows in flight per worker: the expert's CPU over 500 encounters, one process, was 17.6-18.3 s at
+#: 250 rows against 19.3 at 150, 20.2 at 350 and 18.4 at 500 (one row each, then the batch waits for its longest
+#: episode); docs/performance.md, "Defaults of the batched runs"
+DEFAULT_ROWS = 250
 
 
 def check_args(policy, encounters, seed, workers, batch, backend, rows=None) -> None:
@@ -185,9 +189,10 @@ def register(subparsers) -> None:
                                                    "shield:NAME: any of them behind the safety shield")
     p.add_argument("--encounters", type=int, required=True, help="number of encounters")
     add_batch_args(p, 1000, DEFAULT_PRESET, PRESETS)
-    p.add_argument("--rows", type=int, default=None,
-                   help="env rows in flight per worker (default: the worker's share of a batch); fewer rows "
-                        "refill each ended row with the next encounter: the same rows, fewer idle ones")
+    p.add_argument("--rows", type=int, default=DEFAULT_ROWS,
+                   help=f"env rows in flight per worker (default {DEFAULT_ROWS}, or the worker's share of a batch if "
+                        "that is smaller); fewer rows than encounters refill each ended row with the next one: the "
+                        "same rows, fewer idle ones")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                    help="override an EncounterConfig field in every variant, e.g. --set n_obstacles=[2,4] "
                         "(JSON; repeatable)")
