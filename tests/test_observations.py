@@ -175,3 +175,38 @@ def test_margin_flag_off_is_bit_identical_and_on_only_adds_its_block():
 def test_margin_features_must_be_a_bool():
     with pytest.raises(ValueError, match=r"ObsConfig\.margin_features.*True or False"):
         random_config(margin_features="yes")
+
+
+def test_cone_block_is_the_readme_formula_of_the_full_cone_analysis():
+    """Each observed obstacle's cone entries are phi_s_H / pi, beta_H / (pi/2), d_p sin|phi| / d_RG, S_H / d_RG and
+    S_V / d_RG (0 where undefined) of the heading plane's full cone analysis (d_g = 1.05 d_C, no cone merged),
+    over random flights; the obstacle of an item found by its distance entry."""
+    from uav_formation_env.cones import analyze_cones, relative_geometry
+
+    enc = EncounterConfig(n_uavs=(1, 1), n_obstacles=(1, 3), max_encounter_time=100.0, goal_margin=20.0)
+    cfg = random_config(cone_features=True)
+    env = BatchedEnv("random", 8, cfg, enc, labels=False)
+    obs, lay, r0 = env.reset(seeds=list(range(40, 48))), env.layout, cfg.sensor.d_rg
+    p_sc = r0 * cfg.obs.position_scale
+    rng = np.random.default_rng(5)
+    checked = s_seen = 0
+    for _ in range(80):
+        ws = env.world_state
+        geo = relative_geometry(ws)
+        cone = analyze_cones(ws, geo, np.zeros(geo.dist.shape, bool), cfg.sensor.d_c, 1.05 * cfg.sensor.d_c,
+                             cfg.dynamics)
+        want = np.stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
+                         np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)], -1)
+        for b in np.nonzero(env.active[:, 0])[0]:
+            for r in range(lay.k_obstacles):
+                item = obs[b, 0, lay["obstacle", r]]
+                got = obs[b, 0, lay["cone", r]]
+                if item[7] == 0:
+                    assert not got.any()
+                    continue
+                j = np.argmin(np.abs(geo.dist[b, 0] / p_sc - item[6]) + 1e9 * ~ws.obs_mask[b])
+                np.testing.assert_allclose(got, np.clip(want[b, 0, j], -1, 1), rtol=1e-6, atol=1e-7)
+                checked += 1
+                s_seen += int(got[3] != 0)
+        obs = env.step(rng.uniform(-0.3, 0.3, (8, env.n_max, 2)))[0]
+    assert checked > 100 and s_seen > 10

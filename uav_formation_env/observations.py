@@ -22,7 +22,7 @@ import numpy as np
 from .config import EnvConfig
 from .dynamics import velocity
 from .formation import formation_slots
-from .geometry import line_of_sight, relative_velocity, stack
+from .geometry import line_of_sight, relative_velocity
 from .state import WorldState
 
 #: Rows of the README observation table: (block, entries per item, description).
@@ -109,7 +109,9 @@ class ObsLayout:
 
 
 _F32 = np.float32
-_NO_CONE = np.zeros((0, 1, 1, 1))  # the cone (and margin) argument without those features
+_F64_MAX = np.finfo(np.float64).max
+_NO_CONE = np.zeros((0, 1, 1, 1))  # the margin argument without those features
+_NO_CONE_CELLS = (np.zeros((0, 1, 1)),) * 6  # the cone argument without those features
 #: Scales of the margin block: the band d_C .. 1.1 d_C maps to 0 .. 1, time to CPA in minutes.
 MARGIN_BAND = 0.1
 MARGIN_TIME_S = 60.0
@@ -155,9 +157,10 @@ class ObsObstacles(NamedTuple):
     """The obstacle arrays an observation reads.
 
     Attributes:
-        pos, vel: (B, K, 3) [m], [m/s]; mask: (B, K) bool, the real obstacle slots; cone: (5, B, N, K)
-        cone features of every (UAV, obstacle) pair and margin: (3, B, N, K) margin entries, float64
-        (each empty, ``_NO_CONE``, without its block).
+        pos, vel: (B, K, 3) [m], [m/s]; mask: (B, K) bool, the real obstacle slots; cone: six (B, N, K)
+        float64 arrays of the heading plane's cone analysis (phi_s, beta, d_p, |phi|, then S_paper of the heading
+        and the vertical plane), from which :func:`_cone_entries` makes the features of the cells observed; margin:
+        (3, B, N, K) margin entries, float64 (each empty, ``_NO_CONE_CELLS`` / ``_NO_CONE``, without its block).
     """
 
     pos: np.ndarray
@@ -201,6 +204,31 @@ def _put_item(out, at, d, w, dist, ok, frame, scale):
     out[b, i, o + 5] = wz * okf / v_sc
     out[b, i, o + 6] = dist * okf / p_sc
     out[b, i, o + 7] = okf
+
+
+@numba.njit(cache=True, inline="always")
+def _finite(x):
+    """``np.nan_to_num`` of one float64: NaN -> 0, +-inf -> +-the largest float64."""
+    if x != x:
+        return 0.0
+    if x == np.inf:
+        return _F64_MAX
+    if x == -np.inf:
+        return -_F64_MAX
+    return x
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_entries(cone, b, i, j, r0, f):
+    """Entry f of the cone block for cell (b, i, j): phi_s_H / pi, beta_H / (pi/2), CPA = d_p sin|phi| / d_RG,
+    S_H / d_RG and S_V / d_RG (0 where undefined), float64 (``cone``: see :class:`ObsObstacles`)."""
+    if f == 0:
+        return cone[0][b, i, j] / np.pi
+    if f == 1:
+        return cone[1][b, i, j] / (np.pi / 2)
+    if f == 2:
+        return cone[2][b, i, j] * np.sin(cone[3][b, i, j]) / r0
+    return _finite(cone[f + 1][b, i, j] / r0)
 
 
 @numba.njit(cache=True)
@@ -280,10 +308,10 @@ def _observe_kernel(uav_t, obs_t, params_t, out):
                     _put_item(out, (b, i, i_obs + 8 * r), (op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2]),
                               (ov[j, 0] - v[i, 0], ov[j, 1] - v[i, 1], ov[j, 2] - v[i, 2]), d_obs[i, j], ok, (ci, si),
                               scale)
-                    if cone.shape[0]:
+                    if cone[0].shape[0]:  # only the observed cells' features are computed
                         okd = 1.0 if ok else 0.0
                         for f in range(5):
-                            out[b, i, i_cone + 5 * r + f] = _F32(cone[f, b, i, j] * okd)
+                            out[b, i, i_cone + 5 * r + f] = _F32(_cone_entries(cone, b, i, j, prm.d_rg, f) * okd)
                     if margin.shape[0]:
                         okd = 1.0 if ok else 0.0
                         for f in range(3):
@@ -333,13 +361,12 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
             mask = np.broadcast_to(mask, (b, n))
         except ValueError:
             raise ValueError(f"observe: mask must have shape (B, N) = {(b, n)}, got {mask.shape}") from None
-    cone_f = _NO_CONE
+    cone_f = _NO_CONE_CELLS
     if layout.cone_features and min(layout.k_obstacles, k):
         if cone is None:
             raise ValueError("observe: cone features need the ConeAnalysis of the state (cone=)")
-        r0 = sen.d_rg
-        cone_f = stack([cone.phi_s[0] / np.pi, cone.beta[0] / (np.pi / 2), cone.d_p[0] * np.sin(cone.aphi[0]) / r0,
-                        np.nan_to_num(cone.s_paper[0] / r0), np.nan_to_num(cone.s_paper[1] / r0)])
+        cone_f = tuple(np.ascontiguousarray(a, dtype=float) for a in (
+            cone.phi_s[0], cone.beta[0], cone.d_p[0], cone.aphi[0], cone.s_paper[0], cone.s_paper[1]))
     vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
     margin_f = _NO_CONE
     if layout.margin_features and min(layout.k_obstacles, k):
