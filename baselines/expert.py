@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from uav_formation_env.cones import ConeAnalysis, analyze_cones, relative_geometry
+from uav_formation_env.cones import ConeAnalysis, analyze_cones, detection_geometry
 from uav_formation_env.config import EnvConfig
 from uav_formation_env.dynamics import velocity
-from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
-from uav_formation_env.guidance import eq23_setpoints, nominal_guidance
+from uav_formation_env.geometry import EPS, norm
+from uav_formation_env.guidance import eq23_setpoints, nominal_flight, nominal_guidance
 from uav_formation_env.state import WorldState
 
 from .expert_config import COMPLETIONS, ESCAPES, HEADING_SOLVERS, LEADERS, VERTICAL_PLANES, ExpertConfig
@@ -110,22 +110,21 @@ class CollisionConeExpert:
         (Eq. 19-21), the latch and the completion (Def. 3.3 plus t_m; "goal_clear" also asks the 5.12
         nominal heading not to turn back in).
 
-        The geometry, its threat and opening tests and the nominal velocity in NumPy; the latch, the timers and
-        the completions with their re-entry test in one compiled pass
-        (:func:`~baselines.expert_kernels.detect_cells`)."""
+        The nominal angles with their velocity and the state's (:func:`~uav_formation_env.guidance.nominal_flight`),
+        the geometry with its threat and opening tests (:func:`~uav_formation_env.cones.detection_geometry`), then
+        the latch, the timers and the completions with their re-entry test
+        (:func:`~baselines.expert_kernels.detect_cells`): three compiled passes."""
         c, e, m = self.config, self.env_config, self.memory
         b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
-        geo = relative_geometry(state)
-        psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
+        psi_nom, gam_nom, vel_nom, vel = nominal_flight(state, e, c.freeze_radius)
+        geo, threat, opening = detection_geometry(state, e.sensor.d_c, vel)
         goal_clear = c.completion == "goal_clear"
-        vel_nom = velocity(state.uav_speed, psi_nom, gam_nom) if goal_clear else geo.vel   # geo.vel: not read
-        cells = lambda dtype=bool: np.empty((b, n, k), dtype)  # noqa: E731
-        out = DetectOutputs(cells(), np.empty((b, 1 if c.shared_detection else n, k), bool), cells(), cells(),
-                            cells(float), cells(), np.empty((b, n), bool), np.empty((b, n), bool),
+        cells = np.empty((4, b, n, k), bool)      # one block for the (B,N,K) flags: valid, new, avoiding, done
+        out = DetectOutputs(cells[0], np.empty((b, 1 if c.shared_detection else n, k), bool), cells[1], cells[2],
+                            np.empty((b, n, k)), cells[3], np.empty((b, n), bool), np.empty((b, n), bool),
                             np.empty(b, np.int64))
-        threat = (geo.wn > EPS) & is_threat(geo.cphi, geo.dist, geo.phi, e.sensor.d_c)
         elapsed = (state.t - m.t_seen) * e.dynamics.dt                  # decision interval, delay
-        detect_cells(DetectInputs(geo.dist, threat, is_opening(geo.cphi), geo.r, vel_nom,
+        detect_cells(DetectInputs(geo.dist, threat, opening, geo.r, vel_nom,
                                   np.asarray(state.obs_vel, dtype=float), state.obs_mask, state.alive, m.avoiding,
                                   m.timer, elapsed),
                      DetectParams(float(e.sensor.d_rg), c.t_m - 1e-9, c.shared_detection, goal_clear,

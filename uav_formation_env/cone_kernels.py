@@ -60,6 +60,65 @@ def cos_detection(rx, ry, rz, wx, wy, wz, r_norm, w_norm):
     return 0.0
 
 
+@numba.njit(cache=True)
+def norm3(x, y, z):
+    """|(x, y, z)| as NumPy's ``sqrt(einsum("...i,...i->...", v, v))`` adds it on this build (its pairwise SIMD loop:
+    (x^2 + z^2) + y^2, checked against ``geometry.norm`` on millions of vectors and on the recorded streams) [m].
+    Other builds may add in another order: tests compare the two within 1e-12 relative, not bit for bit."""
+    return np.sqrt((x * x + z * z) + y * y)
+
+
+class GeometryOutputs(NamedTuple):
+    """What :func:`geometry_cells` writes, (B,N,K) cells: r, w (B,N,K,3) line of sight [m] and relative velocity
+    [m/s]; dist, wn: their norms; cphi, phi: Eq. (8)'s cos(phi) and phi [rad]; threat: bool, |w| > EPS and
+    Eq. (19)-(20) (closing, CPA below d_c); opening: bool, Def. 3.3's cos(phi) < 0 (threat and opening are
+    written only if they have B rows: pass empty (0, N, K) arrays for none)."""
+
+    r: np.ndarray
+    w: np.ndarray
+    dist: np.ndarray
+    wn: np.ndarray
+    cphi: np.ndarray
+    phi: np.ndarray
+    threat: np.ndarray
+    opening: np.ndarray
+
+
+def geometry_cells(uav_pos, vel, obs_pos, obs_vel, d_c, out: GeometryOutputs) -> None:
+    """The relative geometry of every (env, UAV, obstacle) cell into ``out`` in one pass (spec 5.2: Eq. 1, 8, 9,
+    the threat test of Eq. 19-20 and Def. 3.3's opening test), the operations of ``geometry.line_of_sight``,
+    ``relative_velocity``, ``norm``, ``detection_angle``, ``is_threat`` and ``is_opening`` in their order.
+
+    Args:
+        uav_pos, vel: (B,N,3) UAV positions [m] and velocities [m/s]; obs_pos, obs_vel: (B,K,3) [m], [m/s].
+        d_c: collision radius of the threat test [m]; out: see :class:`GeometryOutputs`.
+    """
+    _geometry_cells(uav_pos, vel, obs_pos, obs_vel, float(d_c), tuple(out))
+
+
+@numba.njit(cache=True)
+def _geometry_cells(uav_pos, vel, obs_pos, obs_vel, d_c, out_t):
+    out = GeometryOutputs(*out_t)
+    n_env, n, k_n = out.dist.shape
+    tests = out.threat.shape[0] > 0
+    for b in range(n_env):
+        for i in range(n):
+            for k in range(k_n):
+                rx, ry, rz = obs_pos[b, k, 0] - uav_pos[b, i, 0], obs_pos[b, k, 1] - uav_pos[b, i, 1], \
+                    obs_pos[b, k, 2] - uav_pos[b, i, 2]
+                wx, wy, wz = vel[b, i, 0] - obs_vel[b, k, 0], vel[b, i, 1] - obs_vel[b, k, 1], \
+                    vel[b, i, 2] - obs_vel[b, k, 2]
+                dist, wn = norm3(rx, ry, rz), norm3(wx, wy, wz)
+                cphi = cos_detection(rx, ry, rz, wx, wy, wz, dist, wn)
+                phi = np.arccos(cphi)
+                out.r[b, i, k, 0], out.r[b, i, k, 1], out.r[b, i, k, 2] = rx, ry, rz
+                out.w[b, i, k, 0], out.w[b, i, k, 1], out.w[b, i, k, 2] = wx, wy, wz
+                out.dist[b, i, k], out.wn[b, i, k], out.cphi[b, i, k], out.phi[b, i, k] = dist, wn, cphi, phi
+                if tests:   # is_threat's CPA |r| sin(phi) only where the other tests pass (same booleans)
+                    out.threat[b, i, k] = wn > EPS and cphi >= 0.0 and dist * np.sin(phi) < d_c
+                    out.opening[b, i, k] = cphi < 0.0
+
+
 @numba.vectorize(["float64(float64, float64)"], cache=True)
 def cone_half_angle(distance, radius):
     """Collision-cone half-angle beta+ of Eq. (29) (beta- = -beta+, Eq. 32) [rad], a ufunc.

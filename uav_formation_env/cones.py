@@ -16,9 +16,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cone_kernels import ConeInputs, ConeOutputs, ConeParams, cone_analysis, cone_half_angle, joint_cells
+from .cone_kernels import (
+    ConeInputs,
+    ConeOutputs,
+    ConeParams,
+    GeometryOutputs,
+    cone_analysis,
+    cone_half_angle,
+    geometry_cells,
+    joint_cells,
+)
 from .dynamics import velocity
-from .geometry import PLANE_H, PLANE_V, detection_angle, line_of_sight, norm, project_planes, relative_velocity
+from .geometry import PLANE_H, PLANE_V, norm, project_planes
 from .state import WorldState
 
 H, V = PLANE_H, PLANE_V
@@ -95,14 +104,31 @@ def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
     return out[0].reshape(2, b, n), out[1].reshape(2, b, n)
 
 
-def relative_geometry(state: WorldState) -> Geometry:
-    """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2)."""
-    vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
-    r = line_of_sight(state.uav_pos, state.obs_pos)
-    w = relative_velocity(vel, state.obs_vel)
-    dist, wn = norm(r), norm(w)
-    cphi, phi = detection_angle(r, w, dist, wn)
-    return Geometry(r, w, vel, dist, wn, cphi, phi)
+def relative_geometry(state: WorldState, vel=None) -> Geometry:
+    """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2), in one compiled pass
+    (:func:`~uav_formation_env.cone_kernels.geometry_cells`); ``vel``: (B,N,3) the UAVs' velocity if the caller
+    has it (Eq. 3 of the state otherwise) [m/s]."""
+    return _geometry(state, vel)[0]
+
+
+def detection_geometry(state: WorldState, d_c: float, vel=None) -> tuple[Geometry, np.ndarray, np.ndarray]:
+    """:func:`relative_geometry` and, in the same pass, its tests: (geo, threat, opening), threat (B,N,K) bool
+    ``|w| > EPS`` and Eq. (19)-(20) with the collision radius ``d_c`` [m] (``geometry.is_threat``), opening
+    (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``)."""
+    return _geometry(state, vel, d_c)
+
+
+def _geometry(state: WorldState, vel, d_c=None):
+    """(Geometry, threat, opening) of :func:`detection_geometry`; without ``d_c`` the tests are empty (0,N,K)."""
+    b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
+    if vel is None:
+        vel = velocity(state.uav_speed, state.uav_psi, state.uav_gamma)
+    cells, tests = (b, n, k), (b if d_c is not None else 0, n, k)
+    out = GeometryOutputs(np.empty(cells + (3,)), np.empty(cells + (3,)), np.empty(cells), np.empty(cells),
+                          np.empty(cells), np.empty(cells), np.empty(tests, bool), np.empty(tests, bool))
+    geometry_cells(np.asarray(state.uav_pos, dtype=float), vel, np.asarray(state.obs_pos, dtype=float),
+                   np.asarray(state.obs_vel, dtype=float), 0.0 if d_c is None else d_c, out)
+    return Geometry(out.r, out.w, vel, out.dist, out.wn, out.cphi, out.phi), out.threat, out.opening
 
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,

@@ -701,10 +701,7 @@ def guidance_command(angle, angle_hat, k, tau, wrap=False):
         k: gain > 0 [1/s]; tau: time constant of Eq. (4) [s].
         wrap: wrap the error (headings) or not (flight-path angles).
     """
-    err = angle - angle_hat
-    if wrap:
-        err = wrap_angle(err)
-    return angle - k * tau * err
+    return eq23_command(angle, angle_hat, k * tau, bool(wrap))   # the ufunc of :func:`_eq23_at`, defined below
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -822,64 +819,6 @@ def _slot_angles_at(lead, cos_lead, sin_lead, off, pos, lookahead, gamma_max):
     aim_x, aim_y = sx + lookahead * c, sy + lookahead * s
     return np.arctan2(aim_y - pos[1], aim_x - pos[0]), min(max(np.arctan2(sz - pos[2], lookahead), -gamma_max),
                                                            gamma_max)
-
-
-@numba.njit(cache=True)
-def _goal_angles_cells(pos, goal, gamma_max, psi, gam):
-    for j in range(pos.shape[0]):
-        psi[j], gam[j] = _goal_angles_at(pos[j], goal[j], gamma_max)
-
-
-def goal_angles(pos, goal, gamma_max):
-    """The nominal guidance toward goal points (spec 5.12, no freeze; :func:`_goal_angles_at` per point).
-
-    Args:
-        pos, goal: (..., 3) positions and goal points [m] (broadcast together); gamma_max [rad].
-
-    Returns:
-        (psi, gamma), each (...) [rad].
-    """
-    pos, goal = np.broadcast_arrays(np.asarray(pos, dtype=float), np.asarray(goal, dtype=float))
-    shape = pos.shape[:-1]
-    p, g = np.ascontiguousarray(pos.reshape(-1, 3)), np.ascontiguousarray(goal.reshape(-1, 3))
-    psi, gam = np.empty(len(p)), np.empty(len(p))
-    _goal_angles_cells(p, g, float(gamma_max), psi, gam)
-    return psi.reshape(shape), gam.reshape(shape)
-
-
-@numba.njit(cache=True)
-def _slot_angles_cells(lead, lead_psi, off, pos, params, psi, gam):
-    lookahead, gamma_max = params
-    for j in range(lead.shape[0]):
-        c, s = np.cos(lead_psi[j]), np.sin(lead_psi[j])
-        for i in range(off.shape[1]):
-            psi[j, i], gam[j, i] = _slot_angles_at(lead[j], c, s, off[j, i], pos[j, i], lookahead, gamma_max)
-
-
-def slot_angles(lead_pos, lead_psi, offsets, pos, lookahead, gamma_max):
-    """The followers' nominal guidance (spec 5.12; :func:`_slot_angles_at` per UAV): toward the slot
-    ``lookahead`` ahead of the leader's heading frame.
-
-    Args:
-        lead_pos: (..., 3) leader position [m]; lead_psi: (...) leader heading [rad];
-        offsets: (..., N, 3) slot offsets from the leader's slot [m]; pos: (..., N, 3) positions [m];
-        lookahead [m]; gamma_max [rad].
-
-    Returns:
-        (psi, gamma), each (..., N) [rad] (for every UAV, the leader's too).
-    """
-    lead_pos, lead_psi = np.asarray(lead_pos, dtype=float), np.asarray(lead_psi, dtype=float)
-    offsets, pos = np.asarray(offsets, dtype=float), np.asarray(pos, dtype=float)
-    n = max(offsets.shape[-2], pos.shape[-2])
-    lead_shape = np.broadcast_shapes(lead_pos.shape[:-1], lead_psi.shape, offsets.shape[:-2], pos.shape[:-2])
-    m = int(np.prod(lead_shape))
-    lp = np.ascontiguousarray(np.broadcast_to(lead_pos, lead_shape + (3,)).reshape(m, 3))
-    ls = np.ascontiguousarray(np.broadcast_to(lead_psi, lead_shape).reshape(m))
-    off = np.ascontiguousarray(np.broadcast_to(offsets, lead_shape + (n, 3)).reshape(m, n, 3))
-    p = np.ascontiguousarray(np.broadcast_to(pos, lead_shape + (n, 3)).reshape(m, n, 3))
-    psi, gam = np.empty((m, n)), np.empty((m, n))
-    _slot_angles_cells(lp, ls, off, p, (float(lookahead), float(gamma_max)), psi, gam)
-    return psi.reshape(lead_shape + (n,)), gam.reshape(lead_shape + (n,))
 
 
 @numba.njit(cache=True)
@@ -1158,3 +1097,129 @@ def _trajectories(state_t, plan_t, pos_out, here_out):
             _rollout_step(p, k, st, plan, traj, u, active, memo)
             pos_out[p, k - 1] = traj[0]
             here_out[p, k - 1] = traj[3]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The nominal guidance of the world state in one pass (guidance.py's array API), and Eq. (23).
+
+
+@numba.njit(cache=True)
+def _eq23_at(angle, angle_hat, k_tau, wrap):
+    """Eq. (23) for one angle, ``x - k tau (x - x_hat)`` with the error wrapped for headings; ``k_tau`` is the
+    product k tau (:func:`guidance_command` multiplies it first too) [rad]."""
+    err = angle - angle_hat
+    if wrap:
+        err = wrap_angle(err)
+    return angle - k_tau * err
+
+
+@numba.vectorize(["float64(float64, float64, float64, boolean)"], cache=True)
+def eq23_command(angle, angle_hat, k_tau, wrap):
+    """Eq. (23) (:func:`_eq23_at`) as a ufunc: angles (...) [rad], ``k_tau`` = k tau, ``wrap`` a bool."""
+    return _eq23_at(angle, angle_hat, k_tau, wrap)
+
+
+@numba.njit(cache=True)
+def _goal_hold_at(pos, goal, psi, gamma, gamma_max, freeze_radius):
+    """The leader's nominal guidance (spec 5.12): :func:`_goal_angles_at`, the current (psi, gamma) held within
+    ``freeze_radius`` (horizontal, > 0; else never) of the goal [rad]."""
+    psi_g, gam_g = _goal_angles_at(pos, goal, gamma_max)
+    if freeze_radius > 0 and np.hypot(goal[0] - pos[0], goal[1] - pos[1]) < freeze_radius:
+        return psi, gamma
+    return psi_g, gam_g
+
+
+class NominalInputs(NamedTuple):
+    """What :func:`nominal_cells` reads, M rows of N UAVs.
+
+    Attributes:
+        pos, goal: (M, N, 3) positions and goal points [m]; psi, gamma: (M, N) [rad]; speed: (M, N) [m/s]
+            (read for the velocities only).
+        offsets: (M, N, 3) slot offsets from the leader's slot, or (``NominalParams.from_slots``) the slots,
+            whose leader's is subtracted here [m].
+        alive: (M, N) bool, read with ``NominalParams.first_alive``; lead: (M,) int64, the leader (read without
+            ``first_alive``).
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    speed: np.ndarray
+    goal: np.ndarray
+    offsets: np.ndarray
+    alive: np.ndarray
+    lead: np.ndarray
+
+
+class NominalParams(NamedTuple):
+    """Constants of :func:`nominal_cells`: gamma_max [rad], lookahead L_ah [m], freeze_radius [m] (<= 0: never
+    freeze), from_slots, first_alive (see :class:`NominalInputs`), k_tau: (k_psi tau_psi, k_gamma tau_gamma) of
+    Eq. (23) [-], read when ``NominalOutputs.u`` has rows."""
+
+    gamma_max: float
+    lookahead: float
+    freeze_radius: float
+    from_slots: bool
+    first_alive: bool
+    k_tau: tuple
+
+
+class NominalOutputs(NamedTuple):
+    """What :func:`nominal_cells` writes: lead (M,) int64, the leader (with ``NominalParams.first_alive`` the
+    first alive UAV, 0 if none); psi, gamma (M, N) the nominal angles [rad]; u: (M, N, 2) their
+    Eq. (23) setpoints [rad], vel_nom: (M, N, 3) their velocity, vel: (M, N, 3) the current velocity [m/s]
+    (each written only if it has M rows: pass an empty (0, N, C) array for none)."""
+
+    lead: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    u: np.ndarray
+    vel_nom: np.ndarray
+    vel: np.ndarray
+
+
+def nominal_cells(inp: NominalInputs, params: NominalParams, out: NominalOutputs) -> None:
+    """The nominal guidance of M rows into ``out`` (spec 5.12, 5.7): the leader toward its goal held within the
+    freeze radius (:func:`_goal_hold_at`), a follower toward its slot ``lookahead`` ahead of the leader's heading
+    frame (:func:`_slot_angles_at`, the leader's cos / sin once a row); with one UAV it is its own leader. Then,
+    if wanted, Eq. (23) (:func:`_eq23_at`) and the velocities (:func:`_velocity`)."""
+    _nominal_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _nominal_cells(inp_t, params_t, out_t):
+    inp, p, out = NominalInputs(*inp_t), NominalParams(*params_t), NominalOutputs(*out_t)
+    m_rows, n = inp.psi.shape
+    pos, off = inp.pos, inp.offsets
+    k_psi, k_gam = p.k_tau
+    for j in range(m_rows):
+        ld = 0
+        if p.first_alive:
+            for i in range(n):
+                if inp.alive[j, i]:
+                    ld = i
+                    break
+        else:
+            ld = inp.lead[j]
+        out.lead[j] = ld
+        psi_l = inp.psi[j, ld]
+        c, s = (np.cos(psi_l), np.sin(psi_l)) if n > 1 else (0.0, 0.0)
+        for i in range(n):
+            if i == ld:
+                a, g = _goal_hold_at(pos[j, i], inp.goal[j, i], inp.psi[j, i], inp.gamma[j, i], p.gamma_max,
+                                     p.freeze_radius)
+            else:
+                if p.from_slots:
+                    o = (off[j, i, 0] - off[j, ld, 0], off[j, i, 1] - off[j, ld, 1], off[j, i, 2] - off[j, ld, 2])
+                else:
+                    o = (off[j, i, 0], off[j, i, 1], off[j, i, 2])
+                a, g = _slot_angles_at(pos[j, ld], c, s, o, pos[j, i], p.lookahead, p.gamma_max)
+            out.psi[j, i], out.gamma[j, i] = a, g
+            if out.u.shape[0]:
+                out.u[j, i, 0] = _eq23_at(inp.psi[j, i], a, k_psi, True)
+                out.u[j, i, 1] = _eq23_at(inp.gamma[j, i], g, k_gam, False)
+            if out.vel_nom.shape[0]:
+                out.vel_nom[j, i, 0], out.vel_nom[j, i, 1], out.vel_nom[j, i, 2] = _velocity(inp.speed[j, i], a, g)
+            if out.vel.shape[0]:
+                out.vel[j, i, 0], out.vel[j, i, 1], out.vel[j, i, 2] = _velocity(inp.speed[j, i], inp.psi[j, i],
+                                                                                  inp.gamma[j, i])
