@@ -111,13 +111,14 @@ class CollisionConeExpert:
         nominal heading not to turn back in).
 
         The nominal angles with their velocity and the state's (:func:`~uav_formation_env.guidance.nominal_flight`),
-        the geometry with its threat and opening tests (:func:`~uav_formation_env.cones.detection_geometry`), then
+        the geometry with its threat and opening tests (:func:`~uav_formation_env.cones.detection_geometry`, lean:
+        ``geo.phi`` and the threat test only on the valid cells, the only ones read), then
         the latch, the timers and the completions with their re-entry test
         (:func:`~baselines.expert_kernels.detect_cells`): three compiled passes."""
         c, e, m = self.config, self.env_config, self.memory
         b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
         psi_nom, gam_nom, vel_nom, vel = nominal_flight(state, e, c.freeze_radius)
-        geo, threat, opening = detection_geometry(state, e.sensor.d_c, vel)
+        geo, threat, opening = detection_geometry(state, e.sensor.d_c, vel, lean=True)   # read on valid cells
         goal_clear = c.completion == "goal_clear"
         cells = np.empty((4, b, n, k), bool)      # one block for the (B,N,K) flags: valid, new, avoiding, done
         out = DetectOutputs(cells[0], np.empty((b, 1 if c.shared_detection else n, k), bool), cells[1], cells[2],

@@ -68,11 +68,26 @@ def norm3(x, y, z):
     return np.sqrt((x * x + z * z) + y * y)
 
 
+class GeometryInputs(NamedTuple):
+    """What :func:`geometry_cells` reads: uav_pos, vel (B,N,3) UAV positions [m] and velocities [m/s]; obs_pos,
+    obs_vel (B,K,3) [m], [m/s]; obs_mask (B,K) bool, alive (B,N) bool (read by a lean pass)."""
+
+    uav_pos: np.ndarray
+    vel: np.ndarray
+    obs_pos: np.ndarray
+    obs_vel: np.ndarray
+    obs_mask: np.ndarray
+    alive: np.ndarray
+
+
 class GeometryOutputs(NamedTuple):
     """What :func:`geometry_cells` writes, (B,N,K) cells: r, w (B,N,K,3) line of sight [m] and relative velocity
     [m/s]; dist, wn: their norms; cphi, phi: Eq. (8)'s cos(phi) and phi [rad]; threat: bool, |w| > EPS and
     Eq. (19)-(20) (closing, CPA below d_c); opening: bool, Def. 3.3's cos(phi) < 0 (threat and opening are
-    written only if they have B rows: pass empty (0, N, K) arrays for none)."""
+    written only if they have B rows: pass empty (0, N, K) arrays for none).
+
+    A lean pass writes ``phi`` and ``threat`` on the valid cells only (a real obstacle slot and an alive UAV: the
+    cells the expert's detection reads them on), NaN and False elsewhere; every other output on every cell."""
 
     r: np.ndarray
     w: np.ndarray
@@ -84,21 +99,22 @@ class GeometryOutputs(NamedTuple):
     opening: np.ndarray
 
 
-def geometry_cells(uav_pos, vel, obs_pos, obs_vel, d_c, out: GeometryOutputs) -> None:
+def geometry_cells(inp: GeometryInputs, d_c: float, lean: bool, out: GeometryOutputs) -> None:
     """The relative geometry of every (env, UAV, obstacle) cell into ``out`` in one pass (spec 5.2: Eq. 1, 8, 9,
     the threat test of Eq. 19-20 and Def. 3.3's opening test), the operations of ``geometry.line_of_sight``,
     ``relative_velocity``, ``norm``, ``detection_angle``, ``is_threat`` and ``is_opening`` in their order.
 
     Args:
-        uav_pos, vel: (B,N,3) UAV positions [m] and velocities [m/s]; obs_pos, obs_vel: (B,K,3) [m], [m/s].
-        d_c: collision radius of the threat test [m]; out: see :class:`GeometryOutputs`.
+        inp: see :class:`GeometryInputs`; d_c: collision radius of the threat test [m]; lean: skip the arccos and
+            the threat test off the valid cells; out: see :class:`GeometryOutputs`.
     """
-    _geometry_cells(uav_pos, vel, obs_pos, obs_vel, float(d_c), tuple(out))
+    _geometry_cells(tuple(inp), float(d_c), bool(lean), tuple(out))
 
 
 @numba.njit(cache=True)
-def _geometry_cells(uav_pos, vel, obs_pos, obs_vel, d_c, out_t):
-    out = GeometryOutputs(*out_t)
+def _geometry_cells(inp_t, d_c, lean, out_t):
+    inp, out = GeometryInputs(*inp_t), GeometryOutputs(*out_t)
+    uav_pos, vel, obs_pos, obs_vel = inp.uav_pos, inp.vel, inp.obs_pos, inp.obs_vel
     n_env, n, k_n = out.dist.shape
     tests = out.threat.shape[0] > 0
     for b in range(n_env):
@@ -110,12 +126,13 @@ def _geometry_cells(uav_pos, vel, obs_pos, obs_vel, d_c, out_t):
                     vel[b, i, 2] - obs_vel[b, k, 2]
                 dist, wn = norm3(rx, ry, rz), norm3(wx, wy, wz)
                 cphi = cos_detection(rx, ry, rz, wx, wy, wz, dist, wn)
-                phi = np.arccos(cphi)
+                read = not lean or (inp.obs_mask[b, k] and inp.alive[b, i])
+                phi = np.arccos(cphi) if read else np.nan
                 out.r[b, i, k, 0], out.r[b, i, k, 1], out.r[b, i, k, 2] = rx, ry, rz
                 out.w[b, i, k, 0], out.w[b, i, k, 1], out.w[b, i, k, 2] = wx, wy, wz
                 out.dist[b, i, k], out.wn[b, i, k], out.cphi[b, i, k], out.phi[b, i, k] = dist, wn, cphi, phi
                 if tests:   # is_threat's CPA |r| sin(phi) only where the other tests pass (same booleans)
-                    out.threat[b, i, k] = wn > EPS and cphi >= 0.0 and dist * np.sin(phi) < d_c
+                    out.threat[b, i, k] = read and wn > EPS and cphi >= 0.0 and dist * np.sin(phi) < d_c
                     out.opening[b, i, k] = cphi < 0.0
 
 

@@ -20,6 +20,7 @@ from .cone_kernels import (
     ConeInputs,
     ConeOutputs,
     ConeParams,
+    GeometryInputs,
     GeometryOutputs,
     cone_analysis,
     cone_half_angle,
@@ -61,7 +62,9 @@ def take_along(a, idx, axis):
 
 
 def _cells(x, name, shape):
-    """``x`` as a bool array of ``shape`` (B,N,K) (a read-only broadcast view), or a ValueError naming it."""
+    """``x`` as a bool array of ``shape`` (B,N,K) (itself, or a read-only broadcast view), or a ValueError naming it."""
+    if isinstance(x, np.ndarray) and x.dtype == np.bool_ and x.shape == shape:
+        return x    # the expert's masks: no broadcast view to build
     x = np.asarray(x, dtype=bool)
     try:
         return np.broadcast_to(x, shape)
@@ -108,17 +111,18 @@ def relative_geometry(state: WorldState, vel=None) -> Geometry:
     """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2), in one compiled pass
     (:func:`~uav_formation_env.cone_kernels.geometry_cells`); ``vel``: (B,N,3) the UAVs' velocity if the caller
     has it (Eq. 3 of the state otherwise) [m/s]."""
-    return _geometry(state, vel)[0]
+    return _geometry(state, vel, None, False)[0]
 
 
-def detection_geometry(state: WorldState, d_c: float, vel=None) -> tuple[Geometry, np.ndarray, np.ndarray]:
+def detection_geometry(state: WorldState, d_c: float, vel=None, lean=False) -> tuple[Geometry, np.ndarray, np.ndarray]:
     """:func:`relative_geometry` and, in the same pass, its tests: (geo, threat, opening), threat (B,N,K) bool
     ``|w| > EPS`` and Eq. (19)-(20) with the collision radius ``d_c`` [m] (``geometry.is_threat``), opening
-    (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``)."""
-    return _geometry(state, vel, d_c)
+    (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``). ``lean`` (the expert's call): ``phi`` and
+    ``threat`` only on the valid cells (a real obstacle slot, an alive UAV), NaN and False elsewhere."""
+    return _geometry(state, vel, d_c, lean)
 
 
-def _geometry(state: WorldState, vel, d_c=None):
+def _geometry(state: WorldState, vel, d_c, lean):
     """(Geometry, threat, opening) of :func:`detection_geometry`; without ``d_c`` the tests are empty (0,N,K)."""
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if vel is None:
@@ -126,8 +130,9 @@ def _geometry(state: WorldState, vel, d_c=None):
     cells, tests = (b, n, k), (b if d_c is not None else 0, n, k)
     out = GeometryOutputs(np.empty(cells + (3,)), np.empty(cells + (3,)), np.empty(cells), np.empty(cells),
                           np.empty(cells), np.empty(cells), np.empty(tests, bool), np.empty(tests, bool))
-    geometry_cells(np.asarray(state.uav_pos, dtype=float), vel, np.asarray(state.obs_pos, dtype=float),
-                   np.asarray(state.obs_vel, dtype=float), 0.0 if d_c is None else d_c, out)
+    inp = GeometryInputs(np.asarray(state.uav_pos, dtype=float), vel, np.asarray(state.obs_pos, dtype=float),
+                         np.asarray(state.obs_vel, dtype=float), state.obs_mask, state.alive)
+    geometry_cells(inp, 0.0 if d_c is None else d_c, lean, out)
     return Geometry(out.r, out.w, vel, out.dist, out.wn, out.cphi, out.phi), out.threat, out.opening
 
 
@@ -169,7 +174,8 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
                         bool(full), bool(heading_cones))
     f, t = (2, b, n, k), (2, 2, b, n)
-    out = ConeOutputs(*(np.empty(f) for _ in range(5)), *(np.empty(f, bool) for _ in range(3)), np.empty(t),
-                      np.empty((2, b, n), np.int64), np.empty(t), np.empty(t, bool), np.empty(f), np.empty(t))
+    cells, flags, sides = np.empty((6,) + f), np.empty((3,) + f, bool), np.empty((3,) + t)   # few allocations
+    out = ConeOutputs(*cells[:5], *flags, sides[0], np.empty((2, b, n), np.int64), sides[1], np.empty(t, bool),
+                      cells[5], sides[2])
     cone_analysis(inp, params, out)
     return out
