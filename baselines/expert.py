@@ -112,7 +112,7 @@ class CollisionConeExpert:
 
         The nominal angles with their velocity and the state's (:func:`~uav_formation_env.guidance.nominal_flight`),
         the geometry with its threat and opening tests (:func:`~uav_formation_env.cones.detection_geometry`, lean:
-        ``geo.phi`` and the threat test only on the valid cells, the only ones read), then
+        ``geo.phi`` and the threat test only where read), then
         the latch, the timers and the completions with their re-entry test
         (:func:`~baselines.expert_kernels.detect_cells`): three compiled passes."""
         c, e, m = self.config, self.env_config, self.memory

@@ -181,16 +181,19 @@ def test_detection_geometry_equals_the_numpy_equations():
 
 
 def test_lean_detection_geometry_holds_the_full_values_on_the_valid_cells():
-    """The expert's lean pass: phi and threat on the valid cells (real slot, alive UAV) as the full pass, bit
-    for bit, NaN / False on the others; every other output on every cell."""
+    """The expert's lean pass: threat on the valid cells (real slot, alive UAV) as the full pass, False on the
+    others; phi where that test reads it (valid, |w| > EPS, closing) bit for bit, NaN on the others; every other
+    output on every cell."""
     rng = np.random.default_rng(8)
     s = _state(rng, 120, 4, 6)
     full, threat, opening = detection_geometry(s, 2900.0)
     geo, l_threat, l_opening = detection_geometry(s, 2900.0, lean=True)
     valid = s.obs_mask[:, None, :] & s.alive[:, :, None]
     assert 0 < valid.sum() < valid.size and threat[~valid].any()    # the full pass has threats off the valid cells
-    np.testing.assert_array_equal(geo.phi[valid], full.phi[valid])
-    assert np.isnan(geo.phi[~valid]).all()
+    read = valid & (full.wn > EPS) & (full.cphi >= 0.0)
+    assert 0 < read.sum() < valid.sum()
+    np.testing.assert_array_equal(geo.phi[read], full.phi[read])
+    assert np.isnan(geo.phi[~read]).all()
     np.testing.assert_array_equal(l_threat, threat & valid)
     np.testing.assert_array_equal(l_opening, opening)
     for f in ("r", "w", "vel", "dist", "wn", "cphi"):

@@ -86,8 +86,9 @@ class GeometryOutputs(NamedTuple):
     Eq. (19)-(20) (closing, CPA below d_c); opening: bool, Def. 3.3's cos(phi) < 0 (threat and opening are
     written only if they have B rows: pass empty (0, N, K) arrays for none).
 
-    A lean pass writes ``phi`` and ``threat`` on the valid cells only (a real obstacle slot and an alive UAV: the
-    cells the expert's detection reads them on), NaN and False elsewhere; every other output on every cell."""
+    A lean pass writes ``phi`` only on the valid cells (a real obstacle slot and an alive UAV: the cells the expert's
+    detection reads the threat test on) with |w| > EPS and cos(phi) >= 0 (where the test reads phi), NaN elsewhere,
+    and ``threat`` on the valid cells, False elsewhere; every other output on every cell."""
 
     r: np.ndarray
     w: np.ndarray
@@ -106,7 +107,7 @@ def geometry_cells(inp: GeometryInputs, d_c: float, lean: bool, out: GeometryOut
 
     Args:
         inp: see :class:`GeometryInputs`; d_c: collision radius of the threat test [m]; lean: skip the arccos and
-            the threat test off the valid cells; out: see :class:`GeometryOutputs`.
+            the threat test where they are not read (see :class:`GeometryOutputs`); out: see :class:`GeometryOutputs`.
     """
     _geometry_cells(tuple(inp), float(d_c), bool(lean), tuple(out))
 
@@ -126,7 +127,8 @@ def _geometry_cells(inp_t, d_c, lean, out_t):
                     vel[b, i, 2] - obs_vel[b, k, 2]
                 dist, wn = norm3(rx, ry, rz), norm3(wx, wy, wz)
                 cphi = cos_detection(rx, ry, rz, wx, wy, wz, dist, wn)
-                read = not lean or (inp.obs_mask[b, k] and inp.alive[b, i])
+                # a lean pass: phi where the threat test reads it (a valid cell, |w| > EPS, closing)
+                read = not lean or (inp.obs_mask[b, k] and inp.alive[b, i] and wn > EPS and cphi >= 0.0)
                 phi = np.arccos(cphi) if read else np.nan
                 out.r[b, i, k, 0], out.r[b, i, k, 1], out.r[b, i, k, 2] = rx, ry, rz
                 out.w[b, i, k, 0], out.w[b, i, k, 1], out.w[b, i, k, 2] = wx, wy, wz

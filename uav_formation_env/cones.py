@@ -117,8 +117,9 @@ def relative_geometry(state: WorldState, vel=None) -> Geometry:
 def detection_geometry(state: WorldState, d_c: float, vel=None, lean=False) -> tuple[Geometry, np.ndarray, np.ndarray]:
     """:func:`relative_geometry` and, in the same pass, its tests: (geo, threat, opening), threat (B,N,K) bool
     ``|w| > EPS`` and Eq. (19)-(20) with the collision radius ``d_c`` [m] (``geometry.is_threat``), opening
-    (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``). ``lean`` (the expert's call): ``phi`` and
-    ``threat`` only on the valid cells (a real obstacle slot, an alive UAV), NaN and False elsewhere."""
+    (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``). ``lean`` (the expert's call): ``threat`` only
+    on the valid cells (a real obstacle slot, an alive UAV), False elsewhere, and ``phi`` only where that test reads
+    it (valid, ``|w| > EPS``, closing), NaN elsewhere."""
     return _geometry(state, vel, d_c, lean)
 
 
