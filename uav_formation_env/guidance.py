@@ -110,6 +110,9 @@ def nominal_angles(pos, psi, gam, goal, offsets, lead, gamma_max, lookahead, fre
 
     Returns:
         (psi_hat, gamma_hat), each (..., N) [rad].
+
+    Raises:
+        ValueError: a leader index outside [0, N), naming ``lead``.
     """
     pos, psi, gam, goal, offsets = (np.asarray(x, dtype=float) for x in (pos, psi, gam, goal, offsets))
     n = psi.shape[-1]
