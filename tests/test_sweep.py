@@ -101,13 +101,24 @@ def test_a_failed_uav_holds_its_course_and_is_seen_as_an_obstacle():
 
 
 def test_coming_near_the_failed_uav_is_a_friendly_loss():
-    env = _env(1, failure_t=0.0)
+    env = _env(1, failure_t=0.0)  # it fails at the reset
     f = int(env._fail_uav[0])
-    d = np.full((1, 3, 3), 5000.0)
-    d[0, :, 2] = [400.0, 3000.0, 900.0]  # UAV-to-failed distances in its obstacle slot
-    d_obs, d_uav = env._fold_failed(d, np.full((1, 3, 3), np.inf))
-    assert np.isinf(d_obs[0, :, 2]).all() and (d_obs[0, :, :2] == 5000.0).all()
-    assert np.array_equal(d_uav[0, :, f], [400.0, 3000.0, 900.0])
+    j = (f + 1) % 3
+    st = env.state
+    # UAV j flies beside the failed one, 2 m off: nearer than d_C and the friendly radius
+    pos = st.uav_pos.copy()
+    pos[0, j] = st.obs_pos[0, 2] + [0.0, 2.0, 0.0]
+    psi, gamma = st.uav_psi.copy(), st.uav_gamma.copy()
+    psi[0, j], gamma[0, j] = st.uav_psi[0, f], st.uav_gamma[0, f]
+    env.state = st.evolve(uav_pos=pos, uav_psi=psi, uav_gamma=gamma)
+    _, _, _, _, info = env.step(np.zeros((1, 3, 2)), observe=False)
+    rules = env._acc.rules
+    assert 2.0 < env.config.episode.friendly_radius and 2.0 < env.config.sensor.d_c
+    assert rules.lost_fr[0, j] and not rules.lost_obs[0].any()
+    # the failed copy counts among the UAVs, not the obstacles
+    assert info["d_uav_min"][0, j] == pytest.approx(2.0) and info["d_obs_min"][0, j] > env.config.sensor.d_c
+    m = info["episode_metrics"][0]
+    assert m["end_reason"] == "friendly_loss" and m["separation_loss_obstacle"] == 0
     single = BatchedEnv("unit_head_on_tie", 1, config=make_scenario("unit_head_on_tie", failure_t=0.0))
     single.reset(seeds=[0], observe=False)
     assert single._fail_uav[0] == -1 and single.state.alive.all()  # a single UAV has nobody to fail for

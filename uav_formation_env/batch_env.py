@@ -4,10 +4,10 @@ It draws or builds each env's encounter, maps normalised actions to setpoints, r
 ``decision_interval`` physics steps per decision, applies the episode rules (loss of
 separation, arrival, time limit), computes the named reward terms, observations and the
 per-episode metrics. The PettingZoo ParallelEnv (B = 1), the SB3 VecEnv (B envs x N rows) and
-the single-agent Gymnasium env are thin wrappers around it. The episode rules and accumulators
+the single-agent Gymnasium env are thin wrappers around it. A decision's physics substeps and the
+episode rules after each are one compiled pass (``dynamics.decision_substeps``); the accumulators
 are compiled loops (numba) over envs and UAVs (:mod:`uav_formation_env.episode_rules`, whose names
-this module re-exports); the only Python loops are over the physics substeps of one decision and,
-at reset, over the envs being reset.
+this module re-exports); the only Python loop is, at reset, over the envs being reset.
 """
 
 from __future__ import annotations
@@ -21,7 +21,15 @@ from .actions import action_scale, commands_from_setpoints, setpoints_from_actio
 from .cones import analyze_cones, relative_geometry
 from .config import EncounterConfig, EnvConfig, ScenarioConfig
 from .core import FormationSim
-from .dynamics import RateAnchor, velocity
+from .dynamics import (
+    HistoryRing,
+    ObstacleArrays,
+    SubstepInputs,
+    SubstepOutput,
+    UavArrays,
+    decision_substeps,
+    velocity,
+)
 from .episode_rules import (
     END_REASONS,
     EPISODE_FIELDS,
@@ -35,15 +43,20 @@ from .episode_rules import (
     decision_ends,
     decision_start,
     end_reason,
-    physics_step_rules,
 )
 from .formation import shape_error
-from .geometry import clip, norm
+from .geometry import clip
 from .observations import ObsLayout, observe
 from .perturb import perceive, receive
 from .rewards import TERMS, reward_terms
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
-from .state import WorldState, initial_state
+from .state import HISTORY_FIELDS, WorldState, initial_state
+
+#: ``SubstepInputs.fail_col`` of a config without failures, ``.actions`` in setpoint mode, and the delay buffer
+#: of a config without delay: empty arrays of the kernel's types (one compiled pass)
+_NO_FAILURES = np.empty(0, np.int64)
+_SETPOINT_MODE = np.empty((0, 0, 2))
+_NO_RING = HistoryRing(np.empty((0, 0, 0, 3)), *(np.empty((0, 0, 0)) for _ in range(4)), np.empty((0, 0, 0, 3)))
 
 
 def random_config(**overrides) -> EnvConfig:
@@ -231,6 +244,9 @@ class BatchedEnv:
         # a rate counts as saturated within 1e-6 of its limit (the clip leaves it exactly there)
         self._rules = RuleParams(config.sensor.d_c, ep.friendly_radius, ep.goal_radius, d.r_lim * (1 - 1e-6),
                                  d.q_lim * (1 - 1e-6), d.dt, ep.terminate_on_loss, ep.arrival_rule == "formation")
+        self._params = (self.sim.params, self._rules)  # decision_substeps' constants
+        self._no_turn = np.zeros((self.n_envs, self.k_max))  # Assumption 1's obstacle turn rates
+        self._ring: tuple | None = None  # (history, HistoryRing) of the last decision with a delay
         if config.reward.expert_agreement != 0.0 and reference_policy is None:
             raise ValueError("RewardConfig.expert_agreement is not 0: pass reference_policy= (e.g. "
                              "baselines.CollisionConeExpert(config)) to score agreement with it")
@@ -286,18 +302,6 @@ class BatchedEnv:
         self.state = st.evolve(obs_pos=obs_pos, obs_vel=obs_vel, obs_mask=mask, alive=alive)
         self._acc.rules.real[rows, f] = False
         self._failed[rows] = True
-
-    def _fold_failed(self, d_obs: np.ndarray, d_uav: np.ndarray):
-        """(d_obs, d_uav) with the failed UAV's obstacle slot moved into the UAV-UAV distances (its
-        UAV's column), so that coming near it is a friendly loss, not an obstacle loss."""
-        d_fail = d_obs[:, :, -1]
-        col = np.zeros(self.state.alive.shape, bool)
-        rows = np.flatnonzero(self._failed)
-        col[rows, self._fail_uav[rows]] = True
-        d_uav = np.where(col[:, None, :], d_fail[:, :, None], d_uav)
-        d_obs = d_obs.copy()
-        d_obs[:, :, -1] = np.inf
-        return d_obs, d_uav
 
     @property
     def active(self) -> np.ndarray:
@@ -504,46 +508,24 @@ class BatchedEnv:
                 a = np.where(active0[..., None], residual_applied(a, expert, self._expert, cfg), 0.0)
             agreement = np.mean((a - expert) ** 2, axis=-1)
         running0 = dec.running.copy()
-        b, n = active0.shape
         # rate mode re-anchors at the observed attitude every physics step (a held rate); setpoint mode holds
         # the decision's setpoints, as Eq. (4) flies a scripted policy's setpoints
         held = self.setpoints_from_actions(a, self.sim.observed(st)) if cfg.action_mode == "setpoint" else None
-        # the rate (and residual) mode's setpoints of each physics step: actions.setpoints_from_actions' compiled
-        # mapping (a is clipped float64 already), written by the physics pass into one buffer before it reads it
-        u = np.empty((b, n, 2)) if held is None else held
-        turn = self._turn if self._perturb is not None and self._perturb.turn_rate > 0 else None
-        fold = self._perturb is not None and self._perturb.failure_t is not None
-        for _ in range(cfg.decision_interval):
-            anchor = None
-            if held is None:  # the physics pass writes u from the observed attitude (dynamics.RateAnchor)
-                seen = self.sim.observed(st)
-                anchor = RateAnchor(seen.uav_psi, seen.uav_gamma, a, self.scale)
-            # an env whose episode ended (earlier in this decision or before it) stays exactly as it ended
-            tr = self.sim.advance(st, u, turn, dec.running, anchor)  # its arrays are valid by construction
-            d_obs_t, d_uav_t = self._fold_failed(tr.d_obs, tr.d_uav) if fold else (tr.d_obs, tr.d_uav)
-            nxt = tr.state
-            still, d_goal = np.empty((b, n), bool), norm(nxt.uav_goal - nxt.uav_pos)
-            step = StepArrays(d_obs_t, d_uav_t, st.alive, d_goal, nxt.uav_speed, nxt.psi_rate, nxt.gamma_rate, nxt.t,
-                              nxt.uav_pos, nxt.uav_psi, st.slots)
-            any_running = physics_step_rules(step, acc.rules, dec, self._rules, still)
-            st = nxt.evolve(alive=still)
-            if not any_running:
-                break
-        self.state = st
+        sub = self._substeps(st, a, held, dec)
         if self._perturb is not None:
             self._decision_perturbations()
-            st = self.state
+        st = self.state
         terminated, truncated, lost_all, effort = decision_ends(active0, st.alive, dec.arrived, dec.lost,
                                                                  dec.timeout, a, cfg.episode.terminate_on_loss)
         # rewards (d_goal: the distances to the goals after the last physics step)
-        ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=tr.d_uav)
-        terms, reward = reward_terms(cfg, active0, progress_m=acc.d_goal - d_goal, formation_err=ferr,
+        ferr = shape_error(st.uav_pos, st.slots, st.alive, nominal=acc.d0, distances=sub.d_uav)
+        terms, reward = reward_terms(cfg, active0, progress_m=acc.d_goal - sub.d_goal, formation_err=ferr,
                                      formation_scale=acc.decision.scale, d_obs_min=dec.d_obs_min,
                                      d_uav_min=dec.d_uav_min, effort=effort, arrived=dec.arrived, lost=lost_all,
                                      agreement=agreement, timed_out=truncated)
         if cfg.obs.time_feature:  # the time left is observed, so the limit is part of the state: a real end
             terminated, truncated = terminated | truncated, np.zeros_like(truncated)
-        acc.d_goal[...] = d_goal
+        acc.d_goal[...] = sub.d_goal
         decision_accumulate(active0, ferr, effort, reward, st.t, cfg.dynamics.dt, acc.decision)
         ended = (running0 & ~dec.running).nonzero()[0]
         metrics = [None] * self.n_envs
@@ -553,6 +535,56 @@ class BatchedEnv:
                 "arrived": dec.arrived, "lost_separation": dec.lost, "ended": ended, "episode_metrics": metrics}
         # the last observation of a UAV that left in this decision is a real one, not zeros
         return (self.observe(mask=active0) if observe else None), reward, terminated, truncated, info
+
+    def _substeps(self, st: WorldState, a: np.ndarray, held: np.ndarray | None,
+                  dec: DecisionArrays) -> SubstepOutput:
+        """A decision's ``decision_interval`` physics substeps and the episode rules after each, from ``st`` under
+        the clipped actions ``a`` (rate mode) or the held setpoints ``held`` (setpoint mode): one compiled pass
+        (``dynamics.decision_substeps``) into copies of the state's moving arrays, the new ``self.state`` built
+        once. An env whose episode ended (earlier in this decision or before it) stays exactly as it ended.
+
+        Returns:
+            the last substep's separations and goal distances (:class:`dynamics.SubstepOutput`).
+        """
+        b, n, k = self.n_envs, self.n_max, self.k_max
+        turning = self._perturb is not None and self._perturb.turn_rate > 0
+        new = {f: getattr(st, f).copy() for f in ("t", "uav_pos", "uav_psi", "uav_gamma", "psi_rate", "gamma_rate",
+                                                   "obs_pos", "obs_vel", "alive")}
+        uav = UavArrays(new["uav_pos"], new["uav_psi"], new["uav_gamma"], st.uav_speed, new["alive"], new["psi_rate"],
+                        new["gamma_rate"])
+        obs = ObstacleArrays(new["obs_pos"], new["obs_vel"], st.obs_mask, self._turn if turning else self._no_turn)
+        if self._perturb is not None and self._perturb.failure_t is not None:
+            fail_col = np.where(self._failed, self._fail_uav, -1)
+        else:
+            fail_col = _NO_FAILURES
+        h, steps = st.delay_steps, self.config.decision_interval
+        ring = self._history_ring(st, steps)
+        u, actions = (np.empty((b, n, 2)), a) if held is None else (held, _SETPOINT_MODE)
+        inputs = SubstepInputs(u, actions, self.scale, st.uav_goal, st.slots, new["t"], fail_col, steps, h)
+        out = SubstepOutput(np.empty((b, n, k)), np.empty((b, n, n)), np.empty((b, n)), np.empty((b, n), bool),
+                            np.zeros(b, np.int64))
+        decision_substeps(uav, obs, inputs, ring, self._params, self._acc.rules, dec, out)
+        if h:
+            new["history"] = tuple({f: r[j] for f, r in zip(HISTORY_FIELDS, ring)} for j in range(h))
+            self._ring = (new["history"], ring)
+        self.state = st.evolve(**new)
+        return out
+
+    def _history_ring(self, st: WorldState, steps: int) -> HistoryRing:
+        """The delay buffer of ``st`` as a :class:`dynamics.HistoryRing` with room for ``steps`` snapshots (empty
+        arrays without a delay): the last decision's ring if ``st`` still holds its buffer, else its entries."""
+        h = st.delay_steps
+        if not h:
+            return _NO_RING
+        ring = HistoryRing(*(np.empty((h + steps,) + getattr(st, f).shape) for f in HISTORY_FIELDS))
+        if self._ring is not None and st.history is self._ring[0]:
+            for r, last in zip(ring, self._ring[1]):
+                r[:h] = last[:h]
+        else:  # a new buffer (a reset): its entries one by one
+            for j, snap in enumerate(st.history):
+                for r, f in zip(ring, HISTORY_FIELDS):
+                    r[j] = snap[f]
+        return ring
 
     def _metrics(self, b: int) -> dict:
         """The episode metrics of env b (called once, at its episode end).
@@ -619,4 +651,4 @@ def _concat(states: list[WorldState]) -> WorldState:
 
 __all__ = ["END_REASONS", "EPISODE_FIELDS", "BatchedEnv", "DecisionArrays", "DecisionTotals", "EpisodeArrays",
            "RuleParams", "RuleTotals", "StepArrays", "check_scenario_config", "decision_accumulate", "end_reason",
-           "physics_step_rules", "random_config"]
+           "random_config"]

@@ -86,7 +86,8 @@ class FormationSim:
             raise ValueError(f"FormationSim takes an EnvConfig (e.g. make_scenario(name)), got {config!r}")
         self.config = config
         d = config.dynamics
-        self._params = dynamics.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
+        #: the physics constants (``dynamics.StepParams``), built once
+        self.params = dynamics.StepParams(d.tau_psi, d.tau_gamma, d.r_lim, d.q_lim, d.dt, d.gamma_max)
 
     def reset(self, batch_size: int = 1) -> WorldState:
         """B copies of the configured scenario at t = 0."""
@@ -142,7 +143,8 @@ class FormationSim:
     def advance(self, state: WorldState, u: np.ndarray, obs_turn: np.ndarray | None, moving: np.ndarray,
                 anchor: dynamics.RateAnchor | None = None) -> Transition:
         """:meth:`step` without its checks (about 10 us a call at B = 100), for a caller whose arrays are
-        valid by construction (``BatchedEnv.step``: its setpoints come from clipped finite actions).
+        valid by construction (``BatchedEnv.step`` flies a decision's substeps in one compiled pass instead,
+        ``dynamics.decision_substeps``, the same physics).
 
         Args:
             state: a WorldState whose arrays have the shapes it implies (built by ``reset`` or ``evolve``).
@@ -162,7 +164,7 @@ class FormationSim:
             u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
                                   state.psi_rate, state.gamma_rate),
             dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, turn),
-            self._params, moving, out, anchor)
+            self.params, moving, out, anchor)
         new = dict(t=state.t + moving, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
                    gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:

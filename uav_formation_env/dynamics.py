@@ -76,12 +76,17 @@ def flight_path_rate(u_gamma, gamma, tau_gamma, q_lim):
 
 
 @numba.njit(cache=True)
+def _rate_setpoint(psi, gamma, a_psi, a_gamma, scale):
+    """One UAV's rate-mode setpoints (u_psi, u_gamma) [rad] (see :func:`rate_setpoints`)."""
+    return wrap_angle(psi + a_psi * scale[0]), gamma + a_gamma * scale[1]
+
+
+@numba.njit(cache=True)
 def _rate_setpoints(psi, gamma, actions, scale, out):
-    s0, s1 = scale[0], scale[1]
     for b in range(psi.shape[0]):
         for i in range(psi.shape[1]):
-            out[b, i, 0] = wrap_angle(psi[b, i] + actions[b, i, 0] * s0)
-            out[b, i, 1] = gamma[b, i] + actions[b, i, 1] * s1
+            out[b, i, 0], out[b, i, 1] = _rate_setpoint(psi[b, i], gamma[b, i], actions[b, i, 0], actions[b, i, 1],
+                                                        scale)
 
 
 def rate_setpoints(psi, gamma, actions, scale, out=None):
@@ -399,21 +404,30 @@ def _physics_step(u, uav_t, obs_t, params_t, moving, out_t, anchor_t):
     anchor = RateAnchor(*anchor_t)
     if anchor.psi.shape[0] > 0:  # the rate mode: this step's setpoints from the observed attitude first
         _rate_setpoints(anchor.psi, anchor.gamma, anchor.actions, anchor.scale, u)
+    for b in range(moving.shape[0]):
+        if not moving[b]:  # a frozen env (its episode ended) keeps its state exactly
+            out.pos[b], out.psi[b], out.gamma[b] = uav.pos[b], uav.psi[b], uav.gamma[b]
+            out.psi_rate[b], out.gamma_rate[b] = uav.psi_rate[b], uav.gamma_rate[b]
+            out.obs_pos[b], out.obs_vel[b] = obs.pos[b], obs.vel[b]
+    _move(u, uav, obs, p, moving, out)
+    separation_distances(out.pos, out.obs_pos, uav.alive, obs.mask, out.d_obs, out.d_uav)
+
+
+@numba.njit(cache=True)
+def _move(u, uav, obs, p, moving, out):
+    """The physics of the envs ``moving`` (B,) from ``uav``, ``obs`` into ``out`` (a :class:`StepOutput`; its
+    separations are not touched): Eq. (4) rates and the Euler step of Eq. (3)-(4) for the UAVs alive (the others
+    stay where they are, rates 0), the obstacles moved (turned first where ``obs.turn != 0``). ``out`` may hold
+    the very arrays of ``uav`` and ``obs`` (a step in place): each UAV's and obstacle's new values read only its
+    own old ones, all read before any is written."""
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
     pos, psi, gamma, speed, alive = uav.pos, uav.psi, uav.gamma, uav.speed, uav.alive
     obs_pos, obs_vel, obs_turn = obs.pos, obs.vel, obs.turn
     pos_o, psi_o, gamma_o, psi_rate_o, gamma_rate_o = out.pos, out.psi, out.gamma, out.psi_rate, out.gamma_rate
     obs_pos_o, obs_vel_o = out.obs_pos, out.obs_vel
-    psi_rate, gamma_rate = uav.psi_rate, uav.gamma_rate
     n_env, n = alive.shape
     for b in range(n_env):
-        if not moving[b]:  # a frozen env (its episode ended) keeps its state exactly
-            for i in range(n):
-                pos_o[b, i] = pos[b, i]
-                psi_o[b, i], gamma_o[b, i] = psi[b, i], gamma[b, i]
-                psi_rate_o[b, i], gamma_rate_o[b, i] = psi_rate[b, i], gamma_rate[b, i]
-            obs_pos_o[b] = obs_pos[b]
-            obs_vel_o[b] = obs_vel[b]
+        if not moving[b]:
             continue
         for i in range(n):
             if alive[b, i]:
@@ -424,7 +438,8 @@ def _physics_step(u, uav_t, obs_t, params_t, moving, out_t, anchor_t):
                                               speed[b, i], psi_dot, gamma_dot, p.dt, p.gamma_max)
                 psi_rate_o[b, i] = psi_dot
             else:
-                pos_o[b, i] = pos[b, i]
+                for x in range(3):
+                    pos_o[b, i, x] = pos[b, i, x]
                 psi_o[b, i], gamma_o[b, i], psi_rate_o[b, i], gamma_rate_o[b, i] = psi[b, i], gamma[b, i], 0.0, 0.0
         for k in range(obs_pos.shape[1]):
             w = obs_turn[b, k] * p.dt
@@ -438,7 +453,356 @@ def _physics_step(u, uav_t, obs_t, params_t, moving, out_t, anchor_t):
                     obs_vel_o[b, k, x] = obs_vel[b, k, x]
             for x in range(3):
                 obs_pos_o[b, k, x] = obs_pos[b, k, x] + obs_vel_o[b, k, x] * p.dt
-    separation_distances(pos_o, obs_pos_o, alive, obs.mask, out.d_obs, out.d_uav)
+
+
+class RuleTotals(NamedTuple):
+    """The episode arrays the rules after every physics step read and update, per UAV (B, N) unless said.
+
+    Attributes:
+        min_obs, min_uav: nearest obstacle, UAV so far [m]; lost_obs, lost_fr: lost separation to
+        an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m]; sat,
+        sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step the
+        episode ended; real: the env's real UAVs; slot_tol: (B,) slot radius of the formation
+        rule [m]; limit: (B,) time limit [steps]; slot_goal: (B, N, 3) the slots around the arrived
+        leader [m], slot_lead: (B,) that leader (-1: none arrived yet), slot_new: (B,) it arrived in
+        this physics step (its slots due).
+    """
+
+    min_obs: np.ndarray
+    min_uav: np.ndarray
+    lost_obs: np.ndarray
+    lost_fr: np.ndarray
+    arrived: np.ndarray
+    arrive_t: np.ndarray
+    path: np.ndarray
+    sat: np.ndarray
+    sat_n: np.ndarray
+    end_t: np.ndarray
+    real: np.ndarray
+    slot_tol: np.ndarray
+    limit: np.ndarray
+    slot_goal: np.ndarray
+    slot_lead: np.ndarray
+    slot_new: np.ndarray
+
+
+class StepArrays(NamedTuple):
+    """What the episode rules read after one physics step (the arrays themselves, no copies).
+
+    Attributes:
+        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted) [m];
+        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
+        their goals after it [m]; speed, psi_rate, gamma_rate: (B, N), t: (B,), pos: (B, N, 3),
+        psi: (B, N): the new state's; slots: (B, N, 3) slot offsets [m].
+    """
+
+    d_obs: np.ndarray
+    d_uav: np.ndarray
+    alive: np.ndarray
+    d_goal: np.ndarray
+    speed: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
+    t: np.ndarray
+    pos: np.ndarray
+    psi: np.ndarray
+    slots: np.ndarray
+
+
+class DecisionArrays(NamedTuple):
+    """One decision's running values, new every decision (``step`` returns them in info).
+
+    Attributes:
+        running: (B,) envs still in their episode; d_obs_min, d_uav_min: (B, N) nearest separations
+        in the decision [m]; arrived, lost: (B, N) UAVs that arrived, lost separation in it;
+        timeout: (B,) envs that reached their time limit.
+    """
+
+    running: np.ndarray
+    d_obs_min: np.ndarray
+    d_uav_min: np.ndarray
+    arrived: np.ndarray
+    lost: np.ndarray
+    timeout: np.ndarray
+
+
+class RuleParams(NamedTuple):
+    """The episode rules' constants, built once per BatchedEnv from its config.
+
+    Attributes:
+        d_c: obstacle separation [m]; friendly_radius, goal_radius [m]; r_sat, q_sat: rates counted
+        as saturated [rad/s]; dt [s]; terminate_on_loss; formation_rule: the ``formation`` arrival
+        rule is on.
+    """
+
+    d_c: float
+    friendly_radius: float
+    goal_radius: float
+    r_sat: float
+    q_sat: float
+    dt: float
+    terminate_on_loss: bool
+    formation_rule: bool
+
+
+@numba.njit(cache=True)
+def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
+    """The episode rules after one physics step, for every env and UAV (see :func:`decision_substeps`).
+
+    Updates in place the per-UAV episode accumulators ``totals_t`` and the decision's running values
+    ``dec_t``, and writes ``still`` (B, N), the UAVs that stay in their episode. With ``finish``, only the
+    envs ``slot_new`` are decided, their slots in ``slot_goal`` (what is counted per step is not counted
+    again). Returns (any env still running, any env ``slot_new``)."""
+    st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
+    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
+    d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
+    speed, psi_rate, gamma_rate, pos = st.speed, st.psi_rate, st.gamma_rate, st.pos
+    min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
+    sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
+    real, slot_tol, slot_goal, slot_lead, slot_new = acc.real, acc.slot_tol, acc.slot_goal, acc.slot_lead, acc.slot_new
+    running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
+                                                             dec.lost, dec.timeout)
+    n_env, n = alive.shape
+    loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
+    any_running, any_new = False, False
+    for b in range(n_env):
+        if finish and not slot_new[b]:
+            any_running |= running[b]
+            continue
+        any_loss = False
+        for i in range(n):
+            near_obs = np.inf
+            for k in range(d_obs.shape[2]):
+                near_obs = min(near_obs, d_obs[b, i, k])
+            near_uav = np.inf
+            for j in range(n):
+                near_uav = min(near_uav, d_uav[b, i, j])
+            d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
+            d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
+            a = alive[b, i]
+            lo, lf = a and near_obs < p.d_c, a and near_uav < p.friendly_radius
+            lost_obs[b, i] |= lo
+            lost_fr[b, i] |= lf
+            min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
+            min_uav[b, i] = min(min_uav[b, i], near_uav)
+            if not finish:  # the sums (the rest is the same when the finishing pass does it again)
+                path[b, i] += speed[b, i] * (p.dt if a else 0.0)
+                if a and (abs(psi_rate[b, i]) >= p.r_sat or abs(gamma_rate[b, i]) >= p.q_sat):
+                    sat[b, i] += 1.0
+                if a:
+                    sat_n[b, i] += 1.0
+            here[i] = a and d_goal[b, i] < p.goal_radius
+            if here[i]:
+                arrive_t[b, i] = t[b] * p.dt
+                arrived_ep[b, i] = True
+                arrived[b, i] = True
+            loss[i] = lo or lf
+            lost[b, i] |= loss[i]
+            any_loss |= loss[i]
+        lead = -1  # the formation rule's leader: the first real UAV still flying or arrived
+        for i in range(n if p.formation_rule else 0):
+            if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
+                lead = i
+                break
+        if lead >= 0 and arrived_ep[b, lead]:
+            if slot_lead[b] < 0:  # it arrived now: its followers' slots first (_slot_goals)
+                slot_lead[b], slot_new[b], any_new = lead, True, True
+                continue
+            slot_new[b] = False
+            # every UAV within slot_tol of its slot around the leader arrives too
+            tol2 = slot_tol[b] * slot_tol[b]
+            for i in range(n):
+                if alive[b, i] and not here[i]:
+                    dx, dy, dz = slot_goal[b, i, 0] - pos[b, i, 0], slot_goal[b, i, 1] - pos[b, i, 1], \
+                        slot_goal[b, i, 2] - pos[b, i, 2]
+                    if dx * dx + dy * dy + dz * dz < tol2:
+                        here[i] = True
+                        arrive_t[b, i] = t[b] * p.dt
+                        arrived_ep[b, i] = True
+                        arrived[b, i] = True
+        timeout[b] |= running[b] and t[b] >= limit[b]
+        was_running, running[b] = running[b], False
+        for i in range(n):
+            leave = here[i] or loss[i] or (p.terminate_on_loss and any_loss and alive[b, i])
+            still[b, i] = alive[b, i] and not (leave or timeout[b])
+            running[b] |= still[b, i]
+        if was_running and not running[b]:
+            end_t[b] = t[b]
+        any_running |= running[b]
+    return any_running, any_new
+
+
+class SubstepInputs(NamedTuple):
+    """What a decision's physics substeps read besides the state and the episode arrays.
+
+    Attributes:
+        u: (B, N, 2) Eq. (4) setpoints [rad]: setpoint mode's, held through the decision; rate mode writes
+            each substep's there first. actions: (B, N, 2) the rate mode's clipped actions, or (0, 0, 2):
+            setpoint mode. scale: (2,) setpoint range per unit action [rad]. goal: (B, N, 3) each UAV's own
+            goal [m]; slots: (B, N, 3) slot offsets [m]; t: (B,) int64 steps, advanced in place.
+            fail_col: (B,) int64 the UAV whose failed copy is env b's last obstacle slot (-1: none), or (0,):
+            no failures (``PerturbationConfig.failure_t`` None). substeps: physics steps a decision;
+            delay: the delay buffer's steps H (0: none).
+    """
+
+    u: np.ndarray
+    actions: np.ndarray
+    scale: np.ndarray
+    goal: np.ndarray
+    slots: np.ndarray
+    t: np.ndarray
+    fail_col: np.ndarray
+    substeps: int
+    delay: int
+
+
+class HistoryRing(NamedTuple):
+    """The delay buffer through one decision: for each of ``state.HISTORY_FIELDS``, (H + S, B, ...) with the H
+    snapshots before the decision first (oldest first) and room for the S substeps' after them; after the pass
+    ``[:H]`` holds the buffer after the decision (empty (0, ...) arrays without a delay).
+
+    Attributes:
+        pos: (H + S, B, N, 3); psi, gamma, psi_rate, gamma_rate: (H + S, B, N); obs_pos: (H + S, B, K, 3).
+    """
+
+    pos: np.ndarray
+    psi: np.ndarray
+    gamma: np.ndarray
+    psi_rate: np.ndarray
+    gamma_rate: np.ndarray
+    obs_pos: np.ndarray
+
+
+class SubstepOutput(NamedTuple):
+    """What a decision's substeps write besides the state and the episode arrays (the last substep's values).
+
+    Attributes:
+        d_obs: (B, N, K), d_uav: (B, N, N) separations after the last substep [m] (:func:`separation_distances`,
+        the failed UAV's obstacle slot folded into its UAV's column); d_goal: (B, N) distances to the own goals
+        [m]; still: (B, N) bool scratch; moved: (B,) int64, zeros before: the substeps each env flew.
+    """
+
+    d_obs: np.ndarray
+    d_uav: np.ndarray
+    d_goal: np.ndarray
+    still: np.ndarray
+    moved: np.ndarray
+
+
+def decision_substeps(uav: UavArrays, obs: ObstacleArrays, inputs: SubstepInputs, ring: HistoryRing,
+                      params: tuple, totals: RuleTotals, dec: DecisionArrays, out: SubstepOutput) -> None:
+    """A decision's physics substeps and the episode rules after each, in one compiled pass, in place.
+
+    Each substep, for the envs still running (``dec.running``; the others stay exactly as they are): the rate
+    mode's setpoints from the observed attitude (the delayed snapshot with a delay), the delay buffer's
+    snapshot of the state, the physics (:func:`physics_step`'s, ``_move``), ``t + 1``; then for every env the
+    separations (a failed UAV's obstacle slot folded into its UAV's column: near it is a friendly loss), the
+    goal distances and the episode rules, after which ``uav.alive`` becomes the UAVs still in their episode.
+    It stops after the substep in which no env is running.
+
+    The rules: loss of separation is an obstacle nearer than d_C or a UAV nearer than the friendly radius
+    (with ``terminate_on_loss`` it ends the episode for the whole formation); arrival is within the goal
+    radius, or (formation rule) once the leader (the first real UAV still in the episode or arrived) has
+    arrived, within ``slot_tol`` of its slot (:func:`slot_point`) around the leader; timeout at the limit.
+    The leader stays frozen where it arrived, so its followers' slots are computed once, in the physics step
+    it arrives, into ``totals.slot_goal``, and a second pass over those envs decides them.
+
+    Args:
+        uav, obs: the new state's arrays (copies of the state's, which they replace): advanced in place;
+            ``obs.turn`` (B, K) [rad/s], zeros for Assumption 1. inputs, ring, out: see :class:`SubstepInputs`,
+            :class:`HistoryRing`, :class:`SubstepOutput`. params: (StepParams, RuleParams).
+            totals, dec: the episode's and the decision's arrays the rules update.
+    """
+    # numba types a NamedTuple argument in Python (about 0.3 us a value) and a plain tuple in C
+    _decision_substeps(tuple(uav), tuple(obs), tuple(inputs), tuple(ring), (tuple(params[0]), tuple(params[1])),
+                       tuple(totals), tuple(dec), tuple(out))
+
+
+@numba.njit(cache=True)
+def _decision_substeps(uav_t, obs_t, inputs_t, ring_t, params_t, totals_t, dec_t, out_t):
+    uav, obs, x, ring, out = (UavArrays(*uav_t), ObstacleArrays(*obs_t), SubstepInputs(*inputs_t),
+                              HistoryRing(*ring_t), SubstepOutput(*out_t))
+    p, acc, running = StepParams(*params_t[0]), RuleTotals(*totals_t), dec_t[0]
+    pos, psi, gamma, alive, obs_pos = uav.pos, uav.psi, uav.gamma, uav.alive, obs.pos
+    u, actions, scale, goal, t, fail_col, h = x.u, x.actions, x.scale, x.goal, x.t, x.fail_col, x.delay
+    d_obs, d_uav, d_goal, still, moved = out.d_obs, out.d_uav, out.d_goal, out.still, out.moved
+    n_env, n = alive.shape
+    last = obs_pos.shape[1] - 1
+    step = StepOutput(pos, psi, gamma, uav.psi_rate, uav.gamma_rate, obs_pos, obs.vel, d_obs, d_uav)  # in place
+    rules_t = (d_obs, d_uav, alive, d_goal, uav.speed, uav.psi_rate, uav.gamma_rate, t, pos, psi, x.slots)
+    for _ in range(x.substeps):
+        if actions.shape[0] > 0:  # the rate mode: the setpoints from the observed attitude, H steps old
+            if h == 0:
+                _rate_setpoints(psi, gamma, actions, scale, u)
+            else:
+                for b in range(n_env):
+                    m = moved[b]  # the oldest snapshot of env b's buffer
+                    for i in range(n):
+                        u[b, i, 0], u[b, i, 1] = _rate_setpoint(ring.psi[m, b, i], ring.gamma[m, b, i],
+                                                                actions[b, i, 0], actions[b, i, 1], scale)
+        for b in range(n_env):
+            if running[b]:
+                if h > 0:  # the state before the step joins the delay buffer
+                    _snapshot(ring, h + moved[b], b, uav, obs_pos)
+                moved[b] += 1
+        _move(u, uav, obs, p, running, step)
+        for b in range(n_env):
+            t[b] += running[b]
+        separation_distances(pos, obs_pos, alive, obs.mask, d_obs, d_uav)
+        if fail_col.shape[0] > 0:  # the failed UAV's slot: its UAV's column, not an obstacle
+            for b in range(n_env):
+                for i in range(n):
+                    if fail_col[b] >= 0:
+                        d_uav[b, i, fail_col[b]] = d_obs[b, i, last]
+                    d_obs[b, i, last] = np.inf
+        for b in range(n_env):
+            for i in range(n):
+                # summed (x^2 + z^2) + y^2, the order of NumPy's einsum for 3-vectors on x86-64 without AVX-512
+                dx, dy, dz = goal[b, i, 0] - pos[b, i, 0], goal[b, i, 1] - pos[b, i, 1], goal[b, i, 2] - pos[b, i, 2]
+                d_goal[b, i] = np.sqrt((dx * dx + dz * dz) + dy * dy)
+        any_running, slots_due = _physics_step_rules(rules_t, totals_t, dec_t, params_t[1], still, False)
+        if slots_due:  # a formation leader arrived in this step (once an episode)
+            _slot_goals(acc, pos, psi, x.slots)
+            any_running, _ = _physics_step_rules(rules_t, totals_t, dec_t, params_t[1], still, True)
+        for b in range(n_env):
+            for i in range(n):
+                alive[b, i] = still[b, i]
+        if not any_running:
+            break
+    if h > 0:  # env b's buffer after the decision: its last H snapshots, moved[b] on
+        for b in range(n_env):
+            for j in range(h):
+                _snapshot_move(ring, moved[b] + j, j, b)
+
+
+@numba.njit(cache=True)
+def _snapshot(ring, j, b, uav, obs_pos):
+    """Env b's moving fields into entry j of the delay buffer ``ring``."""
+    ring.pos[j, b], ring.psi[j, b], ring.gamma[j, b] = uav.pos[b], uav.psi[b], uav.gamma[b]
+    ring.psi_rate[j, b], ring.gamma_rate[j, b], ring.obs_pos[j, b] = uav.psi_rate[b], uav.gamma_rate[b], obs_pos[b]
+
+
+@numba.njit(cache=True)
+def _snapshot_move(ring, src, dst, b):
+    """Env b's entry ``src`` of the delay buffer ``ring`` into entry ``dst`` (``dst <= src``)."""
+    for a in (ring.psi, ring.gamma, ring.psi_rate, ring.gamma_rate):
+        a[dst, b] = a[src, b]
+    ring.pos[dst, b], ring.obs_pos[dst, b] = ring.pos[src, b], ring.obs_pos[src, b]
+
+
+@numba.njit(cache=True)
+def _slot_goals(acc, pos, psi, slots):
+    """The slots (:func:`slot_point`) around the leader ``acc.slot_lead`` of the envs ``acc.slot_new``, into
+    ``acc.slot_goal`` (a :class:`RuleTotals`): the formation rule's goals once the leader has arrived."""
+    for b in range(pos.shape[0]):
+        if acc.slot_new[b]:
+            ld = acc.slot_lead[b]
+            c, s = np.cos(psi[b, ld]), np.sin(psi[b, ld])
+            for i in range(pos.shape[1]):
+                acc.slot_goal[b, i, 0], acc.slot_goal[b, i, 1], acc.slot_goal[b, i, 2] = slot_point(
+                    (pos[b, ld, 0], pos[b, ld, 1], pos[b, ld, 2]), c, s,
+                    (slots[b, i, 0] - slots[b, ld, 0], slots[b, i, 1] - slots[b, ld, 1],
+                     slots[b, i, 2] - slots[b, ld, 2]))
 
 
 class ManoeuvreArrays(NamedTuple):

@@ -1,13 +1,16 @@
 """The episode rules and accumulators of BatchedEnv: what every physics step and every decision counts.
 
-After each physics step the compiled rules (:func:`physics_step_rules`) decide loss of separation,
-arrival (own goal, or the formation rule around the arrived leader) and the time limit, and update
-the episode accumulators; at the end of each decision :func:`decision_accumulate` adds the return,
-formation error, effort and splits. The arrays are NamedTuples (:class:`RuleTotals`,
-:class:`DecisionTotals`, the two halves of :class:`EpisodeArrays`, allocated once per BatchedEnv;
-:class:`StepArrays`, :class:`DecisionArrays`, :class:`RuleParams`), passed to the kernels as plain
-tuples (numba types a NamedTuple argument in Python, a plain tuple in C). Compiled loops over envs
-and UAVs; every compiled function here calls only compiled functions of this file.
+After each physics step the compiled rules decide loss of separation, arrival (own goal, or the
+formation rule around the arrived leader) and the time limit, and update the episode accumulators:
+they run inside a decision's one compiled pass over its physics substeps,
+``dynamics.decision_substeps`` (compiled code calls compiled code of its own module only, so the
+rules' kernel and the arrays it rebuilds, :class:`RuleTotals`, :class:`StepArrays`,
+:class:`DecisionArrays`, :class:`RuleParams`, are defined there and re-exported here). At the end of
+each decision :func:`decision_accumulate` adds the return, formation error, effort and splits.
+:class:`RuleTotals` and :class:`DecisionTotals` are the two halves of :class:`EpisodeArrays`,
+allocated once per BatchedEnv. The arrays are passed to the kernels as plain tuples (numba types a
+NamedTuple argument in Python, a plain tuple in C). Compiled loops over envs and UAVs; every compiled
+function here calls only compiled functions of this file.
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .formation import slot_positions
+from .dynamics import DecisionArrays, RuleParams, RuleTotals, StepArrays
+
+__all__ = ["END_REASONS", "EPISODE_FIELDS", "DecisionArrays", "DecisionTotals", "EpisodeArrays", "RuleParams",
+           "RuleTotals", "StepArrays", "decision_accumulate", "decision_ends", "decision_start", "end_reason"]
 
 #: Why an episode ended (``episode_metrics["end_reason"]``), see :func:`end_reason`.
 END_REASONS = ("arrived", "obstacle_loss", "friendly_loss", "timeout")
@@ -51,37 +57,6 @@ EPISODE_FIELDS = {
     "slot_goal": ("BN3", float, 0), "slot_lead": ("B", np.int64, -1), "slot_new": ("B", bool, False),
     "d0": ("BNN", float, None), "straight": ("BN", float, None), "d_goal": ("BN", float, None),
 }
-
-
-class RuleTotals(NamedTuple):
-    """The episode arrays the rules after every physics step read and update, per UAV (B, N) unless said.
-
-    Attributes:
-        min_obs, min_uav: nearest obstacle, UAV so far [m]; lost_obs, lost_fr: lost separation to
-        an obstacle, a UAV; arrived, arrive_t: arrived, and when [s]; path: flown length [m]; sat,
-        sat_n: physics steps with a saturated rate, and steps flown; end_t: (B,) the step the
-        episode ended; real: the env's real UAVs; slot_tol: (B,) slot radius of the formation
-        rule [m]; limit: (B,) time limit [steps]; slot_goal: (B, N, 3) the slots around the arrived
-        leader [m], slot_lead: (B,) that leader (-1: none arrived yet), slot_new: (B,) it arrived in
-        this physics step (its slots due).
-    """
-
-    min_obs: np.ndarray
-    min_uav: np.ndarray
-    lost_obs: np.ndarray
-    lost_fr: np.ndarray
-    arrived: np.ndarray
-    arrive_t: np.ndarray
-    path: np.ndarray
-    sat: np.ndarray
-    sat_n: np.ndarray
-    end_t: np.ndarray
-    real: np.ndarray
-    slot_tol: np.ndarray
-    limit: np.ndarray
-    slot_goal: np.ndarray
-    slot_lead: np.ndarray
-    slot_new: np.ndarray
 
 
 class DecisionTotals(NamedTuple):
@@ -145,179 +120,6 @@ class EpisodeArrays:
         """Every array by its name in ``EPISODE_FIELDS`` (for resets and tests, not the per-step path)."""
         return {**self.rules._asdict(), **self.decision._asdict(), "d0": self.d0, "straight": self.straight,
                 "d_goal": self.d_goal}
-
-
-class StepArrays(NamedTuple):
-    """What the episode rules read after one physics step (the arrays themselves, no copies).
-
-    Attributes:
-        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted) [m];
-        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
-        their goals after it [m]; speed, psi_rate, gamma_rate: (B, N), t: (B,), pos: (B, N, 3),
-        psi: (B, N): the new state's; slots: (B, N, 3) slot offsets [m].
-    """
-
-    d_obs: np.ndarray
-    d_uav: np.ndarray
-    alive: np.ndarray
-    d_goal: np.ndarray
-    speed: np.ndarray
-    psi_rate: np.ndarray
-    gamma_rate: np.ndarray
-    t: np.ndarray
-    pos: np.ndarray
-    psi: np.ndarray
-    slots: np.ndarray
-
-
-class DecisionArrays(NamedTuple):
-    """One decision's running values, new every decision (``step`` returns them in info).
-
-    Attributes:
-        running: (B,) envs still in their episode; d_obs_min, d_uav_min: (B, N) nearest separations
-        in the decision [m]; arrived, lost: (B, N) UAVs that arrived, lost separation in it;
-        timeout: (B,) envs that reached their time limit.
-    """
-
-    running: np.ndarray
-    d_obs_min: np.ndarray
-    d_uav_min: np.ndarray
-    arrived: np.ndarray
-    lost: np.ndarray
-    timeout: np.ndarray
-
-
-class RuleParams(NamedTuple):
-    """The episode rules' constants, built once per BatchedEnv from its config.
-
-    Attributes:
-        d_c: obstacle separation [m]; friendly_radius, goal_radius [m]; r_sat, q_sat: rates counted
-        as saturated [rad/s]; dt [s]; terminate_on_loss; formation_rule: the ``formation`` arrival
-        rule is on.
-    """
-
-    d_c: float
-    friendly_radius: float
-    goal_radius: float
-    r_sat: float
-    q_sat: float
-    dt: float
-    terminate_on_loss: bool
-    formation_rule: bool
-
-
-def physics_step_rules(step: StepArrays, totals: RuleTotals, dec: DecisionArrays, params: RuleParams,
-                       still: np.ndarray) -> bool:
-    """The episode rules after one physics step, for every env and UAV (compiled loops).
-
-    Updates in place the per-UAV episode accumulators ``totals`` and the decision's running values
-    ``dec``, and writes ``still`` (B, N), the UAVs that stay in their episode. Loss of separation:
-    an obstacle nearer than d_C or a UAV nearer than the friendly radius (with ``terminate_on_loss``
-    it ends the episode for the whole formation); arrival: within the goal radius, or (formation
-    rule) once the leader (the first real UAV still in the episode or arrived) has arrived, within
-    ``slot_tol`` of its slot ``formation.slot_positions`` around the leader; timeout at the limit.
-
-    The leader stays frozen where it arrived, so its followers' slots are computed once, in the
-    physics step it arrives: the kernel leaves those envs' ends undecided (``totals.slot_new``), the
-    slots go into ``totals.slot_goal`` and a second pass over those envs only decides them.
-
-    Returns:
-        whether any env is still running.
-    """
-    # numba types a NamedTuple argument in Python (about 0.3 us a value) and a plain tuple in C
-    step_t, totals_t, dec_t, params_t = tuple(step), tuple(totals), tuple(dec), tuple(params)
-    any_running, slots_due = _physics_step_rules(step_t, totals_t, dec_t, params_t, still, False)
-    if slots_due:  # a formation leader arrived in this step (once an episode)
-        rows = np.flatnonzero(totals.slot_new)
-        lead = totals.slot_lead[rows]
-        totals.slot_goal[rows] = slot_positions(step.pos[rows, lead], step.psi[rows, lead],
-                                                step.slots[rows] - step.slots[rows, lead][:, None])
-        any_running, _ = _physics_step_rules(step_t, totals_t, dec_t, params_t, still, True)
-    return any_running
-
-
-@numba.njit(cache=True)
-def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
-    """The rules of :func:`physics_step_rules`; with ``finish``, only the envs ``slot_new`` are decided,
-    their slots in ``slot_goal`` (what is counted per step is not counted again). Returns (any env still
-    running, any env ``slot_new``)."""
-    st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
-    # the arrays as locals: each read of an array from a tuple in the loops would count a reference
-    d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
-    speed, psi_rate, gamma_rate, pos = st.speed, st.psi_rate, st.gamma_rate, st.pos
-    min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
-    sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
-    real, slot_tol, slot_goal, slot_lead, slot_new = acc.real, acc.slot_tol, acc.slot_goal, acc.slot_lead, acc.slot_new
-    running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
-                                                             dec.lost, dec.timeout)
-    n_env, n = alive.shape
-    loss, here = np.empty(n, np.bool_), np.empty(n, np.bool_)
-    any_running, any_new = False, False
-    for b in range(n_env):
-        if finish and not slot_new[b]:
-            any_running |= running[b]
-            continue
-        any_loss = False
-        for i in range(n):
-            near_obs = np.inf
-            for k in range(d_obs.shape[2]):
-                near_obs = min(near_obs, d_obs[b, i, k])
-            near_uav = np.inf
-            for j in range(n):
-                near_uav = min(near_uav, d_uav[b, i, j])
-            d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
-            d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
-            a = alive[b, i]
-            lo, lf = a and near_obs < p.d_c, a and near_uav < p.friendly_radius
-            lost_obs[b, i] |= lo
-            lost_fr[b, i] |= lf
-            min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
-            min_uav[b, i] = min(min_uav[b, i], near_uav)
-            if not finish:  # the sums (the rest is the same when the finishing pass does it again)
-                path[b, i] += speed[b, i] * (p.dt if a else 0.0)
-                if a and (abs(psi_rate[b, i]) >= p.r_sat or abs(gamma_rate[b, i]) >= p.q_sat):
-                    sat[b, i] += 1.0
-                if a:
-                    sat_n[b, i] += 1.0
-            here[i] = a and d_goal[b, i] < p.goal_radius
-            if here[i]:
-                arrive_t[b, i] = t[b] * p.dt
-                arrived_ep[b, i] = True
-                arrived[b, i] = True
-            loss[i] = lo or lf
-            lost[b, i] |= loss[i]
-            any_loss |= loss[i]
-        lead = -1  # the formation rule's leader: the first real UAV still flying or arrived
-        for i in range(n if p.formation_rule else 0):
-            if real[b, i] and (alive[b, i] or arrived_ep[b, i]):
-                lead = i
-                break
-        if lead >= 0 and arrived_ep[b, lead]:
-            if slot_lead[b] < 0:  # it arrived now: its followers' slots first (physics_step_rules)
-                slot_lead[b], slot_new[b], any_new = lead, True, True
-                continue
-            slot_new[b] = False
-            # every UAV within slot_tol of its slot around the leader arrives too
-            tol2 = slot_tol[b] * slot_tol[b]
-            for i in range(n):
-                if alive[b, i] and not here[i]:
-                    dx, dy, dz = slot_goal[b, i, 0] - pos[b, i, 0], slot_goal[b, i, 1] - pos[b, i, 1], \
-                        slot_goal[b, i, 2] - pos[b, i, 2]
-                    if dx * dx + dy * dy + dz * dz < tol2:
-                        here[i] = True
-                        arrive_t[b, i] = t[b] * p.dt
-                        arrived_ep[b, i] = True
-                        arrived[b, i] = True
-        timeout[b] |= running[b] and t[b] >= limit[b]
-        was_running, running[b] = running[b], False
-        for i in range(n):
-            leave = here[i] or loss[i] or (p.terminate_on_loss and any_loss and alive[b, i])
-            still[b, i] = alive[b, i] and not (leave or timeout[b])
-            running[b] |= still[b, i]
-        if was_running and not running[b]:
-            end_t[b] = t[b]
-        any_running |= running[b]
-    return any_running, any_new
 
 
 def decision_start(actions: np.ndarray, active0: np.ndarray):
@@ -395,7 +197,8 @@ def decision_accumulate(active0, ferr, effort, reward, t, dt, totals: DecisionTo
         active0: (B, N) the UAVs in their episode at the decision's start; ferr, effort, reward:
             (B, N) its shape errors [m], efforts and rewards; t: (B,) the step count after it; dt [s].
     """
-    _decision_accumulate(active0, ferr, effort, reward, t, dt, tuple(totals))  # a plain tuple: see physics_step_rules
+    # a plain tuple: numba types a NamedTuple argument in Python (about 0.3 us a value), a plain tuple in C
+    _decision_accumulate(active0, ferr, effort, reward, t, dt, tuple(totals))
 
 
 @numba.njit(cache=True)
