@@ -194,3 +194,43 @@ def test_bad_input_messages():
         fm.slot_offsets("v", 3, -1.0)
     with pytest.raises(ValueError, match="n = 3"):
         fm.slot_offsets("triangle", 4, 1800.0)
+
+
+def _shape_error_numpy(d, d0, alive):
+    """The shape error as NumPy computed it before the compiled pass: its sums in reduce_last's order."""
+    from uav_formation_env.geometry import off_diagonal, reduce_last
+
+    n = alive.shape[-1]
+    pair = off_diagonal(n) & alive[..., :, None] & alive[..., None, :]
+    cnt = reduce_last(np.add, pair)
+    total = reduce_last(np.add, np.where(pair, np.abs(d - d0), 0.0))
+    return np.where(cnt > 0, total / np.maximum(cnt, 1), 0.0)
+
+
+@pytest.mark.parametrize("b, n", [(1, 3), (1, 6), (1, 8), (2, 5), (3, 4), (1, 10), (7, 6), (100, 6)])
+def test_shape_error_sums_in_numpys_order(b, n):
+    """The compiled shape error is NumPy's bit for bit (only +, -, abs and / in the same order; at most 64
+    values NumPy sums each row pairwise, which differs from in order at N = 8), alive masks and lone UAVs
+    included, and 0 for a UAV with no alive partner."""
+    rng = np.random.default_rng(b * 100 + n)
+    for _ in range(20):
+        pos, off = rng.normal(size=(b, n, 3)) * 300, rng.normal(size=(b, n, 3)) * 100
+        alive = rng.random((b, n)) < 0.8
+        d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        d0 = np.linalg.norm(off[:, :, None] - off[:, None], axis=-1)
+        got = fm.shape_error(pos, off, alive, nominal=d0, distances=d)
+        assert got.dtype == np.float64 and got.shape == (b, n)
+        assert np.array_equal(got, _shape_error_numpy(d, d0, alive))
+        lone = alive.sum(-1, keepdims=True) < 2
+        assert (got[(~alive) | lone] == 0).all()
+
+
+def test_shape_error_of_a_rigid_motion_is_zero_and_broadcasts():
+    off = fm.slot_offsets("v", 5, 100.0)
+    pos = fm.slot_positions(np.array([10.0, -5.0, 300.0]), 0.7, off)
+    assert np.allclose(fm.shape_error(pos, off), 0.0, atol=1e-9)
+    pos2 = pos.copy()
+    pos2[3] += [0.0, 40.0, 0.0]
+    err = fm.shape_error(np.stack([pos, pos2]), off)  # offsets broadcast against the leading axis
+    assert err.shape == (2, 5) and np.allclose(err[0], 0.0, atol=1e-9) and err[1, 3] > 10.0

@@ -6,10 +6,13 @@ leader at the origin. Every shape is built so that the nearest neighbours are ``
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from .dynamics import _slot_gufunc, formation_slots, slot_point  # noqa: F401  (compiled in dynamics: the cache rule)
-from .geometry import norm, off_diagonal, reduce_last
+from .geometry import norm
 
 #: Shapes that exist for one formation size only.
 FIXED_SIZE = {"triangle": 3, "obtuse120": 3, "diamond": 4, "single": 1}
@@ -121,14 +124,68 @@ def shape_error(uav_pos, offsets, alive=None, nominal=None, distances=None):
             alive, e.g. the core's separations), so they are not computed twice.
 
     Returns:
-        (..., N) errors (0 for a UAV with no alive partner).
+        (..., N) float64 errors (0 for a UAV with no alive partner); one compiled pass (:func:`_shape_errors`).
     """
     d = distances if distances is not None else norm(uav_pos[..., :, None, :] - uav_pos[..., None, :, :])
     d0 = nominal if nominal is not None else norm(offsets[..., :, None, :] - offsets[..., None, :, :])
-    n = uav_pos.shape[-2]
-    pair = off_diagonal(n)
-    if alive is not None:
-        pair = pair & alive[..., :, None] & alive[..., None, :]
-    cnt = reduce_last(np.add, pair)
-    total = reduce_last(np.add, np.where(pair, np.abs(d - d0), 0.0))
-    return np.where(cnt > 0, total / np.maximum(cnt, 1), 0.0)
+    n = np.shape(uav_pos)[-2]
+    d, d0 = np.asarray(d, dtype=float), np.asarray(d0, dtype=float)
+    alive = np.ones((n,), bool) if alive is None else np.asarray(alive, dtype=bool)
+    lead = np.broadcast_shapes(d.shape[:-2], d0.shape[:-2], alive.shape[:-1])
+    m = math.prod(lead)
+
+    def flat(x, tail):  # (M,) + tail, C-contiguous (no copy for the env's own arrays)
+        if x.shape != lead + tail:
+            x = np.broadcast_to(x, lead + tail)
+        return np.ascontiguousarray(x).reshape((m,) + tail)
+
+    out = np.empty((m, n))
+    # the order of the sum over the other UAVs as NumPy's reduce_last added them, for the same last bits: a
+    # (..., N, N) array of more than 64 values in order along a leading axis, of at most 64 each row pairwise
+    _shape_errors(flat(d, (n, n)), flat(d0, (n, n)), flat(alive, (n,)), m * n * n <= 64, out)
+    return out.reshape(lead + (n,))
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(x):
+    """NumPy's pairwise sum of a contiguous row of at most 128 values (``np.add.reduce`` along it): in order below
+    8 values, else 8 running sums combined as a tree, the rest added in order."""
+    n = x.shape[0]
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += x[i]
+        return res
+    r = x[:8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += x[i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += x[i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True)
+def _shape_errors(d, d0, alive, pairwise, out):
+    """``out[b, i]``: mean ``|d[b, i, j] - d0[b, i, j]|`` over the UAVs ``j != i`` alive with ``i`` (0 with none),
+    d, d0 (M, N, N), alive (M, N); the sum over j in order, or with ``pairwise`` :func:`_pairwise_sum`'s."""
+    n_env, n = alive.shape
+    e = np.empty(n)
+    for b in range(n_env):
+        for i in range(n):
+            cnt = 0
+            for j in range(n):
+                pair = j != i and alive[b, i] and alive[b, j]
+                e[j] = abs(d[b, i, j] - d0[b, i, j]) if pair else 0.0
+                cnt += pair
+            if pairwise:
+                total = _pairwise_sum(e)
+            else:
+                total = 0.0
+                for j in range(n):
+                    total += e[j]
+            out[b, i] = total / cnt if cnt > 0 else 0.0
