@@ -131,7 +131,9 @@ def shape_error(uav_pos, offsets, alive=None, nominal=None, distances=None):
     n = np.shape(uav_pos)[-2]
     d, d0 = np.asarray(d, dtype=float), np.asarray(d0, dtype=float)
     alive = np.ones((n,), bool) if alive is None else np.asarray(alive, dtype=bool)
-    lead = np.broadcast_shapes(d.shape[:-2], d0.shape[:-2], alive.shape[:-1])
+    lead = alive.shape[:-1]
+    if not d.shape[:-2] == d0.shape[:-2] == lead:  # (the env's arrays match: no broadcast to work out)
+        lead = np.broadcast_shapes(d.shape[:-2], d0.shape[:-2], lead)
     m = math.prod(lead)
 
     def flat(x, tail):  # (M,) + tail, C-contiguous (no copy for the env's own arrays)

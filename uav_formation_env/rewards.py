@@ -102,6 +102,24 @@ def _reward_terms(inputs_t, weights_t, active, terms, reward):
             reward[b, i] = r
 
 
+#: the dtypes of RewardInputs' fields
+_INPUT_DTYPES = (np.dtype(np.float64),) * 6 + (np.dtype(bool),) * 2 + (np.dtype(np.float64), np.dtype(bool))
+#: [(config, its weights)] of the last call: a BatchedEnv asks every decision with the same config
+_last_weights: list = [None]
+
+
+def _config_weights(config: EnvConfig) -> tuple:
+    """The first six fields of :class:`RewardWeights` for ``config`` (a frozen EnvConfig), as a plain tuple."""
+    last = _last_weights[0]  # read once: another thread may put its own config's in the meantime
+    if last is None or last[0] is not config:
+        w, d = config.reward, config.dynamics
+        d_c, d_fs = config.sensor.d_c, config.formation.d_fs
+        last = config, (tuple([float(getattr(w, name)) for name in TERMS]), d.speed * d.dt * config.decision_interval,
+                        w.warn_factor * d_c, d_c, d_fs, max(d_fs - config.episode.friendly_radius, 1e-9))
+        _last_weights[0] = last
+    return last[1]
+
+
 def reward_terms(config: EnvConfig, active, *, progress_m, formation_err, formation_scale, d_obs_min,
                  d_uav_min, effort, arrived, lost, agreement=None, timed_out=None):
     """Weighted reward terms per UAV and their sum, 0 for the UAVs not ``active``.
@@ -125,25 +143,20 @@ def reward_terms(config: EnvConfig, active, *, progress_m, formation_err, format
         (terms, reward): (len(TERMS), B, N) float64, one row per term of ``TERMS``, and (B, N) float64,
         the rows added in order.
     """
-    w, d = config.reward, config.dynamics
-    d_c, d_fs = config.sensor.d_c, config.formation.d_fs
-    weights = (tuple([float(getattr(w, name)) for name in TERMS]), d.speed * d.dt * config.decision_interval,
-               w.warn_factor * d_c, d_c, d_fs, max(d_fs - config.episode.friendly_radius, 1e-9),
-               agreement is not None, timed_out is not None)  # RewardWeights' fields, a plain tuple for numba
+    weights = _config_weights(config) + (agreement is not None, timed_out is not None)  # RewardWeights' fields
     active = np.asarray(active)
     shape = active.shape
     none = np.zeros(shape) if agreement is None or timed_out is None else None
     inputs = (progress_m, formation_err, formation_scale, d_obs_min, d_uav_min, effort, arrived, lost,
               none if agreement is None else agreement, none.astype(bool) if timed_out is None else timed_out)
-    want = [shape] * len(inputs)
-    want[2] = shape[:1] + (1,)
-    dtypes = [np.dtype(np.float64)] * 6 + [np.dtype(bool)] * 2 + [np.dtype(np.float64), np.dtype(bool)]
+    want = (shape,) * 2 + (shape[:1] + (1,),) + (shape,) * 7
     try:  # the compiled pass indexes them without bounds checks
-        ok = active.dtype == np.bool_ and all(x.shape == s and x.dtype == t for x, s, t in zip(inputs, want, dtypes))
+        ok = (active.dtype == np.bool_ and tuple([x.shape for x in inputs]) == want
+              and tuple([x.dtype for x in inputs]) == _INPUT_DTYPES)
     except AttributeError:  # not an array
         ok = False
     if not ok:
-        for name, x, s, t in zip(RewardInputs._fields, inputs, want, dtypes):
+        for name, x, s, t in zip(RewardInputs._fields, inputs, want, _INPUT_DTYPES):
             if np.shape(x) != s or np.asarray(x).dtype != t:
                 raise ValueError(f"reward_terms: {name} must be a {t} array of shape {s} (active's {shape}), "
                                  f"got {np.asarray(x).dtype} {np.shape(x)}")
