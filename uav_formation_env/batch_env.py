@@ -544,7 +544,7 @@ class BatchedEnv:
         once. An env whose episode ended (earlier in this decision or before it) stays exactly as it ended.
 
         Returns:
-            the last substep's separations and goal distances (:class:`dynamics.SubstepOutput`).
+            the final separations and goal distances (:class:`dynamics.SubstepOutput`).
         """
         b, n, k = self.n_envs, self.n_max, self.k_max
         turning = self._perturb is not None and self._perturb.turn_rate > 0
@@ -561,8 +561,8 @@ class BatchedEnv:
         ring = self._history_ring(st, steps)
         u, actions = (np.empty((b, n, 2)), a) if held is None else (held, _SETPOINT_MODE)
         inputs = SubstepInputs(u, actions, self.scale, st.uav_goal, st.slots, new["t"], fail_col, steps, h)
-        out = SubstepOutput(np.empty((b, n, k)), np.empty((b, n, n)), np.empty((b, n)), np.empty((b, n), bool),
-                            np.zeros(b, np.int64))
+        out = SubstepOutput(np.empty((b, n, k)), np.empty((b, n, n)), np.empty((b, n)), np.empty((b, n)),
+                            np.empty((b, n)), np.empty((b, n), bool), np.zeros(b, np.int64))
         decision_substeps(uav, obs, inputs, ring, self._params, self._acc.rules, dec, out)
         if h:
             new["history"] = tuple({f: r[j] for f, r in zip(HISTORY_FIELDS, ring)} for j in range(h))

@@ -490,14 +490,14 @@ class StepArrays(NamedTuple):
     """What the episode rules read after one physics step (the arrays themselves, no copies).
 
     Attributes:
-        d_obs, d_uav: (B, N, K), (B, N, N) separations of the new state (inf where not counted) [m];
-        alive: (B, N) the UAVs in their episode before the step; d_goal: (B, N) their distances to
-        their goals after it [m]; speed, psi_rate, gamma_rate: (B, N), t: (B,), pos: (B, N, 3),
-        psi: (B, N): the new state's; slots: (B, N, 3) slot offsets [m].
+        near_obs, near_uav: (B, N) each UAV's nearest obstacle and UAV in the new state (inf for none, and for
+        a UAV not alive) [m] (:func:`_nearest`); alive: (B, N) the UAVs in their episode before the step;
+        d_goal: (B, N) their distances to their goals after it [m]; speed, psi_rate, gamma_rate: (B, N),
+        t: (B,), pos: (B, N, 3), psi: (B, N): the new state's; slots: (B, N, 3) slot offsets [m].
     """
 
-    d_obs: np.ndarray
-    d_uav: np.ndarray
+    near_obs: np.ndarray
+    near_uav: np.ndarray
     alive: np.ndarray
     d_goal: np.ndarray
     speed: np.ndarray
@@ -555,7 +555,7 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
     again). Returns (any env still running, any env ``slot_new``)."""
     st, acc, dec, p = StepArrays(*step_t), RuleTotals(*totals_t), DecisionArrays(*dec_t), RuleParams(*params_t)
     # the arrays as locals: each read of an array from a tuple in the loops would count a reference
-    d_obs, d_uav, alive, d_goal, t = st.d_obs, st.d_uav, st.alive, st.d_goal, st.t
+    nearest_obs, nearest_uav, alive, d_goal, t = st.near_obs, st.near_uav, st.alive, st.d_goal, st.t
     speed, psi_rate, gamma_rate, pos = st.speed, st.psi_rate, st.gamma_rate, st.pos
     min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
     sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
@@ -571,12 +571,7 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
             continue
         any_loss = False
         for i in range(n):
-            near_obs = np.inf
-            for k in range(d_obs.shape[2]):
-                near_obs = min(near_obs, d_obs[b, i, k])
-            near_uav = np.inf
-            for j in range(n):
-                near_uav = min(near_uav, d_uav[b, i, j])
+            near_obs, near_uav = nearest_obs[b, i], nearest_uav[b, i]
             d_obs_min[b, i] = min(d_obs_min[b, i], near_obs)
             d_uav_min[b, i] = min(d_uav_min[b, i], near_uav)
             a = alive[b, i]
@@ -677,14 +672,17 @@ class SubstepOutput(NamedTuple):
     """What a decision's substeps write besides the state and the episode arrays (the last substep's values).
 
     Attributes:
-        d_obs: (B, N, K), d_uav: (B, N, N) separations after the last substep [m] (:func:`separation_distances`,
-        the failed UAV's obstacle slot folded into its UAV's column); d_goal: (B, N) distances to the own goals
-        [m]; still: (B, N) bool scratch; moved: (B,) int64, zeros before: the substeps each env flew.
+        d_obs: (B, N, K), d_uav: (B, N, N) the separations of the state after the decision, among the UAVs
+        still in their episode [m] (:func:`separation_distances`); d_goal: (B, N) distances to the own goals
+        after the last substep [m]; near_obs, near_uav: (B, N) scratch, each substep's :func:`_nearest`;
+        still: (B, N) bool scratch; moved: (B,) int64, zeros before: the substeps each env flew.
     """
 
     d_obs: np.ndarray
     d_uav: np.ndarray
     d_goal: np.ndarray
+    near_obs: np.ndarray
+    near_uav: np.ndarray
     still: np.ndarray
     moved: np.ndarray
 
@@ -695,10 +693,11 @@ def decision_substeps(uav: UavArrays, obs: ObstacleArrays, inputs: SubstepInputs
 
     Each substep, for the envs still running (``dec.running``; the others stay exactly as they are): the rate
     mode's setpoints from the observed attitude (the delayed snapshot with a delay), the delay buffer's
-    snapshot of the state, the physics (:func:`physics_step`'s, ``_move``), ``t + 1``; then for every env the
-    separations (a failed UAV's obstacle slot folded into its UAV's column: near it is a friendly loss), the
-    goal distances and the episode rules, after which ``uav.alive`` becomes the UAVs still in their episode.
-    It stops after the substep in which no env is running.
+    snapshot of the state, the physics (:func:`physics_step`'s, ``_move``), ``t + 1``; then for every env each
+    UAV's nearest obstacle and UAV (:func:`_nearest`; a failed UAV's obstacle slot counts as a UAV: near it is
+    a friendly loss), the goal distances and the episode rules, after which ``uav.alive`` becomes the UAVs
+    still in their episode. It stops after the substep in which no env is running; then the separations of
+    the final state (``out.d_obs``, ``out.d_uav``).
 
     The rules: loss of separation is an obstacle nearer than d_C or a UAV nearer than the friendly radius
     (with ``terminate_on_loss`` it ends the episode for the whole formation); arrival is within the goal
@@ -725,11 +724,11 @@ def _decision_substeps(uav_t, obs_t, inputs_t, ring_t, params_t, totals_t, dec_t
     p, acc, running = StepParams(*params_t[0]), RuleTotals(*totals_t), dec_t[0]
     pos, psi, gamma, alive, obs_pos = uav.pos, uav.psi, uav.gamma, uav.alive, obs.pos
     u, actions, scale, goal, t, fail_col, h = x.u, x.actions, x.scale, x.goal, x.t, x.fail_col, x.delay
-    d_obs, d_uav, d_goal, still, moved = out.d_obs, out.d_uav, out.d_goal, out.still, out.moved
+    d_goal, still, moved = out.d_goal, out.still, out.moved
     n_env, n = alive.shape
-    last = obs_pos.shape[1] - 1
-    step = StepOutput(pos, psi, gamma, uav.psi_rate, uav.gamma_rate, obs_pos, obs.vel, d_obs, d_uav)  # in place
-    rules_t = (d_obs, d_uav, alive, d_goal, uav.speed, uav.psi_rate, uav.gamma_rate, t, pos, psi, x.slots)
+    step = StepOutput(pos, psi, gamma, uav.psi_rate, uav.gamma_rate, obs_pos, obs.vel, out.d_obs, out.d_uav)
+    rules_t = (out.near_obs, out.near_uav, alive, d_goal, uav.speed, uav.psi_rate, uav.gamma_rate, t, pos, psi,
+               x.slots)
     for _ in range(x.substeps):
         if actions.shape[0] > 0:  # the rate mode: the setpoints from the observed attitude, H steps old
             if h == 0:
@@ -748,13 +747,7 @@ def _decision_substeps(uav_t, obs_t, inputs_t, ring_t, params_t, totals_t, dec_t
         _move(u, uav, obs, p, running, step)
         for b in range(n_env):
             t[b] += running[b]
-        separation_distances(pos, obs_pos, alive, obs.mask, d_obs, d_uav)
-        if fail_col.shape[0] > 0:  # the failed UAV's slot: its UAV's column, not an obstacle
-            for b in range(n_env):
-                for i in range(n):
-                    if fail_col[b] >= 0:
-                        d_uav[b, i, fail_col[b]] = d_obs[b, i, last]
-                    d_obs[b, i, last] = np.inf
+        _nearest(pos, obs_pos, alive, obs.mask, fail_col, out.near_obs, out.near_uav)
         for b in range(n_env):
             for i in range(n):
                 # summed (x^2 + z^2) + y^2, the order of NumPy's einsum for 3-vectors on x86-64 without AVX-512
@@ -769,10 +762,43 @@ def _decision_substeps(uav_t, obs_t, inputs_t, ring_t, params_t, totals_t, dec_t
                 alive[b, i] = still[b, i]
         if not any_running:
             break
+    separation_distances(pos, obs_pos, alive, obs.mask, out.d_obs, out.d_uav)
     if h > 0:  # env b's buffer after the decision: its last H snapshots, moved[b] on
         for b in range(n_env):
             for j in range(h):
                 _snapshot_move(ring, moved[b] + j, j, b)
+
+
+@numba.njit(cache=True)
+def _nearest(pos, obs_pos, alive, mask, fail_col, near_obs, near_uav):
+    """Each UAV's nearest obstacle and nearest UAV [m] into ``near_obs``, ``near_uav`` (B, N): the least of its
+    :func:`separation_distances` (inf for a UAV not alive, and with none), as the root of the least square,
+    which is that least distance bit for bit (sqrt is monotone and correctly rounded). With failures
+    (``fail_col`` (B,) not empty) the last obstacle slot holds env b's failed UAV (-1: none yet): near it is
+    near a UAV, not an obstacle."""
+    n_env, n = alive.shape
+    last = obs_pos.shape[1] - 1
+    folds = fail_col.shape[0] > 0
+    n_obs = last if folds else last + 1
+    for b in range(n_env):
+        failed = folds and fail_col[b] >= 0 and mask[b, last]
+        for i in range(n):
+            if not alive[b, i]:
+                near_obs[b, i], near_uav[b, i] = np.inf, np.inf
+                continue
+            x, y, z = pos[b, i, 0], pos[b, i, 1], pos[b, i, 2]
+            best = np.inf
+            for k in range(n_obs):
+                if mask[b, k]:
+                    best = min(best, _squared(obs_pos[b, k, 0], obs_pos[b, k, 1], obs_pos[b, k, 2], x, y, z))
+            near_obs[b, i] = np.sqrt(best)
+            best = np.inf
+            for j in range(n):  # (p_j - p_i) squared is (p_i - p_j) squared bit for bit
+                if j != i and alive[b, j]:
+                    best = min(best, _squared(pos[b, j, 0], pos[b, j, 1], pos[b, j, 2], x, y, z))
+            if failed:
+                best = min(best, _squared(obs_pos[b, last, 0], obs_pos[b, last, 1], obs_pos[b, last, 2], x, y, z))
+            near_uav[b, i] = np.sqrt(best)
 
 
 @numba.njit(cache=True)
