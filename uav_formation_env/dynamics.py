@@ -803,17 +803,30 @@ def _nearest(pos, obs_pos, alive, mask, fail_col, near_obs, near_uav):
 
 @numba.njit(cache=True)
 def _snapshot(ring, j, b, uav, obs_pos):
-    """Env b's moving fields into entry j of the delay buffer ``ring``."""
-    ring.pos[j, b], ring.psi[j, b], ring.gamma[j, b] = uav.pos[b], uav.psi[b], uav.gamma[b]
-    ring.psi_rate[j, b], ring.gamma_rate[j, b], ring.obs_pos[j, b] = uav.psi_rate[b], uav.gamma_rate[b], obs_pos[b]
+    """Env b's moving fields into entry j of the delay buffer ``ring`` (element by element: a few values)."""
+    for i in range(uav.psi.shape[1]):
+        ring.psi[j, b, i], ring.gamma[j, b, i] = uav.psi[b, i], uav.gamma[b, i]
+        ring.psi_rate[j, b, i], ring.gamma_rate[j, b, i] = uav.psi_rate[b, i], uav.gamma_rate[b, i]
+        for x in range(3):
+            ring.pos[j, b, i, x] = uav.pos[b, i, x]
+    for k in range(obs_pos.shape[1]):
+        for x in range(3):
+            ring.obs_pos[j, b, k, x] = obs_pos[b, k, x]
 
 
 @numba.njit(cache=True)
 def _snapshot_move(ring, src, dst, b):
     """Env b's entry ``src`` of the delay buffer ``ring`` into entry ``dst`` (``dst <= src``)."""
-    for a in (ring.psi, ring.gamma, ring.psi_rate, ring.gamma_rate):
-        a[dst, b] = a[src, b]
-    ring.pos[dst, b], ring.obs_pos[dst, b] = ring.pos[src, b], ring.obs_pos[src, b]
+    if src == dst:
+        return
+    for i in range(ring.psi.shape[2]):
+        ring.psi[dst, b, i], ring.gamma[dst, b, i] = ring.psi[src, b, i], ring.gamma[src, b, i]
+        ring.psi_rate[dst, b, i], ring.gamma_rate[dst, b, i] = ring.psi_rate[src, b, i], ring.gamma_rate[src, b, i]
+        for x in range(3):
+            ring.pos[dst, b, i, x] = ring.pos[src, b, i, x]
+    for k in range(ring.obs_pos.shape[2]):
+        for x in range(3):
+            ring.obs_pos[dst, b, k, x] = ring.obs_pos[src, b, k, x]
 
 
 @numba.njit(cache=True)
