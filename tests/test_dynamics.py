@@ -280,7 +280,7 @@ def test_step_rejects_bad_commands():
 
 
 def test_step_rejects_bad_obstacle_turn_rates():
-    """``step`` keeps its checks of ``obs_turn`` (``advance``, the unchecked path, is BatchedEnv's)."""
+    """``step`` keeps its checks of ``obs_turn`` (``advance`` is the unchecked path)."""
     state, cmd = SIM.reset(2), np.zeros((2, 3, 2))
     k = state.n_obstacles
     for bad in (np.zeros((2, k + 1)), np.full((2, k), np.nan), np.zeros(2)):
