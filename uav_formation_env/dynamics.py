@@ -7,6 +7,9 @@ The physics is compiled (numba) and written once: scalar functions, with the arr
 search model's ``coarse_step``) built on them and the core's one-pass :func:`physics_step`
 calling them. The step takes its data as NamedTuples of arrays (:class:`UavArrays`,
 :class:`ObstacleArrays`, :class:`StepParams`, :class:`StepOutput`), not as a list of arguments.
+``BatchedEnv.step`` flies a decision's substeps and the episode rules after each in one compiled
+pass, :func:`decision_substeps`, so the rules' kernel and the arrays it reads (:class:`RuleTotals`,
+:class:`StepArrays`, :class:`DecisionArrays`, :class:`RuleParams`) are defined here too.
 Every compiled function that another one calls lives in this file: numba's on-disk cache only
 notices edits to the file that defines a function, so a callee in another file could run stale.
 """
