@@ -25,7 +25,7 @@ import numpy as np
 from uav_formation_env.cones import ConeAnalysis, analyze_cones, relative_geometry
 from uav_formation_env.config import EnvConfig
 from uav_formation_env.dynamics import velocity
-from uav_formation_env.geometry import EPS, is_opening, is_threat, norm
+from uav_formation_env.geometry import EPS, is_opening, is_threat
 from uav_formation_env.guidance import eq23_setpoints, nominal_guidance
 from uav_formation_env.state import WorldState
 
@@ -45,6 +45,7 @@ from .expert_kernels import (
     DetectParams,
     GuardInputs,
     GuardOutputs,
+    _friendly_conflicts,
     command_cells,
     decide_cells,
     detect_cells,
@@ -97,12 +98,12 @@ class CollisionConeExpert:
                                f"this shape; got (B, N, K) = {shape}")
         det = self._detect(state)
         cone = self._cones(state, det)
-        dec, esc, first = self._decide(state, det, cone)
-        cmd, d_first = self._command(state, det, cone, dec, esc, first)
+        dec, esc, first, hat = self._decide(state, det, cone)
+        cmd = self._command(state, det, cone, dec, esc, first, hat)
         u, guard = self._guard(state, det, cmd)
         self.info = self._log(det, cone, dec, esc, cmd, first, guard)
-        self._remember(state, det, dec, esc, cmd, first, d_first)
-        return np.stack([u.psi, u.gam], axis=-1)
+        self._remember(state, det, dec, esc, cmd, first)
+        return u
 
     # ----------------------------------------------------------------------------------------
     def _detect(self, state: WorldState) -> Detection:
@@ -141,11 +142,13 @@ class CollisionConeExpert:
         return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
                              c.vertical_plane, det.detected & det.valid if joint else None, full=False)
 
-    def _decide(self, state: WorldState, det: Detection, cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray]:
+    def _decide(self, state: WorldState, det: Detection,
+                cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray, Command]:
         """Spec 5.9 decisions at events: plane (Remark 3.1) and side (Remark 3.2), with the side latch, the re-latch
         of an emptied side and the ordered split (:func:`ordered_turns`); the reachable escape (spec 9): once the
         cone law's margin runs short, the label family's best manoeuvre (:func:`best_manoeuvre`), kept for the
-        episode and re-planned at events still short; and Eq. (44)'s first UAV to complete (B,).
+        episode and re-planned at events still short; Eq. (44)'s first UAV to complete (B,); and the desired angles
+        of spec 5.6 / 5.7 (1+s,B,N): the nominal ones, then the avoidance override on either side.
 
         One compiled pass (:func:`~baselines.expert_kernels.decide_cells`); the ordered split's solve and the
         manoeuvre run in NumPy for the few UAVs that need them."""
@@ -153,13 +156,14 @@ class CollisionConeExpert:
         cells, pairs = (lambda dtype=float: np.empty((b, n), dtype)), (lambda dtype=float: np.empty((2, b, n), dtype))
         out = DecideOutputs(cells(np.int64), pairs(np.int64), pairs(np.int64), cells(bool), pairs(), cells(bool),
                             cells(bool), cells(bool), cells(), cells(), cells(np.int64), cells(bool), cells(bool),
-                            np.empty(b, np.int64))
-        params = DecideParams(c.empty_v_guard, float(c.tie_tol_s), float(c.tie_tol_phi), c.side_latch, c.side_relatch,
-                              c.ordered_split and n > 1, float(c.split_margin), c.reachable_escape,
-                              float(c.escape_margin))
+                            np.empty(b, np.int64), np.empty((3, b, n)), np.empty((3, b, n)))
         n_can, n_plan = decide_cells(DecideInputs(cone.s_dec, cone.delta, cone.use, cone.aphi, det.episode, det.event,
-                                                  det.alive, m.plane, m.side, m.turn, m.episode, m.esc, m.first),
-                                     params, out)
+                                                  det.alive, m.plane, m.side, m.turn, m.episode, m.esc, m.first,
+                                                  det.psi_nom, det.gam_nom, state.uav_psi, state.uav_gamma),
+                                     DecideParams(c.empty_v_guard, float(c.tie_tol_s), float(c.tie_tol_phi),
+                                                  c.side_latch, c.side_relatch, c.ordered_split and n > 1,
+                                                  float(c.split_margin), c.reachable_escape, float(c.escape_margin),
+                                                  float(self.env_config.dynamics.gamma_max)), out)
         side, turn, flip = out.side, out.turn, np.zeros((b, n), bool)
         if n_can:  # no split whose groups turn into each other (Remark 3.3)
             flip = ordered_turns(state.uav_pos, state.uav_psi, out.part, turn[H], out.can, out.s_own, out.s_alt)
@@ -171,10 +175,10 @@ class CollisionConeExpert:
             esc_u[out.plan] = best_manoeuvre(state, out.plan, det.detected & det.valid, self.env_config.dynamics,
                                              c.escape_horizon)
         return (Decision(out.plane, side, turn, flip, out.unavoidable, out.s_best, out.v_ok), Escape(out.esc, esc_u),
-                out.first)
+                out.first, Command(out.psi_hat, out.gam_hat))
 
     def _command(self, state: WorldState, det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape,
-                 first: np.ndarray) -> tuple[CommandOutputs, np.ndarray]:
+                 first: np.ndarray, hat: Command) -> CommandOutputs:
         """Spec 5.10 groups at events by (plane, turn) key with splitting (Remark 3.3, Eq. 39-43) and dissolution;
         leaders, S_min of the members still avoiding (Eq. 38), every step, with the leader hysteresis or kept;
         each UAV's command (spec 5.6 / 5.7: the avoidance override of the nominal angles in the latched plane,
@@ -182,53 +186,54 @@ class CollisionConeExpert:
         their group leader, idle members the main group's leader, not a UAV on its reachable escape); and Eq. (44)
         (spec 5.11, Remark 3.4: after the first completion, UAVs within d_FS of the first to complete copy it).
 
-        One compiled pass (:func:`~baselines.expert_kernels.command_cells`). Its Eq. (23) setpoints, for the
-        nominal angles and the avoidance of either side, and the distances to the first UAV to complete come from
-        NumPy, whose trigonometry and einsum sums a kernel would not reproduce bit for bit. Returns the kernel's
-        outputs and (B,N) those distances [m]."""
+        One compiled pass (:func:`~baselines.expert_kernels.command_cells`), the distances to the first UAV to
+        complete included, after one NumPy call: the Eq. (23) setpoints (:func:`eq23_setpoints`, where Eq. 23 is
+        written) of the desired angles ``hat`` from :meth:`_decide`, the nominal ones and the avoidance of either
+        side ((1+s,B,N), elementwise: the kernel picks each UAV's)."""
         c, e, m, (b, n) = self.config, self.env_config, self.memory, det.episode.shape
-        g_max = e.dynamics.gamma_max
-        psi_hat = np.concatenate([det.psi_nom[None], state.uav_psi + cone.delta[H]])          # (1+s,B,N)
-        gam_hat = np.concatenate([det.gam_nom[None], np.clip(state.uav_gamma + cone.delta[V], -g_max, g_max)])
-        u_psi, u_gam = np.moveaxis(eq23_setpoints(state, psi_hat, gam_hat, c, e), -1, 0)
-        d_first = norm(state.uav_pos - state.uav_pos[np.arange(b), np.maximum(first, 0)][:, None])
         leader = KEPT if c.leader == "kept" else (HYSTERESIS if c.leader_hysteresis > 0 else EVERY_STEP)
         params = CommandParams(leader, float(c.leader_hysteresis), float(e.formation.d_fs),
                                c.friendly_requires_closing, c.eq44_leader_free)
         cells = lambda dtype=float: np.empty((b, n), dtype)  # noqa: E731
         out = CommandOutputs(cells(np.int64), np.empty(b, np.int64), cells(bool), cells(), cells(np.int64),
-                             np.empty(b, np.int64), cells(bool), cells(), cells(), cells(), cells(bool), cells(bool),
-                             np.empty(b, np.int64), cells(np.int64), cells(np.int64), cells(np.int64))
+                             np.empty(b, np.int64), cells(bool), cells(), np.empty((b, n, 2)), cells(bool),
+                             cells(bool), np.empty(b, np.int64), cells(np.int64), cells(np.int64), cells(np.int64),
+                             cells())
         command_cells(CommandInputs(cone.s_dec, cone.n_int, dec.plane, dec.side, dec.turn, det.episode, det.event,
-                                    det.alive, det.lead0, u_psi, u_gam, esc.on, esc.u, first, d_first, m.group, m.main,
-                                    m.split, m.is_lead, m.main_lead, m.first, m.d_first), params, out)
-        return out, d_first
+                                    det.alive, det.lead0, eq23_setpoints(state, hat.psi, hat.gam, c, e),
+                                    esc.on, esc.u, first, state.uav_pos, m.group, m.main, m.split, m.is_lead,
+                                    m.main_lead, m.first, m.d_first), params, out)
+        return out
 
-    def _guard(self, state: WorldState, det: Detection, cmd: CommandOutputs) -> tuple[Command, np.ndarray]:
+    def _guard(self, state: WorldState, det: Detection, cmd: CommandOutputs) -> tuple[np.ndarray, np.ndarray]:
         """The friendly guard (spec 9.1, :func:`friendly_conflicts`): the more constrained UAV of a
         conflicting pair keeps its command, the other copies it unless that enters a detected obstacle's
-        cone (:func:`~baselines.expert_kernels.guard_cells`). Returns the setpoints and (B,N) the UAV each copies,
-        -1 for none."""
+        cone (:func:`~baselines.expert_kernels.guard_cells`, run only when some UAV has a conflict). Returns the
+        setpoints (B,N,2) [rad] and (B,N) the UAV each copies, -1 for none."""
         c, (b, n) = self.config, det.episode.shape
+        guard = np.full((b, n), -1)
         if not (c.friendly_guard and n > 1):
-            return Command(cmd.u_psi, cmd.u_gam), np.full((b, n), -1)
-        vel_cmd = velocity(state.uav_speed, cmd.u_psi, cmd.u_gam) if c.guard_commanded else None
-        target = friendly_conflicts(state.uav_pos, det.geo.vel, det.alive, cmd.margin, c.guard_radius,
-                                    c.guard_horizon, vel_cmd)
-        rows, src = np.arange(b)[:, None], np.maximum(target, 0)
-        vel_src = velocity(state.uav_speed, cmd.u_psi[rows, src], cmd.u_gam[rows, src])
-        out = GuardOutputs(np.empty((b, n), np.int64), np.empty((b, n)), np.empty((b, n)))
-        guard_cells(GuardInputs(target, vel_src, det.geo.r, np.asarray(state.obs_vel, dtype=float),
-                                det.detected & det.valid, cmd.u_psi, cmd.u_gam), (float(self._d_g), EPS), out)
-        return Command(out.u_psi, out.u_gam), out.guard
+            return cmd.u, guard
+        vel_cmd = velocity(state.uav_speed, cmd.u[..., 0], cmd.u[..., 1]) if c.guard_commanded else None
+        vels = det.geo.vel[None] if vel_cmd is None else np.stack((det.geo.vel, vel_cmd))
+        if not _friendly_conflicts(state.uav_pos, vels, det.alive, cmd.margin,
+                                   (float(c.guard_radius), float(c.guard_horizon), EPS), guard):
+            return cmd.u, guard         # no conflict: every UAV keeps its command
+        bi, ni = np.nonzero(guard >= 0)   # the trigonometry of the copying UAVs only
+        si = guard[bi, ni]
+        vel_src = velocity(state.uav_speed[bi, ni], cmd.u[bi, si, 0], cmd.u[bi, si, 1])
+        out = GuardOutputs(guard, np.empty((b, n, 2)))
+        guard_cells(GuardInputs(guard, vel_src, det.geo.r, np.asarray(state.obs_vel, dtype=float), det.detected,
+                                det.valid, cmd.u), (float(self._d_g), EPS), out)
+        return out.u, out.guard
 
     def _remember(self, state: WorldState, det: Detection, dec: Decision, esc: Escape, cmd: CommandOutputs,
-                  first: np.ndarray, d_first: np.ndarray) -> None:
+                  first: np.ndarray) -> None:
         """The memory for the next step (replaced, never written into: :attr:`info` shares its arrays)."""
         self.memory = ExpertMemory(
             avoiding=det.avoiding, timer=det.timer, episode=det.episode, plane=dec.plane, side=dec.side,
             turn=dec.turn, group=cmd.group, main=cmd.main, split=cmd.split, is_lead=cmd.is_lead,
-            main_lead=cmd.m_main_lead, first=first, d_first=d_first, t_seen=state.t.copy(), esc=esc.on, esc_u=esc.u)
+            main_lead=cmd.m_main_lead, first=first, d_first=cmd.d_first, t_seen=state.t.copy(), esc=esc.on, esc_u=esc.u)
 
     @staticmethod
     def _log(det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape, cmd: CommandOutputs, first: np.ndarray,
@@ -239,7 +244,7 @@ class CollisionConeExpert:
             "episode": det.episode, "detected": np.broadcast_to(det.detected, det.avoiding.shape),
             "avoiding": det.avoiding, "decide": det.new, "done": det.done,
             "unavoidable": dec.unavoidable, "S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V],
-            "S_dec": np.moveaxis(cone.s_dec, (0, 1), (2, 3)), "delta": np.moveaxis(cone.delta, (0, 1), (2, 3)),
+            "S_dec": cone.s_dec.transpose(2, 3, 0, 1), "delta": cone.delta.transpose(2, 3, 0, 1),   # (B,N,P,s)
             "phi_s_h": cone.phi_s[H], "n_intervals": cmd.n_intervals,
             "group": cmd.group, "lead": cmd.lead_log, "main": cmd.main,
             "split": cmd.split, "friendly_active": cmd.friendly, "first_done": first,

@@ -4,12 +4,16 @@
 helpers: :func:`detect_cells` (spec 5.2-5.3 detection, latch, timers and completion), :func:`decide_cells`
 (spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask and
 Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups, leaders with the hysteresis, the
-5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader fields) and :func:`guard_cells` (the
-friendly guard's copies, spec 9.1). The rules' array loops of :mod:`baselines.expert_rules` (groups, friendly
-conflicts, the re-entry test) are here too, on the same scalar functions. What the kernels cannot compute bit
-for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23) setpoints and the velocities
-(trigonometry), the threat test (its ``sin``), the distance to the first UAV to complete (einsum's summation
-order), and the ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
+5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader fields) and the friendly guard (spec
+9.1: :func:`_friendly_conflicts`' targets, then, only when some UAV has one, :func:`guard_cells`' copies). The
+rules' array loops of :mod:`baselines.expert_rules` (groups, friendly conflicts, the re-entry test) are here too,
+on the same scalar functions. What is written once in
+:mod:`uav_formation_env` (whose compiled functions a kernel here may not call: numba's cache rule) or that the
+kernels cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23) setpoints
+(``guidance.eq23_setpoints`` on the desired angles :func:`decide_cells` writes) and the velocities (Eq. 3), the
+threat test (its ``sin``), and the ordered split's solve and the reachable escape's manoeuvre (rare,
+:mod:`baselines.expert_rules`). The distance to the first UAV to complete is summed in the order of NumPy's einsum
+here (:func:`_norm3`).
 
 Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
 (``np.maximum`` / ``np.minimum`` propagate it, ``np.argmin`` returns the first NaN), so the decisions are
@@ -170,6 +174,10 @@ class DecideInputs(NamedTuple):
     m_episode: np.ndarray   #: (B,N) bool, remembered episodes
     m_esc: np.ndarray       #: (B,N) bool, remembered reachable escapes
     m_first: np.ndarray     #: (B,) remembered first UAV to complete, -1: none
+    psi_nom: np.ndarray     #: (B,N) nominal heading (spec 5.12) [rad]
+    gam_nom: np.ndarray     #: (B,N) nominal flight-path angle [rad]
+    psi: np.ndarray         #: (B,N) heading [rad]
+    gam: np.ndarray         #: (B,N) flight-path angle [rad]
 
 
 class DecideParams(NamedTuple):
@@ -184,6 +192,7 @@ class DecideParams(NamedTuple):
     split_margin: float
     reachable_escape: bool
     escape_margin: float
+    gamma_max: float  #: DynamicsConfig.gamma_max, the avoidance's flight-path angle limit [rad]
 
 
 class DecideOutputs(NamedTuple):
@@ -203,13 +212,17 @@ class DecideOutputs(NamedTuple):
     esc: np.ndarray          #: (B,N) bool, on the reachable escape (kept or planned now)
     plan: np.ndarray         #: (B,N) bool, reachable escape planned now
     first: np.ndarray        #: (B,) int64 first UAV to complete (Eq. 44), -1: none
+    psi_hat: np.ndarray      #: (1+s,B,N) desired headings: nominal, then avoiding on each side (spec 5.6) [rad]
+    gam_hat: np.ndarray      #: (1+s,B,N) desired flight-path angles: the same (spec 5.7, within gamma_max) [rad]
 
 
 def decide_cells(inp: DecideInputs, params: DecideParams, out: DecideOutputs) -> tuple[int, int]:
     """Spec 5.9 for every env and UAV into ``out``: the plane (Remark 3.1) and side (Remark 3.2) decisions with
     the side latch and re-latch, the ordered split's candidates (``part``, ``can``, margins and the other turn;
     the solve is :func:`~baselines.expert_rules.ordered_turns`), the reachable escape's kept and planned UAVs
-    (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`) and Eq. (44)'s first UAV to complete.
+    (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`), Eq. (44)'s first UAV to complete, and the
+    desired angles the Eq. (23) setpoints fly: the nominal ones and, for either side, the avoidance override of
+    the current angles (psi + delta psi; gamma + delta gamma clipped to gamma_max), whichever side is chosen.
 
     Returns:
         (UAVs allowed to flip, UAVs whose escape is planned now): the counts that call the NumPy rules.
@@ -270,6 +283,10 @@ def _decide_cells(inp_t, params_t, out_t):
                 plan = ep and short and (not esc or ev)
             out.esc[b, i], out.plan[b, i] = esc or plan, plan
             n_plan += plan
+            out.psi_hat[0, b, i], out.gam_hat[0, b, i] = inp.psi_nom[b, i], inp.gam_nom[b, i]
+            for s in range(2):  # spec 5.6 / 5.7: the override of either side (picked in the command pass)
+                out.psi_hat[1 + s, b, i] = inp.psi[b, i] + delta[H, s, b, i]
+                out.gam_hat[1 + s, b, i] = _clip(inp.gam[b, i] + delta[V, s, b, i], -p.gamma_max, p.gamma_max)
         for i in range(n):  # the ordered split's candidates need the env's decide_h
             side = out.side[H, b, i]
             alt = 1 - side
@@ -302,7 +319,7 @@ def _groups(episode, event, plane, turn, lead0, group, main, split):
     flags."""
     n_env, n = episode.shape
     group, main, split = group.copy(), main.copy(), split.copy()
-    key = np.zeros(n, np.int64)
+    key, kept = np.zeros(n, np.int64), np.zeros(n, np.bool_)
     for b in range(n_env):
         env_event, any_episode = False, False
         for i in range(n):
@@ -331,10 +348,13 @@ def _groups(episode, event, plane, turn, lead0, group, main, split):
                 if episode[b, i]:
                     group[b, i] = key[i]
                     split[b, i] |= key[i] != main_new
-        kept = np.zeros(n, np.bool_)
         for i in range(n):  # a group without avoiding members dissolves
-            for j in range(n):
-                kept[i] |= group[b, i] > 0 and group[b, i] == group[b, j] and episode[b, j]
+            kept[i] = False
+            if group[b, i] > 0:
+                for j in range(n):
+                    if group[b, j] == group[b, i] and episode[b, j]:
+                        kept[i] = True
+                        break
         main_kept = False
         for i in range(n):
             if not kept[i]:
@@ -359,12 +379,11 @@ class CommandInputs(NamedTuple):
     event: np.ndarray        #: (B,N) bool
     alive: np.ndarray        #: (B,N) bool
     lead0: np.ndarray        #: (B,) formation leader
-    u_psi: np.ndarray        #: (1+s,B,N) Eq. (23) heading setpoints: nominal, then avoiding on each side [rad]
-    u_gam: np.ndarray        #: (1+s,B,N) the same for the flight-path angle [rad]
+    u_eq23: np.ndarray       #: (1+s,B,N,2) Eq. (23) setpoints (u_psi, u_gamma): nominal, then avoiding on each side
     esc: np.ndarray          #: (B,N) bool, on the reachable escape
     esc_u: np.ndarray        #: (B,N,2) its setpoints [rad]
     first: np.ndarray        #: (B,) first UAV to complete, -1: none
-    d_first: np.ndarray      #: (B,N) distance to it [m]
+    pos: np.ndarray          #: (B,N,3) positions [m]
     m_group: np.ndarray      #: (B,N) remembered group keys
     m_main: np.ndarray       #: (B,) remembered main keys
     m_split: np.ndarray      #: (B,N) bool, remembered split flags
@@ -395,14 +414,14 @@ class CommandOutputs(NamedTuple):
     main_lead: np.ndarray    #: (B,) int64 the main group's leader
     in_main: np.ndarray      #: bool, avoiding in the main group
     margin: np.ndarray       #: the friendly guard's margin: s_sel, 1e300 when not avoiding [m]
-    u_psi: np.ndarray        #: heading setpoint after the sharing and Eq. (44) [rad]
-    u_gam: np.ndarray        #: flight-path angle setpoint after them [rad]
+    u: np.ndarray            #: (B,N,2) setpoints (u_psi, u_gamma) after the sharing and Eq. (44) [rad]
     friendly: np.ndarray     #: bool, copies the first UAV to complete (Eq. 44)
     is_lead: np.ndarray      #: bool, leads its group (memory)
     m_main_lead: np.ndarray  #: (B,) int64 the main leader to remember, -1: none
     lead_log: np.ndarray     #: int64 the leader of a grouped UAV, -1 otherwise
     turn_dir: np.ndarray     #: int64 turn direction in the decision's plane, 0 when not avoiding
     n_intervals: np.ndarray  #: int64 cones merged in the decision's plane
+    d_first: np.ndarray      #: distance to the first UAV to complete (to UAV 0 when none) [m]
 
 
 def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs) -> None:
@@ -410,8 +429,15 @@ def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs
     the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (the
     Eq. 23 setpoint of its avoidance plane's side or the nominal one, the reachable escape's), the sharing
     (members copy their group leader, idle members the main group's leader), Eq. (44) (UAVs within d_FS of the
-    first to complete copy it) and the step's leader and log fields."""
+    first to complete copy it, at their distance to it, :func:`_norm3`) and the step's leader and log fields."""
     _command_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _norm3(x, y, z):
+    """|(x, y, z)| summed as ``geometry.norm``'s einsum sums a 3-vector's squares on this machine's NumPy,
+    (x^2 + z^2) + y^2 (its two SIMD lanes; another CPU's NumPy may differ in the last bit) [m]."""
+    return np.sqrt((x * x + z * z) + y * y)
 
 
 @numba.njit(cache=True)
@@ -448,15 +474,23 @@ def _command_cells(inp_t, params_t, out_t):
         out.main[b] = main[b]
         # leaders (Eq. 38): the S_min member still avoiding; the incumbent kept, or kept within the hysteresis
         for i in range(n):
-            inc = -1
-            for j in range(n):
-                member[j] = group[b, i] > 0 and group[b, j] == group[b, i] and episode[b, j]
-                if inc < 0 and member[j] and inp.m_is_lead[b, j]:
-                    inc = j
-            lead = _argmin_masked(s_sel, member)
-            if inc >= 0 and (p.leader == KEPT or (p.leader == HYSTERESIS
-                                                  and s_sel[inc] <= s_sel[lead] + p.leader_hysteresis)):
-                lead = inc
+            g, lead = group[b, i], 0   # not in a group: no members, np.argmin of no candidate is 0
+            if g > 0:
+                lead = -1
+                for j in range(i):     # the group's leader is found once
+                    if group[b, j] == g:
+                        lead = out.lead[b, j]
+                        break
+            if lead < 0:
+                inc = -1
+                for j in range(n):
+                    member[j] = group[b, j] == g and episode[b, j]
+                    if inc < 0 and member[j] and inp.m_is_lead[b, j]:
+                        inc = j
+                lead = _argmin_masked(s_sel, member)
+                if inc >= 0 and (p.leader == KEPT or (p.leader == HYSTERESIS
+                                                      and s_sel[inc] <= s_sel[lead] + p.leader_hysteresis)):
+                    lead = inc
             out.lead[b, i] = lead
         any_main = False
         for i in range(n):
@@ -473,8 +507,8 @@ def _command_cells(inp_t, params_t, out_t):
         for i in range(n):
             pl = plane[b, i]
             avoid_h, avoid_v = pl == H or pl == BOTH, pl == V or pl == BOTH
-            own_psi[i] = inp.u_psi[1 + side[H, b, i], b, i] if avoid_h else inp.u_psi[0, b, i]
-            own_gam[i] = inp.u_gam[1 + side[V, b, i], b, i] if avoid_v else inp.u_gam[0, b, i]
+            own_psi[i] = inp.u_eq23[1 + side[H, b, i] if avoid_h else 0, b, i, 0]
+            own_gam[i] = inp.u_eq23[1 + side[V, b, i] if avoid_v else 0, b, i, 1]
             if inp.esc[b, i]:
                 own_psi[i], own_gam[i] = inp.esc_u[b, i, 0], inp.esc_u[b, i, 1]
             out.is_lead[b, i] = False
@@ -499,15 +533,17 @@ def _command_cells(inp_t, params_t, out_t):
         first = inp.first[b]
         f_idx = max(first, 0)
         for i in range(n):
-            d = inp.d_first[b, i]
+            d = _norm3(inp.pos[b, i, 0] - inp.pos[b, f_idx, 0], inp.pos[b, i, 1] - inp.pos[b, f_idx, 1],
+                       inp.pos[b, i, 2] - inp.pos[b, f_idx, 2])
+            out.d_first[b, i] = d
             friendly = alive[b, i] and first >= 0 and i != first and not episode[b, i] and d <= p.d_fs
             if p.friendly_requires_closing:
                 friendly = friendly and d < inp.m_d_first[b, i] and first == inp.m_first[b]
             if p.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
                 friendly = friendly and i != inp.lead0[b]
             out.friendly[b, i] = friendly
-            out.u_psi[b, i] = shared_psi[f_idx] if friendly else shared_psi[i]
-            out.u_gam[b, i] = shared_gam[f_idx] if friendly else shared_gam[i]
+            out.u[b, i, 0] = shared_psi[f_idx] if friendly else shared_psi[i]
+            out.u[b, i, 1] = shared_gam[f_idx] if friendly else shared_gam[i]
 
 
 
@@ -559,11 +595,15 @@ def _target(pos, vels, alive, margin, b, i, params):
 
 @numba.njit(cache=True)
 def _friendly_conflicts(pos, vels, alive, margin, params, out):
-    """:func:`~baselines.expert_rules.friendly_conflicts` into ``out`` (B,N) int (see :func:`_target`)."""
+    """:func:`~baselines.expert_rules.friendly_conflicts` into ``out`` (B,N) int (see :func:`_target`); returns how
+    many UAVs have a target (the guard's copies run only then)."""
     n_env, n = alive.shape
+    count = 0
     for b in range(n_env):
         for i in range(n):
             out[b, i] = _target(pos, vels, alive, margin, b, i, params)
+            count += out[b, i] >= 0
+    return count
 
 
 @numba.njit(cache=True)
@@ -591,25 +631,24 @@ class GuardInputs(NamedTuple):
     """Inputs of :func:`guard_cells`."""
 
     target: np.ndarray    #: (B,N) int the UAV each would copy (:func:`_friendly_conflicts`), -1 for none
-    vel_src: np.ndarray   #: (B,N,3) velocity of each UAV flying its target's command (its own: none) [m/s]
+    vel_src: np.ndarray   #: (R,3) velocity of each UAV with a target flying the target's command, in C order [m/s]
     r: np.ndarray         #: (B,N,K,3) lines of sight [m]
     obs_vel: np.ndarray   #: (B,K,3) obstacle velocities [m/s]
-    blocking: np.ndarray  #: (B,N,K) bool, the obstacles a copied command must not enter (detected, valid)
-    u_psi: np.ndarray     #: (B,N) heading setpoints before the copies [rad]
-    u_gam: np.ndarray     #: (B,N) flight-path angle setpoints before them [rad]
+    detected: np.ndarray  #: (B,N,K), or (B,1,K) when shared, bool, Eq. (2)
+    valid: np.ndarray     #: (B,N,K) bool: a copied command must not enter a detected, valid obstacle's cone
+    u: np.ndarray         #: (B,N,2) setpoints (u_psi, u_gamma) before the copies [rad]
 
 
 class GuardOutputs(NamedTuple):
     """What :func:`guard_cells` writes (B,N)."""
 
-    guard: np.ndarray  #: int64 the UAV each copies, -1 for none
-    u_psi: np.ndarray  #: heading setpoints after the copies [rad]
-    u_gam: np.ndarray  #: flight-path angle setpoints after them [rad]
+    guard: np.ndarray  #: int64 the UAV each copies, -1 for none (may be ``GuardInputs.target`` itself)
+    u: np.ndarray      #: (B,N,2) setpoints (u_psi, u_gamma) after the copies [rad] (not ``GuardInputs.u``)
 
 
 def guard_cells(inp: GuardInputs, params: tuple, out: GuardOutputs) -> None:
     """The friendly guard's copies (spec 9.1) for every env and UAV into ``out``: a UAV copies its target unless
-    flying the target's command would enter a blocking obstacle's cone on d_g (:func:`_enters`).
+    flying the target's command would enter a detected, valid obstacle's cone on d_g (:func:`_enters`).
     ``params`` = (d_g, eps)."""
     _guard_cells(tuple(inp), params, tuple(out))
 
@@ -618,16 +657,20 @@ def guard_cells(inp: GuardInputs, params: tuple, out: GuardOutputs) -> None:
 def _guard_cells(inp_t, params, out_t):
     inp, out = GuardInputs(*inp_t), GuardOutputs(*out_t)
     d_g, eps = params
-    n_env, n, k_n = inp.blocking.shape
+    n_env, n, k_n = inp.valid.shape
+    shared = inp.detected.shape[1] == 1
+    r_idx = 0  # vel_src's row of the next UAV with a target
     for b in range(n_env):
         for i in range(n):
             g = inp.target[b, i]
             if g >= 0:
+                vel = inp.vel_src[r_idx]
+                r_idx += 1
                 for k in range(k_n):
-                    if inp.blocking[b, i, k] and _enters(inp.r[b, i, k], inp.vel_src[b, i], inp.obs_vel[b, k], d_g,
-                                                         eps):
+                    if (inp.detected[b, 0 if shared else i, k] and inp.valid[b, i, k]
+                            and _enters(inp.r[b, i, k], vel, inp.obs_vel[b, k], d_g, eps)):
                         g = -1
                         break
             out.guard[b, i] = g
             src = g if g >= 0 else i
-            out.u_psi[b, i], out.u_gam[b, i] = inp.u_psi[b, src], inp.u_gam[b, src]
+            out.u[b, i, 0], out.u[b, i, 1] = inp.u[b, src, 0], inp.u[b, src, 1]

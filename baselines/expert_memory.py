@@ -66,10 +66,11 @@ class ExpertMemory:
 
 
 class Command(NamedTuple):
-    """Eq. (4) setpoints being built up by the steps of :meth:`CollisionConeExpert.act`."""
+    """A heading and a flight-path angle array: the desired angles the Eq. (23) setpoints fly (spec 5.6 / 5.7,
+    :meth:`CollisionConeExpert._decide`: (1+s,B,N), nominal then either side's avoidance), or setpoints (B,N)."""
 
-    psi: np.ndarray  #: (B,N) heading setpoint u_psi [rad]
-    gam: np.ndarray  #: (B,N) flight-path angle setpoint u_gamma [rad]
+    psi: np.ndarray  #: heading [rad]
+    gam: np.ndarray  #: flight-path angle [rad]
 
 
 class Detection(NamedTuple):

@@ -14,7 +14,7 @@ import pytest
 from test_expert import _numpy_groups
 
 from baselines.expert import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, CollisionConeExpert, ExpertConfig, H, V
-from baselines.expert_kernels import _argmin_masked, _clip, _max2, _min2, turn_direction
+from baselines.expert_kernels import _argmin_masked, _clip, _max2, _min2, _norm3, turn_direction
 from baselines.expert_memory import Command, Decision, Detection, Escape, ExpertMemory
 from baselines.expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters
 from uav_formation_env.batch_env import BatchedEnv, random_config
@@ -292,6 +292,12 @@ def _equal(a, b) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
 
 
+def _close(a, b, rtol=1e-12) -> bool:
+    """Same shape and dtype, within ``rtol`` (relative), infinities equal."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and np.allclose(a, b, rtol=rtol, atol=0.0)
+
+
 def _fly(expert_config, b=32, decisions=300, seed=0):
     """Fly B random encounters under the compiled expert and check the NumPy one at every decision; returns how
     often each branch fired (the test asks the flights to exercise them)."""
@@ -311,8 +317,11 @@ def _fly(expert_config, b=32, decisions=300, seed=0):
         for key in got.info:
             assert _equal(got.info[key], want.info[key]), f"info[{key!r}] differs at decision {k}"
         for f in dataclasses.fields(ExpertMemory):
-            assert _equal(getattr(got.memory, f.name), getattr(want.memory, f.name)), \
-                f"memory.{f.name} differs at decision {k}"
+            a, b = getattr(got.memory, f.name), getattr(want.memory, f.name)
+            if f.name == "d_first":  # the kernel's sum of squares against einsum's: equal on one CPU, not on all
+                assert _close(a, b), f"memory.d_first differs at decision {k}"
+            else:
+                assert _equal(a, b), f"memory.{f.name} differs at decision {k}"
         for key in seen:
             seen[key] += int((np.asarray(got.info[key]) > (-1 if key == "friendly_guard" else 0)).sum())
         _, _, _, _, info = env.step(np.clip(env.commands_from_setpoints(u_got, ws), -1.0, 1.0))
@@ -353,3 +362,39 @@ def test_scalar_rules_follow_numpy_on_nan_inf_and_signed_zero():
     delta, side = np.repeat(vals, 2), np.tile([LEFT_UP, RIGHT_DOWN], vals.size)
     with np.errstate(invalid="ignore"):  # the ufunc's NaN comparisons
         assert _equal(turn_direction(delta, side), _numpy_turn_direction(delta, side))
+
+
+def test_norm3_is_the_euclidean_norm():
+    """The command pass's distance to the first UAV to complete: |v| within 1e-12 (relative) of ``norm`` on
+    vectors from 1e-150 m to 1e150 m, zeros and single nonzero components included, and 0 for 0."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(4000, 3)) * 10.0 ** rng.integers(-150, 150, size=(4000, 1))
+    v[:300] *= rng.random((300, 3)) < 0.5                       # zero components
+    got = np.array([_norm3(*x) for x in v])
+    assert np.allclose(got, norm(v), rtol=1e-12, atol=0.0)
+    assert _norm3(0.0, 0.0, 0.0) == 0.0 and _norm3(-3.0, 0.0, 4.0) == 5.0
+
+
+def test_a_decisions_arrays_are_not_written_by_the_next():
+    """``act``'s setpoints, every ``info`` array and every memory field of a decision keep their values through
+    the next decisions (callers keep them; ``info`` shares arrays with the memory), on random encounters where
+    the friendly guard copies commands and the reachable escape flies."""
+    cfg = random_config()
+    env = BatchedEnv("random", 16, cfg, encounter=ENC, labels=False)
+    expert = CollisionConeExpert(cfg)
+    env.reset(seeds=list(range(40, 56)))
+    expert.reset(env.world_state)
+    kept, guarded, escaping = [], 0, 0
+    for k in range(120):
+        ws = env.world_state
+        u = expert.act(ws)
+        now = {"u": u, **{f"info.{key}": a for key, a in expert.info.items()},
+               **{f"memory.{f.name}": getattr(expert.memory, f.name) for f in dataclasses.fields(ExpertMemory)}}
+        kept = kept[-2:] + [(k, now, {name: np.array(a, copy=True) for name, a in now.items()})]
+        for j, arrays, copies in kept:
+            for name, a in arrays.items():
+                assert _equal(a, copies[name]), f"{name} of decision {j} changed by decision {k}"
+        guarded += int((expert.info["friendly_guard"] >= 0).sum())
+        escaping += int(expert.info["reachable_escape"].sum())
+        env.step(np.clip(env.commands_from_setpoints(u, ws), -1.0, 1.0))
+    assert guarded > 0 and escaping > 0, (guarded, escaping)
