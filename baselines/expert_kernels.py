@@ -246,19 +246,6 @@ def _decide_cells(inp_t, params_t, out_t):
             v_ok = best_v > 0 and (not p.empty_v_guard or np.isfinite(best_v))  # S_V = +inf: nothing on track in V
             plane_new = H if best_h > 0 else (V if v_ok else BOTH)
             for q in range(2):
-                s_a, s_b = s_dec[q, LEFT_UP, b, i], s_dec[q, RIGHT_DOWN, b, i]
-                tie = np.abs(s_a - s_b) <= p.tie_tol_s or s_a == s_b
-                used, phi_max = False, -np.inf
-                for k in range(k_n):
-                    if use[q, b, i, k]:
-                        used, phi_max = True, _max2(phi_max, aphi[q, b, i, k])
-                tie = tie or (used and phi_max <= p.tie_tol_phi)
-                d_a, d_b = delta[q, LEFT_UP, b, i], delta[q, RIGHT_DOWN, b, i]
-                if q == H:
-                    tie_side = LEFT_UP if (d_a <= 0 and d_b > 0) else RIGHT_DOWN
-                else:
-                    tie_side = RIGHT_DOWN if (d_b >= 0 and d_a < 0) else LEFT_UP
-                side_new = tie_side if tie else (LEFT_UP if s_a >= s_b else RIGHT_DOWN)
                 kept = inp.m_side[q, b, i]
                 s_kept, s_other = s_dec[q, kept, b, i], s_dec[q, 1 - kept, b, i]
                 if p.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
@@ -267,7 +254,20 @@ def _decide_cells(inp_t, params_t, out_t):
                     decide = ev
                 if p.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
                     decide = decide or (ep and inp.m_episode[b, i] and s_kept == -np.inf and s_other > 0)
-                if decide:
+                if decide:  # Remark 3.2's side, with its ties
+                    s_a, s_b = s_dec[q, LEFT_UP, b, i], s_dec[q, RIGHT_DOWN, b, i]
+                    tie = np.abs(s_a - s_b) <= p.tie_tol_s or s_a == s_b
+                    used, phi_max = False, -np.inf
+                    for k in range(k_n):
+                        if use[q, b, i, k]:
+                            used, phi_max = True, _max2(phi_max, aphi[q, b, i, k])
+                    tie = tie or (used and phi_max <= p.tie_tol_phi)
+                    d_a, d_b = delta[q, LEFT_UP, b, i], delta[q, RIGHT_DOWN, b, i]
+                    if q == H:
+                        tie_side = LEFT_UP if (d_a <= 0 and d_b > 0) else RIGHT_DOWN
+                    else:
+                        tie_side = RIGHT_DOWN if (d_b >= 0 and d_a < 0) else LEFT_UP
+                    side_new = tie_side if tie else (LEFT_UP if s_a >= s_b else RIGHT_DOWN)
                     out.side[q, b, i], out.turn[q, b, i] = side_new, _turn(delta[q, side_new, b, i], side_new)
                 else:
                     out.side[q, b, i], out.turn[q, b, i] = kept, inp.m_turn[q, b, i]
