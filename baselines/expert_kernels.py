@@ -674,3 +674,135 @@ def _guard_cells(inp_t, params, out_t):
             out.guard[b, i] = g
             src = g if g >= 0 else i
             out.u[b, i, 0], out.u[b, i, 1] = inp.u[b, src, 0], inp.u[b, src, 1]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The ordered split (Remark 3.3): baselines.expert_rules.ordered_turns' solve, env by env.
+
+
+@numba.njit(cache=True)
+def _block_sum(a, lo, n):
+    """NumPy's pairwise sum of a[lo:lo + n], n <= 128: in order below 8 terms, else 8 running sums."""
+    if n < 8:
+        s = 0.0
+        for j in range(n):
+            s += a[lo + j]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3], a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    j = 8
+    while j < n - n % 8:
+        r0, r1, r2, r3 = r0 + a[lo + j], r1 + a[lo + j + 1], r2 + a[lo + j + 2], r3 + a[lo + j + 3]
+        r4, r5, r6, r7 = r4 + a[lo + j + 4], r5 + a[lo + j + 5], r6 + a[lo + j + 6], r7 + a[lo + j + 7]
+        j += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while j < n:
+        s += a[lo + j]
+        j += 1
+    return s
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, lo, n):
+    """Sum of a[lo:lo + n] in the order of NumPy's pairwise summation (its ``add.reduce`` over a row): blocks of
+    at most 128 (:func:`_block_sum`), above that the two halves (cut at a multiple of 8) summed apart and added.
+    NumPy recurses; this walks the same tree with a stack (numba's cache cannot hold a recursive function)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    seg = np.empty((64, 2), np.int64)   # (start, length) of the open nodes, root first
+    left = np.empty(64)                 # a node's left half's sum, once done
+    done_left = np.zeros(64, np.bool_)
+    seg[0, 0], seg[0, 1], depth, value = lo, n, 0, 0.0
+    while True:
+        m = seg[depth, 1]
+        if m > 128:                     # open the left half
+            half = m // 2 - (m // 2) % 8
+            seg[depth + 1, 0], seg[depth + 1, 1], done_left[depth + 1] = seg[depth, 0], half, False
+            depth += 1
+            continue
+        value = _block_sum(a, seg[depth, 0], m)
+        depth -= 1
+        while depth >= 0 and done_left[depth]:   # a right half: close its parent
+            value = left[depth] + value
+            depth -= 1
+        if depth < 0:
+            return value
+        left[depth], done_left[depth] = value, True    # a left half: open the right one
+        half = seg[depth, 1] // 2 - (seg[depth, 1] // 2) % 8
+        seg[depth + 1, 0], seg[depth + 1, 1] = seg[depth, 0] + half, seg[depth, 1] - half
+        done_left[depth + 1] = False
+        depth += 1
+
+
+@numba.njit(cache=True)
+def _sorts_before(a, b):
+    """NumPy's sort order of two floats: ``a`` strictly before ``b`` (NaN last)."""
+    return a < b or (b != b and a == a)
+
+
+@numba.njit(cache=True)
+def _ordered_env(inp, b, buf, flip):
+    """:func:`_ordered_turns` for env ``b`` into ``flip[b]``; ``buf`` = (trig (N,), y (N,), key (N,), rank (N,),
+    changed (N+1,N)) scratch arrays."""
+    pos, psi, part, turn, can, s_own, s_alt = inp
+    trig, y, key, rank, changed = buf
+    n = psi.shape[1]
+    for i in range(n):
+        flip[b, i] = False
+    # the participants' mean heading (the sums as NumPy's row sums), and each one's offset left of it
+    for i in range(n):
+        trig[i] = np.sin(psi[b, i]) if part[b, i] else 0.0
+    s_sin = 0.0 + _pairwise_sum(trig, 0, n)
+    for i in range(n):
+        trig[i] = np.cos(psi[b, i]) if part[b, i] else 0.0
+    ref = np.arctan2(s_sin, 0.0 + _pairwise_sum(trig, 0, n))
+    c_ref, s_ref = np.cos(ref), np.sin(ref)
+    for i in range(n):
+        y[i] = c_ref * pos[b, i, 1] - s_ref * pos[b, i, 0] if part[b, i] else -np.inf
+        key[i] = -y[i]
+    cross = False  # a UAV turning right while a UAV on its right turns left
+    for i in range(n):
+        for j in range(n):
+            cross |= part[b, i] and part[b, j] and y[i] > y[j] and turn[b, i] < 0 and turn[b, j] > 0
+    if not cross:  # no valid candidate: nothing changes
+        return
+    for i in range(n):  # rank 0: leftmost (a stable sort of -y)
+        rank[i] = 0
+        for j in range(n):
+            if _sorts_before(key[j], key[i]) or (j < i and not _sorts_before(key[i], key[j])):
+                rank[i] += 1
+    best, best_n, best_score = -1, n + 2, 0.0
+    for c in range(n + 1):  # candidate c: the c leftmost turn left, the others right
+        ok, n_changed, s_min = True, 0, np.inf
+        for i in range(n):
+            ch = part[b, i] and (1 if rank[i] < c else -1) != turn[b, i]
+            changed[c, i] = ch
+            ok &= not (ch and not can[b, i])
+            n_changed += ch
+            if part[b, i]:
+                s_min = _min2(s_min, s_alt[b, i] if ch else s_own[b, i])
+        if not ok:
+            n_changed = n + 1
+        score = _clip(s_min, -1e300, 1e300)
+        # np.argmax of the scores of the fewest changes (-inf elsewhere): first maximum, a NaN first of all
+        if n_changed < best_n or (n_changed == best_n and best_score == best_score
+                                  and (score != score or score > best_score)):
+            best, best_n, best_score = c, n_changed, score
+    if best_n <= n:  # a valid candidate
+        for i in range(n):
+            flip[b, i] = changed[best, i]
+
+
+@numba.njit(cache=True)
+def _ordered_turns(inp, flip):
+    """:func:`~baselines.expert_rules.ordered_turns` into ``flip`` (B,N) bool, zeros on entry: ``inp`` = (pos
+    (B,N,3), psi, part, turn, can, s_own, s_alt (B,N)). Only the envs with a participant allowed to flip are
+    solved: in the others every candidate would change a UAV that may not."""
+    pos, psi, part, turn, can, s_own, s_alt = inp
+    n_env, n = psi.shape
+    buf = (np.empty(n), np.empty(n), np.empty(n), np.empty(n, np.int64), np.empty((n + 1, n), np.bool_))
+    for b in range(n_env):
+        solve = False
+        for i in range(n):
+            solve |= part[b, i] and can[b, i]
+        if solve:
+            _ordered_env(inp, b, buf, flip)

@@ -19,7 +19,7 @@ from uav_formation_env.geometry import EPS
 from uav_formation_env.reachability import best_separation, manoeuvres
 from uav_formation_env.state import WorldState
 
-from .expert_kernels import _friendly_conflicts, _groups, _reenters, turn_direction  # noqa: F401 (public API)
+from .expert_kernels import _friendly_conflicts, _groups, _ordered_turns, _reenters, turn_direction  # noqa: F401 (public API)
 
 
 def best_manoeuvre(state: WorldState, rows, obstacles, dynamics, horizon: float) -> np.ndarray:
@@ -68,31 +68,11 @@ def ordered_turns(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
     Returns:
         (B,N) bool: the UAVs to flip.
     """
-    # An env without a participant allowed to flip keeps its turns (any candidate would change a UAV that
-    # may not): only the others are solved, row by row as on the whole batch (the rows are independent).
-    rows = np.flatnonzero((np.asarray(part, bool) & np.asarray(can, bool)).any(1))
     flip = np.zeros(np.shape(turn), bool)
-    if rows.size:
-        flip[rows] = _ordered_rows(*(np.asarray(x)[rows] for x in (pos, psi, part, turn, can, s_own, s_alt)))
+    _ordered_turns(tuple(np.ascontiguousarray(x, dtype) for x, dtype in (
+        (pos, float), (psi, float), (part, bool), (turn, np.int64), (can, bool), (s_own, float), (s_alt, float))),
+        flip)
     return flip
-
-
-def _ordered_rows(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
-    """:func:`ordered_turns` of every env given (same arguments and result)."""
-    b, n = turn.shape
-    ref = np.arctan2(np.where(part, np.sin(psi), 0.0).sum(1), np.where(part, np.cos(psi), 0.0).sum(1))[:, None]
-    y = np.where(part, np.cos(ref) * pos[..., 1] - np.sin(ref) * pos[..., 0], -np.inf)     # left of the mean track
-    pair = part[:, :, None] & part[:, None, :] & (y[:, :, None] > y[:, None, :])            # i left of j
-    cross = (pair & (turn[:, :, None] < 0) & (turn[:, None, :] > 0)).any((1, 2))
-    rank = np.argsort(np.argsort(-y, axis=1, kind="stable"), axis=1)                        # 0: leftmost
-    cand = np.where(rank[:, None, :] < np.arange(n + 1)[None, :, None], 1, -1)              # (B,C,N)
-    changed = part[:, None] & (cand != turn[:, None])
-    valid = cross[:, None] & ~(changed & ~can[:, None]).any(-1)
-    n_changed = np.where(valid, changed.sum(-1), n + 1)
-    s_min = np.where(part[:, None], np.where(changed, s_alt[:, None], s_own[:, None]), np.inf).min(-1)
-    score = np.where(n_changed == n_changed.min(-1, keepdims=True), np.clip(s_min, -1e300, 1e300), -np.inf)
-    best = np.argmax(score, axis=-1)
-    return valid[np.arange(b), best][:, None] & changed[np.arange(b), best]
 
 
 def friendly_conflicts(pos, vel, alive, margin, radius: float, horizon: float, vel_cmd=None) -> np.ndarray:

@@ -517,20 +517,63 @@ def test_ordered_turns_changes_the_fewest_allowed_uavs():
         assert _abreast_flips(rot, [-1, 1, -1], s_alt=[500.0, 3000.0, 3000.0]) == [False, True, False]
 
 
-def test_ordered_turns_solves_only_envs_with_a_uav_allowed_to_flip():
-    """Solving only the envs with a participant allowed to flip gives the whole batch's solve, flips and all
-    (random crossing turns, half the envs with no such UAV)."""
-    from baselines.expert_rules import _ordered_rows
+def _numpy_ordered_rows(pos, psi, part, turn, can, s_own, s_alt) -> np.ndarray:
+    """The NumPy solve of ``ordered_turns`` before it was compiled (92d714b's ``_ordered_rows``), the reference."""
+    b, n = turn.shape
+    ref = np.arctan2(np.where(part, np.sin(psi), 0.0).sum(1), np.where(part, np.cos(psi), 0.0).sum(1))[:, None]
+    y = np.where(part, np.cos(ref) * pos[..., 1] - np.sin(ref) * pos[..., 0], -np.inf)     # left of the mean track
+    pair = part[:, :, None] & part[:, None, :] & (y[:, :, None] > y[:, None, :])            # i left of j
+    cross = (pair & (turn[:, :, None] < 0) & (turn[:, None, :] > 0)).any((1, 2))
+    rank = np.argsort(np.argsort(-y, axis=1, kind="stable"), axis=1)                        # 0: leftmost
+    cand = np.where(rank[:, None, :] < np.arange(n + 1)[None, :, None], 1, -1)              # (B,C,N)
+    changed = part[:, None] & (cand != turn[:, None])
+    valid = cross[:, None] & ~(changed & ~can[:, None]).any(-1)
+    n_changed = np.where(valid, changed.sum(-1), n + 1)
+    s_min = np.where(part[:, None], np.where(changed, s_alt[:, None], s_own[:, None]), np.inf).min(-1)
+    score = np.where(n_changed == n_changed.min(-1, keepdims=True), np.clip(s_min, -1e300, 1e300), -np.inf)
+    best = np.argmax(score, axis=-1)
+    return valid[np.arange(b), best][:, None] & changed[np.arange(b), best]
 
-    rng = np.random.default_rng(5)
-    b, n = 400, 5
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 6, 7, 8, 9, 12, 17, 130])
+def test_compiled_ordered_turns_flip_as_the_numpy_solve(n):
+    """ordered_turns (compiled, only the envs with a participant allowed to flip solved) flips the UAVs the NumPy
+    solve of the whole batch flips, on random crossing turns with half the envs without such a UAV, ties of
+    position and margin, and margins that are infinite or NaN (N = 1..130: NumPy's row sums change their order
+    at 8 and 128 terms)."""
+    rng = np.random.default_rng(5 + n)
+    b = 400 if n < 100 else 40
     pos, psi = rng.normal(0.0, 3000.0, (b, n, 3)), rng.uniform(-np.pi, np.pi, (b, n))
+    pos[::7, :, :2] = np.round(pos[::7, :, :2] / 2000.0) * 2000.0                     # ties of the lateral offset
+    psi[::7] = 0.0
     part, turn = rng.random((b, n)) < 0.8, rng.choice([-1, 1], (b, n))
-    can = part & (rng.random((b, n)) < 0.6) & (rng.random((b, 1)) < 0.5)
+    can = part & (rng.random((b, n)) < (0.6 if n < 8 else 1.0)) & (rng.random((b, 1)) < 0.5)  # many: all may
     s_own, s_alt = rng.normal(2000.0, 1000.0, (b, n)), rng.normal(2000.0, 1000.0, (b, n))
+    s_alt[::5] = np.round(s_alt[::5] / 1000.0) * 1000.0                               # ties of the score
+    s_alt[3::11, 0], s_own[4::13, -1], s_alt[5::17, -1] = np.inf, -np.inf, np.nan
+    with np.errstate(invalid="ignore"):
+        want = _numpy_ordered_rows(pos, psi, part, turn, can, s_own, s_alt)
     got = ordered_turns(pos, psi, part, turn, can, s_own, s_alt)
-    np.testing.assert_array_equal(got, _ordered_rows(pos, psi, part, turn, can, s_own, s_alt))
-    assert 20 < got.any(1).sum() and not got[~(part & can).any(1)].any()
+    assert got.dtype == bool and got.shape == (b, n)
+    np.testing.assert_array_equal(got, want)
+    if n > 1:
+        assert got.any(1).sum() > b // 40 and not got[~(part & can).any(1)].any()
+
+
+def test_pairwise_sum_sums_as_numpy_row_sums():
+    """The ordered split's mean heading sums as NumPy sums a row (its pairwise order: in order below 8 terms,
+    8 running sums to 128, halves above), bit for bit (additions only), signed zeros included."""
+    from baselines.expert_kernels import _pairwise_sum
+
+    rng = np.random.default_rng(8)
+    for n in [*range(1, 40), 127, 128, 129, 136, 255, 256, 300, 1000]:
+        a = np.sin(rng.normal(size=(6, n)) * 3.0) * 10.0 ** rng.integers(-8, 8, size=(6, n))
+        a[rng.random((6, n)) < 0.2] = 0.0
+        a[rng.random((6, n)) < 0.1] = -0.0
+        a[0] = -0.0
+        want = a.sum(1)
+        got = np.array([0.0 + _pairwise_sum(row, 0, n) for row in a])
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want)), n
 
 
 def _numpy_groups(episode, event, plane, turn, lead0, m_group, m_main, m_split):
