@@ -148,7 +148,8 @@ class CollisionConeExpert:
         of an emptied side and the ordered split (:func:`ordered_turns`); the reachable escape (spec 9): once the
         cone law's margin runs short, the label family's best manoeuvre (:func:`best_manoeuvre`), kept for the
         episode and re-planned at events still short; Eq. (44)'s first UAV to complete (B,); and the desired angles
-        of spec 5.6 / 5.7 (1+s,B,N): the nominal ones, then the avoidance override on either side.
+        of spec 5.6 / 5.7 (B,N): in a plane avoided the override of the current angle on the side chosen (after the
+        ordered split), else the nominal one.
 
         One compiled pass (:func:`~baselines.expert_kernels.decide_cells`); the ordered split's solve and the
         manoeuvre run in NumPy for the few UAVs that need them."""
@@ -156,7 +157,7 @@ class CollisionConeExpert:
         cells, pairs = (lambda dtype=float: np.empty((b, n), dtype)), (lambda dtype=float: np.empty((2, b, n), dtype))
         out = DecideOutputs(cells(np.int64), pairs(np.int64), pairs(np.int64), cells(bool), pairs(), cells(bool),
                             cells(bool), cells(bool), cells(), cells(), cells(np.int64), cells(bool), cells(bool),
-                            np.empty(b, np.int64), np.empty((3, b, n)), np.empty((3, b, n)))
+                            np.empty(b, np.int64), cells(), cells(), cells())
         n_can, n_plan = decide_cells(DecideInputs(cone.s_dec, cone.delta, cone.use, cone.aphi, det.episode, det.event,
                                                   det.alive, m.plane, m.side, m.turn, m.episode, m.esc, m.first,
                                                   det.psi_nom, det.gam_nom, state.uav_psi, state.uav_gamma),
@@ -164,18 +165,19 @@ class CollisionConeExpert:
                                                   c.side_latch, c.side_relatch, c.ordered_split and n > 1,
                                                   float(c.split_margin), c.reachable_escape, float(c.escape_margin),
                                                   float(self.env_config.dynamics.gamma_max)), out)
-        side, turn, flip = out.side, out.turn, np.zeros((b, n), bool)
+        side, turn, flip, psi_hat = out.side, out.turn, np.zeros((b, n), bool), out.psi_hat
         if n_can:  # no split whose groups turn into each other (Remark 3.3)
             flip = ordered_turns(state.uav_pos, state.uav_psi, out.part, turn[H], out.can, out.s_own, out.s_alt)
             side[H] = np.where(flip, 1 - side[H], side[H])
             turn[H] = np.where(flip, out.turn_alt, turn[H])
+            psi_hat = np.where(flip, out.psi_alt, psi_hat)
         esc_u = m.esc_u
         if n_plan:
             esc_u = esc_u.copy()
             esc_u[out.plan] = best_manoeuvre(state, out.plan, det.detected & det.valid, self.env_config.dynamics,
                                              c.escape_horizon)
         return (Decision(out.plane, side, turn, flip, out.unavoidable, out.s_best, out.v_ok), Escape(out.esc, esc_u),
-                out.first, Command(out.psi_hat, out.gam_hat))
+                out.first, Command(psi_hat, out.gam_hat))
 
     def _command(self, state: WorldState, det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape,
                  first: np.ndarray, hat: Command) -> CommandOutputs:
@@ -188,8 +190,7 @@ class CollisionConeExpert:
 
         One compiled pass (:func:`~baselines.expert_kernels.command_cells`), the distances to the first UAV to
         complete included, after one NumPy call: the Eq. (23) setpoints (:func:`eq23_setpoints`, where Eq. 23 is
-        written) of the desired angles ``hat`` from :meth:`_decide`, the nominal ones and the avoidance of either
-        side ((1+s,B,N), elementwise: the kernel picks each UAV's)."""
+        written) of the desired angles ``hat`` from :meth:`_decide`."""
         c, e, m, (b, n) = self.config, self.env_config, self.memory, det.episode.shape
         leader = KEPT if c.leader == "kept" else (HYSTERESIS if c.leader_hysteresis > 0 else EVERY_STEP)
         params = CommandParams(leader, float(c.leader_hysteresis), float(e.formation.d_fs),

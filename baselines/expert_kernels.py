@@ -2,18 +2,19 @@
 
 :class:`~baselines.expert.CollisionConeExpert` runs four kernels a decision around its NumPy and compiled
 helpers: :func:`detect_cells` (spec 5.2-5.3 detection, latch, timers and completion), :func:`decide_cells`
-(spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask and
-Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups, leaders with the hysteresis, the
-5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader fields) and the friendly guard (spec
-9.1: :func:`_friendly_conflicts`' targets, then, only when some UAV has one, :func:`guard_cells`' copies). The
-rules' array loops of :mod:`baselines.expert_rules` (groups, friendly conflicts, the re-entry test) are here too,
-on the same scalar functions. What is written once in
-:mod:`uav_formation_env` (whose compiled functions a kernel here may not call: numba's cache rule) or that the
-kernels cannot compute bit for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23) setpoints
-(``guidance.eq23_setpoints`` on the desired angles :func:`decide_cells` writes) and the velocities (Eq. 3), the
-threat test (its ``sin``), and the ordered split's solve and the reachable escape's manoeuvre (rare,
-:mod:`baselines.expert_rules`). The distance to the first UAV to complete is summed in the order of NumPy's einsum
-here (:func:`_norm3`).
+(spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask,
+Eq. 44's first UAV to complete and the 5.6 / 5.7 desired angles), :func:`command_cells` (spec 5.10 groups,
+leaders with the hysteresis, the reachable escape's override, sharing, Eq. 44's copies with the distances to the
+first UAV to complete, the memory's leader fields) and the friendly guard (spec 9.1: :func:`_friendly_conflicts`'
+targets, then, only when some UAV has one, :func:`guard_cells`' copies). The rules' array loops of
+:mod:`baselines.expert_rules` (groups, friendly conflicts, the ordered split, the re-entry test) are here too, on
+the same scalar functions. What is written once in :mod:`uav_formation_env` (whose compiled functions a kernel
+here may not call: numba's cache rule) or that the kernels cannot compute bit for bit as NumPy does stays NumPy
+and comes in as inputs: the Eq. (23) setpoints (``guidance.eq23_setpoints`` of the desired angles
+:func:`decide_cells` writes) and the velocities (Eq. 3), the threat test (its ``sin``), and the reachable
+escape's manoeuvre (rare, :mod:`baselines.expert_rules`). The distance to the first UAV to complete is summed in
+the order of NumPy's einsum here (:func:`_norm3`), the ordered split's mean heading in NumPy's pairwise order
+(:func:`_pairwise_sum`).
 
 Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
 (``np.maximum`` / ``np.minimum`` propagate it, ``np.argmin`` returns the first NaN), so the decisions are
@@ -212,8 +213,9 @@ class DecideOutputs(NamedTuple):
     esc: np.ndarray          #: (B,N) bool, on the reachable escape (kept or planned now)
     plan: np.ndarray         #: (B,N) bool, reachable escape planned now
     first: np.ndarray        #: (B,) int64 first UAV to complete (Eq. 44), -1: none
-    psi_hat: np.ndarray      #: (1+s,B,N) desired headings: nominal, then avoiding on each side (spec 5.6) [rad]
-    gam_hat: np.ndarray      #: (1+s,B,N) desired flight-path angles: the same (spec 5.7, within gamma_max) [rad]
+    psi_hat: np.ndarray      #: (B,N) desired heading: avoiding in H on its side (spec 5.6), else nominal [rad]
+    psi_alt: np.ndarray      #: (B,N) the desired heading of the other H side (the ordered split's flips) [rad]
+    gam_hat: np.ndarray      #: (B,N) desired flight-path angle: avoiding in V (spec 5.7, within gamma_max) [rad]
 
 
 def decide_cells(inp: DecideInputs, params: DecideParams, out: DecideOutputs) -> tuple[int, int]:
@@ -221,8 +223,8 @@ def decide_cells(inp: DecideInputs, params: DecideParams, out: DecideOutputs) ->
     the side latch and re-latch, the ordered split's candidates (``part``, ``can``, margins and the other turn;
     the solve is :func:`~baselines.expert_rules.ordered_turns`), the reachable escape's kept and planned UAVs
     (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`), Eq. (44)'s first UAV to complete, and the
-    desired angles the Eq. (23) setpoints fly: the nominal ones and, for either side, the avoidance override of
-    the current angles (psi + delta psi; gamma + delta gamma clipped to gamma_max), whichever side is chosen.
+    desired angles the Eq. (23) setpoints fly (spec 5.6 / 5.7): in a plane avoided the override of the current
+    angle on the chosen side (psi + delta psi; gamma + delta gamma clipped to gamma_max), else the nominal one.
 
     Returns:
         (UAVs allowed to flip, UAVs whose escape is planned now): the counts that call the NumPy rules.
@@ -283,10 +285,12 @@ def _decide_cells(inp_t, params_t, out_t):
                 plan = ep and short and (not esc or ev)
             out.esc[b, i], out.plan[b, i] = esc or plan, plan
             n_plan += plan
-            out.psi_hat[0, b, i], out.gam_hat[0, b, i] = inp.psi_nom[b, i], inp.gam_nom[b, i]
-            for s in range(2):  # spec 5.6 / 5.7: the override of either side (picked in the command pass)
-                out.psi_hat[1 + s, b, i] = inp.psi[b, i] + delta[H, s, b, i]
-                out.gam_hat[1 + s, b, i] = _clip(inp.gam[b, i] + delta[V, s, b, i], -p.gamma_max, p.gamma_max)
+            # spec 5.6 / 5.7: the avoidance override of the nominal angles in the plane(s) avoided, on its side
+            pl, s_h, s_v = out.plane[b, i], out.side[H, b, i], out.side[V, b, i]
+            out.psi_alt[b, i] = inp.psi[b, i] + delta[H, 1 - s_h, b, i]
+            out.psi_hat[b, i] = inp.psi[b, i] + delta[H, s_h, b, i] if (pl == H or pl == BOTH) else inp.psi_nom[b, i]
+            out.gam_hat[b, i] = (_clip(inp.gam[b, i] + delta[V, s_v, b, i], -p.gamma_max, p.gamma_max)
+                                 if (pl == V or pl == BOTH) else inp.gam_nom[b, i])
         for i in range(n):  # the ordered split's candidates need the env's decide_h
             side = out.side[H, b, i]
             alt = 1 - side
@@ -379,7 +383,7 @@ class CommandInputs(NamedTuple):
     event: np.ndarray        #: (B,N) bool
     alive: np.ndarray        #: (B,N) bool
     lead0: np.ndarray        #: (B,) formation leader
-    u_eq23: np.ndarray       #: (1+s,B,N,2) Eq. (23) setpoints (u_psi, u_gamma): nominal, then avoiding on each side
+    u_eq23: np.ndarray       #: (B,N,2) Eq. (23) setpoints (u_psi, u_gamma) of the desired angles [rad]
     esc: np.ndarray          #: (B,N) bool, on the reachable escape
     esc_u: np.ndarray        #: (B,N,2) its setpoints [rad]
     first: np.ndarray        #: (B,) first UAV to complete, -1: none
@@ -426,8 +430,8 @@ class CommandOutputs(NamedTuple):
 
 def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs) -> None:
     """Spec 5.10 to 5.11 for every env and UAV into ``out``: the groups (:func:`_groups`), the leaders (S_min of
-    the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (the
-    Eq. 23 setpoint of its avoidance plane's side or the nominal one, the reachable escape's), the sharing
+    the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (its
+    Eq. 23 setpoint, or the reachable escape's), the sharing
     (members copy their group leader, idle members the main group's leader), Eq. (44) (UAVs within d_FS of the
     first to complete copy it, at their distance to it, :func:`_norm3`) and the step's leader and log fields."""
     _command_cells(tuple(inp), tuple(params), tuple(out))
@@ -505,10 +509,7 @@ def _command_cells(inp_t, params_t, out_t):
         out.m_main_lead[b] = main_lead if (main[b] > 0 and any_main) else -1
         # each UAV's own command (spec 5.6 / 5.7, or the reachable escape's), then the sharing (spec 5.10)
         for i in range(n):
-            pl = plane[b, i]
-            avoid_h, avoid_v = pl == H or pl == BOTH, pl == V or pl == BOTH
-            own_psi[i] = inp.u_eq23[1 + side[H, b, i] if avoid_h else 0, b, i, 0]
-            own_gam[i] = inp.u_eq23[1 + side[V, b, i] if avoid_v else 0, b, i, 1]
+            own_psi[i], own_gam[i] = inp.u_eq23[b, i, 0], inp.u_eq23[b, i, 1]
             if inp.esc[b, i]:
                 own_psi[i], own_gam[i] = inp.esc_u[b, i, 0], inp.esc_u[b, i, 1]
             out.is_lead[b, i] = False

@@ -66,8 +66,8 @@ class ExpertMemory:
 
 
 class Command(NamedTuple):
-    """A heading and a flight-path angle array: the desired angles the Eq. (23) setpoints fly (spec 5.6 / 5.7,
-    :meth:`CollisionConeExpert._decide`: (1+s,B,N), nominal then either side's avoidance), or setpoints (B,N)."""
+    """A heading and a flight-path angle array (B,N): the desired angles the Eq. (23) setpoints fly (spec 5.6 /
+    5.7, :meth:`CollisionConeExpert._decide`), or setpoints."""
 
     psi: np.ndarray  #: heading [rad]
     gam: np.ndarray  #: flight-path angle [rad]

@@ -3,8 +3,8 @@
 re-entry test.
 
 Each is a pure function of batched arrays; :class:`~baselines.expert.CollisionConeExpert` calls them.
-``turn_direction``, ``groups``, ``friendly_conflicts`` and ``reenters`` run as compiled loops over envs, UAVs
-and obstacles, defined (their equations written once, in scalar numba functions) in
+``turn_direction``, ``ordered_turns``, ``groups``, ``friendly_conflicts`` and ``reenters`` run as compiled loops
+over envs, UAVs and obstacles, defined (their equations written once, in scalar numba functions) in
 :mod:`baselines.expert_kernels`, whose passes call them too. Their 3-vector norms sum x, y, z in order, where
 NumPy's einsum sums in an order that depends on the array's shape: the miss distances can differ from the NumPy
 version's in the last bit (tests/test_compiled_expert.py holds the decisions to the NumPy version's).
