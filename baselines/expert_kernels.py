@@ -440,7 +440,7 @@ def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs
 @numba.njit(cache=True)
 def _norm3(x, y, z):
     """|(x, y, z)| summed as ``geometry.norm``'s einsum sums a 3-vector's squares on this machine's NumPy,
-    (x^2 + z^2) + y^2 (its two SIMD lanes; another CPU's NumPy may differ in the last bit) [m]."""
+    (x^2 + z^2) + y^2 (measured; NumPy on another CPU may sum otherwise, a last-bit difference) [m]."""
     return np.sqrt((x * x + z * z) + y * y)
 
 
