@@ -154,10 +154,10 @@ class CollisionConeExpert:
         One compiled pass (:func:`~baselines.expert_kernels.decide_cells`); the ordered split's solve and the
         manoeuvre run in NumPy for the few UAVs that need them."""
         c, m, (b, n) = self.config, self.memory, det.episode.shape
-        cells, pairs = (lambda dtype=float: np.empty((b, n), dtype)), (lambda dtype=float: np.empty((2, b, n), dtype))
-        out = DecideOutputs(cells(np.int64), pairs(np.int64), pairs(np.int64), cells(bool), pairs(), cells(bool),
-                            cells(bool), cells(bool), cells(), cells(), cells(np.int64), cells(bool), cells(bool),
-                            np.empty(b, np.int64), cells(), cells(), cells())
+        # one new block a dtype, cut into the outputs (fresh each decision: info and the memory keep them)
+        fl, it, tf = np.empty((7, b, n)), np.empty((6, b, n), np.int64), np.empty((6, b, n), bool)
+        out = DecideOutputs(it[0], it[1:3], it[3:5], tf[0], fl[0:2], tf[1], tf[2], tf[3], fl[2], fl[3], it[5], tf[4],
+                            tf[5], np.empty(b, np.int64), fl[4], fl[5], fl[6])
         n_can, n_plan = decide_cells(DecideInputs(cone.s_dec, cone.delta, cone.use, cone.aphi, det.episode, det.event,
                                                   det.alive, m.plane, m.side, m.turn, m.episode, m.esc, m.first,
                                                   det.psi_nom, det.gam_nom, state.uav_psi, state.uav_gamma),
@@ -195,11 +195,11 @@ class CollisionConeExpert:
         leader = KEPT if c.leader == "kept" else (HYSTERESIS if c.leader_hysteresis > 0 else EVERY_STEP)
         params = CommandParams(leader, float(c.leader_hysteresis), float(e.formation.d_fs),
                                c.friendly_requires_closing, c.eq44_leader_free)
-        cells = lambda dtype=float: np.empty((b, n), dtype)  # noqa: E731
-        out = CommandOutputs(cells(np.int64), np.empty(b, np.int64), cells(bool), cells(), cells(np.int64),
-                             np.empty(b, np.int64), cells(bool), cells(), np.empty((b, n, 2)), cells(bool),
-                             cells(bool), np.empty(b, np.int64), cells(np.int64), cells(np.int64), cells(np.int64),
-                             cells())
+        # one new block a dtype, cut into the outputs (fresh each decision: info and the memory keep them)
+        fl, it, tf = np.empty((3, b, n)), np.empty((5, b, n), np.int64), np.empty((4, b, n), bool)
+        envs = np.empty((3, b), np.int64)
+        out = CommandOutputs(it[0], envs[0], tf[0], fl[0], it[1], envs[1], tf[1], fl[1], np.empty((b, n, 2)), tf[2],
+                             tf[3], envs[2], it[2], it[3], it[4], fl[2])
         command_cells(CommandInputs(cone.s_dec, cone.n_int, dec.plane, dec.side, dec.turn, det.episode, det.event,
                                     det.alive, det.lead0, eq23_setpoints(state, hat.psi, hat.gam, c, e),
                                     esc.on, esc.u, first, state.uav_pos, m.group, m.main, m.split, m.is_lead,
