@@ -2,14 +2,19 @@
 
 :class:`~baselines.expert.CollisionConeExpert` runs four kernels a decision around its NumPy and compiled
 helpers: :func:`detect_cells` (spec 5.2-5.3 detection, latch, timers and completion), :func:`decide_cells`
-(spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask and
-Eq. 44's first UAV to complete), :func:`command_cells` (spec 5.10 groups, leaders with the hysteresis, the
-5.6 / 5.7 command choice, sharing, Eq. 44's copies and the memory's leader fields) and :func:`guard_cells` (the
-friendly guard's copies, spec 9.1). The rules' array loops of :mod:`baselines.expert_rules` (groups, friendly
-conflicts, the re-entry test) are here too, on the same scalar functions. What the kernels cannot compute bit
-for bit as NumPy does stays NumPy and comes in as inputs: the Eq. (23) setpoints and the velocities
-(trigonometry), the threat test (its ``sin``), the distance to the first UAV to complete (einsum's summation
-order), and the ordered split's solve and the reachable escape's manoeuvre (rare, :mod:`baselines.expert_rules`).
+(spec 5.9 plane and side with the latches, the ordered split's candidates, the reachable escape's plan mask,
+Eq. 44's first UAV to complete and the 5.6 / 5.7 desired angles), :func:`command_cells` (spec 5.10 groups,
+leaders with the hysteresis, the reachable escape's override, sharing, Eq. 44's copies with the distances to the
+first UAV to complete, the memory's leader fields) and the friendly guard (spec 9.1: :func:`_friendly_conflicts`'
+targets, then, only when some UAV has one, :func:`guard_cells`' copies). The rules' array loops of
+:mod:`baselines.expert_rules` (groups, friendly conflicts, the ordered split, the re-entry test) are here too, on
+the same scalar functions. What is written once in :mod:`uav_formation_env` (whose compiled functions a kernel
+here may not call: numba's cache rule) or that the kernels cannot compute bit for bit as NumPy does stays NumPy
+and comes in as inputs: the Eq. (23) setpoints (``guidance.eq23_setpoints`` of the desired angles
+:func:`decide_cells` writes) and the velocities (Eq. 3), the threat test (its ``sin``), and the reachable
+escape's manoeuvre (rare, :mod:`baselines.expert_rules`). The distance to the first UAV to complete is summed in
+the order of NumPy's einsum here (:func:`_norm3`), the ordered split's mean heading in NumPy's pairwise order
+(:func:`_pairwise_sum`).
 
 Every comparison, ``max`` / ``min`` / ``clip`` and ``argmin`` follows NumPy's rules, NaN included
 (``np.maximum`` / ``np.minimum`` propagate it, ``np.argmin`` returns the first NaN), so the decisions are
@@ -170,6 +175,10 @@ class DecideInputs(NamedTuple):
     m_episode: np.ndarray   #: (B,N) bool, remembered episodes
     m_esc: np.ndarray       #: (B,N) bool, remembered reachable escapes
     m_first: np.ndarray     #: (B,) remembered first UAV to complete, -1: none
+    psi_nom: np.ndarray     #: (B,N) nominal heading (spec 5.12) [rad]
+    gam_nom: np.ndarray     #: (B,N) nominal flight-path angle [rad]
+    psi: np.ndarray         #: (B,N) heading [rad]
+    gam: np.ndarray         #: (B,N) flight-path angle [rad]
 
 
 class DecideParams(NamedTuple):
@@ -184,6 +193,7 @@ class DecideParams(NamedTuple):
     split_margin: float
     reachable_escape: bool
     escape_margin: float
+    gamma_max: float  #: DynamicsConfig.gamma_max, the avoidance's flight-path angle limit [rad]
 
 
 class DecideOutputs(NamedTuple):
@@ -203,13 +213,18 @@ class DecideOutputs(NamedTuple):
     esc: np.ndarray          #: (B,N) bool, on the reachable escape (kept or planned now)
     plan: np.ndarray         #: (B,N) bool, reachable escape planned now
     first: np.ndarray        #: (B,) int64 first UAV to complete (Eq. 44), -1: none
+    psi_hat: np.ndarray      #: (B,N) desired heading: avoiding in H on its side (spec 5.6), else nominal [rad]
+    psi_alt: np.ndarray      #: (B,N) the desired heading of the other H side (the ordered split's flips) [rad]
+    gam_hat: np.ndarray      #: (B,N) desired flight-path angle: avoiding in V (spec 5.7, within gamma_max) [rad]
 
 
 def decide_cells(inp: DecideInputs, params: DecideParams, out: DecideOutputs) -> tuple[int, int]:
     """Spec 5.9 for every env and UAV into ``out``: the plane (Remark 3.1) and side (Remark 3.2) decisions with
     the side latch and re-latch, the ordered split's candidates (``part``, ``can``, margins and the other turn;
     the solve is :func:`~baselines.expert_rules.ordered_turns`), the reachable escape's kept and planned UAVs
-    (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`) and Eq. (44)'s first UAV to complete.
+    (the manoeuvre is :func:`~baselines.expert_rules.best_manoeuvre`), Eq. (44)'s first UAV to complete, and the
+    desired angles the Eq. (23) setpoints fly (spec 5.6 / 5.7): in a plane avoided the override of the current
+    angle on the chosen side (psi + delta psi; gamma + delta gamma clipped to gamma_max), else the nominal one.
 
     Returns:
         (UAVs allowed to flip, UAVs whose escape is planned now): the counts that call the NumPy rules.
@@ -233,19 +248,6 @@ def _decide_cells(inp_t, params_t, out_t):
             v_ok = best_v > 0 and (not p.empty_v_guard or np.isfinite(best_v))  # S_V = +inf: nothing on track in V
             plane_new = H if best_h > 0 else (V if v_ok else BOTH)
             for q in range(2):
-                s_a, s_b = s_dec[q, LEFT_UP, b, i], s_dec[q, RIGHT_DOWN, b, i]
-                tie = np.abs(s_a - s_b) <= p.tie_tol_s or s_a == s_b
-                used, phi_max = False, -np.inf
-                for k in range(k_n):
-                    if use[q, b, i, k]:
-                        used, phi_max = True, _max2(phi_max, aphi[q, b, i, k])
-                tie = tie or (used and phi_max <= p.tie_tol_phi)
-                d_a, d_b = delta[q, LEFT_UP, b, i], delta[q, RIGHT_DOWN, b, i]
-                if q == H:
-                    tie_side = LEFT_UP if (d_a <= 0 and d_b > 0) else RIGHT_DOWN
-                else:
-                    tie_side = RIGHT_DOWN if (d_b >= 0 and d_a < 0) else LEFT_UP
-                side_new = tie_side if tie else (LEFT_UP if s_a >= s_b else RIGHT_DOWN)
                 kept = inp.m_side[q, b, i]
                 s_kept, s_other = s_dec[q, kept, b, i], s_dec[q, 1 - kept, b, i]
                 if p.side_latch:  # later events keep the latched side unless its margin failed and the other's did not
@@ -254,7 +256,20 @@ def _decide_cells(inp_t, params_t, out_t):
                     decide = ev
                 if p.side_relatch:  # an emptied side (its 5.6 fallback can turn the other way) is left at once
                     decide = decide or (ep and inp.m_episode[b, i] and s_kept == -np.inf and s_other > 0)
-                if decide:
+                if decide:  # Remark 3.2's side, with its ties
+                    s_a, s_b = s_dec[q, LEFT_UP, b, i], s_dec[q, RIGHT_DOWN, b, i]
+                    tie = np.abs(s_a - s_b) <= p.tie_tol_s or s_a == s_b
+                    used, phi_max = False, -np.inf
+                    for k in range(k_n):
+                        if use[q, b, i, k]:
+                            used, phi_max = True, _max2(phi_max, aphi[q, b, i, k])
+                    tie = tie or (used and phi_max <= p.tie_tol_phi)
+                    d_a, d_b = delta[q, LEFT_UP, b, i], delta[q, RIGHT_DOWN, b, i]
+                    if q == H:
+                        tie_side = LEFT_UP if (d_a <= 0 and d_b > 0) else RIGHT_DOWN
+                    else:
+                        tie_side = RIGHT_DOWN if (d_b >= 0 and d_a < 0) else LEFT_UP
+                    side_new = tie_side if tie else (LEFT_UP if s_a >= s_b else RIGHT_DOWN)
                     out.side[q, b, i], out.turn[q, b, i] = side_new, _turn(delta[q, side_new, b, i], side_new)
                 else:
                     out.side[q, b, i], out.turn[q, b, i] = kept, inp.m_turn[q, b, i]
@@ -270,6 +285,12 @@ def _decide_cells(inp_t, params_t, out_t):
                 plan = ep and short and (not esc or ev)
             out.esc[b, i], out.plan[b, i] = esc or plan, plan
             n_plan += plan
+            # spec 5.6 / 5.7: the avoidance override of the nominal angles in the plane(s) avoided, on its side
+            pl, s_h, s_v = out.plane[b, i], out.side[H, b, i], out.side[V, b, i]
+            out.psi_alt[b, i] = inp.psi[b, i] + delta[H, 1 - s_h, b, i]
+            out.psi_hat[b, i] = inp.psi[b, i] + delta[H, s_h, b, i] if (pl == H or pl == BOTH) else inp.psi_nom[b, i]
+            out.gam_hat[b, i] = (_clip(inp.gam[b, i] + delta[V, s_v, b, i], -p.gamma_max, p.gamma_max)
+                                 if (pl == V or pl == BOTH) else inp.gam_nom[b, i])
         for i in range(n):  # the ordered split's candidates need the env's decide_h
             side = out.side[H, b, i]
             alt = 1 - side
@@ -302,7 +323,7 @@ def _groups(episode, event, plane, turn, lead0, group, main, split):
     flags."""
     n_env, n = episode.shape
     group, main, split = group.copy(), main.copy(), split.copy()
-    key = np.zeros(n, np.int64)
+    key, kept = np.zeros(n, np.int64), np.zeros(n, np.bool_)
     for b in range(n_env):
         env_event, any_episode = False, False
         for i in range(n):
@@ -331,10 +352,13 @@ def _groups(episode, event, plane, turn, lead0, group, main, split):
                 if episode[b, i]:
                     group[b, i] = key[i]
                     split[b, i] |= key[i] != main_new
-        kept = np.zeros(n, np.bool_)
         for i in range(n):  # a group without avoiding members dissolves
-            for j in range(n):
-                kept[i] |= group[b, i] > 0 and group[b, i] == group[b, j] and episode[b, j]
+            kept[i] = False
+            if group[b, i] > 0:
+                for j in range(n):
+                    if group[b, j] == group[b, i] and episode[b, j]:
+                        kept[i] = True
+                        break
         main_kept = False
         for i in range(n):
             if not kept[i]:
@@ -359,12 +383,11 @@ class CommandInputs(NamedTuple):
     event: np.ndarray        #: (B,N) bool
     alive: np.ndarray        #: (B,N) bool
     lead0: np.ndarray        #: (B,) formation leader
-    u_psi: np.ndarray        #: (1+s,B,N) Eq. (23) heading setpoints: nominal, then avoiding on each side [rad]
-    u_gam: np.ndarray        #: (1+s,B,N) the same for the flight-path angle [rad]
+    u_eq23: np.ndarray       #: (B,N,2) Eq. (23) setpoints (u_psi, u_gamma) of the desired angles [rad]
     esc: np.ndarray          #: (B,N) bool, on the reachable escape
     esc_u: np.ndarray        #: (B,N,2) its setpoints [rad]
     first: np.ndarray        #: (B,) first UAV to complete, -1: none
-    d_first: np.ndarray      #: (B,N) distance to it [m]
+    pos: np.ndarray          #: (B,N,3) positions [m]
     m_group: np.ndarray      #: (B,N) remembered group keys
     m_main: np.ndarray       #: (B,) remembered main keys
     m_split: np.ndarray      #: (B,N) bool, remembered split flags
@@ -395,23 +418,30 @@ class CommandOutputs(NamedTuple):
     main_lead: np.ndarray    #: (B,) int64 the main group's leader
     in_main: np.ndarray      #: bool, avoiding in the main group
     margin: np.ndarray       #: the friendly guard's margin: s_sel, 1e300 when not avoiding [m]
-    u_psi: np.ndarray        #: heading setpoint after the sharing and Eq. (44) [rad]
-    u_gam: np.ndarray        #: flight-path angle setpoint after them [rad]
+    u: np.ndarray            #: (B,N,2) setpoints (u_psi, u_gamma) after the sharing and Eq. (44) [rad]
     friendly: np.ndarray     #: bool, copies the first UAV to complete (Eq. 44)
     is_lead: np.ndarray      #: bool, leads its group (memory)
     m_main_lead: np.ndarray  #: (B,) int64 the main leader to remember, -1: none
     lead_log: np.ndarray     #: int64 the leader of a grouped UAV, -1 otherwise
     turn_dir: np.ndarray     #: int64 turn direction in the decision's plane, 0 when not avoiding
     n_intervals: np.ndarray  #: int64 cones merged in the decision's plane
+    d_first: np.ndarray      #: distance to the first UAV to complete (to UAV 0 when none) [m]
 
 
 def command_cells(inp: CommandInputs, params: CommandParams, out: CommandOutputs) -> None:
     """Spec 5.10 to 5.11 for every env and UAV into ``out``: the groups (:func:`_groups`), the leaders (S_min of
-    the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (the
-    Eq. 23 setpoint of its avoidance plane's side or the nominal one, the reachable escape's), the sharing
+    the members still avoiding, Eq. 38, with the incumbent kept or the hysteresis), each UAV's own command (its
+    Eq. 23 setpoint, or the reachable escape's), the sharing
     (members copy their group leader, idle members the main group's leader), Eq. (44) (UAVs within d_FS of the
-    first to complete copy it) and the step's leader and log fields."""
+    first to complete copy it, at their distance to it, :func:`_norm3`) and the step's leader and log fields."""
     _command_cells(tuple(inp), tuple(params), tuple(out))
+
+
+@numba.njit(cache=True)
+def _norm3(x, y, z):
+    """|(x, y, z)| summed as ``geometry.norm``'s einsum sums a 3-vector's squares on this machine's NumPy,
+    (x^2 + z^2) + y^2 (measured; NumPy on another CPU may sum otherwise, a last-bit difference) [m]."""
+    return np.sqrt((x * x + z * z) + y * y)
 
 
 @numba.njit(cache=True)
@@ -448,15 +478,23 @@ def _command_cells(inp_t, params_t, out_t):
         out.main[b] = main[b]
         # leaders (Eq. 38): the S_min member still avoiding; the incumbent kept, or kept within the hysteresis
         for i in range(n):
-            inc = -1
-            for j in range(n):
-                member[j] = group[b, i] > 0 and group[b, j] == group[b, i] and episode[b, j]
-                if inc < 0 and member[j] and inp.m_is_lead[b, j]:
-                    inc = j
-            lead = _argmin_masked(s_sel, member)
-            if inc >= 0 and (p.leader == KEPT or (p.leader == HYSTERESIS
-                                                  and s_sel[inc] <= s_sel[lead] + p.leader_hysteresis)):
-                lead = inc
+            g, lead = group[b, i], 0   # not in a group: no members, np.argmin of no candidate is 0
+            if g > 0:
+                lead = -1
+                for j in range(i):     # the group's leader is found once
+                    if group[b, j] == g:
+                        lead = out.lead[b, j]
+                        break
+            if lead < 0:
+                inc = -1
+                for j in range(n):
+                    member[j] = group[b, j] == g and episode[b, j]
+                    if inc < 0 and member[j] and inp.m_is_lead[b, j]:
+                        inc = j
+                lead = _argmin_masked(s_sel, member)
+                if inc >= 0 and (p.leader == KEPT or (p.leader == HYSTERESIS
+                                                      and s_sel[inc] <= s_sel[lead] + p.leader_hysteresis)):
+                    lead = inc
             out.lead[b, i] = lead
         any_main = False
         for i in range(n):
@@ -471,10 +509,7 @@ def _command_cells(inp_t, params_t, out_t):
         out.m_main_lead[b] = main_lead if (main[b] > 0 and any_main) else -1
         # each UAV's own command (spec 5.6 / 5.7, or the reachable escape's), then the sharing (spec 5.10)
         for i in range(n):
-            pl = plane[b, i]
-            avoid_h, avoid_v = pl == H or pl == BOTH, pl == V or pl == BOTH
-            own_psi[i] = inp.u_psi[1 + side[H, b, i], b, i] if avoid_h else inp.u_psi[0, b, i]
-            own_gam[i] = inp.u_gam[1 + side[V, b, i], b, i] if avoid_v else inp.u_gam[0, b, i]
+            own_psi[i], own_gam[i] = inp.u_eq23[b, i, 0], inp.u_eq23[b, i, 1]
             if inp.esc[b, i]:
                 own_psi[i], own_gam[i] = inp.esc_u[b, i, 0], inp.esc_u[b, i, 1]
             out.is_lead[b, i] = False
@@ -499,15 +534,17 @@ def _command_cells(inp_t, params_t, out_t):
         first = inp.first[b]
         f_idx = max(first, 0)
         for i in range(n):
-            d = inp.d_first[b, i]
+            d = _norm3(inp.pos[b, i, 0] - inp.pos[b, f_idx, 0], inp.pos[b, i, 1] - inp.pos[b, f_idx, 1],
+                       inp.pos[b, i, 2] - inp.pos[b, f_idx, 2])
+            out.d_first[b, i] = d
             friendly = alive[b, i] and first >= 0 and i != first and not episode[b, i] and d <= p.d_fs
             if p.friendly_requires_closing:
                 friendly = friendly and d < inp.m_d_first[b, i] and first == inp.m_first[b]
             if p.eq44_leader_free:  # the formation leader copying a follower that tracks a slot on it: both lock
                 friendly = friendly and i != inp.lead0[b]
             out.friendly[b, i] = friendly
-            out.u_psi[b, i] = shared_psi[f_idx] if friendly else shared_psi[i]
-            out.u_gam[b, i] = shared_gam[f_idx] if friendly else shared_gam[i]
+            out.u[b, i, 0] = shared_psi[f_idx] if friendly else shared_psi[i]
+            out.u[b, i, 1] = shared_gam[f_idx] if friendly else shared_gam[i]
 
 
 
@@ -559,11 +596,15 @@ def _target(pos, vels, alive, margin, b, i, params):
 
 @numba.njit(cache=True)
 def _friendly_conflicts(pos, vels, alive, margin, params, out):
-    """:func:`~baselines.expert_rules.friendly_conflicts` into ``out`` (B,N) int (see :func:`_target`)."""
+    """:func:`~baselines.expert_rules.friendly_conflicts` into ``out`` (B,N) int (see :func:`_target`); returns how
+    many UAVs have a target (the guard's copies run only then)."""
     n_env, n = alive.shape
+    count = 0
     for b in range(n_env):
         for i in range(n):
             out[b, i] = _target(pos, vels, alive, margin, b, i, params)
+            count += out[b, i] >= 0
+    return count
 
 
 @numba.njit(cache=True)
@@ -591,25 +632,24 @@ class GuardInputs(NamedTuple):
     """Inputs of :func:`guard_cells`."""
 
     target: np.ndarray    #: (B,N) int the UAV each would copy (:func:`_friendly_conflicts`), -1 for none
-    vel_src: np.ndarray   #: (B,N,3) velocity of each UAV flying its target's command (its own: none) [m/s]
+    vel_src: np.ndarray   #: (R,3) velocity of each UAV with a target flying the target's command, in C order [m/s]
     r: np.ndarray         #: (B,N,K,3) lines of sight [m]
     obs_vel: np.ndarray   #: (B,K,3) obstacle velocities [m/s]
-    blocking: np.ndarray  #: (B,N,K) bool, the obstacles a copied command must not enter (detected, valid)
-    u_psi: np.ndarray     #: (B,N) heading setpoints before the copies [rad]
-    u_gam: np.ndarray     #: (B,N) flight-path angle setpoints before them [rad]
+    detected: np.ndarray  #: (B,N,K), or (B,1,K) when shared, bool, Eq. (2)
+    valid: np.ndarray     #: (B,N,K) bool: a copied command must not enter a detected, valid obstacle's cone
+    u: np.ndarray         #: (B,N,2) setpoints (u_psi, u_gamma) before the copies [rad]
 
 
 class GuardOutputs(NamedTuple):
     """What :func:`guard_cells` writes (B,N)."""
 
-    guard: np.ndarray  #: int64 the UAV each copies, -1 for none
-    u_psi: np.ndarray  #: heading setpoints after the copies [rad]
-    u_gam: np.ndarray  #: flight-path angle setpoints after them [rad]
+    guard: np.ndarray  #: int64 the UAV each copies, -1 for none (may be ``GuardInputs.target`` itself)
+    u: np.ndarray      #: (B,N,2) setpoints (u_psi, u_gamma) after the copies [rad] (not ``GuardInputs.u``)
 
 
 def guard_cells(inp: GuardInputs, params: tuple, out: GuardOutputs) -> None:
     """The friendly guard's copies (spec 9.1) for every env and UAV into ``out``: a UAV copies its target unless
-    flying the target's command would enter a blocking obstacle's cone on d_g (:func:`_enters`).
+    flying the target's command would enter a detected, valid obstacle's cone on d_g (:func:`_enters`).
     ``params`` = (d_g, eps)."""
     _guard_cells(tuple(inp), params, tuple(out))
 
@@ -618,16 +658,152 @@ def guard_cells(inp: GuardInputs, params: tuple, out: GuardOutputs) -> None:
 def _guard_cells(inp_t, params, out_t):
     inp, out = GuardInputs(*inp_t), GuardOutputs(*out_t)
     d_g, eps = params
-    n_env, n, k_n = inp.blocking.shape
+    n_env, n, k_n = inp.valid.shape
+    shared = inp.detected.shape[1] == 1
+    r_idx = 0  # vel_src's row of the next UAV with a target
     for b in range(n_env):
         for i in range(n):
             g = inp.target[b, i]
             if g >= 0:
+                vel = inp.vel_src[r_idx]
+                r_idx += 1
                 for k in range(k_n):
-                    if inp.blocking[b, i, k] and _enters(inp.r[b, i, k], inp.vel_src[b, i], inp.obs_vel[b, k], d_g,
-                                                         eps):
+                    if (inp.detected[b, 0 if shared else i, k] and inp.valid[b, i, k]
+                            and _enters(inp.r[b, i, k], vel, inp.obs_vel[b, k], d_g, eps)):
                         g = -1
                         break
             out.guard[b, i] = g
             src = g if g >= 0 else i
-            out.u_psi[b, i], out.u_gam[b, i] = inp.u_psi[b, src], inp.u_gam[b, src]
+            out.u[b, i, 0], out.u[b, i, 1] = inp.u[b, src, 0], inp.u[b, src, 1]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The ordered split (Remark 3.3): baselines.expert_rules.ordered_turns' solve, env by env.
+
+
+@numba.njit(cache=True)
+def _block_sum(a, lo, n):
+    """NumPy's pairwise sum of a[lo:lo + n], n <= 128: in order below 8 terms, else 8 running sums."""
+    if n < 8:
+        s = 0.0
+        for j in range(n):
+            s += a[lo + j]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3], a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    j = 8
+    while j < n - n % 8:
+        r0, r1, r2, r3 = r0 + a[lo + j], r1 + a[lo + j + 1], r2 + a[lo + j + 2], r3 + a[lo + j + 3]
+        r4, r5, r6, r7 = r4 + a[lo + j + 4], r5 + a[lo + j + 5], r6 + a[lo + j + 6], r7 + a[lo + j + 7]
+        j += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while j < n:
+        s += a[lo + j]
+        j += 1
+    return s
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, lo, n):
+    """Sum of a[lo:lo + n] in the order of NumPy's pairwise summation (its ``add.reduce`` over a row): blocks of
+    at most 128 (:func:`_block_sum`), above that the two halves (cut at a multiple of 8) summed apart and added.
+    NumPy recurses; this walks the same tree with a stack (numba's cache cannot hold a recursive function)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    seg = np.empty((64, 2), np.int64)   # (start, length) of the open nodes, root first
+    left = np.empty(64)                 # a node's left half's sum, once done
+    done_left = np.zeros(64, np.bool_)
+    seg[0, 0], seg[0, 1], depth, value = lo, n, 0, 0.0
+    while True:
+        m = seg[depth, 1]
+        if m > 128:                     # open the left half
+            half = m // 2 - (m // 2) % 8
+            seg[depth + 1, 0], seg[depth + 1, 1], done_left[depth + 1] = seg[depth, 0], half, False
+            depth += 1
+            continue
+        value = _block_sum(a, seg[depth, 0], m)
+        depth -= 1
+        while depth >= 0 and done_left[depth]:   # a right half: close its parent
+            value = left[depth] + value
+            depth -= 1
+        if depth < 0:
+            return value
+        left[depth], done_left[depth] = value, True    # a left half: open the right one
+        half = seg[depth, 1] // 2 - (seg[depth, 1] // 2) % 8
+        seg[depth + 1, 0], seg[depth + 1, 1] = seg[depth, 0] + half, seg[depth, 1] - half
+        done_left[depth + 1] = False
+        depth += 1
+
+
+@numba.njit(cache=True)
+def _sorts_before(a, b):
+    """NumPy's sort order of two floats: ``a`` strictly before ``b`` (NaN last)."""
+    return a < b or (b != b and a == a)
+
+
+@numba.njit(cache=True)
+def _ordered_env(inp, b, buf, flip):
+    """:func:`_ordered_turns` for env ``b`` into ``flip[b]``; ``buf`` = (trig (N,), y (N,), key (N,), rank (N,),
+    changed (N+1,N)) scratch arrays."""
+    pos, psi, part, turn, can, s_own, s_alt = inp
+    trig, y, key, rank, changed = buf
+    n = psi.shape[1]
+    for i in range(n):
+        flip[b, i] = False
+    # the participants' mean heading (the sums as NumPy's row sums), and each one's offset left of it
+    for i in range(n):
+        trig[i] = np.sin(psi[b, i]) if part[b, i] else 0.0
+    s_sin = 0.0 + _pairwise_sum(trig, 0, n)
+    for i in range(n):
+        trig[i] = np.cos(psi[b, i]) if part[b, i] else 0.0
+    ref = np.arctan2(s_sin, 0.0 + _pairwise_sum(trig, 0, n))
+    c_ref, s_ref = np.cos(ref), np.sin(ref)
+    for i in range(n):
+        y[i] = c_ref * pos[b, i, 1] - s_ref * pos[b, i, 0] if part[b, i] else -np.inf
+        key[i] = -y[i]
+    cross = False  # a UAV turning right while a UAV on its right turns left
+    for i in range(n):
+        for j in range(n):
+            cross |= part[b, i] and part[b, j] and y[i] > y[j] and turn[b, i] < 0 and turn[b, j] > 0
+    if not cross:  # no valid candidate: nothing changes
+        return
+    for i in range(n):  # rank 0: leftmost (a stable sort of -y)
+        rank[i] = 0
+        for j in range(n):
+            if _sorts_before(key[j], key[i]) or (j < i and not _sorts_before(key[i], key[j])):
+                rank[i] += 1
+    best, best_n, best_score = -1, n + 2, 0.0
+    for c in range(n + 1):  # candidate c: the c leftmost turn left, the others right
+        ok, n_changed, s_min = True, 0, np.inf
+        for i in range(n):
+            ch = part[b, i] and (1 if rank[i] < c else -1) != turn[b, i]
+            changed[c, i] = ch
+            ok &= not (ch and not can[b, i])
+            n_changed += ch
+            if part[b, i]:
+                s_min = _min2(s_min, s_alt[b, i] if ch else s_own[b, i])
+        if not ok:
+            n_changed = n + 1
+        score = _clip(s_min, -1e300, 1e300)
+        # np.argmax of the scores of the fewest changes (-inf elsewhere): first maximum, a NaN first of all
+        if n_changed < best_n or (n_changed == best_n and best_score == best_score
+                                  and (score != score or score > best_score)):
+            best, best_n, best_score = c, n_changed, score
+    if best_n <= n:  # a valid candidate
+        for i in range(n):
+            flip[b, i] = changed[best, i]
+
+
+@numba.njit(cache=True)
+def _ordered_turns(inp, flip):
+    """:func:`~baselines.expert_rules.ordered_turns` into ``flip`` (B,N) bool, zeros on entry: ``inp`` = (pos
+    (B,N,3), psi, part, turn, can, s_own, s_alt (B,N)). Only the envs with a participant allowed to flip are
+    solved: in the others every candidate would change a UAV that may not."""
+    pos, psi, part, turn, can, s_own, s_alt = inp
+    n_env, n = psi.shape
+    buf = (np.empty(n), np.empty(n), np.empty(n), np.empty(n, np.int64), np.empty((n + 1, n), np.bool_))
+    for b in range(n_env):
+        solve = False
+        for i in range(n):
+            solve |= part[b, i] and can[b, i]
+        if solve:
+            _ordered_env(inp, b, buf, flip)
