@@ -51,7 +51,7 @@ from .runner import BACKENDS, run_suite_entries, worker_pool
 COUNTERFACTUAL = "goal"
 #: the CLI's env rows in flight per worker: the expert's CPU over 500 encounters, one process, was 17.6-18.3 s at
 #: 250 rows against 19.3 at 150, 20.2 at 350 and 18.4 at 500 (one row each, then the batch waits for its longest
-#: episode); docs/performance.md, "Defaults of the batched runs"
+#: episode); docs/performance.md, "Defaults of the batched runs, the observation's cone block, ..."
 DEFAULT_ROWS = 250
 
 
