@@ -81,39 +81,63 @@ def test_joint_heading_per_obstacle_equals_the_candidate_loop():
 
 
 def _read_cells(cone, state, block):
-    """Per output the (bool) cells the expert reads of a lean analysis; None: all of them."""
+    """Per output the (bool) cells of the UAVs analysed that the expert reads of a lean analysis; None: all of them."""
     real = np.broadcast_to(state.obs_mask[None, :, None, :], cone.closing.shape)
     angles = cone.closing & real
-    angles[0] = True                                            # the heading plane's phi_s is logged
+    angles[0] = real[0]                                         # the heading plane's phi_s of real slots is logged
     beta = cone.use.copy()
     if block is not None:
-        beta[0] |= ((block & state.obs_mask[:, None, :]).sum(-1) >= 2)[..., None]
+        beta[0] |= ((block & state.obs_mask[:, None, :]).sum(-1) >= 2)[..., None] & real[0]
     return {"phi_s": angles, "aphi": angles, "beta": beta, "ontrack": cone.use}
+
+
+def _uav_cells(alive, a):
+    """(B,N) ``alive`` broadcast to an output of the cone analysis: (P,B,N,K), (P,s,B,N) or (P,B,N)."""
+    lead = a.ndim - 2 - (a.shape[-1] != alive.shape[1])
+    cells = alive.reshape((1,) * lead + alive.shape + (1,) * (a.ndim - lead - 2))
+    return np.broadcast_to(cells, a.shape)
+
+
+#: a UAV not analysed: its geometry's outputs (NaN, False); the others as with no obstacle slot
+NO_GEOMETRY = ("phi_s", "aphi", "d_p", "w_pn", "beta", "s_paper", "closing", "ontrack")
 
 
 @pytest.mark.parametrize("solver, plane, joint", [("exact", "xz", True), ("exact", "relvel", False),
                                                   ("rotate_sigma", "xz", False)])
 def test_lean_analysis_equals_the_full_one_where_the_expert_reads(solver, plane, joint):
-    """On random states (empty slots, avoided and blocked cones) the lean analysis writes the full one's bits on
-    the cells the expert reads, NaN / False on the cells it skips, and every other output in full."""
+    """On random states (empty slots, UAVs not alive, avoided and blocked cones) the lean analysis writes the full
+    one's bits on the cells of the alive UAVs the expert reads, NaN / False on the cells it skips, every other
+    output of an alive UAV in full, and any other UAV as a UAV with no obstacle slot (the full analysis of the
+    state without obstacles; its distances and angles NaN)."""
     rng = np.random.default_rng(3)
     b, n, k = 60, 4, 5
     state = _random_state(rng, b, n, k)
+    state.alive[rng.random((b, n)) < 0.25] = False
     geo = relative_geometry(state)
-    avoiding = rng.random((b, n, k)) < 0.6
-    block = rng.random((b, n, k)) < 0.6 if joint else None
+    # as the expert's detection gives them: nothing avoided or blocked by a UAV not alive
+    avoiding = (rng.random((b, n, k)) < 0.6) & state.alive[..., None]
+    block = (rng.random((b, n, k)) < 0.6) & state.alive[..., None] if joint else None
     args = (state, geo, avoiding, 2900.0, 3045.0, DynamicsConfig(), solver, plane, block)
     full, lean = analyze_cones(*args), analyze_cones(*args, full=False)
+    empty = dataclasses.replace(state, obs_mask=np.zeros_like(state.obs_mask))
+    none = analyze_cones(empty, relative_geometry(empty), *args[2:])
     read = _read_cells(full, state, block)
     skipped = 0
-    for name, a, w in zip(ck.ConeOutputs._fields, lean, full):
-        cells = read.get(name, np.ones(a.shape, bool))
+    for name, a, w, e in zip(ck.ConeOutputs._fields, lean, full, none):
+        alive = _uav_cells(state.alive, a)
+        cells = read.get(name, np.ones(a.shape, bool)) & alive
         assert np.array_equal(a[cells], w[cells], equal_nan=True), name
         assert (np.signbit(a[cells]) == np.signbit(w[cells])).all(), name
         if name in read:
-            skipped += (~cells).sum()
-            assert (np.isnan(a[~cells]) if a.dtype.kind == "f" else ~a[~cells]).all(), name
-    assert skipped > 0.25 * 4 * full.beta.size                # a good part of those cells is skipped
+            skipped += (~cells & alive).sum()
+            assert (np.isnan(a[~cells & alive]) if a.dtype.kind == "f" else ~a[~cells & alive]).all(), name
+        dead = a[~alive]
+        if name in NO_GEOMETRY:
+            assert (np.isnan(dead) if a.dtype.kind == "f" else ~dead).all(), name
+        else:
+            assert np.array_equal(dead, e[~alive]) and (np.signbit(dead) == np.signbit(e[~alive])).all(), name
+    assert skipped > 0.25 * 4 * full.beta.size * state.alive.mean()  # a good part of those cells is skipped
+    assert (~state.alive).sum() > 30 and np.isinf(lean.s_dec[:, :, ~state.alive]).all()
     if joint:
         assert (read["beta"] & ~full.use).any()                 # a joint heading's unused cones are kept
 
@@ -133,21 +157,28 @@ class _FullConesExpert(CollisionConeExpert):
 
 @pytest.mark.parametrize("expert_config", [ExpertConfig(), ExpertConfig.paper()], ids=["default", "paper"])
 def test_expert_on_the_lean_analysis_acts_as_on_the_full_one(expert_config):
-    """120 decisions of 24 random encounters (ended rows refilled): setpoints, every info array and every memory
-    field equal at every decision, with cones avoided and joint headings solved on the way."""
+    """120 decisions of 24 random encounters (ended rows refilled, padded UAV slots): setpoints, every info array
+    (the angles and margins S_paper on the alive UAVs' real slots, NaN elsewhere) and every memory field equal at
+    every decision, with cones avoided and joint headings solved on the way."""
     cfg = random_config()
     env = BatchedEnv("random", 24, cfg, encounter=ENC, labels=False)
     got, want = CollisionConeExpert(cfg, expert_config), _FullConesExpert(cfg, expert_config)
     env.reset(seeds=list(range(40, 64)))
     got.reset(env.world_state)
     want.reset(env.world_state)
-    multi = avoided = 0
+    multi = avoided = dead = 0
     for step in range(120):
         ws = env.world_state
         u = got.act(ws)
         assert np.array_equal(u, want.act(ws)), step
+        seen = ws.alive[..., None] & ws.obs_mask[:, None, :]   # the log's angles and margins: alive UAVs, real slots
         for key in want.info:
-            assert np.array_equal(got.info[key], want.info[key], equal_nan=True), (key, step)
+            g, w = got.info[key], want.info[key]
+            if key in ("S_paper_h", "S_paper_v", "phi_s_h"):
+                g, w = g[seen], w[seen]
+                assert np.isnan(got.info[key][~seen]).all(), (key, step)
+            assert np.array_equal(g, w, equal_nan=True), (key, step)
+        dead += (~ws.alive).sum()
         for f in dataclasses.fields(ExpertMemory):
             assert np.array_equal(getattr(got.memory, f.name), getattr(want.memory, f.name), equal_nan=True)
         det = got.memory.avoiding & ws.obs_mask[:, None, :]
@@ -157,7 +188,7 @@ def test_expert_on_the_lean_analysis_acts_as_on_the_full_one(expert_config):
             env.reset(rows=info["ended"])
             got.reset(env.world_state, rows=info["ended"])
             want.reset(env.world_state, rows=info["ended"])
-    assert avoided > 100 and multi > 0, (avoided, multi)
+    assert avoided > 100 and multi > 0 and dead > 100, (avoided, multi, dead)
 
 
 def _special(rng, shape):
@@ -221,7 +252,7 @@ def test_xz_components_read_in_place_equal_the_projected_coordinates():
     packed = [np.moveaxis(project_planes(v, geo.w), 0, -2).reshape(b, n, k, 4) for v in (geo.r, geo.w, vu)]
     want = ck.ConeOutputs(*(np.empty_like(x) for x in got))
     ck.cone_analysis(ck.ConeInputs(*packed, np.array([[0, 1], [2, 3]]), state.uav_psi, state.uav_gamma,
-                                   state.uav_speed, state.obs_mask, avoiding, block),
+                                   state.uav_speed, state.obs_mask, avoiding, block, state.alive),
                      ck.ConeParams(2900.0, 3045.0, DynamicsConfig().r_lim, DynamicsConfig().q_lim,
                                    DynamicsConfig().gamma_max, True, True, 1e-4, True, False), want)
     for name, a, w in zip(ck.ConeOutputs._fields, got, want):
@@ -244,7 +275,7 @@ def test_observations_on_the_lean_analysis_equal_the_full_ones():
 
     def both(*args, **kw):
         lean = real(*args, **kw)
-        calls.append((lean, real(*args)))
+        calls.append((lean, real(*args), args[0]))
         return lean
 
     full_obs = []
@@ -258,6 +289,7 @@ def test_observations_on_the_lean_analysis_equal_the_full_ones():
             env.step(np.zeros((16, env.n_max, 2)) + 0.3, observe=False)
     for lean_o, full_o in full_obs:
         assert lean_o.tobytes() == full_o.tobytes()
-    lean, full = calls[-1]
+    lean, full, ws = calls[-1]
     assert np.isnan(lean.beta[1]).any() and not np.isnan(full.beta[1]).any()   # cells skipped
-    assert not np.isnan(lean.beta[0]).any()
+    real = ws.alive[..., None] & ws.obs_mask[:, None, :]          # the UAVs observed, real slots
+    assert not np.isnan(lean.beta[0][real]).any() and np.isnan(lean.beta[0][~real]).all() and (~real).any()

@@ -324,7 +324,9 @@ class ConeInputs(NamedTuple):
             heading plane (XY), (0, 2) for the XZ plane of 3-D vectors, (2, 3) for packed coordinates.
         psi, gamma, speed: (B,N) heading, flight-path angle [rad], speed [m/s].
         obs_mask: (B,K) bool; avoiding: (B,N,K) bool, the cones that are merged;
-        block: (B,N,K) bool, the cones the joint heading must clear (read with ``ConeParams.joint``).
+        block: (B,N,K) bool, the cones the joint heading must clear (read with ``ConeParams.joint``);
+        uavs: (B,N) bool, the UAVs a lean analysis analyses (read without ``ConeParams.full``; see
+        :class:`ConeOutputs`).
     """
 
     r: np.ndarray
@@ -337,6 +339,7 @@ class ConeInputs(NamedTuple):
     obs_mask: np.ndarray
     avoiding: np.ndarray
     block: np.ndarray
+    uavs: np.ndarray
 
 
 class ConeParams(NamedTuple):
@@ -372,8 +375,11 @@ class ConeOutputs(NamedTuple):
 
     A lean analysis (``ConeParams.full`` False) writes the same values on the cells the expert reads and skips the
     others' transcendentals: ``phi_s`` / ``aphi`` in the vertical plane only where closing and real (NaN
-    elsewhere), ``beta`` only where used or on a UAV of a joint heading (horizontal plane; NaN elsewhere),
-    ``ontrack`` only where used (False elsewhere); every other output in full.
+    elsewhere), ``beta`` only where used or on the real slots of a UAV of a joint heading (horizontal plane; NaN elsewhere),
+    ``ontrack`` only where used (False elsewhere); ``phi_s`` / ``aphi`` in the heading plane only on real slots
+    (NaN elsewhere), and of the UAVs of ``ConeInputs.uavs`` only: any other UAV is written as a UAV with no
+    obstacle slot at all (angles, distances, cones and S_paper NaN, flags False, sigma and delta 0, n_int 0, reach
+    and S_dec of a straight flight: +inf where reachable, else -inf); every other output in full.
     """
 
     phi_s: np.ndarray
@@ -411,6 +417,25 @@ def _most_demanding(best_k, best, d):
 
 
 @numba.njit(cache=True)
+def _no_cones(out, b, i, gam, gamma_max):
+    """UAV i of env b in a lean analysis that skips it: the outputs of a UAV with no obstacle slot (nothing used,
+    closing or on track; no escape rotation, no steering change, S_dec +inf where the flight is reachable)."""
+    for q in range(2):
+        for k in range(out.d_p.shape[3]):
+            out.phi_s[q, b, i, k] = out.aphi[q, b, i, k] = out.d_p[q, b, i, k] = np.nan
+            out.w_pn[q, b, i, k] = out.beta[q, b, i, k] = out.s_paper[q, b, i, k] = np.nan
+            out.closing[q, b, i, k] = out.ontrack[q, b, i, k] = out.use[q, b, i, k] = False
+        out.n_int[q, b, i] = 0
+        for s in range(2):
+            out.sigma[q, s, b, i] = out.delta[q, s, b, i] = 0.0
+    out.reach[0, 0, b, i] = out.reach[0, 1, b, i] = True
+    out.reach[1, 0, b, i] = out.reach[1, 1, b, i] = np.abs(gam + 0.0) <= gamma_max + 1e-12
+    for q in range(2):
+        for s in range(2):
+            out.s_dec[q, s, b, i] = np.inf if out.reach[q, s, b, i] else -np.inf
+
+
+@numba.njit(cache=True)
 def _cone_analysis(inp_t, params_t, out_t):
     inp, p, out = ConeInputs(*inp_t), ConeParams(*params_t), ConeOutputs(*out_t)
     r_3, w_3, vu_3, axes, obs_mask, avoiding = inp.r, inp.w, inp.vu, inp.axes, inp.obs_mask, inp.avoiding
@@ -424,6 +449,9 @@ def _cone_analysis(inp_t, params_t, out_t):
     for b in range(n_env):
         for i in range(n):
             psi, gam = inp.psi[b, i], inp.gamma[b, i]
+            if not p.full and not inp.uavs[b, i]:
+                _no_cones(out, b, i, gam, p.gamma_max)
+                continue
             count = 0  # the cones the joint heading clears (it solves with two or more)
             if p.joint:
                 for k in range(k_n):
@@ -438,16 +466,18 @@ def _cone_analysis(inp_t, params_t, out_t):
                     d = np.sqrt(rx * rx + ry * ry)
                     close = rx * wx + ry * wy > 0.0
                     u = avoiding[b, i, k] and close and obs_mask[b, k]
-                    # lean: phi_s in the heading plane (the expert's log) and where S_paper or a cone reads it
-                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or q == 0 or (close and obs_mask[b, k]) else np.nan
+                    # lean: phi_s on real slots in the heading plane (the expert's log) and where S_paper or a cone
+                    # reads it
+                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or (obs_mask[b, k] and (q == 0 or close)) \
+                        else np.nan
                     a = np.abs(ph)
                     d_p[q, b, i, k], w_pn[q, b, i, k], phi_s[q, b, i, k], aphi[q, b, i, k] = d, np.sqrt(
                         wx * wx + wy * wy), ph, a
                     closing[q, b, i, k], use[q, b, i, k] = close, u
                     ontrack[q, b, i, k] = (p.full or u) and close and d * np.sin(a) < p.d_c
                     # lean: the cones merged, and every cone of a joint heading's UAV (its tangents are candidates)
-                    bt = cone_half_angle(d, p.d_g) if p.full or u or (q == 0 and (count >= 2 or p.heading_cones)) \
-                        else np.nan
+                    bt = cone_half_angle(d, p.d_g) if p.full or u or (
+                        q == 0 and obs_mask[b, k] and (count >= 2 or p.heading_cones)) else np.nan
                     beta[q, b, i, k] = bt
                     lo[k], hi[k] = -bt - ph, bt - ph
                     any_h |= u and q == 0

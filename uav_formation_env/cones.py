@@ -62,14 +62,15 @@ def take_along(a, idx, axis):
 
 
 def _cells(x, name, shape):
-    """``x`` as a bool array of ``shape`` (B,N,K) (itself, or a read-only broadcast view), or a ValueError naming it."""
+    """``x`` as a bool array of ``shape`` (itself, or a read-only broadcast view), or a ValueError naming it."""
     if isinstance(x, np.ndarray) and x.dtype == np.bool_ and x.shape == shape:
         return x    # the expert's masks: no broadcast view to build
     x = np.asarray(x, dtype=bool)
     try:
         return np.broadcast_to(x, shape)
     except ValueError:
-        raise ValueError(f"analyze_cones: {name} must broadcast to (B, N, K) = {shape}, got {x.shape}") from None
+        dims = "(B, N, K)" if len(shape) == 3 else "(B, N)"
+        raise ValueError(f"analyze_cones: {name} must broadcast to {dims} = {shape}, got {x.shape}") from None
 
 
 def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
@@ -139,7 +140,7 @@ def _geometry(state: WorldState, vel, d_c, lean):
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
                   heading_solver="exact", vertical_plane="xz", block=None, full=True,
-                  heading_cones=False) -> ConeAnalysis:
+                  heading_cones=False, uavs=None) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -154,8 +155,10 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
             :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
         full: every output on every cell (observations, labels); False: only the cells the expert reads, the
             others' angles and cones skipped (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
-        heading_cones: with ``full=False``, also the heading plane's cone half-angle of every cell: the lean
+        heading_cones: with ``full=False``, also the heading plane's cone half-angle of every real cell: the lean
             analysis then holds every cell the observation's cone features read (``BatchedEnv.observe``).
+        uavs: with ``full=False``, (B,N) bool, the UAVs analysed (default: ``state.alive``); the others are
+            written as UAVs with no obstacle (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
     """
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
@@ -169,8 +172,9 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
                           for v in (geo.r, geo.w, vu))
         axes = _PACKED
     avoiding = _cells(avoiding, "avoiding", (b, n, k))
+    uavs = _cells(state.alive if uavs is None else uavs, "uavs", (b, n))
     inp = ConeInputs(r_p, w_p, vu_p, axes, state.uav_psi, state.uav_gamma, state.uav_speed, state.obs_mask, avoiding,
-                     avoiding if block is None else _cells(block, "block", (b, n, k)))
+                     avoiding if block is None else _cells(block, "block", (b, n, k)), uavs)
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
                         bool(full), bool(heading_cones))

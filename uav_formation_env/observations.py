@@ -308,10 +308,10 @@ def _observe_kernel(uav_t, obs_t, params_t, out):
                     _put_item(out, (b, i, i_obs + 8 * r), (op[j, 0] - p[i, 0], op[j, 1] - p[i, 1], op[j, 2] - p[i, 2]),
                               (ov[j, 0] - v[i, 0], ov[j, 1] - v[i, 1], ov[j, 2] - v[i, 2]), d_obs[i, j], ok, (ci, si),
                               scale)
-                    if cone[0].shape[0]:  # only the observed cells' features are computed
-                        okd = 1.0 if ok else 0.0
+                    if cone[0].shape[0]:  # only the observed UAVs' detected cells are read (the analysis skips others)
                         for f in range(5):
-                            out[b, i, i_cone + 5 * r + f] = _F32(_cone_entries(cone, b, i, j, prm.d_rg, f) * okd)
+                            out[b, i, i_cone + 5 * r + f] = (_F32(_cone_entries(cone, b, i, j, prm.d_rg, f))
+                                                             if ok and mask[b, i] else zero)
                     if margin.shape[0]:
                         okd = 1.0 if ok else 0.0
                         for f in range(3):
