@@ -374,12 +374,12 @@ class ConeOutputs(NamedTuple):
         s_paper: (P,B,N,K) Eq. (26) with d_C [m], NaN where undefined; s_dec: (P,s,B,N) [m].
 
     A lean analysis (``ConeParams.full`` False) writes the same values on the cells the expert reads and skips the
-    others' transcendentals: ``phi_s`` / ``aphi`` in the vertical plane only where closing and real (NaN
-    elsewhere), ``beta`` only where used or on the real slots of a UAV of a joint heading (horizontal plane; NaN elsewhere),
-    ``ontrack`` only where used (False elsewhere); ``phi_s`` / ``aphi`` in the heading plane only on real slots
-    (NaN elsewhere), and of the UAVs of ``ConeInputs.uavs`` only: any other UAV is written as a UAV with no
-    obstacle slot at all (angles, distances, cones and S_paper NaN, flags False, sigma and delta 0, n_int 0, reach
-    and S_dec of a straight flight: +inf where reachable, else -inf); every other output in full.
+    others' transcendentals: ``phi_s`` / ``aphi`` only on real slots, in the vertical plane only where closing
+    too (NaN elsewhere), ``beta`` only where used or on the real slots of a UAV of a joint heading (horizontal
+    plane; NaN elsewhere), ``ontrack`` only where used (False elsewhere), and of the UAVs of ``ConeInputs.uavs``
+    only: any other UAV is written as a UAV with no obstacle slot at all (angles, distances, cones and S_paper NaN,
+    flags False, sigma and delta 0, n_int 0, reach and S_dec of a straight flight: +inf where reachable, else
+    -inf); every other output in full.
     """
 
     phi_s: np.ndarray
