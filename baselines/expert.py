@@ -139,8 +139,10 @@ class CollisionConeExpert:
         analysis: only the cells the expert and its :attr:`info` read)."""
         c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
+        # the joint heading of the UAVs whose steering change is read: in an episode or at an event
+        block = det.detected & det.valid & (det.episode | det.event)[..., None] if joint else None
         return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane, det.detected & det.valid if joint else None, full=False)
+                             c.vertical_plane, block, full=False)
 
     def _decide(self, state: WorldState, det: Detection,
                 cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray, Command]:
