@@ -183,7 +183,7 @@ def test_detection_geometry_equals_the_numpy_equations():
 def test_lean_detection_geometry_holds_the_full_values_on_the_valid_cells():
     """The expert's lean pass: threat on the valid cells (real slot, alive UAV) as the full pass, False on the
     others; phi where that test reads it (valid, |w| > EPS, closing) bit for bit, NaN on the others; every other
-    output on every cell."""
+    output on every cell; and relative_geometry's lean pass the same geometry."""
     rng = np.random.default_rng(8)
     s = _state(rng, 120, 4, 6)
     full, threat, opening = detection_geometry(s, 2900.0)
@@ -198,3 +198,6 @@ def test_lean_detection_geometry_holds_the_full_values_on_the_valid_cells():
     np.testing.assert_array_equal(l_opening, opening)
     for f in ("r", "w", "vel", "dist", "wn", "cphi"):
         np.testing.assert_array_equal(getattr(geo, f), getattr(full, f))
+    lean = relative_geometry(s, lean=True)      # the observation's pass: the same geometry without the tests
+    for f in ("r", "w", "vel", "dist", "wn", "cphi", "phi"):
+        np.testing.assert_array_equal(getattr(lean, f), getattr(geo, f))

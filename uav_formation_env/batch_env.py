@@ -430,7 +430,7 @@ class BatchedEnv:
         ws = self.world_state if rows is None else self.world_state.take(np.asarray(rows))
         cone = None
         if self.layout.cone_features:
-            geo = relative_geometry(ws)
+            geo = relative_geometry(ws, lean=True)   # the cone analysis reads r, w and the velocities only
             c = self.config
             # lean, with every heading-plane cone, for the UAVs observed: the cells the features read (phi_s, beta
             # and d_p sin|phi| of the heading plane, S_paper of both), the same values as the full analysis' (a test)

@@ -108,11 +108,12 @@ def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
     return out[0].reshape(2, b, n), out[1].reshape(2, b, n)
 
 
-def relative_geometry(state: WorldState, vel=None) -> Geometry:
+def relative_geometry(state: WorldState, vel=None, lean=False) -> Geometry:
     """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2), in one compiled pass
     (:func:`~uav_formation_env.cone_kernels.geometry_cells`); ``vel``: (B,N,3) the UAVs' velocity if the caller
-    has it (Eq. 3 of the state otherwise) [m/s]."""
-    return _geometry(state, vel, None, False)[0]
+    has it (Eq. 3 of the state otherwise) [m/s]; ``lean``: ``phi`` only on the valid cells (a real obstacle slot,
+    an alive UAV) with ``|w| > EPS`` and ``cos(phi) >= 0``, NaN elsewhere (a reader of r and w only)."""
+    return _geometry(state, vel, None, lean)[0]
 
 
 def detection_geometry(state: WorldState, d_c: float, vel=None, lean=False) -> tuple[Geometry, np.ndarray, np.ndarray]:
