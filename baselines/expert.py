@@ -20,6 +20,8 @@ re-exports their public names.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from uav_formation_env.cones import ConeAnalysis, analyze_cones, detection_geometry
@@ -51,12 +53,45 @@ from .expert_kernels import (
     detect_cells,
     guard_cells,
 )
-from .expert_memory import BOTH, IDLE, LEFT_UP, RIGHT_DOWN, Command, Decision, Detection, Escape, ExpertMemory, H, V
+from .expert_memory import (
+    BOTH,
+    IDLE,
+    LEFT_UP,
+    RIGHT_DOWN,
+    Command,
+    Decision,
+    Detection,
+    Escape,
+    ExpertLog,
+    ExpertMemory,
+    H,
+    V,
+)
 from .expert_rules import best_manoeuvre, friendly_conflicts, ordered_turns, reenters, turn_direction
 
 __all__ = ["BOTH", "COMPLETIONS", "ESCAPES", "H", "HEADING_SOLVERS", "IDLE", "LEADERS", "LEFT_UP", "RIGHT_DOWN",
            "V", "VERTICAL_PLANES", "CollisionConeExpert", "ExpertConfig", "ExpertMemory", "best_manoeuvre",
            "friendly_conflicts", "nominal_guidance", "ordered_turns", "reenters", "turn_direction"]
+
+
+#: :attr:`CollisionConeExpert.info`'s keys, in order, and those computed on their first read (no decision reads them)
+LOG_KEYS = ("plane", "side_h", "side_v", "turn_dir", "episode", "detected", "avoiding", "decide", "done", "unavoidable",
+            "S_paper_h", "S_paper_v", "S_dec", "delta", "phi_s_h", "n_intervals", "group", "lead", "main", "split",
+            "friendly_active", "first_done", "friendly_guard", "reachable_escape", "split_flip")
+LOG_MARGINS = ("S_paper_h", "S_paper_v", "phi_s_h")
+
+
+class _AnalysedState(NamedTuple):
+    """The state arrays the cone analysis reads, copied for :attr:`CollisionConeExpert.info`'s margins."""
+
+    batch_size: int
+    n_uavs: int
+    n_obstacles: int
+    uav_psi: np.ndarray
+    uav_gamma: np.ndarray
+    uav_speed: np.ndarray
+    obs_mask: np.ndarray
+    alive: np.ndarray
 
 
 class CollisionConeExpert:
@@ -71,7 +106,7 @@ class CollisionConeExpert:
     def __init__(self, config: EnvConfig, expert_config: ExpertConfig | None = None):
         self.env_config = config
         self.config = expert_config or ExpertConfig()
-        self.info: dict[str, np.ndarray] = {}
+        self.info: ExpertLog | dict[str, np.ndarray] = {}
         self.memory: ExpertMemory | None = None
 
     @property
@@ -97,11 +132,12 @@ class CollisionConeExpert:
             raise RuntimeError("CollisionConeExpert.act: call reset(state) first with a state of "
                                f"this shape; got (B, N, K) = {shape}")
         det = self._detect(state)
-        cone = self._cones(state, det)
+        cone, log_inputs = self._cones(state, det)
         dec, esc, first, hat = self._decide(state, det, cone)
         cmd = self._command(state, det, cone, dec, esc, first, hat)
         u, guard = self._guard(state, det, cmd)
-        self.info = self._log(det, cone, dec, esc, cmd, first, guard)
+        self.info = ExpertLog(self._log(det, cone, dec, esc, cmd, first, guard), LOG_MARGINS,
+                              lambda: self._log_margins(*log_inputs), LOG_KEYS)
         self._remember(state, det, dec, esc, cmd, first)
         return u
 
@@ -134,15 +170,27 @@ class CollisionConeExpert:
         return Detection(geo, state.alive, out.valid, out.lead0, out.detected, out.new, out.avoiding, out.timer,
                          out.done, out.episode, out.event, psi_nom, gam_nom)
 
-    def _cones(self, state: WorldState, det: Detection) -> ConeAnalysis:
-        """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_paper, S_dec (a lean
-        analysis: only the cells the expert and its :attr:`info` read)."""
+    def _cones(self, state: WorldState, det: Detection) -> tuple[ConeAnalysis, tuple]:
+        """Spec 5.4-5.8: planes, cones, escape rotations, steering changes and margins S_dec (a lean analysis: only
+        the cells the decisions read; S_paper NaN). Also the inputs of the analysis, kept for :attr:`info`'s
+        S_paper and angles (:meth:`_log_margins`): the state's arrays it reads are copied (a reset writes into the
+        env's), the geometry and masks are this decision's own."""
         c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
         # the joint heading of the UAVs whose steering change is read: in an episode or at an event
         block = det.detected & det.valid & (det.episode | det.event)[..., None] if joint else None
-        return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane, block, full=False)
+        args = (det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver, c.vertical_plane, block)
+        cone = analyze_cones(state, *args, full=False, margins=False)
+        kept = _AnalysedState(state.batch_size, state.n_uavs, state.n_obstacles, state.uav_psi.copy(),
+                              state.uav_gamma.copy(), state.uav_speed.copy(), state.obs_mask.copy(), state.alive.copy())
+        return cone, (kept, *args)
+
+    @staticmethod
+    def _log_margins(state, *args) -> dict[str, np.ndarray]:
+        """:attr:`info`'s S_paper per plane and heading-plane phi_s: the lean analysis with its margins (Eq. 26 on the
+        alive UAVs' real closing cells, the angles on their real slots; NaN elsewhere), on the kept inputs."""
+        cone = analyze_cones(state, *args, full=False, margins=True)
+        return {"S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V], "phi_s_h": cone.phi_s[H]}
 
     def _decide(self, state: WorldState, det: Detection,
                 cone: ConeAnalysis) -> tuple[Decision, Escape, np.ndarray, Command]:
@@ -241,14 +289,14 @@ class CollisionConeExpert:
     @staticmethod
     def _log(det: Detection, cone: ConeAnalysis, dec: Decision, esc: Escape, cmd: CommandOutputs, first: np.ndarray,
              guard: np.ndarray) -> dict[str, np.ndarray]:
-        """:attr:`info`: the step's decisions and events (spec 5.14's log)."""
+        """:attr:`info`: the step's decisions and events (spec 5.14's log), but for the keys of ``LOG_MARGINS``."""
         return {
             "plane": dec.plane, "side_h": dec.side[H], "side_v": dec.side[V], "turn_dir": cmd.turn_dir,
             "episode": det.episode, "detected": np.broadcast_to(det.detected, det.avoiding.shape),
             "avoiding": det.avoiding, "decide": det.new, "done": det.done,
-            "unavoidable": dec.unavoidable, "S_paper_h": cone.s_paper[H], "S_paper_v": cone.s_paper[V],
+            "unavoidable": dec.unavoidable,
             "S_dec": cone.s_dec.transpose(2, 3, 0, 1), "delta": cone.delta.transpose(2, 3, 0, 1),   # (B,N,P,s)
-            "phi_s_h": cone.phi_s[H], "n_intervals": cmd.n_intervals,
+            "n_intervals": cmd.n_intervals,
             "group": cmd.group, "lead": cmd.lead_log, "main": cmd.main,
             "split": cmd.split, "friendly_active": cmd.friendly, "first_done": first,
             "friendly_guard": guard, "reachable_escape": esc.on, "split_flip": dec.flip,

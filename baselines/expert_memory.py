@@ -7,6 +7,7 @@ The records are NamedTuples of batched arrays passed on by the steps of :meth:`C
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
@@ -108,3 +109,27 @@ class Escape(NamedTuple):
 
     on: np.ndarray  #: (B,N) bool, the UAV flies its manoeuvre
     u: np.ndarray   #: (B,N,2) the manoeuvre's Eq. (4) setpoints [rad]
+
+
+class ExpertLog(Mapping):
+    """:attr:`CollisionConeExpert.info`, a read-only mapping of the step's arrays (spec 5.14's log).
+
+    The keys of ``lazy`` (the log-only margins and angles: S_paper per plane and the heading plane's phi_s, which
+    no decision reads) are computed by ``compute()`` on the first read of any of them, from the inputs of that
+    step kept by the expert; the others are given. Iteration follows ``order``.
+    """
+
+    def __init__(self, given: dict, lazy: tuple, compute, order: tuple):
+        self._given, self._lazy, self._compute, self._order = given, lazy, compute, order
+
+    def __getitem__(self, key):
+        if key not in self._given and key in self._lazy:
+            self._given.update(self._compute())
+            self._compute = None   # the kept inputs are dropped once the values are there
+        return self._given[key]
+
+    def __iter__(self):
+        return iter(self._order)
+
+    def __len__(self) -> int:
+        return len(self._order)

@@ -14,7 +14,7 @@ from baselines.expert_memory import ExpertMemory
 from uav_formation_env import cone_kernels as ck
 from uav_formation_env.batch_env import BatchedEnv, random_config
 from uav_formation_env.cones import analyze_cones, relative_geometry
-from uav_formation_env.config import DynamicsConfig, EncounterConfig
+from uav_formation_env.config import DynamicsConfig, EncounterConfig, PerturbationConfig
 
 
 @numba.njit
@@ -151,8 +151,14 @@ class _FullConesExpert(CollisionConeExpert):
     def _cones(self, state, det):
         c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
-        return analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
+        cone = analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
                              c.vertical_plane, det.detected & det.valid if joint else None)
+        return cone, None
+
+    def _log(self, det, cone, *rest):
+        """The full analysis' margins and angles in the log, given at once."""
+        log = super()._log(det, cone, *rest)
+        return {**log, "S_paper_h": cone.s_paper[0], "S_paper_v": cone.s_paper[1], "phi_s_h": cone.phi_s[0]}
 
 
 @pytest.mark.parametrize("expert_config", [ExpertConfig(), ExpertConfig.paper()], ids=["default", "paper"])
@@ -254,7 +260,7 @@ def test_xz_components_read_in_place_equal_the_projected_coordinates():
     ck.cone_analysis(ck.ConeInputs(*packed, np.array([[0, 1], [2, 3]]), state.uav_psi, state.uav_gamma,
                                    state.uav_speed, state.obs_mask, avoiding, block, state.alive),
                      ck.ConeParams(2900.0, 3045.0, DynamicsConfig().r_lim, DynamicsConfig().q_lim,
-                                   DynamicsConfig().gamma_max, True, True, 1e-4, True, False), want)
+                                   DynamicsConfig().gamma_max, True, True, 1e-4, True, False, True), want)
     for name, a, w in zip(ck.ConeOutputs._fields, got, want):
         assert a.tobytes() == w.tobytes(), name
     assert got.use.any() and (got.delta[0] != 0).any()
@@ -293,3 +299,28 @@ def test_observations_on_the_lean_analysis_equal_the_full_ones():
     assert np.isnan(lean.beta[1]).any() and not np.isnan(full.beta[1]).any()   # cells skipped
     real = ws.alive[..., None] & ws.obs_mask[:, None, :]          # the UAVs observed, real slots
     assert not np.isnan(lean.beta[0][real]).any() and np.isnan(lean.beta[0][~real]).all() and (~real).any()
+
+
+def test_the_logged_margins_read_late_are_those_of_their_decision():
+    """info's S_paper and angles are computed on their first read from the decision's own inputs: read after the
+    env has stepped (with UAVs failing) and reset every row, they equal those read at once; the keys keep their
+    order."""
+    cfg = dataclasses.replace(random_config(), perturb=PerturbationConfig(failure_t=1.0))
+    env = BatchedEnv("random", 12, cfg, encounter=ENC, labels=False)
+    env.reset(seeds=list(range(12)))
+    now, late = CollisionConeExpert(cfg), CollisionConeExpert(cfg)
+    now.reset(env.world_state)
+    late.reset(env.world_state)
+    for step in range(30):
+        ws = env.world_state
+        u = now.act(ws)
+        at_once = {key: now.info[key].copy() for key in ("S_paper_h", "S_paper_v", "phi_s_h")}
+        late.act(ws)
+        env.step(np.clip(env.commands_from_setpoints(u, ws), -1.0, 1.0))
+        env.reset(seeds=list(range(100 + 12 * step, 112 + 12 * step)))   # writes into the state's arrays
+        assert list(late.info) == list(now.info) and len(late.info) == 25
+        for key, value in at_once.items():
+            assert np.array_equal(late.info[key], value, equal_nan=True), (key, step)
+        now.reset(env.world_state)
+        late.reset(env.world_state)
+    assert np.isfinite(at_once["S_paper_h"]).any()

@@ -63,7 +63,7 @@ class NumpyBookkeeping(CollisionConeExpert):
 
     def act(self, state):
         det = self._detect(state)
-        cone = self._cones(state, det)
+        cone, kept = self._cones(state, det)
         dec = self._decide(state, det, cone)
         esc = self._escape(state, det, dec)
         grp = self._group(det, dec)
@@ -71,7 +71,7 @@ class NumpyBookkeeping(CollisionConeExpert):
         u = self._share(det, grp, lead, esc, self._steer(state, det, cone, dec, esc))
         eq44 = self._eq44(state, det, u)
         u, guard = self._guard(state, det, lead, eq44.u)
-        self.info = self._log(det, cone, dec, esc, grp, lead, eq44, guard)
+        self.info = {**self._log(det, cone, dec, esc, grp, lead, eq44, guard), **self._log_margins(*kept)}
         self._remember(state, det, dec, esc, grp, lead, eq44)
         return np.stack([u.psi, u.gam], axis=-1)
 

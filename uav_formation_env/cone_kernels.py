@@ -347,7 +347,8 @@ class ConeParams(NamedTuple):
     [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
     push: joint heading's step past a cone edge [rad]; full: write every cell of every output, else (lean) only
     the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`); heading_cones:
-    lean, and the heading plane's cone half-angle on every cell too (what the observation's cone features read)."""
+    lean, and the heading plane's cone half-angle on every real cell too (what the observation's cone features
+    read); margins: lean, and S_paper with the angles it reads on every real cell (the heading plane's angle too)."""
 
     d_c: float
     d_g: float
@@ -359,6 +360,7 @@ class ConeParams(NamedTuple):
     push: float
     full: bool
     heading_cones: bool
+    margins: bool
 
 
 class ConeOutputs(NamedTuple):
@@ -374,12 +376,12 @@ class ConeOutputs(NamedTuple):
         s_paper: (P,B,N,K) Eq. (26) with d_C [m], NaN where undefined; s_dec: (P,s,B,N) [m].
 
     A lean analysis (``ConeParams.full`` False) writes the same values on the cells the expert reads and skips the
-    others' transcendentals: ``phi_s`` / ``aphi`` only on real slots, in the vertical plane only where closing
-    too (NaN elsewhere), ``beta`` only where used or on the real slots of a UAV of a joint heading (horizontal
-    plane; NaN elsewhere), ``ontrack`` only where used (False elsewhere), and of the UAVs of ``ConeInputs.uavs``
-    only: any other UAV is written as a UAV with no obstacle slot at all (angles, distances, cones and S_paper NaN,
-    flags False, sigma and delta 0, n_int 0, reach and S_dec of a straight flight: +inf where reachable, else
-    -inf); every other output in full.
+    others' transcendentals: ``phi_s`` / ``aphi`` only where used, and with ``ConeParams.margins`` on real slots
+    too, in the vertical plane only where closing (NaN elsewhere); ``s_paper`` only with ``margins``; ``beta`` only
+    where used or on the real slots of a UAV of a joint heading (horizontal plane; NaN elsewhere); ``ontrack``
+    only where used (False elsewhere); and of the UAVs of ``ConeInputs.uavs`` only: any other UAV is written as a
+    UAV with no obstacle slot at all (angles, distances, cones and S_paper NaN, flags False, sigma and delta 0,
+    n_int 0, reach and S_dec of a straight flight: +inf where reachable, else -inf); every other output in full.
     """
 
     phi_s: np.ndarray
@@ -466,10 +468,10 @@ def _cone_analysis(inp_t, params_t, out_t):
                     d = np.sqrt(rx * rx + ry * ry)
                     close = rx * wx + ry * wy > 0.0
                     u = avoiding[b, i, k] and close and obs_mask[b, k]
-                    # lean: phi_s on real slots in the heading plane (the expert's log) and where S_paper or a cone
-                    # reads it
-                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or (obs_mask[b, k] and (q == 0 or close)) \
-                        else np.nan
+                    # lean: phi_s where a cone is used, and with margins on real slots in the heading plane and
+                    # where S_paper reads it
+                    ph = signed_angle_xy(rx, ry, wx, wy) if p.full or u or (
+                        p.margins and obs_mask[b, k] and (q == 0 or close)) else np.nan
                     a = np.abs(ph)
                     d_p[q, b, i, k], w_pn[q, b, i, k], phi_s[q, b, i, k], aphi[q, b, i, k] = d, np.sqrt(
                         wx * wx + wy * wy), ph, a
@@ -531,7 +533,8 @@ def _cone_analysis(inp_t, params_t, out_t):
             for q in range(2):  # 5.8 margins: S_paper (Eq. 26, with d_C) and S_dec (the actual steering change)
                 for k in range(k_n):
                     out.s_paper[q, b, i, k] = margin(d_p[q, b, i, k], aphi[q, b, i, k], w_pn[q, b, i, k], rates[q],
-                                                     p.d_c) if obs_mask[b, k] and closing[q, b, i, k] else np.nan
+                                                     p.d_c) if (p.full or p.margins) and obs_mask[b, k] and closing[
+                                                         q, b, i, k] else np.nan
                 for s in range(2):
                     dl = delta[q, s, b, i]
                     turn = np.abs(dl) if np.isfinite(dl) else 0.0

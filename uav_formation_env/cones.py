@@ -141,7 +141,7 @@ def _geometry(state: WorldState, vel, d_c, lean):
 
 def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics,
                   heading_solver="exact", vertical_plane="xz", block=None, full=True,
-                  heading_cones=False, uavs=None) -> ConeAnalysis:
+                  heading_cones=False, uavs=None, margins=True) -> ConeAnalysis:
     """Planes, cones, escape rotations, steering changes and margins (spec 5.4-5.8).
 
     Args:
@@ -160,6 +160,8 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
             analysis then holds every cell the observation's cone features read (``BatchedEnv.observe``).
         uavs: with ``full=False``, (B,N) bool, the UAVs analysed (default: ``state.alive``); the others are
             written as UAVs with no obstacle (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
+        margins: with ``full=False``, also S_paper on every real closing cell and the angles it reads (False: the
+            cells the expert's decisions read only; S_paper NaN).
     """
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if block is not None and heading_solver != "exact":
@@ -178,7 +180,7 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
                      avoiding if block is None else _cells(block, "block", (b, n, k)), uavs)
     params = ConeParams(float(d_c), float(d_g), float(dynamics.r_lim), float(dynamics.q_lim),
                         float(dynamics.gamma_max), heading_solver == "exact", block is not None, PUSH,
-                        bool(full), bool(heading_cones))
+                        bool(full), bool(heading_cones), bool(margins))
     f, t = (2, b, n, k), (2, 2, b, n)
     cells, flags, sides = np.empty((6,) + f), np.empty((3,) + f, bool), np.empty((3,) + t)   # few allocations
     out = ConeOutputs(*cells[:5], *flags, sides[0], np.empty((2, b, n), np.int64), sides[1], np.empty(t, bool),
