@@ -296,8 +296,8 @@ def test_observations_on_the_lean_analysis_equal_the_full_ones():
     for lean_o, full_o in full_obs:
         assert lean_o.tobytes() == full_o.tobytes()
     lean, full, ws = calls[-1]
-    assert np.isnan(lean.beta[1]).any() and not np.isnan(full.beta[1]).any()   # cells skipped
     real = ws.alive[..., None] & ws.obs_mask[:, None, :]          # the UAVs observed, real slots
+    assert np.isnan(lean.beta[1][real]).any() and not np.isnan(full.beta[1][real]).any()   # cells skipped
     assert not np.isnan(lean.beta[0][real]).any() and np.isnan(lean.beta[0][~real]).all() and (~real).any()
 
 

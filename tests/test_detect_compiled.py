@@ -183,7 +183,8 @@ def test_detection_geometry_equals_the_numpy_equations():
 def test_lean_detection_geometry_holds_the_full_values_on_the_valid_cells():
     """The expert's lean pass: threat on the valid cells (real slot, alive UAV) as the full pass, False on the
     others; phi where that test reads it (valid, |w| > EPS, closing) bit for bit, NaN on the others; every other
-    output on every cell; and relative_geometry's lean pass the same geometry."""
+    output on every cell of an alive UAV, NaN / False on the others; and relative_geometry's lean pass the same
+    geometry, of the UAVs it is given."""
     rng = np.random.default_rng(8)
     s = _state(rng, 120, 4, 6)
     full, threat, opening = detection_geometry(s, 2900.0)
@@ -195,9 +196,17 @@ def test_lean_detection_geometry_holds_the_full_values_on_the_valid_cells():
     np.testing.assert_array_equal(geo.phi[read], full.phi[read])
     assert np.isnan(geo.phi[~read]).all()
     np.testing.assert_array_equal(l_threat, threat & valid)
-    np.testing.assert_array_equal(l_opening, opening)
-    for f in ("r", "w", "vel", "dist", "wn", "cphi"):
-        np.testing.assert_array_equal(getattr(geo, f), getattr(full, f))
+    alive = s.alive
+    assert 0 < alive.sum() < alive.size
+    np.testing.assert_array_equal(l_opening[alive], opening[alive])
+    assert not l_opening[~alive].any()
+    for f in ("r", "w", "dist", "wn", "cphi"):
+        np.testing.assert_array_equal(getattr(geo, f)[alive], getattr(full, f)[alive])
+        assert np.isnan(getattr(geo, f)[~alive]).all()
+    np.testing.assert_array_equal(geo.vel, full.vel)
     lean = relative_geometry(s, lean=True)      # the observation's pass: the same geometry without the tests
     for f in ("r", "w", "vel", "dist", "wn", "cphi", "phi"):
         np.testing.assert_array_equal(getattr(lean, f), getattr(geo, f))
+    every = relative_geometry(s, lean=True, uavs=np.ones_like(alive))   # the UAVs observed: here every slot
+    for f in ("r", "w", "dist", "wn", "cphi"):
+        np.testing.assert_array_equal(getattr(every, f), getattr(full, f))

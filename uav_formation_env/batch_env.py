@@ -430,13 +430,13 @@ class BatchedEnv:
         ws = self.world_state if rows is None else self.world_state.take(np.asarray(rows))
         cone = None
         if self.layout.cone_features:
-            geo = relative_geometry(ws, lean=True)   # the cone analysis reads r, w and the velocities only
+            seen = ws.alive if mask is None else mask
+            geo = relative_geometry(ws, lean=True, uavs=seen)   # the cone analysis reads r, w and the velocities only
             c = self.config
             # lean, with every heading-plane cone, for the UAVs observed: the cells the features read (phi_s, beta
             # and d_p sin|phi| of the heading plane, S_paper of both), the same values as the full analysis' (a test)
             cone = analyze_cones(ws, geo, np.zeros(geo.dist.shape, bool), c.sensor.d_c,
-                                 1.05 * c.sensor.d_c, c.dynamics, full=False, heading_cones=True,
-                                 uavs=ws.alive if mask is None else mask)
+                                 1.05 * c.sensor.d_c, c.dynamics, full=False, heading_cones=True, uavs=seen)
         time_left = None
         if self.layout.time_feature:  # the true clock (not the delayed snapshot's): a UAV knows the time
             r = slice(None) if rows is None else np.asarray(rows)

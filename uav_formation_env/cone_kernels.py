@@ -88,7 +88,8 @@ class GeometryOutputs(NamedTuple):
 
     A lean pass writes ``phi`` only on the valid cells (a real obstacle slot and an alive UAV: the cells the expert's
     detection reads the threat test on) with |w| > EPS and cos(phi) >= 0 (where the test reads phi), NaN elsewhere,
-    and ``threat`` on the valid cells, False elsewhere; every other output on every cell."""
+    and ``threat`` on the valid cells, False elsewhere; the UAVs not alive it skips (every float NaN, every test
+    False); every other output on every cell."""
 
     r: np.ndarray
     w: np.ndarray
@@ -120,6 +121,14 @@ def _geometry_cells(inp_t, d_c, lean, out_t):
     tests = out.threat.shape[0] > 0
     for b in range(n_env):
         for i in range(n):
+            if lean and not inp.alive[b, i]:   # a UAV nobody reads
+                for k in range(k_n):
+                    for x in range(3):
+                        out.r[b, i, k, x] = out.w[b, i, k, x] = np.nan
+                    out.dist[b, i, k] = out.wn[b, i, k] = out.cphi[b, i, k] = out.phi[b, i, k] = np.nan
+                    if tests:
+                        out.threat[b, i, k] = out.opening[b, i, k] = False
+                continue
             for k in range(k_n):
                 rx, ry, rz = obs_pos[b, k, 0] - uav_pos[b, i, 0], obs_pos[b, k, 1] - uav_pos[b, i, 1], \
                     obs_pos[b, k, 2] - uav_pos[b, i, 2]

@@ -108,12 +108,13 @@ def joint_heading_change(r_h, vo_h, v_h, psi, block, d_g, push=PUSH):
     return out[0].reshape(2, b, n), out[1].reshape(2, b, n)
 
 
-def relative_geometry(state: WorldState, vel=None, lean=False) -> Geometry:
+def relative_geometry(state: WorldState, vel=None, lean=False, uavs=None) -> Geometry:
     """Line of sight, relative velocity, distance and detection angle, Eq. (8)-(9) (5.2), in one compiled pass
     (:func:`~uav_formation_env.cone_kernels.geometry_cells`); ``vel``: (B,N,3) the UAVs' velocity if the caller
-    has it (Eq. 3 of the state otherwise) [m/s]; ``lean``: ``phi`` only on the valid cells (a real obstacle slot,
-    an alive UAV) with ``|w| > EPS`` and ``cos(phi) >= 0``, NaN elsewhere (a reader of r and w only)."""
-    return _geometry(state, vel, None, lean)[0]
+    has it (Eq. 3 of the state otherwise) [m/s]; ``lean``: only the UAVs ``uavs`` ((B,N) bool, default
+    ``state.alive``; the others' cells NaN), ``phi`` only on their real obstacle slots with ``|w| > EPS`` and
+    ``cos(phi) >= 0``, NaN elsewhere (a reader of r and w only)."""
+    return _geometry(state, vel, None, lean, uavs)[0]
 
 
 def detection_geometry(state: WorldState, d_c: float, vel=None, lean=False) -> tuple[Geometry, np.ndarray, np.ndarray]:
@@ -121,11 +122,11 @@ def detection_geometry(state: WorldState, d_c: float, vel=None, lean=False) -> t
     ``|w| > EPS`` and Eq. (19)-(20) with the collision radius ``d_c`` [m] (``geometry.is_threat``), opening
     (B,N,K) bool Def. 3.3's ``cos(phi) < 0`` (``geometry.is_opening``). ``lean`` (the expert's call): ``threat`` only
     on the valid cells (a real obstacle slot, an alive UAV), False elsewhere, and ``phi`` only where that test reads
-    it (valid, ``|w| > EPS``, closing), NaN elsewhere."""
+    it (valid, ``|w| > EPS``, closing), NaN elsewhere; the cells of UAVs not alive NaN (tests False)."""
     return _geometry(state, vel, d_c, lean)
 
 
-def _geometry(state: WorldState, vel, d_c, lean):
+def _geometry(state: WorldState, vel, d_c, lean, uavs=None):
     """(Geometry, threat, opening) of :func:`detection_geometry`; without ``d_c`` the tests are empty (0,N,K)."""
     b, n, k = state.batch_size, state.n_uavs, state.n_obstacles
     if vel is None:
@@ -134,7 +135,8 @@ def _geometry(state: WorldState, vel, d_c, lean):
     out = GeometryOutputs(np.empty(cells + (3,)), np.empty(cells + (3,)), np.empty(cells), np.empty(cells),
                           np.empty(cells), np.empty(cells), np.empty(tests, bool), np.empty(tests, bool))
     inp = GeometryInputs(np.asarray(state.uav_pos, dtype=float), vel, np.asarray(state.obs_pos, dtype=float),
-                         np.asarray(state.obs_vel, dtype=float), state.obs_mask, state.alive)
+                         np.asarray(state.obs_vel, dtype=float), state.obs_mask,
+                         state.alive if uavs is None else _cells(uavs, "uavs", (b, n)))
     geometry_cells(inp, 0.0 if d_c is None else d_c, lean, out)
     return Geometry(out.r, out.w, vel, out.dist, out.wn, out.cphi, out.phi), out.threat, out.opening
 
