@@ -5,7 +5,8 @@ Run: ``python benchmarks/bench_montecarlo.py [--policy expert] [--policy ppo ...
 [--workers W] [--rows R] [--batch B] [--repeats K]``. Each run is the command's own ``run_montecarlo`` with the
 CLI's defaults (workers: the CPUs this process may use; 250 rows per worker) into a temporary folder, report and
 plots included. Prints per run: the wall time, encounters/s, the minutes 100,000 encounters take at that rate, the
-parts of ``timing.json`` (drawing, labels, the policy's flight, the ``goal`` counterfactual's), the load average
+parts of ``timing.json`` (drawing, labels, the part of them waited for, the policy's flight, the ``goal``
+counterfactual's after it), the load average
 before the run, and the target. The first run of a fresh checkout compiles numba's cache: do not count it.
 """
 
@@ -48,7 +49,8 @@ def main():
             target = TARGETS.get(policy, LEARNED_TARGET)
             print(f"{policy}: {args.encounters} encounters, {args.workers} workers, {args.rows} rows: {wall:.1f} s "
                   f"({rate:.1f} enc/s, 100,000 in {1e5 / rate / 60:.0f} min; target {target:.0f} enc/s) | draw "
-                  f"{t['draw_s']:.1f} s, labels {t['labels_s']:.1f} s, policy {t['policy_s']:.1f} s, goal "
+                  f"{t['draw_s']:.1f} s, labels {t['labels_s']:.1f} s (waited for {t['draw_wait_s']:.1f} s), policy "
+                  f"{t['policy_s']:.1f} s, goal "
                   f"{t['goal_s']:.1f} s | load before {load:.2f}", flush=True)
 
 

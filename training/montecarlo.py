@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from uav_formation_env.suites import base_config
@@ -46,7 +47,7 @@ from .cli_args import add_batch_args, parse_set, run_resumable
 from .intervals import betainc, clopper_pearson, paired_risk_ratio, rate
 from .mc_report import markdown_report, pct, risk_ratio_text, summarise, write_report
 from .policies import policy_choices, resolve_policy
-from .runner import BACKENDS, run_suite_entries, worker_pool
+from .runner import BACKENDS, run_suite_entries, submit_suite_entries, worker_pool
 
 COUNTERFACTUAL = "goal"
 #: the CLI's env rows in flight per worker: the expert's CPU over 500 encounters, one process, was 17.6-18.3 s at
@@ -107,7 +108,8 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     settings = _settings(policy, encounters, seed, batch, preset, sets)
     n_batches = math.ceil(encounters / batch)
     done = open_rows(out, settings, resume, batch, encounters)
-    timing = {"draw_s": 0.0, "labels_s": 0.0, "policy_s": 0.0, "goal_s": 0.0, "encounters_flown": 0}
+    timing = {"draw_s": 0.0, "labels_s": 0.0, "draw_wait_s": 0.0, "policy_s": 0.0, "goal_s": 0.0,
+              "encounters_flown": 0}
     todo = [i for i in range(n_batches) if i not in done]
     bar = None
     if progress:
@@ -116,24 +118,45 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
         bar = tqdm(total=encounters, initial=encounters - sum(min(batch, encounters - i * batch) for i in todo),
                    unit="enc", desc=f"montecarlo {policy}")
     pool = worker_pool(workers, backend) if todo else None   # one pool for every batch: its workers stay warm
+
+    def draw(i):
+        t0 = time.perf_counter()
+        entries, t_lab = draw_batch(seed, i, min(batch, encounters - i * batch), gen, i * batch)
+        return entries, t_lab, time.perf_counter() - t0
+
+    # with a worker pool the next batch is drawn in a thread while the workers fly this one (the draw is
+    # deterministic in (seed, batch): nothing of it is lost or changed by drawing early)
+    ahead = ThreadPoolExecutor(1) if pool is not None and todo else None
+    nxt = ahead.submit(draw, todo[0]) if ahead is not None else None
     try:
-        for i in todo:
+        for j, i in enumerate(todo):
             size = min(batch, encounters - i * batch)
-            t0 = time.perf_counter()
-            entries, t_lab = draw_batch(seed, i, size, gen, i * batch)
             t1 = time.perf_counter()
+            entries, t_lab, t_draw = nxt.result() if nxt is not None else draw(i)
+            t_wait = time.perf_counter() - t1    # the part of the draw the flights did not hide
             # no expert shadow: its agreement columns are not among the rows' ROW_KEYS (for a learned policy it
             # was more than half of the flight)
-            rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False, pool=pool)
-            t2 = time.perf_counter()
-            rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight, pool=pool)
+            if pool is not None:   # both runs queued at once: a worker done with its policy chunk flies goal's
+                rows_p = submit_suite_entries(policy, entries, workers, pool, rows_in_flight, shadow=False)
+                rows_g = submit_suite_entries(COUNTERFACTUAL, entries, workers, pool, rows_in_flight)
+                nxt = ahead.submit(draw, todo[j + 1]) if j + 1 < len(todo) else None
+                t1 = time.perf_counter()
+                rows_p = rows_p()
+                t2 = time.perf_counter()
+                rows_g = rows_g()
+            else:
+                t1 = time.perf_counter()
+                rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False)
+                t2 = time.perf_counter()
+                rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight)
             t3 = time.perf_counter()
             lines = []
             for role, rows in (("policy", rows_p), ("goal", rows_g)):
                 lines += [_row(role, i, {**r, "index": i * batch + r["index"]}, entries[r["index"]][0]) for r in rows]
             append_rows(out, lines)
-            timing["draw_s"] += t1 - t0 - t_lab
+            timing["draw_s"] += t_draw - t_lab
             timing["labels_s"] += t_lab
+            timing["draw_wait_s"] += t_wait
             timing["policy_s"] += t2 - t1
             timing["goal_s"] += t3 - t2
             timing["encounters_flown"] += size
@@ -142,6 +165,8 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             if on_batch is not None:
                 on_batch(i)
     finally:
+        if ahead is not None:
+            ahead.shutdown(wait=False, cancel_futures=True)
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         if bar is not None:
@@ -156,7 +181,12 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
 
 
 def _timing(t: dict, workers: int) -> dict:
-    total = t["draw_s"] + t["labels_s"] + t["policy_s"] + t["goal_s"]
+    """timing.json: ``draw_s`` / ``labels_s`` the seconds of drawing and labelling the batches, ``draw_wait_s`` the
+    part of them the flights did not hide (with a worker pool the next batch is drawn while this one flies),
+    ``policy_s`` the wall until the policy's rows of each batch were in, ``goal_s`` the wall after that until the
+    counterfactual's were (its chunks are queued with the policy's: a worker done early flies them);
+    ``total_s`` = draw_wait_s + policy_s + goal_s, the batches' wall."""
+    total = t["draw_wait_s"] + t["policy_s"] + t["goal_s"]
     n = t["encounters_flown"]
     return {**{k: round(v, 3) for k, v in t.items()}, "workers": workers, "total_s": round(total, 3),
             "labels_share": round(t["labels_s"] / total, 4) if total else None,

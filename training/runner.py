@@ -284,6 +284,20 @@ def worker_pool(workers: int, backend: str = "process") -> ProcessPoolExecutor |
     return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_quiet_worker)
 
 
+def submit_suite_entries(policy, entries: list, workers: int, pool: ProcessPoolExecutor, rows: int | None = None,
+                         shadow: bool | None = None):
+    """:func:`run_suite_entries`' chunks handed to ``pool`` at once, without waiting: returns the function that
+    waits for them and returns the rows (in entry order). Chunks of several calls queued together keep the
+    workers busy: one that finishes its chunk early takes the next call's."""
+    futures = [pool.submit(_run_task, t) for t in _tasks(policy, entries, workers, rows, shadow)]
+
+    def rows_of_entries() -> list[dict]:
+        rows_ = [r for f in futures for r in f.result()]
+        return sorted(rows_, key=lambda r: r["index"])
+
+    return rows_of_entries
+
+
 def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "process",
                       rows: int | None = None, shadow: bool | None = None,
                       pool: ProcessPoolExecutor | None = None) -> list[dict]:
@@ -313,7 +327,7 @@ def run_suite_entries(policy, entries: list, workers: int = 1, backend: str = "p
         own = resolve_policy(policy) if isinstance(policy, str) else policy
         results = [_run_task((copy.deepcopy(own),) + t[1:]) for t in tasks]
     elif pool is not None:
-        results = list(pool.map(_run_task, tasks))
+        return submit_suite_entries(policy, entries, workers, pool, rows, shadow)()
     else:
         with worker_pool(min(workers, len(tasks))) as own_pool:
             results = list(own_pool.map(_run_task, tasks))
