@@ -137,6 +137,15 @@ def test_lean_analysis_equals_the_full_one_where_the_expert_reads(solver, plane,
         else:
             assert np.array_equal(dead, e[~alive]) and (np.signbit(dead) == np.signbit(e[~alive])).all(), name
     assert skipped > 0.25 * 4 * full.beta.size * state.alive.mean()  # a good part of those cells is skipped
+    # the expert's decisions: no margins, the angles only where a cone is used; the rest as with margins
+    bare = analyze_cones(*args, full=False, margins=False)
+    for name, a, w in zip(ck.ConeOutputs._fields, bare, lean):
+        cells = lean.use if name in ("phi_s", "aphi") else np.zeros(a.shape, bool) if name == "s_paper" else None
+        if cells is None:
+            assert np.array_equal(a, w, equal_nan=True) and (np.signbit(a) == np.signbit(w)).all(), name
+        else:
+            assert np.array_equal(a[cells], w[cells]) and np.isnan(a[~cells]).all(), name
+    assert np.isfinite(lean.s_paper).any() and lean.use.any()
     assert (~state.alive).sum() > 30 and np.isinf(lean.s_dec[:, :, ~state.alive]).all()
     if joint:
         assert (read["beta"] & ~full.use).any()                 # a joint heading's unused cones are kept

@@ -125,6 +125,18 @@ def test_refilled_rows_give_the_same_rows(full_run, tmp_path):
     assert _rows(tmp_path / "mc") == _rows(full_out)
 
 
+def test_two_workers_with_queued_runs_and_batches_drawn_ahead_give_the_same_rows(full_run, tmp_path):
+    """With a worker pool a batch's policy and goal chunks are queued together and the next batch is drawn while
+    one flies: the same rows file as one worker's run (3 batches); timing.json's wall is the batches' wall."""
+    full_out, _ = full_run
+    mc.run_montecarlo("goal", out=tmp_path / "mc", workers=2, **{**RUN, "plots": False})
+    assert _rows(tmp_path / "mc") == _rows(full_out)
+    t = json.loads((tmp_path / "mc" / "timing.json").read_text())
+    assert t["workers"] == 2 and t["encounters_flown"] == RUN["encounters"]
+    assert t["total_s"] == pytest.approx(t["draw_wait_s"] + t["policy_s"] + t["goal_s"], abs=2e-3)
+    assert 0.0 <= t["draw_wait_s"] <= t["draw_s"] + t["labels_s"] + 0.05
+
+
 def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path):
     full_out, _ = full_run
     out = tmp_path / "mc"
