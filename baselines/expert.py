@@ -20,6 +20,7 @@ re-exports their public names.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -136,8 +137,9 @@ class CollisionConeExpert:
         dec, esc, first, hat = self._decide(state, det, cone)
         cmd = self._command(state, det, cone, dec, esc, first, hat)
         u, guard = self._guard(state, det, cmd)
+        # a partial of a static method, not a closure over self: the log pickles and holds no reference cycle
         self.info = ExpertLog(self._log(det, cone, dec, esc, cmd, first, guard), LOG_MARGINS,
-                              lambda: self._log_margins(*log_inputs), LOG_KEYS)
+                              functools.partial(CollisionConeExpert._log_margins, *log_inputs), LOG_KEYS)
         self._remember(state, det, dec, esc, cmd, first)
         return u
 

@@ -77,7 +77,7 @@ class Command(NamedTuple):
 class Detection(NamedTuple):
     """Spec 5.2-5.3 and the 5.12 nominal angles (:meth:`CollisionConeExpert._detect`)."""
 
-    geo: Geometry  #: Eq. (8, 9) relative geometry
+    geo: Geometry  #: Eq. (8, 9) relative geometry (the lean pass: NaN for the UAVs not alive)
     alive: np.ndarray      #: (B,N) bool
     valid: np.ndarray      #: (B,N,K) bool, obstacle slot in use and UAV alive
     lead0: np.ndarray      #: (B,) formation leader, the first alive UAV
@@ -116,7 +116,8 @@ class ExpertLog(Mapping):
 
     The keys of ``lazy`` (the log-only margins and angles: S_paper per plane and the heading plane's phi_s, which
     no decision reads) are computed by ``compute()`` on the first read of any of them, from the inputs of that
-    step kept by the expert; the others are given. Iteration follows ``order``.
+    step kept by the expert; the others are given. Iteration follows ``order``. Unlike the dict it replaced it is
+    read-only (``dict(info)`` or ``{**info}`` gives a dict); it pickles and deep-copies.
     """
 
     def __init__(self, given: dict, lazy: tuple, compute, order: tuple):
@@ -127,6 +128,9 @@ class ExpertLog(Mapping):
             self._given.update(self._compute())
             self._compute = None   # the kept inputs are dropped once the values are there
         return self._given[key]
+
+    def __contains__(self, key) -> bool:
+        return key in self._order    # without computing a lazy key
 
     def __iter__(self):
         return iter(self._order)

@@ -3,6 +3,7 @@ candidate loop's answer bit for bit, and the lean analysis the expert runs write
 every cell the expert reads."""
 
 import dataclasses
+import pickle
 
 import numba
 import numpy as np
@@ -160,9 +161,10 @@ class _FullConesExpert(CollisionConeExpert):
     def _cones(self, state, det):
         c, e = self.config, self.env_config
         joint = c.escape == "joint" and c.heading_solver == "exact"
+        block = det.detected & det.valid & (det.episode | det.event)[..., None] if joint else None
         cone = analyze_cones(state, det.geo, det.avoiding, e.sensor.d_c, self._d_g, e.dynamics, c.heading_solver,
-                             c.vertical_plane, det.detected & det.valid if joint else None)
-        return cone, None
+                             c.vertical_plane, block)
+        return cone, ()   # the log below holds the full analysis' margins: nothing kept
 
     def _log(self, det, cone, *rest):
         """The full analysis' margins and angles in the log, given at once."""
@@ -312,8 +314,8 @@ def test_observations_on_the_lean_analysis_equal_the_full_ones():
 
 def test_the_logged_margins_read_late_are_those_of_their_decision():
     """info's S_paper and angles are computed on their first read from the decision's own inputs: read after the
-    env has stepped (with UAVs failing) and reset every row, they equal those read at once; the keys keep their
-    order."""
+    env has stepped (with UAVs failing) and reset every row, and after a pickle round trip, they equal those read
+    at once; the keys keep their order."""
     cfg = dataclasses.replace(random_config(), perturb=PerturbationConfig(failure_t=1.0))
     env = BatchedEnv("random", 12, cfg, encounter=ENC, labels=False)
     env.reset(seeds=list(range(12)))
@@ -325,6 +327,7 @@ def test_the_logged_margins_read_late_are_those_of_their_decision():
         u = now.act(ws)
         at_once = {key: now.info[key].copy() for key in ("S_paper_h", "S_paper_v", "phi_s_h")}
         late.act(ws)
+        late = pickle.loads(pickle.dumps(late))     # an acted expert pickles (worker pools), its log with it
         env.step(np.clip(env.commands_from_setpoints(u, ws), -1.0, 1.0))
         env.reset(seeds=list(range(100 + 12 * step, 112 + 12 * step)))   # writes into the state's arrays
         assert list(late.info) == list(now.info) and len(late.info) == 25

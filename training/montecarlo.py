@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from uav_formation_env.suites import base_config
@@ -125,9 +125,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
         return entries, t_lab, time.perf_counter() - t0
 
     # with a worker pool the next batch is drawn in a thread while the workers fly this one (the draw is
-    # deterministic in (seed, batch): nothing of it is lost or changed by drawing early)
-    ahead = ThreadPoolExecutor(1) if pool is not None and todo else None
-    nxt = ahead.submit(draw, todo[0]) if ahead is not None else None
+    # deterministic in (seed, batch): nothing of it is lost or changed by drawing early). The pool's workers fork at
+    # the first submit, after the first draw's thread has ended: no thread is running when they do.
+    nxt = _DrawAhead(draw, todo[0]) if pool is not None and todo else None
     try:
         for j, i in enumerate(todo):
             size = min(batch, encounters - i * batch)
@@ -139,7 +139,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             if pool is not None:   # both runs queued at once: a worker done with its policy chunk flies goal's
                 rows_p = submit_suite_entries(policy, entries, workers, pool, rows_in_flight, shadow=False)
                 rows_g = submit_suite_entries(COUNTERFACTUAL, entries, workers, pool, rows_in_flight)
-                nxt = ahead.submit(draw, todo[j + 1]) if j + 1 < len(todo) else None
+                nxt = _DrawAhead(draw, todo[j + 1]) if j + 1 < len(todo) else None
                 t1 = time.perf_counter()
                 rows_p = rows_p()
                 t2 = time.perf_counter()
@@ -165,8 +165,6 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             if on_batch is not None:
                 on_batch(i)
     finally:
-        if ahead is not None:
-            ahead.shutdown(wait=False, cancel_futures=True)
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         if bar is not None:
@@ -180,12 +178,37 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     return report
 
 
+class _DrawAhead:
+    """``fn(*args)`` in a daemon thread: :meth:`result` waits for its value (or raises its exception). An
+    interrupted run exits without waiting for a draw in flight (its batch is drawn again on ``--resume``)."""
+
+    def __init__(self, fn, *args):
+        self._out = None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn, args):
+        try:
+            self._out = (fn(*args), None)
+        except BaseException as exc:   # handed to the main thread by result()
+            self._out = (None, exc)
+
+    def result(self):
+        self._thread.join()
+        value, exc = self._out
+        if exc is not None:
+            raise exc
+        return value
+
+
 def _timing(t: dict, workers: int) -> dict:
     """timing.json: ``draw_s`` / ``labels_s`` the seconds of drawing and labelling the batches, ``draw_wait_s`` the
     part of them the flights did not hide (with a worker pool the next batch is drawn while this one flies),
     ``policy_s`` the wall until the policy's rows of each batch were in, ``goal_s`` the wall after that until the
     counterfactual's were (its chunks are queued with the policy's: a worker done early flies them);
-    ``total_s`` = draw_wait_s + policy_s + goal_s, the batches' wall."""
+    ``total_s`` = draw_wait_s + policy_s + goal_s, the batches' wall; ``labels_share`` labels_s / total_s (the
+    labelling's seconds against the wall, most of them hidden with a pool); ``encounters_per_s``: the encounters
+    over total_s, policy_s and goal_s (with a pool the last is over goal's unhidden wall only)."""
     total = t["draw_wait_s"] + t["policy_s"] + t["goal_s"]
     n = t["encounters_flown"]
     return {**{k: round(v, 3) for k, v in t.items()}, "workers": workers, "total_s": round(total, 3),

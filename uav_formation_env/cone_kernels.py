@@ -356,8 +356,9 @@ class ConeParams(NamedTuple):
     [rad/s]; gamma_max [rad]; exact: the exact heading solver (else sigma); joint: clear ``block`` at once;
     push: joint heading's step past a cone edge [rad]; full: write every cell of every output, else (lean) only
     the cells :class:`~baselines.expert.CollisionConeExpert` reads (see :class:`ConeOutputs`); heading_cones:
-    lean, and the heading plane's cone half-angle on every real cell too (what the observation's cone features
-    read); margins: lean, and S_paper with the angles it reads on every real cell (the heading plane's angle too)."""
+    lean, and the heading plane's cone half-angle on every real cell too (with margins, what the observation's cone
+    features read); margins: lean, and S_paper with the angles it reads on every real cell (the heading plane's
+    angle too)."""
 
     d_c: float
     d_g: float

@@ -158,8 +158,9 @@ def analyze_cones(state: WorldState, geo: Geometry, avoiding, d_c, d_g, dynamics
             :func:`joint_heading_change`; a side without a clear heading keeps the 5.6 change).
         full: every output on every cell (observations, labels); False: only the cells the expert reads, the
             others' angles and cones skipped (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
-        heading_cones: with ``full=False``, also the heading plane's cone half-angle of every real cell: the lean
-            analysis then holds every cell the observation's cone features read (``BatchedEnv.observe``).
+        heading_cones: with ``full=False``, also the heading plane's cone half-angle of every real cell: with
+            ``margins`` (the default) the lean analysis then holds every cell the observation's cone features read
+            for the UAVs ``uavs`` (``BatchedEnv.observe`` passes the UAVs it observes).
         uavs: with ``full=False``, (B,N) bool, the UAVs analysed (default: ``state.alive``); the others are
             written as UAVs with no obstacle (see :class:`~uav_formation_env.cone_kernels.ConeOutputs`).
         margins: with ``full=False``, also S_paper on every real closing cell and the angles it reads (False: the

@@ -341,7 +341,8 @@ def observe(state: WorldState, config: EnvConfig, layout: ObsLayout, cone=None, 
         config: the env config (scales, limits, d_RG).
         layout: the ObsLayout.
         cone: optional :class:`uav_formation_env.cones.ConeAnalysis` of ``state`` (required when
-            ``layout.cone_features``).
+            ``layout.cone_features``): a full analysis, or a lean one with ``heading_cones`` and ``margins`` of at
+            least the UAVs of ``mask`` (its cells of other UAVs are not read).
         mask: (B, N) bool, the UAVs to observe and to count as present (default ``state.alive``;
             the env passes the UAVs that were in the episode at the start of the decision, so the
             last observation of a UAV that just left is a real one).
