@@ -742,13 +742,11 @@ def _sorts_before(a, b):
 
 @numba.njit(cache=True)
 def _ordered_env(inp, b, buf, flip):
-    """:func:`_ordered_turns` for env ``b`` into ``flip[b]``; ``buf`` = (trig (N,), y (N,), key (N,), rank (N,),
-    changed (N+1,N)) scratch arrays."""
+    """:func:`_ordered_turns` for env ``b`` into ``flip[b]`` (zeros on entry, written only where a UAV flips);
+    ``buf`` = (trig (N,), y (N,), key (N,), rank (N,), changed (N+1,N)) scratch arrays."""
     pos, psi, part, turn, can, s_own, s_alt = inp
     trig, y, key, rank, changed = buf
     n = psi.shape[1]
-    for i in range(n):
-        flip[b, i] = False
     # the participants' mean heading (the sums as NumPy's row sums), and each one's offset left of it
     for i in range(n):
         trig[i] = np.sin(psi[b, i]) if part[b, i] else 0.0

@@ -21,6 +21,7 @@ This module is the run and the command; the batches and the rows file are
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import threading
@@ -140,15 +141,15 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
                 rows_p = submit_suite_entries(policy, entries, workers, pool, rows_in_flight, shadow=False)
                 rows_g = submit_suite_entries(COUNTERFACTUAL, entries, workers, pool, rows_in_flight)
                 nxt = _DrawAhead(draw, todo[j + 1]) if j + 1 < len(todo) else None
-                t1 = time.perf_counter()
-                rows_p = rows_p()
-                t2 = time.perf_counter()
-                rows_g = rows_g()
-            else:
-                t1 = time.perf_counter()
-                rows_p = run_suite_entries(policy, entries, workers, backend, rows=rows_in_flight, shadow=False)
-                t2 = time.perf_counter()
-                rows_g = run_suite_entries(COUNTERFACTUAL, entries, workers, backend, rows=rows_in_flight)
+            else:                  # one after the other, when called
+                rows_p = functools.partial(run_suite_entries, policy, entries, workers, backend, rows=rows_in_flight,
+                                           shadow=False)
+                rows_g = functools.partial(run_suite_entries, COUNTERFACTUAL, entries, workers, backend,
+                                           rows=rows_in_flight)
+            t1 = time.perf_counter()
+            rows_p = rows_p()
+            t2 = time.perf_counter()
+            rows_g = rows_g()
             t3 = time.perf_counter()
             lines = []
             for role, rows in (("policy", rows_p), ("goal", rows_g)):

@@ -140,8 +140,7 @@ class FormationSim:
                                  f"got shape {turn.shape}")
         return self.advance(state, u, turn, moving)
 
-    def advance(self, state: WorldState, u: np.ndarray, obs_turn: np.ndarray | None, moving: np.ndarray,
-                anchor: dynamics.RateAnchor | None = None) -> Transition:
+    def advance(self, state: WorldState, u: np.ndarray, obs_turn: np.ndarray | None, moving: np.ndarray) -> Transition:
         """:meth:`step` without its checks (about 10 us a call at B = 100), for a caller whose arrays are
         valid by construction (``BatchedEnv.step`` flies a decision's substeps in one compiled pass instead,
         ``dynamics.decision_substeps``, the same physics).
@@ -149,8 +148,7 @@ class FormationSim:
         Args:
             state: a WorldState whose arrays have the shapes it implies (built by ``reset`` or ``evolve``).
             u: (B, N, 2) finite float64 setpoints [rad]; obs_turn: None or (B, K) finite float64 [rad/s];
-                moving: (B,) bool; anchor: None, or the rate mode's ``dynamics.RateAnchor``, from which the
-                step's pass first writes ``u`` (the buffer then holds this step's setpoints).
+                moving: (B,) bool.
         """
         b, n = state.alive.shape
         k = state.n_obstacles
@@ -164,7 +162,7 @@ class FormationSim:
             u, dynamics.UavArrays(state.uav_pos, state.uav_psi, state.uav_gamma, state.uav_speed, state.alive,
                                   state.psi_rate, state.gamma_rate),
             dynamics.ObstacleArrays(state.obs_pos, state.obs_vel, state.obs_mask, turn),
-            self.params, moving, out, anchor)
+            self.params, moving, out)
         new = dict(t=state.t + moving, uav_pos=out.pos, uav_psi=out.psi, uav_gamma=out.gamma, psi_rate=out.psi_rate,
                    gamma_rate=out.gamma_rate, obs_pos=out.obs_pos)
         if obs_turn is not None:
