@@ -7,7 +7,7 @@ The records are NamedTuples of batched arrays passed on by the steps of :meth:`C
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
@@ -111,29 +111,60 @@ class Escape(NamedTuple):
     u: np.ndarray   #: (B,N,2) the manoeuvre's Eq. (4) setpoints [rad]
 
 
-class ExpertLog(Mapping):
-    """:attr:`CollisionConeExpert.info`, a read-only mapping of the step's arrays (spec 5.14's log).
+class ExpertLog(MutableMapping):
+    """:attr:`CollisionConeExpert.info`, a mapping of the step's arrays (spec 5.14's log), as the dict it replaced.
 
     The keys of ``lazy`` (the log-only margins and angles: S_paper per plane and the heading plane's phi_s, which
     no decision reads) are computed by ``compute()`` on the first read of any of them, from the inputs of that
-    step kept by the expert; the others are given. Iteration follows ``order``. Unlike the dict it replaced it is
-    read-only (``dict(info)`` or ``{**info}`` gives a dict); it pickles and deep-copies.
+    step kept by the expert; the others are given. Iteration follows ``order`` (keys set later come after). A key
+    set or deleted before the lazy keys are computed stays as set or deleted; ``info | other`` and ``copy()`` give
+    dicts (computing the lazy keys); it pickles and deep-copies.
     """
 
     def __init__(self, given: dict, lazy: tuple, compute, order: tuple):
-        self._given, self._lazy, self._compute, self._order = given, lazy, compute, order
+        self._given, self._lazy, self._compute, self._order = given, tuple(lazy), compute, list(order)
+
+    def _computed(self):
+        if self._compute is not None:
+            for key, value in self._compute().items():
+                if key in self._lazy and key in self._order and key not in self._given:  # not set or deleted since
+                    self._given[key] = value
+            self._compute = None   # the kept inputs are dropped once the values are there
 
     def __getitem__(self, key):
-        if key not in self._given and key in self._lazy:
-            self._given.update(self._compute())
-            self._compute = None   # the kept inputs are dropped once the values are there
+        if key not in self._given and key in self._lazy and key in self._order:
+            self._computed()
         return self._given[key]
+
+    def __setitem__(self, key, value) -> None:
+        if key not in self._order:
+            self._order.append(key)
+        self._given[key] = value
+
+    def __delitem__(self, key) -> None:
+        if key not in self._order:
+            raise KeyError(key)
+        self._order.remove(key)
+        self._given.pop(key, None)
 
     def __contains__(self, key) -> bool:
         return key in self._order    # without computing a lazy key
 
     def __iter__(self):
-        return iter(self._order)
+        return iter(tuple(self._order))
 
     def __len__(self) -> int:
         return len(self._order)
+
+    def copy(self) -> dict:
+        return dict(self)
+
+    def __or__(self, other):
+        return dict(self) | dict(other) if isinstance(other, Mapping) else NotImplemented
+
+    def __ror__(self, other):
+        return dict(other) | dict(self) if isinstance(other, Mapping) else NotImplemented
+
+    def __ior__(self, other):
+        self.update(other)
+        return self

@@ -336,3 +336,33 @@ def test_the_logged_margins_read_late_are_those_of_their_decision():
         now.reset(env.world_state)
         late.reset(env.world_state)
     assert np.isfinite(at_once["S_paper_h"]).any()
+
+
+def test_the_log_is_a_dict_to_its_readers():
+    """info behaves as the dict it replaced: keys set, replaced and deleted before or after the lazy keys are read
+    stay so (a lazy key set first is not overwritten by the computed one), ``|`` and ``copy`` give dicts with every
+    key, ``|=`` updates it in place."""
+    cfg = random_config()
+    env = BatchedEnv("random", 8, cfg, encounter=ENC, labels=False)
+    env.reset(seeds=list(range(8)))
+    expert = CollisionConeExpert(cfg)
+    expert.reset(env.world_state)
+    expert.act(env.world_state)
+    info, mine = expert.info, np.zeros(3)
+    order = list(info)
+    info["S_paper_v"] = mine               # a lazy key, set before any was computed
+    del info["phi_s_h"]
+    info["note"] = "kept"
+    assert "S_paper_h" in info and "phi_s_h" not in info and list(info)[-1] == "note"
+    assert info["S_paper_h"].shape == (8, env.n_max, env.k_max)   # computes the lazy keys still wanted
+    assert info["S_paper_v"] is mine and "phi_s_h" not in info and len(info) == len(order)
+    with pytest.raises(KeyError):
+        info["phi_s_h"]
+    with pytest.raises(KeyError):
+        del info["phi_s_h"]
+    merged = info | {"extra": 1}
+    assert type(merged) is dict and merged["extra"] == 1 and merged["S_paper_v"] is mine
+    assert ({"extra": 1} | info)["note"] == "kept" and type(info.copy()) is dict and info.copy().keys() == info.keys()
+    info |= {"plane": "replaced"}
+    assert expert.info is info and info["plane"] == "replaced" and list(info) == [k for k in order if k != "phi_s_h"
+                                                                               ] + ["note"]
