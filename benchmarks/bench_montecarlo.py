@@ -12,7 +12,8 @@ before the run, and the target. The first run of a fresh checkout compiles numba
 The targets were set on the machine of docs/performance.md's core table, whose dynamics step (``bench_core.py``'s
 (a)) made 29.6 million UAV-steps/s at B = 1,024. ``--calibrate`` first measures that step here and prints each rate
 also scaled by the two machines' ratio (the flights are compiled passes, which scale about alike; the scaled rate is
-an estimate, the measured one is what this machine does).
+an estimate, the measured one is what this machine does; on a noisy VM the step's rate varies too: 4.4-9.8 million
+over four runs of one session's).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def main():
     args = parser.parse_args()
     factor = None
     if args.calibrate:
-        core = core_step_rate(1024, 20, 5, with_expert=False)
+        core = max(core_step_rate(1024, 20, 5, with_expert=False) for _ in range(3))   # best of 3: a noisy VM
         factor = REFERENCE_CORE_RATE / core
         print(f"core step here: {core / 1e6:.1f} million UAV-steps/s at B = 1,024 (the targets' machine: "
               f"{REFERENCE_CORE_RATE / 1e6:.1f}): scaled rates x {factor:.2f}", flush=True)
