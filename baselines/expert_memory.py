@@ -124,16 +124,12 @@ class ExpertLog(MutableMapping):
     def __init__(self, given: dict, lazy: tuple, compute, order: tuple):
         self._given, self._lazy, self._compute, self._order = given, tuple(lazy), compute, list(order)
 
-    def _computed(self):
-        if self._compute is not None:
-            for key, value in self._compute().items():
-                if key in self._lazy and key in self._order and key not in self._given:  # not set or deleted since
-                    self._given[key] = value
-            self._compute = None   # the kept inputs are dropped once the values are there
-
     def __getitem__(self, key):
-        if key not in self._given and key in self._lazy and key in self._order:
-            self._computed()
+        if key not in self._given and key in self._lazy and self._compute is not None:
+            for k, value in self._compute().items():
+                if k in self._order and k not in self._given:   # not set or deleted since
+                    self._given[k] = value
+            self._compute = None   # the kept inputs are dropped once the values are there
         return self._given[key]
 
     def __setitem__(self, key, value) -> None:

@@ -132,9 +132,9 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     try:
         for j, i in enumerate(todo):
             size = min(batch, encounters - i * batch)
-            t1 = time.perf_counter()
+            t0 = time.perf_counter()
             entries, t_lab, t_draw = nxt.result() if nxt is not None else draw(i)
-            t_wait = time.perf_counter() - t1    # the part of the draw the flights did not hide
+            t_wait = time.perf_counter() - t0    # the part of the draw the flights did not hide
             # no expert shadow: its agreement columns are not among the rows' ROW_KEYS (for a learned policy it
             # was more than half of the flight)
             if pool is not None:   # both runs queued at once: a worker done with its policy chunk flies goal's

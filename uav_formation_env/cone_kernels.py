@@ -429,6 +429,12 @@ def _most_demanding(best_k, best, d):
 
 
 @numba.njit(cache=True)
+def _climb_reachable(gam, d_gam, gamma_max):
+    """Whether the flight-path change ``d_gam`` keeps the angle within the limit (5.6's reach of the vertical plane)."""
+    return np.abs(gam + d_gam) <= gamma_max + 1e-12
+
+
+@numba.njit(cache=True)
 def _no_cones(out, b, i, gam, gamma_max):
     """UAV i of env b in a lean analysis that skips it: the outputs of a UAV with no obstacle slot (nothing used,
     closing or on track; no escape rotation, no steering change, S_dec +inf where the flight is reachable)."""
@@ -441,7 +447,7 @@ def _no_cones(out, b, i, gam, gamma_max):
         for s in range(2):
             out.sigma[q, s, b, i] = out.delta[q, s, b, i] = 0.0
     out.reach[0, 0, b, i] = out.reach[0, 1, b, i] = True
-    out.reach[1, 0, b, i] = out.reach[1, 1, b, i] = np.abs(gam + 0.0) <= gamma_max + 1e-12
+    out.reach[1, 0, b, i] = out.reach[1, 1, b, i] = _climb_reachable(gam, 0.0, gamma_max)
     for q in range(2):
         for s in range(2):
             out.s_dec[q, s, b, i] = np.inf if out.reach[q, s, b, i] else -np.inf
@@ -526,7 +532,7 @@ def _cone_analysis(inp_t, params_t, out_t):
                         if take:
                             best_k, d_gam = k, d
                 delta[0, s, b, i], delta[1, s, b, i] = d_psi, d_gam
-                reach[0, s, b, i], reach[1, s, b, i] = reach_h, np.abs(gam + d_gam) <= p.gamma_max + 1e-12
+                reach[0, s, b, i], reach[1, s, b, i] = reach_h, _climb_reachable(gam, d_gam, p.gamma_max)
             if p.joint:
                 # with one cone to clear, the 5.6 change is already the nearest tangent, and its side is the
                 # side of w (the overtaking case turns the heading the other way, A12): keep it
