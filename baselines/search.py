@@ -197,13 +197,16 @@ class SearchPolicy(SetpointPolicy):
         alive = state.alive
         d = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)      # (B,N,K)
         det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)  # shared, Eq. 2
-        threat = det.any(-1) & alive.any(-1)
+        # an env is watched while it has a detected obstacle or more than one UAV alive: split members rejoining,
+        # or followers turned onto their slots as the leader changes, can cross on the nominal guidance far from
+        # any obstacle (docs/montecarlo.md: 45 of 48 sampled friendly losses), so its friendly test is flown too
+        threat = (det.any(-1) | (alive.sum(-1) > 1)) & alive.any(-1)
         new = (det & ~self._det).any(-1)
         period = max(int(round(c.replan_s / dyn.dt)), 1)
         due = threat & (new | (state.t - self._last >= period))
         if only is not None:
             due &= only
-        calm = ~threat                                  # nothing detected: nominal, commitments dropped
+        calm = ~threat                                  # nothing to meet: nominal, commitments dropped
         self._mode[calm] = NOMINAL
         self._own[calm] = True
         self._side[calm] = 0

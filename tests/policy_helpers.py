@@ -1,5 +1,6 @@
 """Helpers of the policy tests (test_baselines.py, test_search.py): envs of given encounters, a
-fly-to-the-end loop, a single-UAV scenario, and a count of turn-direction changes."""
+fly-to-the-end loop, a single-UAV scenario, a formation whose goal lies behind it, and a count of
+turn-direction changes."""
 
 import numpy as np
 
@@ -7,6 +8,7 @@ from baselines import available_policies, make_policy
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import EncounterConfig
+from uav_formation_env.formation import slot_offsets
 from uav_formation_env.suites import base_config
 
 #: Encounters whose obstacles start at the detection range, so avoidance starts at once.
@@ -61,6 +63,21 @@ def single(obs_pos, obs_vel=None, goal=(30000.0, 0.0, 0.0), t_end=900.0, name="c
     return ScenarioConfig(name=name, uav_pos=np.zeros((1, 3)), uav_psi=np.zeros(1), uav_gamma=np.zeros(1),
                           obs_pos=obs_pos, obs_vel=obs_vel, goal=np.array(goal), slots=np.zeros((1, 3)),
                           t_end=t_end)
+
+
+#: (shape, goal) of :func:`goal_behind` encounters whose nominal guidance loses friendly separation (measured:
+#: the goal policy at 499-500 m).
+GOAL_BEHIND = (("echelon_right", (-6000.0, 0.0)), ("echelon_right", (-3000.0, 3000.0)),
+               ("line_abreast", (-5000.0, 0.0)))
+
+
+def goal_behind(shape, goal, n=3, spacing=1300.0):
+    """``n`` UAVs in ``shape`` flying +x with their goal at ``goal`` (x, y) behind them; the one obstacle
+    is static and 127 km away (never detected)."""
+    slots = slot_offsets(shape, n, spacing)
+    return ScenarioConfig(name="goal_behind", uav_pos=slots, uav_psi=np.zeros(n), uav_gamma=np.zeros(n),
+                          obs_pos=np.array([[90000.0, 90000.0, 0.0]]), obs_vel=np.zeros((1, 3)),
+                          goal=np.array([*goal, 0.0]), slots=slots, t_end=600.0)
 
 
 def sign_changes(rate, floor=1e-3):

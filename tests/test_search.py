@@ -1,7 +1,7 @@
 """The search policy (baselines/search.py): avoidance, commitment, formation keeping."""
 
 import numpy as np
-from policy_helpers import env_of, fly, random_env, sign_changes, single
+from policy_helpers import GOAL_BEHIND, env_of, fly, goal_behind, random_env, sign_changes, single
 
 from baselines import ExpertConfig
 from baselines.policy import ExpertPolicy
@@ -122,3 +122,21 @@ def test_search_split_re_choice_weighs_obstacle_and_friendly_margins_above_their
     m, _, _, _ = fly(SearchPolicy(), env)
     assert m[0]["separation_loss_obstacle"] == 0 and m[0]["separation_loss_friendly"] == 0
     assert m[0]["min_separation_obstacle_m"] > env.config.sensor.d_c + 50.0
+
+
+
+def test_search_holds_friendly_separation_when_the_nominal_guidance_crosses_far_from_any_obstacle():
+    """A formation whose goal lies behind it, nothing within d_RG: on the nominal guidance (GoalPolicy) the
+    leader turns back and the followers, tracking slots that swing round with its heading, cross it and
+    lose friendly separation. The search flies the friendly test of its check in open sky too (every
+    env with more than one UAV is watched) and arrives with every pair beyond friendly_radius
+    (measured: 1,217 / 1,012 / 1,093 m; the goal policy 499-500 m)."""
+    fr = base_config({}).episode.friendly_radius
+    for shape, goal in GOAL_BEHIND:
+        bare, _, _, _ = fly(GoalPolicy(), env_of([goal_behind(shape, goal)]))
+        assert bare[0]["separation_loss_friendly"] > 0, shape
+        srch = SearchPolicy()
+        m, _, _, _ = fly(srch, env_of([goal_behind(shape, goal)]))
+        assert m[0]["success"] and m[0]["separation_loss_friendly"] == 0, (shape, goal)
+        assert m[0]["min_separation_uav_m"] > 1.5 * fr, (shape, goal)
+        assert srch.counts["searched"] > 0

@@ -4,6 +4,7 @@ forgets at reset; ``shield:NAME`` names; the intervention metric in evaluate and
 
 import numpy as np
 import pytest
+from policy_helpers import GOAL_BEHIND, goal_behind
 
 from baselines.search import SearchConfig
 from baselines.shield import ShieldConfig, ShieldPolicy
@@ -118,6 +119,18 @@ def test_shield_keeps_two_converging_uavs_apart():
     m, _, _ = _fly(shield, _env(_pair()))
     assert m["separation_loss_friendly"] == 0 and m["min_separation_uav_m"] > fr
     assert shield.episode_columns(0)["shield_intervened"]
+
+
+def test_shield_holds_friendly_separation_where_the_goal_policy_crosses_in_open_sky():
+    """GoalPolicy in formations whose goal lies behind them loses friendly separation with nothing detected;
+    the shield overrides it and its search holds every pair beyond friendly_radius (measured: 1,217 /
+    1,012 / 1,093 m) and arrives."""
+    fr = base_config({}).episode.friendly_radius
+    for shape, goal in GOAL_BEHIND:
+        shield = ShieldPolicy(GoalPolicy())
+        m, _, _ = _fly(shield, _env(goal_behind(shape, goal)))
+        assert m["success"] and m["separation_loss_friendly"] == 0 and m["min_separation_uav_m"] > 1.5 * fr, shape
+        assert shield.episode_columns(0)["shield_intervened"]
 
 
 def test_open_sky_passes_the_policy_through_unchanged():
