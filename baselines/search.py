@@ -25,11 +25,14 @@ arrived: a detour costs what it delays the arrival), plus ``switch_cost`` per UA
 its committed side (left / right / up / down), minus ``keep_bonus`` for the current plan, so the
 choice does not chatter and a re-plan does not keep restarting a hold.
 
-Work is spent only where it is needed. Without a detected obstacle the nominal guidance (the
-:class:`~baselines.simple.GoalPolicy` commands) is flown with no search. With one, every
-``replan_s`` (and at once on a new detection) a two-candidate pass checks the nominal guidance
-and the current plan: the nominal guidance is flown if it is safe, the current plan is kept if
-it is safe and younger than ``refresh_s``, and only otherwise is the full set searched.
+Work is spent only where it is needed. A lone UAV with no detected obstacle flies the nominal guidance
+(the :class:`~baselines.simple.GoalPolicy` commands) with no search. An env with a detected obstacle or
+more than one UAV is watched: every ``replan_s`` (and at once on a new detection) a two-candidate pass
+checks the nominal guidance and the current plan: the nominal guidance is flown if it is safe, the
+current plan is kept if it is safe and younger than ``refresh_s``, and only otherwise is the full set
+searched. A formation is watched in open sky too, for its friendly test: split members rejoining their
+slots, or followers whose slots swing round with a new leader's heading, can cross on the nominal
+guidance far from any obstacle (docs/montecarlo.md: 45 of 48 sampled friendly losses before).
 
 The candidates are flown by the coarse forward model of :mod:`baselines.search_model`, one compiled
 pass per env (``dynamics.search_rollouts``: the loops over time steps, candidates, UAVs and obstacles
