@@ -217,13 +217,15 @@ def test_bad_arguments_give_one_line_errors(tmp_path, capsys, args, match):
 
 
 def _pair(i, p_loss=False, g_loss=False, p_success=False, label="feasible", s_paper=100.0, s_dec=50.0, n_uavs=3,
-          friendly=0, g_friendly=0, end="timeout", length=300.0, t_detect=100.0, splits=0, min_uav=2000.0):
+          friendly=0, g_friendly=0, end="timeout", length=300.0, t_detect=100.0, splits=0, min_uav=2000.0,
+          fr_obs=None):
     common = {"index": i, "batch": 0, "envelope_label": label, "S_paper_h": s_paper, "S_dec": s_dec,
               "n_uavs": n_uavs, "n_obstacles": 2, "approach": "head_on", "speed_band": "faster",
               "t_detect": t_detect, "min_separation_obstacle_m": 3000.0}
     pol = {**common, "role": "policy", "separation_loss": p_loss, "success": p_success, "end_reason": end,
            "separation_loss_obstacle": int(p_loss and not friendly), "separation_loss_friendly": friendly,
-           "episode_length_s": length, "splits": splits, "min_separation_uav_m": min_uav}
+           "episode_length_s": length, "splits": splits, "min_separation_uav_m": min_uav,
+           "friendly_loss_obstacle_m": fr_obs}
     goal = {**common, "role": "goal", "separation_loss": g_loss, "success": False, "end_reason": "obstacle_loss",
             "separation_loss_obstacle": int(g_loss), "separation_loss_friendly": g_friendly,
             "episode_length_s": 200.0, "splits": 0, "min_separation_uav_m": 2000.0}
@@ -233,8 +235,10 @@ def _pair(i, p_loss=False, g_loss=False, p_success=False, label="feasible", s_pa
 def test_label_and_friendly_tables_on_crafted_rows():
     rows = (_pair(0, p_success=True, g_loss=True, end="arrived")
             + _pair(1, p_loss=True, g_loss=True, s_paper=-5.0, s_dec=-1.0, label="marginal", end="obstacle_loss")
-            + _pair(2, p_loss=True, friendly=2, end="friendly_loss", length=130.0, splits=1, min_uav=400.0)
-            + _pair(3, p_loss=True, friendly=1, g_friendly=1, end="friendly_loss", length=50.0, min_uav=450.0)
+            + _pair(2, p_loss=True, friendly=2, end="friendly_loss", length=130.0, splits=1, min_uav=400.0,
+                    fr_obs=9000.0)
+            + _pair(3, p_loss=True, friendly=1, g_friendly=1, end="friendly_loss", length=50.0, min_uav=450.0,
+                    fr_obs=4000.0)
             + _pair(4, s_paper=None, s_dec=None, n_uavs=1, min_uav=None))
     rep = mc.summarise(rows, {}, mc.base_config())
     lab = rep["labels"]["per_label"]
@@ -251,12 +255,14 @@ def test_label_and_friendly_tables_on_crafted_rows():
                                                  "median_s": -10.0}
     assert fr["policy_within_d_fs"]["k"] == 2 and fr["goal_within_d_fs"]["k"] == 0
     assert fr["by_stratum"]["formation_size"] == {3: 2}
+    assert fr["where"] == {"d_rg_m": 6000.0, "open_sky": 1, "near_obstacle": 1, "unknown": 0}
     o = rep["overall"]
     assert (o["loss"]["k"], o["goal_loss"]["k"], o["success"]["k"], o["timeout"]["k"]) == (3, 2, 1, 1)
     assert o["risk_ratio"]["estimate"] == 1.5
     md = mc.markdown_report({**rep, "settings": {
         "policy": "p", "counterfactual": "goal", "encounters": 5, "preset": None, "set": {}, "seed": 0, "batch": 5}})
     assert "## Friendly separation" in md and "Within d_FS = 1500 m" in md and "(so 1 come from the avoidance" in md
+    assert "1 in open sky (none within d_RG = 6000 m" in md and "1 beside an obstacle" in md and "unknown" not in md
 
 
 @pytest.mark.parametrize("args", [["--encounters", "abc"], ["--backend", "dask"], ["--workers", "1.5"]])

@@ -135,8 +135,9 @@ def test_search_holds_friendly_separation_when_the_nominal_guidance_crosses_far_
     for shape, goal in GOAL_BEHIND:
         bare, _, _, _ = fly(GoalPolicy(), env_of([goal_behind(shape, goal)]))
         assert bare[0]["separation_loss_friendly"] > 0, shape
+        assert bare[0]["friendly_loss_obstacle_m"] > 100e3      # in open sky: the obstacle is 127 km away
         srch = SearchPolicy()
         m, _, _, _ = fly(srch, env_of([goal_behind(shape, goal)]))
         assert m[0]["success"] and m[0]["separation_loss_friendly"] == 0, (shape, goal)
-        assert m[0]["min_separation_uav_m"] > 1.5 * fr, (shape, goal)
+        assert m[0]["min_separation_uav_m"] > 1.5 * fr and m[0]["friendly_loss_obstacle_m"] is None, (shape, goal)
         assert srch.counts["searched"] > 0

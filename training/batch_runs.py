@@ -29,9 +29,9 @@ PRESETS = {**{name: name for name in _GENERATORS}, "dense": "dense_v1", "vertica
 DEFAULT_PRESET = "encounters_v1"
 #: Per-encounter columns kept from the evaluation rows (episode metrics and strata).
 ROW_KEYS = ("success", "separation_loss", "separation_loss_obstacle", "separation_loss_friendly",
-            "min_separation_obstacle_m", "min_separation_uav_m", "splits", "end_reason", "episode_length_s",
-            "time_to_goal_s", "envelope_label", "counterfactual_loss", "S_paper_h", "S_paper_v", "S_dec",
-            "n_uavs", "n_obstacles", "approach", "speed_band")
+            "min_separation_obstacle_m", "min_separation_uav_m", "friendly_loss_obstacle_m", "splits", "end_reason",
+            "episode_length_s", "time_to_goal_s", "envelope_label", "counterfactual_loss", "S_paper_h", "S_paper_v",
+            "S_dec", "n_uavs", "n_obstacles", "approach", "speed_band")
 ROWS_FILE, STATE_FILE = "rows.jsonl", "state.json"
 MAX_ENCOUNTERS = 10_000_000
 

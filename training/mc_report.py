@@ -67,10 +67,11 @@ def label_table(pairs: list[tuple[dict, dict]]) -> dict:
     return {"per_label": per_label, "confusion": confusion}
 
 
-def friendly_section(pairs: list[tuple[dict, dict]], d_fs: float, radius: float) -> dict:
+def friendly_section(pairs: list[tuple[dict, dict]], d_fs: float, radius: float, d_rg: float) -> dict:
     """Friendly-separation losses (UAV-UAV < EpisodeConfig.friendly_radius) of the policy: where
-    (strata), whether the episode had a split (an avoidance in progress or done), whether ``goal``
-    lost friendly separation on the same encounter (else the avoidance caused it), and how many
+    (strata; in open sky, no obstacle within ``d_rg`` of the UAV at its loss, or beside one: the row's
+    ``friendly_loss_obstacle_m``), whether the episode had a split (an avoidance in progress or done), whether
+    ``goal`` lost friendly separation on the same encounter (else the avoidance caused it), and how many
     formation encounters came within d_FS."""
     multi = [(p, g) for p, g in pairs if p["n_uavs"] >= 2]
     lost = [(p, g) for p, g in multi if p["separation_loss_friendly"] > 0]
@@ -84,9 +85,18 @@ def friendly_section(pairs: list[tuple[dict, dict]], d_fs: float, radius: float)
             "with_split": sum(p["splits"] > 0 for p, _ in lost),
             "goal_also_lost": sum(g["separation_loss_friendly"] > 0 for _, g in lost),
             "loss_time_after_detection_s": _after_detection(lost),
+            "where": _where(lost, d_rg),
             "policy_within_d_fs": rate(within([p for p, _ in multi])),
             "goal_within_d_fs": rate(within([g for _, g in multi])),
             "by_stratum": strata}
+
+
+def _where(lost, d_rg: float) -> dict:
+    """How many friendly losses happened in open sky (the UAV's nearest obstacle at or beyond ``d_rg`` at its
+    loss), beside an obstacle (within ``d_rg``), or unknown (rows written before the column existed)."""
+    d = [p.get("friendly_loss_obstacle_m") for p, _ in lost]
+    return {"d_rg_m": d_rg, "open_sky": sum(x is not None and x >= d_rg for x in d),
+            "near_obstacle": sum(x is not None and x < d_rg for x in d), "unknown": sum(x is None for x in d)}
 
 
 def _after_detection(lost) -> dict:
@@ -119,7 +129,8 @@ def summarise(rows: list[dict], settings: dict, config) -> dict:
                             if r["min_separation_obstacle_m"] is not None]
     return {"settings": settings, "d_c_m": config.sensor.d_c, "overall": _block(pairs), "strata": strata,
             "labels": label_table(pairs),
-            "friendly": friendly_section(pairs, config.formation.d_fs, config.episode.friendly_radius),
+            "friendly": friendly_section(pairs, config.formation.d_fs, config.episode.friendly_radius,
+                                         config.sensor.d_rg),
             "min_separation_quantiles_m": {role: _quantiles(min_sep(i)) for i, role in enumerate(("policy", "goal"))}}
 
 
@@ -193,6 +204,11 @@ def markdown_report(rep: dict) -> str:
               "When (the losses that ended an episode, from the first detection in straight flight): "
               f"{ad['before_detection']} before it, {ad['within_60_s']} within 60 s after it, {ad['later']} later "
               f"(median {ad['median_s']} s after).", ""]
+    wh = fr["where"]
+    unknown = f", {wh['unknown']} unknown (rows without the column)" if wh["unknown"] else ""
+    lines += [f"Where (the UAV's nearest obstacle at its loss): {wh['open_sky']} in open sky (none within d_RG = "
+              f"{wh['d_rg_m']:.0f} m: formation flight, a rejoin, a new leader's turn), {wh['near_obstacle']} "
+              f"beside an obstacle (an avoidance or split in progress){unknown}.", ""]
     for name, counts in fr["by_stratum"].items():
         if counts:
             lines.append(f"- by {name.replace('_', ' ')}: " + ", ".join(f"{k}: {v}" for k, v in counts.items()))

@@ -617,6 +617,7 @@ class BatchedEnv:
             "separation_loss_obstacle": int(lost_o.sum()), "separation_loss_friendly": int(lost_f.sum()),
             "min_separation_obstacle_m": num(rules.min_obs[b].min()),
             "min_separation_uav_m": num(rules.min_uav[b].min()),
+            "friendly_loss_obstacle_m": num(rules.fr_obs[b][lost_f].min()) if lost_f.any() else None,
             "formation_error_mean_m": num(tot["ferr_sum"] / tot["ferr_n"]) if tot["ferr_n"] else None,
             "formation_error_max_m": num(dec.ferr_max[b].max()) if tot["ferr_n"] else None,
             "time_to_goal_s": num(rules.arrive_t[b][real].max()) if success else None,

@@ -468,7 +468,8 @@ class RuleTotals(NamedTuple):
         episode ended; real: the env's real UAVs; slot_tol: (B,) slot radius of the formation
         rule [m]; limit: (B,) time limit [steps]; slot_goal: (B, N, 3) the slots around the arrived
         leader [m], slot_lead: (B,) that leader (-1: none arrived yet), slot_new: (B,) it arrived in
-        this physics step (its slots due).
+        this physics step (its slots due); fr_obs: the UAV's nearest obstacle at the physics step it first lost
+        friendly separation [m] (inf: it has not; where a friendly loss happened, in open sky or beside an obstacle).
     """
 
     min_obs: np.ndarray
@@ -487,6 +488,7 @@ class RuleTotals(NamedTuple):
     slot_goal: np.ndarray
     slot_lead: np.ndarray
     slot_new: np.ndarray
+    fr_obs: np.ndarray
 
 
 class StepArrays(NamedTuple):
@@ -563,6 +565,7 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
     min_obs, min_uav, lost_obs, lost_fr, path = acc.min_obs, acc.min_uav, acc.lost_obs, acc.lost_fr, acc.path
     sat, sat_n, arrive_t, arrived_ep, end_t, limit = acc.sat, acc.sat_n, acc.arrive_t, acc.arrived, acc.end_t, acc.limit
     real, slot_tol, slot_goal, slot_lead, slot_new = acc.real, acc.slot_tol, acc.slot_goal, acc.slot_lead, acc.slot_new
+    fr_obs = acc.fr_obs
     running, d_obs_min, d_uav_min, arrived, lost, timeout = (dec.running, dec.d_obs_min, dec.d_uav_min, dec.arrived,
                                                              dec.lost, dec.timeout)
     n_env, n = alive.shape
@@ -580,6 +583,8 @@ def _physics_step_rules(step_t, totals_t, dec_t, params_t, still, finish):
             a = alive[b, i]
             lo, lf = a and near_obs < p.d_c, a and near_uav < p.friendly_radius
             lost_obs[b, i] |= lo
+            if lf and not lost_fr[b, i]:
+                fr_obs[b, i] = near_obs
             lost_fr[b, i] |= lf
             min_obs[b, i] = min(min_obs[b, i], near_obs)  # inf when not alive
             min_uav[b, i] = min(min_uav[b, i], near_uav)

@@ -55,6 +55,7 @@ EPISODE_FIELDS = {
     "rejoin_n": ("BN", float, 0), "ep_return": ("BN", float, 0), "ep_len": ("BN", np.int64, 0),
     "formation": ("B1", bool, None), "scale": ("B1", float, None),
     "slot_goal": ("BN3", float, 0), "slot_lead": ("B", np.int64, -1), "slot_new": ("B", bool, False),
+    "fr_obs": ("BN", float, np.inf),
     "d0": ("BNN", float, None), "straight": ("BN", float, None), "d_goal": ("BN", float, None),
 }
 
