@@ -49,7 +49,7 @@ def test_own_goal_rule_reproduces_the_v0_stream():
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-9, atol=1e-9)
     assert len(got["metrics"]) == len(ref["metrics"]) == 7
     for g, w in zip(got["metrics"], ref["metrics"]):
-        assert set(g) - set(w) == {"end_reason"}                      # the only new key
+        assert set(g) - set(w) == {"end_reason", "friendly_loss_obstacle_m"}     # the only new keys
         for k, v in w.items():
             if k in ("approach", "speed_ratio") and isinstance(v, list):   # now padded to the obstacle slots
                 assert g[k][:len(v)] == v and all(x is None for x in g[k][len(v):]), k
