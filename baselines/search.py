@@ -1,9 +1,9 @@
 """Search over rate-limited manoeuvres: the reachability test (spec.md section 9) used as a policy.
 
-At a decision, for every env with a detected obstacle (shared detection, Eq. 2), every UAV flies
-candidate manoeuvres forward against the constant-velocity obstacles. A candidate is a target of
-:func:`~uav_formation_env.reachability.manoeuvres` (a heading in 10 deg steps all round, relative
-to the formation leader's goal direction, or a climb / dive to +-gamma_max, +-gamma_max / 2),
+At a decision, for every watched env (a detected obstacle, shared detection Eq. 2, or more than one UAV: below),
+every UAV flies candidate manoeuvres forward against the constant-velocity obstacles and the other UAVs. A
+candidate is a target of :func:`~uav_formation_env.reachability.manoeuvres` (a heading in 10 deg steps all round,
+relative to the formation leader's goal direction, or a climb / dive to +-gamma_max, +-gamma_max / 2),
 reached at the rate limits and held for one of ``hold_s`` seconds, then the nominal guidance
 (the leader to its goal, the followers to their slots, spec 5.12); or the nominal guidance
 alone; or the current plan. The choice, per env:

@@ -263,6 +263,11 @@ def test_label_and_friendly_tables_on_crafted_rows():
         "policy": "p", "counterfactual": "goal", "encounters": 5, "preset": None, "set": {}, "seed": 0, "batch": 5}})
     assert "## Friendly separation" in md and "Within d_FS = 1500 m" in md and "(so 1 come from the avoidance" in md
     assert "1 in open sky (none within d_RG = 6000 m" in md and "1 beside an obstacle" in md and "unknown" not in md
+    # a loss with no obstacle at all (None) is in open sky; a row written before the column existed is unknown
+    extra = [r for i in (5, 6) for r in _pair(i, p_loss=True, friendly=1, end="friendly_loss")]
+    del extra[2]["friendly_loss_obstacle_m"]
+    wh = mc.summarise(rows + extra, {}, mc.base_config())["friendly"]["where"]
+    assert (wh["open_sky"], wh["near_obstacle"], wh["unknown"]) == (2, 1, 1)
 
 
 @pytest.mark.parametrize("args", [["--encounters", "abc"], ["--backend", "dask"], ["--workers", "1.5"]])

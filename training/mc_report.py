@@ -93,10 +93,12 @@ def friendly_section(pairs: list[tuple[dict, dict]], d_fs: float, radius: float,
 
 def _where(lost, d_rg: float) -> dict:
     """How many friendly losses happened in open sky (the UAV's nearest obstacle at or beyond ``d_rg`` at its
-    loss), beside an obstacle (within ``d_rg``), or unknown (rows written before the column existed)."""
-    d = [p.get("friendly_loss_obstacle_m") for p, _ in lost]
-    return {"d_rg_m": d_rg, "open_sky": sum(x is not None and x >= d_rg for x in d),
-            "near_obstacle": sum(x is not None and x < d_rg for x in d), "unknown": sum(x is None for x in d)}
+    loss, or no obstacle at all: None), beside an obstacle (within ``d_rg``), or unknown (rows written before the
+    column existed: no such key)."""
+    key = "friendly_loss_obstacle_m"
+    d = [p[key] for p, _ in lost if key in p]
+    return {"d_rg_m": d_rg, "open_sky": sum(x is None or x >= d_rg for x in d),
+            "near_obstacle": sum(x is not None and x < d_rg for x in d), "unknown": len(lost) - len(d)}
 
 
 def _after_detection(lost) -> dict:
