@@ -57,7 +57,7 @@ from uav_formation_env.reachability import manoeuvres
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
-from .search_model import forward_model, gather
+from .search_model import forward_model, gather, watched
 
 #: Plan modes per env.
 NOMINAL, FORMATION, SPLIT = 0, 1, 2
@@ -198,12 +198,7 @@ class SearchPolicy(SetpointPolicy):
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
         u_nom = eq23_setpoints(state, psi_nom, gam_nom, c, e)
         alive = state.alive
-        d = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)      # (B,N,K)
-        det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)  # shared, Eq. 2
-        # an env is watched while it has a detected obstacle or more than one UAV alive: split members rejoining,
-        # or followers turned onto their slots as the leader changes, can cross on the nominal guidance far from
-        # any obstacle (docs/montecarlo.md: 45 of 48 sampled friendly losses), so its friendly test is flown too
-        threat = (det.any(-1) | (alive.sum(-1) > 1)) & alive.any(-1)
+        det, threat = watched(state, e.sensor.d_rg)     # a formation is watched in open sky too: its friendly test
         new = (det & ~self._det).any(-1)
         period = max(int(round(c.replan_s / dyn.dt)), 1)
         due = threat & (new | (state.t - self._last >= period))

@@ -31,6 +31,21 @@ def gather(a, slot):
     return a[np.arange(len(slot))[:, None], slot]        # an index, not take_along_axis: a third of the time
 
 
+def watched(state, d_rg):
+    """Shared detection (Eq. 2) and the envs the search and the shield fly forward.
+
+    Returns:
+        (det, watch): det (B, K), the obstacles some alive UAV of the env has within ``d_rg``; watch (B,), the
+        envs with a detected obstacle or more than one UAV alive (a formation is watched in open sky too: split
+        members rejoining, or followers whose slots swing round a new leader's heading, can cross on the nominal
+        guidance far from any obstacle, docs/montecarlo.md).
+    """
+    alive = state.alive
+    d = np.linalg.norm(state.obs_pos[:, None] - state.uav_pos[:, :, None], axis=-1)                   # (B,N,K)
+    det = (state.obs_mask[:, None, :] & alive[:, :, None] & (d < d_rg)).any(1)
+    return det, det.any(-1) | (alive.sum(-1) > 1)
+
+
 def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
     """(P,) horizon: the latest closest approach of a detected obstacle to a UAV flying its
     nominal guidance in a straight line, plus the pad [s] (``c``: the SearchConfig). It rests on

@@ -45,7 +45,7 @@ from uav_formation_env.config import is_real
 from .expert import nominal_guidance
 from .policy import ExpertPolicy, SetpointPolicy, config_or_default
 from .search import SearchConfig, SearchPolicy
-from .search_model import forward_model, gather
+from .search_model import forward_model, gather, watched
 
 #: What an override covers: the UAV that is predicted unsafe, or every UAV of its env.
 SCOPES = ("uav", "formation")
@@ -227,10 +227,8 @@ class ShieldPolicy:
         ws, e, c = env.world_state, env.config, self.config
         b, n = ws.alive.shape
         unsafe, clear = np.zeros((b, n), bool), np.ones((b, n), bool)
-        alive = ws.alive
-        d = np.linalg.norm(ws.obs_pos[:, None] - ws.uav_pos[:, :, None], axis=-1)                # (B,N,K)
-        det = (ws.obs_mask[:, None, :] & alive[:, :, None] & (d < e.sensor.d_rg)).any(1)     # shared, Eq. 2
-        rows = np.flatnonzero(alive.any(-1) & (det.any(-1) | (alive.sum(-1) > 1)))
+        det, watch = watched(ws, e.sensor.d_rg)
+        rows = np.flatnonzero(watch)
         if not rows.size:
             return unsafe, clear
         psi_nom, gam_nom = nominal_guidance(ws, e, c.search.freeze_radius)

@@ -124,7 +124,6 @@ def test_search_split_re_choice_weighs_obstacle_and_friendly_margins_above_their
     assert m[0]["min_separation_obstacle_m"] > env.config.sensor.d_c + 50.0
 
 
-
 def test_search_holds_friendly_separation_when_the_nominal_guidance_crosses_far_from_any_obstacle():
     """A formation whose goal lies behind it, nothing within d_RG: on the nominal guidance (GoalPolicy) the
     leader turns back and the followers, tracking slots that swing round with its heading, cross it and
