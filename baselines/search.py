@@ -8,17 +8,22 @@ reached at the rate limits and held for one of ``hold_s`` seconds, then the nomi
 (the leader to its goal, the followers to their slots, spec 5.12); or the nominal guidance
 alone; or the current plan. The choice, per env:
 
-1. **Formation manoeuvre**: every UAV on the same candidate (for a heading, one absolute
+1. **Formation manoeuvre**: every UAV on the same candidate (the formation pass; for a heading, one absolute
    heading: the formation turns together). The cheapest that keeps every UAV beyond
    ``d_C (1 + sep_margin)`` from the obstacles (or, if one is nearer already, never nearer than
    now) and every pair beyond ``friendly_margin x friendly_radius`` over the horizon.
-2. **Split**: each UAV its own cheapest safe candidate (its largest separation if none is safe);
-   a second forward pass checks the chosen paths against each other, and in every pair that
+2. **Split**: each UAV its own cheapest safe candidate (its largest separation if none is safe). The
+   leader's is read from the formation pass (it follows no one); the followers' candidates are flown
+   again behind the leader's chosen path (after its hold a follower tracks its slot around the leader,
+   so a follower's candidate judged behind a leader on that same candidate is not the path it flies).
+   A forward pass of the chosen paths checks them against each other, and in every pair that
    would come within the friendly margin, the UAV of lower priority (higher index) re-chooses
    with the other UAVs' chosen paths as moving obstacles (where no candidate is safe from both,
    the one with the largest worst margin above the loss lines, d_C and friendly_radius, each in
-   units of its safety margin). Taken when no formation manoeuvre is safe, or when it is cheaper
-   than the best one by more than ``split_cost`` and no re-choice gave up a UAV's obstacle margin.
+   units of its safety margin). Weighed when no formation manoeuvre is safe, or when the formation
+   pass's own choices are cheaper than the best one by more than ``split_cost``; taken when no formation
+   manoeuvre is safe, or when it is still cheaper by ``split_cost`` and no re-choice gave up a UAV's
+   obstacle margin.
 
 Cost: the mean distance of the UAVs to their goals at the end of the horizon [m] (0 once
 arrived: a detour costs what it delays the arrival), plus ``switch_cost`` per UAV that changes
@@ -273,21 +278,11 @@ class SearchPolicy(SetpointPolicy):
         prev_side = gather(self._side[rows], slot)[..., None]
         switch = c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))        # (P,N,M) [m]
         bonus = np.where(gather(self._own[rows], slot), 0.0, c.keep_bonus)                     # commitment
-        args = (model, tpsi, tgam, hold, req, fr_safe, switch, bonus)
-        # the roll-outs stop where a UAV falls below req; the choice reads what they leave out only in a
-        # fallback (a UAV with no candidate above req, or in a re-choice none clear of the others' paths as
-        # well): those envs are flown again in full (each env's roll-outs and choice are its own) and chosen again
-        sep, fr, d_goal, exact = model.fly_until(tpsi, tgam, hold, req)
-        picked, again = self._choose(*args, sep, fr, d_goal, exact)
-        while picked is None:
-            sub = np.flatnonzero(again)
-            sep[sub], fr[sub], d_goal[sub] = model.take(sub).fly(tpsi[sub], tgam[sub], hold[sub])
-            exact[sub] = True
-            picked, again = self._choose(*args, sep, fr, d_goal, exact)
-        choice, split, best_form, cost, sep = picked
-        self.counts["split"] += int((split & (alive.sum(-1) > 1)).sum())
+        choice, split, best_form, cost, sep = self._choose(model, tpsi, tgam, hold, req, fr_safe, switch, bonus)
+        multi = split & (alive.sum(-1) > 1)
+        self.counts["split"] += int(multi.sum())
         on_nom = (choice == C_NOM) | ~alive
-        self._mode[rows] = np.where(split & (alive.sum(-1) > 1), SPLIT, np.where(on_nom.all(-1), NOMINAL, FORMATION))
+        self._mode[rows] = np.where(multi, SPLIT, np.where(on_nom.all(-1), NOMINAL, FORMATION))
         r, cc = rows[:, None], slot
         self._own[r, cc] = on_nom
         self._target[r, cc] = np.stack([_take(tpsi, choice), _take(tgam, choice)], -1)
@@ -298,45 +293,52 @@ class SearchPolicy(SetpointPolicy):
                      "hold": _take(hold, choice), "cost": _take(cost, choice), "sep": _take(sep, choice),
                      "best_formation_cost": best_form, "horizon": model.horizon}
 
-    def _choose(self, model, tpsi, tgam, hold, req, fr_safe, switch, bonus, sep, fr, d_goal, exact):
-        """The choice of :meth:`_search` from the roll-outs (``ForwardModel.fly_until``'s): ((choice (P, N), split
-        (P,), best formation cost (P,), cost, sep (P, N, M)), None), or (None, again (P,) bool) when it would read
-        figures that are not ``exact`` of the envs ``again``."""
+    def _choose(self, model, tpsi, tgam, hold, req, fr_safe, switch, bonus):
+        """The choice of :meth:`_search`: choice (P, N), split (P,), best formation cost (P,), and the cost and
+        sep (P, N, M) the choice read (of a split env: its split pass's).
+
+        1. The formation pass: every UAV of an env on the same candidate (a follower after its hold tracks its
+           slot around the leader on that candidate). The formation manoeuvres are read from it, and the
+           leader's own cheapest safe candidate (it follows no one).
+        2. A split is weighed where no formation manoeuvre is safe, or where the formation pass's own choices
+           are cheaper than the best formation manoeuvre by ``split_cost``: the followers' candidates are flown
+           again behind the leader's own choice (the split pass), each follower takes its cheapest safe one
+           there, and the split is taken if it is still cheaper (or no formation manoeuvre is safe), after the
+           friendly re-choice (:func:`_resolve`) against the chosen paths of that pass.
+        """
         c, alive = self.config, model.alive
-        cost = d_goal + switch
-        cost[..., C_PREV] -= bonus
-        cost = np.where(alive[..., None], cost, 0.0)
-        ok = (sep >= req) | ~alive[..., None]
         n_alive = np.maximum(alive.sum(-1), 1)
+        flown = _Flown(model, tpsi, tgam, hold, req)
+        ok, own, cost = flown.own_choice(req, switch, bonus)
         # 1. one candidate for the whole formation
-        form_ok = (ok & ((fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
+        form_ok = (ok & ((flown.fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
         form_cost = np.where(form_ok, cost.sum(1) / n_alive[:, None], np.inf)
         m_form = np.argmin(form_cost, axis=-1)
         best_form = form_cost[np.arange(len(tpsi)), m_form]
         # 2. split: each UAV its own cheapest safe candidate, else its largest separation
-        stuck = ~ok.any(-1)
-        again = (stuck & ~exact.all(-1)).any(-1)
-        if again.any():
-            return None, again
-        own = np.where(stuck, np.argmax(sep, axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
-        split = (alive.sum(-1) > 1) & (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form)
-        split |= ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
+        split = ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
+        multi = (alive.sum(-1) > 1) & (split | (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form))
         choice = np.where(split[:, None], own, m_form[:, None])
-        multi = np.flatnonzero(split & (alive.sum(-1) > 1))
-        if multi.size:
-            resolved, again[multi] = _resolve(model.take(multi), tpsi[multi], tgam[multi], hold[multi], own[multi],
-                                              sep[multi], ok[multi], cost[multi], fr_safe, exact[multi])
-            if again.any():
-                return None, again
-            choice[multi] = resolved
+        sep = flown.sep
+        sub = np.flatnonzero(multi)
+        if sub.size:
+            sep, cost = sep.copy(), cost.copy()
+            lead = own[sub, 0]
+            pin = lambda a: _pin(a[sub], lead)          # every candidate's leader on its own choice
+            tpsi_s, tgam_s, hold_s = pin(tpsi), pin(tgam), pin(hold)
+            behind = _Flown(model.take(sub), tpsi_s, tgam_s, hold_s, pin(req), lead_of=flown.env(sub))
+            ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
+            resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
+            cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
             # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
-            lost = ~(_take(ok[multi], choice[multi]) | ~alive[multi]).all(-1)
-            back = np.isfinite(best_form[multi]) & (lost | (
-                _take(cost[multi], choice[multi]).sum(-1) / n_alive[multi] + c.split_cost >= best_form[multi]))
-            choice[multi[back]] = m_form[multi[back], None]      # unsafe, or the resolved split no longer pays
-            split[multi[back]] = False
-        return (choice, split, best_form, cost, sep), None
+            fin = np.isfinite(best_form[sub])
+            lost = ~(_take(ok_s, resolved) | ~alive[sub]).all(-1)
+            take = ~fin | ~lost & (_take(cost_s, resolved).sum(-1) / n_alive[sub] + c.split_cost < best_form[sub])
+            split[sub] = take
+            choice[sub] = np.where(take[:, None], resolved, m_form[sub, None])
+            sep[sub[take]], cost[sub[take]] = behind.sep[take], cost_s[take]
+        return choice, split, best_form, cost, sep
 
     def _candidates(self, psi_nom, gam_nom, alive, rows, slot, now, gamma_max, full=True):
         """Targets (P, N, M): heading, flight-path angle [rad] and hold [s] of every candidate.
@@ -379,39 +381,95 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
     return side.astype(np.int64)
 
 
-def _resolve(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
-    """Split envs: in every pair whose chosen paths come within ``fr_safe``, the UAV of lower
-    priority (higher index) re-chooses with the others' chosen paths as moving obstacles.
-    Returns the new choice (P, N) and again (P,) bool, the envs whose re-choice would read a ``sep`` that is
-    not ``exact`` (P, N, M)."""
+def _pin(a, lead):
+    """(P, N, M) ``a`` with the leader's (slot 0) row set to its candidate ``lead`` (P,) for every candidate."""
+    a = a.copy()
+    a[:, 0] = a[np.arange(len(a)), 0, lead][:, None]
+    return a
+
+
+class _Flown:
+    """Roll-out figures of candidates (P, N, M) for the choice (``ForwardModel.fly_until``'s), flown in full
+    (:meth:`complete`) only for the envs where the choice reads a figure left out.
+
+    ``lead_of``: the split pass (the leader pinned to its own choice): the formation pass's figures of each
+    env's leader, read in place of this pass's own (the same path; that pass has them in full where needed).
+    Whether a figure clears its threshold does not change when its env is completed (a roll-out stops only
+    below it), so a choice already made from ``ok`` stands.
+    """
+
+    def __init__(self, model, tpsi, tgam, hold, req, lead_of=None):
+        self.model, self.plans, self.lead_of = model, (tpsi, tgam, hold), lead_of
+        self.sep, self.fr, self.d_goal, self.exact = model.fly_until(tpsi, tgam, hold, req)
+        if lead_of is not None:
+            self._lead()
+
+    def _lead(self, envs=slice(None)):
+        sep, d_goal, exact = self.lead_of
+        self.sep[envs, 0], self.d_goal[envs, 0], self.exact[envs, 0] = sep[envs], d_goal[envs], exact[envs]
+
+    def env(self, sub):
+        """The leader's figures of envs ``sub`` on every candidate it may choose: (sep, d_goal, exact) (P', M)."""
+        return self.sep[sub, 0], self.d_goal[sub, 0], self.exact[sub, 0]
+
+    def complete(self, envs):
+        """Fly the envs ``envs`` (P,) bool in full where a figure of theirs is not exact."""
+        sub = np.flatnonzero(envs & ~self.exact.all((1, 2)))
+        if sub.size:
+            tpsi, tgam, hold = (a[sub] for a in self.plans)
+            self.sep[sub], self.fr[sub], self.d_goal[sub] = self.model.take(sub).fly(tpsi, tgam, hold)
+            self.exact[sub] = True
+            if self.lead_of is not None:
+                self._lead(sub)
+
+    def cost(self, switch, bonus):
+        """(P, N, M) [m]: the goal distance plus ``switch`` (P, N, M), minus ``bonus`` (P, N) for the current plan;
+        0 for a UAV not alive (read where exact)."""
+        cost = self.d_goal + switch
+        cost[..., C_PREV] -= bonus
+        return np.where(self.model.alive[..., None], cost, 0.0)
+
+    def own_choice(self, req, switch, bonus):
+        """Each UAV's own choice: ok (P, N, M), own (P, N), cost (P, N, M): the cheapest candidate above its
+        req, else (stuck, its env flown in full) the one with the largest separation (:meth:`cost`)."""
+        alive = self.model.alive
+        ok = (self.sep >= req) | ~alive[..., None]
+        stuck = ~ok.any(-1)
+        self.complete((stuck & ~self.exact.all(-1)).any(-1))
+        cost = self.cost(switch, bonus)
+        own = np.where(stuck, np.argmax(self.sep, axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
+        return ok, own, cost
+
+
+def _resolve(flown, choice, ok, cost, fr_safe):
+    """Split envs (the split pass ``flown``, a :class:`_Flown`): in every pair whose chosen paths come within
+    ``fr_safe``, the UAV of lower priority (higher index) re-chooses with the others' chosen paths as moving
+    obstacles. Returns the new choice (P, N)."""
+    model, (tpsi, tgam, hold) = flown.model, flown.plans
     pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
     _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
     conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
-    again = np.zeros(len(choice), bool)
     if not conf.size:
-        return choice, again
+        return choice
     out = choice.copy()
-    out[conf], again[conf] = _redo(model.take(conf), tpsi[conf], tgam[conf], hold[conf], choice[conf], sep[conf],
-                                   ok[conf], cost[conf], fr_safe, exact[conf])
-    return out, again
-
-
-def _redo(model, tpsi, tgam, hold, choice, sep, ok, cost, fr_safe, exact):
-    """The re-choice of :func:`_resolve` for envs with a conflict, and the envs whose re-choice would read a
-    ``sep`` that is not ``exact``."""
-    n = choice.shape[1]
-    alive = model.alive
-    _, pair = model.fly_against(tpsi, tgam, hold, choice, need=np.zeros(choice.shape, bool))   # chosen paths
+    sub = model.take(conf)
+    _, pair = sub.fly_against(tpsi[conf], tgam[conf], hold[conf], choice[conf],
+                              need=np.zeros(choice[conf].shape, bool))                    # the chosen paths
+    alive, n = sub.alive, choice.shape[1]
     conflict = (pair < fr_safe) & alive[:, :, None] & alive[:, None, :]
     redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
-    fr_other, _ = model.fly_against(tpsi, tgam, hold, choice, need=redo)        # read for the re-choosers only
-    good = ok & (fr_other >= fr_safe)
+    fr_other, _ = sub.fly_against(tpsi[conf], tgam[conf], hold[conf], choice[conf], need=redo)   # the re-choosers'
+    good = ok[conf] & (fr_other >= fr_safe)
     # best effort: the worst margin above its loss line (d_C, friendly_radius), each in units of its
     # safety margin; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above
-    # 900 m from a UAV (none) (validation entries 245, 250, docs/shield.md)
+    # 900 m from a UAV (none) (validation entries 245, 250, docs/shield.md). It reads every sep: flown in full
+    envs = np.zeros(len(choice), bool)
+    envs[conf] = (redo & ~good.any(-1)).any(-1)
+    flown.complete(envs)
+    sep = flown.sep[conf]
     d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
-    again = (redo & ~good.any(-1) & ~exact.all(-1)).any(-1)       # the best effort reads every sep
-    best = np.where(good.any(-1), np.argmin(np.where(good, cost, np.inf), axis=-1), np.argmax(score, axis=-1))
-    return np.where(redo, best, choice), again
+    best = np.where(good.any(-1), np.argmin(np.where(good, cost[conf], np.inf), axis=-1), np.argmax(score, axis=-1))
+    out[conf] = np.where(redo, best, choice[conf])
+    return out

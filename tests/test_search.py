@@ -7,10 +7,11 @@ from baselines import ExpertConfig
 from baselines.policy import ExpertPolicy
 from baselines.search import SearchPolicy
 from baselines.simple import GoalPolicy
+from training.runner import run_suite_entries
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.formation import slot_offsets
-from uav_formation_env.suites import base_config
+from uav_formation_env.suites import base_config, load_suite
 
 
 def test_search_avoids_a_faster_crossing_obstacle_the_spec_expert_loses():
@@ -140,3 +141,26 @@ def test_search_holds_friendly_separation_when_the_nominal_guidance_crosses_far_
         assert m[0]["success"] and m[0]["separation_loss_friendly"] == 0, (shape, goal)
         assert m[0]["min_separation_uav_m"] > 1.5 * fr and m[0]["friendly_loss_obstacle_m"] is None, (shape, goal)
         assert srch.counts["searched"] > 0
+
+
+def test_search_predicts_the_paths_it_chooses_in_a_split():
+    """Every searched plan, flown again by the forward model as chosen (each UAV its own target and hold, the
+    followers behind the leader's chosen path), keeps the separations the search read for it. Before the
+    split pass a follower's candidate was judged behind a leader flying that same candidate: in a split the
+    leader flies its own, and on 250 montecarlo encounters 8,116 followers of 8,351 split plans came nearer an
+    obstacle than the search had read (the plan was found unsafe a second later and searched again)."""
+    checked = {"split": 0, "uavs": 0}
+
+    class Checked(SearchPolicy):
+        def _search(self, rows, slot, model, *args):
+            super()._search(rows, slot, model, *args)
+            info, alive = self.info, model.alive
+            target = info["target"]
+            sep, _, _ = model.fly(target[..., :1], target[..., 1:], info["hold"][..., None])
+            np.testing.assert_allclose(np.where(alive, sep[..., 0], 0.0), np.where(alive, info["sep"], 0.0),
+                                       rtol=1e-12)
+            checked["split"] += int((info["split"] & (alive.sum(-1) > 1)).sum())
+            checked["uavs"] += int(alive.sum())
+
+    run_suite_entries(Checked(), [load_suite("encounters_v1")[j] for j in (1, 9)], workers=1)
+    assert checked["split"] >= 20 and checked["uavs"] >= 300

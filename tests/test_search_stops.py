@@ -1,9 +1,11 @@
 """The search's roll-outs that stop early (ForwardModel.fly_until) change no choice: the search flown with them
 and with every candidate flown in full (the path before them, kept here as the reference) agree at every
-decision, the encounters included where a UAV has no candidate above its threshold and the choice re-flies."""
+decision, the encounters included where a UAV has no candidate above its threshold and the choice re-flies
+(in the formation pass and in the split pass behind the leader's choice)."""
 
 import numpy as np
 
+from baselines import search
 from baselines.search import SearchPolicy
 from baselines.search_model import ForwardModel
 from training.runner import run_suite_entries
@@ -32,21 +34,23 @@ def _in_full(self, tpsi, tgam, hold, req):
 
 
 def test_search_with_stopping_roll_outs_is_the_search_in_full(monkeypatch):
-    # encounters_v1 entries 3 and 6: a UAV with no candidate above req, so the search re-flies envs (counted)
-    entries = [load_suite("encounters_v1")[j] for j in (3, 6)]
-    fly, refly = ForwardModel.fly, []
+    # encounters_v1 entries 857 and 860 (no simple escape, 43 s): UAVs with no candidate above req, so the
+    # search re-flies envs in both passes (counted: the split pass is the one with the leader's figures)
+    entries = [load_suite("encounters_v1")[j] for j in (857, 860)]
+    complete, refly = search._Flown.complete, []
 
-    def counted(self, tpsi, tgam, hold):
-        refly.append(tpsi.shape[2] > 2)        # the whole candidate set: a re-fly (a re-choice flies one each)
-        return fly(self, tpsi, tgam, hold)
+    def counted(self, envs):
+        if (envs & ~self.exact.all((1, 2))).any():
+            refly.append(self.lead_of is not None)
+        return complete(self, envs)
 
-    monkeypatch.setattr(ForwardModel, "fly", counted)
+    monkeypatch.setattr(search._Flown, "complete", counted)
     rows, log = _flight(entries)
-    assert sum(refly) >= 2
+    assert refly.count(False) >= 2 and refly.count(True) >= 2
     monkeypatch.setattr(ForwardModel, "fly_until", _in_full)
     want_rows, want_log = _flight(entries)
     assert rows == want_rows
-    assert len(log) == len(want_log) > 100
+    assert len(log) == len(want_log) > 50
     for (u, info), (want_u, want_info) in zip(log, want_log):
         np.testing.assert_array_equal(u, want_u)
         assert info.keys() == want_info.keys()
