@@ -76,8 +76,10 @@ _ON_COURSE = np.radians(5.0)
 class SearchConfig(NominalGains):
     """Parameters of :class:`SearchPolicy`.
 
-    The defaults of the margins, holds, refresh and split cost were chosen by comparing a few
-    variants on every fifth entry of ``encounters_v0`` (success 43 % -> 59 % there); the other
+    The defaults of the margins, holds and split cost were chosen by comparing a few variants on
+    every fifth entry of ``encounters_v0`` (success 43 % -> 59 % there); ``refresh_s`` (8 s before)
+    on the validation sets of ``benchmarks/validation.py`` (seeds 777 and 778: the same losses, 16 %
+    less time; coarser headings or fewer holds lost more, docs/performance.md). The published
     suites played no part in the choice.
 
     Attributes:
@@ -113,7 +115,7 @@ class SearchConfig(NominalGains):
     horizon_max: float = 120.0
     horizon_pad: float = 30.0
     replan_s: float = 1.0
-    refresh_s: float = 8.0
+    refresh_s: float = 16.0
     switch_cost: float = 500.0
     keep_bonus: float = 500.0
     split_cost: float = 500.0

@@ -163,4 +163,4 @@ def test_search_predicts_the_paths_it_chooses_in_a_split():
             checked["uavs"] += int(alive.sum())
 
     run_suite_entries(Checked(), [load_suite("encounters_v1")[j] for j in (1, 9)], workers=1)
-    assert checked["split"] >= 20 and checked["uavs"] >= 300
+    assert checked["split"] >= 20 and checked["uavs"] >= 200
