@@ -328,7 +328,7 @@ class SearchPolicy(SetpointPolicy):
             lead = own[sub, 0]
             pin = lambda a: _pin(a[sub], lead)          # every candidate's leader on its own choice
             tpsi_s, tgam_s, hold_s = pin(tpsi), pin(tgam), pin(hold)
-            behind = _Flown(model.take(sub), tpsi_s, tgam_s, hold_s, pin(req), lead_of=flown.env(sub))
+            behind = _Flown(model.take(sub), tpsi_s, tgam_s, hold_s, pin(req), lead_of=flown.leader(sub))
             ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
             resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
             cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
@@ -410,8 +410,8 @@ class _Flown:
         sep, d_goal, exact = self.lead_of
         self.sep[envs, 0], self.d_goal[envs, 0], self.exact[envs, 0] = sep[envs], d_goal[envs], exact[envs]
 
-    def env(self, sub):
-        """The leader's figures of envs ``sub`` on every candidate it may choose: (sep, d_goal, exact) (P', M)."""
+    def leader(self, sub):
+        """The leader's figures of envs ``sub`` on every candidate: (sep, d_goal, exact), each (P', M)."""
         return self.sep[sub, 0], self.d_goal[sub, 0], self.exact[sub, 0]
 
     def complete(self, envs):
