@@ -6,11 +6,13 @@ import json
 import math
 import os
 import re
+import warnings
 
 import numpy as np
 import pytest
 
 from training import montecarlo as mc
+from training.batch_runs import code_version
 from training.cli import main
 
 # a cheap encounter model: small formations, few head-on obstacles starting near d_RG (short episodes)
@@ -138,6 +140,8 @@ def test_two_workers_with_queued_runs_and_batches_drawn_ahead_give_the_same_rows
 
 
 def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path):
+    """A resume flies only the missing batches and writes the uninterrupted run's rows and report; state.json records
+    the code of each run (a resume by other code warns that the report mixes the two)."""
     full_out, _ = full_run
     out = tmp_path / "mc"
 
@@ -159,9 +163,18 @@ def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path)
         mc.run_montecarlo("goal", out=tmp_path / "broken", resume=True, **RUN)
     with pytest.raises(ValueError, match="other settings.*seed"):
         mc.run_montecarlo("goal", out=out, resume=True, **{**RUN, "seed": 4})
+    state = json.loads((out / mc.STATE_FILE).read_text())
+    assert state["code"] == [code_version()]
+    (out / mc.STATE_FILE).write_text(json.dumps({**state, "code": ["0.0.1+0123456789ab"]}))   # other code flew so far
     flown = []
-    mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, plots=False, **RUN)
+    with pytest.warns(UserWarning, match=r"flown by 0\.0\.1\+0123456789ab, this run is .*will mix"):
+        mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, plots=False, **RUN)
     assert flown == [2]                                    # only the missing batch is flown again
+    assert json.loads((out / mc.STATE_FILE).read_text())["code"] == ["0.0.1+0123456789ab", code_version()]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                      # the same code again: no warning, nothing flown
+        mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, plots=False, **RUN)
+    assert flown == [2] and json.loads((out / mc.STATE_FILE).read_text())["code"][-1] == code_version()
     assert _rows(out) == _rows(full_out)
     assert (out / "report.md").read_text() == (full_out / "report.md").read_text()
     assert (out / "report.json").read_text() == (full_out / "report.json").read_text()

@@ -13,7 +13,9 @@ import dataclasses
 import json
 import math
 import os
+import subprocess
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -106,6 +108,25 @@ def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:
         raise ValueError(f"--rows must be an integer >= 1, got {rows!r}")
 
 
+def code_version() -> str:
+    """The package version, and in a git checkout its commit (``0.1.0+4cc2220c1b2d``, ``+dirty`` with changes to
+    the package's code not committed); ``state.json`` records it, so a resumed run says when other code flew
+    its earlier rows (the rows do not record it)."""
+    from uav_formation_env import __version__
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode:
+            return __version__
+        dirty = subprocess.run(["git", "-C", str(root), "diff", "--quiet", "HEAD", "--", "uav_formation_env",
+                                "baselines", "training"], capture_output=True, timeout=10).returncode
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__}+{head.stdout.strip()}" + ("+dirty" if dirty else "")
+
+
 def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: int, per_encounter: int = 2,
               kind: str = "montecarlo", extendable: bool = False) -> dict:
     """Start or resume the row stream of a batched run in ``out``; returns the finished batches.
@@ -113,16 +134,25 @@ def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: i
     A new run refuses a folder that holds rows. ``resume`` checks that ``state.json`` holds the same
     ``settings`` (with ``extendable``, more encounters may extend a run whose batches were all full:
     batch i is drawn alike either way), keeps only the complete batches of ``rows.jsonl`` (so it never
-    holds a batch twice) and returns them as {batch index: rows}. Either way ``state.json`` is written.
+    holds a batch twice) and returns them as {batch index: rows}. Either way ``state.json`` is written, with
+    ``code``: the :func:`code_version` of every run that flew into the folder, in order; a resume by other code
+    than the last warns (UserWarning) that the report will mix the two.
     """
     state_path, rows_path = out / STATE_FILE, out / ROWS_FILE
+    code = [code_version()]
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
         try:
-            old = json.loads(state_path.read_text())["settings"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            state = json.loads(state_path.read_text())
+            old = state["settings"]
+            before = list(state.get("code", []))
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"--resume: {state_path} is not a {kind} state file ({exc!r})") from exc
+        if before and before[-1] != code[0]:
+            warnings.warn(f"--resume: the rows in {out} so far were flown by {before[-1]}, this run is {code[0]}: "
+                          f"the report will mix the two", UserWarning, stacklevel=2)
+        code = before + code if not before or before[-1] != code[0] else before
         extend = extendable and _is_int(old.get("encounters"), 1) and old["encounters"] % batch == 0 \
             and encounters >= old["encounters"]
         diff = sorted(k for k in settings if old.get(k) != settings[k] and not (k == "encounters" and extend))
@@ -137,7 +167,7 @@ def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: i
         out.mkdir(parents=True, exist_ok=True)
         rows_path.write_text("")
         done = {}
-    write_atomic(state_path, json.dumps({"settings": settings}, indent=1))
+    write_atomic(state_path, json.dumps({"settings": settings, "code": code}, indent=1))
     return done
 
 
