@@ -325,10 +325,8 @@ class SearchPolicy(SetpointPolicy):
         sub = np.flatnonzero(multi)
         if sub.size:
             sep, cost = sep.copy(), cost.copy()
-            lead = own[sub, 0]
-            pin = lambda a: _pin(a[sub], lead)          # every candidate's leader on its own choice
-            tpsi_s, tgam_s, hold_s = pin(tpsi), pin(tgam), pin(hold)
-            behind = _Flown(model.take(sub), tpsi_s, tgam_s, hold_s, pin(req), lead_of=flown.leader(sub))
+            pin = lambda a: _pinned(a, sub, own[sub, 0])          # every candidate's leader on its own choice
+            behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub))
             ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
             resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
             cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
@@ -383,11 +381,11 @@ def _side_code(tpsi, tgam, psi_nom, gam_nom):
     return side.astype(np.int64)
 
 
-def _pin(a, lead):
-    """(P, N, M) ``a`` with the leader's (slot 0) row set to its candidate ``lead`` (P,) for every candidate."""
-    a = a.copy()
-    a[:, 0] = a[np.arange(len(a)), 0, lead][:, None]
-    return a
+def _pinned(a, sub, lead):
+    """``a[sub]`` (P', N, M) with the leader's (slot 0) row set to its candidate ``lead`` (P',) for every candidate."""
+    out = a[sub]
+    out[:, 0] = out[np.arange(len(sub)), 0, lead][:, None]
+    return out
 
 
 class _Flown:
@@ -453,14 +451,12 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
     if not conf.size:
         return choice
-    out = choice.copy()
-    sub = model.take(conf)
-    _, pair = sub.fly_against(tpsi[conf], tgam[conf], hold[conf], choice[conf],
-                              need=np.zeros(choice[conf].shape, bool))                    # the chosen paths
+    out, sub, plans, mine = choice.copy(), model.take(conf), (tpsi[conf], tgam[conf], hold[conf]), choice[conf]
+    _, pair = sub.fly_against(*plans, mine, need=np.zeros(mine.shape, bool))             # the chosen paths
     alive, n = sub.alive, choice.shape[1]
     conflict = (pair < fr_safe) & alive[:, :, None] & alive[:, None, :]
     redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
-    fr_other, _ = sub.fly_against(tpsi[conf], tgam[conf], hold[conf], choice[conf], need=redo)   # the re-choosers'
+    fr_other, _ = sub.fly_against(*plans, mine, need=redo)                                # the re-choosers'
     good = ok[conf] & (fr_other >= fr_safe)
     # best effort: the worst margin above its loss line (d_C, friendly_radius), each in units of its
     # safety margin; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above
@@ -473,5 +469,5 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))
     best = np.where(good.any(-1), np.argmin(np.where(good, cost[conf], np.inf), axis=-1), np.argmax(score, axis=-1))
-    out[conf] = np.where(redo, best, choice[conf])
+    out[conf] = np.where(redo, best, mine)
     return out

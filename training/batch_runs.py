@@ -139,7 +139,8 @@ def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: i
     than the last warns (UserWarning) that the report will mix the two.
     """
     state_path, rows_path = out / STATE_FILE, out / ROWS_FILE
-    code = [code_version()]
+    now = code_version()
+    code = [now]
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no {state_path} (nothing to resume); run without --resume")
@@ -149,10 +150,10 @@ def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: i
             before = list(state.get("code", []))
         except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"--resume: {state_path} is not a {kind} state file ({exc!r})") from exc
-        if before and before[-1] != code[0]:
-            warnings.warn(f"--resume: the rows in {out} so far were flown by {before[-1]}, this run is {code[0]}: "
+        if before[-1:] not in ([], [now]):
+            warnings.warn(f"--resume: the rows in {out} so far were flown by {before[-1]}, this run is {now}: "
                           f"the report will mix the two", UserWarning, stacklevel=2)
-        code = before + code if not before or before[-1] != code[0] else before
+        code = before if before[-1:] == [now] else before + [now]
         extend = extendable and _is_int(old.get("encounters"), 1) and old["encounters"] % batch == 0 \
             and encounters >= old["encounters"]
         diff = sorted(k for k in settings if old.get(k) != settings[k] and not (k == "encounters" and extend))
