@@ -10,7 +10,7 @@ alone; or the current plan. The choice, per env:
 
 1. **Formation manoeuvre**: every UAV on the same candidate (the formation pass; for a heading, one absolute
    heading: the formation turns together). The cheapest that keeps every UAV beyond
-   ``d_C (1 + sep_margin)`` from the obstacles (or, if one is nearer already, never nearer than
+   ``d_C (1 + sep_margin)`` from each obstacle (or, from one nearer already, never nearer to it than
    now) and every pair beyond ``friendly_margin x friendly_radius`` over the horizon.
 2. **Split**: each UAV its own cheapest safe candidate (its largest separation if none is safe). The
    leader's is read from the formation pass (it follows no one); the followers' candidates are flown
@@ -62,7 +62,7 @@ from uav_formation_env.reachability import manoeuvres
 
 from .expert import nominal_guidance
 from .policy import SetpointPolicy, config_or_default
-from .search_model import forward_model, gather, watched
+from .search_model import clears, forward_model, gather, nearest, watched
 
 #: Plan modes per env.
 NOMINAL, FORMATION, SPLIT = 0, 1, 2
@@ -243,23 +243,29 @@ class SearchPolicy(SetpointPolicy):
         model, slot = forward_model(state, rows, det, psi_nom, gam_nom, e, c)
         s = model.s
         psi_nom, gam_nom = gather(psi_nom, slot), gather(gam_nom, slot)
-        d_now = model.obstacle_distance()                                                # (P,N)
-        d_req = np.minimum(e.sensor.d_c * (1.0 + c.sep_margin), d_now)
-        d_keep = np.minimum(e.sensor.d_c * (1.0 + c.keep_margin), d_now)   # the current plan: hysteresis
         fr_safe = c.friendly_margin * e.episode.friendly_radius
         alive = s.alive
         tpsi, tgam, hold = self._candidates(psi_nom, gam_nom, alive, rows, slot, now, e.dynamics.gamma_max,
                                             full=not check)
+        req = self._requirement(model, tpsi.shape[2])
         if check:
-            return self._check(rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now)
-        self._search(rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now)
+            return self._check(rows, model, tpsi, tgam, hold, req, fr_safe, new, now)
+        self._search(rows, slot, model, tpsi, tgam, hold, req, fr_safe, psi_nom, gam_nom, now)
 
-    def _check(self, rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now):
+    def _requirement(self, model, n_cand):
+        """(P, N, M, K) the separation every candidate must keep from each detected obstacle [m]:
+        d_C (1 + sep_margin), the current plan (C_PREV) d_C (1 + keep_margin) (hysteresis), or, from an
+        obstacle nearer already, never nearer than now (:meth:`ForwardModel.requirement`)."""
+        d_c, c = self._env_config.sensor.d_c, self.config
+        r = np.full(n_cand, d_c * (1.0 + c.sep_margin))
+        r[C_PREV] = d_c * (1.0 + c.keep_margin)
+        return model.requirement(r)
+
+    def _check(self, rows, model, tpsi, tgam, hold, req, fr_safe, new, now):
         """The nominal guidance and the current plan of envs ``rows``; returns those to search."""
         c, alive = self.config, model.alive
-        req = np.stack([d_req, d_keep], -1)
-        sep, fr, _, _ = model.fly_until(tpsi, tgam, hold, req)     # only sep >= req and fr >= fr_safe are read
-        safe = (((sep >= req) & (fr >= fr_safe)) | ~alive[..., None]).all(1)               # (P,2)
+        sep, fr, _, _ = model.fly_until(tpsi, tgam, hold, req)    # only clears(sep, req), fr >= fr_safe are read
+        safe = ((clears(sep, req) & (fr >= fr_safe)) | ~alive[..., None]).all(1)           # (P,2)
         nominal = safe[:, C_NOM]
         keep = ~nominal & safe[:, C_PREV] & (self._mode[rows] != NOMINAL) & ~new & (
             now - self._searched[rows] < c.refresh_s)
@@ -270,12 +276,10 @@ class SearchPolicy(SetpointPolicy):
         self._side[r_nom] = 0
         return rows[~nominal & ~keep]
 
-    def _search(self, rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now):
+    def _search(self, rows, slot, model, tpsi, tgam, hold, req, fr_safe, psi_nom, gam_nom, now):
         """Fly every candidate for envs ``rows`` (P,) and store the chosen plans."""
         c, alive = self.config, model.alive
         self.counts["searched"] += len(rows)
-        req = np.repeat(d_req[..., None], tpsi.shape[2], -1)
-        req[..., C_PREV] = d_keep
         side = _side_code(tpsi, tgam, psi_nom, gam_nom)
         prev_side = gather(self._side[rows], slot)[..., None]
         switch = c.switch_cost * ((side != 0) & (prev_side != 0) & (side != prev_side))        # (P,N,M) [m]
@@ -321,7 +325,7 @@ class SearchPolicy(SetpointPolicy):
         split = ~np.isfinite(best_form)                 # no safe formation manoeuvre (or one UAV)
         multi = (alive.sum(-1) > 1) & (split | (_take(cost, own).sum(-1) / n_alive + c.split_cost < best_form))
         choice = np.where(split[:, None], own, m_form[:, None])
-        sep = flown.sep
+        sep = nearest(flown.sep)
         sub = np.flatnonzero(multi)
         if sub.size:
             sep, cost = sep.copy(), cost.copy()
@@ -337,7 +341,7 @@ class SearchPolicy(SetpointPolicy):
             take = ~fin | ~lost & (_take(cost_s, resolved).sum(-1) / n_alive[sub] + c.split_cost < best_form[sub])
             split[sub] = take
             choice[sub] = np.where(take[:, None], resolved, m_form[sub, None])
-            sep[sub[take]], cost[sub[take]] = behind.sep[take], cost_s[take]
+            sep[sub[take]], cost[sub[take]] = nearest(behind.sep[take]), cost_s[take]
         return choice, split, best_form, cost, sep
 
     def _candidates(self, psi_nom, gam_nom, alive, rows, slot, now, gamma_max, full=True):
@@ -433,11 +437,11 @@ class _Flown:
         """Each UAV's own choice: ok (P, N, M), own (P, N), cost (P, N, M): the cheapest candidate above its
         req, else (stuck, its env flown in full) the one with the largest separation (:meth:`cost`)."""
         alive = self.model.alive
-        ok = (self.sep >= req) | ~alive[..., None]
+        ok = clears(self.sep, req) | ~alive[..., None]
         stuck = ~ok.any(-1)
         self.complete((stuck & ~self.exact.all(-1)).any(-1))
         cost = self.cost(switch, bonus)
-        own = np.where(stuck, np.argmax(self.sep, axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
+        own = np.where(stuck, np.argmax(nearest(self.sep), axis=-1), np.argmin(np.where(ok, cost, np.inf), axis=-1))
         return ok, own, cost
 
 
@@ -464,7 +468,7 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     envs = np.zeros(len(choice), bool)
     envs[conf] = (redo & ~good.any(-1)).any(-1)
     flown.complete(envs)
-    sep = flown.sep[conf]
+    sep = nearest(flown.sep[conf])
     d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
     score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
                        (fr_other - r_f) / max(fr_safe - r_f, 1.0))

@@ -31,6 +31,17 @@ def gather(a, slot):
     return a[np.arange(len(slot))[:, None], slot]        # an index, not take_along_axis: a third of the time
 
 
+def nearest(sep):
+    """(..., M) distance to the nearest obstacle of per-obstacle separations ``sep`` (..., M, K) [m] (inf: none)."""
+    return sep.min(-1, initial=np.inf)
+
+
+def clears(sep, req):
+    """(..., M) bool: ``sep`` (..., M, K) at or beyond its threshold ``req`` (:meth:`ForwardModel.requirement`)
+    for every obstacle."""
+    return (sep >= req).all(-1)
+
+
 def watched(state, d_rg):
     """Shared detection (Eq. 2) and the envs the search and the shield fly forward.
 
@@ -104,10 +115,17 @@ class ForwardModel:
         self.alive = s.alive
         self.dt = search_config.plan_dt
 
-    def obstacle_distance(self):
-        """(P, N) distance of every UAV to its nearest detected obstacle now [m] (inf: none)."""
+    def obstacle_distances(self):
+        """(P, N, K) distance of every UAV to every detected obstacle now [m] (inf: a slot not detected)."""
         d = np.linalg.norm(self.obs_pos[:, None] - self.s.uav_pos[:, :, None], axis=-1)
-        return np.where(self.valid[:, None, :], d, np.inf).min(-1, initial=np.inf)
+        return np.where(self.valid[:, None, :], d, np.inf)
+
+    def requirement(self, r):
+        """(P, N, M, K) thresholds per obstacle of separations ``r`` [m] ((M,) or (P, N, M)): ``r`` from each
+        detected obstacle, or, from one nearer already, never nearer than now. A requirement per obstacle,
+        not per UAV: a UAV near one obstacle (a failed UAV beside it, say) may not close on another to that
+        distance. Read with :func:`clears`."""
+        return np.minimum(np.asarray(r, float)[..., None], self.obstacle_distances()[:, :, None, :])
 
     def take(self, sub):
         return ForwardModel(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
@@ -147,7 +165,8 @@ class ForwardModel:
         """Fly every (UAV, candidate) (P, N, M) forward.
 
         Returns:
-            sep: (P, N, M) minimum distance to the detected obstacles over (0, horizon] [m];
+            sep: (P, N, M, K) minimum distance to each detected obstacle over (0, horizon] [m] (:func:`nearest`,
+            :func:`clears`);
             fr: (P, N, M) minimum distance to any other UAV flying the same candidate [m];
             d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
         """
@@ -155,14 +174,15 @@ class ForwardModel:
         return np.sqrt(sep2), np.sqrt(fr2), d_goal
 
     def fly_until(self, tpsi, tgam, hold, req):
-        """:meth:`fly` for a caller that reads a UAV's figures of a candidate only while ``sep >= req``.
+        """:meth:`fly` for a caller that reads a UAV's figures of a candidate only while ``clears(sep, req)``.
 
         Args:
-            req: (P, N, M) separations [m]: a UAV whose obstacle distance falls below its req is flown no further.
+            req: (P, N, M, K) separations per obstacle [m] (:meth:`requirement`): a UAV whose distance to some
+                obstacle falls below its req is flown no further.
 
         Returns:
-            (sep, fr, d_goal, exact): as :meth:`fly` where ``exact`` (P, N, M) is true; elsewhere sep is below
-            req (the minimum so far) and d_goal unknown. ``fr`` of a candidate is :meth:`fly`'s where every
+            (sep, fr, d_goal, exact): as :meth:`fly` where ``exact`` (P, N, M) is true; elsewhere sep holds the
+            minima so far (one below its req) and d_goal is unknown. ``fr`` of a candidate is :meth:`fly`'s where every
             alive UAV is ``exact`` (``dynamics.search_rollouts`` with ``req``).
         """
         sep2, fr2, d_goal, exact = self._rollouts(tpsi, tgam, hold, req=np.ascontiguousarray(req, dtype=float))

@@ -12,8 +12,8 @@
    pessimistic reading of a rate command: a policy that is turning away must keep turning to be
    let through, so a policy that under-turns is caught before it is too late, not after;
 3. a UAV whose predicted minimum distance to a detected obstacle falls below
-   ``d_C (1 + sep_margin)`` (or below its distance now, if it is nearer already), or to another UAV
-   below ``friendly_margin x friendly_radius``, is overridden: every UAV of its env flies the
+   ``d_C (1 + sep_margin)`` (or below its distance now to that obstacle, if it is nearer already), or to
+   another UAV below ``friendly_margin x friendly_radius``, is overridden: every UAV of its env flies the
    :class:`~baselines.search.SearchPolicy` command (``scope="uav"``: that UAV alone; the
    formation scope keeps friendly separation better, measured in docs/shield.md);
 4. **hysteresis:** an override is held for at least ``min_override_s`` after the last unsafe
@@ -45,7 +45,7 @@ from uav_formation_env.config import is_real
 from .expert import nominal_guidance
 from .policy import ExpertPolicy, SetpointPolicy, config_or_default
 from .search import SearchConfig, SearchPolicy
-from .search_model import forward_model, gather, watched
+from .search_model import clears, forward_model, gather, watched
 
 #: What an override covers: the UAV that is predicted unsafe, or every UAV of its env.
 SCOPES = ("uav", "formation")
@@ -236,11 +236,10 @@ class ShieldPolicy:
         u_c = gather(u[rows], slot)                                                          # (P,n,2)
         hold = np.full(u_c.shape[:2] + (1,), c.hold_s)
         sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)
-        sep, fr = sep[..., 0], fr[..., 0]
-        d_now, d_c = model.obstacle_distance(), e.sensor.d_c
+        fr, d_c = fr[..., 0], e.sensor.d_c
         fr_safe = c.friendly_margin * e.episode.friendly_radius
-        bad = (sep < np.minimum(d_c * (1.0 + c.sep_margin), d_now)) | (fr < fr_safe)
-        good = (sep >= np.minimum(d_c * (1.0 + c.release_margin), d_now)) & (fr >= fr_safe)
+        bad = ~clears(sep, model.requirement([d_c * (1.0 + c.sep_margin)]))[..., 0] | (fr < fr_safe)
+        good = clears(sep, model.requirement([d_c * (1.0 + c.release_margin)]))[..., 0] & (fr >= fr_safe)
         live = model.alive
         r = rows[:, None]
         unsafe[r, slot] = bad & live

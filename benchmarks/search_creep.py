@@ -3,10 +3,10 @@
 Replays validation entries (``benchmarks/validation.py``, v1 rules) one at a time and prints, for
 every check or search of the UAV that comes nearest to an obstacle in the episode: the distance
 to the nearest detected obstacle, what the search did (``nominal`` / ``kept`` plan / full
-``search``), the rule that set the requirement (``keep``: inside d_C (1 + sep_margin), never nearer
-than now; ``norm``: beyond it), the requirement, the chosen plan's predicted minimum and its
-predicted distance one model step (``plan_dt``) ahead beside the realised one; for a full search
-also the env's mode (F formation, S split), the UAV's best candidate separation, whether the chosen
+``search``), the rule that set the requirement at the obstacle nearest now (``keep``: inside
+d_C (1 + sep_margin), never nearer than now; ``norm``: beyond it), that requirement, the chosen plan's
+predicted minimum and its predicted distance one model step (``plan_dt``) ahead beside the realised one;
+for a full search also the env's mode (F formation, S split), the UAV's best candidate separation, whether the chosen
 candidate meets the requirement, how many of the UAV's candidates do, and how many formation
 manoeuvres are safe. Diagnostic only (issue 13, docs/shield.md).
 Run: ``python benchmarks/search_creep.py search shield:ppo --entries 272 297 [--band 3045]``.
@@ -19,6 +19,7 @@ import argparse
 import numpy as np
 
 from baselines.search import C_NOM, C_PREV, FORMATION, SPLIT, SearchPolicy, _take
+from baselines.search_model import clears, nearest
 from baselines.shield import ShieldPolicy
 from benchmarks.validation import validation_entries
 from training.policies import resolve_policy
@@ -37,28 +38,33 @@ class TracedSearch(SearchPolicy):
     def _next(model, tpsi, tgam, hold, choice):
         """(P, n) predicted nearest-obstacle distance one model step ahead on the chosen candidates [m]."""
         pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
-        _, _, (x, y, z), _ = next(model._steps(pick(tpsi), pick(tgam), pick(hold)))
+        pos, _ = model.trajectories(pick(tpsi), pick(tgam), pick(hold))                  # (P,S,n,1,3)
         o = model.obs_pos + model.obs_vel * model.dt                                           # (P,K,3)
-        d = np.sqrt((o[:, None, :, 0] - x) ** 2 + (o[:, None, :, 1] - y) ** 2 + (o[:, None, :, 2] - z) ** 2)
-        return np.where(model.valid[:, None], d, np.inf).min(-1)
+        d = np.linalg.norm(o[:, None] - pos[:, 0, :, 0, None], axis=-1)                        # (P,n,K)
+        return np.where(model.valid[:, None], d, np.inf).min(-1, initial=np.inf)
 
-    def _record(self, kind, slot, model, d_req, pred_min, pred_next, now, extra=None):
-        d_now = model.obstacle_distance()
+    def _record(self, kind, slot, model, req, pred_min, pred_next, now, extra=None):
+        """One log line per alive UAV; req (P, n, K): the chosen candidates' thresholds per obstacle, printed
+        for the obstacle nearest now."""
+        d_all = model.obstacle_distances()
+        near = d_all.argmin(-1, keepdims=True) if d_all.shape[-1] else np.zeros(d_all.shape[:2] + (1,), int)
+        d_now = np.take_along_axis(d_all, near, -1)[..., 0] if d_all.shape[-1] else np.full(d_all.shape[:2], np.inf)
+        req_now = np.take_along_axis(req, near, -1)[..., 0] if req.shape[-1] else np.full(d_all.shape[:2], np.inf)
         band = self._env_config.sensor.d_c * (1.0 + self.config.sep_margin)
         for p in range(len(slot)):
             for j, i in enumerate(slot[p]):
                 if model.alive[p, j]:
                     self.log.append({"t": float(now[p]), "uav": int(i), "kind": str(kind[p]),
-                                     "rule": "keep" if d_req[p, j] < band - 1e-6 else "norm", "d": float(d_now[p, j]),
-                                     "req": float(d_req[p, j]), "pred_min": float(pred_min[p, j]),
+                                     "rule": "keep" if d_now[p, j] < band else "norm", "d": float(d_now[p, j]),
+                                     "req": float(req_now[p, j]), "pred_min": float(pred_min[p, j]),
                                      "pred_next": float(pred_next[p, j]), **(extra(p, j) if extra else {})})
 
     def _plan(self, state, rows, det, new, psi_nom, gam_nom, now, check=True):
         self._state = state     # _check needs the UAV slots of the compacted model
         return super()._plan(state, rows, det, new, psi_nom, gam_nom, now, check)
 
-    def _check(self, rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now):
-        out = super()._check(rows, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, new, now)
+    def _check(self, rows, model, tpsi, tgam, hold, req, fr_safe, new, now):
+        out = super()._check(rows, model, tpsi, tgam, hold, req, fr_safe, new, now)
         done = np.flatnonzero(~np.isin(rows, out))          # nominal or kept: no search follows
         if done.size:
             sub = model.take(done)
@@ -66,23 +72,22 @@ class TracedSearch(SearchPolicy):
             nominal = self._mode[rows[done]] == 0
             choice = np.where(nominal, C_NOM, C_PREV)[:, None].repeat(tpsi.shape[1], 1)
             sep, _, _ = sub.fly(tpsi[done], tgam[done], hold[done])
-            self._record(np.where(nominal, "nominal", "kept"), slot, sub, d_req[done], _take(sep, choice),
-                         self._next(sub, tpsi[done], tgam[done], hold[done], choice), now[done])
+            self._record(np.where(nominal, "nominal", "kept"), slot, sub, _take(req[done], choice),
+                         _take(nearest(sep), choice), self._next(sub, tpsi[done], tgam[done], hold[done], choice),
+                         now[done])
         return out
 
-    def _search(self, rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now):
-        super()._search(rows, slot, model, tpsi, tgam, hold, d_req, d_keep, fr_safe, psi_nom, gam_nom, now)
+    def _search(self, rows, slot, model, tpsi, tgam, hold, req, fr_safe, psi_nom, gam_nom, now):
+        super()._search(rows, slot, model, tpsi, tgam, hold, req, fr_safe, psi_nom, gam_nom, now)
         choice = self.info["choice"]
         sep, fr, _ = model.fly(tpsi, tgam, hold)                # again: the search keeps no per-candidate arrays
-        req = np.repeat(d_req[..., None], tpsi.shape[2], -1)
-        req[..., C_PREV] = d_keep
-        ok = sep >= req
+        ok = clears(sep, req)
         n_form = (((ok & (fr >= fr_safe)) | ~model.alive[..., None]).all(1)).sum(-1)
-        mode = self._mode[rows]
+        mode, best = self._mode[rows], nearest(sep).max(-1)
         extra = lambda p, j: {"mode": "F" if mode[p] == FORMATION else "S" if mode[p] == SPLIT else "N",
-                              "best": float(sep[p, j].max()), "chosen_ok": bool(ok[p, j, choice[p, j]]),
+                              "best": float(best[p, j]), "chosen_ok": bool(ok[p, j, choice[p, j]]),
                               "n_ok": int(ok[p, j].sum()), "n_form": int(n_form[p])}
-        self._record(["search"] * len(rows), slot, model, d_req, self.info["sep"],
+        self._record(["search"] * len(rows), slot, model, _take(req, choice), self.info["sep"],
                      self._next(model, tpsi, tgam, hold, choice), now, extra)
 
 

@@ -1,15 +1,19 @@
 """The search policy (baselines/search.py): avoidance, commitment, formation keeping."""
 
+import dataclasses
+
 import numpy as np
 from policy_helpers import GOAL_BEHIND, env_of, fly, goal_behind, random_env, sign_changes, single
 
 from baselines import ExpertConfig
 from baselines.policy import ExpertPolicy
 from baselines.search import SearchPolicy
+from baselines.search_model import nearest
 from baselines.simple import GoalPolicy
 from training.runner import run_suite_entries
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
+from uav_formation_env.config import PerturbationConfig
 from uav_formation_env.formation import slot_offsets
 from uav_formation_env.suites import base_config, load_suite
 
@@ -157,10 +161,39 @@ def test_search_predicts_the_paths_it_chooses_in_a_split():
             info, alive = self.info, model.alive
             target = info["target"]
             sep, _, _ = model.fly(target[..., :1], target[..., 1:], info["hold"][..., None])
-            np.testing.assert_allclose(np.where(alive, sep[..., 0], 0.0), np.where(alive, info["sep"], 0.0),
+            np.testing.assert_allclose(np.where(alive, nearest(sep)[..., 0], 0.0), np.where(alive, info["sep"], 0.0),
                                        rtol=1e-12)
             checked["split"] += int((info["split"] & (alive.sum(-1) > 1)).sum())
             checked["uavs"] += int(alive.sum())
 
     run_suite_entries(Checked(), [load_suite("encounters_v1")[j] for j in (1, 9)], workers=1)
     assert checked["split"] >= 20 and checked["uavs"] >= 200
+
+
+
+def test_search_keeps_its_margin_from_an_obstacle_while_a_failed_uav_flies_beside_it():
+    """The requirement is per obstacle. Two UAVs 1,500 m apart, one fails at the reset (it flies on as an
+    obstacle slot, judged at the friendly radius); a head-on obstacle 2,000 m off the other's path, beyond
+    the failed UAV. A requirement per UAV (d_C (1 + sep_margin), or the nearest obstacle's distance now if
+    less: 1,500 m for every obstacle) lost it (measured: 2,898 m at 119.5 s); now it passes beyond d_C (3,101 m)."""
+    slots = np.array([[0.0, 0.0, 0.0], [0.0, 1500.0, 0.0]])
+    sc = ScenarioConfig(name="beside_failed", uav_pos=slots, uav_psi=np.zeros(2), uav_gamma=np.zeros(2),
+                        obs_pos=np.array([[16000.0, 0.0, 0.0]]), obs_vel=np.array([[-60.0, 0.0, 0.0]]),
+                        goal=np.array([40000.0, 0.0, 0.0]), slots=slots, t_end=400.0)
+    cfg = dataclasses.replace(base_config({}), perturb=PerturbationConfig(failure_t=0.0))
+    env = BatchedEnv(sc, 1, cfg, labels=False)
+    env.reset(seeds=[0], observe=False)
+    st, f = env.state, int(env._fail_uav[0])
+    j = 1 - f
+    obs = st.obs_pos.copy()
+    obs[0, 0] = st.uav_pos[0, j] + [16000.0, 2000.0 * np.sign(st.uav_pos[0, f, 1] - st.uav_pos[0, j, 1]), 0.0]
+    env.state = st.evolve(obs_pos=obs)
+    assert np.linalg.norm(env.state.obs_pos[0, 1] - env.state.uav_pos[0, j]) == 1500.0    # the failed UAV
+    policy = SearchPolicy()
+    policy.reset(env, np.arange(1))
+    near = np.inf
+    for _ in range(300):           # 150 s: the head-on obstacle passes at about 138 s
+        _, _, _, _, info = env.step(policy.act(env, None), observe=False)
+        assert info["episode_metrics"][0] is None
+        near = min(near, np.linalg.norm(env.state.obs_pos[0, 0] - env.state.uav_pos[0, j]))
+    assert near > cfg.sensor.d_c and near < 4000.0, near

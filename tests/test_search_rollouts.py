@@ -44,7 +44,8 @@ def _steps(model, tpsi, tgam, hold):
 
 def _fly(model, tpsi, tgam, hold):
     p, n, m = tpsi.shape
-    sep2, fr2, d_goal = np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m))
+    sep2 = np.full((model.obs_pos.shape[1], p, n, m), np.inf)                    # (K, P, N, M): per obstacle
+    fr2, d_goal = np.full((p, n, m), np.inf), np.zeros((p, n, m))
     last = np.ceil(model.horizon / model.dt - 1e-9).astype(int)[:, None, None]
     diag = np.eye(n, dtype=bool)[:, None, :, None]
     o = np.where(model.valid[..., None], model.obs_pos, _FAR).transpose(1, 0, 2)
@@ -53,14 +54,14 @@ def _fly(model, tpsi, tgam, hold):
     g = [model.s.uav_goal[..., i][..., None] for i in range(3)]
     for k, within, (x, y, z), here in _steps(model, tpsi, tgam, hold):
         live, t = within & here, k * model.dt
-        d2 = ((o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2 + (o0[2] + v0[2] * t - z) ** 2).min(0)
+        d2 = (o0[0] + v0[0] * t - x) ** 2 + (o0[1] + v0[1] * t - y) ** 2 + (o0[2] + v0[2] * t - z) ** 2
         sep2 = np.where(live, np.minimum(sep2, d2), sep2)
         xj, yj, zj = (np.where(here, a, _FAR).transpose(1, 0, 2)[:, :, None, :] for a in (x, y, z))
         du2 = np.where(diag, np.inf, (xj - x) ** 2 + (yj - y) ** 2 + (zj - z) ** 2).min(0)
         fr2 = np.where(live, np.minimum(fr2, du2), fr2)
         dist = np.sqrt((g[0] - x) ** 2 + (g[1] - y) ** 2 + (g[2] - z) ** 2)
         d_goal = np.where(k == last, np.where(here, dist, 0), d_goal)
-    return np.sqrt(sep2), np.sqrt(fr2), d_goal
+    return np.sqrt(sep2.transpose(1, 2, 3, 0)), np.sqrt(fr2), d_goal
 
 
 def _fly_against(model, tpsi, tgam, hold, choice):
@@ -203,20 +204,24 @@ def test_fly_until_stops_only_where_nothing_read_changes(case):
     sep, fr, d_goal = model.fly(tpsi, tgam, hold)
     rng = np.random.default_rng(3)
     pick = rng.integers(0, 4, sep.shape)
+    pick[..., 1:] = np.where(rng.random(pick[..., 1:].shape) < 0.2, pick[..., 1:], 2)   # the others mostly clear
     finite = np.isfinite(sep)
     req = np.select([pick == 0, pick == 1, pick == 2], [sep, np.nextafter(sep, np.inf), 0.5 * sep], 2.0 * sep)
     req = np.where(finite, req, 1e5)
     req[0, 0, :3] = np.nextafter(sep[0, 0, :3], np.inf)      # leaders below, their followers on
     req[0, 1:, :3] = sep[0, 1:, :3]
     got_sep, got_fr, got_goal, exact = model.fly_until(tpsi, tgam, hold, req)
-    want_exact = ~(sep < req)
+    want_exact = ~(sep < req).any(-1)
+    assert ((sep < req)[..., 1] & ~(sep < req)[..., 0]).any()        # stopped by its second obstacle alone
     np.testing.assert_array_equal(exact, want_exact)
     assert exact[0, 1:, :3].all() and not exact[0, 0, :3].any() and (~exact).sum() > 10 and exact.sum() > 10
     np.testing.assert_array_equal(got_sep[exact], sep[exact])
     np.testing.assert_array_equal(got_goal[exact], d_goal[exact])
-    assert (got_sep[~exact] < req[~exact]).all() and (got_sep[~exact] >= sep[~exact]).all()
+    assert (got_sep[~exact] < req[~exact]).any(-1).all() and (got_sep[~exact] >= sep[~exact]).all()
     whole = (exact | ~model.alive[..., None]).all(1)[:, None, :] & np.ones_like(exact)
     np.testing.assert_array_equal(got_fr[whole], fr[whole])
     assert whole.any()
     with pytest.raises(ValueError, match="search_rollouts: req"):
-        model.fly_until(tpsi, tgam, hold, req[..., :3])
+        model.fly_until(tpsi, tgam, hold, req[:, :, :3])
+    with pytest.raises(ValueError, match="search_rollouts: req"):
+        model.fly_until(tpsi, tgam, hold, req[..., :1])

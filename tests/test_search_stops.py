@@ -30,7 +30,7 @@ def _flight(entries):
 def _in_full(self, tpsi, tgam, hold, req):
     """The reference: every candidate flown to its horizon, every figure exact."""
     sep, fr, d_goal = self.fly(tpsi, tgam, hold)
-    return sep, fr, d_goal, np.ones(sep.shape, bool)
+    return sep, fr, d_goal, np.ones(sep.shape[:3], bool)
 
 
 def test_search_with_stopping_roll_outs_is_the_search_in_full(monkeypatch):

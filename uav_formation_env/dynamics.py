@@ -1280,36 +1280,38 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=Non
     Args:
         state, plan: see :class:`RolloutState`, :class:`RolloutPlan` (C-contiguous float64, bool alive).
         choice: None, or (P, N) int64, each UAV's chosen candidate (then against the chosen paths).
-        req: None, or (P, N, M) float64 [m], thresholds that let a roll-out stop early (not with ``choice``).
+        req: None, or (P, N, M, K) float64 [m], thresholds per obstacle that let a roll-out stop early (not
+            with ``choice``).
         need: None (all), or with ``choice`` (P, N) bool, the UAVs whose fr2 is wanted: the others' fr2 stay
             inf and they fly their chosen candidate only (the leader flies every candidate a UAV flies).
 
     Returns:
-        without ``choice``: (sep2, fr2, d_goal), each (P, N, M): least squared distance to the obstacles and
-        to another UAV on the same candidate over (0, horizon] [m^2], distance to the own goal at step
-        ``last`` (0 once arrived) [m]. With ``choice``: (fr2 (P, N, M), pair2 (P, N, N)): least squared
+        without ``choice``: (sep2 (P, N, M, K), fr2, d_goal (P, N, M)): least squared distance to each
+        obstacle and to another UAV on the same candidate over (0, horizon] [m^2], distance to the own goal at
+        step ``last`` (0 once arrived) [m]. With ``choice``: (fr2 (P, N, M), pair2 (P, N, N)): least squared
         distance to another UAV's chosen path, and between the chosen paths of each pair [m^2].
 
-        With ``req``, (sep2, fr2, d_goal, exact): ``exact`` (P, N, M) bool. A UAV whose distance to the
-        obstacles falls below its ``req`` (``sqrt(sep2) < req``: it stays below, the minimum only falls) is
-        not flown on (a follower: its leader is flown while a follower needs it) and is not ``exact``: its
-        sep2 is the minimum so far (still below req) and its d_goal unknown (0). Once any UAV of a candidate
-        is below, that candidate's fr2 stops (a formation manoeuvre needs every UAV above req). Every
-        ``exact`` value and every ``fr2`` of a candidate with every alive UAV ``exact`` is the value without
-        ``req``, bit for bit.
+        With ``req`` (P, N, M, K), a threshold per obstacle, (sep2, fr2, d_goal, exact): ``exact`` (P, N, M)
+        bool. A UAV whose distance to some obstacle falls below its ``req`` (``sqrt(sep2) < req``: it stays
+        below, the minimum only falls) is not flown on (a follower: its leader is flown while a follower needs
+        it) and is not ``exact``: its sep2 are the minima so far (one of them below its req) and its d_goal
+        unknown (0). Once any UAV of a candidate is below, that candidate's fr2 stops (a formation manoeuvre
+        needs every UAV above req). Every ``exact`` value and every ``fr2`` of a candidate with every alive UAV
+        ``exact`` is the value without ``req``, bit for bit.
     """
     p, n, m = _check_rollout(state, plan, choice)
+    k = state.obs_pos.shape[1]
     if choice is None:
         if need is not None:
             raise ValueError("search_rollouts: need picks the UAVs flown against the chosen paths: only with choice")
-        out = (np.full((p, n, m), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
+        out = (np.full((p, n, m, k), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
         if req is None:
-            _fly(tuple(state), tuple(plan), np.empty((0, 0, 0)), out, np.empty((0, 0, 0), np.bool_))
+            _fly(tuple(state), tuple(plan), np.empty((0, 0, 0, 0)), out, np.empty((0, 0, 0), np.bool_))
             return out
-        if not (isinstance(req, np.ndarray) and req.shape == (p, n, m) and req.dtype == np.float64
+        if not (isinstance(req, np.ndarray) and req.shape == (p, n, m, k) and req.dtype == np.float64
                 and req.flags.c_contiguous):
-            raise ValueError(f"search_rollouts: req must be a C-contiguous float64 array of shape {(p, n, m)} "
-                             f"(P, N, M), got {getattr(req, 'dtype', type(req).__name__)} {np.shape(req)}")
+            raise ValueError(f"search_rollouts: req must be a C-contiguous float64 array of shape {(p, n, m, k)} "
+                             f"(P, N, M, K), got {getattr(req, 'dtype', type(req).__name__)} {np.shape(req)}")
         exact = np.ones((p, n, m), np.bool_)
         _fly(tuple(state), tuple(plan), req, out, exact)
         return out + (exact,)
@@ -1375,7 +1377,7 @@ def _trajectory_arrays(n_cand, n):
 
 @numba.njit(cache=True)
 def _fly(state_t, plan_t, req, out, exact):
-    """:func:`search_rollouts` without ``choice``; ``req`` (P, N, M), or empty for no early stop."""
+    """:func:`search_rollouts` without ``choice``; ``req`` (P, N, M, K), or empty for no early stop."""
     st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
     sep2, fr2, d_goal = out
     stops = req.size > 0
@@ -1386,7 +1388,7 @@ def _fly(state_t, plan_t, req, out, exact):
     u = np.empty((2, n))
     active = np.empty((n_cand, n), np.bool_)
     memo = np.empty((n_cand, n, 2, 5))
-    below = np.empty((n_cand, n), np.bool_)      # sqrt(sep2) < req already: the UAV rejects the candidate
+    below = np.empty((n_cand, n), np.bool_)      # some sqrt(sep2) < req already: the UAV rejects the candidate
     hurt = np.empty(n_cand, np.bool_)            # some UAV below: the candidate's fr2 is no longer read
     for p in range(n_env):
         _start(p, st, traj, active, memo)
@@ -1407,16 +1409,17 @@ def _fly(state_t, plan_t, req, out, exact):
                             if here[m, i] else 0.0
                     if not (within and here[m, i]):
                         continue
-                    best = np.inf
                     for o in range(st.obs_pos.shape[1]):
-                        best = min(best, _squared(st.obs_pos[p, o, 0] + st.obs_vel[p, o, 0] * t,
-                                                  st.obs_pos[p, o, 1] + st.obs_vel[p, o, 1] * t,
-                                                  st.obs_pos[p, o, 2] + st.obs_vel[p, o, 2] * t,
-                                                  pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]))
-                    sep2[p, i, m] = min(sep2[p, i, m], best)
-                    # the caller's test, np.sqrt(sep2) >= req, on the running minimum: once false it stays false
-                    if stops and not below[m, i] and np.sqrt(sep2[p, i, m]) < req[p, i, m]:
-                        below[m, i], hurt[m] = True, True
+                        d2 = _squared(st.obs_pos[p, o, 0] + st.obs_vel[p, o, 0] * t,
+                                      st.obs_pos[p, o, 1] + st.obs_vel[p, o, 1] * t,
+                                      st.obs_pos[p, o, 2] + st.obs_vel[p, o, 2] * t,
+                                      pos[m, i, 0], pos[m, i, 1], pos[m, i, 2])
+                        if d2 < sep2[p, i, m, o]:
+                            sep2[p, i, m, o] = d2
+                            # the caller's test, np.sqrt(sep2) >= req, on the running minimum: once false it
+                            # stays false (tested where the minimum falls)
+                            if stops and not below[m, i] and np.sqrt(d2) < req[p, i, m, o]:
+                                below[m, i], hurt[m] = True, True
                     if n > 1 and not hurt[m]:   # the other UAVs on the same candidate; one gone is far
                         best = np.inf
                         for j in range(n):
