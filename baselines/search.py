@@ -43,8 +43,10 @@ The candidates are flown by the coarse forward model of :mod:`baselines.search_m
 pass per env (``dynamics.search_rollouts``: the loops over time steps, candidates, UAVs and obstacles
 are inside it); the choice is NumPy over (envs, UAVs, candidates). A UAV's roll-out of a candidate stops
 once it comes nearer the obstacles than the candidate allows (``ForwardModel.fly_until``: its figures
-are then not read, and where a fallback would read them every candidate is flown in full), and the
-re-choice flies every candidate only for the UAVs that re-choose: the same choices as flying everything.
+are then not read, and where a fallback would read them every candidate is flown in full), a manoeuvre
+held for less than the longest hold is not flown over the steps it shares with the same manoeuvre held
+longest (its twin, :func:`_twins`; it takes the twin's state after them), and the re-choice flies every
+candidate only for the UAVs that re-choose: the same choices, bit for bit, as flying everything.
 The search covers only the envs being re-planned, their detected obstacles and the UAV slots alive in them.
 """
 
@@ -314,7 +316,8 @@ class SearchPolicy(SetpointPolicy):
         """
         c, alive = self.config, model.alive
         n_alive = np.maximum(alive.sum(-1), 1)
-        flown = _Flown(model, tpsi, tgam, hold, req)
+        twin = _twins(tpsi.shape[2], len(c.hold_s))
+        flown = _Flown(model, tpsi, tgam, hold, req, twin=twin)
         ok, own, cost = flown.own_choice(req, switch, bonus)
         # 1. one candidate for the whole formation
         form_ok = (ok & ((flown.fr >= fr_safe) | ~alive[..., None])).all(1)                   # (P,M)
@@ -330,7 +333,8 @@ class SearchPolicy(SetpointPolicy):
         if sub.size:
             sep, cost = sep.copy(), cost.copy()
             pin = lambda a: _pinned(a, sub, own[sub, 0])          # every candidate's leader on its own choice
-            behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub))
+            behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub),
+                            twin=twin)
             ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
             resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
             cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
@@ -377,6 +381,17 @@ class SearchPolicy(SetpointPolicy):
                                np.broadcast_to(np.repeat(holds, n_t + n_v), (p, n, k * (n_t + n_v)))], -1)
         return tpsi, tgam, hold
 
+def _twins(n_cand, n_holds):
+    """(M,) the twin of every candidate of :meth:`SearchPolicy._candidates` (``dynamics.search_rollouts``): a
+    manoeuvre of an earlier hold flies its first steps as the same manoeuvre of the last hold (the longest, with
+    ascending ``hold_s``); the nominal guidance, the current plan and the last hold's have none (-1)."""
+    twin = np.full(n_cand, -1, np.int64)
+    per = (n_cand - 2) // n_holds
+    if n_cand > 2 and n_holds > 1:
+        twin[2:2 + (n_holds - 1) * per] = 2 + (n_holds - 1) * per + np.tile(np.arange(per), n_holds - 1)
+    return twin
+
+
 def _side_code(tpsi, tgam, psi_nom, gam_nom):
     """Side of every candidate: +-1 left / right of the nominal heading, +-2 up / down, 0 on course."""
     dev = wrap_angle(tpsi - psi_nom[..., None])
@@ -402,9 +417,9 @@ class _Flown:
     below it), so a choice already made from ``ok`` stands.
     """
 
-    def __init__(self, model, tpsi, tgam, hold, req, lead_of=None):
-        self.model, self.plans, self.lead_of = model, (tpsi, tgam, hold), lead_of
-        self.sep, self.fr, self.d_goal, self.exact = model.fly_until(tpsi, tgam, hold, req)
+    def __init__(self, model, tpsi, tgam, hold, req, lead_of=None, twin=None):
+        self.model, self.plans, self.lead_of, self.twin = model, (tpsi, tgam, hold), lead_of, twin
+        self.sep, self.fr, self.d_goal, self.exact = model.fly_until(tpsi, tgam, hold, req, twin)
         if lead_of is not None:
             self._lead()
 
@@ -421,7 +436,7 @@ class _Flown:
         sub = np.flatnonzero(envs & ~self.exact.all((1, 2)))
         if sub.size:
             tpsi, tgam, hold = (a[sub] for a in self.plans)
-            self.sep[sub], self.fr[sub], self.d_goal[sub] = self.model.take(sub).fly(tpsi, tgam, hold)
+            self.sep[sub], self.fr[sub], self.d_goal[sub] = self.model.take(sub).fly(tpsi, tgam, hold, self.twin)
             self.exact[sub] = True
             if self.lead_of is not None:
                 self._lead(sub)

@@ -152,8 +152,8 @@ class ForwardModel:
         plan = RolloutPlan(f64(tpsi), f64(tgam), f64(hold), f64(self.horizon + 1e-9), last, params)
         return state, plan
 
-    def _rollouts(self, tpsi, tgam, hold, choice=None, req=None):
-        return search_rollouts(*self._arrays(tpsi, tgam, hold), choice, req)
+    def _rollouts(self, tpsi, tgam, hold, choice=None, req=None, twin=None):
+        return search_rollouts(*self._arrays(tpsi, tgam, hold), choice, req, twin=twin)
 
     def trajectories(self, tpsi, tgam, hold):
         """The paths of candidates (P, N, M): positions (P, S, N, M, 3) [m] and still-flying masks (P, S, N, M)
@@ -161,8 +161,9 @@ class ForwardModel:
         pos, here = search_trajectories(*self._arrays(tpsi, tgam, hold))
         return pos.transpose(0, 1, 3, 2, 4), here.transpose(0, 1, 3, 2)
 
-    def fly(self, tpsi, tgam, hold):
-        """Fly every (UAV, candidate) (P, N, M) forward.
+    def fly(self, tpsi, tgam, hold, twin=None):
+        """Fly every (UAV, candidate) (P, N, M) forward (``twin``: see ``dynamics.search_rollouts``; it saves
+        work, the figures are the same).
 
         Returns:
             sep: (P, N, M, K) minimum distance to each detected obstacle over (0, horizon] [m] (:func:`nearest`,
@@ -170,10 +171,10 @@ class ForwardModel:
             fr: (P, N, M) minimum distance to any other UAV flying the same candidate [m];
             d_goal: (P, N, M) distance to the own goal at the end of the horizon, 0 once arrived [m].
         """
-        sep2, fr2, d_goal = self._rollouts(tpsi, tgam, hold)
+        sep2, fr2, d_goal = self._rollouts(tpsi, tgam, hold, twin=twin)
         return np.sqrt(sep2), np.sqrt(fr2), d_goal
 
-    def fly_until(self, tpsi, tgam, hold, req):
+    def fly_until(self, tpsi, tgam, hold, req, twin=None):
         """:meth:`fly` for a caller that reads a UAV's figures of a candidate only while ``clears(sep, req)``.
 
         Args:
@@ -185,7 +186,8 @@ class ForwardModel:
             minima so far (one below its req) and d_goal is unknown. ``fr`` of a candidate is :meth:`fly`'s where every
             alive UAV is ``exact`` (``dynamics.search_rollouts`` with ``req``).
         """
-        sep2, fr2, d_goal, exact = self._rollouts(tpsi, tgam, hold, req=np.ascontiguousarray(req, dtype=float))
+        sep2, fr2, d_goal, exact = self._rollouts(tpsi, tgam, hold, req=np.ascontiguousarray(req, dtype=float),
+                                                  twin=twin)
         return np.sqrt(sep2), np.sqrt(fr2), d_goal, exact
 
     def fly_against(self, tpsi, tgam, hold, choice, need=None):

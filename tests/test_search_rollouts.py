@@ -10,6 +10,7 @@ from baselines.search_model import _FAR, forward_model
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.dynamics import (
     _goal_angles_at,
+    _shared_steps,
     _slot_angles_at,
     coarse_step,
     search_rollouts,
@@ -143,6 +144,39 @@ def test_fly_against_the_needed_uavs_only(case):
         model.fly_against(tpsi, tgam, hold, choice, need=need[:, :2])
     with pytest.raises(ValueError, match="search_rollouts: need"):
         search_rollouts(*model._arrays(tpsi, tgam, hold), need=need)
+
+
+def test_twins_change_no_figure(case):
+    """Candidates that fly their first steps as a twin (the same targets held longer, or not held at all) are
+    forked from it: every figure, with and without early stops, is the one flown without twins, bit for bit;
+    the shared steps are counted by the hold test itself (a twin on other targets shares none)."""
+    model, tpsi, tgam, hold = case
+    # candidates 11..16: candidates 0..5 with their holds cut (one to 0 s); 17: candidate 6 on other targets
+    extra = np.r_[0:6, 6]
+    cut = np.where(np.isinf(hold[..., :6]), 9.0, 0.5 * hold[..., :6])
+    cut[:, :, 5] = 0.0
+    tpsi2, tgam2 = np.concatenate([tpsi, tpsi[..., extra]], -1), np.concatenate([tgam, tgam[..., extra]], -1)
+    tpsi2[..., 17] += 0.3
+    hold2 = np.concatenate([hold, cut, hold[..., 6:7]], -1)
+    twin = np.full(18, -1, np.int64)
+    twin[11:] = extra
+    twin[3] = 12                       # a twin that has a twin itself: not used
+    plain, forked = model.fly(tpsi2, tgam2, hold2), model.fly(tpsi2, tgam2, hold2, twin)
+    for g, w in zip(forked, plain):
+        np.testing.assert_array_equal(g, w)
+    sep = np.where(np.isfinite(plain[0]), plain[0], 1e5)
+    req = np.ascontiguousarray(np.broadcast_to(np.median(sep, axis=2, keepdims=True), sep.shape))  # some stop
+    got, want = model.fly_until(tpsi2, tgam2, hold2, req, twin), model.fly_until(tpsi2, tgam2, hold2, req)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert 5 < (~want[3]).sum() < want[3].size - 5
+    _, plan = model._arrays(tpsi2, tgam2, hold2)
+    shared = [[_shared_steps(p, m, twin[m], plan, req, True) for m in range(11, 18)] for p in range(2)]
+    assert all(s[-1] == 0 for s in shared) and sum(x > 0 for s in shared for x in s) >= 8, shared
+    with pytest.raises(ValueError, match="search_rollouts: twin"):
+        model.fly(tpsi2, tgam2, hold2, twin[:5])
+    with pytest.raises(ValueError, match="search_rollouts: twin"):
+        model.fly(tpsi2, tgam2, hold2, np.full(18, 18, np.int64))
 
 
 def test_trajectories_are_the_numpy_forward_models_paths(case):

@@ -1,5 +1,6 @@
-"""The search's roll-outs that stop early (ForwardModel.fly_until) change no choice: the search flown with them
-and with every candidate flown in full (the path before them, kept here as the reference) agree at every
+"""The search's roll-outs that stop early (ForwardModel.fly_until) and its candidates forked from a twin change no
+choice: the search flown with them and with every candidate flown in full from the start (the path before them,
+kept here as the reference) agree at every
 decision, the encounters included where a UAV has no candidate above its threshold and the choice re-flies
 (in the formation pass and in the split pass behind the leader's choice)."""
 
@@ -27,8 +28,8 @@ def _flight(entries):
     return rows, _Recording.log
 
 
-def _in_full(self, tpsi, tgam, hold, req):
-    """The reference: every candidate flown to its horizon, every figure exact."""
+def _in_full(self, tpsi, tgam, hold, req, twin=None):
+    """The reference: every candidate flown to its horizon, every figure exact, no candidate forked from a twin."""
     sep, fr, d_goal = self.fly(tpsi, tgam, hold)
     return sep, fr, d_goal, np.ones(sep.shape[:3], bool)
 

@@ -109,22 +109,23 @@ def check_batch_args(encounters, seed, workers, batch, rows=None) -> None:
 
 
 def code_version() -> str:
-    """The package version, and in a git checkout its commit (``0.1.0+4cc2220c1b2d``, ``+dirty`` with changes to
-    the package's code not committed); ``state.json`` records it, so a resumed run says when other code flew
-    its earlier rows (the rows do not record it)."""
+    """The package version, and in a git checkout the last commit that changed the package's code
+    (``0.1.0+4cc2220c1b2d``: ``uav_formation_env``, ``baselines``, ``training`` with its models; a commit of docs
+    or tests alone does not count), ``+dirty`` with changes to that code not committed; ``state.json`` records it,
+    so a resumed run says when other code flew its earlier rows (the rows do not record it)."""
     from uav_formation_env import __version__
 
-    root = Path(__file__).resolve().parent.parent
+    root, code = Path(__file__).resolve().parent.parent, ["uav_formation_env", "baselines", "training"]
     try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                              text=True, timeout=10)
-        if head.returncode:
+        last = subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%h", "--abbrev=12", "--", *code],
+                              capture_output=True, text=True, timeout=10)
+        if last.returncode or not last.stdout.strip():
             return __version__
-        dirty = subprocess.run(["git", "-C", str(root), "diff", "--quiet", "HEAD", "--", "uav_formation_env",
-                                "baselines", "training"], capture_output=True, timeout=10).returncode
+        dirty = subprocess.run(["git", "-C", str(root), "diff", "--quiet", "HEAD", "--", *code],
+                               capture_output=True, timeout=10).returncode
     except (OSError, subprocess.SubprocessError):
         return __version__
-    return f"{__version__}+{head.stdout.strip()}" + ("+dirty" if dirty else "")
+    return f"{__version__}+{last.stdout.strip()}" + ("+dirty" if dirty else "")
 
 
 def open_rows(out: Path, settings: dict, resume: bool, batch: int, encounters: int, per_encounter: int = 2,

@@ -1274,7 +1274,7 @@ def _rollout_step(p, k, st, plan, traj, u, active, memo):
                                                      pos[m, i, 0], pos[m, i, 1], pos[m, i, 2]) >= goal_r2
 
 
-def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=None, need=None):
+def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=None, need=None, twin=None):
     """Fly every (env, UAV, candidate) of the search forward (the coarse model of baselines/search_model.py).
 
     Args:
@@ -1284,6 +1284,11 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=Non
             with ``choice``).
         need: None (all), or with ``choice`` (P, N) bool, the UAVs whose fr2 is wanted: the others' fr2 stay
             inf and they fly their chosen candidate only (the leader flies every candidate a UAV flies).
+        twin: None, or (M,) int64 (not with ``choice``): for each candidate another (-1: none) that flies its first
+            steps the same (the same manoeuvre held longer): a candidate is not flown over the steps it shares
+            with its twin (:func:`_shared_steps`, per env: every UAV on the same target while it holds it, the
+            same thresholds) and takes the twin's state and figures after them. A twin that has a twin itself
+            is not used. Only work changes: the figures are the same, bit for bit, with any ``twin``.
 
     Returns:
         without ``choice``: (sep2 (P, N, M, K), fr2, d_goal (P, N, M)): least squared distance to each
@@ -1305,18 +1310,25 @@ def search_rollouts(state: RolloutState, plan: RolloutPlan, choice=None, req=Non
         if need is not None:
             raise ValueError("search_rollouts: need picks the UAVs flown against the chosen paths: only with choice")
         out = (np.full((p, n, m, k), np.inf), np.full((p, n, m), np.inf), np.zeros((p, n, m)))
+        if twin is None:
+            twin = np.empty(0, np.int64)
+        elif not (isinstance(twin, np.ndarray) and twin.shape == (m,) and twin.dtype == np.int64
+                  and twin.flags.c_contiguous and ((twin >= -1) & (twin < m)).all()):
+            raise ValueError(f"search_rollouts: twin must be a C-contiguous int64 array of shape ({m},) (M,) of "
+                             f"candidate indices in [-1, {m}), got {getattr(twin, 'dtype', type(twin).__name__)} "
+                             f"{np.shape(twin)}")
         if req is None:
-            _fly(tuple(state), tuple(plan), np.empty((0, 0, 0, 0)), out, np.empty((0, 0, 0), np.bool_))
+            _fly(tuple(state), tuple(plan), np.empty((0, 0, 0, 0)), twin, out, np.empty((0, 0, 0), np.bool_))
             return out
         if not (isinstance(req, np.ndarray) and req.shape == (p, n, m, k) and req.dtype == np.float64
                 and req.flags.c_contiguous):
             raise ValueError(f"search_rollouts: req must be a C-contiguous float64 array of shape {(p, n, m, k)} "
                              f"(P, N, M, K), got {getattr(req, 'dtype', type(req).__name__)} {np.shape(req)}")
         exact = np.ones((p, n, m), np.bool_)
-        _fly(tuple(state), tuple(plan), req, out, exact)
+        _fly(tuple(state), tuple(plan), req, twin, out, exact)
         return out + (exact,)
-    if req is not None:
-        raise ValueError("search_rollouts: req stops the roll-outs against the obstacles only, not with choice")
+    if req is not None or twin is not None:
+        raise ValueError("search_rollouts: req and twin are for the roll-outs against the obstacles, not with choice")
     need = np.ones((p, n), np.bool_) if need is None else need
     if not (isinstance(need, np.ndarray) and need.shape == (p, n) and need.dtype == np.bool_
             and need.flags.c_contiguous):
@@ -1376,8 +1388,48 @@ def _trajectory_arrays(n_cand, n):
 
 
 @numba.njit(cache=True)
-def _fly(state_t, plan_t, req, out, exact):
-    """:func:`search_rollouts` without ``choice``; ``req`` (P, N, M, K), or empty for no early stop."""
+def _shared_steps(p, a, b, plan, req, stops):
+    """How many first steps candidate ``a`` of env p flies exactly as candidate ``b`` (0: none, or ``b`` < 0).
+
+    Every UAV must hold the same target in both while either holds it (the test of :func:`_rollout_step`,
+    ``(k - 1) dt < hold``), or have the same target and hold in both (then its guidance is the same function
+    of the same state at every step); and with ``stops`` every threshold of ``req`` must be the same."""
+    if b < 0:
+        return 0
+    dt, n = plan.params[0], plan.psi.shape[1]
+    shared = plan.last[p]
+    for i in range(n):
+        ha, hb = plan.hold[p, i, a], plan.hold[p, i, b]
+        same = plan.psi[p, i, a] == plan.psi[p, i, b] and plan.gamma[p, i, a] == plan.gamma[p, i, b]
+        if same and ha == hb:
+            continue
+        k = 0          # the steps k + 1 that both hold, on the same target
+        while k < shared and (k * dt < ha) and (k * dt < hb) and same:
+            k += 1
+        if not (k * dt < ha or k * dt < hb):      # neither holds on: the same guidance from here (or from the start)
+            continue
+        shared = k
+    if stops:
+        for i in range(n):
+            for o in range(req.shape[3]):
+                if req[p, i, a, o] != req[p, i, b, o]:
+                    return 0
+    return shared
+
+
+@numba.njit(cache=True)
+def _fork(p, a, b, traj, active, memo, below, hurt, sep2, fr2, d_goal):
+    """Candidate ``a`` of env p takes candidate ``b``'s state and figures so far (they flew the same steps)."""
+    pos, psi, gam, here = traj
+    pos[a], psi[a], gam[a], here[a] = pos[b], psi[b], gam[b], here[b]
+    active[a], memo[a], below[a], hurt[a] = active[b], memo[b], below[b], hurt[b]
+    sep2[p, :, a], fr2[p, :, a], d_goal[p, :, a] = sep2[p, :, b], fr2[p, :, b], d_goal[p, :, b]
+
+
+@numba.njit(cache=True)
+def _fly(state_t, plan_t, req, twin, out, exact):
+    """:func:`search_rollouts` without ``choice``; ``req`` (P, N, M, K), or empty for no early stop; ``twin``
+    (M,), or empty: see :func:`search_rollouts`."""
     st, plan = RolloutState(*state_t), RolloutPlan(*plan_t)
     sep2, fr2, d_goal = out
     stops = req.size > 0
@@ -1390,9 +1442,15 @@ def _fly(state_t, plan_t, req, out, exact):
     memo = np.empty((n_cand, n, 2, 5))
     below = np.empty((n_cand, n), np.bool_)      # some sqrt(sep2) < req already: the UAV rejects the candidate
     hurt = np.empty(n_cand, np.bool_)            # some UAV below: the candidate's fr2 is no longer read
+    wake = np.zeros(n_cand, np.int64)            # > 0: the candidate is not flown until it takes its twin's state
     for p in range(n_env):
         _start(p, st, traj, active, memo)
         below[:], hurt[:] = False, False
+        for m in range(twin.size):
+            b = twin[m]
+            wake[m] = _shared_steps(p, m, b, plan, req, stops) if b >= 0 and twin[b] < 0 else 0
+            if wake[m] > 0:
+                active[m] = False
         for k in range(1, plan.last[p] + 1):
             _rollout_step(p, k, st, plan, traj, u, active, memo)
             within = k * dt <= plan.horizon[p]
@@ -1436,6 +1494,9 @@ def _fly(state_t, plan_t, req, out, exact):
                             active[m, i] = False
                         needed = needed or (active[m, i] and st.alive[p, i])
                     active[m, 0] = needed
+            for m in range(twin.size):
+                if wake[m] == k:
+                    _fork(p, m, twin[m], traj, active, memo, below, hurt, sep2, fr2, d_goal)
         if stops:
             for m in range(n_cand):
                 for i in range(n):
