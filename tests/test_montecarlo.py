@@ -139,6 +139,23 @@ def test_two_workers_with_queued_runs_and_batches_drawn_ahead_give_the_same_rows
     assert 0.0 <= t["draw_wait_s"] <= t["draw_s"] + t["labels_s"] + 0.05
 
 
+def test_a_run_extends_with_more_encounters(full_run, tmp_path):
+    """--resume with more encounters flies only the new batches: rows and report are the longer run's."""
+    full_out, _ = full_run
+    out, flown = tmp_path / "grown", []
+    mc.run_montecarlo("goal", out=out, plots=False, **{**RUN, "encounters": 6})
+    mc.run_montecarlo("goal", out=out, resume=True, on_batch=flown.append, plots=False, **RUN)
+    assert flown == [2]
+    assert _rows(out) == _rows(full_out)
+    assert (out / "report.md").read_text() == (full_out / "report.md").read_text()
+    with pytest.raises(ValueError, match="other settings.*encounters"):     # fewer than flown: refused
+        mc.run_montecarlo("goal", out=out, resume=True, plots=False, **{**RUN, "encounters": 6})
+    part = tmp_path / "part"                                                 # a short last batch: not extendable
+    mc.run_montecarlo("goal", out=part, plots=False, **{**RUN, "encounters": 5})
+    with pytest.raises(ValueError, match="other settings.*encounters"):
+        mc.run_montecarlo("goal", out=part, resume=True, plots=False, **RUN)
+
+
 def test_resume_after_a_crash_gives_the_uninterrupted_report(full_run, tmp_path):
     """A resume flies only the missing batches and writes the uninterrupted run's rows and report; state.json records
     the code of each run (a resume by other code warns that the report mixes the two)."""

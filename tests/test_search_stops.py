@@ -1,8 +1,7 @@
 """The search's roll-outs that stop early (ForwardModel.fly_until) and its candidates forked from a twin change no
 choice: the search flown with them and with every candidate flown in full from the start (the path before them,
-kept here as the reference) agree at every
-decision, the encounters included where a UAV has no candidate above its threshold and the choice re-flies
-(in the formation pass and in the split pass behind the leader's choice)."""
+kept here as the reference) agree at every decision, the encounters included where a UAV has no candidate above
+its threshold and the choice re-flies (in the formation pass and in the split pass behind the leader's choice)."""
 
 import numpy as np
 

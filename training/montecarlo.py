@@ -12,7 +12,8 @@ drawn again alone. Each finished batch appends the rows of both runs to ``rows.j
 fsync'd write; the rows file is the record of what is done (a batch counts once all its
 2 x size rows are there), ``state.json`` the run's settings. ``--resume`` keeps the complete
 batches, drops a torn tail and flies the rest; the report is computed from the rows alone, so a
-resumed run writes the same report as an uninterrupted one (a test).
+resumed run writes the same report as an uninterrupted one (a test). ``--resume`` with more encounters
+extends a run whose batches were all full (its batches are the longer run's first ones: a test).
 
 This module is the run and the command; the batches and the rows file are
 :mod:`training.batch_runs`, the report :mod:`training.mc_report`, the intervals
@@ -94,8 +95,8 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
             batch); fewer rows refill each ended row with the next encounter (``runner.run_entries``),
             the same rows whatever ``rows_in_flight`` (a learned policy's torch kernels: to the last bits).
         out: output folder: rows.jsonl, state.json, timing.json, report.json, report.md, plots.
-        resume: keep the finished batches of a run with the same settings in ``out``; without it,
-            a folder holding rows is refused.
+        resume: keep the finished batches of a run with the same settings in ``out`` (or with fewer
+            encounters, all its batches full: the run is extended); without it, a folder holding rows is refused.
         plots: also draw the report's PNG figures.
         on_batch: called with the batch index after each batch is on disk (tests inject a crash).
 
@@ -108,7 +109,7 @@ def run_montecarlo(policy: str, encounters: int, out, seed: int = 0, workers: in
     out = Path(out)
     settings = _settings(policy, encounters, seed, batch, preset, sets)
     n_batches = math.ceil(encounters / batch)
-    done = open_rows(out, settings, resume, batch, encounters)
+    done = open_rows(out, settings, resume, batch, encounters, extendable=True)
     timing = {"draw_s": 0.0, "labels_s": 0.0, "draw_wait_s": 0.0, "policy_s": 0.0, "goal_s": 0.0,
               "encounters_flown": 0}
     todo = [i for i in range(n_batches) if i not in done]
@@ -252,7 +253,8 @@ def register(subparsers) -> None:
                         "(JSON; repeatable)")
     p.add_argument("--backend", choices=BACKENDS, default="process", help="process (default) or ray (the ray extra)")
     p.add_argument("--out", default=None, help="output folder (default reports/montecarlo/<policy>_<preset>)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in --out (or extend it with more --encounters)")
     p.set_defaults(func=cmd_montecarlo)
 
 

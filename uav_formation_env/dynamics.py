@@ -1418,9 +1418,12 @@ def _shared_steps(p, a, b, plan, req, stops):
 
 
 @numba.njit(cache=True)
-def _fork(p, a, b, traj, active, memo, below, hurt, sep2, fr2, d_goal):
-    """Candidate ``a`` of env p takes candidate ``b``'s state and figures so far (they flew the same steps)."""
+def _fork(p, a, b, traj, flags, out):
+    """Candidate ``a`` of env p takes candidate ``b``'s state and figures so far (they flew the same steps):
+    traj (pos, psi, gamma, here), flags (active, memo, below, hurt) and out (sep2, fr2, d_goal) of :func:`_fly`."""
     pos, psi, gam, here = traj
+    active, memo, below, hurt = flags
+    sep2, fr2, d_goal = out
     pos[a], psi[a], gam[a], here[a] = pos[b], psi[b], gam[b], here[b]
     active[a], memo[a], below[a], hurt[a] = active[b], memo[b], below[b], hurt[b]
     sep2[p, :, a], fr2[p, :, a], d_goal[p, :, a] = sep2[p, :, b], fr2[p, :, b], d_goal[p, :, b]
@@ -1496,7 +1499,7 @@ def _fly(state_t, plan_t, req, twin, out, exact):
                     active[m, 0] = needed
             for m in range(twin.size):
                 if wake[m] == k:
-                    _fork(p, m, twin[m], traj, active, memo, below, hurt, sep2, fr2, d_goal)
+                    _fork(p, m, twin[m], traj, (active, memo, below, hurt), out)
         if stops:
             for m in range(n_cand):
                 for i in range(n):
