@@ -381,6 +381,7 @@ class SearchPolicy(SetpointPolicy):
                                np.broadcast_to(np.repeat(holds, n_t + n_v), (p, n, k * (n_t + n_v)))], -1)
         return tpsi, tgam, hold
 
+
 def _twins(n_cand, n_holds):
     """(M,) the twin of every candidate of :meth:`SearchPolicy._candidates` (``dynamics.search_rollouts``): a
     manoeuvre of an earlier hold flies its first steps as the same manoeuvre of the last hold (the longest, with

@@ -238,8 +238,9 @@ class ShieldPolicy:
         sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)
         fr, d_c = fr[..., 0], e.sensor.d_c
         fr_safe = c.friendly_margin * e.episode.friendly_radius
-        bad = ~clears(sep, model.requirement([d_c * (1.0 + c.sep_margin)]))[..., 0] | (fr < fr_safe)
-        good = clears(sep, model.requirement([d_c * (1.0 + c.release_margin)]))[..., 0] & (fr >= fr_safe)
+        req = model.requirement([d_c * (1.0 + c.sep_margin), d_c * (1.0 + c.release_margin)])   # (P,n,2,K)
+        bad = ~clears(sep, req[:, :, :1])[..., 0] | (fr < fr_safe)
+        good = clears(sep, req[:, :, 1:])[..., 0] & (fr >= fr_safe)
         live = model.alive
         r = rows[:, None]
         unsafe[r, slot] = bad & live

@@ -1389,13 +1389,11 @@ def _trajectory_arrays(n_cand, n):
 
 @numba.njit(cache=True)
 def _shared_steps(p, a, b, plan, req, stops):
-    """How many first steps candidate ``a`` of env p flies exactly as candidate ``b`` (0: none, or ``b`` < 0).
+    """How many first steps candidate ``a`` of env p flies exactly as candidate ``b`` (0: none).
 
     Every UAV must hold the same target in both while either holds it (the test of :func:`_rollout_step`,
     ``(k - 1) dt < hold``), or have the same target and hold in both (then its guidance is the same function
     of the same state at every step); and with ``stops`` every threshold of ``req`` must be the same."""
-    if b < 0:
-        return 0
     dt, n = plan.params[0], plan.psi.shape[1]
     shared = plan.last[p]
     for i in range(n):
