@@ -21,9 +21,10 @@ alone; or the current plan. The choice, per env:
    with the other UAVs' chosen paths as moving obstacles (where no candidate is safe from both,
    the one with the largest worst margin above the loss lines, d_C and friendly_radius, each in
    units of its safety margin). Weighed when no formation manoeuvre is safe, or when the formation
-   pass's own choices are cheaper than the best one by more than ``split_cost``; taken when no formation
-   manoeuvre is safe, or when it is still cheaper by ``split_cost`` and no re-choice gave up a UAV's
-   obstacle margin.
+   pass's own choices are cheaper than the best one by more than ``split_cost``; taken when it is still
+   cheaper by ``split_cost`` and no re-choice gave up a UAV's obstacle margin, or when no formation
+   manoeuvre is safe, unless a re-choice gave up a UAV's obstacle margin and some formation manoeuvre keeps a
+   larger worst margin above the loss lines over the formation (that one is flown instead).
 
 Cost: the mean distance of the UAVs to their goals at the end of the horizon [m] (0 once
 arrived: a detour costs what it delays the arrival), plus ``switch_cost`` per UAV that changes
@@ -312,7 +313,10 @@ class SearchPolicy(SetpointPolicy):
            are cheaper than the best formation manoeuvre by ``split_cost``: the followers' candidates are flown
            again behind the leader's own choice (the split pass), each follower takes its cheapest safe one
            there, and the split is taken if it is still cheaper (or no formation manoeuvre is safe), after the
-           friendly re-choice (:func:`_resolve`) against the chosen paths of that pass.
+           friendly re-choice (:func:`_resolve`) against the chosen paths of that pass. A split whose re-choice
+           left a UAV below its obstacle requirement is not taken while a safe formation manoeuvre exists, nor,
+           where none is safe, while a formation manoeuvre keeps a larger worst margin (:func:`_margin`) over
+           the formation than the split's paths do: that one is flown instead.
         """
         c, alive = self.config, model.alive
         n_alive = np.maximum(alive.sum(-1), 1)
@@ -331,18 +335,35 @@ class SearchPolicy(SetpointPolicy):
         sep = nearest(flown.sep)
         sub = np.flatnonzero(multi)
         if sub.size:
-            sep, cost = sep.copy(), cost.copy()
+            cost = cost.copy()
             pin = lambda a: _pinned(a, sub, own[sub, 0])          # every candidate's leader on its own choice
             behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub),
                             twin=twin)
             ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
             resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
-            cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
-            # safe from both) is not taken while a safe formation manoeuvre exists (docs/shield.md, issue 13)
+            # safe from both, docs/shield.md, issue 13) is not taken while a safe formation manoeuvre exists, nor,
+            # where none is safe, while a formation manoeuvre keeps a larger worst margin (flown instead)
             fin = np.isfinite(best_form[sub])
             lost = ~(_take(ok_s, resolved) | ~alive[sub]).all(-1)
-            take = ~fin | ~lost & (_take(cost_s, resolved).sum(-1) / n_alive[sub] + c.split_cost < best_form[sub])
+            weigh = ~fin & lost
+            form = np.zeros(len(sub), bool)
+            if weigh.any():
+                w = sub[weigh]
+                flown.complete(np.isin(np.arange(len(tpsi)), w))  # every figure is read: flown in full
+                behind.complete(weigh)
+                cost[w] = flown.cost(switch, bonus)[w]
+                m_best, form_margin = _best_margin(flown, w, fr_safe)
+                paths = _together(behind.model.take(np.flatnonzero(weigh)),
+                                  (a[weigh] for a in behind.plans), resolved[weigh])
+                split_margin = _worst(_margin(model, _take(nearest(behind.sep[weigh]), resolved[weigh]), paths,
+                                              fr_safe), alive[w])
+                form[weigh] = form_margin > split_margin
+                m_form[w] = np.where(form[weigh], m_best, m_form[w])
+                sep = nearest(flown.sep)                          # completed above
+            cost_s = behind.cost(switch[sub], bonus[sub])         # the re-choice may have flown envs in full
+            take = ~fin & ~form | ~lost & (_take(cost_s, resolved).sum(-1) / n_alive[sub] + c.split_cost
+                                           < best_form[sub])
             split[sub] = take
             choice[sub] = np.where(take[:, None], resolved, m_form[sub, None])
             sep[sub[take]], cost[sub[take]] = nearest(behind.sep[take]), cost_s[take]
@@ -466,9 +487,7 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     ``fr_safe``, the UAV of lower priority (higher index) re-chooses with the others' chosen paths as moving
     obstacles. Returns the new choice (P, N)."""
     model, (tpsi, tgam, hold) = flown.model, flown.plans
-    pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
-    _, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))        # the chosen paths only: any conflict?
-    conf = np.flatnonzero((fr[..., 0] < fr_safe).any(-1))
+    conf = np.flatnonzero((_together(model, flown.plans, choice) < fr_safe).any(-1))    # any conflict?
     if not conf.size:
         return choice
     out, sub, plans, mine = choice.copy(), model.take(conf), (tpsi[conf], tgam[conf], hold[conf]), choice[conf]
@@ -478,16 +497,43 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     redo = (conflict & np.tril(np.ones((n, n), bool), k=-1)).any(-1)     # [i, j]: j < i has priority
     fr_other, _ = sub.fly_against(*plans, mine, need=redo)                                # the re-choosers'
     good = ok[conf] & (fr_other >= fr_safe)
-    # best effort: the worst margin above its loss line (d_C, friendly_radius), each in units of its
-    # safety margin; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above
-    # 900 m from a UAV (none) (validation entries 245, 250, docs/shield.md). It reads every sep: flown in full
+    # best effort: the largest worst margin above the loss lines (_margin); it reads every sep: flown in full
     envs = np.zeros(len(choice), bool)
     envs[conf] = (redo & ~good.any(-1)).any(-1)
     flown.complete(envs)
     sep = nearest(flown.sep[conf])
-    d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
-    score = np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0),
-                       (fr_other - r_f) / max(fr_safe - r_f, 1.0))
+    score = _margin(model, sep, fr_other, fr_safe)
     best = np.where(good.any(-1), np.argmin(np.where(good, cost[conf], np.inf), axis=-1), np.argmax(score, axis=-1))
     out[conf] = np.where(redo, best, mine)
     return out
+
+
+def _together(model, plans, choice):
+    """(P, N) each UAV's least distance to the others [m], every UAV flying its chosen candidate ``choice`` (P, N)
+    of ``plans`` (tpsi, tgam, hold), each (P, N, M)."""
+    pick = lambda a: np.take_along_axis(a, choice[..., None], 2)
+    _, fr, _ = model.fly(*(pick(a) for a in plans))
+    return fr[..., 0]
+
+
+def _margin(model, sep, fr, fr_safe):
+    """The margin above the loss lines (d_C from an obstacle, friendly_radius from a UAV) of separations ``sep``
+    and ``fr`` [m] (same shape), each in units of its safety margin (d_C sep_margin, fr_safe - friendly_radius),
+    the worse of the two; ratios to the thresholds would rank 2,850 m from an obstacle (a loss) above 900 m
+    from a UAV (none) (validation entries 245, 250, docs/shield.md)."""
+    d_c, r_f = model.config.sensor.d_c, model.config.episode.friendly_radius
+    return np.minimum((sep - d_c) / max(d_c * model.search.sep_margin, 1.0), (fr - r_f) / max(fr_safe - r_f, 1.0))
+
+
+def _worst(margin, alive):
+    """(P, ...) the worst margin over the alive UAVs of ``margin`` (P, N, ...) and ``alive`` (P, N)."""
+    alive = alive.reshape(alive.shape + (1,) * (margin.ndim - 2))
+    return np.where(alive, margin, np.inf).min(1)
+
+
+def _best_margin(flown, envs, fr_safe):
+    """The formation manoeuvre of envs ``envs`` (P',) (the formation pass ``flown``, in full there) with the
+    largest worst margin (:func:`_margin`) over the formation: (m (P',), margin (P',))."""
+    margin = _worst(_margin(flown.model, nearest(flown.sep[envs]), flown.fr[envs], fr_safe), flown.model.alive[envs])
+    m = np.argmax(margin, axis=-1)
+    return m, margin[np.arange(len(envs)), m]

@@ -7,9 +7,10 @@ from policy_helpers import GOAL_BEHIND, env_of, fly, goal_behind, random_env, si
 
 from baselines import ExpertConfig
 from baselines.policy import ExpertPolicy
-from baselines.search import SearchPolicy
-from baselines.search_model import nearest
+from baselines.search import SearchPolicy, _margin
+from baselines.search_model import clears, nearest
 from baselines.simple import GoalPolicy
+from training.batch_runs import draw_batch, generator
 from training.runner import run_suite_entries
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
@@ -197,3 +198,39 @@ def test_search_keeps_its_margin_from_an_obstacle_while_a_failed_uav_flies_besid
         assert info["episode_metrics"][0] is None
         near = min(near, np.linalg.norm(env.state.obs_pos[0, 0] - env.state.uav_pos[0, j]))
     assert near > cfg.sensor.d_c and near < 4000.0, near
+
+
+
+def test_search_flies_the_formation_manoeuvre_of_larger_worst_margin_where_nothing_is_safe():
+    """Montecarlo encounter 2,796 (seed 0: 4 UAVs, 8 obstacles, label feasible). Where no formation manoeuvre was
+    safe, the split was taken whatever its margins, though its friendly re-choice could leave a UAV below its
+    obstacle requirement (hemmed in by obstacles and a neighbour's path) while some formation manoeuvre kept every
+    UAV farther above its loss lines: the encounter lost friendly separation (measured before: 497.8 m). Now,
+    checked on every search: such a split is taken only if no formation manoeuvre keeps a larger worst margin
+    above the loss lines (``_margin``), and one was flown instead at least once; the encounter keeps every pair
+    beyond friendly_radius (measured: 673 m)."""
+    gen = generator("encounters_v1", None)
+    entry = draw_batch(0, 2, 797, gen, 2000, label=False)[0][796]
+    seen = {"lost split": 0, "instead": 0}
+
+    class Checked(SearchPolicy):
+        def _search(self, rows, slot, model, tpsi, tgam, hold, req, fr_safe, *args):
+            super()._search(rows, slot, model, tpsi, tgam, hold, req, fr_safe, *args)
+            info, alive = self.info, model.alive
+            ch = info["choice"][..., None]
+            pick = lambda a: np.ascontiguousarray(np.take_along_axis(a, ch, 2))
+            sep, fr, _ = model.fly(pick(tpsi), pick(tgam), pick(hold))           # the chosen paths, together
+            kept = (clears(sep, np.take_along_axis(req, ch[..., None], 2)) | ~alive[..., None]).all((1, 2))
+            formation = alive.sum(-1) > 1
+            split, none_safe = info["split"] & formation, ~np.isfinite(info["best_formation_cost"]) & formation
+            worst = lambda s, f: np.where(alive[..., None], _margin(model, nearest(s), f, fr_safe), np.inf).min(1)
+            sep_all, fr_all, _ = model.fly(tpsi, tgam, hold)                        # every formation manoeuvre
+            lost = split & ~kept & none_safe          # a split that gave up a UAV's obstacle margin
+            assert (worst(sep, fr)[lost, 0] >= worst(sep_all, fr_all)[lost].max(-1) - 1e-9).all()
+            seen["lost split"] += int(lost.sum())
+            seen["instead"] += int((none_safe & ~split).sum())
+
+    rows = run_suite_entries(Checked(), [entry], workers=1)
+    assert entry[0].n_uavs == 4 and seen["instead"] >= 1, seen
+    assert rows[0]["separation_loss_friendly"] == 0 and rows[0]["separation_loss_obstacle"] == 0
+    assert rows[0]["min_separation_uav_m"] > base_config({}).episode.friendly_radius + 100.0
