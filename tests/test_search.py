@@ -200,7 +200,6 @@ def test_search_keeps_its_margin_from_an_obstacle_while_a_failed_uav_flies_besid
     assert near > cfg.sensor.d_c and near < 4000.0, near
 
 
-
 def test_search_flies_the_formation_manoeuvre_of_larger_worst_margin_where_nothing_is_safe():
     """Montecarlo encounter 2,796 (seed 0: 4 UAVs, 8 obstacles, label feasible). Where no formation manoeuvre was
     safe, the split was taken whatever its margins, though its friendly re-choice could leave a UAV below its
