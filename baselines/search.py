@@ -335,7 +335,6 @@ class SearchPolicy(SetpointPolicy):
         sep = nearest(flown.sep)
         sub = np.flatnonzero(multi)
         if sub.size:
-            cost = cost.copy()
             pin = lambda a: _pinned(a, sub, own[sub, 0])          # every candidate's leader on its own choice
             behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub),
                             twin=twin)
