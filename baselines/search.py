@@ -20,7 +20,11 @@ alone; or the current plan. The choice, per env:
    would come within the friendly margin, the UAV of lower priority (higher index) re-chooses
    with the other UAVs' chosen paths as moving obstacles (where no candidate is safe from both,
    the one with the largest worst margin above the loss lines, d_C and friendly_radius, each in
-   units of its safety margin). Weighed when no formation manoeuvre is safe, or when the formation
+   units of its safety margin). Where that best effort comes within friendly_radius of its partner (a
+   loss of separation), the partner moves too: a follower partner takes, with it, the cheapest pair of
+   their candidates that keeps both safe; behind a leader partner the split is flown again behind the
+   leader's other safe candidates, and the cheapest clean split is taken (``lead_alternatives``).
+   Weighed when no formation manoeuvre is safe, or when the formation
    pass's own choices are cheaper than the best one by more than ``split_cost``; taken when it is still
    cheaper by ``split_cost`` and no re-choice gave up a UAV's obstacle margin, or when no formation
    manoeuvre is safe, unless a re-choice gave up a UAV's obstacle margin and some formation manoeuvre keeps a
@@ -105,6 +109,10 @@ class SearchConfig(NominalGains):
         keep_bonus: cost advantage of the current plan over a new one [m].
         split_cost: a split must be cheaper than the best formation manoeuvre by this much [m].
         heading_step_deg: heading step of the manoeuvre set [deg].
+        lead_alternatives: where a split's follower is left with no candidate safe from both the obstacles
+            and the others' paths, its best effort within friendly_radius of one (the leader, say, whom the split
+            pass pins), the split is flown again behind this many of the leader's other cheapest safe candidates
+            (0: never).
         (and NominalGains' k_psi, k_gamma, freeze_radius: the nominal guidance's gains and freeze radius)
             (as the expert's).
     """
@@ -123,6 +131,7 @@ class SearchConfig(NominalGains):
     keep_bonus: float = 500.0
     split_cost: float = 500.0
     heading_step_deg: float = 10.0
+    lead_alternatives: int = 16
 
     def __post_init__(self):
         super().__post_init__()
@@ -131,6 +140,9 @@ class SearchConfig(NominalGains):
             raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
                              f"got {self.keep_margin!r}")
         check_positive(self, "plan_dt", "horizon_min", "replan_s", "refresh_s")
+        la = self.lead_alternatives
+        if not (isinstance(la, (int, np.integer)) and not isinstance(la, bool) and 0 <= la <= 1000):
+            raise ValueError(f"SearchConfig.lead_alternatives must be an integer in [0, 1000], got {la!r}")
         if not (is_real(self.friendly_margin) and self.friendly_margin >= 1.0):
             raise ValueError(f"SearchConfig.friendly_margin must be a number >= 1, got {self.friendly_margin!r}")
         if not (is_real(self.horizon_max) and self.horizon_min <= self.horizon_max <= 3600.0):
@@ -339,7 +351,9 @@ class SearchPolicy(SetpointPolicy):
             behind = _Flown(model.take(sub), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=flown.leader(sub),
                             twin=twin)
             ok_s, own_s, cost_s = behind.own_choice(req[sub], switch[sub], bonus[sub])     # own_s[:, 0] == lead
-            resolved = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
+            resolved, stuck = _resolve(behind, own_s, ok_s, cost_s, fr_safe)
+            if stuck.any() and c.lead_alternatives:
+                _lead_yield(flown, behind, sub, stuck, (ok_s, resolved), (req, switch, bonus), fr_safe, c)
             # a resolved split that gave up a UAV's obstacle margin (a friendly conflict left it no candidate
             # safe from both, docs/shield.md, issue 13) is not taken while a safe formation manoeuvre exists, nor,
             # where none is safe, while a formation manoeuvre keeps a larger worst margin (flown instead)
@@ -462,6 +476,14 @@ class _Flown:
             if self.lead_of is not None:
                 self._lead(sub)
 
+    def adopt(self, rows, other, src):
+        """Take the figures, plans and leader figures of rows ``src`` of ``other`` (a pass over the same envs'
+        models) into rows ``rows``."""
+        for name in ("sep", "fr", "d_goal", "exact"):
+            getattr(self, name)[rows] = getattr(other, name)[src]
+        for mine, theirs in zip(self.plans + self.lead_of, other.plans + other.lead_of):
+            mine[rows] = theirs[src]
+
     def cost(self, switch, bonus):
         """(P, N, M) [m]: the goal distance plus ``switch`` (P, N, M), minus ``bonus`` (P, N) for the current plan;
         0 for a UAV not alive (read where exact)."""
@@ -488,7 +510,7 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     model, (tpsi, tgam, hold) = flown.model, flown.plans
     conf = np.flatnonzero((_together(model, flown.plans, choice) < fr_safe).any(-1))    # any conflict?
     if not conf.size:
-        return choice
+        return choice, np.zeros(len(choice), bool)
     out, sub, plans, mine = choice.copy(), model.take(conf), (tpsi[conf], tgam[conf], hold[conf]), choice[conf]
     _, pair = sub.fly_against(*plans, mine, need=np.zeros(mine.shape, bool))             # the chosen paths
     alive, n = sub.alive, choice.shape[1]
@@ -503,8 +525,102 @@ def _resolve(flown, choice, ok, cost, fr_safe):
     sep = nearest(flown.sep[conf])
     score = _margin(model, sep, fr_other, fr_safe)
     best = np.where(good.any(-1), np.argmin(np.where(good, cost[conf], np.inf), axis=-1), np.argmax(score, axis=-1))
-    out[conf] = np.where(redo, best, mine)
-    return out
+    res = np.where(redo, best, mine)
+    r_f = model.config.episode.friendly_radius
+    boxed = redo & ~good.any(-1) & (np.take_along_axis(fr_other, res[..., None], -1)[..., 0] < r_f)
+    stuck = np.zeros(len(choice), bool)
+    if boxed.any():
+        now = np.take_along_axis(score, res[..., None], -1)[..., 0]
+        stuck[conf] = boxed.any(-1) & ~_give_way(sub, plans, res, boxed, pair, ok[conf], cost[conf], sep, now, fr_safe)
+    out[conf] = res
+    return out, stuck
+
+
+def _lead_yield(flown, behind, sub, stuck, picked, inputs, fr_safe, c):
+    """Split envs (rows ``stuck`` (P',) of the split pass ``behind`` over envs ``sub`` of the formation pass
+    ``flown``) where a follower stayed boxed (:func:`_resolve`), its partner most likely the pinned leader: the
+    split is flown again behind each of the leader's ``lead_alternatives`` cheapest other obstacle-safe
+    candidates. Where one gives a split with every UAV above its obstacle requirement and every pair beyond
+    ``fr_safe``, the cheapest such one replaces the env's split pass (``behind``'s rows, and ``picked``: the
+    split pass's ok (P', N, M) and resolved choice (P', N), in place). inputs: req, switch, bonus of every env."""
+    (ok_s, resolved), (req, switch, bonus) = picked, inputs
+    model, (tpsi, tgam, hold) = flown.model, flown.plans
+    rows = np.flatnonzero(stuck)
+    e = sub[rows]
+    ok, cost = clears(flown.sep, req) | ~model.alive[..., None], flown.cost(switch, bonus)
+    m = np.arange(tpsi.shape[2])
+    alt = np.where(ok[e, 0] & flown.exact[e, 0] & (m != resolved[rows, 0][:, None]), cost[e, 0], np.inf)  # (S, M)
+    top = np.argsort(alt, -1, kind="stable")[:, :c.lead_alternatives]
+    g, q = np.nonzero(np.isfinite(np.take_along_axis(alt, top, -1)))
+    if not g.size:
+        return
+    v, lead = e[g], top[g, q]
+    pin = lambda a: _pinned(a, v, lead)
+    lead_of = tuple(np.repeat(f[v, 0, lead][:, None], len(m), 1) for f in (flown.sep, flown.d_goal, flown.exact))
+    other = _Flown(model.take(v), pin(tpsi), pin(tgam), pin(hold), pin(req), lead_of=lead_of, twin=flown.twin)
+    ok2, own2, _ = other.own_choice(req[v], switch[v], bonus[v])
+    own2[:, 0] = lead
+    res2, stuck2 = _resolve(other, own2, ok2, other.cost(switch[v], bonus[v]), fr_safe)
+    alive = model.alive[v]
+    clean = ~stuck2 & (_take(ok2, res2) | ~alive).all(-1) & (
+        (_together(other.model, other.plans, res2) >= fr_safe) | ~alive).all(-1)
+    total = np.where(clean, _take(other.cost(switch[v], bonus[v]), res2).sum(-1), np.inf)
+    win = _first_of_groups(g, total)
+    win = win[np.isfinite(total[win])]
+    into = rows[g[win]]
+    behind.adopt(into, other, win)
+    ok_s[into], resolved[into] = ok2[win], res2[win]
+
+
+def _first_of_groups(g, key):
+    """Rows (sorted by group) ``g`` (R,) and ``key`` (R,): the row of the least key of each group, in group order."""
+    order = np.lexsort((key, g))
+    return order[np.r_[True, g[order][1:] != g[order][:-1]]]
+
+
+def _give_way(model, plans, choice, boxed, pair, ok, cost, sep, now, fr_safe):
+    """Envs where a re-chooser (``boxed`` (P, N)) found no candidate safe from both the obstacles and the others'
+    chosen paths, and its best effort comes within friendly_radius of another UAV: its nearest partner of higher
+    priority (not the leader: the pass pins it) may move as well. Every obstacle-safe candidate a of the partner
+    is flown with the others' chosen paths (``choice`` (P, N), updated in place), and the boxed UAV's candidates
+    b against them. The cheapest pair (a, b) that keeps both safe from the obstacles and clear of every other
+    path by ``fr_safe`` is taken, else the pair of the largest worst margin (:func:`_margin`) if it beats the
+    boxed UAV's best effort ``now`` (P, N). pair: (P, N, N) the chosen paths' distances before the re-choice;
+    sep: (P, N, M) each candidate's nearest obstacle (exact in the boxed envs). Returns (P,) bool: the envs
+    given a safe pair."""
+    tpsi, tgam, hold = plans
+    alive, n = model.alive, choice.shape[1]
+    solved = np.zeros(len(choice), bool)
+    env = np.flatnonzero(boxed.any(-1))
+    i = np.argmax(boxed[env], -1)                                                   # the first boxed UAV
+    near = np.where(np.arange(n) < i[:, None], pair[env, i], np.inf)
+    near[:, 0] = np.inf
+    j = np.argmin(near, -1)                                                         # its nearest partner
+    g, a = np.nonzero(ok[env, j] & (near[np.arange(len(env)), j] < fr_safe)[:, None])
+    if not g.size:
+        return solved
+    e, r, ig, jg = env[g], np.arange(len(g)), i[g], j[g]
+    mine = choice[e]
+    mine[r, jg] = a
+    need = np.zeros(mine.shape, bool)
+    need[r, ig] = True
+    sub = model.take(e)
+    fr_all, pr = sub.fly_against(tpsi[e], tgam[e], hold[e], mine, need=need)
+    fr_i = fr_all[r, ig]                                                            # (R, M)
+    others = alive[e] & (np.arange(n) != ig[:, None]) & (np.arange(n) != jg[:, None])
+    fr_j = np.where(others, pr[r, jg], np.inf).min(-1)                              # (R,)
+    score = np.minimum(_margin(sub, sep[e, ig], fr_i, fr_safe), _margin(sub, np.inf, fr_j, fr_safe)[:, None])
+    good = ok[e, ig] & (fr_i >= fr_safe) & (fr_j >= fr_safe)[:, None]
+    has = np.zeros(len(env), bool)
+    np.logical_or.at(has, g, good.any(-1))
+    key = np.where(has[g][:, None], np.where(good, cost[e, jg, a][:, None] + cost[e, ig], np.inf), -score)
+    win = _first_of_groups(g, key.min(-1))
+    b, gw = key[win].argmin(-1), g[win]
+    take = has[gw] | (score[win, b] > now[env[gw], i[gw]])
+    win, b, gw = win[take], b[take], gw[take]
+    choice[e[win], jg[win]], choice[e[win], ig[win]] = a[win], b
+    solved[env[gw[has[gw]]]] = True
+    return solved
 
 
 def _together(model, plans, choice):

@@ -176,6 +176,8 @@ def test_orca_without_its_library(monkeypatch):
     (SearchConfig, "horizon_max", 10.0, r"SearchConfig.horizon_max must be in \[horizon_min = 60.0, 3600\]"),
     (SearchConfig, "friendly_margin", 0.5, r"SearchConfig.friendly_margin must be a number >= 1"),
     (SearchConfig, "heading_step_deg", 0.0, r"SearchConfig.heading_step_deg must be in \[1, 90\]"),
+    (SearchConfig, "lead_alternatives", 2.5, r"SearchConfig.lead_alternatives must be an integer in \[0, 1000\]"),
+    (SearchConfig, "lead_alternatives", -1, r"SearchConfig.lead_alternatives must be an integer in \[0, 1000\]"),
 ])
 def test_config_errors_name_the_field_and_range(cls, field, value, message):
     with pytest.raises(ValueError, match=message):

@@ -3,9 +3,10 @@
 import dataclasses
 
 import numpy as np
+import pytest
 from policy_helpers import GOAL_BEHIND, env_of, fly, goal_behind, random_env, sign_changes, single
 
-from baselines import ExpertConfig
+from baselines import ExpertConfig, search
 from baselines.policy import ExpertPolicy
 from baselines.search import SearchPolicy, _margin
 from baselines.search_model import clears, nearest
@@ -233,3 +234,52 @@ def test_search_flies_the_formation_manoeuvre_of_larger_worst_margin_where_nothi
     assert entry[0].n_uavs == 4 and seen["instead"] >= 1, seen
     assert rows[0]["separation_loss_friendly"] == 0 and rows[0]["separation_loss_obstacle"] == 0
     assert rows[0]["min_separation_uav_m"] > base_config({}).episode.friendly_radius + 100.0
+
+
+def test_search_moves_the_partner_of_a_boxed_follower_in_a_split():
+    """Montecarlo encounters (seed 0) where a split's re-chooser had no candidate safe from both the obstacles and
+    its partner's path, and flew a best effort that its own prediction put within friendly_radius of the partner:
+    18,863 (4 UAVs, 6 obstacles, the partner a follower) and 506 (4 UAVs, 8 obstacles, the partner the leader);
+    measured before, friendly losses at 496.4 and 499.5 m. Now the partner moves too (a follower: every pair of
+    its safe candidates and the boxed UAV's; the leader: the split flown again behind its other safe candidates).
+    Checked on every search where a leader's
+    alternative was taken: the chosen paths flown together keep every UAV above its obstacle requirement and
+    every pair beyond fr_safe. Both encounters keep every pair beyond friendly_radius."""
+    gen = generator("encounters_v1", None)
+    seen = {"give way": 0, "lead yields": 0}
+    give_way, lead_yield = search._give_way, search._lead_yield
+
+    def counted_give_way(*args):
+        solved = give_way(*args)
+        seen["give way"] += int(solved.sum())
+        return solved
+
+    def counted_lead_yield(flown, behind, sub, stuck, picked, *args):
+        before = picked[1].copy()
+        lead_yield(flown, behind, sub, stuck, picked, *args)
+        seen["lead yields"] += int((picked[1][:, 0] != before[:, 0]).sum())
+        seen["yielded"] = sub[picked[1][:, 0] != before[:, 0]]
+
+    class Checked(SearchPolicy):
+        def _search(self, rows, slot, model, tpsi, tgam, hold, req, fr_safe, *args):
+            seen["yielded"] = np.zeros(0, int)
+            super()._search(rows, slot, model, tpsi, tgam, hold, req, fr_safe, *args)
+            y, alive = seen["yielded"], model.alive[seen["yielded"]]
+            if y.size:
+                assert self.info["split"][y].all()
+                ch = self.info["choice"][y][..., None]
+                pick = lambda a: np.ascontiguousarray(np.take_along_axis(a[y], ch, 2))
+                sep, fr, _ = model.take(y).fly(pick(tpsi), pick(tgam), pick(hold))
+                assert (clears(sep, np.take_along_axis(req[y], ch[..., None], 2)) | ~alive[..., None, None]).all()
+                assert ((fr[..., 0] >= fr_safe) | ~alive).all()
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(search, "_give_way", counted_give_way)
+        mp.setattr(search, "_lead_yield", counted_lead_yield)
+        for idx, key in ((18863, "give way"), (506, "lead yields")):
+            entry = draw_batch(0, idx // 1000, 1000, gen, idx // 1000 * 1000, label=False)[0][idx % 1000]
+            n0 = seen[key]
+            row = run_suite_entries(Checked(), [entry], workers=1)[0]
+            assert seen[key] > n0, (idx, seen)
+            assert row["separation_loss_friendly"] == 0, (idx, row["min_separation_uav_m"])
+            assert row["min_separation_uav_m"] > base_config({}).episode.friendly_radius + 100.0, idx
