@@ -59,6 +59,48 @@ def test_noise_changes_what_the_policy_sees_not_the_truth():
     assert not np.allclose(noisy.observe(), plain.observe())  # the learned policies' observation too
 
 
+def _errors(env):
+    """RMS errors of what the policy sees against the truth: obstacle positions [m], velocities [m/s], UAV
+    positions [m]."""
+    ws, truth = env.world_state, env.state
+    m, a = truth.obs_mask, truth.alive
+    rms = lambda d, mask: float(np.sqrt(np.mean(np.sum(d ** 2, -1)[mask])))
+    return (rms(ws.obs_pos - truth.obs_pos, m), rms(ws.obs_vel - truth.obs_vel, m), rms(ws.uav_pos - truth.uav_pos, a))
+
+
+def test_the_tracker_sees_through_the_noise():
+    """800 m and 16 m/s of noise (the sweep's factor 8): after 60 s of decisions the tracker's obstacle positions
+    and velocities and UAV positions are within a fifth of the raw measurements' errors (measured: 1,844 ->
+    144 m, 21.9 -> 4.1 m/s, 1,301 -> 134 m); the truth is untouched, and the tracks are seeded like the
+    noise (the same env again gives the same tracks)."""
+    kw = dict(noise_pos=800.0, noise_vel=16.0)
+    raw, tracked, again = _env(8, **kw), _env(8, **kw, track=True), _env(8, **kw, track=True)
+    assert tracked.config.perturb.tracked and not raw.config.perturb.tracked
+    for env in (raw, tracked, again):
+        _fly(env, 120)
+    assert np.array_equal(raw.state.obs_pos, tracked.state.obs_pos)
+    assert np.array_equal(raw.state.uav_pos, tracked.state.uav_pos)
+    e_raw, e_trk = _errors(raw), _errors(tracked)
+    assert all(t < 0.2 * r for t, r in zip(e_trk, e_raw)), (e_raw, e_trk)
+    assert np.array_equal(again.world_state.obs_pos, tracked.world_state.obs_pos)
+    assert np.array_equal(tracked.world_state.uav_psi, tracked.state.uav_psi)    # attitudes: exact, as before
+
+
+def test_the_tracker_restarts_at_a_reset_and_changes_nothing_without_noise():
+    """A reset row's tracks start at its first measurement (a restarted env sees what a fresh one sees); with
+    ``track`` and no noise the policies see the truth (the tracker is not built)."""
+    env = _env(2, noise_pos=500.0, noise_vel=10.0, track=True)
+    _fly(env, 40)
+    env.reset(rows=[1], seeds=[7], observe=False)
+    fresh = _env(1, seed=7, noise_pos=500.0, noise_vel=10.0, track=True)
+    np.testing.assert_array_equal(env.world_state.obs_pos[1], fresh.world_state.obs_pos[0])
+    np.testing.assert_array_equal(env.world_state.uav_pos[1], fresh.world_state.uav_pos[0])
+    quiet = _env(2, track=True)
+    assert quiet.world_state is quiet.state and quiet._tracks is None
+    with pytest.raises(ValueError, match="PerturbationConfig.track must be True or False"):
+        PerturbationConfig(track=1)
+
+
 def test_a_stale_peer_keeps_its_last_received_value():
     env = _env(8, comm_loss=0.5)
     prev = env.world_state.uav_pos.copy()
@@ -182,6 +224,7 @@ def test_sweep_values_map_to_the_config():
     noise = sweep.PARAMS["noise"][3](2.0)
     assert noise == {"noise_pos": 200.0, "noise_vel": 4.0}
     assert sweep.PARAMS["manoeuvre"][3](1.0) == {"turn_rate": math.radians(1.0)}
+    assert sweep.PARAMS["noise_tracked"][3](2.0) == {**noise, "track": True}
 
 
 def test_sweep_writes_its_report_and_resumes(tmp_path, capsys):

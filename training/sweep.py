@@ -1,6 +1,7 @@
 """Robustness sweeps: ``uav-formation sweep``.
 
-For each value of one perturbation parameter (``PARAMS``: delay, sensing noise, communication loss,
+For each value of one perturbation parameter (``PARAMS``: delay, sensing noise (raw, or through the
+tracker of ``PerturbationConfig.track``), communication loss,
 a UAV failure, manoeuvring obstacles), the same encounters (``batch_runs.draw_batch``: one seed
 for every value and policy, so the comparison is paired) are flown by each policy. The report
 gives per value and policy the loss-of-separation probability (any, obstacle, friendly) with
@@ -41,6 +42,8 @@ PARAMS = {
     "delay": ("s", (0.0, 5.0), False, lambda v: {"delay_s": v}),
     "noise": (f"x ({NOISE_POS_M:g} m, {NOISE_VEL_MS:g} m/s) std", (0.0, 20.0), False,
               lambda v: {"noise_pos": NOISE_POS_M * v, "noise_vel": NOISE_VEL_MS * v}),
+    "noise_tracked": (f"x ({NOISE_POS_M:g} m, {NOISE_VEL_MS:g} m/s) std, tracked", (0.0, 20.0), False,
+                      lambda v: {"noise_pos": NOISE_POS_M * v, "noise_vel": NOISE_VEL_MS * v, "track": True}),
     "comm_loss": ("probability per decision", (0.0, 1.0), False, lambda v: {"comm_loss": v}),
     "uav_failure": ("s after reset (none: no failure)", (0.0, 1e6), True, lambda v: {"failure_t": v}),
     "manoeuvre": ("deg/s", (0.0, 30.0), False, lambda v: {"turn_rate": math.radians(v)}),

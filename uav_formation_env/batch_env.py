@@ -47,7 +47,7 @@ from .episode_rules import (
 from .formation import shape_error
 from .geometry import clip
 from .observations import ObsLayout, observe
-from .perturb import perceive, receive
+from .perturb import Tracks, perceive, receive
 from .rewards import TERMS, reward_terms
 from .scenarios import SCENARIOS, encounter_labels, make_scenario, sample_encounter
 from .state import HISTORY_FIELDS, WorldState, initial_state
@@ -202,6 +202,7 @@ class BatchedEnv:
         self.n_envs = int(n_envs)
         perturb = config.perturb
         self._perturb = perturb if perturb.active else None
+        self._tracks = None                          # the tracker of what the policies see (perturb.track)
         if perturb.failure_t is not None:
             self.k_max += 1  # the last obstacle slot holds the failed UAV (masked until it fails)
         if self._perturb is not None:
@@ -211,6 +212,8 @@ class BatchedEnv:
             self._fail_uav = np.full(b, -1)          # the UAV that fails (-1: none)
             self._failed = np.zeros(b, bool)
             self._rx_pos = np.zeros((b, self.n_max, 3))  # UAV positions last received
+            if perturb.tracked:
+                self._tracks = Tracks(b, self.n_max, self.k_max)
         # per-env encounter generators (None: the shared one, formation size drawn per episode)
         self._env_encounters = None
         if env_n_uavs is not None:
@@ -255,12 +258,19 @@ class BatchedEnv:
     @property
     def world_state(self) -> WorldState:
         """What a policy sees: the state ``delay_s`` ago (identity without delay), with the sensing
-        noise and stale peer positions of ``config.perturb`` (``perturb.perceive``)."""
+        noise and stale peer positions of ``config.perturb`` (``perturb.perceive``), or with
+        ``perturb.track`` the tracker's estimates from them (``perturb.Tracks``, updated at each decision)."""
         self._require_reset()
         seen = self.sim.observed(self.state)
         p = self._perturb
         if p is None or not p.observer:
             return seen
+        if self._tracks is not None:
+            return self._tracks.view(seen)
+        return self._measured(seen)
+
+    def _measured(self, seen: WorldState) -> WorldState:
+        p = self._perturb
         return perceive(seen, p, self._key, self.state.t, self._rx_pos if p.comm_loss > 0 else None)
 
     def _draw_perturbation(self, b: int, sc: ScenarioConfig) -> None:
@@ -274,8 +284,9 @@ class BatchedEnv:
         self._failed[b] = False
 
     def _decision_perturbations(self, rows=None) -> None:
-        """At a decision boundary: fail the UAVs whose failure time has come, and receive the UAV
-        positions (each kept stale with probability comm_loss); ``rows``: the envs just reset."""
+        """At a decision boundary: fail the UAVs whose failure time has come, receive the UAV
+        positions (each kept stale with probability comm_loss) and, with ``track``, feed the tracker
+        this decision's measurement; ``rows``: the envs just reset."""
         p, st = self._perturb, self.state
         if p.failure_t is not None:
             due = (~self._failed & (self._fail_uav >= 0) & (st.t * self.config.dynamics.dt >= p.failure_t - 1e-9))
@@ -288,6 +299,12 @@ class BatchedEnv:
                 self._rx_pos[rows] = fresh[rows]
             else:
                 self._rx_pos = receive(self._rx_pos, fresh, p.comm_loss, self._key, self.state.t)
+        if self._tracks is not None:
+            z = self._measured(self.sim.observed(self.state))
+            if rows is not None:
+                self._tracks.start(np.asarray(rows), z, p)
+            else:
+                self._tracks.update(z, p, self.config.dynamics.dt)
 
     def _fail(self, rows: np.ndarray) -> None:
         """The UAVs ``_fail_uav[rows]`` fail: each leaves its formation (not alive, not counted for

@@ -382,7 +382,7 @@ class PerturbationConfig:
     the env's generator seeded at reset.
 
     Ranges: ``noise_pos`` [0, 1e4] m, ``noise_vel`` [0, 100] m/s, ``comm_loss`` [0, 1],
-    ``failure_t`` None or [0, 1e6] s, ``turn_rate`` [0, 30 deg/s] in rad/s.
+    ``failure_t`` None or [0, 1e6] s, ``turn_rate`` [0, 30 deg/s] in rad/s, ``track`` True or False.
 
     Raises:
         ValueError: a field outside its range, naming it.
@@ -393,6 +393,9 @@ class PerturbationConfig:
     comm_loss: float = 0.0   #: probability per decision that a UAV's shared position goes stale
     failure_t: float | None = None  #: time a UAV of a formation fails [s since reset]; None: never
     turn_rate: float = 0.0   #: obstacles turn at this rate, left or right (drawn per obstacle) [rad/s]
+    #: the policies see a constant-velocity Kalman tracker's estimates (``perturb.Tracks``: told the noise stds)
+    #: instead of each decision's noisy measurement; changes nothing without sensing noise
+    track: bool = False
 
     def __post_init__(self):
         check_range(self, 0.0, 1e4, "m", "noise_pos")
@@ -401,11 +404,18 @@ class PerturbationConfig:
         if self.failure_t is not None:
             check_range(self, 0.0, T_END_MAX, "s (or None: no failure)", "failure_t")
         check_range(self, 0.0, math.radians(30.0), "rad/s (30 deg/s)", "turn_rate")
+        if not isinstance(self.track, (bool, np.bool_)):
+            raise ValueError(f"PerturbationConfig.track must be True or False, got {self.track!r}")
 
     @property
     def observer(self) -> bool:
         """Whether what the policies see differs from the (delayed) truth."""
         return self.noise_pos > 0 or self.noise_vel > 0 or self.comm_loss > 0
+
+    @property
+    def tracked(self) -> bool:
+        """Whether the policies see the tracker's estimates (``track`` with sensing noise)."""
+        return self.track and (self.noise_pos > 0 or self.noise_vel > 0)
 
     @property
     def active(self) -> bool:

@@ -1,4 +1,5 @@
-"""Robustness perturbations (``PerturbationConfig``): what the policies see, and the failed UAV.
+"""Robustness perturbations (``PerturbationConfig``): what the policies see, and the failed UAV; the
+tracker of what they see (:class:`Tracks`, ``track``: NumPy over envs, slots and axes, not compiled).
 
 The random draws of a decision are a counter-based generator: a splitmix64 hash of (the env's key,
 its step count, a stream and an index), so the view at a step is a pure function of the state and
@@ -14,6 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .dynamics import velocity
 from .state import WorldState
 
 #: Streams of the counter-based draws (one per use, so no two uses share a number).
@@ -91,3 +93,89 @@ def receive(rx_pos: np.ndarray, fresh_pos: np.ndarray, p: float, key: np.ndarray
     u = np.empty(rx_pos.shape[:2])
     uniforms(key, t, STREAM_STALE, u)
     return np.where((u < p)[..., None], rx_pos, fresh_pos)
+
+
+#: The tracker's process noise: white acceleration of an obstacle [m^2/s^3] (an obstacle turning at 2 deg/s at
+#: 80 m/s accelerates by 2.8 m/s^2), and a random walk of a UAV position between decisions [m^2/s] (its
+#: displacement is integrated from its exact velocities, so this only keeps the gain above zero).
+TRACK_Q_OBS, TRACK_Q_UAV = 1.0, 1.0
+_VAR_FLOOR = 1e-6   # [m^2], [m^2/s^2]: a measurement std of 0 is read as exact, without a singular gain
+
+
+class Tracks:
+    """A constant-velocity Kalman tracker of what the policies see under sensing noise (``perturb.track``).
+
+    Obstacles: a position and a velocity per slot and axis, fed by the noisy position and velocity at every
+    decision (known stds ``noise_pos``, ``noise_vel``; process noise ``TRACK_Q_OBS``); one 2 x 2 covariance per
+    slot serves its three axes. UAVs: a position per axis, moved by the trapezoid of the exact velocities between
+    two decisions and fed by the noisy (or stale) received position. A track starts at a slot's first
+    measurement (a reset, or an obstacle slot that appears: a failed UAV). NumPy over (envs, slots, axes).
+    """
+
+    def __init__(self, b: int, n: int, k: int):
+        self.obs_x, self.obs_v = np.zeros((b, k, 3)), np.zeros((b, k, 3))
+        self.obs_p = np.zeros((b, k, 3))          # covariance (pp, pv, vv) per slot [m^2, m^2/s, m^2/s^2]
+        self.obs_on = np.zeros((b, k), bool)      # the slot has a track
+        self.uav_x, self.uav_v, self.uav_var = np.zeros((b, n, 3)), np.zeros((b, n, 3)), np.zeros((b, n))
+        self.t = np.zeros(b, np.int64)            # step count of the last measurement
+
+    def start(self, rows: np.ndarray, z: WorldState, perturb) -> None:
+        """Start every track of envs ``rows`` at the measurement ``z`` (the perceived state of all envs)."""
+        rp, rv = _variances(perturb)
+        self.obs_on[rows] = False
+        self.uav_x[rows], self.uav_var[rows] = z.uav_pos[rows], rp
+        self.uav_v[rows] = velocity(z.uav_speed[rows], z.uav_psi[rows], z.uav_gamma[rows])
+        self.t[rows] = z.t[rows]
+        self._start_obstacles(z, rp, rv)
+
+    def _start_obstacles(self, z, rp, rv):
+        new = z.obs_mask & ~self.obs_on
+        self.obs_x = np.where(new[..., None], z.obs_pos, self.obs_x)
+        self.obs_v = np.where(new[..., None], z.obs_vel, self.obs_v)
+        self.obs_p = np.where(new[..., None], np.array([rp, 0.0, rv]), self.obs_p)
+        self.obs_on |= z.obs_mask
+
+    def update(self, z: WorldState, perturb, dt: float) -> None:
+        """Predict the tracks of every env whose step count moved to the measurement ``z`` (the perceived state of
+        every env) and fuse it (an ended env, whose state stands still, is measured again with the same draw:
+        not fused twice)."""
+        r = np.flatnonzero(z.t != self.t)
+        if not r.size:
+            return
+        rp, rv = _variances(perturb)
+        d = ((z.t[r] - self.t[r]) * dt)[:, None]                         # (R, 1) [s]
+        # UAVs: the exact velocities carry the positions, the measurement corrects them
+        v_now = velocity(z.uav_speed[r], z.uav_psi[r], z.uav_gamma[r])
+        x = self.uav_x[r] + 0.5 * (self.uav_v[r] + v_now) * d[..., None]
+        var = self.uav_var[r] + TRACK_Q_UAV * d
+        gain = var / (var + rp)
+        self.uav_x[r] = x + gain[..., None] * (z.uav_pos[r] - x)
+        self.uav_var[r], self.uav_v[r] = (1.0 - gain) * var, v_now
+        # obstacles: predict at constant velocity, then fuse position and velocity
+        q = TRACK_Q_OBS
+        pp, pv, vv = np.moveaxis(self.obs_p[r], -1, 0)
+        v = self.obs_v[r]
+        x = self.obs_x[r] + v * d[..., None]
+        pp, pv, vv = pp + 2 * d * pv + d * d * vv + q * d ** 3 / 3, pv + d * vv + q * d * d / 2, vv + q * d
+        a, c = pp + rp, vv + rv
+        det = a * c - pv * pv
+        k11, k12 = (pp * c - pv * pv) / det, (pv * a - pp * pv) / det
+        k21, k22 = (pv * c - vv * pv) / det, (vv * a - pv * pv) / det
+        yp, yv = z.obs_pos[r] - x, z.obs_vel[r] - v
+        m = self.obs_on[r][..., None]
+        self.obs_x[r] = np.where(m, x + k11[..., None] * yp + k12[..., None] * yv, self.obs_x[r])
+        self.obs_v[r] = np.where(m, v + k21[..., None] * yp + k22[..., None] * yv, v)
+        p_new = np.stack([(1 - k11) * pp - k12 * pv, (1 - k11) * pv - k12 * vv, (1 - k22) * vv - k21 * pv], -1)
+        self.obs_p[r] = np.where(m, p_new, self.obs_p[r])
+        self.t[r] = z.t[r]
+        self._start_obstacles(z, rp, rv)
+
+    def view(self, seen: WorldState) -> WorldState:
+        """``seen`` with the tracked UAV positions and obstacle positions and velocities (real slots)."""
+        m = (seen.obs_mask & self.obs_on)[..., None]
+        return seen.evolve(uav_pos=self.uav_x.copy(), obs_pos=np.where(m, self.obs_x, seen.obs_pos),
+                           obs_vel=np.where(m, self.obs_v, seen.obs_vel))
+
+
+def _variances(perturb):
+    return max(perturb.noise_pos ** 2, _VAR_FLOOR), max(perturb.noise_vel ** 2, _VAR_FLOOR)
