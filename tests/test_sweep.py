@@ -101,6 +101,23 @@ def test_the_tracker_restarts_at_a_reset_and_changes_nothing_without_noise():
         PerturbationConfig(track=1)
 
 
+def test_the_tracker_holds_a_uav_that_is_not_flying_and_fuses_the_draws_within_a_delay():
+    """A failed UAV is not alive and the core holds its slot in place: its track stays there (measured: 184-188 m off
+    after 30 s; 834-959 m when the tracker carried it along at its frozen speed). Within a 2 s delay after a
+    reset every decision's draw (of the same delayed state) is fused, so the view changes at each decision."""
+    env = _env(2, noise_pos=800.0, noise_vel=16.0, track=True, failure_t=0.0)
+    failed = env._fail_uav
+    _fly(env, 60)
+    held = np.linalg.norm(env.world_state.uav_pos[[0, 1], failed] - env.state.uav_pos[[0, 1], failed], axis=-1)
+    assert not env.state.alive[[0, 1], failed].any() and (held < 400.0).all(), held
+    late = _env(1, noise_pos=800.0, noise_vel=16.0, track=True, delay_s=2.0)
+    seen = [late.world_state.obs_pos.copy()]
+    for _ in range(3):
+        _fly(late, 1)
+        seen.append(late.world_state.obs_pos.copy())
+    assert all(not np.array_equal(a, b) for a, b in zip(seen, seen[1:]))
+
+
 def test_a_stale_peer_keeps_its_last_received_value():
     env = _env(8, comm_loss=0.5)
     prev = env.world_state.uav_pos.copy()

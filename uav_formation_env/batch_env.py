@@ -302,9 +302,9 @@ class BatchedEnv:
         if self._tracks is not None:
             z = self._measured(self.sim.observed(self.state))
             if rows is not None:
-                self._tracks.start(np.asarray(rows), z, p)
+                self._tracks.start(np.asarray(rows), z, p, self.state.t)
             else:
-                self._tracks.update(z, p, self.config.dynamics.dt)
+                self._tracks.update(z, p, self.config.dynamics.dt, self.state.t)
 
     def _fail(self, rows: np.ndarray) -> None:
         """The UAVs ``_fail_uav[rows]`` fail: each leaves its formation (not alive, not counted for

@@ -2,10 +2,11 @@
 tracker of what they see (:class:`Tracks`, ``track``: NumPy over envs, slots and axes, not compiled).
 
 The random draws of a decision are a counter-based generator: a splitmix64 hash of (the env's key,
-its step count, a stream and an index), so the view at a step is a pure function of the state and
-the key. The key is drawn from the env's generator at reset (``BatchedEnv.reset(seeds=...)``), so
-an env's draws depend on its seed only, not on the other envs of the batch, and reading
-``world_state`` twice gives the same noise. Compiled loops over envs, UAVs and obstacles (numba);
+its step count, a stream and an index), so the raw view at a step is a pure function of the state and
+the key (the tracked view, ``track``, a function of the env's decisions since its reset). The key is
+drawn from the env's generator at reset (``BatchedEnv.reset(seeds=...)``), so an env's draws depend on
+its seed only, not on the other envs of the batch, and reading ``world_state`` twice gives the same
+noise. Compiled loops over envs, UAVs and obstacles (numba);
 every compiled function another one calls lives in this file (numba's cache notices edits only
 to the file that defines a function).
 """
@@ -117,15 +118,17 @@ class Tracks:
         self.obs_p = np.zeros((b, k, 3))          # covariance (pp, pv, vv) per slot [m^2, m^2/s, m^2/s^2]
         self.obs_on = np.zeros((b, k), bool)      # the slot has a track
         self.uav_x, self.uav_v, self.uav_var = np.zeros((b, n, 3)), np.zeros((b, n, 3)), np.zeros((b, n))
-        self.t = np.zeros(b, np.int64)            # step count of the last measurement
+        self.t = np.zeros(b, np.int64)            # step count of the last measurement (of the state it saw)
+        self.drawn = np.zeros(b, np.int64)        # the env's own step count then (the noise draw's counter)
 
-    def start(self, rows: np.ndarray, z: WorldState, perturb) -> None:
-        """Start every track of envs ``rows`` at the measurement ``z`` (the perceived state of all envs)."""
+    def start(self, rows: np.ndarray, z: WorldState, perturb, drawn: np.ndarray) -> None:
+        """Start every track of envs ``rows`` at the measurement ``z`` (the perceived state of all envs, drawn at
+        the envs' step counts ``drawn``)."""
         rp, rv = _variances(perturb)
         self.obs_on[rows] = False
         self.uav_x[rows], self.uav_var[rows] = z.uav_pos[rows], rp
-        self.uav_v[rows] = velocity(z.uav_speed[rows], z.uav_psi[rows], z.uav_gamma[rows])
-        self.t[rows] = z.t[rows]
+        self.uav_v[rows] = _uav_velocity(z, rows)
+        self.t[rows], self.drawn[rows] = z.t[rows], drawn[rows]
         self._start_obstacles(z, rp, rv)
 
     def _start_obstacles(self, z, rp, rv):
@@ -135,17 +138,18 @@ class Tracks:
         self.obs_p = np.where(new[..., None], np.array([rp, 0.0, rv]), self.obs_p)
         self.obs_on |= z.obs_mask
 
-    def update(self, z: WorldState, perturb, dt: float) -> None:
-        """Predict the tracks of every env whose step count moved to the measurement ``z`` (the perceived state of
-        every env) and fuse it (an ended env, whose state stands still, is measured again with the same draw:
-        not fused twice)."""
-        r = np.flatnonzero(z.t != self.t)
+    def update(self, z: WorldState, perturb, dt: float, drawn: np.ndarray) -> None:
+        """Predict the tracks to the measurement ``z`` (the perceived state of every env, drawn at the envs' step
+        counts ``drawn``) and fuse it, in every env with a new draw (an ended env, whose step count stands still,
+        is measured again with the same draw: not fused twice; with a delay the first measurements after a reset
+        are new draws of the same state, fused with no prediction)."""
+        r = np.flatnonzero(drawn != self.drawn)
         if not r.size:
             return
         rp, rv = _variances(perturb)
         d = ((z.t[r] - self.t[r]) * dt)[:, None]                         # (R, 1) [s]
         # UAVs: the exact velocities carry the positions, the measurement corrects them
-        v_now = velocity(z.uav_speed[r], z.uav_psi[r], z.uav_gamma[r])
+        v_now = _uav_velocity(z, r)
         x = self.uav_x[r] + 0.5 * (self.uav_v[r] + v_now) * d[..., None]
         var = self.uav_var[r] + TRACK_Q_UAV * d
         gain = var / (var + rp)
@@ -167,7 +171,7 @@ class Tracks:
         self.obs_v[r] = np.where(m, v + k21[..., None] * yp + k22[..., None] * yv, v)
         p_new = np.stack([(1 - k11) * pp - k12 * pv, (1 - k11) * pv - k12 * vv, (1 - k22) * vv - k21 * pv], -1)
         self.obs_p[r] = np.where(m, p_new, self.obs_p[r])
-        self.t[r] = z.t[r]
+        self.t[r], self.drawn[r] = z.t[r], drawn[r]
         self._start_obstacles(z, rp, rv)
 
     def view(self, seen: WorldState) -> WorldState:
@@ -175,6 +179,12 @@ class Tracks:
         m = (seen.obs_mask & self.obs_on)[..., None]
         return seen.evolve(uav_pos=self.uav_x.copy(), obs_pos=np.where(m, self.obs_x, seen.obs_pos),
                            obs_vel=np.where(m, self.obs_v, seen.obs_vel))
+
+
+def _uav_velocity(z: WorldState, rows) -> np.ndarray:
+    """(R, N, 3) the velocities of envs ``rows``' UAVs, 0 where one is not alive (the core holds it in place)."""
+    v = velocity(z.uav_speed[rows], z.uav_psi[rows], z.uav_gamma[rows])
+    return np.where(z.alive[rows][..., None], v, 0.0)
 
 
 def _variances(perturb):
