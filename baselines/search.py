@@ -547,9 +547,9 @@ def _lead_yield(flown, behind, sub, stuck, picked, inputs, fr_safe, c):
     model, (tpsi, tgam, hold) = flown.model, flown.plans
     rows = np.flatnonzero(stuck)
     e = sub[rows]
-    ok, cost = clears(flown.sep, req) | ~model.alive[..., None], flown.cost(switch, bonus)
+    ok = clears(flown.sep[e, 0], req[e, 0]) | ~model.alive[e, 0, None]                      # the leaders' (S, M)
     m = np.arange(tpsi.shape[2])
-    alt = np.where(ok[e, 0] & flown.exact[e, 0] & (m != resolved[rows, 0][:, None]), cost[e, 0], np.inf)  # (S, M)
+    alt = np.where(ok & flown.exact[e, 0] & (m != resolved[rows, 0][:, None]), flown.cost(switch, bonus)[e, 0], np.inf)
     top = np.argsort(alt, -1, kind="stable")[:, :c.lead_alternatives]
     g, q = np.nonzero(np.isfinite(np.take_along_axis(alt, top, -1)))
     if not g.size:
