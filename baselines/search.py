@@ -113,6 +113,9 @@ class SearchConfig(NominalGains):
             and the others' paths, its best effort within friendly_radius of one (the leader, say, whom the split
             pass pins), the split is flown again behind this many of the leader's other cheapest safe candidates
             (0: never).
+        noise_margin: under sensing noise every obstacle requirement grows by this many standard deviations of
+            the obstacle's seen position (``BatchedEnv.obstacle_position_std``: the tracker's, or the raw noise's;
+            nothing changes without noise).
         (and NominalGains' k_psi, k_gamma, freeze_radius: the nominal guidance's gains and freeze radius)
             (as the expert's).
     """
@@ -132,10 +135,11 @@ class SearchConfig(NominalGains):
     split_cost: float = 500.0
     heading_step_deg: float = 10.0
     lead_alternatives: int = 16
+    noise_margin: float = 2.0
 
     def __post_init__(self):
         super().__post_init__()
-        check_nonnegative(self, "sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad")
+        check_nonnegative(self, "sep_margin", "switch_cost", "keep_bonus", "split_cost", "horizon_pad", "noise_margin")
         if not (is_real(self.keep_margin) and 0 <= self.keep_margin <= self.sep_margin):
             raise ValueError(f"SearchConfig.keep_margin must be in [0, sep_margin = {self.sep_margin}], "
                              f"got {self.keep_margin!r}")
@@ -178,6 +182,7 @@ class SearchPolicy(SetpointPolicy):
     def __init__(self, config: SearchConfig | None = None):
         self.config = config_or_default(config, SearchConfig, "config")
         self._shape = None
+        self._std = None     # (B, K) the std of the seen obstacle positions [m] (setpoints; None: no noise)
         self.counts = {"checked": 0, "searched": 0, "split": 0}   #: env re-plans by kind (diagnostics)
         self.info: dict = {}       #: the last full search: envs, UAV slots, choices, costs, separations
 
@@ -217,6 +222,7 @@ class SearchPolicy(SetpointPolicy):
             raise RuntimeError("SearchPolicy.act: call reset(env, rows) after the env's reset")
         c, e = self.config, env.config
         dyn = e.dynamics
+        self._std = getattr(env, "obstacle_position_std", None)   # under sensing noise: (B, K) [m]
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
         u_nom = eq23_setpoints(state, psi_nom, gam_nom, c, e)
         alive = state.alive
@@ -255,7 +261,7 @@ class SearchPolicy(SetpointPolicy):
         """
         c, e = self.config, self._env_config
         # each env's alive UAV slots, in order (searched envs have the same number alive)
-        model, slot = forward_model(state, rows, det, psi_nom, gam_nom, e, c)
+        model, slot = forward_model(state, rows, det, psi_nom, gam_nom, e, c, self._std)
         s = model.s
         psi_nom, gam_nom = gather(psi_nom, slot), gather(gam_nom, slot)
         fr_safe = c.friendly_margin * e.episode.friendly_radius

@@ -69,13 +69,15 @@ def _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, c):
     return np.clip(t.max(axis=(1, 2), initial=0.0) + c.horizon_pad, c.horizon_min, c.horizon_max)
 
 
-def forward_model(state, rows, det, psi_nom, gam_nom, env_config, config):
+def forward_model(state, rows, det, psi_nom, gam_nom, env_config, config, obs_std=None):
     """The forward model of envs ``rows`` (P,): their alive UAV slots and detected obstacles, compacted.
 
     Args:
         state: the WorldState of all B envs; det: (P, K) detected obstacles of the envs ``rows``;
         psi_nom, gam_nom: (P, N) nominal angles [rad] of those envs; env_config: the EnvConfig;
-        config: the SearchConfig (plan step, horizon).
+        config: the SearchConfig (plan step, horizon, noise margin).
+        obs_std: None, or (B, K) the std of each obstacle slot's seen position [m] (``BatchedEnv.
+            obstacle_position_std``): the requirements grow by ``config.noise_margin`` of it.
 
     Returns:
         (model, slot): a :class:`ForwardModel` over the compacted state and ``slot`` (P, n), the UAV
@@ -94,7 +96,8 @@ def forward_model(state, rows, det, psi_nom, gam_nom, env_config, config):
     obs_vel = np.take_along_axis(s.obs_vel, order[..., None], 1)
     valid = np.take_along_axis(det, order, 1)
     horizon = _horizon(s, obs_pos, obs_vel, valid, psi_nom, gam_nom, config)
-    return ForwardModel(s, env_config, obs_pos, obs_vel, valid, horizon, config), slot
+    std = None if obs_std is None or config.noise_margin == 0 else np.take_along_axis(obs_std[rows], order, 1)
+    return ForwardModel(s, env_config, obs_pos, obs_vel, valid, horizon, config, std), slot
 
 
 #: WorldState fields with a UAV axis (compacted to the alive slots for the search).
@@ -109,8 +112,8 @@ class ForwardModel:
     coarse step and the scalar functions it calls): no NumPy call per forward step.
     """
 
-    def __init__(self, s, config, obs_pos, obs_vel, valid, horizon, search_config):
-        self.s, self.config, self.search = s, config, search_config
+    def __init__(self, s, config, obs_pos, obs_vel, valid, horizon, search_config, obs_std=None):
+        self.s, self.config, self.search, self.obs_std = s, config, search_config, obs_std
         self.obs_pos, self.obs_vel, self.valid, self.horizon = obs_pos, obs_vel, valid, horizon
         self.alive = s.alive
         self.dt = search_config.plan_dt
@@ -124,12 +127,16 @@ class ForwardModel:
         """(P, N, M, K) thresholds per obstacle of separations ``r`` [m] ((M,) or (P, N, M)): ``r`` from each
         detected obstacle, or, from one nearer already, never nearer than now. A requirement per obstacle,
         not per UAV: a UAV near one obstacle (a failed UAV beside it, say) may not close on another to that
-        distance. Read with :func:`clears`."""
-        return np.minimum(np.asarray(r, float)[..., None], self.obstacle_distances()[:, :, None, :])
+        distance. Under sensing noise (``obs_std``) ``r`` grows by ``noise_margin`` stds of each obstacle's seen
+        position (a margin against its error). Read with :func:`clears`."""
+        r = np.asarray(r, float)[..., None]
+        if self.obs_std is not None:
+            r = r + self.search.noise_margin * self.obs_std[:, None, None, :]
+        return np.minimum(r, self.obstacle_distances()[:, :, None, :])
 
     def take(self, sub):
         return ForwardModel(self.s.take(sub), self.config, self.obs_pos[sub], self.obs_vel[sub], self.valid[sub],
-                      self.horizon[sub], self.search)
+                            self.horizon[sub], self.search, None if self.obs_std is None else self.obs_std[sub])
 
     def _arrays(self, tpsi, tgam, hold):
         """(RolloutState, RolloutPlan) of candidates (P, N, M) from this model (dynamics.search_rollouts).

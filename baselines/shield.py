@@ -232,7 +232,8 @@ class ShieldPolicy:
         if not rows.size:
             return unsafe, clear
         psi_nom, gam_nom = nominal_guidance(ws, e, c.search.freeze_radius)
-        model, slot = forward_model(ws, rows, det[rows], psi_nom[rows], gam_nom[rows], e, c.search)
+        model, slot = forward_model(ws, rows, det[rows], psi_nom[rows], gam_nom[rows], e, c.search,
+                                    getattr(env, "obstacle_position_std", None))
         u_c = gather(u[rows], slot)                                                          # (P,n,2)
         hold = np.full(u_c.shape[:2] + (1,), c.hold_s)
         sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)

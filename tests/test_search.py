@@ -7,16 +7,18 @@ import pytest
 from policy_helpers import GOAL_BEHIND, env_of, fly, goal_behind, random_env, sign_changes, single
 
 from baselines import ExpertConfig, search
+from baselines.expert import nominal_guidance
 from baselines.policy import ExpertPolicy
-from baselines.search import SearchPolicy, _margin
-from baselines.search_model import clears, nearest
+from baselines.search import SearchConfig, SearchPolicy, _margin
+from baselines.search_model import clears, forward_model, nearest
 from baselines.simple import GoalPolicy
 from training.batch_runs import draw_batch, generator
-from training.runner import run_suite_entries
+from training.runner import run_entries, run_suite_entries
 from uav_formation_env import ScenarioConfig
 from uav_formation_env.batch_env import BatchedEnv
 from uav_formation_env.config import PerturbationConfig
 from uav_formation_env.formation import slot_offsets
+from uav_formation_env.scenarios import make_scenario
 from uav_formation_env.suites import base_config, load_suite
 
 
@@ -283,3 +285,36 @@ def test_search_moves_the_partner_of_a_boxed_follower_in_a_split():
             assert seen[key] > n0, (idx, seen)
             assert row["separation_loss_friendly"] == 0, (idx, row["min_separation_uav_m"])
             assert row["min_separation_uav_m"] > base_config({}).episode.friendly_radius + 100.0, idx
+
+
+def test_search_keeps_a_noise_margin_from_what_it_sees_under_sensing_noise():
+    """Under 800 m of tracked sensing noise (the noise_tracked sweep's factor 8) every obstacle requirement grows by
+    ``noise_margin`` stds of the seen position. A single UAV of a validation draw (seed 5, not a published one,
+    encounter 65) lost separation at 2,899.6 m without it (noise_margin 0) and arrives with the default 2 (2,977.9
+    m). The requirement is r + 2 sigma per obstacle, capped at the distance now; without noise nothing changes."""
+    from training.sweep import PARAMS, encounter_seed
+
+    gen = generator("encounters_v1")
+    entries, _ = draw_batch(5, 6, 10, gen, 60)
+    sc = dataclasses.replace(entries[5][0], info={**entries[5][0].info, "seed": encounter_seed(5, 65)})
+    config = base_config({**gen["overrides"], **PARAMS["noise_tracked"][3](8.0)})
+    bare, kept = (run_entries(SearchPolicy(SearchConfig(noise_margin=k)), [sc], config)[0] for k in (0.0, 2.0))
+    assert bare["separation_loss_obstacle"] and bare["min_separation_obstacle_m"] < 2900.0
+    assert not kept["separation_loss"] and kept["success"], kept["end_reason"]
+    assert SearchConfig().noise_margin == 2.0
+    # the requirement itself
+    env = BatchedEnv("paper_iv_b", 1, config=make_scenario("paper_iv_b", noise_pos=500.0, track=True))
+    env.reset(seeds=[0], observe=False)
+    pol = SearchPolicy()
+    pol.reset(env, np.arange(1))
+    ws, c = env.world_state, pol.config
+    det = np.ones((1, env.k_max), bool)
+    psi, gam = nominal_guidance(ws, env.config, c.freeze_radius)
+    noisy, _ = forward_model(ws, np.arange(1), det, psi, gam, env.config, c, env.obstacle_position_std)
+    plain, _ = forward_model(ws, np.arange(1), det, psi, gam, env.config, c)
+    r = np.array([3000.0, 3500.0])
+    d_now = plain.obstacle_distances()[:, :, None, :]
+    np.testing.assert_array_equal(plain.requirement(r), np.minimum(r[:, None], d_now))
+    np.testing.assert_allclose(noisy.requirement(r), np.minimum(r[:, None] + 2.0 * 500.0, d_now))
+    quiet = BatchedEnv("paper_iv_b", 1)
+    assert quiet.obstacle_position_std is None

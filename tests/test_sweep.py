@@ -285,3 +285,17 @@ def test_a_sweep_extends_with_more_encounters(tmp_path):
     assert (tmp_path / "grown" / "rows.jsonl").read_text() == (tmp_path / "whole" / "rows.jsonl").read_text()
     with pytest.raises(ValueError, match="other settings"):  # fewer encounters than flown: refused
         sweep.run_sweep(["goal"], "manoeuvre", ["0", "2"], 1, tmp_path / "grown", resume=True, **kw)
+
+
+def test_the_obstacle_position_std_is_the_noise_or_the_tracks():
+    """What the search widens its requirements by: the raw noise's std, or the tracker's, which starts there and
+    shrinks as the decisions are fused (107.4 m after 60 decisions at 800 m: the covariance does not depend on the
+    draws); none without noise."""
+    raw, tracked = _env(2, noise_pos=800.0, noise_vel=16.0), _env(2, noise_pos=800.0, noise_vel=16.0, track=True)
+    np.testing.assert_array_equal(raw.obstacle_position_std, np.full((2, 2), 800.0))
+    np.testing.assert_allclose(tracked.obstacle_position_std, 800.0)
+    _fly(tracked, 60)
+    std = tracked.obstacle_position_std
+    assert std.shape == (2, 2) and np.allclose(std, 107.4, atol=0.1), std
+    np.testing.assert_array_equal(std, np.sqrt(tracked._tracks.obs_p[..., 0]))
+    assert _env(1).obstacle_position_std is None and _env(1, delay_s=2.0).obstacle_position_std is None

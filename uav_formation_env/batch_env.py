@@ -269,6 +269,19 @@ class BatchedEnv:
             return self._tracks.view(seen)
         return self._measured(seen)
 
+    @property
+    def obstacle_position_std(self) -> np.ndarray | None:
+        """(B, K) the standard deviation of each obstacle slot's seen position, per axis [m]: with
+        ``perturb.track`` the tracker's (it shrinks as the measurements are fused), else the sensing noise's
+        ``noise_pos``; None without sensing noise (what a policy sees is then exact but for a delay)."""
+        p = self._perturb
+        if p is None or not p.observer or p.noise_pos <= 0:
+            return None
+        if self._tracks is not None:
+            t = self._tracks
+            return np.where(t.obs_on, np.sqrt(np.maximum(t.obs_p[..., 0], 0.0)), p.noise_pos)
+        return np.full((self.n_envs, self.k_max), float(p.noise_pos))
+
     def _measured(self, seen: WorldState) -> WorldState:
         p = self._perturb
         return perceive(seen, p, self._key, self.state.t, self._rx_pos if p.comm_loss > 0 else None)
