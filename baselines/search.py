@@ -115,7 +115,9 @@ class SearchConfig(NominalGains):
             (0: never).
         noise_margin: under sensing noise every obstacle requirement grows by this many standard deviations of
             the obstacle's seen position (``BatchedEnv.obstacle_position_std``: the tracker's, or the raw noise's;
-            nothing changes without noise).
+            nothing changes without noise). The UAV's own seen position is about as uncertain, so the seen
+            distance's error is about sqrt(2) times that std: 2 stds are about 1.4 of the distance's; the
+            velocity's error over the horizon is not counted. Chosen on validation draws (docs/sweeps.md).
         (and NominalGains' k_psi, k_gamma, freeze_radius: the nominal guidance's gains and freeze radius)
             (as the expert's).
     """
@@ -222,7 +224,7 @@ class SearchPolicy(SetpointPolicy):
             raise RuntimeError("SearchPolicy.act: call reset(env, rows) after the env's reset")
         c, e = self.config, env.config
         dyn = e.dynamics
-        self._std = getattr(env, "obstacle_position_std", None)   # under sensing noise: (B, K) [m]
+        self._std = env.obstacle_position_std     # under sensing noise: (B, K) [m]
         psi_nom, gam_nom = nominal_guidance(state, e, c.freeze_radius)
         u_nom = eq23_setpoints(state, psi_nom, gam_nom, c, e)
         alive = state.alive

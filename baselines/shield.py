@@ -12,8 +12,9 @@
    pessimistic reading of a rate command: a policy that is turning away must keep turning to be
    let through, so a policy that under-turns is caught before it is too late, not after;
 3. a UAV whose predicted minimum distance to a detected obstacle falls below
-   ``d_C (1 + sep_margin)`` (or below its distance now to that obstacle, if it is nearer already), or to
-   another UAV below ``friendly_margin x friendly_radius``, is overridden: every UAV of its env flies the
+   ``d_C (1 + sep_margin)`` (plus, under sensing noise, ``search.noise_margin`` stds of the obstacle's seen
+   position; or below its distance now to that obstacle, if it is nearer already), or to another UAV below
+   ``friendly_margin x friendly_radius``, is overridden: every UAV of its env flies the
    :class:`~baselines.search.SearchPolicy` command (``scope="uav"``: that UAV alone; the
    formation scope keeps friendly separation better, measured in docs/shield.md);
 4. **hysteresis:** an override is held for at least ``min_override_s`` after the last unsafe
@@ -233,7 +234,7 @@ class ShieldPolicy:
             return unsafe, clear
         psi_nom, gam_nom = nominal_guidance(ws, e, c.search.freeze_radius)
         model, slot = forward_model(ws, rows, det[rows], psi_nom[rows], gam_nom[rows], e, c.search,
-                                    getattr(env, "obstacle_position_std", None))
+                                    env.obstacle_position_std)
         u_c = gather(u[rows], slot)                                                          # (P,n,2)
         hold = np.full(u_c.shape[:2] + (1,), c.hold_s)
         sep, fr, _ = model.fly(u_c[..., :1], u_c[..., 1:], hold)

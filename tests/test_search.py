@@ -316,5 +316,6 @@ def test_search_keeps_a_noise_margin_from_what_it_sees_under_sensing_noise():
     d_now = plain.obstacle_distances()[:, :, None, :]
     np.testing.assert_array_equal(plain.requirement(r), np.minimum(r[:, None], d_now))
     np.testing.assert_allclose(noisy.requirement(r), np.minimum(r[:, None] + 2.0 * 500.0, d_now))
+    np.testing.assert_array_equal(noisy.take(np.zeros(2, int)).requirement(r), noisy.requirement(r)[[0, 0]])
     quiet = BatchedEnv("paper_iv_b", 1)
     assert quiet.obstacle_position_std is None

@@ -277,3 +277,23 @@ def test_run_entries_records_the_shield_columns():
     decision_s = config.decision_interval * config.dynamics.dt
     assert abs(calm["shield_decisions"] - calm["episode_length_s"] / decision_s) <= 1
     assert hit["shield_override_share"] == hit["shield_overrides"] / hit["shield_decisions"]
+
+
+def test_the_shield_keeps_the_noise_margin_under_sensing_noise():
+    """Under 100 m of sensing noise, a straight course passing an obstacle 3,500-3,600 m off (d_C (1 + sep_margin)
+    = 3,045 m; the seen distance's error about 140 m) is safe to the shield without a noise margin and unsafe with
+    one of 10 stds (4,045 m): the shield reads the env's ``obstacle_position_std`` as the search does."""
+    import dataclasses
+
+    from uav_formation_env.config import PerturbationConfig
+
+    scs = [_single([4000.0, y, 0.0]) for y in (3500.0, 3550.0, 3600.0)]
+    config = dataclasses.replace(base_config({}), perturb=PerturbationConfig(noise_pos=100.0))
+    env = BatchedEnv(scs[0], 3, config, labels=False)
+    env.reset(seeds=[1, 2, 3], options=[{"scenario": sc} for sc in scs], observe=False)
+    assert env.obstacle_position_std is not None
+    u = np.zeros((3, 1, 2))      # straight on, past the obstacle
+    plain = ShieldPolicy(GoalPolicy(), ShieldConfig(search=SearchConfig(noise_margin=0.0)))
+    wide = ShieldPolicy(GoalPolicy(), ShieldConfig(search=SearchConfig(noise_margin=10.0)))
+    assert not plain.predict(env, u)[0].any()
+    assert wide.predict(env, u)[0].all()
